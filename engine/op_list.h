@@ -1,0 +1,20 @@
+// Every op of the engine, by name. The op test registry must hold at least one case for
+// each; tests/test_op_coverage.cpp fails when one is missing, and the static_assert below
+// makes a change to the list a deliberate edit.
+#pragma once
+#include <array>
+#include <string_view>
+
+namespace waffle {
+
+inline constexpr std::array<std::string_view, 29> kOpNames = {
+    "conv1x1",   "relu",        "gelu",          "add",           "sub",
+    "mul",       "scale",       "channel_scale", "drop_path",     "concat",
+    "contiguous", "to_device",  "cast",          "reshape",       "transpose",
+    "narrow",    "sum",         "mean",          "conv_dw3x3",    "batch_norm",
+    "layer_norm", "gather",     "scatter_add",   "max_k",         "softmax",
+    "log_softmax", "cross_entropy", "lovasz_softmax", "adamw",
+};
+static_assert(kOpNames.size() == 29, "adding an op: add its test case and benchmark too");
+
+}  // namespace waffle

@@ -1,0 +1,85 @@
+// The differentiable ops the network is built from. Each op checks its inputs (throwing a
+// waffle::Error naming the op, the shapes and what it expected), runs the CPU or CUDA kernel
+// of its family, and records a backward when an input requires grad.
+// CPU ops accept float32 and float64 (float64 is for gradient checks); CUDA ops take float32.
+// Index tensors are int32. Shapes: points [B, C, N], grids [B, C, H, W], neighbourhoods
+// [B, C, N, K]; "channels" is always dim 1.
+#pragma once
+#include <cstdint>
+#include <vector>
+
+#include "engine/random.h"
+#include "engine/tensor.h"
+
+namespace waffle::ops {
+
+// --- matrix products (kernels/gemm) ---
+// 1x1 convolution: x [B, Ci, ...] (any trailing dims, flattened), w [Co, Ci/groups] (trailing
+// 1-sized dims allowed, as in PyTorch's [Co, Ci, 1]), optional bias [Co] -> [B, Co, ...].
+Tensor conv1x1(const Tensor& x, const Tensor& w, const Tensor& bias = Tensor(), int groups = 1);
+
+// --- elementwise (kernels/elementwise) ---
+Tensor relu(const Tensor& x);
+Tensor gelu(const Tensor& x);  // exact (erf) form, like PyTorch's default
+Tensor add(const Tensor& a, const Tensor& b);  // same shapes
+Tensor sub(const Tensor& a, const Tensor& b);
+Tensor mul(const Tensor& a, const Tensor& b);
+Tensor scale(const Tensor& x, double s);  // s * x
+// LayerScale / grouped 1x1 conv with groups = C: y[b, c, ...] = w[c] * x[b, c, ...]; w [C]
+// (or PyTorch's [C, 1, 1]).
+Tensor channel_scale(const Tensor& x, const Tensor& w);
+// Stochastic depth: in training each sample b is kept with probability 1 - p and scaled by
+// 1 / (1 - p), else zeroed; identity when !training or p == 0.
+Tensor drop_path(const Tensor& x, double p, bool training, Generator& rng);
+
+// --- copies and views (kernels/copy) ---
+Tensor concat(const std::vector<Tensor>& xs, int dim = 1);
+// (contiguous, to(Device), to(DType), reshape, transpose, narrow are Tensor methods.)
+
+// --- reductions (kernels/reduce) ---
+Tensor sum(const Tensor& x);   // all elements -> 0-d tensor
+Tensor mean(const Tensor& x);  // all elements -> 0-d tensor
+
+// --- depth-wise convolution (kernels/conv_dw) ---
+// x [B, C, H, W], w [C, 1, 3, 3], bias [C]; stride 1, zero padding 1 -> [B, C, H, W].
+Tensor conv_dw3x3(const Tensor& x, const Tensor& w, const Tensor& bias);
+
+// --- normalization (kernels/norm) ---
+// x [B, C, ...]; statistics per channel over B and every trailing dim. In training, uses the
+// batch statistics (biased variance) and updates running_mean / running_var in place with
+// `momentum` (unbiased variance, as PyTorch); in eval, uses the running statistics.
+// weight and bias [C] may be undefined (no affine).
+Tensor batch_norm(const Tensor& x, const Tensor& weight, const Tensor& bias,
+                  Tensor& running_mean, Tensor& running_var, bool training,
+                  double momentum = 0.1, double eps = 1e-5);
+// x [B, C, N]: normalizes over C for each (b, n); weight and bias [C].
+Tensor layer_norm(const Tensor& x, const Tensor& weight, const Tensor& bias, double eps = 1e-5);
+
+// --- indexing (kernels/index) ---
+// x [B, C, M], idx [B, P] int32 in [0, M) -> [B, C, P]: out[b, c, p] = x[b, c, idx[b, p]].
+Tensor gather(const Tensor& x, const Tensor& idx);
+// x [B, C, N], idx [B, N] int32 in [0, cells), weight [B, N] or undefined (= 1), not
+// differentiated -> [B, C, cells]: out[b, c, idx[b, n]] += weight[b, n] * x[b, c, n].
+// Deterministic on CUDA: points are sorted by cell and each cell reduces its segment.
+Tensor scatter_add(const Tensor& x, const Tensor& idx, const Tensor& weight, int64_t cells);
+// x [B, C, N, K] -> [B, C, N], max over K; the gradient goes to the (first) argmax.
+Tensor max_k(const Tensor& x);
+
+// --- softmax and losses (kernels/softmax, kernels/lovasz) ---
+Tensor softmax(const Tensor& x);      // over dim 1
+Tensor log_softmax(const Tensor& x);  // over dim 1
+// logits [B, C, N], labels [B, N] int32 in [0, C) or == ignore -> 0-d mean over valid points.
+Tensor cross_entropy(const Tensor& logits, const Tensor& labels, int ignore = 255);
+// probs [B, C, N] (softmax output), labels as above -> 0-d Lovasz-softmax loss over the valid
+// points of the whole batch, averaged over the classes present in the labels.
+Tensor lovasz_softmax(const Tensor& probs, const Tensor& labels, int ignore = 255);
+
+// --- optimizer (kernels/adamw); not differentiable, updates in place ---
+struct AdamWParams {
+  double lr = 1e-3, beta1 = 0.9, beta2 = 0.999, eps = 1e-8, weight_decay = 1e-2;
+  int64_t step = 1;  // 1-based step count, for the bias corrections
+};
+// PyTorch's AdamW: p -= lr*wd*p; m, v moments; p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps).
+void adamw_update(Tensor& param, const Tensor& grad, Tensor& m, Tensor& v, const AdamWParams& hp);
+
+}  // namespace waffle::ops

@@ -1,0 +1,35 @@
+// The CUDA runtime as the engine sees it: memory, copies, streams, events, device facts.
+// Implemented in kernels/cuda/device.cu; a CPU-only build links kernels/cpu/no_cuda.cpp,
+// where device_count() is 0 and everything else throws "built without CUDA".
+#pragma once
+#include <cstddef>
+#include <string>
+
+#include "kernels/common.h"
+
+namespace waffle::kernels::cuda {
+
+int device_count();             // 0 when there is no GPU or no driver (never throws)
+std::string device_description();  // e.g. "NVIDIA H100 80GB HBM3 (sm_90, 132 SMs)"
+
+void* malloc_async(size_t bytes, Stream s);  // stream-ordered, pooled (cudaMallocAsync)
+void free_async(void* p, Stream s);
+void memcpy_h2d(void* dst, const void* src, size_t bytes, Stream s);  // synchronous w.r.t. host
+void memcpy_d2h(void* dst, const void* src, size_t bytes, Stream s);
+void memcpy_d2d(void* dst, const void* src, size_t bytes, Stream s);  // asynchronous
+void memset_async(void* p, int value, size_t bytes, Stream s);
+void synchronize(Stream s);
+void check_last_launch(const char* kernel);  // throws waffle::Error naming the kernel
+
+Stream current_stream();         // the thread's stream (default: the legacy stream 0)
+void set_current_stream(Stream s);
+Stream create_stream();
+void destroy_stream(Stream s);
+
+// Events for timing device work (benchmarks).
+void* event_create();
+void event_destroy(void* e);
+void event_record(void* e, Stream s);
+float event_elapsed_ms(void* start, void* stop);  // synchronizes on stop
+
+}  // namespace waffle::kernels::cuda

@@ -1,0 +1,17 @@
+# One test program: the op registry drives the gradient, CUDA-vs-CPU, determinism and
+# coverage checks; other suites (io, model, ...) add their own test_*.cpp files here.
+find_package(GTest REQUIRED)
+file(GLOB WAFFLE_TEST_SRC CONFIGURE_DEPENDS *.cpp cases/*.cpp)
+add_executable(waffle_tests ${WAFFLE_TEST_SRC})
+waffle_target_defaults(waffle_tests)
+target_link_libraries(waffle_tests PRIVATE waffle_engine GTest::gtest)
+foreach(lib waffle_io waffle_model)
+  if(TARGET ${lib})
+    target_link_libraries(waffle_tests PRIVATE ${lib})
+  endif()
+endforeach()
+target_compile_definitions(waffle_tests PRIVATE
+  WAFFLE_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+  WAFFLE_SHARED_DATA="${PROJECT_SOURCE_DIR}/../shared/data")
+include(GoogleTest)
+gtest_discover_tests(waffle_tests DISCOVERY_TIMEOUT 60)
