@@ -1,0 +1,64 @@
+// Checks and dispatch shared by the engine's op files.
+//   check_float(op, "x", x)          floating input, CPU f32/f64 or CUDA f32
+//   check_same(op, a, "a", b, "b")   same device and dtype
+//   WAFFLE_DISPATCH(op, x, T, cpu_body, cuda_body)  runs cpu_body with T = float or double on
+//   the CPU, cuda_body on CUDA (float only), with `stream` in scope.
+#pragma once
+#include "engine/autograd.h"
+#include "engine/ops.h"
+#include "engine/precision.h"
+#include "engine/tensor.h"
+#include "kernels/device.h"
+
+namespace waffle::detail {
+
+inline void check_defined(const char* op, const char* name, const Tensor& t) {
+  WAFFLE_CHECK(t.defined(), op, ": input '", name, "' is undefined");
+}
+
+inline void check_float(const char* op, const char* name, const Tensor& t) {
+  check_defined(op, name, t);
+  if (t.is_cuda())
+    WAFFLE_CHECK(t.dtype() == DType::F32, op, ": input '", name, "' is ", t.describe(),
+                 "; CUDA ops take f32 (cast with .to(DType::F32))");
+  else
+    WAFFLE_CHECK(t.dtype() == DType::F32 || t.dtype() == DType::F64, op, ": input '", name,
+                 "' is ", t.describe(), "; CPU ops take f32 or f64");
+}
+
+inline void check_same(const char* op, const Tensor& a, const char* an, const Tensor& b, const char* bn) {
+  WAFFLE_CHECK(a.device() == b.device() && a.dtype() == b.dtype(), op, ": '", an, "' is ",
+               a.describe(), " but '", bn, "' is ", b.describe(), " (same device and dtype needed)");
+}
+
+inline void check_index(const char* op, const char* name, const Tensor& t, const Tensor& like) {
+  check_defined(op, name, t);
+  WAFFLE_CHECK(t.dtype() == DType::I32 && t.device() == like.device(), op, ": index '", name,
+               "' is ", t.describe(), "; expected i32 on ", device_name(like.device()));
+}
+
+inline void check_shape(const char* op, const char* name, const Tensor& t, const Shape& expect) {
+  WAFFLE_CHECK(t.shape() == expect, op, ": '", name, "' has shape ", shape_str(t.shape()),
+               ", expected ", shape_str(expect));
+}
+
+inline Tensor empty_like(const Tensor& t) { return Tensor::empty(t.shape(), t.dtype(), t.device()); }
+
+inline kernels::Stream stream() { return kernels::cuda::current_stream(); }
+inline bool use_tf32() { return matmul_precision() == MatmulPrecision::TF32; }
+
+}  // namespace waffle::detail
+
+#define WAFFLE_DISPATCH(op, x, T, cpu_body, cuda_body)                              \
+  do {                                                                              \
+    if ((x).is_cuda()) {                                                            \
+      [[maybe_unused]] auto stream = ::waffle::detail::stream();                    \
+      WAFFLE_CUDA_ONLY(cuda_body);                                                  \
+    } else if ((x).dtype() == ::waffle::DType::F64) {                               \
+      using T = double;                                                             \
+      cpu_body;                                                                     \
+    } else {                                                                        \
+      using T = float;                                                              \
+      cpu_body;                                                                     \
+    }                                                                               \
+  } while (0)

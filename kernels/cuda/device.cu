@@ -1,0 +1,102 @@
+// The CUDA runtime behind kernels/device.h. Memory comes from the device's default
+// stream-ordered pool with an unlimited release threshold, so freed blocks stay cached for the
+// next step instead of going back to the driver (our "caching allocator").
+#include <cstdio>
+
+#include "kernels/cuda/check.cuh"
+#include "kernels/device.h"
+
+namespace waffle::kernels::cuda {
+namespace {
+thread_local cudaStream_t t_stream = nullptr;
+
+void configure_pool_once() {
+  static bool done = [] {
+    int dev = 0;
+    WAFFLE_CUDA_CHECK(cudaGetDevice(&dev));
+    cudaMemPool_t pool;
+    WAFFLE_CUDA_CHECK(cudaDeviceGetDefaultMemPool(&pool, dev));
+    uint64_t threshold = UINT64_MAX;
+    WAFFLE_CUDA_CHECK(cudaMemPoolSetAttribute(pool, cudaMemPoolAttrReleaseThreshold, &threshold));
+    return true;
+  }();
+  (void)done;
+}
+}  // namespace
+
+int device_count() {
+  int n = 0;
+  if (cudaGetDeviceCount(&n) != cudaSuccess) {
+    cudaGetLastError();  // clear the sticky "no driver" error
+    return 0;
+  }
+  return n;
+}
+
+std::string device_description() {
+  if (device_count() == 0) return "none";
+  cudaDeviceProp p;
+  WAFFLE_CUDA_CHECK(cudaGetDeviceProperties(&p, 0));
+  char buf[256];
+  std::snprintf(buf, sizeof buf, "%s (sm_%d%d, %d SMs, %.1f GB)", p.name, p.major, p.minor,
+                p.multiProcessorCount, p.totalGlobalMem / 1e9);
+  return buf;
+}
+
+void* malloc_async(size_t bytes, Stream s) {
+  configure_pool_once();
+  void* p = nullptr;
+  cudaError_t err = cudaMallocAsync(&p, bytes, as_cuda(s));
+  if (err != cudaSuccess) {
+    cudaGetLastError();
+    throw Error(str("CUDA out of memory (or no device) allocating ", bytes, " bytes: ",
+                    cudaGetErrorString(err), "; reduce the batch size or number of points"));
+  }
+  return p;
+}
+void free_async(void* p, Stream s) { WAFFLE_CUDA_CHECK(cudaFreeAsync(p, as_cuda(s))); }
+
+void memcpy_h2d(void* dst, const void* src, size_t bytes, Stream s) {
+  WAFFLE_CUDA_CHECK(cudaMemcpyAsync(dst, src, bytes, cudaMemcpyHostToDevice, as_cuda(s)));
+  WAFFLE_CUDA_CHECK(cudaStreamSynchronize(as_cuda(s)));
+}
+void memcpy_d2h(void* dst, const void* src, size_t bytes, Stream s) {
+  WAFFLE_CUDA_CHECK(cudaMemcpyAsync(dst, src, bytes, cudaMemcpyDeviceToHost, as_cuda(s)));
+  WAFFLE_CUDA_CHECK(cudaStreamSynchronize(as_cuda(s)));
+}
+void memcpy_d2d(void* dst, const void* src, size_t bytes, Stream s) {
+  WAFFLE_CUDA_CHECK(cudaMemcpyAsync(dst, src, bytes, cudaMemcpyDeviceToDevice, as_cuda(s)));
+}
+void memset_async(void* p, int value, size_t bytes, Stream s) {
+  WAFFLE_CUDA_CHECK(cudaMemsetAsync(p, value, bytes, as_cuda(s)));
+}
+void synchronize(Stream s) { WAFFLE_CUDA_CHECK(cudaStreamSynchronize(as_cuda(s))); }
+void check_last_launch(const char* kernel) { WAFFLE_CUDA_LAUNCH_CHECK(kernel); }
+
+Stream current_stream() { return t_stream; }
+void set_current_stream(Stream s) { t_stream = as_cuda(s); }
+Stream create_stream() {
+  cudaStream_t s;
+  WAFFLE_CUDA_CHECK(cudaStreamCreateWithFlags(&s, cudaStreamNonBlocking));
+  return s;
+}
+void destroy_stream(Stream s) { WAFFLE_CUDA_CHECK(cudaStreamDestroy(as_cuda(s))); }
+
+void* event_create() {
+  cudaEvent_t e;
+  WAFFLE_CUDA_CHECK(cudaEventCreate(&e));
+  return e;
+}
+void event_destroy(void* e) { cudaEventDestroy(static_cast<cudaEvent_t>(e)); }
+void event_record(void* e, Stream s) {
+  WAFFLE_CUDA_CHECK(cudaEventRecord(static_cast<cudaEvent_t>(e), as_cuda(s)));
+}
+float event_elapsed_ms(void* start, void* stop) {
+  WAFFLE_CUDA_CHECK(cudaEventSynchronize(static_cast<cudaEvent_t>(stop)));
+  float ms = 0;
+  WAFFLE_CUDA_CHECK(cudaEventElapsedTime(&ms, static_cast<cudaEvent_t>(start),
+                                         static_cast<cudaEvent_t>(stop)));
+  return ms;
+}
+
+}  // namespace waffle::kernels::cuda

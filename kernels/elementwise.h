@@ -1,0 +1,44 @@
+// Pointwise ops on contiguous buffers of n elements: activations, binary arithmetic, scalar
+// and per-channel scaling (LayerScale) and per-sample scaling (DropPath).
+// Layout for channel_scale: x [B, C, S] (S = product of the trailing dims);
+// for sample_scale: x [B, S].
+// cpu: templated on float/double, OpenMP over elements. cuda: float, grid-stride loops;
+// reductions (channel_scale_bwd_weight) use a fixed tree per channel (deterministic).
+#pragma once
+#include <cstdint>
+
+#include "kernels/common.h"
+
+namespace waffle::kernels {
+
+enum class BinaryOp { Add, Sub, Mul };
+
+struct ChannelShape {
+  int64_t B = 1, C = 1, S = 1;
+};
+
+namespace cpu {
+template <class T> void relu_fwd(const T* x, T* y, int64_t n);
+template <class T> void relu_bwd(const T* y, const T* dy, T* dx, int64_t n);  // uses the output
+template <class T> void gelu_fwd(const T* x, T* y, int64_t n);
+template <class T> void gelu_bwd(const T* x, const T* dy, T* dx, int64_t n);
+template <class T> void binary_fwd(BinaryOp op, const T* a, const T* b, T* y, int64_t n);
+template <class T> void scale_fwd(const T* x, double s, T* y, int64_t n);
+template <class T> void channel_scale_fwd(const T* x, const T* w, T* y, ChannelShape sh);
+template <class T> void channel_scale_bwd_weight(const T* x, const T* dy, T* dw, ChannelShape sh);
+template <class T> void sample_scale_fwd(const T* x, const T* s, T* y, int64_t B, int64_t S);
+}  // namespace cpu
+
+namespace cuda {
+void relu_fwd(const float* x, float* y, int64_t n, Stream st);
+void relu_bwd(const float* y, const float* dy, float* dx, int64_t n, Stream st);
+void gelu_fwd(const float* x, float* y, int64_t n, Stream st);
+void gelu_bwd(const float* x, const float* dy, float* dx, int64_t n, Stream st);
+void binary_fwd(BinaryOp op, const float* a, const float* b, float* y, int64_t n, Stream st);
+void scale_fwd(const float* x, double s, float* y, int64_t n, Stream st);
+void channel_scale_fwd(const float* x, const float* w, float* y, ChannelShape sh, Stream st);
+void channel_scale_bwd_weight(const float* x, const float* dy, float* dw, ChannelShape sh, Stream st);
+void sample_scale_fwd(const float* x, const float* s, float* y, int64_t B, int64_t S, Stream st);
+}  // namespace cuda
+
+}  // namespace waffle::kernels

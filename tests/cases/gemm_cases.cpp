@@ -1,0 +1,21 @@
+// Registry cases for conv1x1 (with and without bias, grouped, 4-d neighbourhood input).
+#include "tests/cases/model_shapes.h"
+#include "tests/op_registry.h"
+
+namespace waffle::test {
+namespace {
+using V = std::vector<Tensor>;
+
+RegisterCases gemm_cases({
+    {"conv1x1", "conv1x1_bias", {normal({2, 5, 7}), normal({3, 5, 1}), normal({3})},
+     [](V& in) { return V{ops::conv1x1(in[0], in[1], in[2])}; }},
+    {"conv1x1", "conv1x1_nobias_4d", {normal({2, 5, 3, 4}), normal({6, 5, 1, 1})},
+     [](V& in) { return V{ops::conv1x1(in[0], in[1])}; }},
+    {"conv1x1", "conv1x1_groups", {normal({2, 6, 5}), normal({4, 3, 1}), normal({4})},
+     [](V& in) { return V{ops::conv1x1(in[0], in[1], in[2], 2)}; }},
+    {"conv1x1", "conv1x1_model", {normal({1, kF, kN}), normal({kF, kF, 1}), normal({kF})},
+     [](V& in) { return V{ops::conv1x1(in[0], in[1], in[2])}; }, true, 1e-5, 1e-6, 3},
+});
+
+}  // namespace
+}  // namespace waffle::test
