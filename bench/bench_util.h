@@ -1,0 +1,47 @@
+// Helpers for the kernel benchmarks: device-resident random inputs, CUDA-event timing
+// (manual time), and the counters every benchmark reports (bytes/s or FLOP/s) so a figure
+// can be held against the hardware ceiling.
+//   BENCHMARK(BM_x_cuda)->UseManualTime()  and in the body:  for (auto _ : state) { cuda_time(state, [&]{ ... }); }
+#pragma once
+#include <benchmark/benchmark.h>
+
+#include <functional>
+
+#include "engine/random.h"
+#include "engine/tensor.h"
+#include "kernels/device.h"
+
+namespace waffle::bench {
+
+inline bool skip_without_cuda(benchmark::State& state) {
+  if (kernels::cuda::device_count() > 0) return false;
+  state.SkipWithError("no CUDA device");
+  return true;
+}
+
+inline Tensor random_tensor(const Shape& shape, Device device, uint64_t seed = 1) {
+  Generator g(seed);
+  return randn(shape, g, DType::F32, device);
+}
+
+// Times fn on the current stream with CUDA events and reports it as the iteration's time.
+inline void cuda_time(benchmark::State& state, const std::function<void()>& fn) {
+  auto s = kernels::cuda::current_stream();
+  void* start = kernels::cuda::event_create();
+  void* stop = kernels::cuda::event_create();
+  kernels::cuda::event_record(start, s);
+  fn();
+  kernels::cuda::event_record(stop, s);
+  state.SetIterationTime(kernels::cuda::event_elapsed_ms(start, stop) / 1e3);
+  kernels::cuda::event_destroy(start);
+  kernels::cuda::event_destroy(stop);
+}
+
+// Counters: bytes moved and floating-point operations per iteration.
+inline void report(benchmark::State& state, double bytes, double flops = 0) {
+  state.counters["bytes_per_second"] = benchmark::Counter(bytes, benchmark::Counter::kIsIterationInvariantRate);
+  if (flops > 0)
+    state.counters["flops_per_second"] = benchmark::Counter(flops, benchmark::Counter::kIsIterationInvariantRate);
+}
+
+}  // namespace waffle::bench
