@@ -11,7 +11,8 @@ foreach(lib waffle_io waffle_model)
   endif()
 endforeach()
 target_compile_definitions(waffle_tests PRIVATE
-  WAFFLE_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
-  WAFFLE_SHARED_DATA="${PROJECT_SOURCE_DIR}/../shared/data")
+  WAFFLE_SOURCE_DIR_DEFAULT="${PROJECT_SOURCE_DIR}"
+  WAFFLE_SHARED_DATA_DEFAULT="${PROJECT_SOURCE_DIR}/../shared/data")
+target_compile_options(waffle_tests PRIVATE -include ${CMAKE_CURRENT_SOURCE_DIR}/test_paths.h)
 include(GoogleTest)
 gtest_discover_tests(waffle_tests DISCOVERY_TIMEOUT 60)
