@@ -34,7 +34,8 @@ if(WAFFLE_HAVE_CUDA)
     set(CMAKE_CUDA_ARCHITECTURES 90)  # the H100 we are lent; override for other GPUs
   endif()
   enable_language(CUDA)
-  set(CMAKE_CUDA_STANDARD 20)
+  # CMake 3.25 cannot give nvcc 13 a C++20 flag; the .cu files need no more than C++17.
+  set(CMAKE_CUDA_STANDARD 17)
   set(CMAKE_CUDA_STANDARD_REQUIRED ON)
   find_package(CUDAToolkit REQUIRED)
 endif()
