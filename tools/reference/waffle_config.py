@@ -89,8 +89,11 @@ def parse_config(text, arch=None, dim_proj_convention="spec"):
            "fov_up": float(rng["fov_up"]), "fov_down": float(rng["fov_down"])}
     for kind, g in projections:
         if kind == "range" and rng["height"] * rng["width"] > g[0] * g[1]:
+            hint = ("; dim_proj has no 3: if this is a valeoai WaffleIron file (2/1/0 = along "
+                    "z/y/x), read it with dim_proj_convention='waffleiron'"
+                    if 3 not in [int(d) for d in dims] else "")
             raise ValueError(f"config: range image {rng['height']}x{rng['width']} does not fit "
-                             f"the range grid {g[0]}x{g[1]}")
+                             f"the range grid {g[0]}x{g[1]}{hint}")
     has_range = any(k == "range" for k, _ in projections)
     if arch is None:
         arch = "waffleandrange" if has_range else "waffleiron"
