@@ -4,7 +4,8 @@
 Follows /work/notes/preprocess_numerics.md bit for bit, so that integer outputs hash
 identically on the C++ side:
   - features [N, 5] float32: intensity, x, y, z, radius = sqrtf((x*x + y*y) + z*z)
-  - voxel indices: numpy float32 floor_divide of (p - min) by float32(v), first point per voxel,
+  - voxel indices: float32 (p - min) / float32(v) truncated to int (as the authors' code does),
+    first point per voxel,
     output in np.unique(axis=0) lexicographic (q_x, q_y, q_z) order
   - crop in float64, plane cells in float64, range cells in float32 with glibc atan2f/asinf
     (called through ctypes: numpy's own float32 arctan2/arcsin differ from libm in the last ulp)
@@ -94,10 +95,12 @@ def point_features(points):
 
 
 def voxel_coords(xyz, voxel_size=VOXEL_SIZE):
-    """Integer voxel coordinates [N, 3] int64, numpy float32 floor_divide (npy_divmodf)."""
+    """Integer voxel coordinates [N, 3] int64: float32 division truncated, as the authors'
+    code does ((pc - pc.min(0)) / voxel_size).astype(int); it reproduces their 58,568 points
+    for scan 00/000000, where numpy's floor_divide would give 58,567."""
     xyz = np.asarray(xyz, dtype=np.float32)
     shifted = (xyz - xyz.min(axis=0, keepdims=True)).astype(np.float32)
-    q = np.floor_divide(shifted, np.float32(voxel_size))
+    q = shifted / np.float32(voxel_size)
     assert q.dtype == np.float32
     return q.astype(np.int64)
 
