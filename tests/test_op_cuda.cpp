@@ -40,8 +40,9 @@ TEST_P(CudaVsCpu, DeterministicOnCuda) {
   for (size_t i = 0; i < a.outputs.size(); ++i)
     EXPECT_TRUE(bitwise_equal(a.outputs[i], b.outputs[i])) << c.name << " output " << i;
   for (size_t i = 0; i < a.grads.size(); ++i) {
-    if (a.grads[i].defined())
+    if (a.grads[i].defined()) {
       EXPECT_TRUE(bitwise_equal(a.grads[i], b.grads[i])) << c.name << " grad of input " << i;
+    }
   }
 }
 

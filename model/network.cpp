@@ -1,0 +1,243 @@
+// The network's modules and forward passes (see model/network.h), and inference folding.
+#include "model/network.h"
+
+#include "engine/autograd.h"
+#include "engine/ops.h"
+
+namespace waffle {
+namespace {
+
+std::vector<double> host_f64(const Tensor& t) { return t.detach().to(DType::F64).to_vector<double>(); }
+void set_from(Tensor& dst, const std::vector<double>& v) {
+  NoGradGuard ng;
+  Tensor src = Tensor::from_vector(v, dst.shape()).to(dst.dtype());
+  dst.copy_(src.to(dst.device()));
+}
+
+void check_input(bool ok, const std::string& what) {
+  WAFFLE_CHECK(ok, "network input: ", what);
+}
+
+}  // namespace
+
+PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg) {
+  const int64_t P = static_cast<int64_t>(cfg.projections.size());
+  check_input(in.feats.defined() && in.feats.ndim() == 3 && in.feats.size(1) == cfg.size_input &&
+                  in.feats.dtype() == DType::F32,
+              str("feats must be f32 [B, ", cfg.size_input, ", N], got ", in.feats.describe()));
+  PreparedInput p;
+  p.B = in.feats.size(0);
+  p.N = in.feats.size(2);
+  p.K = cfg.neighbors;
+  const Device dev = in.feats.device();
+  check_input(p.N > cfg.neighbors, str("a cloud needs more than ", cfg.neighbors, " points, got ", p.N));
+  check_input(in.cells.defined() && in.cells.dtype() == DType::I32 && in.cells.shape() == Shape{p.B, P, p.N},
+              str("cells must be i32 [", p.B, ", ", P, ", ", p.N, "] (one row per projection of the config), got ",
+                  in.cells.describe()));
+  check_input(in.occupied.defined() && in.occupied.dtype() == DType::F32 && in.occupied.shape() == Shape{p.B, p.N},
+              str("occupied must be f32 [", p.B, ", ", p.N, "], got ", in.occupied.describe()));
+  check_input(in.neighbors.defined() && in.neighbors.dtype() == DType::I32 &&
+                  in.neighbors.shape() == Shape{p.B, p.K + 1, p.N},
+              str("neighbors must be i32 [", p.B, ", ", p.K + 1, ", ", p.N, "], got ", in.neighbors.describe()));
+  auto cells = in.cells.to_vector<int32_t>();
+  auto occ = in.occupied.to_vector<float>();
+  auto nbr = in.neighbors.to_vector<int32_t>();
+  for (int64_t j = 0; j < P; ++j) {
+    const int64_t ncell = cfg.projections[j].cells();
+    std::vector<float> count(p.B * ncell, 0.f), weight(p.B * p.N);
+    std::vector<int32_t> idx(p.B * p.N);
+    for (int64_t b = 0; b < p.B; ++b)
+      for (int64_t n = 0; n < p.N; ++n) {
+        int32_t c = cells[(b * P + j) * p.N + n];
+        check_input(c >= 0 && c < ncell, str("cell index ", c, " of point ", n, " (batch ", b, ", projection ",
+                                              j, ", ", projection_name(cfg.projections[j].kind),
+                                              ") is outside its ", cfg.projections[j].grid_h, "x",
+                                              cfg.projections[j].grid_w, " grid"));
+        idx[b * p.N + n] = c;
+        count[b * ncell + c] += occ[b * p.N + n];
+      }
+    for (int64_t b = 0; b < p.B; ++b)
+      for (int64_t n = 0; n < p.N; ++n)
+        weight[b * p.N + n] = occ[b * p.N + n] / (count[b * ncell + idx[b * p.N + n]] + 1e-6f);
+    p.cell_idx.push_back(Tensor::from_vector(idx, {p.B, p.N}, dev));
+    p.cell_weight.push_back(Tensor::from_vector(weight, {p.B, p.N}, dev));
+  }
+  std::vector<int32_t> ni(p.B * p.N * p.K), si(p.B * p.N * p.K);
+  for (int64_t b = 0; b < p.B; ++b)
+    for (int64_t n = 0; n < p.N; ++n)
+      for (int64_t k = 0; k < p.K; ++k) {
+        int32_t m = nbr[(b * (p.K + 1) + 1 + k) * p.N + n];
+        check_input(m >= 0 && m < p.N, str("neighbour index ", m, " of point ", n, " is outside [0, ", p.N, ")"));
+        ni[(b * p.N + n) * p.K + k] = m;
+        si[(b * p.N + n) * p.K + k] = static_cast<int32_t>(n);
+      }
+  p.nbr_idx = Tensor::from_vector(ni, {p.B, p.N * p.K}, dev);
+  p.self_idx = Tensor::from_vector(si, {p.B, p.N * p.K}, dev);
+  return p;
+}
+
+// ---------------------------------------------------------------- Embedding
+Embedding::Embedding(int64_t in, int64_t f, Generator& g) {
+  norm_ = &child("norm", std::make_unique<BatchNorm>(in));
+  conv1_ = &child("conv1", std::make_unique<Conv1x1>(in, f, true, 1, g));
+  Group& conv2 = child("conv2", std::make_unique<Group>());
+  bn_rel_ = &conv2.add("0", std::make_unique<BatchNorm>(in));
+  conv_rel_ = &conv2.add("1", std::make_unique<Conv1x1>(in, f, false, 2, g));
+  bn_hidden_ = &conv2.add("2", std::make_unique<BatchNorm>(f));
+  conv_out_ = &conv2.add("4", std::make_unique<Conv1x1>(f, f, false, 2, g));  // "3" is the ReLU
+  final_ = &child("final", std::make_unique<Conv1x1>(2 * f, f, true, 1, g));
+}
+
+std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const PreparedInput& p) {
+  const int64_t C = feats.size(1);
+  // After folding, the point branch reads raw features (the norm lives in conv1) and the
+  // differences of raw features feed one conv that holds BN(5) -> conv -> BN(F).
+  Tensor x = folded_ ? feats : norm_->forward(feats);
+  Tensor point = conv1_->forward(x);
+  Tensor rel = ops::sub(ops::gather(x, p.nbr_idx), ops::gather(x, p.self_idx)).reshape({p.B, C, p.N, p.K});
+  Tensor h = folded_ ? ops::relu(ops::conv1x1(rel, folded_w_, folded_b_))
+                     : ops::relu(bn_hidden_->forward(conv_rel_->forward(bn_rel_->forward(rel))));
+  Tensor local = ops::max_k(conv_out_->forward(h));
+  return {final_->forward(ops::concat({point, local}, 1)), local};
+}
+
+void Embedding::fold() {
+  std::vector<double> s1, t1, s2, t2, s3, t3;
+  norm_->eval_affine(s1, t1);
+  bn_rel_->eval_affine(s2, t2);
+  bn_hidden_->eval_affine(s3, t3);
+  const int64_t F = conv1_->weight.size(0), C = conv1_->weight.size(1);
+  auto w1 = host_f64(conv1_->weight), b1 = host_f64(conv1_->bias), wa = host_f64(conv_rel_->weight);
+  std::vector<double> fw(F * C), fb(F, 0.0);
+  for (int64_t o = 0; o < F; ++o) {
+    double acc = 0, acc2 = 0;
+    for (int64_t i = 0; i < C; ++i) {
+      acc += w1[o * C + i] * t1[i];
+      w1[o * C + i] *= s1[i];
+      // the norm's shift cancels in the differences; its scale multiplies them
+      fw[o * C + i] = s3[o] * wa[o * C + i] * s1[i] * s2[i];
+      acc2 += wa[o * C + i] * t2[i];
+    }
+    b1[o] += acc;
+    fb[o] = s3[o] * acc2 + t3[o];
+  }
+  set_from(conv1_->weight, w1);
+  set_from(conv1_->bias, b1);
+  folded_w_ = Tensor::from_vector(fw, {F, C}).to(conv1_->weight.dtype()).to(conv1_->weight.device());
+  folded_b_ = Tensor::from_vector(fb, {F}).to(conv1_->weight.dtype()).to(conv1_->weight.device());
+  folded_ = true;
+}
+
+// ---------------------------------------------------------------- ChannelMix
+ChannelMix::ChannelMix(int64_t f, double drop, bool layer_norm, Generator& g) {
+  norm_ = &child("norm", make_norm(f, layer_norm));
+  Group& mlp = child("mlp", std::make_unique<Group>());
+  fc1_ = &mlp.add("0", std::make_unique<Conv1x1>(f, f, true, 1, g));
+  fc2_ = &mlp.add("2", std::make_unique<Conv1x1>(f, f, true, 1, g));
+  scale_ = &child("scale", std::make_unique<LayerScale>(f, g));
+  drop_.p = drop;
+}
+
+Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng) {
+  Tensor h = norm_folded_ ? tokens : norm_->forward(tokens);
+  h = fc2_->forward(ops::relu(fc1_->forward(h)));
+  if (!folded_) h = scale_->forward(h);
+  return ops::add(tokens, drop_.forward(h, training(), rng));
+}
+
+void ChannelMix::fold() {
+  const int64_t F = fc1_->weight.size(0);
+  if (auto* bn = dynamic_cast<BatchNorm*>(norm_)) {
+    std::vector<double> s, t;
+    bn->eval_affine(s, t);
+    auto w = host_f64(fc1_->weight), b = host_f64(fc1_->bias);
+    for (int64_t o = 0; o < F; ++o)
+      for (int64_t i = 0; i < F; ++i) {
+        b[o] += w[o * F + i] * t[i];
+        w[o * F + i] *= s[i];
+      }
+    set_from(fc1_->weight, w);
+    set_from(fc1_->bias, b);
+    norm_folded_ = true;
+  }
+  auto g = host_f64(scale_->weight), w = host_f64(fc2_->weight), b = host_f64(fc2_->bias);
+  for (int64_t o = 0; o < F; ++o) {
+    for (int64_t i = 0; i < F; ++i) w[o * F + i] *= g[o];
+    b[o] *= g[o];
+  }
+  set_from(fc2_->weight, w);
+  set_from(fc2_->bias, b);
+  folded_ = true;
+}
+
+// ---------------------------------------------------------------- SpatialMix
+SpatialMix::SpatialMix(int64_t f, Projection proj, double drop, bool layer_norm, Generator& g) : proj_(proj) {
+  norm_ = &child("norm", make_norm(f, layer_norm));
+  Group& ffn = child("ffn", std::make_unique<Group>());
+  dw1_ = &ffn.add("0", std::make_unique<DepthwiseConv3x3>(f, g));
+  dw2_ = &ffn.add("2", std::make_unique<DepthwiseConv3x3>(f, g));
+  scale_ = &child("scale", std::make_unique<LayerScale>(f, g));
+  drop_.p = drop;
+}
+
+Tensor SpatialMix::forward(const Tensor& tokens, const Tensor& cell_idx, const Tensor& cell_weight,
+                           Generator& rng) {
+  const int64_t B = tokens.size(0), F = tokens.size(1);
+  // The norm stays unfolded: it feeds a per-cell mean, where empty cells stay 0.
+  Tensor grid = ops::scatter_add(norm_->forward(tokens), cell_idx, cell_weight, proj_.cells());
+  grid = grid.reshape({B, F, proj_.grid_h, proj_.grid_w});
+  grid = dw2_->forward(ops::relu(dw1_->forward(grid))).reshape({B, F, proj_.cells()});
+  if (!folded_) grid = scale_->forward(grid);  // per channel, so it commutes with the gather
+  return ops::add(tokens, drop_.forward(ops::gather(grid, cell_idx), training(), rng));
+}
+
+void SpatialMix::fold() {
+  const int64_t F = dw2_->weight.size(0);
+  auto g = host_f64(scale_->weight), w = host_f64(dw2_->weight), b = host_f64(dw2_->bias);
+  for (int64_t c = 0; c < F; ++c) {
+    for (int k = 0; k < 9; ++k) w[c * 9 + k] *= g[c];
+    b[c] *= g[c];
+  }
+  set_from(dw2_->weight, w);
+  set_from(dw2_->bias, b);
+  folded_ = true;
+}
+
+// ---------------------------------------------------------------- Segmenter
+Segmenter::Segmenter(const ModelConfig& cfg, uint64_t seed) : cfg_(cfg), rng_(seed) {
+  Generator init(seed);
+  embed_ = &child("embed", std::make_unique<Embedding>(cfg.size_input, cfg.channels, init));
+  Group& wi = child("waffleiron", std::make_unique<Group>());
+  Group& cmix = wi.add("channel_mix", std::make_unique<Group>());
+  Group& smix = wi.add("spatial_mix", std::make_unique<Group>());
+  const size_t P = cfg.projections.size();
+  for (int64_t d = 0; d < cfg.depth; ++d)
+    channel_.push_back(&cmix.add(std::to_string(d), std::make_unique<ChannelMix>(cfg.channels, cfg.drop, cfg.layer_norm, init)));
+  for (int64_t d = 0; d < cfg.depth; ++d)
+    spatial_.push_back(&smix.add(std::to_string(d), std::make_unique<SpatialMix>(
+                                                        cfg.channels, cfg.projections[d % P], cfg.drop, cfg.layer_norm, init)));
+  classif_ = &child("classif", std::make_unique<Conv1x1>(cfg.channels, cfg.classes, true, 1, init));
+}
+
+Tensor Segmenter::forward(const NetworkInput& in) {
+  PreparedInput p = prepare_input(in, cfg_);
+  auto [tokens, local] = embed_->forward(in.feats, p);
+  const size_t P = cfg_.projections.size();
+  for (size_t d = 0; d < spatial_.size(); ++d) {
+    tokens = spatial_[d]->forward(tokens, p.cell_idx[d % P], p.cell_weight[d % P], rng_);
+    tokens = channel_[d]->forward(tokens, rng_);
+  }
+  if (cfg_.arch == Arch::WaffleAndRange) tokens = ops::add(tokens, local);  // the local-feature skip
+  return classif_->forward(tokens);
+}
+
+void Segmenter::fold() {
+  WAFFLE_CHECK(!training(), "fold: folding is for inference; call train(false) first");
+  if (folded_) return;
+  embed_->fold();
+  for (auto* c : channel_) c->fold();
+  for (auto* s : spatial_) s->fold();
+  folded_ = true;
+}
+
+}  // namespace waffle

@@ -1,0 +1,103 @@
+// The WaffleAndRange / WaffleIron network of SPEC section 3, built only from engine ops, with
+// parameters named exactly like the authors' PyTorch state dict (SPEC section 4).
+// Inputs (NetworkInput): feats [B, 5, N], cells [B, P, N] int32 (one row per projection, in
+// config order), occupied [B, N] (1 real point, 0 padding), neighbors [B, K+1, N] int32 (row 0
+// = the point itself). Output: logits [B, classes, N].
+#pragma once
+#include <memory>
+#include <vector>
+
+#include "engine/random.h"
+#include "layers/layers.h"
+#include "model/config.h"
+
+namespace waffle {
+
+struct NetworkInput {
+  Tensor feats, cells, occupied, neighbors;
+};
+
+// What every layer of one forward reuses, computed once: per projection the cell index and
+// the per-point weight occupied / (occupied points in the cell + 1e-6); neighbour indices.
+struct PreparedInput {
+  std::vector<Tensor> cell_idx;     // P x [B, N] int32
+  std::vector<Tensor> cell_weight;  // P x [B, N] f32
+  Tensor nbr_idx;                   // [B, N*K] int32: neighbour k of point n at n*K + k
+  Tensor self_idx;                  // [B, N*K] int32: n at n*K + k
+  int64_t B = 0, N = 0, K = 0;
+};
+// Validates shapes, dtypes and index ranges against the config (clear errors), on any device.
+PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg);
+
+// A module that only names its children ("conv2.1", "mlp.0", "spatial_mix.7").
+class Group : public Module {
+ public:
+  template <class M>
+  M& add(const std::string& name, std::unique_ptr<M> m) { return child(name, std::move(m)); }
+};
+
+class Embedding : public Module {
+ public:
+  Embedding(int64_t in, int64_t channels, Generator& init);
+  // Returns tokens and the local (max over neighbours) features, both [B, F, N].
+  std::pair<Tensor, Tensor> forward(const Tensor& feats, const PreparedInput& p);
+  void fold();
+
+ private:
+  BatchNorm *norm_, *bn_rel_, *bn_hidden_;  // norm, conv2.0, conv2.2
+  Conv1x1 *conv1_, *conv_rel_, *conv_out_, *final_;  // conv1, conv2.1, conv2.4, final
+  bool folded_ = false;
+  Tensor folded_w_, folded_b_;  // BN(5) -> conv -> BN(F) as one conv, on raw differences
+};
+
+class ChannelMix : public Module {
+ public:
+  ChannelMix(int64_t channels, double drop, bool layer_norm, Generator& init);
+  Tensor forward(const Tensor& tokens, Generator& rng);
+  void fold();
+
+ private:
+  NormLayer* norm_;
+  Conv1x1 *fc1_, *fc2_;  // mlp.0, mlp.2
+  LayerScale* scale_;
+  DropPath drop_;
+  bool folded_ = false, norm_folded_ = false;
+};
+
+class SpatialMix : public Module {
+ public:
+  SpatialMix(int64_t channels, Projection proj, double drop, bool layer_norm, Generator& init);
+  Tensor forward(const Tensor& tokens, const Tensor& cell_idx, const Tensor& cell_weight, Generator& rng);
+  void fold();
+
+ private:
+  NormLayer* norm_;
+  DepthwiseConv3x3 *dw1_, *dw2_;  // ffn.0, ffn.2
+  LayerScale* scale_;
+  Projection proj_;
+  DropPath drop_;
+  bool folded_ = false;
+};
+
+class Segmenter : public Module {
+ public:
+  explicit Segmenter(const ModelConfig& cfg, uint64_t seed = 0);
+  Tensor forward(const NetworkInput& in);
+  // Inference folding ("compress"): BatchNorms feeding linear layers and every LayerScale are
+  // folded into the convolutions (in double, rounded once). Eval only; not reversible.
+  void fold();
+  bool folded() const { return folded_; }
+  const ModelConfig& config() const { return cfg_; }
+  Generator& rng() { return rng_; }
+
+ private:
+  ModelConfig cfg_;
+  Generator rng_;
+  Embedding* embed_;
+  std::vector<SpatialMix*> spatial_;
+  std::vector<ChannelMix*> channel_;
+  Conv1x1* classif_;
+  bool folded_ = false;
+};
+
+}  // namespace waffle

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Run ON the GPU machine (through the device tool), after tools/gpu/stage.sh here:
+# prints the machine, runs every CUDA test, every CUDA benchmark, and the PyTorch reference
+# timings in the same session, then a short table. Full logs and JSON go to $OUT.
+#   WAFFLE_BENCH_FILTER (default "cuda") narrows the benchmarks; WAFFLE_SKIP_TORCH=1 skips PyTorch.
+set -uo pipefail
+cd "$(dirname "$0")/../.."
+OUT=${OUT:-/tmp/waffle-out}; mkdir -p "$OUT"
+export WAFFLE_SOURCE=$PWD WAFFLE_DATA=$PWD/.devdata LD_LIBRARY_PATH=$PWD/build-gpu/dist/lib:${LD_LIBRARY_PATH:-}
+echo "== machine"; nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader
+nproc; python3 -c "import torch; print('torch', torch.__version__, torch.version.cuda)" 2>/dev/null
+
+echo "== CUDA tests"
+build-gpu/dist/waffle_tests --gtest_filter="${WAFFLE_TEST_FILTER:-*Cuda*:*CUDA*:*cuda*}" \
+  --gtest_output=json:"$OUT/tests.json" > "$OUT/tests.log" 2>&1
+echo "tests exit $?"; grep -E "^\[  (PASSED|FAILED|SKIPPED) |FAILED  \]" "$OUT/tests.log" | tail -40
+
+echo "== CUDA benchmarks"
+build-gpu/dist/waffle_bench --benchmark_filter="${WAFFLE_BENCH_FILTER:-cuda}" --benchmark_min_time=0.3 \
+  --benchmark_out="$OUT/bench.json" --benchmark_out_format=json > "$OUT/bench.log" 2>&1
+echo "bench exit $?"
+
+if [ "${WAFFLE_SKIP_TORCH:-0}" != 1 ] && [ -f tools/reference/bench_ref.py ]; then
+  echo "== PyTorch reference (same GPU, same session)"
+  PYTHONUNBUFFERED=1 timeout "${WAFFLE_TORCH_TIMEOUT:-240}" python3 tools/reference/bench_ref.py \
+    ${WAFFLE_TORCH_ARGS:---scan .devdata/semantickitti/sequences/00/velodyne/000000.bin} \
+    --json "$OUT/torch.json" > "$OUT/torch.log" 2>&1
+  echo "torch exit $?"; tail -25 "$OUT/torch.log"
+fi
+echo "== summary"
+python3 tools/gpu/summarize.py "$OUT/bench.json" | tee "$OUT/summary.txt"

@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Run HERE (the machine without a GPU): builds the CUDA configuration into build-gpu/ and
+# stages what the GPU machine needs into paths that travel with the device tool's `carry`:
+#   build-gpu/dist/  the test and benchmark programs, the waffle command, and the one shared
+#                    library the GPU machine lacks (Debian Google Benchmark 1.7: libbenchmark.so.1debian)
+#   .devdata/        the real scans the CUDA tests and benchmarks read (a copy of ../shared/data)
+# Then call the device tool with carry ["build-gpu/dist", ".devdata"] and the command
+#   bash tools/gpu/run_on_device.sh
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+cmake -S . -B build-gpu -G Ninja -DCMAKE_BUILD_TYPE=Release -DWAFFLE_CUDA=ON >/dev/null
+cmake --build build-gpu -j"$(nproc)"
+rm -rf build-gpu/dist && mkdir -p build-gpu/dist/lib
+cp build-gpu/tests/waffle_tests build-gpu/bench/waffle_bench build-gpu/dist/
+[ -x build-gpu/tools/waffle ] && cp build-gpu/tools/waffle build-gpu/dist/
+cp -L /usr/lib/x86_64-linux-gnu/libbenchmark.so.1debian build-gpu/dist/lib/
+strip build-gpu/dist/waffle_* build-gpu/dist/waffle 2>/dev/null || true
+data=../shared/data
+rm -rf .devdata && mkdir -p .devdata
+cp -r "$data"/semantickitti "$data"/semantickitti_tiny "$data"/nuscenes_lidarseg "$data"/nuscenes_tiny \
+      "$data"/nuscenes_mmdet3d_demo "$data"/semantic-kitti.yaml .devdata/
+du -sh build-gpu/dist .devdata
