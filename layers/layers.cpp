@@ -37,7 +37,7 @@ void BatchNorm::eval_affine(std::vector<double>& scale, std::vector<double>& shi
 }
 
 void BatchNorm::collect_extra(const std::string& prefix, StateDict& out) const {
-  out[prefix + "num_batches_tracked"] = Tensor::from_vector(std::vector<int64_t>{num_batches_tracked}, {});
+  out.emplace_back(prefix + "num_batches_tracked", Tensor::from_vector(std::vector<int64_t>{num_batches_tracked}, {}));
 }
 bool BatchNorm::load_extra(const std::string& key, const Tensor& t) {
   if (key != "num_batches_tracked") return false;

@@ -1,6 +1,7 @@
 // Module bookkeeping: state dicts, strict loading with a full report of what did not fit.
 #include "layers/module.h"
 
+#include <map>
 #include <set>
 
 #include "engine/autograd.h"
@@ -17,8 +18,8 @@ Tensor& Module::buffer(const std::string& name, Tensor t) {
 }
 
 void Module::collect(const std::string& prefix, StateDict& out) const {
-  for (auto& [n, t] : params_) out[prefix + n] = *t;
-  for (auto& [n, t] : buffers_) out[prefix + n] = *t;
+  for (auto& [n, t] : params_) out.emplace_back(prefix + n, *t);
+  for (auto& [n, t] : buffers_) out.emplace_back(prefix + n, *t);
   collect_extra(prefix, out);
   for (auto& [n, m] : children_) m->collect(prefix + n + ".", out);
 }
@@ -60,17 +61,21 @@ void Module::load_state_dict(const StateDict& sd, const std::string& source) {
   for (auto& b : named_buffers()) targets.push_back(b);
   std::vector<std::pair<std::string, Module*>> modules;
   collect_extra_keys("", modules);
+  std::map<std::string, const Tensor*> by_name;
+  std::vector<std::string> duplicates;
+  for (auto& [key, value] : sd)
+    if (!by_name.emplace(key, &value).second) duplicates.push_back(key);
   std::set<std::string> used;
   std::vector<std::string> missing, mismatched;
   for (auto& [name, t] : targets) {
-    auto it = sd.find(name);
-    if (it == sd.end()) {
+    auto it = by_name.find(name);
+    if (it == by_name.end()) {
       missing.push_back(name);
       continue;
     }
     used.insert(name);
-    if (it->second.shape() != t->shape())
-      mismatched.push_back(name + ": file " + shape_str(it->second.shape()) + ", model " + shape_str(t->shape()));
+    if (it->second->shape() != t->shape())
+      mismatched.push_back(name + ": file " + shape_str(it->second->shape()) + ", model " + shape_str(t->shape()));
   }
   // Keys handled by a module itself (e.g. num_batches_tracked).
   for (auto& [key, value] : sd) {
@@ -85,7 +90,7 @@ void Module::load_state_dict(const StateDict& sd, const std::string& source) {
   std::vector<std::string> unexpected;
   for (auto& [key, value] : sd)
     if (!used.count(key)) unexpected.push_back(key);
-  if (!missing.empty() || !unexpected.empty() || !mismatched.empty()) {
+  if (!missing.empty() || !unexpected.empty() || !mismatched.empty() || !duplicates.empty()) {
     std::string msg = source + " does not fit the model (check that the config matches the weights: "
                                "channels, depth, classes, projections)";
     auto list = [&](const char* what, const std::vector<std::string>& v) {
@@ -97,11 +102,12 @@ void Module::load_state_dict(const StateDict& sd, const std::string& source) {
     list("missing keys", missing);
     list("unexpected keys", unexpected);
     list("shape mismatches", mismatched);
+    list("duplicate keys", duplicates);
     throw Error(msg);
   }
   NoGradGuard ng;
   for (auto& [name, t] : targets) {
-    const Tensor& src = sd.at(name);
+    const Tensor& src = *by_name.at(name);
     Tensor v = src.dtype() == t->dtype() ? src : src.to(t->dtype());
     t->copy_(v.to(t->device()));
   }

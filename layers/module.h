@@ -3,16 +3,14 @@
 // Functions (engine/ops.h) own the math; modules own the tensors. Modules are neither copied
 // nor moved (their tensors are registered by address).
 #pragma once
-#include <map>
 #include <memory>
 #include <string>
 #include <vector>
 
+#include "engine/state_dict.h"
 #include "engine/tensor.h"
 
 namespace waffle {
-
-using StateDict = std::map<std::string, Tensor>;
 
 class Module {
  public:
