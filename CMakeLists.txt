@@ -79,6 +79,10 @@ if(WAFFLE_IO_SRC)
   add_library(waffle_io STATIC ${WAFFLE_IO_SRC})
   waffle_target_defaults(waffle_io)
   target_link_libraries(waffle_io PUBLIC waffle_engine)
+  # libpng and zlib linked statically, like yaml-cpp: the GPU machine's image may lack them.
+  find_library(WAFFLE_PNG_STATIC NAMES libpng16.a libpng.a REQUIRED)
+  find_library(WAFFLE_ZLIB_STATIC NAMES libz.a REQUIRED)
+  target_link_libraries(waffle_io PRIVATE ${WAFFLE_PNG_STATIC} ${WAFFLE_ZLIB_STATIC})
 endif()
 
 file(GLOB WAFFLE_MODEL_SRC CONFIGURE_DEPENDS layers/*.cpp model/*.cpp)

@@ -1,0 +1,151 @@
+// Pipeline: pre-processing + network + up-sampling (see model/pipeline.h).
+#include "model/pipeline.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+
+#include "engine/autograd.h"
+#include "engine/precision.h"
+#include "io/safetensors.h"
+#include "io/torch_checkpoint.h"
+#include "model/network.h"
+#include "model/preprocess.h"
+
+namespace waffle {
+namespace {
+using Clock = std::chrono::steady_clock;
+double ms_since(Clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+}
+bool ends_with(const std::string& s, const std::string& suffix) {
+  return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
+}
+}  // namespace
+
+StateDict load_weights(const std::string& path, std::string* config_yaml) {
+  if (config_yaml) config_yaml->clear();
+  if (ends_with(path, ".safetensors")) {
+    io::SafetensorsFile f = io::load_safetensors(path);
+    for (auto& [k, v] : f.metadata)
+      if (k == "config" && config_yaml) *config_yaml = v;
+    return f.tensors;
+  }
+  WAFFLE_CHECK(ends_with(path, ".pth") || ends_with(path, ".pt") || ends_with(path, ".tar") ||
+                   ends_with(path, ".ckpt"),
+               "weights '", path, "': unknown file type; give our .safetensors or a torch.save "
+               "checkpoint (.pth / .pt)");
+  return io::load_torch_checkpoint(path).state;
+}
+
+model::PreprocessConfig preprocess_config(const ModelConfig& cfg) {
+  model::PreprocessConfig p;
+  p.voxel_size = cfg.voxel_size;
+  p.box_lo = cfg.fov_lo;
+  p.box_hi = cfg.fov_hi;
+  p.k = static_cast<int>(cfg.neighbors);
+  for (const Projection& pr : cfg.projections) {
+    const int g0 = static_cast<int>(pr.grid_h), g1 = static_cast<int>(pr.grid_w);
+    switch (pr.kind) {
+      case Projection::AlongZ: p.projections.push_back(model::Projection::plane(2, g0, g1)); break;
+      case Projection::AlongY: p.projections.push_back(model::Projection::plane(1, g0, g1)); break;
+      case Projection::AlongX: p.projections.push_back(model::Projection::plane(0, g0, g1)); break;
+      case Projection::Range:
+        p.projections.push_back(model::Projection::range(
+            g0, g1, static_cast<int>(cfg.range_image.height), static_cast<int>(cfg.range_image.width),
+            cfg.range_image.fov_up_deg, cfg.range_image.fov_down_deg));
+        break;
+    }
+  }
+  p.validate();
+  return p;
+}
+
+Pipeline::Pipeline(ModelConfig cfg, const StateDict& weights, const std::string& source, Device device,
+                   Precision precision)
+    : cfg_(std::move(cfg)), device_(device), precision_(precision) {
+  prep_ = std::make_unique<model::PreprocessConfig>(preprocess_config(cfg_));
+  net_ = std::make_unique<Segmenter>(cfg_);
+  net_->load_state_dict(weights, source);
+  net_->train(false);
+  net_->fold();
+  net_->to(device_);
+}
+
+Pipeline::Pipeline(Pipeline&&) noexcept = default;
+Pipeline& Pipeline::operator=(Pipeline&&) noexcept = default;
+Pipeline::~Pipeline() = default;
+
+Pipeline Pipeline::load(const std::string& weights_path, const std::string& config_path, Device device,
+                        Precision precision) {
+  std::string stored;
+  StateDict w = load_weights(weights_path, &stored);
+  ModelConfig cfg;
+  if (!config_path.empty())
+    cfg = load_model_config(config_path);
+  else {
+    WAFFLE_CHECK(!stored.empty(), "weights '", weights_path, "' carry no model config; pass --config "
+                                  "with the model's YAML file");
+    cfg = parse_model_config(stored, weights_path + " (stored config)");
+  }
+  return Pipeline(std::move(cfg), w, weights_path, device, precision);
+}
+
+SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOptions& opt) const {
+  WAFFLE_CHECK(n > 0 && points, "segment: the scan has no points");
+  for (int64_t i = 0; i < n * 4; ++i)
+    WAFFLE_CHECK(std::isfinite(points[i]), "segment: point ", i / 4, " has a NaN or infinite value; "
+                                           "drop invalid returns before segmenting");
+  const auto t0 = Clock::now();
+  SegmentResult r;
+  model::PreprocessOptions po;
+  po.upsample = true;
+  po.knn_device = device_;
+  model::PreparedScan scan = model::preprocess_scan(points, n, *prep_, po);
+  WAFFLE_CHECK(scan.size() > cfg_.neighbors, "segment: only ", scan.size(), " points remain after "
+               "voxels and the field-of-view crop (", cfg_.neighbors + 1, " needed); is the scan in "
+               "metres, in the sensor frame?");
+  r.kept_points = scan.size();
+  r.times.preprocess = ms_since(t0);
+
+  const auto t1 = Clock::now();
+  const int64_t N = scan.size(), C = cfg_.classes;
+  std::vector<float> logits;
+  {
+    NoGradGuard ng;
+    MatmulPrecisionGuard mp(precision_ == Precision::TF32 ? MatmulPrecision::TF32 : MatmulPrecision::Strict);
+    NetworkInput in;
+    in.feats = Tensor::from_vector(scan.features, {1, cfg_.size_input, N}, device_);
+    in.cells = Tensor::from_vector(scan.cells, {1, static_cast<int64_t>(cfg_.projections.size()), N}, device_);
+    in.occupied = Tensor::full({1, N}, 1.0, DType::F32, device_);
+    in.neighbors = Tensor::from_vector(scan.neighbors, {1, cfg_.neighbors + 1, N}, device_);
+    logits = net_->forward(in).to_vector<float>();  // [1, C, N]
+  }
+  r.times.network = ms_since(t1);
+
+  const auto t2 = Clock::now();
+  std::vector<int32_t> pred(N);
+  for (int64_t i = 0; i < N; ++i) {
+    int32_t best = 0;
+    for (int64_t c = 1; c < C; ++c)
+      if (logits[c * N + i] > logits[best * N + i]) best = static_cast<int32_t>(c);
+    pred[i] = best;
+  }
+  r.labels = model::upsample_predictions(pred, scan);
+  if (opt.probabilities) {
+    r.probabilities.resize(scan.upsample.size() * C);
+    for (size_t j = 0; j < scan.upsample.size(); ++j) {
+      const int64_t i = scan.upsample[j];
+      double mx = -INFINITY, z = 0;
+      for (int64_t c = 0; c < C; ++c) mx = std::max<double>(mx, logits[c * N + i]);
+      for (int64_t c = 0; c < C; ++c) z += std::exp(logits[c * N + i] - mx);
+      for (int64_t c = 0; c < C; ++c)
+        r.probabilities[j * C + c] = static_cast<float>(std::exp(logits[c * N + i] - mx) / z);
+    }
+  }
+  r.times.upsample = ms_since(t2);
+  r.times.total = ms_since(t0);
+  return r;
+}
+
+}  // namespace waffle

@@ -1,0 +1,73 @@
+// The product API: load a model once, segment many scans. A Pipeline owns the configuration,
+// the network (folded for inference) and its device; segment() runs pre-processing (voxels,
+// crop, cells, kNN), the network and the up-sampling to every original point.
+// Thread safety: one Pipeline may serve several threads at once, each call with its own
+// working memory; the network's weights are only read. (Tested in tests/test_pipeline.cpp.)
+//
+//   auto p = waffle::Pipeline::load("model.safetensors", "", waffle::Device::CUDA);
+//   waffle::SegmentResult r = p.segment(points, n);   // points: n rows of x, y, z, intensity
+//   r.labels[i]  // class of point i (0..classes-1), r.probabilities[i * classes + c] if asked
+#pragma once
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "engine/dtype.h"
+#include "engine/state_dict.h"
+#include "model/config.h"
+
+namespace waffle {
+
+class Segmenter;
+namespace model {
+struct PreprocessConfig;
+}
+
+struct StageTimes {  // milliseconds
+  double preprocess = 0, knn = 0, network = 0, upsample = 0, total = 0;
+};
+
+struct SegmentOptions {
+  bool probabilities = false;  // also return per-class probabilities for every point
+};
+
+struct SegmentResult {
+  std::vector<int32_t> labels;       // [n]: class index (0..classes-1) of every input point
+  std::vector<float> probabilities;  // [n, classes] when asked
+  int64_t kept_points = 0;           // points the network saw (after voxels and crop)
+  StageTimes times;
+};
+
+enum class Precision { Strict, TF32 };
+
+class Pipeline {
+ public:
+  // weights: our .safetensors (its metadata may carry the config, then config_path may be "")
+  // or a torch.save checkpoint (.pth / .pt), which needs config_path.
+  static Pipeline load(const std::string& weights_path, const std::string& config_path, Device device,
+                       Precision precision = Precision::Strict);
+  Pipeline(ModelConfig cfg, const StateDict& weights, const std::string& source, Device device,
+           Precision precision = Precision::Strict);
+  Pipeline(Pipeline&&) noexcept;
+  Pipeline& operator=(Pipeline&&) noexcept;
+  ~Pipeline();
+
+  SegmentResult segment(const float* points, int64_t n, const SegmentOptions& opt = {}) const;
+  const ModelConfig& config() const { return cfg_; }
+  Device device() const { return device_; }
+
+ private:
+  ModelConfig cfg_;
+  Device device_;
+  Precision precision_;
+  std::unique_ptr<Segmenter> net_;
+  std::unique_ptr<model::PreprocessConfig> prep_;
+};
+
+// Weights from either format (see Pipeline::load); `config_yaml` receives the config text
+// stored in our files ("" when none).
+StateDict load_weights(const std::string& path, std::string* config_yaml = nullptr);
+// The pre-processing that goes with a model configuration.
+model::PreprocessConfig preprocess_config(const ModelConfig& cfg);
+
+}  // namespace waffle

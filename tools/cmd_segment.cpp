@@ -1,0 +1,135 @@
+// `waffle segment`: labels for every point of a scan, of every scan in a folder, or of a
+// SemanticKITTI sequence (sequences/NN/velodyne -> sequences/NN/predictions/*.label), with a
+// progress bar and per-stage latency percentiles over many scans.
+#include <algorithm>
+#include <cstdio>
+#include <filesystem>
+#include <iostream>
+
+#include "io/label_io.h"
+#include "io/point_cloud.h"
+#include "kernels/device.h"
+#include "model/pipeline.h"
+#include "tools/cli_util.h"
+#include "tools/commands.h"
+#include "tools/label_files.h"
+#include "tools/render.h"
+
+namespace waffle {
+namespace fs = std::filesystem;
+namespace {
+
+const char* kUsage =
+    "usage: waffle segment --weights W [--config C] --input SCAN|FOLDER|SEQUENCE [options]\n"
+    "  --weights W        our .safetensors (carries its config) or a torch.save .pth (needs --config)\n"
+    "  --config C         the model's YAML (the authors' format; see configs/)\n"
+    "  --input P          a scan (.bin, .pcd.bin, .pcd, .ply, .npy), a folder of scans, or a\n"
+    "                     SemanticKITTI sequence folder (with velodyne/)\n"
+    "  --output O         labels file for one scan (default: SCAN's name with .label in the working\n"
+    "                     folder); a folder for many (default: SEQUENCE/predictions)\n"
+    "  --device cpu|cuda  default: cuda when a GPU is present, else cpu\n"
+    "  --precision strict|tf32   GPU matrix products (default strict fp32)\n"
+    "  --png IMAGE        bird's-eye view and range image coloured by class (one scan only)\n"
+    "  --label-map YAML   semantic-kitti.yaml (default: configs/semantic-kitti.yaml)\n"
+    "  --format F         force the point format (kitti_bin, nuscenes_bin, pcd, ply, npy)\n"
+    "Writes one uint32 per input point in SemanticKITTI raw ids (learning_map_inv); nuScenes\n"
+    "models write uint8 challenge ids 1..16.\n";
+
+bool is_scan_file(const fs::path& p) {
+  const std::string e = p.extension().string();
+  return e == ".bin" || e == ".pcd" || e == ".ply" || e == ".npy";
+}
+
+double percentile(std::vector<double> v, double q) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  return v[std::min(v.size() - 1, static_cast<size_t>(q * (v.size() - 1) + 0.5))];
+}
+
+}  // namespace
+
+int cmd_segment(const Args& args) {
+  auto a = parse_args(args, {{"weights", true}, {"config", true}, {"input", true}, {"output", true},
+                             {"device", true}, {"png", true}, {"label-map", true}, {"format", true},
+                             {"precision", true}, {"help", false}},
+                      "segment");
+  if (a.has("help")) {
+    std::fputs(kUsage, stdout);
+    return 0;
+  }
+  if (!a.has("weights") || !a.has("input") || !a.positional.empty()) {
+    std::fputs(kUsage, stderr);
+    return 2;
+  }
+  const std::string dev_name = a.get("device", kernels::cuda::device_count() > 0 ? "cuda" : "cpu");
+  WAFFLE_CHECK(dev_name == "cpu" || dev_name == "cuda", "segment: --device must be cpu or cuda, got ", dev_name);
+  const Device dev = dev_name == "cuda" ? Device::CUDA : Device::CPU;
+  WAFFLE_CHECK(dev == Device::CPU || kernels::cuda::device_count() > 0,
+               "segment: --device cuda but no CUDA GPU is visible (use --device cpu)");
+  const std::string prec = a.get("precision", "strict");
+  WAFFLE_CHECK(prec == "strict" || prec == "tf32", "segment: --precision must be strict or tf32");
+
+  Pipeline pipe = Pipeline::load(a.get("weights"), a.get("config"), dev,
+                                 prec == "tf32" ? Precision::TF32 : Precision::Strict);
+  const ModelConfig& cfg = pipe.config();
+  io::LabelMap map = io::load_label_map(find_label_map(a.get("label-map")));
+  io::ReadOptions ro;
+  if (a.has("format")) ro.format = io::parse_point_format(a.get("format"));
+
+  // What to segment, and where each result goes.
+  const fs::path in = a.get("input");
+  WAFFLE_CHECK(fs::exists(in), "segment: input '", in.string(), "' does not exist");
+  std::vector<std::pair<fs::path, fs::path>> jobs;
+  if (fs::is_directory(in)) {
+    WAFFLE_CHECK(!a.has("png"), "segment: --png renders one scan; give a single scan as --input");
+    const fs::path scans = fs::is_directory(in / "velodyne") ? in / "velodyne" : in;
+    const fs::path out = a.has("output") ? fs::path(a.get("output")) : in / "predictions";
+    for (auto& e : fs::directory_iterator(scans))
+      if (e.is_regular_file() && is_scan_file(e.path()))
+        jobs.emplace_back(e.path(), out / (e.path().stem().string() + ".label"));
+    std::sort(jobs.begin(), jobs.end());
+    WAFFLE_CHECK(!jobs.empty(), "segment: no scans (.bin, .pcd, .ply, .npy) in '", scans.string(), "'");
+  } else {
+    std::string stem = in.filename().string();
+    stem = stem.substr(0, stem.find('.'));
+    jobs.emplace_back(in, a.has("output") ? fs::path(a.get("output")) : fs::path(stem + ".label"));
+  }
+  std::fprintf(stderr, "waffle segment: %s L%lld F%lld, %lld classes, on %s%s; %zu scan(s)\n", arch_name(cfg.arch),
+               (long long)cfg.depth, (long long)cfg.channels, (long long)cfg.classes, dev_name.c_str(),
+               dev == Device::CUDA ? (" (" + kernels::cuda::device_description() + ")").c_str() : "", jobs.size());
+
+  std::vector<std::array<uint8_t, 3>> palette;
+  for (int c = 0; c < cfg.classes; ++c)
+    palette.push_back(c < map.num_classes() ? map.class_rgb(c) : std::array<uint8_t, 3>{200, 200, 200});
+  std::vector<double> t_pre, t_net, t_up, t_total;
+  ProgressBar bar(jobs.size(), "scans");
+  for (size_t j = 0; j < jobs.size(); ++j) {
+    const auto& [src, dst] = jobs[j];
+    io::PointCloud cloud = io::read_point_cloud(src.string(), ro);
+    SegmentResult r = pipe.segment(cloud.data.data(), cloud.size());
+    write_predictions(dst.string(), r.labels, static_cast<int>(cfg.classes), &map);
+    if (a.has("png")) render_segmentation_png(a.get("png"), cloud.data.data(), cloud.size(), r.labels, cfg, palette);
+    t_pre.push_back(r.times.preprocess);
+    t_net.push_back(r.times.network);
+    t_up.push_back(r.times.upsample);
+    t_total.push_back(r.times.total);
+    if (jobs.size() == 1)
+      std::fprintf(stderr, "%s: %lld points, %lld after voxels and crop -> %s (%.1f ms: pre-process + kNN %.1f, "
+                   "network %.1f, up-sample %.1f)\n", src.string().c_str(), (long long)cloud.size(),
+                   (long long)r.kept_points, dst.string().c_str(), r.times.total, r.times.preprocess,
+                   r.times.network, r.times.upsample);
+    else
+      bar.update(j + 1);
+  }
+  if (jobs.size() > 1) {
+    std::fprintf(stderr, "latency per scan (ms)        p50      p95      max\n");
+    for (auto& [name, v] : std::vector<std::pair<const char*, std::vector<double>*>>{
+             {"pre-process + kNN", &t_pre}, {"network", &t_net}, {"up-sample", &t_up}, {"total", &t_total}})
+      std::fprintf(stderr, "  %-24s %8.1f %8.1f %8.1f\n", name, percentile(*v, 0.5), percentile(*v, 0.95),
+                   percentile(*v, 1.0));
+    std::fprintf(stderr, "a 10 Hz sensor needs p95 total under 100 ms\n");
+  }
+  return 0;
+}
+
+}  // namespace waffle
