@@ -1,0 +1,106 @@
+// The network against the independent PyTorch reference (tools/reference/waffle_ref.py): for
+// fixed random weights and BatchNorm statistics, the logits of a real 3000-point crop of
+// SemanticKITTI 00/000000 (tests/fixtures/model/). CPU within 1e-5 relative (L2); the folded
+// model within float rounding of the unfolded one; CUDA (strict fp32) within 1e-5.
+#include <gtest/gtest.h>
+
+#include "engine/autograd.h"
+#include "io/safetensors.h"
+#include "kernels/device.h"
+#include "model/network.h"
+#include "tests/op_registry.h"
+
+namespace waffle {
+namespace {
+
+struct Fixture {
+  ModelConfig cfg;
+  StateDict weights;
+  NetworkInput in;
+  Tensor logits, logits_folded;
+};
+
+Fixture load_fixture(const std::string& io_case, const std::string& weights_case) {
+  const std::string dir = std::string(WAFFLE_SOURCE_DIR) + "/tests/fixtures/model/";
+  Fixture f;
+  f.cfg = load_model_config(dir + weights_case + ".yaml");
+  f.weights = io::load_safetensors(dir + weights_case + ".weights.safetensors").tensors;
+  auto io = io::load_safetensors(dir + io_case + ".io.safetensors").tensors;
+  auto get = [&](const char* name) {
+    const Tensor* t = find_tensor(io, name);
+    EXPECT_NE(t, nullptr) << io_case << " has no " << name;
+    return t ? *t : Tensor();
+  };
+  f.in = {get("feats"), get("cells"), get("occupied"), get("neighbors")};
+  f.logits = get("logits");
+  f.logits_folded = get("logits_folded");
+  return f;
+}
+
+NetworkInput to_device(const NetworkInput& in, Device d) {
+  return {in.feats.to(d), in.cells.to(d), in.occupied.to(d), in.neighbors.to(d)};
+}
+
+Tensor run(const Fixture& f, Device d, bool fold) {
+  NoGradGuard ng;
+  Segmenter net(f.cfg);
+  net.load_state_dict(f.weights, "fixture");
+  net.train(false);
+  if (fold) net.fold();
+  net.to(d);
+  return net.forward(to_device(f.in, d)).to(Device::CPU);
+}
+
+class ModelReference : public ::testing::TestWithParam<std::pair<std::string, std::string>> {};
+
+TEST_P(ModelReference, CpuLogitsMatchPyTorch) {
+  auto [io_case, w_case] = GetParam();
+  Fixture f = load_fixture(io_case, w_case);
+  Tensor y = run(f, Device::CPU, false);
+  ASSERT_EQ(y.shape(), f.logits.shape());
+  EXPECT_LE(test::rel_l2(y, f.logits), 1e-5) << io_case;
+}
+
+TEST_P(ModelReference, FoldedMatchesUnfolded) {
+  auto [io_case, w_case] = GetParam();
+  Fixture f = load_fixture(io_case, w_case);
+  Tensor unfolded = run(f, Device::CPU, false), folded = run(f, Device::CPU, true);
+  EXPECT_LE(test::rel_l2(folded, unfolded), 2e-6) << io_case;
+  EXPECT_LE(test::rel_l2(folded, f.logits_folded), 1e-5) << io_case;
+}
+
+TEST_P(ModelReference, CudaLogitsMatchPyTorch) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  auto [io_case, w_case] = GetParam();
+  Fixture f = load_fixture(io_case, w_case);
+  EXPECT_LE(test::rel_l2(run(f, Device::CUDA, false), f.logits), 1e-5) << io_case;
+  EXPECT_LE(test::rel_l2(run(f, Device::CUDA, true), f.logits_folded), 1e-5) << io_case;
+}
+
+INSTANTIATE_TEST_SUITE_P(Fixtures, ModelReference,
+                         ::testing::Values(std::make_pair(std::string("war_l8_f64"), std::string("war_l8_f64")),
+                                           std::make_pair(std::string("war_l8_f64_b2"), std::string("war_l8_f64")),
+                                           std::make_pair(std::string("wi_l8_f64"), std::string("wi_l8_f64")),
+                                           std::make_pair(std::string("wi_l4_f32_ln"), std::string("wi_l4_f32_ln"))),
+                         [](const auto& info) { return info.param.first; });
+
+TEST(ModelWeights, MismatchedCheckpointListsEveryProblem) {
+  Fixture f = load_fixture("wi_l8_f64", "wi_l8_f64");
+  ModelConfig wrong = f.cfg;
+  wrong.depth = 9;  // one layer more than the weights
+  wrong.classes = 20;
+  Segmenter net(wrong);
+  try {
+    net.load_state_dict(f.weights, "wi_l8_f64.weights.safetensors");
+    FAIL() << "loading weights of another shape must fail";
+  } catch (const Error& e) {
+    const std::string m = e.what();
+    EXPECT_NE(m.find("wi_l8_f64.weights.safetensors"), std::string::npos) << m;
+    EXPECT_NE(m.find("missing keys"), std::string::npos) << m;
+    EXPECT_NE(m.find("waffleiron.channel_mix.8.mlp.0.weight"), std::string::npos) << m;
+    EXPECT_NE(m.find("classif.weight: file [19, 64, 1], model [20, 64, 1]"), std::string::npos) << m;
+  }
+}
+
+}  // namespace
+}  // namespace waffle
