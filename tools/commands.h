@@ -10,4 +10,5 @@ int cmd_segment(const Args& args);
 int cmd_eval(const Args& args);
 int cmd_convert(const Args& args);
 int cmd_inspect(const Args& args);
+int cmd_init(const Args& args);
 }  // namespace waffle

@@ -18,6 +18,7 @@ const Command kCommands[] = {
     {"eval", waffle::cmd_eval, "per-class IoU and mIoU of predictions against labels"},
     {"convert", waffle::cmd_convert, "PyTorch checkpoint (.pth) -> our .safetensors weights"},
     {"inspect", waffle::cmd_inspect, "list the tensors and entries of a .pth or .safetensors"},
+    {"init", waffle::cmd_init, "fresh (untrained) weights for a config"},
 };
 
 int usage(FILE* out) {
