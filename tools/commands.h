@@ -11,4 +11,6 @@ int cmd_eval(const Args& args);
 int cmd_convert(const Args& args);
 int cmd_inspect(const Args& args);
 int cmd_init(const Args& args);
+int cmd_train(const Args& args);
+int cmd_plot(const Args& args);
 }  // namespace waffle

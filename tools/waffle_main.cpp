@@ -19,6 +19,8 @@ const Command kCommands[] = {
     {"convert", waffle::cmd_convert, "PyTorch checkpoint (.pth) -> our .safetensors weights"},
     {"inspect", waffle::cmd_inspect, "list the tensors and entries of a .pth or .safetensors"},
     {"init", waffle::cmd_init, "fresh (untrained) weights for a config"},
+    {"train", waffle::cmd_train, "train a model on SemanticKITTI or nuScenes (the authors' recipe)"},
+    {"plot", waffle::cmd_plot, "loss and mIoU curves of a training run's metrics.csv, as PNG"},
 };
 
 int usage(FILE* out) {

@@ -1,0 +1,46 @@
+// Training augmentations of one voxelized scan (SPEC section 5), as the authors' YAML
+// `augmentations` section lists them, in its order.
+// A scan is seen in the authors' 8-column layout: columns 0-2 are the coordinates (xyz [N, 3]
+// rows: what voxels, crops, cells and neighbours use), columns 3-7 the network features
+// (features [5, N] channel-major: intensity, x, y, z, radius). Coordinates and features start
+// equal but are augmented separately, as in the authors' code:
+//   rotation [[2, 6]]       rotation of the coordinates about z by U(-pi, pi) (2; 1 / 0: about
+//                           y / x), and a separate rotation of the (x, y) feature channels (6)
+//   flip_xy                 with probability 2/3, negate coordinate x or y (one, at random)
+//   scale [[4,5,6,7], 0.1]  multiply those columns (x, y, z, radius features) by 1 + U(-0.1, 0.1)
+// Every operation takes its own draws from the generator, so a sample's augmentation is a
+// function of its generator's seed only.
+// Not implemented (TODO): instance CutMix and PolarMix (a config asking for instance_cutmix is
+// accepted with a warning from the trainer).
+#pragma once
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "engine/random.h"
+
+namespace waffle::model {
+
+struct AugmentOp {
+  enum Kind { Rotate, Flip, Scale } kind = Rotate;
+  int col_a = 0, col_b = 1;  // Rotate: the two columns rotated
+  std::vector<int> cols;     // Scale: the columns scaled
+  double range = 0.0;        // Rotate: angle in U(-range, range); Scale: 1 + U(-range, range)
+};
+
+struct AugmentConfig {
+  std::vector<AugmentOp> ops;
+  bool empty() const { return ops.empty(); }
+  // SPEC section 5: rotation [2, 6], flip_xy, scale [4, 5, 6, 7] by 0.1.
+  static AugmentConfig recipe();
+  // The `augmentations` section of an authors' YAML (none / null: no augmentation);
+  // instance_cutmix and polarmix keys are read into the flags below, not into ops.
+  static AugmentConfig from_yaml(const std::string& yaml_text, const std::string& source);
+  bool instance_cutmix = false, polarmix = false;
+};
+
+// xyz [n, 3] rows and features [5, n] channel-major, both modified in place.
+void augment_scan(std::vector<float>& xyz, std::vector<float>& features, int64_t n,
+                  const AugmentConfig& cfg, Generator& gen);
+
+}  // namespace waffle::model
