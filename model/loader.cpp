@@ -1,6 +1,8 @@
 // Worker threads, the ordered bounded queue and the per-sample pipeline (see model/loader.h).
 #include "model/loader.h"
 
+#include <omp.h>
+
 #include <algorithm>
 #include <numeric>
 
@@ -172,6 +174,9 @@ ReadyBatch Loader::build(int64_t seq) const {
 }
 
 void Loader::work() {
+  // Workers run in parallel over scans; OpenMP inside one (kNN, voxels) would oversubscribe
+  // the cores the trainer's own OpenMP regions use.
+  omp_set_num_threads(1);
   for (;;) {
     int64_t seq;
     {

@@ -252,6 +252,7 @@ TrainState Trainer::run() {
                 (long long)per_epoch_, (long long)state_.epoch, (long long)max_epoch_ - 1, (long long)state_.step,
                 (long long)end, sched_.base_lr, sched_.min_lr, (long long)sched_.warmup,
                 device_name(opt_.device));
+  std::fflush(stdout);
   Loader loader(train_, prep_, loader_options(true), state_.epoch, state_.batch, end - state_.step);
   const auto t_run = Clock::now();
   auto t_prev = t_run;
@@ -294,6 +295,7 @@ TrainState Trainer::run() {
         std::printf("epoch %lld/%lld: mean loss %.4f over %lld steps, %.1fk points/s\n", (long long)state_.epoch,
                     (long long)max_epoch_, epoch_loss / double(epoch_steps), (long long)epoch_steps,
                     epoch_seconds > 0 ? epoch_points / epoch_seconds / 1e3 : 0.0);
+      std::fflush(stdout);
       epoch_loss = 0;
       epoch_steps = epoch_points = 0;
       epoch_seconds = 0;
@@ -321,13 +323,16 @@ void Trainer::end_of_epoch() {
     const bool best = iou.miou > state_.best_miou;
     if (best) state_.best_miou = iou.miou;
     if (!opt_.quiet) {
+      char best_text[48];
+      std::snprintf(best_text, sizeof best_text, " (best %.2f%%)", 100 * state_.best_miou);
       std::printf("validation after epoch %lld (%lld scans, %lld labeled points, %.1f s): mIoU %.2f%%%s\n  IoU %%:",
                   (long long)state_.epoch, (long long)val_->size(), (long long)iou.points,
                   std::chrono::duration<double>(Clock::now() - t0).count(), 100 * iou.miou,
-                  best ? " (best so far)" : str(" (best ", 100 * state_.best_miou, "%)").c_str());
+                  best ? " (best so far)" : best_text);
       for (int c = 0; c < int(cfg_.classes); ++c)
         std::printf(" %s %.1f", val_->class_name(c).c_str(), 100 * iou.per_class[size_t(c)]);
       std::printf("\n");
+      std::fflush(stdout);
     }
     if (best) {
       save_checkpoint((dir / "best.safetensors").string());
