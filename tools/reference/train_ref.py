@@ -288,7 +288,7 @@ def cmd_compare(a):
             bad += 1
     print(f"{len(steps)} common steps; max relative loss difference {worst:.3e} at step {worst_step}; "
           f"{bad} steps over tol {a.tol} (or lr mismatch)")
-    for s in steps[:3] + steps[-3:]:
+    for s in sorted(set(steps[:3] + steps[-3:])):
         print(f"  step {s}: ours {ours[s][0]:.6f}  ref {ref[s][0]:.6f}  lr {ours[s][1]:.4e} / {ref[s][1]:.4e}")
     return 1 if bad else 0
 
