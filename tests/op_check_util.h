@@ -16,7 +16,9 @@ inline CaseRun run_case(const OpCase& c, std::vector<Tensor> inputs, Device devi
                         bool backward = true) {
   CaseRun r;
   for (size_t i = 0; i < inputs.size(); ++i) {
-    Tensor t = inputs[i].to(device);
+    // A copy even on the same device: ops may update inputs in place (running statistics),
+    // and each run must start from the same values.
+    Tensor t = inputs[i].device() == device ? inputs[i].detach().clone() : inputs[i].to(device);
     if (c.inputs[i].grad) t.set_requires_grad(true);
     r.inputs.push_back(t);
   }
