@@ -9,3 +9,17 @@ foreach(lib waffle_io waffle_model)
     target_link_libraries(waffle_bench PRIVATE ${lib})
   endif()
 endforeach()
+
+# Optional: cuDNN's depth-wise conv against ours (bench/cudnn/). Its own program, so that
+# waffle_bench never needs libcudnn at run time; built only when cuDNN is installed.
+if(WAFFLE_HAVE_CUDA)
+  find_path(WAFFLE_CUDNN_INCLUDE cudnn.h HINTS ${CUDAToolkit_INCLUDE_DIRS})
+  find_library(WAFFLE_CUDNN_LIBRARY cudnn HINTS ${CUDAToolkit_LIBRARY_DIR})
+  if(WAFFLE_CUDNN_INCLUDE AND WAFFLE_CUDNN_LIBRARY)
+    add_executable(waffle_bench_cudnn bench_main.cpp cudnn/bench_conv_dw_cudnn.cpp)
+    waffle_target_defaults(waffle_bench_cudnn)
+    target_include_directories(waffle_bench_cudnn PRIVATE ${WAFFLE_CUDNN_INCLUDE})
+    target_link_libraries(waffle_bench_cudnn PRIVATE waffle_engine benchmark::benchmark ${WAFFLE_CUDNN_LIBRARY})
+    message(STATUS "waffle: cuDNN comparison benchmark (waffle_bench_cudnn) with ${WAFFLE_CUDNN_LIBRARY}")
+  endif()
+endif()
