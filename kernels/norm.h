@@ -12,7 +12,9 @@
 //      B*S elements into a fixed number of chunks (a function of the shape only); one block
 //      per (chunk, channel) reduces its chunk in double in a fixed tree order, and one thread
 //      per channel adds the chunk partials in order. Elementwise passes use a 2-d grid of
-//      (position blocks, rows b*C + c). Layer norm's per-column work is one thread per column.
+//      (position blocks, rows b*C + c). Layer norm's per-column statistics: a block of 8 warps
+//      covers 32 columns, each warp a strided eighth of the channels, the 8 partials added in
+//      order through shared memory.
 #pragma once
 #include <cstdint>
 

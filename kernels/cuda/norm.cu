@@ -186,50 +186,101 @@ void check_channels(const char* op, int64_t C) {
     throw Error(str(op, ": ", C, " channels exceed the CUDA kernel's limit of 65535 (grid y)"));
 }
 
-// ---- layer norm: one thread per column (b, n) ----
-__global__ void ln_fwd_k(const float* x, const float* weight, const float* bias, float* y,
-                         float* save_mean, float* save_rstd, LayerNormParams p) {
+// ---- layer norm ----
+// A block covers 32 consecutive columns (b, n) (lanes: coalesced rows) with 8 warps, warp g
+// taking channels g, g + 8, ...; the 8 partial sums of a column are added in order through
+// shared memory, so the result is fixed for a given shape.
+constexpr int kLnCols = 32, kLnGroups = kThreads / kLnCols;
+
+__global__ void __launch_bounds__(kThreads) ln_fwd_k(const float* x, const float* weight, const float* bias,
+                                                      float* y, float* save_mean, float* save_rstd, LayerNormParams p) {
+  __shared__ double red[2][kLnGroups][kLnCols];
+  __shared__ float stat[2][kLnCols];
+  const int tx = threadIdx.x % kLnCols, ty = threadIdx.x / kLnCols;
   const int64_t cols = p.B * p.N;
-  for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < cols; i += (int64_t)gridDim.x * blockDim.x) {
-    const int64_t b = i / p.N, n = i - b * p.N, base = b * p.C * p.N + n;
-    const double shift = x[base];
+  for (int64_t col0 = blockIdx.x * (int64_t)kLnCols; col0 < cols; col0 += (int64_t)gridDim.x * kLnCols) {
+    const int64_t i = col0 + tx;
+    const bool valid = i < cols;
+    const int64_t b = valid ? i / p.N : 0, base = valid ? b * p.C * p.N + (i - b * p.N) : 0;
+    // Shifted by the column's first channel so that E[d^2] - E[d]^2 does not cancel.
+    const double shift = valid ? x[base] : 0.0;
     double s1 = 0, s2 = 0;
-    for (int64_t c = 0; c < p.C; ++c) {
-      const double d = double(x[base + c * p.N]) - shift;
-      s1 += d;
-      s2 += d * d;
+    if (valid)
+      for (int64_t c = ty; c < p.C; c += kLnGroups) {
+        const double d = double(x[base + c * p.N]) - shift;
+        s1 += d;
+        s2 += d * d;
+      }
+    red[0][ty][tx] = s1;
+    red[1][ty][tx] = s2;
+    __syncthreads();
+    if (ty == 0 && valid) {
+      double t1 = 0, t2 = 0;
+      for (int g = 0; g < kLnGroups; ++g) {
+        t1 += red[0][g][tx];
+        t2 += red[1][g][tx];
+      }
+      const double dm = t1 / double(p.C), var = fmax(t2 / double(p.C) - dm * dm, 0.0);
+      const float mean = float(shift + dm), rstd = float(1.0 / sqrt(var + p.eps));
+      stat[0][tx] = mean;
+      stat[1][tx] = rstd;
+      save_mean[i] = mean;
+      save_rstd[i] = rstd;
     }
-    const double dm = s1 / double(p.C);
-    const double var = fmax(s2 / double(p.C) - dm * dm, 0.0);
-    const float mean = float(shift + dm), rstd = float(1.0 / sqrt(var + p.eps));
-    save_mean[i] = mean;
-    save_rstd[i] = rstd;
-    for (int64_t c = 0; c < p.C; ++c) {
-      const float w = weight ? weight[c] : 1.f, sh = bias ? bias[c] : 0.f;
-      y[base + c * p.N] = fmaf((x[base + c * p.N] - mean) * rstd, w, sh);
+    __syncthreads();
+    if (valid) {
+      const float mean = stat[0][tx], rstd = stat[1][tx];
+      for (int64_t c = ty; c < p.C; c += kLnGroups) {
+        const float w = weight ? weight[c] : 1.f, sh = bias ? bias[c] : 0.f;
+        y[base + c * p.N] = fmaf((x[base + c * p.N] - mean) * rstd, w, sh);
+      }
     }
+    __syncthreads();  // red and stat are reused by the next columns
   }
 }
 
-__global__ void ln_bwd_input_k(const float* x, const float* dy, const float* weight,
-                               const float* save_mean, const float* save_rstd, float* dx,
-                               LayerNormParams p) {
+// dx = rstd (g - mean_c(g) - xhat mean_c(g xhat)), g = dy * weight; same block layout.
+__global__ void __launch_bounds__(kThreads) ln_bwd_input_k(const float* x, const float* dy, const float* weight,
+                                                            const float* save_mean, const float* save_rstd, float* dx,
+                                                            LayerNormParams p) {
+  __shared__ double red[2][kLnGroups][kLnCols];
+  __shared__ float stat[2][kLnCols];
+  const int tx = threadIdx.x % kLnCols, ty = threadIdx.x / kLnCols;
   const int64_t cols = p.B * p.N;
-  for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < cols; i += (int64_t)gridDim.x * blockDim.x) {
-    const int64_t b = i / p.N, n = i - b * p.N, base = b * p.C * p.N + n;
-    const float mean = save_mean[i], rstd = save_rstd[i];
+  for (int64_t col0 = blockIdx.x * (int64_t)kLnCols; col0 < cols; col0 += (int64_t)gridDim.x * kLnCols) {
+    const int64_t i = col0 + tx;
+    const bool valid = i < cols;
+    const int64_t b = valid ? i / p.N : 0, base = valid ? b * p.C * p.N + (i - b * p.N) : 0;
+    const float mean = valid ? save_mean[i] : 0.f, rstd = valid ? save_rstd[i] : 0.f;
     double sg = 0, sgx = 0;
-    for (int64_t c = 0; c < p.C; ++c) {
-      const float g = dy[base + c * p.N] * (weight ? weight[c] : 1.f);
-      sg += g;
-      sgx += double(g) * double((x[base + c * p.N] - mean) * rstd);
+    if (valid)
+      for (int64_t c = ty; c < p.C; c += kLnGroups) {
+        const float g = dy[base + c * p.N] * (weight ? weight[c] : 1.f);
+        sg += g;
+        sgx += double(g) * double((x[base + c * p.N] - mean) * rstd);
+      }
+    red[0][ty][tx] = sg;
+    red[1][ty][tx] = sgx;
+    __syncthreads();
+    if (ty == 0 && valid) {
+      double t1 = 0, t2 = 0;
+      for (int g = 0; g < kLnGroups; ++g) {
+        t1 += red[0][g][tx];
+        t2 += red[1][g][tx];
+      }
+      stat[0][tx] = float(t1 / double(p.C));
+      stat[1][tx] = float(t2 / double(p.C));
     }
-    const float mg = float(sg / double(p.C)), mgx = float(sgx / double(p.C));
-    for (int64_t c = 0; c < p.C; ++c) {
-      const float g = dy[base + c * p.N] * (weight ? weight[c] : 1.f);
-      const float xhat = (x[base + c * p.N] - mean) * rstd;
-      dx[base + c * p.N] = rstd * (g - mg - xhat * mgx);
+    __syncthreads();
+    if (valid) {
+      const float mg = stat[0][tx], mgx = stat[1][tx];
+      for (int64_t c = ty; c < p.C; c += kLnGroups) {
+        const float g = dy[base + c * p.N] * (weight ? weight[c] : 1.f);
+        const float xhat = (x[base + c * p.N] - mean) * rstd;
+        dx[base + c * p.N] = rstd * (g - mg - xhat * mgx);
+      }
     }
+    __syncthreads();
   }
 }
 
@@ -295,7 +346,7 @@ void layer_norm_fwd(const float* x, const float* weight, const float* bias, floa
                     float* save_mean, float* save_rstd, const LayerNormParams& p, Stream st) {
   const int64_t cols = p.B * p.N;
   if (cols == 0 || p.C == 0) return;
-  ln_fwd_k<<<grid_for(cols, kThreads), kThreads, 0, as_cuda(st)>>>(x, weight, bias, y, save_mean, save_rstd, p);
+  ln_fwd_k<<<grid_for(cols, kLnCols), kThreads, 0, as_cuda(st)>>>(x, weight, bias, y, save_mean, save_rstd, p);
   WAFFLE_CUDA_LAUNCH_CHECK("layer_norm_fwd");
 }
 
@@ -305,8 +356,8 @@ void layer_norm_bwd(const float* x, const float* dy, const float* weight, const 
   const int64_t cols = p.B * p.N;
   if (p.C == 0) return;
   if (dx && cols > 0) {
-    ln_bwd_input_k<<<grid_for(cols, kThreads), kThreads, 0, as_cuda(st)>>>(x, dy, weight, save_mean, save_rstd,
-                                                                            dx, p);
+    ln_bwd_input_k<<<grid_for(cols, kLnCols), kThreads, 0, as_cuda(st)>>>(x, dy, weight, save_mean, save_rstd,
+                                                                           dx, p);
     WAFFLE_CUDA_LAUNCH_CHECK("layer_norm_bwd_input");
   }
   if (!dweight && !dbias) return;

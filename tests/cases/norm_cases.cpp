@@ -55,6 +55,9 @@ RegisterCases norm_cases({
      [](V& in) { return V{ops::layer_norm(in[0], in[1], in[2])}; }},
     {"layer_norm", "layer_norm_noaffine", {normal({3, 4, 6})},
      [](V& in) { return V{ops::layer_norm(in[0], Tensor(), Tensor(), 1e-3)}; }},
+    // Several 32-column CUDA blocks, columns straddling samples, C not a multiple of 8 warps.
+    {"layer_norm", "layer_norm_many_columns", {normal({3, 9, 45}), normal({9}), normal({9})},
+     [](V& in) { return V{ops::layer_norm(in[0], in[1], in[2])}; }},
     {"layer_norm", "layer_norm_model", {normal({1, kF, kN}), normal({kF}), normal({kF})},
      [](V& in) { return V{ops::layer_norm(in[0], in[1], in[2])}; }, true, 1e-5, 1e-6, 3},
 });
