@@ -78,6 +78,11 @@ if(WAFFLE_IO_SRC)
   add_library(waffle_io STATIC ${WAFFLE_IO_SRC})
   waffle_target_defaults(waffle_io)
   target_link_libraries(waffle_io PUBLIC waffle_engine)
+  # yaml-cpp (Debian libyaml-cpp-dev) linked statically: the GPU machine has no libyaml-cpp.so.
+  find_path(WAFFLE_YAML_CPP_INCLUDE yaml-cpp/yaml.h REQUIRED)
+  find_library(WAFFLE_YAML_CPP_STATIC NAMES libyaml-cpp.a REQUIRED)
+  target_include_directories(waffle_io PRIVATE ${WAFFLE_YAML_CPP_INCLUDE})
+  target_link_libraries(waffle_io PRIVATE ${WAFFLE_YAML_CPP_STATIC})
 endif()
 
 file(GLOB WAFFLE_MODEL_SRC CONFIGURE_DEPENDS layers/*.cpp model/*.cpp)

@@ -9,3 +9,5 @@ foreach(lib waffle_io waffle_model)
     target_link_libraries(waffle_bench PRIVATE ${lib})
   endif()
 endforeach()
+# Real scans for the benchmarks (override at run time with the WAFFLE_DATA environment variable).
+target_compile_definitions(waffle_bench PRIVATE WAFFLE_SHARED_DATA="${PROJECT_SOURCE_DIR}/../shared/data")

@@ -1,0 +1,164 @@
+// kNN benchmarks at the model's real shape: scan 00/000000 after voxelization + crop
+// (58,568 points), K = 16 + self, build + query; and the up-sampling query (every original
+// point -> its nearest kept point). Reports points/s. CUDA runs are timed with events.
+//   ./waffle_bench --benchmark_filter=knn
+#include <benchmark/benchmark.h>
+
+#include <algorithm>
+#include <cstdlib>
+#include <string>
+#include <vector>
+
+#include "io/point_cloud.h"
+#include "kernels/device.h"
+#include "kernels/knn.h"
+#include "model/preprocess.h"
+
+namespace {
+
+struct KnnData {
+  std::vector<float> orig;  // [M, 3]
+  std::vector<float> xyz;   // [N, 3] voxelized + cropped
+};
+
+const KnnData& knn_data() {
+  static const KnnData d = [] {
+    KnnData k;
+    const char* env = std::getenv("WAFFLE_DATA");
+    const std::string root = env ? env : WAFFLE_SHARED_DATA;
+    const auto c =
+        waffle::io::read_kitti_bin(root + "/semantickitti/sequences/00/velodyne/000000.bin");
+    const auto cfg = waffle::model::PreprocessConfig::semantickitti();
+    k.orig = c.xyz();
+    const auto vox = waffle::model::voxelize(c.data.data(), c.size(), 4, cfg.voxel_size);
+    std::vector<float> v;
+    for (int64_t i : vox)
+      for (int a = 0; a < 3; ++a) v.push_back(c.data[size_t(4 * i + a)]);
+    for (int64_t i :
+         waffle::model::crop_to_box(v.data(), int64_t(vox.size()), 3, cfg.box_lo, cfg.box_hi))
+      for (int a = 0; a < 3; ++a) k.xyz.push_back(v[size_t(3 * i + a)]);
+    return k;
+  }();
+  return d;
+}
+
+waffle::kernels::KnnParams graph_params(int64_t n) {
+  waffle::kernels::KnnParams p;
+  p.n_points = p.n_queries = n;
+  p.k = 16;
+  p.exclude_self = p.self_first = p.neighbour_major = true;
+  return p;
+}
+
+void BM_knn_cpu(benchmark::State& state) {
+  const KnnData& d = knn_data();
+  const int64_t n = int64_t(d.xyz.size() / 3);
+  const auto p = graph_params(n);
+  std::vector<int32_t> idx(size_t(17 * n));
+  for (auto _ : state) {
+    waffle::kernels::cpu::knn(d.xyz.data(), d.xyz.data(), p, idx.data(), nullptr);
+    benchmark::DoNotOptimize(idx.data());
+  }
+  state.SetItemsProcessed(state.iterations() * n);
+  state.counters["points"] = double(n);
+}
+BENCHMARK(BM_knn_cpu)->Unit(benchmark::kMillisecond);
+
+void BM_knn_grid_cpu(benchmark::State& state) {
+  const KnnData& d = knn_data();
+  const int64_t n = int64_t(d.xyz.size() / 3);
+  const auto p = graph_params(n);
+  std::vector<int32_t> idx(size_t(17 * n));
+  for (auto _ : state) {
+    waffle::kernels::cpu::knn_grid(d.xyz.data(), d.xyz.data(), p, idx.data(), nullptr);
+    benchmark::DoNotOptimize(idx.data());
+  }
+  state.SetItemsProcessed(state.iterations() * n);
+}
+BENCHMARK(BM_knn_grid_cpu)->Unit(benchmark::kMillisecond);
+
+void BM_knn_nearest_cpu(benchmark::State& state) {
+  const KnnData& d = knn_data();
+  const int64_t n = int64_t(d.xyz.size() / 3), m = int64_t(d.orig.size() / 3);
+  std::vector<int32_t> idx(static_cast<size_t>(m));
+  for (auto _ : state) {
+    waffle::kernels::cpu::nearest(d.xyz.data(), n, d.orig.data(), m, idx.data(), nullptr);
+    benchmark::DoNotOptimize(idx.data());
+  }
+  state.SetItemsProcessed(state.iterations() * m);
+}
+BENCHMARK(BM_knn_nearest_cpu)->Unit(benchmark::kMillisecond);
+
+#ifdef WAFFLE_WITH_CUDA
+namespace kc = waffle::kernels::cuda;
+
+// Device copies of the benchmark data, made once.
+struct DeviceData {
+  float* xyz = nullptr;
+  float* orig = nullptr;
+  int32_t* idx = nullptr;
+  int64_t n = 0, m = 0;
+};
+const DeviceData& device_data() {
+  static const DeviceData dd = [] {
+    const KnnData& d = knn_data();
+    DeviceData r;
+    r.n = int64_t(d.xyz.size() / 3);
+    r.m = int64_t(d.orig.size() / 3);
+    const auto s = kc::current_stream();
+    r.xyz = static_cast<float*>(kc::malloc_async(d.xyz.size() * 4, s));
+    r.orig = static_cast<float*>(kc::malloc_async(d.orig.size() * 4, s));
+    r.idx = static_cast<int32_t*>(kc::malloc_async(size_t(17 * std::max(r.n, r.m)) * 4, s));
+    kc::memcpy_h2d(r.xyz, d.xyz.data(), d.xyz.size() * 4, s);
+    kc::memcpy_h2d(r.orig, d.orig.data(), d.orig.size() * 4, s);
+    return r;
+  }();
+  return dd;
+}
+
+template <class F>
+void time_cuda(benchmark::State& state, F run, int64_t items) {
+  const auto s = kc::current_stream();
+  void* e0 = kc::event_create();
+  void* e1 = kc::event_create();
+  run();  // warm-up: pools, module load
+  kc::synchronize(s);
+  for (auto _ : state) {
+    kc::event_record(e0, s);
+    run();
+    kc::event_record(e1, s);
+    state.SetIterationTime(double(kc::event_elapsed_ms(e0, e1)) / 1e3);
+  }
+  kc::event_destroy(e0);
+  kc::event_destroy(e1);
+  state.SetItemsProcessed(state.iterations() * items);
+}
+#endif
+
+void BM_knn_cuda(benchmark::State& state) {
+  if (waffle::kernels::cuda::device_count() == 0) {
+    state.SkipWithError("no CUDA device");
+    return;
+  }
+#ifdef WAFFLE_WITH_CUDA
+  const DeviceData& d = device_data();
+  const auto p = graph_params(d.n);
+  time_cuda(state, [&] { kc::knn(d.xyz, d.xyz, p, d.idx, nullptr, kc::current_stream()); }, d.n);
+#endif
+}
+BENCHMARK(BM_knn_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+
+void BM_knn_nearest_cuda(benchmark::State& state) {
+  if (waffle::kernels::cuda::device_count() == 0) {
+    state.SkipWithError("no CUDA device");
+    return;
+  }
+#ifdef WAFFLE_WITH_CUDA
+  const DeviceData& d = device_data();
+  time_cuda(state, [&] { kc::nearest(d.xyz, d.n, d.orig, d.m, d.idx, nullptr, kc::current_stream()); },
+            d.m);
+#endif
+}
+BENCHMARK(BM_knn_nearest_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+
+}  // namespace

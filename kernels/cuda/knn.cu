@@ -1,0 +1,250 @@
+// CUDA exact kNN (kernels/knn.h) on a uniform grid (kernels/knn_grid.h).
+// Build: bounding box (one block) -> grid shape on the host -> cell id per point -> stable
+// radix sort of (cell id, point index) -> per-cell [begin, end) and the points in cell order.
+// Query: one thread per query, queries taken in cell order (neighbouring threads read the
+// same cells), each keeping its k best in a small sorted local array; shells of cells grow
+// until the k-th best is provably final. Integer work only: no float atomics, and the result
+// (ties included) does not depend on scheduling.
+//   points [n, 3], queries [m, 3] float32 device pointers; idx int32 / dist2 float32
+//   [m, cols] or [cols, m] device pointers. Temporaries come from the stream-ordered pool.
+#include <cuda_runtime.h>
+
+#include <cmath>
+#include <cub/device/device_radix_sort.cuh>
+#include <vector>
+
+#include "engine/error.h"
+#include "kernels/device.h"
+#include "kernels/knn.h"
+#include "kernels/knn_grid.h"
+
+namespace waffle::kernels::cuda {
+namespace {
+
+#define KNN_CUDA_CHECK(call)                                                                 \
+  do {                                                                                       \
+    const cudaError_t err_ = (call);                                                         \
+    if (err_ != cudaSuccess)                                                                 \
+      throw ::waffle::Error(::waffle::str("knn (cuda): ", #call, " failed: ",                \
+                                          cudaGetErrorString(err_)));                        \
+  } while (0)
+
+constexpr int kThreads = 256;
+inline unsigned blocks_for(int64_t n) { return unsigned((n + kThreads - 1) / kThreads); }
+
+// One block of 1024 threads: lo[3], hi[3] of all points into out[6].
+__global__ void bbox_kernel(const float* __restrict__ pts, int64_t n, float* __restrict__ out) {
+  __shared__ float s[6][1024];
+  float lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+  for (int64_t i = threadIdx.x; i < n; i += blockDim.x)
+    for (int a = 0; a < 3; ++a) {
+      const float v = pts[3 * i + a];
+      lo[a] = fminf(lo[a], v);
+      hi[a] = fmaxf(hi[a], v);
+    }
+  for (int a = 0; a < 3; ++a) {
+    s[a][threadIdx.x] = lo[a];
+    s[3 + a][threadIdx.x] = hi[a];
+  }
+  __syncthreads();
+  for (unsigned w = blockDim.x / 2; w > 0; w /= 2) {
+    if (threadIdx.x < w)
+      for (int a = 0; a < 3; ++a) {
+        s[a][threadIdx.x] = fminf(s[a][threadIdx.x], s[a][threadIdx.x + w]);
+        s[3 + a][threadIdx.x] = fmaxf(s[3 + a][threadIdx.x], s[3 + a][threadIdx.x + w]);
+      }
+    __syncthreads();
+  }
+  if (threadIdx.x < 6) out[threadIdx.x] = s[threadIdx.x][0];
+}
+
+__global__ void cell_keys_kernel(const float* __restrict__ pts, int64_t n, knn_grid::GridShape g,
+                                 uint32_t* __restrict__ keys, int32_t* __restrict__ vals) {
+  const int64_t i = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (i >= n) return;
+  keys[i] = knn_grid::cell_id(g, pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]);
+  vals[i] = int32_t(i);
+}
+
+// begin/end of each occupied cell from the sorted keys (cells start zeroed = empty).
+__global__ void cell_ranges_kernel(const uint32_t* __restrict__ keys, int64_t n,
+                                   int32_t* __restrict__ begin, int32_t* __restrict__ end) {
+  const int64_t j = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (j >= n) return;
+  const uint32_t c = keys[j];
+  if (j == 0 || keys[j - 1] != c) begin[c] = int32_t(j);
+  if (j == n - 1 || keys[j + 1] != c) end[c] = int32_t(j + 1);
+}
+
+__global__ void gather_xyz_kernel(const float* __restrict__ pts, const int32_t* __restrict__ order,
+                                  int64_t n, float* __restrict__ out) {
+  const int64_t j = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (j >= n) return;
+  const int64_t i = order[j];
+  out[3 * j] = pts[3 * i];
+  out[3 * j + 1] = pts[3 * i + 1];
+  out[3 * j + 2] = pts[3 * i + 2];
+}
+
+// Thread t answers query qorder[t] (its coordinates at qxyz[3t]), writing its row of results.
+template <int KMAX>
+__global__ void knn_query_kernel(knn_grid::GridView v, const float* __restrict__ qxyz,
+                                 const int32_t* __restrict__ qorder, KnnParams p,
+                                 int32_t* __restrict__ idx, float* __restrict__ dist2) {
+  const int64_t t = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (t >= p.n_queries) return;
+  const int64_t qi = qorder[t];
+  float bd[KMAX];
+  int32_t bi[KMAX];
+  const int32_t self = p.exclude_self ? int32_t(qi) : -1;
+  knn_grid::query(v, qxyz[3 * t], qxyz[3 * t + 1], qxyz[3 * t + 2], self, p.k, bd, bi);
+  const int cols = knn_columns(p);
+  const int off = p.self_first ? 1 : 0;
+  const int64_t m = p.n_queries;
+  if (p.self_first) {
+    const int64_t o = p.neighbour_major ? qi : qi * cols;
+    idx[o] = int32_t(qi);
+    if (dist2) dist2[o] = 0.0f;
+  }
+  for (int j = 0; j < p.k; ++j) {
+    const int c = j + off;
+    const int64_t o = p.neighbour_major ? int64_t(c) * m + qi : qi * cols + c;
+    idx[o] = bi[j];
+    if (dist2) dist2[o] = bd[j];
+  }
+}
+
+template <int KMAX>
+void launch_query(const knn_grid::GridView& v, const float* qxyz, const int32_t* qorder,
+                  const KnnParams& p, int32_t* idx, float* dist2, cudaStream_t st) {
+  knn_query_kernel<KMAX><<<blocks_for(p.n_queries), kThreads, 0, st>>>(v, qxyz, qorder, p, idx,
+                                                                       dist2);
+  check_last_launch("knn_query_kernel");
+}
+
+// Device buffers released on scope exit (also when an error is thrown).
+struct Buffers {
+  Stream s;
+  std::vector<void*> ptrs;
+  explicit Buffers(Stream st) : s(st) {}
+  template <class T>
+  T* get(int64_t count) {
+    void* p = malloc_async(size_t(count > 0 ? count : 1) * sizeof(T), s);
+    ptrs.push_back(p);
+    return static_cast<T*>(p);
+  }
+  ~Buffers() {
+    for (void* p : ptrs) {
+      try {
+        free_async(p, s);
+      } catch (...) {
+      }
+    }
+  }
+};
+
+int key_bits(int64_t cells) {
+  int bits = 1;
+  while ((int64_t(1) << bits) < cells) ++bits;
+  return bits;
+}
+
+// Stable sort of (keys, vals) into (keys_out, vals_out).
+void sort_pairs(Buffers& buf, const uint32_t* keys, uint32_t* keys_out, const int32_t* vals,
+                int32_t* vals_out, int64_t n, int bits, cudaStream_t st) {
+  size_t temp = 0;
+  KNN_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(nullptr, temp, keys, keys_out, vals, vals_out,
+                                                 int(n), 0, bits, st));
+  void* scratch = buf.get<unsigned char>(int64_t(temp));
+  KNN_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(scratch, temp, keys, keys_out, vals, vals_out,
+                                                 int(n), 0, bits, st));
+}
+
+void run(const float* points, const float* queries, const KnnParams& p, int32_t* idx,
+         float* dist2, Stream s, const char* op) {
+  knn_check(p, op);
+  WAFFLE_CHECK(p.k <= 64, op, ": k = ", p.k, " exceeds the CUDA kernel's limit of 64");
+  WAFFLE_CHECK(points != nullptr && queries != nullptr && idx != nullptr, op,
+               ": null device pointer");
+  if (p.n_queries == 0) return;
+  const cudaStream_t st = static_cast<cudaStream_t>(s);
+  const int64_t n = p.n_points;
+  Buffers buf(s);
+
+  float* box = buf.get<float>(6);
+  bbox_kernel<<<1, 1024, 0, st>>>(points, n, box);
+  check_last_launch("knn bbox_kernel");
+  float hbox[6];
+  memcpy_d2h(hbox, box, sizeof(hbox), s);
+  for (float v : hbox)
+    WAFFLE_CHECK(std::isfinite(v), op, ": points hold NaN or Inf coordinates; clean the cloud");
+  const knn_grid::GridShape g = knn_grid::make_grid_shape(hbox, hbox + 3, n);
+  const int bits = key_bits(g.cells());
+
+  uint32_t* keys = buf.get<uint32_t>(n);
+  uint32_t* keys_sorted = buf.get<uint32_t>(n);
+  int32_t* vals = buf.get<int32_t>(n);
+  int32_t* order = buf.get<int32_t>(n);
+  cell_keys_kernel<<<blocks_for(n), kThreads, 0, st>>>(points, n, g, keys, vals);
+  check_last_launch("knn cell_keys_kernel");
+  sort_pairs(buf, keys, keys_sorted, vals, order, n, bits, st);
+  int32_t* begin = buf.get<int32_t>(g.cells());
+  int32_t* end = buf.get<int32_t>(g.cells());
+  memset_async(begin, 0, size_t(g.cells()) * sizeof(int32_t), s);
+  memset_async(end, 0, size_t(g.cells()) * sizeof(int32_t), s);
+  cell_ranges_kernel<<<blocks_for(n), kThreads, 0, st>>>(keys_sorted, n, begin, end);
+  check_last_launch("knn cell_ranges_kernel");
+  float* xyz = buf.get<float>(3 * n);
+  gather_xyz_kernel<<<blocks_for(n), kThreads, 0, st>>>(points, order, n, xyz);
+  check_last_launch("knn gather_xyz_kernel");
+
+  knn_grid::GridView v;
+  v.g = g;
+  v.xyz = xyz;
+  v.index = order;
+  v.begin = begin;
+  v.end = end;
+
+  // Queries in cell order: the points' own order when they are the points.
+  const float* qxyz = xyz;
+  const int32_t* qorder = order;
+  if (!(p.exclude_self || queries == points)) {
+    const int64_t m = p.n_queries;
+    uint32_t* qkeys = buf.get<uint32_t>(m);
+    uint32_t* qkeys_sorted = buf.get<uint32_t>(m);
+    int32_t* qvals = buf.get<int32_t>(m);
+    int32_t* qord = buf.get<int32_t>(m);
+    cell_keys_kernel<<<blocks_for(m), kThreads, 0, st>>>(queries, m, g, qkeys, qvals);
+    check_last_launch("knn cell_keys_kernel (queries)");
+    sort_pairs(buf, qkeys, qkeys_sorted, qvals, qord, m, bits, st);
+    float* qsorted = buf.get<float>(3 * m);
+    gather_xyz_kernel<<<blocks_for(m), kThreads, 0, st>>>(queries, qord, m, qsorted);
+    check_last_launch("knn gather_xyz_kernel (queries)");
+    qxyz = qsorted;
+    qorder = qord;
+  }
+
+  if (p.k <= 1) launch_query<1>(v, qxyz, qorder, p, idx, dist2, st);
+  else if (p.k <= 8) launch_query<8>(v, qxyz, qorder, p, idx, dist2, st);
+  else if (p.k <= 16) launch_query<16>(v, qxyz, qorder, p, idx, dist2, st);
+  else if (p.k <= 32) launch_query<32>(v, qxyz, qorder, p, idx, dist2, st);
+  else launch_query<64>(v, qxyz, qorder, p, idx, dist2, st);
+}
+
+}  // namespace
+
+void knn(const float* points, const float* queries, const KnnParams& p, int32_t* idx,
+         float* dist2, Stream s) {
+  run(points, queries, p, idx, dist2, s, "knn (cuda)");
+}
+
+void nearest(const float* points, int64_t n_points, const float* queries, int64_t n_queries,
+             int32_t* idx, float* dist2, Stream s) {
+  KnnParams p;
+  p.n_points = n_points;
+  p.n_queries = n_queries;
+  p.k = 1;
+  run(points, queries, p, idx, dist2, s, "nearest (cuda)");
+}
+
+}  // namespace waffle::kernels::cuda

@@ -1,0 +1,59 @@
+// Exact k nearest neighbours in 3-D, on the CPU (kernels/cpu/knn.cpp: a KD-tree, OpenMP over
+// queries) and on CUDA (kernels/cuda/knn.cu: a uniform grid searched in growing shells).
+//   points  [n_points, 3] float32 xyz, row-major
+//   queries [n_queries, 3] float32 xyz (may be the same array as points)
+//   idx     int32, dist2 float32 (dist2 may be null):
+//           [n_queries, cols] (query-major) or, with neighbour_major, [cols, n_queries],
+//           cols = k, or k + 1 with self_first; each query's neighbours sorted by increasing
+//           squared distance ((dx*dx + dy*dy) + dz*dz in float32, no FMA), ties in any order.
+// Both backends are exact for that distance: the multiset of returned distances equals brute
+// force bit for bit. CUDA pointers are device pointers; the CPU ignores the stream.
+#pragma once
+#include <cstdint>
+
+#include "kernels/common.h"
+
+namespace waffle::kernels {
+
+struct KnnParams {
+  int64_t n_points = 0;
+  int64_t n_queries = 0;
+  int k = 16;
+  // Queries are the points themselves (same array, same count): query i never returns point i,
+  // even when another point has the same coordinates.
+  bool exclude_self = false;
+  // With exclude_self: column 0 is the query itself (distance 0), then its k nearest others.
+  // This is the embedding's neighbour list of SPEC 2.5.
+  bool self_first = false;
+  // Output [cols, n_queries] instead of [n_queries, cols].
+  bool neighbour_major = false;
+};
+
+inline int knn_columns(const KnnParams& p) { return p.k + (p.self_first ? 1 : 0); }
+
+// Throws waffle::Error (naming `op`) unless the params are consistent: n_points >= 1,
+// 1 <= k <= n_points (n_points - 1 with exclude_self), self_first only with exclude_self,
+// exclude_self only with n_queries == n_points.
+void knn_check(const KnnParams& p, const char* op);
+
+namespace cpu {
+void knn(const float* points, const float* queries, const KnnParams& p, int32_t* idx,
+         float* dist2, Stream s = nullptr);
+// Nearest point of `points` for every query (k = 1): idx [n_queries], dist2 [n_queries] or null.
+// Used to up-sample predictions to every original point.
+void nearest(const float* points, int64_t n_points, const float* queries, int64_t n_queries,
+             int32_t* idx, float* dist2, Stream s = nullptr);
+// The CUDA kernel's uniform-grid algorithm run on the host (same search code, one thread per
+// query via OpenMP): a second CPU implementation, and the CPU check of the GPU algorithm.
+void knn_grid(const float* points, const float* queries, const KnnParams& p, int32_t* idx,
+              float* dist2, Stream s = nullptr);
+}  // namespace cpu
+
+namespace cuda {
+void knn(const float* points, const float* queries, const KnnParams& p, int32_t* idx,
+         float* dist2, Stream s);
+void nearest(const float* points, int64_t n_points, const float* queries, int64_t n_queries,
+             int32_t* idx, float* dist2, Stream s);
+}  // namespace cuda
+
+}  // namespace waffle::kernels

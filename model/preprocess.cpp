@@ -1,0 +1,330 @@
+// Pre-processing stages of SPEC section 2 on plain arrays: config, point features,
+// voxelization, FOV crop, projection cells, training crop. The float rules are those of
+// notes/preprocess_numerics.md, so every integer output matches the numpy reference bit for
+// bit (which forbids fused multiply-add: see the pragma).
+//   points [N, 4] rows; xyz rows of `stride` floats; features [5, N]; cells [P, N].
+#include "model/preprocess.h"
+
+#include <algorithm>
+#include <cmath>
+#include <numeric>
+#include <random>
+
+#include "engine/error.h"
+#include "engine/random.h"
+
+#if defined(__clang__)
+#pragma clang fp contract(off)
+#elif defined(__GNUC__)
+#pragma GCC optimize("fp-contract=off")
+#endif
+
+namespace waffle::model {
+
+Projection Projection::plane(int axis, int grid0, int grid1) {
+  Projection p;
+  p.kind = ProjectionKind::Plane;
+  p.axis = axis;
+  p.grid0 = grid0;
+  p.grid1 = grid1;
+  return p;
+}
+
+Projection Projection::range(int grid0, int grid1, int height, int width, double fov_up_deg,
+                             double fov_down_deg) {
+  Projection p;
+  p.kind = ProjectionKind::Range;
+  p.axis = -1;
+  p.grid0 = grid0;
+  p.grid1 = grid1;
+  p.height = height;
+  p.width = width;
+  p.fov_up_deg = fov_up_deg;
+  p.fov_down_deg = fov_down_deg;
+  return p;
+}
+
+std::string Projection::describe() const {
+  if (kind == ProjectionKind::Plane)
+    return str("plane along ", "xyz"[axis < 0 || axis > 2 ? 0 : axis], " ", grid0, "x", grid1);
+  return str("range ", height, "x", width, " (", fov_up_deg, "/", fov_down_deg, " deg) on ", grid0,
+             "x", grid1);
+}
+
+PreprocessConfig PreprocessConfig::semantickitti(bool with_range) {
+  PreprocessConfig c;
+  c.voxel_size = 0.1;
+  c.box_lo = {-50, -50, -3};
+  c.box_hi = {50, 50, 2};
+  c.projections = {Projection::plane(2, 250, 250), Projection::plane(1, 250, 12),
+                   Projection::plane(0, 250, 12)};
+  if (with_range) c.projections.push_back(Projection::range(64, 1024));
+  c.k = 16;
+  return c;
+}
+
+PreprocessConfig PreprocessConfig::nuscenes(bool with_range) {
+  PreprocessConfig c;
+  c.voxel_size = 0.1;
+  c.box_lo = {-50, -50, -5};
+  c.box_hi = {50, 50, 5};
+  c.projections = {Projection::plane(2, 166, 166), Projection::plane(1, 166, 16),
+                   Projection::plane(0, 166, 16)};
+  if (with_range) c.projections.push_back(Projection::range(64, 1024));
+  c.k = 16;
+  return c;
+}
+
+void PreprocessConfig::validate() const {
+  WAFFLE_CHECK(voxel_size >= 0 && std::isfinite(voxel_size), "preprocess config: voxel_size = ",
+               voxel_size, "; use a size >= 0 in metres (0 = no down-sampling)");
+  for (int a = 0; a < 3; ++a)
+    WAFFLE_CHECK(box_lo[a] < box_hi[a], "preprocess config: box axis ", a, " has min ",
+                 box_lo[a], " >= max ", box_hi[a], "; fov_xyz needs min < max");
+  WAFFLE_CHECK(!projections.empty(), "preprocess config: no projections; give dim_proj");
+  WAFFLE_CHECK(k >= 1, "preprocess config: k = ", k, "; use k >= 1 neighbours");
+  for (size_t i = 0; i < projections.size(); ++i) {
+    const Projection& p = projections[i];
+    WAFFLE_CHECK(p.grid0 >= 1 && p.grid1 >= 1 && p.cells() < (int64_t(1) << 31),
+                 "preprocess config: projection ", i, " has grid ", p.grid0, "x", p.grid1);
+    if (p.kind == ProjectionKind::Plane) {
+      WAFFLE_CHECK(p.axis >= 0 && p.axis <= 2, "preprocess config: projection ", i, " axis ",
+                   p.axis, "; use 0 (x), 1 (y) or 2 (z)");
+    } else {
+      WAFFLE_CHECK(p.height >= 1 && p.width >= 1 && int64_t(p.height) * p.width <= p.cells(),
+                   "preprocess config: range image ", p.height, "x", p.width,
+                   " does not fit its grid ", p.grid0, "x", p.grid1);
+      WAFFLE_CHECK(std::fabs(p.fov_up_deg) + std::fabs(p.fov_down_deg) > 0,
+                   "preprocess config: range projection ", i, " has an empty field of view");
+    }
+  }
+}
+
+std::vector<float> point_features(const float* points, int64_t n) {
+  std::vector<float> f(size_t(5 * n));
+  for (int64_t i = 0; i < n; ++i) {
+    const float* p = points + 4 * i;
+    const float x = p[0], y = p[1], z = p[2];
+    f[size_t(i)] = p[3];
+    f[size_t(n + i)] = x;
+    f[size_t(2 * n + i)] = y;
+    f[size_t(3 * n + i)] = z;
+    f[size_t(4 * n + i)] = std::sqrt((x * x + y * y) + z * z);
+  }
+  return f;
+}
+
+namespace {
+
+// numpy's float32 floor_divide (npy_divmodf), bit for bit.
+inline float npy_floor_divide(float a, float b) {
+  float mod = std::fmod(a, b);
+  if (b == 0.0f) return a / b;
+  float div = (a - mod) / b;
+  if (mod != 0.0f) {
+    if ((b < 0) != (mod < 0)) {
+      mod += b;
+      div -= 1.0f;
+    }
+  }
+  float fl;
+  if (div != 0.0f) {
+    fl = std::floor(div);
+    if (div - fl > 0.5f) fl += 1.0f;
+  } else {
+    fl = std::copysign(0.0f, a / b);
+  }
+  return fl;
+}
+
+struct VoxelKey {
+  int64_t q[3];
+  int64_t order;   // position in the (possibly permuted) input order
+  int64_t index;   // original index
+};
+
+std::vector<int64_t> voxelize_order(const float* xyz, int64_t n, int64_t stride, double voxel,
+                                    const int64_t* perm) {
+  WAFFLE_CHECK(n >= 0 && stride >= 3, "voxelize: n = ", n, ", stride = ", stride);
+  std::vector<int64_t> out;
+  if (n == 0) return out;
+  if (voxel <= 0) {  // no down-sampling: every point, in input order
+    out.resize(size_t(n));
+    for (int64_t i = 0; i < n; ++i) out[size_t(i)] = perm ? perm[i] : i;
+    return out;
+  }
+  float mn[3];
+  for (int a = 0; a < 3; ++a) mn[a] = xyz[a];
+  for (int64_t i = 1; i < n; ++i)
+    for (int a = 0; a < 3; ++a) mn[a] = std::min(mn[a], xyz[stride * i + a]);
+  const float v = float(voxel);
+  std::vector<VoxelKey> keys(static_cast<size_t>(n));
+  int64_t qmax = 0;
+  for (int64_t t = 0; t < n; ++t) {
+    const int64_t i = perm ? perm[t] : t;
+    VoxelKey& k = keys[size_t(t)];
+    for (int a = 0; a < 3; ++a) {
+      const float d = xyz[stride * i + a] - mn[a];
+      k.q[a] = int64_t(npy_floor_divide(d, v));
+      qmax = std::max(qmax, k.q[a]);
+    }
+    k.order = t;
+    k.index = i;
+  }
+  // Lexicographic (qx, qy, qz), then input order so the first point of a voxel leads.
+  if (qmax < (int64_t(1) << 21)) {
+    std::vector<std::pair<uint64_t, int64_t>> packed(static_cast<size_t>(n));
+    for (int64_t t = 0; t < n; ++t) {
+      const VoxelKey& k = keys[size_t(t)];
+      packed[size_t(t)] = {uint64_t(k.q[0]) << 42 | uint64_t(k.q[1]) << 21 | uint64_t(k.q[2]), t};
+    }
+    std::sort(packed.begin(), packed.end());
+    for (size_t j = 0; j < packed.size(); ++j)
+      if (j == 0 || packed[j].first != packed[j - 1].first)
+        out.push_back(keys[size_t(packed[j].second)].index);
+  } else {
+    std::sort(keys.begin(), keys.end(), [](const VoxelKey& a, const VoxelKey& b) {
+      if (a.q[0] != b.q[0]) return a.q[0] < b.q[0];
+      if (a.q[1] != b.q[1]) return a.q[1] < b.q[1];
+      if (a.q[2] != b.q[2]) return a.q[2] < b.q[2];
+      return a.order < b.order;
+    });
+    for (size_t j = 0; j < keys.size(); ++j)
+      if (j == 0 || keys[j].q[0] != keys[j - 1].q[0] || keys[j].q[1] != keys[j - 1].q[1] ||
+          keys[j].q[2] != keys[j - 1].q[2])
+        out.push_back(keys[j].index);
+  }
+  return out;
+}
+
+// Fisher-Yates with an explicit 64-bit generator (no std distribution: their output differs
+// between standard libraries, and a training run must be reproducible everywhere).
+std::vector<int64_t> random_permutation(int64_t n, uint64_t seed) {
+  std::vector<int64_t> p(static_cast<size_t>(n));
+  std::iota(p.begin(), p.end(), 0);
+  std::mt19937_64 rng(seed);
+  for (int64_t i = n - 1; i > 0; --i) {
+    const uint64_t j = rng() % uint64_t(i + 1);  // bias < 2^-40 for any real scan
+    std::swap(p[size_t(i)], p[size_t(j)]);
+  }
+  return p;
+}
+
+}  // namespace
+
+std::vector<int64_t> voxelize(const float* xyz, int64_t n, int64_t stride, double voxel_size) {
+  return voxelize_order(xyz, n, stride, voxel_size, nullptr);
+}
+
+std::vector<int64_t> voxelize_random(const float* xyz, int64_t n, int64_t stride,
+                                     double voxel_size, uint64_t seed) {
+  const std::vector<int64_t> perm = random_permutation(n, seed);
+  return voxelize_order(xyz, n, stride, voxel_size, perm.data());
+}
+
+std::vector<int64_t> voxelize_random(const float* xyz, int64_t n, int64_t stride,
+                                     double voxel_size, Generator& gen) {
+  return voxelize_random(xyz, n, stride, voxel_size, gen.next_u64());
+}
+
+std::vector<int64_t> crop_to_box(const float* xyz, int64_t n, int64_t stride,
+                                 const std::array<double, 3>& lo,
+                                 const std::array<double, 3>& hi) {
+  const double eps = 1e-4;
+  double l[3], h[3];
+  for (int a = 0; a < 3; ++a) {
+    l[a] = lo[a] + eps;
+    h[a] = hi[a] - eps;
+  }
+  std::vector<int64_t> out;
+  out.reserve(size_t(n));
+  for (int64_t i = 0; i < n; ++i) {
+    const float* p = xyz + stride * i;
+    bool in = true;
+    for (int a = 0; a < 3; ++a) in = in && double(p[a]) > l[a] && double(p[a]) < h[a];
+    if (in) out.push_back(i);
+  }
+  return out;
+}
+
+void projection_cells(const float* xyz, int64_t n, int64_t stride, const Projection& proj,
+                      const std::array<double, 3>& lo, const std::array<double, 3>& hi,
+                      int32_t* out) {
+  if (proj.kind == ProjectionKind::Plane) {
+    static const int kAxes[3][2] = {{1, 2}, {0, 2}, {0, 1}};  // along x, along y, along z
+    WAFFLE_CHECK(proj.axis >= 0 && proj.axis <= 2, "projection_cells: axis ", proj.axis);
+    const int a0 = kAxes[proj.axis][0], a1 = kAxes[proj.axis][1];
+    const int64_t g[2] = {proj.grid0, proj.grid1};
+    const double r0 = (hi[size_t(a0)] - lo[size_t(a0)]) / double(g[0]);
+    const double r1 = (hi[size_t(a1)] - lo[size_t(a1)]) / double(g[1]);
+    for (int64_t i = 0; i < n; ++i) {
+      const float* p = xyz + stride * i;
+      int64_t q0 = int64_t(std::trunc((double(p[a0]) - lo[size_t(a0)]) / r0));
+      int64_t q1 = int64_t(std::trunc((double(p[a1]) - lo[size_t(a1)]) / r1));
+      q0 = std::clamp<int64_t>(q0, 0, g[0] - 1);
+      q1 = std::clamp<int64_t>(q1, 0, g[1] - 1);
+      out[i] = int32_t(q0 * g[1] + q1);
+    }
+    return;
+  }
+  const float pi_f = float(M_PI);
+  const float up = float(proj.fov_up_deg * M_PI / 180.0);
+  const float down = float(proj.fov_down_deg * M_PI / 180.0);
+  const float fov = std::fabs(up) + std::fabs(down);
+  const float adown = std::fabs(down);
+  const float W = float(proj.width), H = float(proj.height);
+  for (int64_t i = 0; i < n; ++i) {
+    const float* p = xyz + stride * i;
+    const float x = p[0], y = p[1], z = p[2];
+    const float depth = std::sqrt((x * x + y * y) + z * z);
+    const float yaw = -std::atan2(y, x);
+    const float pitch = depth > 0 ? std::asin(z / depth) : 0.0f;
+    const float uf = std::floor((0.5f * (yaw / pi_f + 1.0f)) * W);
+    const float vf = std::floor((1.0f - (pitch + adown) / fov) * H);
+    int u = std::isfinite(uf) ? int(std::clamp(uf, -1.0f, W)) : 0;
+    int v = std::isfinite(vf) ? int(std::clamp(vf, -1.0f, H)) : 0;
+    u = std::clamp(u, 0, proj.width - 1);
+    v = std::clamp(v, 0, proj.height - 1);
+    out[i] = int32_t(v * proj.width + u);
+  }
+}
+
+std::vector<int32_t> all_projection_cells(const float* xyz, int64_t n, int64_t stride,
+                                          const PreprocessConfig& cfg) {
+  std::vector<int32_t> cells(cfg.projections.size() * size_t(n));
+  for (size_t p = 0; p < cfg.projections.size(); ++p)
+    projection_cells(xyz, n, stride, cfg.projections[p], cfg.box_lo, cfg.box_hi,
+                     cells.data() + p * size_t(n));
+  return cells;
+}
+
+std::vector<int64_t> training_crop(const float* xyz, int64_t n, int64_t stride,
+                                   int64_t max_points, uint64_t seed) {
+  WAFFLE_CHECK(max_points >= 1, "training_crop: max_points = ", max_points, "; use >= 1");
+  std::vector<int64_t> out(static_cast<size_t>(n));
+  std::iota(out.begin(), out.end(), 0);
+  if (n <= max_points) return out;
+  std::mt19937_64 rng(seed);
+  const int64_t c = int64_t(rng() % uint64_t(n));
+  const float cx = xyz[stride * c], cy = xyz[stride * c + 1], cz = xyz[stride * c + 2];
+  std::vector<float> d(static_cast<size_t>(n));
+  for (int64_t i = 0; i < n; ++i) {
+    const float dx = xyz[stride * i] - cx, dy = xyz[stride * i + 1] - cy,
+                dz = xyz[stride * i + 2] - cz;
+    d[size_t(i)] = (dx * dx + dy * dy) + dz * dz;
+  }
+  auto closer = [&](int64_t a, int64_t b) {
+    return d[size_t(a)] < d[size_t(b)] || (d[size_t(a)] == d[size_t(b)] && a < b);
+  };
+  std::nth_element(out.begin(), out.begin() + max_points, out.end(), closer);
+  out.resize(size_t(max_points));
+  std::sort(out.begin(), out.end(), closer);
+  return out;
+}
+
+std::vector<int64_t> training_crop(const float* xyz, int64_t n, int64_t stride,
+                                   int64_t max_points, Generator& gen) {
+  return training_crop(xyz, n, stride, max_points, gen.next_u64());
+}
+
+}  // namespace waffle::model

@@ -1,0 +1,238 @@
+// Pre-processing of a whole scan (SPEC 2.1-2.6) and batching (SPEC 2.7), on plain arrays:
+// kNN graph and nearest-kept-point map on the CPU or CUDA kernels (kernels/knn.h), the
+// composed pipeline, and zero-padded batches.
+//   neighbours [K + 1, N] (row 0 = self); upsample [n_original]; batch arrays [B, ..., Nmax].
+#include <algorithm>
+#include <cmath>
+
+#include "engine/error.h"
+#include "kernels/device.h"
+#include "kernels/knn.h"
+#include "model/preprocess.h"
+
+namespace waffle::model {
+namespace {
+
+// Runs a knn call on CUDA from host arrays: copies in, runs, copies the results back.
+void knn_on_cuda(const float* points, int64_t n, const float* queries, int64_t m,
+                 const kernels::KnnParams& p, int32_t* idx, const char* op) {
+#ifdef WAFFLE_WITH_CUDA
+  namespace kc = kernels::cuda;
+  WAFFLE_CHECK(kc::device_count() > 0, op, ": no CUDA device; use the CPU");
+  const kernels::Stream s = kc::current_stream();
+  const int64_t cols = kernels::knn_columns(p);
+  float* dp = static_cast<float*>(kc::malloc_async(size_t(3 * n) * sizeof(float), s));
+  float* dq = queries == points
+                  ? dp
+                  : static_cast<float*>(kc::malloc_async(size_t(3 * m) * sizeof(float), s));
+  int32_t* di = static_cast<int32_t*>(kc::malloc_async(size_t(cols * m) * sizeof(int32_t), s));
+  try {
+    kc::memcpy_h2d(dp, points, size_t(3 * n) * sizeof(float), s);
+    if (dq != dp) kc::memcpy_h2d(dq, queries, size_t(3 * m) * sizeof(float), s);
+    kc::knn(dp, dq, p, di, nullptr, s);
+    kc::memcpy_d2h(idx, di, size_t(cols * m) * sizeof(int32_t), s);
+  } catch (...) {
+    kc::free_async(di, s);
+    if (dq != dp) kc::free_async(dq, s);
+    kc::free_async(dp, s);
+    throw;
+  }
+  kc::free_async(di, s);
+  if (dq != dp) kc::free_async(dq, s);
+  kc::free_async(dp, s);
+#else
+  (void)points, (void)n, (void)queries, (void)m, (void)p, (void)idx;
+  throw Error(str(op, ": waffle was built without CUDA; use the CPU or rebuild with "
+                      "-DWAFFLE_CUDA=ON"));
+#endif
+}
+
+template <class T>
+std::vector<T> gather_rows(const std::vector<T>& src, int64_t width,
+                           const std::vector<int64_t>& rows) {
+  std::vector<T> out(rows.size() * size_t(width));
+  for (size_t i = 0; i < rows.size(); ++i)
+    for (int64_t c = 0; c < width; ++c)
+      out[i * size_t(width) + size_t(c)] = src[size_t(rows[i] * width + c)];
+  return out;
+}
+
+// Channel-major [C, n] -> columns `cols` -> [C, cols.size()].
+std::vector<float> gather_columns(const std::vector<float>& src, int channels, int64_t n,
+                                  const std::vector<int64_t>& cols) {
+  const size_t m = cols.size();
+  std::vector<float> out(size_t(channels) * m);
+  for (int c = 0; c < channels; ++c)
+    for (size_t i = 0; i < m; ++i) out[size_t(c) * m + i] = src[size_t(c * n + cols[i])];
+  return out;
+}
+
+}  // namespace
+
+std::vector<int32_t> knn_graph(const float* xyz, int64_t n, int k, Device device) {
+  WAFFLE_CHECK(n >= 1, "knn_graph: empty cloud; nothing to pre-process");
+  WAFFLE_CHECK(k >= 1, "knn_graph: k = ", k);
+  std::vector<int32_t> out(size_t(k + 1) * size_t(n));
+  const int keff = int(std::min<int64_t>(k, n - 1));
+  // Row 0 is the point itself; rows past keff (tiny clouds only) repeat it too.
+  for (int64_t i = 0; i < n; ++i)
+    for (int r = 0; r <= k; ++r)
+      if (r == 0 || r > keff) out[size_t(r) * size_t(n) + size_t(i)] = int32_t(i);
+  if (keff == 0) return out;
+  kernels::KnnParams p;
+  p.n_points = n;
+  p.n_queries = n;
+  p.k = keff;
+  p.exclude_self = true;
+  p.self_first = true;
+  p.neighbour_major = true;
+  if (device == Device::CUDA) {
+    std::vector<int32_t> tmp(size_t(keff + 1) * size_t(n));
+    knn_on_cuda(xyz, n, xyz, n, p, tmp.data(), "knn_graph (cuda)");
+    std::copy(tmp.begin(), tmp.end(), out.begin());
+  } else {
+    kernels::cpu::knn(xyz, xyz, p, out.data(), nullptr);  // fills rows 0..keff
+  }
+  return out;
+}
+
+std::vector<int32_t> nearest_index(const float* xyz, int64_t n, const float* queries, int64_t m,
+                                   Device device) {
+  WAFFLE_CHECK(n >= 1, "nearest_index: no kept points to up-sample from");
+  std::vector<int32_t> out(static_cast<size_t>(m));
+  if (m == 0) return out;
+  if (device == Device::CUDA) {
+    kernels::KnnParams p;
+    p.n_points = n;
+    p.n_queries = m;
+    p.k = 1;
+    knn_on_cuda(xyz, n, queries, m, p, out.data(), "nearest_index (cuda)");
+  } else {
+    kernels::cpu::nearest(xyz, n, queries, m, out.data(), nullptr);
+  }
+  return out;
+}
+
+double nearest_distance_sum(const float* xyz, const float* queries, int64_t m,
+                            const std::vector<int32_t>& index) {
+  WAFFLE_CHECK(int64_t(index.size()) == m, "nearest_distance_sum: ", index.size(),
+               " indices for ", m, " queries");
+  double s = 0;
+  for (int64_t i = 0; i < m; ++i) {
+    const float* q = queries + 3 * i;
+    const float* p = xyz + 3 * int64_t(index[size_t(i)]);
+    const double dx = double(q[0]) - p[0], dy = double(q[1]) - p[1], dz = double(q[2]) - p[2];
+    s += std::sqrt(dx * dx + dy * dy + dz * dz);
+  }
+  return s;
+}
+
+PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> features,
+                               std::vector<int64_t> original_index, const PreprocessConfig& cfg,
+                               Device knn_device) {
+  cfg.validate();
+  const int64_t nv = int64_t(original_index.size());
+  WAFFLE_CHECK(int64_t(xyz.size()) == 3 * nv && int64_t(features.size()) == 5 * nv,
+               "prepare_voxelized: ", nv, " points but xyz has ", xyz.size(),
+               " values (want 3 per point) and features ", features.size(), " (want 5)");
+  const std::vector<int64_t> in = crop_to_box(xyz.data(), nv, 3, cfg.box_lo, cfg.box_hi);
+  WAFFLE_CHECK(!in.empty(), "preprocess: no point of the scan lies inside the crop box (",
+               cfg.box_lo[0], ", ", cfg.box_lo[1], ", ", cfg.box_lo[2], ") - (", cfg.box_hi[0],
+               ", ", cfg.box_hi[1], ", ", cfg.box_hi[2],
+               "); check the scan's units and frame, or the config's fov_xyz");
+  PreparedScan s;
+  s.k = cfg.k;
+  s.projections = int(cfg.projections.size());
+  s.kept.resize(in.size());
+  for (size_t i = 0; i < in.size(); ++i) s.kept[i] = original_index[size_t(in[i])];
+  s.xyz = gather_rows(xyz, 3, in);
+  s.features = gather_columns(features, 5, nv, in);
+  const int64_t n = s.size();
+  s.cells = all_projection_cells(s.xyz.data(), n, 3, cfg);
+  s.neighbors = knn_graph(s.xyz.data(), n, cfg.k, knn_device);
+  return s;
+}
+
+PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessConfig& cfg,
+                             const PreprocessOptions& opt) {
+  cfg.validate();
+  WAFFLE_CHECK(n >= 1, "preprocess: the scan has no points");
+  for (int64_t i = 0; i < n; ++i)
+    for (int a = 0; a < 4; ++a)
+      WAFFLE_CHECK(std::isfinite(points[4 * i + a]), "preprocess: point ", i,
+                   " has a NaN or Inf value; read the scan with drop_invalid to skip such points");
+  std::vector<int64_t> vox =
+      opt.random_voxel ? voxelize_random(points, n, 4, cfg.voxel_size, opt.seed)
+                       : voxelize(points, n, 4, cfg.voxel_size);
+  const int64_t nv = int64_t(vox.size());
+  std::vector<float> xyz(size_t(3 * nv)), pts4(size_t(4 * nv));
+  for (int64_t i = 0; i < nv; ++i)
+    for (int a = 0; a < 4; ++a) {
+      const float v = points[4 * vox[size_t(i)] + a];
+      pts4[size_t(4 * i + a)] = v;
+      if (a < 3) xyz[size_t(3 * i + a)] = v;
+    }
+  std::vector<float> feat = point_features(pts4.data(), nv);
+  if (opt.max_points > 0) {
+    // Training crop after the FOV crop: crop first, then keep the nearest max_points.
+    const std::vector<int64_t> in = crop_to_box(xyz.data(), nv, 3, cfg.box_lo, cfg.box_hi);
+    std::vector<float> cx = gather_rows(xyz, 3, in);
+    const std::vector<int64_t> keep =
+        training_crop(cx.data(), int64_t(in.size()), 3, opt.max_points, opt.seed ^ 0x9e3779b97f4a7c15ull);
+    std::vector<int64_t> rows(keep.size());
+    for (size_t i = 0; i < keep.size(); ++i) rows[i] = in[size_t(keep[i])];
+    xyz = gather_rows(xyz, 3, rows);
+    feat = gather_columns(feat, 5, nv, rows);
+    std::vector<int64_t> idx(rows.size());
+    for (size_t i = 0; i < rows.size(); ++i) idx[i] = vox[size_t(rows[i])];
+    vox = std::move(idx);
+  }
+  PreparedScan s = prepare_voxelized(std::move(xyz), std::move(feat), std::move(vox), cfg,
+                                     opt.knn_device);
+  s.n_original = n;
+  if (opt.upsample) {
+    std::vector<float> orig(size_t(3 * n));
+    for (int64_t i = 0; i < n; ++i)
+      for (int a = 0; a < 3; ++a) orig[size_t(3 * i + a)] = points[4 * i + a];
+    s.upsample = nearest_index(s.xyz.data(), s.size(), orig.data(), n, opt.knn_device);
+  }
+  return s;
+}
+
+Batch collate(const std::vector<const PreparedScan*>& scans, int64_t n_pad) {
+  WAFFLE_CHECK(!scans.empty(), "collate: no scans to batch");
+  Batch b;
+  b.batch = int64_t(scans.size());
+  b.projections = scans[0]->projections;
+  b.k = scans[0]->k;
+  for (const PreparedScan* s : scans) {
+    WAFFLE_CHECK(s != nullptr && s->size() > 0, "collate: an empty scan in the batch");
+    WAFFLE_CHECK(s->projections == b.projections && s->k == b.k, "collate: scans disagree (",
+                 s->projections, " projections, k = ", s->k, " vs ", b.projections, ", ", b.k,
+                 "); pre-process them with the same config");
+    b.n_max = std::max(b.n_max, s->size());
+  }
+  WAFFLE_CHECK(n_pad == 0 || n_pad >= b.n_max, "collate: n_pad = ", n_pad,
+               " is smaller than the largest scan (", b.n_max, " points)");
+  b.n_max = std::max(b.n_max, n_pad);
+  const int64_t B = b.batch, N = b.n_max, P = b.projections, R = b.k + 1;
+  b.features.assign(size_t(B * 5 * N), 0.0f);
+  b.cells.assign(size_t(B * P * N), 0);
+  b.occupied.assign(size_t(B * N), 0.0f);
+  b.neighbors.assign(size_t(B * R * N), int32_t(N - 1));
+  for (int64_t i = 0; i < B; ++i) {
+    const PreparedScan& s = *scans[size_t(i)];
+    const int64_t n = s.size();
+    b.sizes.push_back(n);
+    for (int64_t c = 0; c < 5; ++c)
+      std::copy_n(s.features.begin() + c * n, n, b.features.begin() + (i * 5 + c) * N);
+    for (int64_t p = 0; p < P; ++p)
+      std::copy_n(s.cells.begin() + p * n, n, b.cells.begin() + (i * P + p) * N);
+    std::fill_n(b.occupied.begin() + i * N, n, 1.0f);
+    for (int64_t r = 0; r < R; ++r)
+      std::copy_n(s.neighbors.begin() + r * n, n, b.neighbors.begin() + (i * R + r) * N);
+  }
+  return b;
+}
+
+}  // namespace waffle::model

@@ -1,0 +1,52 @@
+// Thin Tensor wrappers over the pre-processing arrays (model/preprocess.h): a batch as
+// Tensors on a device, and the kNN graph computed on the device of its input (the GPU path
+// the model uses when it runs on CUDA).
+//   features f32 [B, 5, Nmax], cells i32 [B, P, Nmax], occupied f32 [B, Nmax],
+//   neighbours i32 [B, K + 1, Nmax]; knn_graph_tensor: xyz f32 [N, 3] -> i32 [K + 1, N].
+#include "engine/error.h"
+#include "kernels/device.h"
+#include "kernels/knn.h"
+#include "model/preprocess.h"
+
+namespace waffle::model {
+
+BatchTensors batch_to_tensors(const Batch& b, Device device) {
+  const int64_t B = b.batch, N = b.n_max;
+  BatchTensors t;
+  t.features = Tensor::from_host(b.features.data(), {B, 5, N}, DType::F32, device);
+  t.cells = Tensor::from_host(b.cells.data(), {B, int64_t(b.projections), N}, DType::I32, device);
+  t.occupied = Tensor::from_host(b.occupied.data(), {B, N}, DType::F32, device);
+  t.neighbors = Tensor::from_host(b.neighbors.data(), {B, int64_t(b.k) + 1, N}, DType::I32, device);
+  return t;
+}
+
+Tensor knn_graph_tensor(const Tensor& xyz, int k) {
+  WAFFLE_CHECK(xyz.defined() && xyz.dtype() == DType::F32 && xyz.ndim() == 2 && xyz.size(1) == 3,
+               "knn_graph_tensor: xyz must be f32 [N, 3], got ",
+               xyz.defined() ? xyz.describe() : std::string("an undefined tensor"));
+  const Tensor x = xyz.contiguous();
+  const int64_t n = x.size(0);
+  WAFFLE_CHECK(n >= 1, "knn_graph_tensor: empty cloud");
+  if (!x.is_cuda() || n - 1 < k) {  // tiny clouds take the host path (it pads with self)
+    const std::vector<float> h = x.to_vector<float>();
+    const std::vector<int32_t> g = knn_graph(h.data(), n, k, Device::CPU);
+    return Tensor::from_host(g.data(), {int64_t(k) + 1, n}, DType::I32, x.device());
+  }
+#ifdef WAFFLE_WITH_CUDA
+  Tensor out = Tensor::empty({int64_t(k) + 1, n}, DType::I32, Device::CUDA);
+  kernels::KnnParams p;
+  p.n_points = n;
+  p.n_queries = n;
+  p.k = k;
+  p.exclude_self = true;
+  p.self_first = true;
+  p.neighbour_major = true;
+  const float* d = x.data<float>();
+  kernels::cuda::knn(d, d, p, out.data<int32_t>(), nullptr, kernels::cuda::current_stream());
+  return out;
+#else
+  throw Error("knn_graph_tensor: a CUDA tensor in a build without CUDA");
+#endif
+}
+
+}  // namespace waffle::model
