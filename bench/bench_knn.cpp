@@ -9,6 +9,7 @@
 #include <string>
 #include <vector>
 
+#include "bench/bench_util.h"
 #include "io/point_cloud.h"
 #include "kernels/device.h"
 #include "kernels/knn.h"
@@ -116,47 +117,29 @@ const DeviceData& device_data() {
   return dd;
 }
 
-template <class F>
-void time_cuda(benchmark::State& state, F run, int64_t items) {
-  const auto s = kc::current_stream();
-  void* e0 = kc::event_create();
-  void* e1 = kc::event_create();
-  run();  // warm-up: pools, module load
-  kc::synchronize(s);
-  for (auto _ : state) {
-    kc::event_record(e0, s);
-    run();
-    kc::event_record(e1, s);
-    state.SetIterationTime(double(kc::event_elapsed_ms(e0, e1)) / 1e3);
-  }
-  kc::event_destroy(e0);
-  kc::event_destroy(e1);
-  state.SetItemsProcessed(state.iterations() * items);
-}
 #endif
 
 void BM_knn_cuda(benchmark::State& state) {
-  if (waffle::kernels::cuda::device_count() == 0) {
-    state.SkipWithError("no CUDA device");
-    return;
-  }
+  if (waffle::bench::skip_without_cuda(state)) return;
 #ifdef WAFFLE_WITH_CUDA
   const DeviceData& d = device_data();
   const auto p = graph_params(d.n);
-  time_cuda(state, [&] { kc::knn(d.xyz, d.xyz, p, d.idx, nullptr, kc::current_stream()); }, d.n);
+  auto run = [&] { kc::knn(d.xyz, d.xyz, p, d.idx, nullptr, kc::current_stream()); };
+  run();  // warm-up: memory pool, module load
+  for (auto _ : state) waffle::bench::cuda_time(state, run);
+  state.SetItemsProcessed(state.iterations() * d.n);
 #endif
 }
 BENCHMARK(BM_knn_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 void BM_knn_nearest_cuda(benchmark::State& state) {
-  if (waffle::kernels::cuda::device_count() == 0) {
-    state.SkipWithError("no CUDA device");
-    return;
-  }
+  if (waffle::bench::skip_without_cuda(state)) return;
 #ifdef WAFFLE_WITH_CUDA
   const DeviceData& d = device_data();
-  time_cuda(state, [&] { kc::nearest(d.xyz, d.n, d.orig, d.m, d.idx, nullptr, kc::current_stream()); },
-            d.m);
+  auto run = [&] { kc::nearest(d.xyz, d.n, d.orig, d.m, d.idx, nullptr, kc::current_stream()); };
+  run();
+  for (auto _ : state) waffle::bench::cuda_time(state, run);
+  state.SetItemsProcessed(state.iterations() * d.m);
 #endif
 }
 BENCHMARK(BM_knn_nearest_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);

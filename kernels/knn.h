@@ -29,7 +29,7 @@ struct KnnParams {
   bool neighbour_major = false;
 };
 
-inline int knn_columns(const KnnParams& p) { return p.k + (p.self_first ? 1 : 0); }
+constexpr int knn_columns(const KnnParams& p) { return p.k + (p.self_first ? 1 : 0); }
 
 // Throws waffle::Error (naming `op`) unless the params are consistent: n_points >= 1,
 // 1 <= k <= n_points (n_points - 1 with exclude_self), self_first only with exclude_self,

@@ -116,27 +116,6 @@ std::vector<float> point_features(const float* points, int64_t n) {
 
 namespace {
 
-// numpy's float32 floor_divide (npy_divmodf), bit for bit.
-inline float npy_floor_divide(float a, float b) {
-  float mod = std::fmod(a, b);
-  if (b == 0.0f) return a / b;
-  float div = (a - mod) / b;
-  if (mod != 0.0f) {
-    if ((b < 0) != (mod < 0)) {
-      mod += b;
-      div -= 1.0f;
-    }
-  }
-  float fl;
-  if (div != 0.0f) {
-    fl = std::floor(div);
-    if (div - fl > 0.5f) fl += 1.0f;
-  } else {
-    fl = std::copysign(0.0f, a / b);
-  }
-  return fl;
-}
-
 struct VoxelKey {
   int64_t q[3];
   int64_t order;   // position in the (possibly permuted) input order
@@ -164,8 +143,9 @@ std::vector<int64_t> voxelize_order(const float* xyz, int64_t n, int64_t stride,
     const int64_t i = perm ? perm[t] : t;
     VoxelKey& k = keys[size_t(t)];
     for (int a = 0; a < 3; ++a) {
+      // float32 division truncated, as the authors' (d / voxel).astype(int); d >= 0.
       const float d = xyz[stride * i + a] - mn[a];
-      k.q[a] = int64_t(npy_floor_divide(d, v));
+      k.q[a] = int64_t(d / v);
       qmax = std::max(qmax, k.q[a]);
     }
     k.order = t;
@@ -299,13 +279,15 @@ std::vector<int32_t> all_projection_cells(const float* xyz, int64_t n, int64_t s
 }
 
 std::vector<int64_t> training_crop(const float* xyz, int64_t n, int64_t stride,
-                                   int64_t max_points, uint64_t seed) {
+                                   int64_t max_points, uint64_t seed, int64_t* center) {
   WAFFLE_CHECK(max_points >= 1, "training_crop: max_points = ", max_points, "; use >= 1");
   std::vector<int64_t> out(static_cast<size_t>(n));
   std::iota(out.begin(), out.end(), 0);
+  if (center) *center = -1;
   if (n <= max_points) return out;
   std::mt19937_64 rng(seed);
   const int64_t c = int64_t(rng() % uint64_t(n));
+  if (center) *center = c;
   const float cx = xyz[stride * c], cy = xyz[stride * c + 1], cz = xyz[stride * c + 2];
   std::vector<float> d(static_cast<size_t>(n));
   for (int64_t i = 0; i < n; ++i) {
@@ -323,8 +305,8 @@ std::vector<int64_t> training_crop(const float* xyz, int64_t n, int64_t stride,
 }
 
 std::vector<int64_t> training_crop(const float* xyz, int64_t n, int64_t stride,
-                                   int64_t max_points, Generator& gen) {
-  return training_crop(xyz, n, stride, max_points, gen.next_u64());
+                                   int64_t max_points, Generator& gen, int64_t* center) {
+  return training_crop(xyz, n, stride, max_points, gen.next_u64(), center);
 }
 
 }  // namespace waffle::model

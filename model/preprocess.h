@@ -93,16 +93,18 @@ double nearest_distance_sum(const float* xyz, const float* queries, int64_t m,
                             const std::vector<int32_t>& index);
 
 // Training crop (SPEC 5): positions (0..n-1) of the max_points points nearest (squared xyz
-// distance, float32) to a random point, nearest first; all points when n <= max_points.
+// distance in float32, ties by position) to a random point, nearest first; all points, in
+// order, when n <= max_points. center (if given) receives the chosen point (-1 when none).
 std::vector<int64_t> training_crop(const float* xyz, int64_t n, int64_t stride,
-                                   int64_t max_points, uint64_t seed);
+                                   int64_t max_points, uint64_t seed, int64_t* center = nullptr);
 std::vector<int64_t> training_crop(const float* xyz, int64_t n, int64_t stride,
-                                   int64_t max_points, Generator& gen);
+                                   int64_t max_points, Generator& gen, int64_t* center = nullptr);
 
 // --- a whole scan ---
 
 struct PreparedScan {
   int64_t n_original = 0;
+  int64_t n_voxels = 0;            // occupied voxels before the FOV crop
   int k = 16;
   int projections = 0;
   std::vector<int64_t> kept;       // [N] original index of each kept point

@@ -190,6 +190,7 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
   PreparedScan s = prepare_voxelized(std::move(xyz), std::move(feat), std::move(vox), cfg,
                                      opt.knn_device);
   s.n_original = n;
+  s.n_voxels = nv;
   if (opt.upsample) {
     std::vector<float> orig(size_t(3 * n));
     for (int64_t i = 0; i < n; ++i)

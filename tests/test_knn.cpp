@@ -220,7 +220,9 @@ TEST(Knn, CpuGridMatchesBruteForceOnRealScans) {
 }
 
 TEST(Knn, CudaMatchesBruteForceOnRealScans) {
-  if (waffle::kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  if (waffle::kernels::cuda::device_count() == 0) {
+    GTEST_SKIP() << "no CUDA device";
+  }
 #ifdef WAFFLE_WITH_CUDA
   for (const Scan& s : scans()) {
     check_graph(s, 16, kCuda, "cuda");

@@ -14,20 +14,13 @@
 #include <vector>
 
 #include "engine/error.h"
+#include "kernels/cuda/check.cuh"
 #include "kernels/device.h"
 #include "kernels/knn.h"
 #include "kernels/knn_grid.h"
 
 namespace waffle::kernels::cuda {
 namespace {
-
-#define KNN_CUDA_CHECK(call)                                                                 \
-  do {                                                                                       \
-    const cudaError_t err_ = (call);                                                         \
-    if (err_ != cudaSuccess)                                                                 \
-      throw ::waffle::Error(::waffle::str("knn (cuda): ", #call, " failed: ",                \
-                                          cudaGetErrorString(err_)));                        \
-  } while (0)
 
 constexpr int kThreads = 256;
 inline unsigned blocks_for(int64_t n) { return unsigned((n + kThreads - 1) / kThreads); }
@@ -119,7 +112,7 @@ void launch_query(const knn_grid::GridView& v, const float* qxyz, const int32_t*
                   const KnnParams& p, int32_t* idx, float* dist2, cudaStream_t st) {
   knn_query_kernel<KMAX><<<blocks_for(p.n_queries), kThreads, 0, st>>>(v, qxyz, qorder, p, idx,
                                                                        dist2);
-  check_last_launch("knn_query_kernel");
+  WAFFLE_CUDA_LAUNCH_CHECK("knn_query_kernel");
 }
 
 // Device buffers released on scope exit (also when an error is thrown).
@@ -153,10 +146,10 @@ int key_bits(int64_t cells) {
 void sort_pairs(Buffers& buf, const uint32_t* keys, uint32_t* keys_out, const int32_t* vals,
                 int32_t* vals_out, int64_t n, int bits, cudaStream_t st) {
   size_t temp = 0;
-  KNN_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(nullptr, temp, keys, keys_out, vals, vals_out,
+  WAFFLE_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(nullptr, temp, keys, keys_out, vals, vals_out,
                                                  int(n), 0, bits, st));
   void* scratch = buf.get<unsigned char>(int64_t(temp));
-  KNN_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(scratch, temp, keys, keys_out, vals, vals_out,
+  WAFFLE_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(scratch, temp, keys, keys_out, vals, vals_out,
                                                  int(n), 0, bits, st));
 }
 
@@ -173,7 +166,7 @@ void run(const float* points, const float* queries, const KnnParams& p, int32_t*
 
   float* box = buf.get<float>(6);
   bbox_kernel<<<1, 1024, 0, st>>>(points, n, box);
-  check_last_launch("knn bbox_kernel");
+  WAFFLE_CUDA_LAUNCH_CHECK("knn bbox_kernel");
   float hbox[6];
   memcpy_d2h(hbox, box, sizeof(hbox), s);
   for (float v : hbox)
@@ -186,17 +179,17 @@ void run(const float* points, const float* queries, const KnnParams& p, int32_t*
   int32_t* vals = buf.get<int32_t>(n);
   int32_t* order = buf.get<int32_t>(n);
   cell_keys_kernel<<<blocks_for(n), kThreads, 0, st>>>(points, n, g, keys, vals);
-  check_last_launch("knn cell_keys_kernel");
+  WAFFLE_CUDA_LAUNCH_CHECK("knn cell_keys_kernel");
   sort_pairs(buf, keys, keys_sorted, vals, order, n, bits, st);
   int32_t* begin = buf.get<int32_t>(g.cells());
   int32_t* end = buf.get<int32_t>(g.cells());
   memset_async(begin, 0, size_t(g.cells()) * sizeof(int32_t), s);
   memset_async(end, 0, size_t(g.cells()) * sizeof(int32_t), s);
   cell_ranges_kernel<<<blocks_for(n), kThreads, 0, st>>>(keys_sorted, n, begin, end);
-  check_last_launch("knn cell_ranges_kernel");
+  WAFFLE_CUDA_LAUNCH_CHECK("knn cell_ranges_kernel");
   float* xyz = buf.get<float>(3 * n);
   gather_xyz_kernel<<<blocks_for(n), kThreads, 0, st>>>(points, order, n, xyz);
-  check_last_launch("knn gather_xyz_kernel");
+  WAFFLE_CUDA_LAUNCH_CHECK("knn gather_xyz_kernel");
 
   knn_grid::GridView v;
   v.g = g;
@@ -215,11 +208,11 @@ void run(const float* points, const float* queries, const KnnParams& p, int32_t*
     int32_t* qvals = buf.get<int32_t>(m);
     int32_t* qord = buf.get<int32_t>(m);
     cell_keys_kernel<<<blocks_for(m), kThreads, 0, st>>>(queries, m, g, qkeys, qvals);
-    check_last_launch("knn cell_keys_kernel (queries)");
+    WAFFLE_CUDA_LAUNCH_CHECK("knn cell_keys_kernel (queries)");
     sort_pairs(buf, qkeys, qkeys_sorted, qvals, qord, m, bits, st);
     float* qsorted = buf.get<float>(3 * m);
     gather_xyz_kernel<<<blocks_for(m), kThreads, 0, st>>>(queries, qord, m, qsorted);
-    check_last_launch("knn gather_xyz_kernel (queries)");
+    WAFFLE_CUDA_LAUNCH_CHECK("knn gather_xyz_kernel (queries)");
     qxyz = qsorted;
     qorder = qord;
   }
