@@ -63,7 +63,7 @@ void BM_knn_cpu(benchmark::State& state) {
   state.SetItemsProcessed(state.iterations() * n);
   state.counters["points"] = double(n);
 }
-BENCHMARK(BM_knn_cpu)->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_knn_cpu)->Unit(benchmark::kMillisecond)->UseRealTime();  // OpenMP: wall time
 
 void BM_knn_grid_cpu(benchmark::State& state) {
   const KnnData& d = knn_data();
@@ -76,7 +76,7 @@ void BM_knn_grid_cpu(benchmark::State& state) {
   }
   state.SetItemsProcessed(state.iterations() * n);
 }
-BENCHMARK(BM_knn_grid_cpu)->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_knn_grid_cpu)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 void BM_knn_nearest_cpu(benchmark::State& state) {
   const KnnData& d = knn_data();
@@ -88,7 +88,7 @@ void BM_knn_nearest_cpu(benchmark::State& state) {
   }
   state.SetItemsProcessed(state.iterations() * m);
 }
-BENCHMARK(BM_knn_nearest_cpu)->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_knn_nearest_cpu)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 #ifdef WAFFLE_WITH_CUDA
 namespace kc = waffle::kernels::cuda;

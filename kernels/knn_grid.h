@@ -40,10 +40,11 @@ struct GridShape {
   int64_t cells() const { return int64_t(dims[0]) * dims[1] * dims[2]; }
 };
 
-// Cell edge from the bounding box so that there are about n / points_per_cell cells, capped
+// Cell edge from the bounding box so that there are about n / points_per_cell cells (0.25: the
+// fastest of 0.25..8 for the CPU run on voxelized SemanticKITTI scans), capped
 // at 2^24 cells and 2^15 per axis. Host only.
 inline GridShape make_grid_shape(const float lo[3], const float hi[3], int64_t n,
-                                 double points_per_cell = 2.0) {
+                                 double points_per_cell = 0.25) {
   GridShape g;
   double ext[3], max_ext = 0, max_abs = 0;
   for (int a = 0; a < 3; ++a) {

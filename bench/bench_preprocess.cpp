@@ -1,0 +1,112 @@
+// Pre-processing benchmarks on scan 00/000000 (124,668 points -> 58,568 kept): voxelization +
+// FOV crop, projection cells, up-sampling (nearest kept point for every original point, then
+// the gather of predictions) and the whole pipeline. Reports points/s of the input scan.
+//   ./waffle_bench --benchmark_filter='voxelize|cells|upsample|preprocess'
+#include <benchmark/benchmark.h>
+
+#include <cstdlib>
+#include <string>
+#include <vector>
+
+#include "bench/bench_util.h"
+#include "io/point_cloud.h"
+#include "model/preprocess.h"
+
+namespace {
+
+using waffle::model::PreprocessConfig;
+
+const waffle::io::PointCloud& scan() {
+  static const waffle::io::PointCloud c = [] {
+    const char* env = std::getenv("WAFFLE_DATA");
+    const std::string root = env ? env : WAFFLE_SHARED_DATA;
+    return waffle::io::read_kitti_bin(root + "/semantickitti/sequences/00/velodyne/000000.bin");
+  }();
+  return c;
+}
+
+const waffle::model::PreparedScan& prepared() {
+  static const waffle::model::PreparedScan s = waffle::model::preprocess_scan(
+      scan().data.data(), scan().size(), PreprocessConfig::semantickitti());
+  return s;
+}
+
+void BM_voxelize_crop_cpu(benchmark::State& state) {
+  const auto& c = scan();
+  const auto cfg = PreprocessConfig::semantickitti();
+  std::vector<float> xyz;
+  for (auto _ : state) {
+    const auto vox = waffle::model::voxelize(c.data.data(), c.size(), 4, cfg.voxel_size);
+    xyz.resize(3 * vox.size());
+    for (size_t i = 0; i < vox.size(); ++i)
+      for (int a = 0; a < 3; ++a) xyz[3 * i + size_t(a)] = c.data[size_t(4 * vox[i] + a)];
+    auto in = waffle::model::crop_to_box(xyz.data(), int64_t(vox.size()), 3, cfg.box_lo, cfg.box_hi);
+    benchmark::DoNotOptimize(in.data());
+  }
+  state.SetItemsProcessed(state.iterations() * c.size());
+}
+BENCHMARK(BM_voxelize_crop_cpu)->Unit(benchmark::kMillisecond);
+
+void BM_projection_cells_cpu(benchmark::State& state) {
+  const auto& s = prepared();
+  const auto cfg = PreprocessConfig::semantickitti();
+  for (auto _ : state) {
+    auto cells = waffle::model::all_projection_cells(s.xyz.data(), s.size(), 3, cfg);
+    benchmark::DoNotOptimize(cells.data());
+  }
+  state.SetItemsProcessed(state.iterations() * s.size());
+  state.counters["projections"] = double(cfg.projections.size());
+}
+BENCHMARK(BM_projection_cells_cpu)->Unit(benchmark::kMillisecond);
+
+void upsample(benchmark::State& state, waffle::Device dev) {
+  const auto& c = scan();
+  const auto& s = prepared();
+  const std::vector<float> orig = c.xyz();
+  std::vector<int32_t> pred(size_t(s.size()), 3);
+  for (auto _ : state) {
+    waffle::model::PreparedScan t;
+    t.upsample = waffle::model::nearest_index(s.xyz.data(), s.size(), orig.data(), c.size(), dev);
+    auto full = waffle::model::upsample_predictions(pred, t);
+    benchmark::DoNotOptimize(full.data());
+  }
+  state.SetItemsProcessed(state.iterations() * c.size());
+}
+
+void BM_upsample_cpu(benchmark::State& state) { upsample(state, waffle::Device::CPU); }
+BENCHMARK(BM_upsample_cpu)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// Host arrays in and out (copies included); the kernel alone is BM_knn_nearest_cuda.
+void BM_upsample_cuda(benchmark::State& state) {
+  if (waffle::bench::skip_without_cuda(state)) return;
+  upsample(state, waffle::Device::CUDA);
+}
+BENCHMARK(BM_upsample_cuda)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+void BM_preprocess_scan_cpu(benchmark::State& state) {
+  const auto& c = scan();
+  const auto cfg = PreprocessConfig::semantickitti();
+  for (auto _ : state) {
+    auto s = waffle::model::preprocess_scan(c.data.data(), c.size(), cfg);
+    benchmark::DoNotOptimize(s.neighbors.data());
+  }
+  state.SetItemsProcessed(state.iterations() * c.size());
+}
+BENCHMARK(BM_preprocess_scan_cpu)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// The whole pipeline with kNN and up-sampling on the GPU (host arrays in and out).
+void BM_preprocess_scan_cuda(benchmark::State& state) {
+  if (waffle::bench::skip_without_cuda(state)) return;
+  const auto& c = scan();
+  const auto cfg = PreprocessConfig::semantickitti();
+  waffle::model::PreprocessOptions o;
+  o.knn_device = waffle::Device::CUDA;
+  for (auto _ : state) {
+    auto s = waffle::model::preprocess_scan(c.data.data(), c.size(), cfg, o);
+    benchmark::DoNotOptimize(s.neighbors.data());
+  }
+  state.SetItemsProcessed(state.iterations() * c.size());
+}
+BENCHMARK(BM_preprocess_scan_cuda)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+}  // namespace
