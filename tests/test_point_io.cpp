@@ -44,7 +44,7 @@ std::vector<float> raw_floats(const std::string& path) {
   return v;
 }
 
-class TempDir : public ::testing::Test {
+class PointIoFiles : public ::testing::Test {
  protected:
   void SetUp() override {
     dir_ = fs::temp_directory_path() /
@@ -180,7 +180,7 @@ TEST(PointIo, NuscenesLidarseg) {
   EXPECT_EQ(waffle::io::read_nuscenes_lidarseg(tiny, 40).size(), 40u);
 }
 
-TEST_F(TempDir, PcdAndPlyRoundTrips) {
+TEST_F(PointIoFiles, PcdAndPlyRoundTrips) {
   PointCloud c = waffle::io::read_kitti_bin(data(kKitti));
   c.data.resize(4 * 3000);  // the first 3000 points
   for (auto enc : {waffle::io::Encoding::Ascii, waffle::io::Encoding::Binary}) {
@@ -207,7 +207,7 @@ TEST_F(TempDir, PcdAndPlyRoundTrips) {
 }
 
 // PCD with another field order, mixed sizes / types, a COUNT 3 field and padding.
-TEST_F(TempDir, PcdWithUnusualLayout) {
+TEST_F(PointIoFiles, PcdWithUnusualLayout) {
   const PointCloud c = waffle::io::read_kitti_bin(data(kKitti));
   const int n = 200;
   std::string head =
@@ -242,7 +242,7 @@ TEST_F(TempDir, PcdWithUnusualLayout) {
 
 // PLY with an element before the vertices, a list property, int intensity, a face element
 // after, in ascii, little- and big-endian binary.
-TEST_F(TempDir, PlyWithOtherElements) {
+TEST_F(PointIoFiles, PlyWithOtherElements) {
   const PointCloud c = waffle::io::read_kitti_bin(data(kKitti));
   const int n = 100;
   auto header = [&](const char* fmt) {
@@ -301,7 +301,7 @@ TEST_F(TempDir, PlyWithOtherElements) {
   }
 }
 
-TEST_F(TempDir, BrokenFilesAreRefusedWithTheFileNamed) {
+TEST_F(PointIoFiles, BrokenFilesAreRefusedWithTheFileNamed) {
   const std::string kb = slurp(data(kKitti));
   write("trunc.bin", kb.substr(0, kb.size() - 3));
   expect_error([&] { waffle::io::read_kitti_bin(path("trunc.bin")); }, "trunc.bin", "multiple of 16");
@@ -370,14 +370,38 @@ TEST_F(TempDir, BrokenFilesAreRefusedWithTheFileNamed) {
   expect_error([&] { waffle::io::read_point_cloud(path("scan.xyz")); }, "scan.xyz", "format");
 }
 
-TEST_F(TempDir, LabelLoaderRefusesBadYaml) {
+// float64 [N, 4] in Fortran order (column after column), written by hand.
+TEST_F(PointIoFiles, NpyFloat64FortranOrder) {
+  const PointCloud c = waffle::io::read_kitti_bin(data(kKitti));
+  const int n = 7;
+  std::string h = "{'descr': '<f8', 'fortran_order': True, 'shape': (7, 4), }";
+  while ((10 + h.size() + 1) % 64 != 0) h += ' ';
+  h += '\n';
+  std::string b = std::string("\x93NUMPY\x01\x00", 8);
+  b += char(h.size() & 0xff);
+  b += char(h.size() >> 8);
+  b += h;
+  for (int col = 0; col < 4; ++col)
+    for (int i = 0; i < n; ++i) {
+      const double v = c.row(i)[col];
+      b.append(reinterpret_cast<const char*>(&v), 8);
+    }
+  write("f8.npy", b);
+  const PointCloud r = waffle::io::read_point_cloud(path("f8.npy"));
+  ASSERT_EQ(r.size(), n);
+  EXPECT_TRUE(r.has_intensity);
+  for (int i = 0; i < n; ++i)
+    for (int a = 0; a < 4; ++a) EXPECT_EQ(r.row(i)[a], c.row(i)[a]);
+}
+
+TEST_F(PointIoFiles, LabelLoaderRefusesBadYaml) {
   write("bad.yaml", "learning_map: {0: 0, 10: 1}\nlearning_map_inv: {0: 0, 2: 10}\n");
   expect_error([&] { waffle::io::load_label_map(path("bad.yaml")); }, "bad.yaml", "lacks id 1");
   write("worse.yaml", "learning_map: [1, 2\n");
   expect_error([&] { waffle::io::load_label_map(path("worse.yaml")); }, "worse.yaml", "YAML");
 }
 
-TEST_F(TempDir, WriteLabelsIsAtomicAndExact) {
+TEST_F(PointIoFiles, WriteLabelsIsAtomicAndExact) {
   const auto raw = waffle::io::read_kitti_labels(data(kKittiLabel));
   const std::string out = path("sequences/00/predictions/000000.label");  // folders created
   waffle::io::write_labels(out, raw);
