@@ -163,21 +163,25 @@ void PickleMachine::append(PyValue* list, const std::vector<PyValue*>& items) {
 // a repeated key overwrites, and 1 == 1.0 == True.
 void PickleMachine::set_item(PyValue* d, PyValue* key, PyValue* value) {
   if (d->kind != PyKind::Dict) fail(str("SETITEM(S) on a ", py_kind_name(d->kind), ", not a dict"));
+  // The key's identity as a string: a type tag, then the value. (Built with append/push_back:
+  // GCC 12 warns falsely on operator+ with a literal here.)
   std::string k;
   switch (key->kind) {
-    case PyKind::Str: k = "s" + key->s; break;
-    case PyKind::Bytes: k = "b" + key->s; break;
-    case PyKind::Int: k = "i" + std::to_string(key->i); break;
-    case PyKind::Bool: k = key->b ? "i1" : "i0"; break;
-    case PyKind::None: k = "n"; break;
+    case PyKind::Str: k.push_back('s'); k.append(key->s); break;
+    case PyKind::Bytes: k.push_back('b'); k.append(key->s); break;
+    case PyKind::Int: k.push_back('i'); k.append(std::to_string(key->i)); break;
+    case PyKind::Bool: k.push_back('i'); k.push_back(key->b ? '1' : '0'); break;
+    case PyKind::None: k.push_back('n'); break;
     case PyKind::Float: {
       const double f = key->f;
       if (f == f && f >= -9.2e18 && f <= 9.2e18 && f == static_cast<double>(static_cast<int64_t>(f))) {
-        k = "i" + std::to_string(static_cast<int64_t>(f));
+        k.push_back('i');
+        k.append(std::to_string(static_cast<int64_t>(f)));
       } else {
         uint64_t bits;
         std::memcpy(&bits, &f, 8);
-        k = "f" + std::to_string(bits);
+        k.push_back('f');
+        k.append(std::to_string(bits));
       }
       break;
     }

@@ -334,11 +334,10 @@ void copy_contiguous(const TorchTensor& t, void* dst) {
 }
 
 bool is_legacy_torch_file(Bytes f) {
-  // PROTO 2, LONG1 of 10 bytes, then torch's magic number 0x1950a86a20f9469cfc6c (little-endian).
-  static const uint8_t magic[] = {0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19};
-  if (f.size() >= 14 && f[0] == 0x80 && f[2] == 0x8a && f[3] == 0x0a &&
-      std::memcmp(f.data() + 4, magic, sizeof magic) == 0)
-    return true;
+  // The legacy format is a sequence of pickles: PROTO 2, then torch's magic number
+  // 0x1950a86a20f9469cfc6c as a LONG1. Any file that starts with a pickle PROTO opcode is
+  // treated alike: a zip archive never starts that way.
+  if (f.size() >= 2 && f[0] == 0x80 && f[1] >= 2 && f[1] <= 5) return true;
   // Torch 0.1-0.3 wrote a tar archive ("ustar" at offset 257).
   return f.size() >= 262 && std::memcmp(f.data() + 257, "ustar", 5) == 0;
 }
@@ -347,7 +346,8 @@ TorchCheckpointInfo parse_torch_checkpoint(Bytes file, const std::string& name,
                                            const TorchReadOptions& options) {
   if (is_legacy_torch_file(file))
     throw Error(str(name, ": this is the legacy torch.save format (PyTorch < 1.6, or saved with "
-                    "_use_new_zipfile_serialization=False), which waffle does not read. Re-save it "
+                    "_use_new_zipfile_serialization=False) or a bare pickle, which waffle does not "
+                    "read. Re-save it "
                     "in the zip format: in PyTorch >= 1.6 run torch.save(torch.load(\"", name,
                     "\", map_location=\"cpu\"), \"new.pth\")"));
   Parser p(file, name, options);

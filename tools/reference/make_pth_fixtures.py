@@ -11,7 +11,7 @@ Variants: both depths; authors' dict (real AdamW + LambdaLR state) and bare stat
 'module.' prefix; fp16; bf16; location 'cuda:0'; strided views with storage offsets; shared
 storages; int/bool dtypes; ZIP64 (two ways); an 'archive/' prefix. Refusals: legacy format,
 os.system, builtins.eval, truncated, storage shorter than its tensor, short storage entry,
-deflate-compressed entries, big-endian byteorder.
+deflate-compressed entries, big-endian byteorder, no state dict, a non-tensor state dict entry.
 Also writes dtypes.safetensors (every dtype, values from a formula the C++ test recomputes) and
 fuzz seeds (raw data.pkl pickles) into tests/fuzz/seeds/.
 """
@@ -377,6 +377,11 @@ def main():
     big = list(small)
     big.insert(1, ("strided_view/byteorder", b"big"))
     write_pyzip(os.path.join(OUT, "big_endian.pth"), big)
+
+    small_sd = collections.OrderedDict(w=torch.ones(2, 3), b=torch.zeros(3))
+    torch.save({"epoch": 1, "weights": small_sd}, os.path.join(OUT, "no_state_dict.pth"))
+    torch.save({"epoch": 1, "net": collections.OrderedDict(w=torch.ones(2), b=3)},
+               os.path.join(OUT, "non_tensor_entry.pth"))
 
     # Every dtype of our format, values from formulas the C++ test recomputes.
     def vals(n):
