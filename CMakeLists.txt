@@ -75,9 +75,10 @@ target_link_libraries(waffle_engine PUBLIC waffle_kernels)
 
 file(GLOB WAFFLE_IO_SRC CONFIGURE_DEPENDS io/*.cpp)
 if(WAFFLE_IO_SRC)
+  find_package(nlohmann_json 3 REQUIRED)  # Debian: nlohmann-json3-dev (header-only)
   add_library(waffle_io STATIC ${WAFFLE_IO_SRC})
   waffle_target_defaults(waffle_io)
-  target_link_libraries(waffle_io PUBLIC waffle_engine)
+  target_link_libraries(waffle_io PUBLIC waffle_engine nlohmann_json::nlohmann_json)
 endif()
 
 file(GLOB WAFFLE_MODEL_SRC CONFIGURE_DEPENDS layers/*.cpp model/*.cpp)

@@ -107,7 +107,7 @@ INSTANTIATE_TEST_SUITE_P(
                       ValidCase{"shared_storage", "shared_storage"},
                       ValidCase{"int_dtypes", "int_dtypes"}, ValidCase{"zip64", "war_f8_l2"},
                       ValidCase{"zip64_pyzip", "war_f8_l2"},
-                      ValidCase{"archive_prefix", "war_f8_l2"}),
+                      ValidCase{"archive_prefix", "war_f8_l2"}, ValidCase{"parameter", "parameter"}),
     [](const auto& info) { return std::string(info.param.file); });
 
 // SPEC section 4 names and shapes at F=8, C=5, depth 3.
@@ -370,6 +370,28 @@ TEST(Pickle, RefusesGlobalsOpcodesAndBrokenStructure) {
     EXPECT_NE(msg.find(c.message), std::string::npos) << "want '" << c.message << "' in: " << msg;
     EXPECT_TRUE(msg.starts_with("evil.pkl: pickle: ")) << msg;
   }
+}
+
+// [torch.device('cuda', 0), torch.device('cpu'), np.float32(0.5), np.int64(-7), np.float16(1.5),
+//  np.bool_(True), np.int32(-2), np.float64(0.1), np.uint8(200)] pickled by CPython (protocol 2).
+TEST(Pickle, DevicesAndNumpyScalarsBecomeData) {
+  MappedFile f(fixture("scalars.pkl"));
+  const Unpickled u = unpickle(f.bytes(), f.path());
+  const auto& v = u.root()->items;
+  ASSERT_EQ(v.size(), 9u);
+  EXPECT_EQ(v[0]->kind, PyKind::Device);
+  EXPECT_EQ(v[0]->s, "cuda:0");
+  EXPECT_EQ(v[1]->s, "cpu");
+  EXPECT_EQ(v[2]->kind, PyKind::Float);
+  EXPECT_EQ(v[2]->f, 0.5);
+  EXPECT_EQ(v[3]->kind, PyKind::Int);
+  EXPECT_EQ(v[3]->i, -7);
+  EXPECT_EQ(v[4]->f, 1.5);
+  EXPECT_EQ(v[5]->kind, PyKind::Bool);
+  EXPECT_TRUE(v[5]->b);
+  EXPECT_EQ(v[6]->i, -2);
+  EXPECT_EQ(v[7]->f, 0.1);
+  EXPECT_EQ(v[8]->i, 200);
 }
 
 TEST(Pickle, DeepNestingAndCyclesAreData) {

@@ -335,6 +335,16 @@ def main():
     ])
     save_valid("int_dtypes", ints, ints, "")
 
+    params = collections.OrderedDict([("p", nn.Parameter(torch.arange(3.0) - 1)),
+                                      ("q", torch.ones(2, dtype=torch.float64))])
+    save_valid("parameter", params, params, "")
+
+    # The other allow-listed globals, as Python pickles them: torch.device and numpy scalars.
+    scalars = [torch.device("cuda", 0), torch.device("cpu"), np.float32(0.5), np.int64(-7),
+               np.float16(1.5), np.bool_(True), np.int32(-2), np.float64(0.1), np.uint8(200)]
+    with open(os.path.join(OUT, "scalars.pkl"), "wb") as f:
+        pickle.dump(scalars, f, protocol=2)
+
     # Container variants of war_f8_l2.pth; they expect war_f8_l2.expected.safetensors.
     entries = read_entries(war)
     write_zip64(os.path.join(OUT, "zip64.pth"), entries)
