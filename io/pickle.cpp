@@ -3,6 +3,8 @@
 // Opcode reference: CPython Lib/pickletools.py (the opcode table with each argument's layout).
 #include <cstdio>
 #include <cstring>
+#include <functional>
+#include <string_view>
 
 #include "engine/error.h"
 #include "io/pickle_machine.h"
@@ -59,10 +61,71 @@ const char* py_kind_name(PyKind k) {
   return "?";
 }
 
+namespace {
+
+// Python dict-key semantics for the key types a checkpoint uses: str, bytes, int, bool, None and
+// float, where 1 == 1.0 == True. A key's identity is (tag, integer) or (tag, string).
+enum KeyTag : uint64_t { kKeyStr = 1, kKeyBytes, kKeyInt, kKeyNone, kKeyFloat };
+
+struct KeyId {
+  uint64_t tag = 0;
+  int64_t i = 0;
+  const std::string* s = nullptr;
+};
+
+bool key_id(const PyValue* k, KeyId* out) {
+  switch (k->kind) {
+    case PyKind::Str: *out = {kKeyStr, 0, &k->s}; return true;
+    case PyKind::Bytes: *out = {kKeyBytes, 0, &k->s}; return true;
+    case PyKind::Int: *out = {kKeyInt, k->i, nullptr}; return true;
+    case PyKind::Bool: *out = {kKeyInt, k->b ? 1 : 0, nullptr}; return true;
+    case PyKind::None: *out = {kKeyNone, 0, nullptr}; return true;
+    case PyKind::Float: {
+      const double f = k->f;
+      if (f == f && f >= -9.2e18 && f <= 9.2e18 && f == static_cast<double>(static_cast<int64_t>(f))) {
+        *out = {kKeyInt, static_cast<int64_t>(f), nullptr};
+      } else {
+        int64_t bits;
+        std::memcpy(&bits, &f, 8);
+        *out = {kKeyFloat, bits, nullptr};
+      }
+      return true;
+    }
+    default: return false;
+  }
+}
+
+uint64_t mix(uint64_t tag, uint64_t h) { return h ^ (tag * 0x9E3779B97F4A7C15ull); }
+
+uint64_t text_hash(uint64_t tag, const std::string& s) {
+  return mix(tag, std::hash<std::string_view>{}(std::string_view(s)));
+}
+
+uint64_t key_hash(const PyValue* k, const KeyId& id) {
+  if (id.s == nullptr) return mix(id.tag, std::hash<int64_t>{}(id.i));
+  if (!k->has_key_hash) {
+    k->key_hash = text_hash(id.tag, *id.s);
+    k->has_key_hash = true;
+  }
+  return k->key_hash;
+}
+
+bool key_equal(const KeyId& a, const KeyId& b) {
+  if (a.tag != b.tag) return false;
+  if (a.s == nullptr) return a.i == b.i;
+  return a.s == b.s || *a.s == *b.s;
+}
+
+}  // namespace
+
 const PyValue* PyValue::get(const std::string& key) const {
   if (kind != PyKind::Dict || !dict_index) return nullptr;
-  auto it = dict_index->find("s" + key);
-  return it == dict_index->end() ? nullptr : dict[it->second].second;
+  auto [lo, hi] = dict_index->equal_range(text_hash(kKeyStr, key));
+  for (auto it = lo; it != hi; ++it) {
+    const PyValue* k = dict[it->second].first;
+    if (k->kind == PyKind::Str && k->s == key) return dict[it->second].second;
+  }
+  return nullptr;
 }
 
 PickleMachine::PickleMachine(Bytes data, const std::string& name, const PickleLimits& limits)
@@ -159,41 +222,24 @@ void PickleMachine::append(PyValue* list, const std::vector<PyValue*>& items) {
   list->items.insert(list->items.end(), items.begin(), items.end());
 }
 
-// Python dict semantics for the keys a checkpoint uses (str, int, bool, None, float, bytes):
-// a repeated key overwrites, and 1 == 1.0 == True.
+// A repeated key overwrites the value and keeps the first position, as in Python.
 void PickleMachine::set_item(PyValue* d, PyValue* key, PyValue* value) {
   if (d->kind != PyKind::Dict) fail(str("SETITEM(S) on a ", py_kind_name(d->kind), ", not a dict"));
-  // The key's identity as a string: a type tag, then the value. (Built with append/push_back:
-  // GCC 12 warns falsely on operator+ with a literal here.)
-  std::string k;
-  switch (key->kind) {
-    case PyKind::Str: k.push_back('s'); k.append(key->s); break;
-    case PyKind::Bytes: k.push_back('b'); k.append(key->s); break;
-    case PyKind::Int: k.push_back('i'); k.append(std::to_string(key->i)); break;
-    case PyKind::Bool: k.push_back('i'); k.push_back(key->b ? '1' : '0'); break;
-    case PyKind::None: k.push_back('n'); break;
-    case PyKind::Float: {
-      const double f = key->f;
-      if (f == f && f >= -9.2e18 && f <= 9.2e18 && f == static_cast<double>(static_cast<int64_t>(f))) {
-        k.push_back('i');
-        k.append(std::to_string(static_cast<int64_t>(f)));
-      } else {
-        uint64_t bits;
-        std::memcpy(&bits, &f, 8);
-        k.push_back('f');
-        k.append(std::to_string(bits));
-      }
-      break;
+  KeyId id;
+  if (!key_id(key, &id)) fail(str("a dict key of type ", py_kind_name(key->kind), " is not supported"));
+  const uint64_t h = key_hash(key, id);
+  if (!d->dict_index) d->dict_index = std::make_unique<std::unordered_multimap<uint64_t, size_t>>();
+  auto [lo, hi] = d->dict_index->equal_range(h);
+  for (auto it = lo; it != hi; ++it) {
+    KeyId other;
+    key_id(d->dict[it->second].first, &other);
+    if (key_equal(id, other)) {
+      d->dict[it->second].second = value;
+      return;
     }
-    default: fail(str("a dict key of type ", py_kind_name(key->kind), " is not supported"));
   }
-  if (!d->dict_index) d->dict_index = std::make_unique<std::unordered_map<std::string, size_t>>();
-  auto [it, inserted] = d->dict_index->emplace(std::move(k), d->dict.size());
-  if (inserted) {
-    d->dict.emplace_back(key, value);
-  } else {
-    d->dict[it->second].second = value;
-  }
+  d->dict_index->emplace(h, d->dict.size());
+  d->dict.emplace_back(key, value);
 }
 
 void PickleMachine::set_items(PyValue* d, const std::vector<PyValue*>& items) {

@@ -59,7 +59,11 @@ struct PyValue {
   std::vector<PyValue*> items;                       // Tuple, List
   std::vector<std::pair<PyValue*, PyValue*>> dict;   // Dict, insertion order
   const PyValue* attrs = nullptr;                    // Dict: state set by BUILD (e.g. _metadata)
-  std::unique_ptr<std::unordered_map<std::string, size_t>> dict_index;  // key -> position
+  // Dict: key hash -> position in `dict`. Hashes of str/bytes keys are cached in the key value,
+  // so re-inserting one long key (via the memo) costs O(1), not O(length).
+  std::unique_ptr<std::unordered_multimap<uint64_t, size_t>> dict_index;
+  mutable uint64_t key_hash = 0;
+  mutable bool has_key_hash = false;
   std::unique_ptr<StorageRef> storage;
   std::unique_ptr<TensorRef> tensor;
 

@@ -106,8 +106,12 @@ PyValue* PickleMachine::reduce(PyValue* callable, PyValue* args) {
       PyValue* d = make(PyKind::Device);
       d->s = a[0]->s;
       if (a.size() == 2) {
-        if (a[1]->kind == PyKind::Int) d->s += ":" + std::to_string(a[1]->i);
-        else if (a[1]->kind != PyKind::None) bad_args();
+        if (a[1]->kind == PyKind::Int) {
+          d->s.push_back(':');
+          d->s.append(std::to_string(a[1]->i));
+        } else if (a[1]->kind != PyKind::None) {
+          bad_args();
+        }
       }
       return d;
     }
