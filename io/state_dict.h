@@ -1,20 +1,8 @@
-// StateDict: named tensors in a fixed order (the order of the file they came from), the unit
-// the checkpoint and weight readers return and the weight writer takes.
+// io's name for the engine's StateDict (engine/state_dict.h): named tensors in file order.
 #pragma once
-#include <string>
-#include <utility>
-#include <vector>
-
-#include "engine/tensor.h"
+#include "engine/state_dict.h"
 
 namespace waffle::io {
-
-using StateDict = std::vector<std::pair<std::string, Tensor>>;
-
-inline const Tensor* find_tensor(const StateDict& sd, const std::string& name) {
-  for (const auto& [n, t] : sd)
-    if (n == name) return &t;
-  return nullptr;
-}
-
+using waffle::find_tensor;
+using waffle::StateDict;
 }  // namespace waffle::io
