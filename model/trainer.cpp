@@ -11,6 +11,7 @@
 #include "engine/autograd.h"
 #include "engine/ops.h"
 #include "engine/precision.h"
+#include "engine/storage.h"
 #include "model/augment.h"
 #include "model/pipeline.h"
 
@@ -261,7 +262,12 @@ TrainState Trainer::run() {
   int64_t epoch_steps = 0, epoch_points = 0;
   double epoch_seconds = 0;
   ReadyBatch rb;
-  while (state_.step < end && loader.next(rb)) {
+  std::vector<double> step_times, wait_times;  // for the run summary
+  reset_peak_memory(opt_.device);
+  for (;;) {
+    const auto t_wait = Clock::now();
+    if (state_.step >= end || !loader.next(rb)) break;
+    wait_times.push_back(std::chrono::duration<double>(Clock::now() - t_wait).count());
     WAFFLE_CHECK(rb.epoch == state_.epoch && rb.index == state_.batch, "train: internal error, the loader "
                  "delivered batch ", rb.index, " of epoch ", rb.epoch, " where ", state_.batch, " of ",
                  state_.epoch, " was due");
@@ -270,6 +276,7 @@ TrainState Trainer::run() {
     const auto now = Clock::now();
     const double dt = std::chrono::duration<double>(now - t_prev).count();
     t_prev = now;
+    step_times.push_back(dt);
     const double pps = dt > 0 ? double(r.points) / dt : 0.0;
     write_metrics_row(str(state_.step, ",", state_.epoch, ",", fmt(r.loss), ",", fmt(r.ce), ",", fmt(r.lovasz), ",",
                           fmt(r.lr), ",", fmt(pps), ","));
@@ -304,6 +311,20 @@ TrainState Trainer::run() {
     }
   }
   if (opt_.progress && state_.batch != 0) std::fprintf(stderr, "\n");
+  if (!opt_.quiet && !step_times.empty()) {
+    auto median = [](std::vector<double> v) {
+      if (v.empty()) return 0.0;
+      std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+      return v[v.size() / 2];
+    };
+    // The first steps include start-up (allocations, the loader filling its queue).
+    const size_t skip = std::min<size_t>(3, step_times.size() - 1);
+    std::vector<double> st(step_times.begin() + skip, step_times.end()), wt(wait_times.begin() + skip, wait_times.end());
+    std::printf("run: %zu steps in %.1f s; median step %.1f ms (waiting for data %.1f ms), peak %s memory of "
+                "tensors %.1f MiB\n", step_times.size(),
+                std::chrono::duration<double>(Clock::now() - t_run).count(), 1e3 * median(st), 1e3 * median(wt),
+                device_name(opt_.device), memory_stats(opt_.device).peak_bytes / 1048576.0);
+  }
   if (last_saved_step_ != state_.step) {  // stopped inside an epoch: keep the resume point
     save_checkpoint((fs::path(opt_.out_dir) / "last.safetensors").string());
     save_weights((fs::path(opt_.out_dir) / "model.safetensors").string());
