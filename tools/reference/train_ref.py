@@ -13,6 +13,12 @@ probabilities, both over the valid points of the whole batch).
       The data stream of `waffle train --no-augment --deterministic-order` (scans in order,
       first point per voxel, crop to the max_points points nearest the sensor), AdamW and the
       authors' per-iteration WarmupCosine schedule; writes step,epoch,loss,ce,lovasz,lr.
+  train_ref.py recipe --config C --data ROOT/semantickitti --train-seqs 00 --val-seqs 07
+                      [--epochs E] [--device cuda] [--seed S] --out DIR
+      The authors' full recipe in PyTorch (random voxel point, random 20k crop, rotations, flip,
+      scale, DropPath, AdamW, WarmupCosine), validation on whole scans up-sampled to every
+      point, each epoch: DIR/metrics.csv (epoch,step,loss,val_miou,seconds) and
+      DIR/model.safetensors. The baseline for `waffle train` with the same arguments.
   train_ref.py compare OURS/metrics.csv ref.csv [--tol 0.01]
       Per-step relative loss difference; exit 1 when any step differs by more than tol.
 Shapes as waffle_ref.py: feats [B, 5, N], cells [B, P, N], occupied [B, N], neighbors
@@ -264,6 +270,141 @@ def cmd_trajectory(a):
     return 0
 
 
+# ----------------------------------------------------------------------------------------------
+# The full recipe (augmentations on), for the learning comparison
+# ----------------------------------------------------------------------------------------------
+def augment_ops(raw):
+    """The `augmentations` section as (kind, args) in file order (the authors' launch_train)."""
+    ops = []
+    for key, v in (raw.get("augmentations") or {}).items():
+        if key == "rotation":
+            for d in v[0]:
+                ops.append(("rot", {2: (0, 1), 1: (0, 2), 0: (1, 2), 6: (4, 5)}[int(d)]))
+        elif key == "flip_xy":
+            ops.append(("flip", None))
+        elif key == "scale":
+            ops.append(("scale", (list(v[0]), float(v[1]))))
+        elif key in ("instance_cutmix", "polarmix"):
+            if v:
+                print(f"note: {key} not implemented here (nor in waffle); training without it")
+        else:
+            raise SystemExit(f"unknown augmentation {key}")
+    return ops
+
+
+def recipe_sample(points, labels, params, max_points, ops, gen):
+    """One training sample as the authors' PCDataset.__getitem__ + transforms make it.
+    Columns: 0-2 coordinates, 3-7 features (intensity, x, y, z, radius)."""
+    pc = np.concatenate([points[:, :3], pre.point_features(points)], axis=1).astype(np.float32)
+    perm = torch.randperm(len(pc), generator=gen).numpy()
+    pc, labels = pc[perm], labels[perm]
+    vox = pre.voxelize(pc[:, :3], params["voxel_size"])
+    pc, labels = pc[vox], labels[vox]
+    if max_points > 0 and len(pc) > max_points:
+        c = pc[int(torch.randint(len(pc), (1,), generator=gen))][:3]
+        idx = np.argsort(np.square(pc[:, :3] - c).sum(1))[:max_points]
+        pc, labels = pc[idx], labels[idx]
+    for kind, arg in ops:
+        if kind == "rot":
+            theta = float((2 * torch.rand(1, generator=gen)[0] - 1) * np.pi)
+            rot = np.array([[np.cos(theta), np.sin(theta)], [-np.sin(theta), np.cos(theta)]])
+            pc[:, arg] = pc[:, arg] @ rot
+        elif kind == "flip":
+            if torch.rand(1, generator=gen) < 2 / 3:
+                pc[:, int(torch.randint(2, (1,), generator=gen)[0])] *= -1.0
+        else:
+            pc[:, arg[0]] *= 1 + (2 * torch.rand(1, generator=gen).item() - 1) * arg[1]
+    keep = pre.crop_mask(pc[:, :3], params["lo"], params["hi"])
+    pc, labels = pc[keep], labels[keep]
+    xyz = np.ascontiguousarray(pc[:, :3])
+    return {"xyz": xyz, "feats": np.ascontiguousarray(pc[:, 3:]), "cells": pre.compute_cells(xyz, params),
+            "neighbors": pre.knn(xyz, params["neighbors"]), "labels": labels}
+
+
+@torch.no_grad()
+def validate(model, scans, params, lut, classes, dev):
+    model.eval()
+    conf = np.zeros((classes, classes), dtype=np.int64)
+    for scan, label in scans:
+        points = pre.load_scan(scan, "kitti_bin")
+        labels = kitti_train_labels(label, lut)
+        s = pre.preprocess(points, params, with_knn=True, with_upsample=True)
+        inputs = [t.to(dev) for t in mf.to_torch(pre.collate([s]))]
+        pred = model(*inputs)[0].argmax(0).cpu().numpy()[s["up_index"]]
+        valid = labels != 255
+        np.add.at(conf, (labels[valid], pred[valid]), 1)
+    model.train()
+    tp = np.diag(conf).astype(np.float64)
+    union = conf.sum(0) + conf.sum(1) - np.diag(conf)
+    iou = np.where(union > 0, tp / np.maximum(union, 1), np.nan)
+    return float(np.nanmean(iou)), iou
+
+
+def cmd_recipe(a):
+    import time
+    dev = torch.device(a.device)
+    torch.manual_seed(a.seed)
+    with open(a.config) as f:
+        text = f.read()
+    cfg = wr.parse_config(text)
+    raw = cfg.raw
+    bs, max_points = int(raw["dataloader"]["batch_size"]), int(raw["dataloader"]["max_points"])
+    lr, wd = float(raw["optim"]["lr"]), float(raw["optim"]["weight_decay"])
+    sch = raw["scheduler"]
+    epochs = a.epochs or int(sch["max_epoch"])
+    params = pre.scene_params(config=cfg)
+    lut = learning_map()
+    train = labeled_scans(a.data, a.train_seqs.split(","))
+    val = labeled_scans(a.data, a.val_seqs.split(",")) if a.val_seqs != "none" else []
+    spe = len(train) // bs
+    # waffle's make_schedule: --epochs scales the warm-up by epochs / max_epoch.
+    warm = int(sch["epoch_warmup"]) * (epochs / int(sch["max_epoch"]) if a.epochs else 1.0)
+    warm_it = min(epochs * spe, int(math.floor(warm * spe + 0.5)))
+    model = wr.build_model(cfg).to(dev).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=wd, betas=(0.9, 0.999), eps=1e-8)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, WarmupCosine(warm_it, epochs * spe, float(sch["min_lr"]) / lr))
+    ops = augment_ops(raw)
+    gen = torch.Generator().manual_seed(a.seed)
+    os.makedirs(a.out, exist_ok=True)
+    rows, t0, step = [], time.time(), 0
+    w = float(raw["loss"]["lovasz"])
+    for epoch in range(epochs):
+        order = torch.randperm(len(train), generator=gen).tolist()
+        losses = []
+        for j in range(spe):
+            samples = []
+            for i in order[j * bs:(j + 1) * bs]:
+                pts = pre.load_scan(train[i][0], "kitti_bin")
+                samples.append(recipe_sample(pts, kitti_train_labels(train[i][1], lut), params, max_points,
+                                             ops, gen))
+            batch = pre.collate(samples)
+            sizes = [len(s["xyz"]) for s in samples]
+            inputs = [t.to(dev) for t in mf.to_torch(batch)]
+            labels = torch.from_numpy(labels_tensor(samples, max(sizes))).to(dev)
+            opt.zero_grad(set_to_none=True)
+            loss, _, _ = batch_loss(model(*inputs), labels, sizes, w)
+            if not torch.isfinite(loss):
+                raise SystemExit(f"loss {float(loss)} at step {step}")
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(float(loss))
+            step += 1
+        miou = validate(model, val, params, lut, cfg.nb_class, dev)[0] if val else float("nan")
+        rows.append((epoch, step, float(np.mean(losses)), 100 * miou, time.time() - t0))
+        print(f"epoch {epoch + 1}/{epochs}: loss {rows[-1][2]:.4f}, val mIoU {100 * miou:.2f}%, "
+              f"{rows[-1][4]:.0f} s", flush=True)
+        with open(os.path.join(a.out, "metrics.csv"), "w", newline="") as f:
+            wr_ = csv.writer(f)
+            wr_.writerow(["epoch", "step", "loss", "val_miou", "seconds"])
+            for r in rows:
+                wr_.writerow([r[0], r[1]] + ["%.6g" % v for v in r[2:]])
+        st.write_weights(os.path.join(a.out, "model.safetensors"),
+                         {k: v.detach().cpu() for k, v in model.state_dict().items()}, text)
+    return 0
+
+
 def read_losses(path):
     out = {}
     with open(path) as f:
@@ -307,12 +448,21 @@ def main(argv=None):
     t.add_argument("--steps", type=int, default=100)
     t.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     t.add_argument("--out", required=True)
+    r = sub.add_parser("recipe")
+    r.add_argument("--config", required=True)
+    r.add_argument("--data", required=True, help="SemanticKITTI root (holding sequences/)")
+    r.add_argument("--train-seqs", default="00")
+    r.add_argument("--val-seqs", default="07")
+    r.add_argument("--epochs", type=int, default=0, help="0: the config's max_epoch")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    r.add_argument("--out", required=True)
     c = sub.add_parser("compare")
     c.add_argument("ours")
     c.add_argument("ref")
     c.add_argument("--tol", type=float, default=0.01)
     a = ap.parse_args(argv)
-    return {"grad": cmd_grad, "trajectory": cmd_trajectory, "compare": cmd_compare}[a.cmd](a)
+    return {"grad": cmd_grad, "trajectory": cmd_trajectory, "recipe": cmd_recipe, "compare": cmd_compare}[a.cmd](a)
 
 
 if __name__ == "__main__":
