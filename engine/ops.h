@@ -57,11 +57,27 @@ Tensor layer_norm(const Tensor& x, const Tensor& weight, const Tensor& bias, dou
 
 // --- indexing (kernels/index) ---
 // x [B, C, M], idx [B, P] int32 in [0, M) -> [B, C, P]: out[b, c, p] = x[b, c, idx[b, p]].
+// (idx may have more trailing dims, e.g. neighbours [B, N, K] -> [B, C, N, K].)
+// An index out of range throws, naming the first bad position.
 Tensor gather(const Tensor& x, const Tensor& idx);
 // x [B, C, N], idx [B, N] int32 in [0, cells), weight [B, N] or undefined (= 1), not
 // differentiated -> [B, C, cells]: out[b, c, idx[b, n]] += weight[b, n] * x[b, c, n].
 // Deterministic on CUDA: points are sorted by cell and each cell reduces its segment.
 Tensor scatter_add(const Tensor& x, const Tensor& idx, const Tensor& weight, int64_t cells);
+// The sorted form of a cell index (kernels/index.h ScatterPlanView). The ops above build one
+// per call (gather in its backward); a caller that reuses an index across layers (one per scan
+// and projection) builds it once here and passes it instead, which also skips re-validating.
+struct ScatterPlan {
+  Tensor idx;      // i32 [B, N], what it was built from
+  Tensor order;    // i32 [B*N]: points of each batch sorted by cell, stable
+  Tensor offsets;  // i32 [B*cells + 1]: CSR segment starts
+  int64_t cells = 0;
+  bool defined() const { return idx.defined(); }
+};
+ScatterPlan scatter_plan(const Tensor& idx, int64_t cells);  // checks idx in [0, cells)
+// x [B, C, plan.cells] -> [B, C, N]: gather(x, plan.idx), its backward using the plan.
+Tensor gather(const Tensor& x, const ScatterPlan& plan);
+Tensor scatter_add(const Tensor& x, const ScatterPlan& plan, const Tensor& weight);
 // x [B, C, N, K] -> [B, C, N], max over K; the gradient goes to the (first) argmax.
 Tensor max_k(const Tensor& x);
 
