@@ -103,30 +103,35 @@ TEST(Index, ScatterPlanIsAStableCsrByCell) {
   }
 }
 
-// Ties (and a NaN) with known first argmax; checked on each device against the rule itself.
-void check_max_k_ties(Device d) {
-  const float nan = std::numeric_limits<float>::quiet_NaN();
-  // rows of K = 5; expected max and first argmax
-  std::vector<float> xv = {1, 3, 3, 2, 3,     //
-                           -1, -1, -1, -1, -1,  //
-                           0, 2, nan, 2, nan,  //
-                           7, 1, 7, 0, 0,      //
-                           -4, -2, -3, -2, -9, //
-                           5, 5, 5, 5, 6};
-  std::vector<int> want_arg = {1, 0, 2, 0, 1, 4};
-  Tensor x = Tensor::from_vector(xv, {2, 3, 1, 5}).to(d).set_requires_grad();
+// Ties (and NaNs) with a known first argmax, checked on each device against the rule itself.
+// K = 5 takes the CUDA scalar path, K = 8 the float4 path (ties across the 4-element boundary).
+void check_max_k_ties(Device d, int64_t K, const std::vector<float>& xv, const std::vector<int>& want_arg) {
+  const int64_t rows = static_cast<int64_t>(want_arg.size());
+  Tensor x = Tensor::from_vector(xv, {1, rows, 1, K}).to(d).set_requires_grad();
   Tensor y = ops::max_k(x);
-  std::vector<float> g = {0.5f, -1.5f, 2.f, 3.f, -0.25f, 4.f};
-  y.backward(Tensor::from_vector(g, {2, 3, 1}).to(d));
+  std::vector<float> g(rows);
+  for (int64_t r = 0; r < rows; ++r) g[r] = 0.5f + float(r);
+  y.backward(Tensor::from_vector(g, {1, rows, 1}).to(d));
   auto yv = y.to(Device::CPU).to_vector<float>();
   auto dx = x.grad().to(Device::CPU).to_vector<float>();
-  for (int r = 0; r < 6; ++r) {
-    const float want = xv[r * 5 + want_arg[r]];
+  for (int64_t r = 0; r < rows; ++r) {
+    const float want = xv[r * K + want_arg[r]];
     if (std::isnan(want)) EXPECT_TRUE(std::isnan(yv[r])) << "row " << r;
     else EXPECT_EQ(yv[r], want) << "row " << r;
-    for (int k = 0; k < 5; ++k)
-      EXPECT_EQ(dx[r * 5 + k], k == want_arg[r] ? g[r] : 0.f) << device_name(d) << " row " << r << " k " << k;
+    for (int64_t k = 0; k < K; ++k)
+      EXPECT_EQ(dx[r * K + k], k == want_arg[r] ? g[r] : 0.f) << device_name(d) << " K " << K << " row " << r << " k " << k;
   }
+}
+void check_max_k_ties(Device d) {
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  check_max_k_ties(d, 5,
+                   {1, 3, 3, 2, 3,  -1, -1, -1, -1, -1,  0, 2, nan, 2, nan,
+                    7, 1, 7, 0, 0,  -4, -2, -3, -2, -9,  5, 5, 5, 5, 6},
+                   {1, 0, 2, 0, 1, 4});
+  check_max_k_ties(d, 8,
+                   {0, 1, 2, 9, 9, 1, 2, 3,  4, 4, 4, 4, 4, 4, 4, 4,  1, 2, 3, 4, 5, 6, 7, 7,
+                    1, 2, 3, 4, nan, 6, nan, 0,  -1, -2, -3, -4, -1, -0.5f, -0.5f, -7},
+                   {3, 0, 6, 4, 5});
 }
 TEST(Index, MaxKGradientGoesToFirstArgmaxCpu) { check_max_k_ties(Device::CPU); }
 TEST(Index, MaxKGradientGoesToFirstArgmaxCuda) {

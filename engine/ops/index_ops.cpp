@@ -52,8 +52,10 @@ void check_cpu_range(const char* op, const Tensor& idx, int64_t limit, const cha
   if (pos >= 0) throw_bad_index(op, idx, pos, limit, what);
 }
 
-// idx: contiguous i32 [B, N]. Validates the range.
-ScatterPlan build_plan(const char* op, const Tensor& idx, int64_t cells, const char* what) {
+// idx: contiguous i32 [B, N]. `validate` (CUDA): read back the bad-index word, a host sync;
+// false only where the index was checked already (the CPU always checks, it costs nothing).
+ScatterPlan build_plan(const char* op, const Tensor& idx, int64_t cells, const char* what,
+                       bool validate = true) {
   const int64_t B = idx.size(0), N = idx.size(1);
   WAFFLE_CHECK(B * N <= kInt32Max && B * cells + 1 <= kInt32Max, op, ": idx ", idx.describe(), " with ",
                cells, " cells is too large for the int32 plan (B*N and B*cells must stay below 2^31)");
@@ -66,9 +68,13 @@ ScatterPlan build_plan(const char* op, const Tensor& idx, int64_t cells, const c
   int32_t* offsets = plan.offsets.data<int32_t>();
   if (idx.is_cuda()) {
     WAFFLE_CUDA_ONLY({
-      BadIndexWord bad;
-      kg::scatter_plan_build(idx.data<int32_t>(), B, N, cells, order, offsets, bad.ptr(), stream());
-      bad.check(op, idx, cells, what);
+      if (validate) {
+        BadIndexWord bad;
+        kg::scatter_plan_build(idx.data<int32_t>(), B, N, cells, order, offsets, bad.ptr(), stream());
+        bad.check(op, idx, cells, what);
+      } else {
+        kg::scatter_plan_build(idx.data<int32_t>(), B, N, cells, order, offsets, nullptr, stream());
+      }
     });
   } else {
     const int64_t pos = kc::scatter_plan_build(idx.data<int32_t>(), B, N, cells, order, offsets);
@@ -136,7 +142,8 @@ struct GatherBackward : Node {
   std::vector<Tensor> backward(const Tensor& g_in) override {
     // g [B, C, idx dims...] -> [B, C, P]; its scatter-add over idx is dx [B, C, M].
     Tensor g = g_in.contiguous().reshape({g_in.size(0), g_in.size(1), idx.size(1)});
-    if (!plan.defined()) plan = build_plan("gather backward", idx, M, "x's last dim");
+    // The forward checked idx, so no read-back (and no host sync) here.
+    if (!plan.defined()) plan = build_plan("gather backward", idx, M, "x's last dim", false);
     return {scatter_impl("gather", g, plan, Tensor())};
   }
   void release() override {

@@ -35,11 +35,10 @@ __global__ void gather_fwd_k(const float* __restrict__ x, const int32_t* __restr
   const bool ok = m >= 0 && m < sh.M;
   if (!ok && c0 == 0) record_bad(bad, b * sh.P + p);
   const float s = w ? w[b * sh.P + p] : 1.f;
-  const int64_t mm = ok ? m : 0;  // never read outside the row
 #pragma unroll 4
   for (int64_t c = c0; c < c1; ++c) {
-    const float v = x[(b * sh.C + c) * sh.M + mm];
-    y[(b * sh.C + c) * sh.P + p] = ok ? (w ? s * v : v) : 0.f;
+    const float v = ok ? x[(b * sh.C + c) * sh.M + m] : 0.f;  // never read outside the row
+    y[(b * sh.C + c) * sh.P + p] = w ? s * v : v;
   }
 }
 
