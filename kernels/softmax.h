@@ -17,7 +17,7 @@ namespace waffle::kernels {
 
 struct SoftmaxShape {
   int64_t B = 1, C = 1, N = 1;
-  int64_t points() const { return B * N; }
+  constexpr int64_t points() const { return B * N; }  // constexpr: callable from device code
 };
 
 // label_stats output, int32: [kValid, kBad, kFirstBad, kFirstBadValue, class counts (C)...].
