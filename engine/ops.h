@@ -68,10 +68,13 @@ Tensor max_k(const Tensor& x);
 // --- softmax and losses (kernels/softmax, kernels/lovasz) ---
 Tensor softmax(const Tensor& x);      // over dim 1
 Tensor log_softmax(const Tensor& x);  // over dim 1
-// logits [B, C, N], labels [B, N] int32 in [0, C) or == ignore -> 0-d mean over valid points.
+// logits [B, C, N], labels [B, N] int32 in [0, C) or == ignore -> 0-d mean over valid points
+// (F.cross_entropy with ignore_index). Any other label value throws, naming it and its [b, n].
+// When every label is ignored the loss is 0 with a zero gradient (PyTorch gives NaN, 0 / 0).
 Tensor cross_entropy(const Tensor& logits, const Tensor& labels, int ignore = 255);
 // probs [B, C, N] (softmax output), labels as above -> 0-d Lovasz-softmax loss over the valid
-// points of the whole batch, averaged over the classes present in the labels.
+// points of the whole batch, averaged over the classes present in the labels (0, with a zero
+// gradient, when no label is valid). Tied errors are ordered stably, identically on CPU and CUDA.
 Tensor lovasz_softmax(const Tensor& probs, const Tensor& labels, int ignore = 255);
 
 // --- optimizer (kernels/adamw); not differentiable, updates in place ---
@@ -80,6 +83,8 @@ struct AdamWParams {
   int64_t step = 1;  // 1-based step count, for the bias corrections
 };
 // PyTorch's AdamW: p -= lr*wd*p; m, v moments; p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps).
+// param, m, v contiguous, same shape/device/dtype as grad. For a whole model in one launch see
+// kernels/adamw.h (a flat parameter buffer, or a table of spans).
 void adamw_update(Tensor& param, const Tensor& grad, Tensor& m, Tensor& v, const AdamWParams& hp);
 
 }  // namespace waffle::ops
