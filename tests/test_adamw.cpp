@@ -13,27 +13,26 @@ namespace waffle::test {
 namespace {
 
 const LossFixture& fx() {
-  static LossFixture f("adamw.txt");
+  static const LossFixture f("adamw.txt");
   return f;
 }
 
 void run_against_torch(const std::string& tag, DType dt, Device dev, double rtol, double atol) {
-  const auto hpv = fx()[tag + "_hp"].to_vector<double>();
   ops::AdamWParams hp;
-  hp.lr = hpv[0];
-  hp.beta1 = hpv[1];
-  hp.beta2 = hpv[2];
-  hp.eps = hpv[3];
-  hp.weight_decay = hpv[4];
-  Tensor p = fx()[tag + "_p0"].to(dt).to(dev).clone();
+  hp.lr = fx().param(tag, "lr");
+  hp.beta1 = fx().param(tag, "beta1");
+  hp.beta2 = fx().param(tag, "beta2");
+  hp.eps = fx().param(tag, "eps");
+  hp.weight_decay = fx().param(tag, "weight_decay");
+  Tensor p = fx().f64(tag, "p0").to(dt).to(dev).clone();
   Tensor m = Tensor::zeros(p.shape(), dt, dev), v = Tensor::zeros(p.shape(), dt, dev);
   for (int t = 1; t <= 5; ++t) {
     hp.step = t;
     const std::string s = std::to_string(t);
-    ops::adamw_update(p, fx()[tag + "_g" + s].to(dt).to(dev), m, v, hp);
-    expect_close(p, fx()[tag + "_p" + s], rtol, atol, tag + " param after step " + s);
-    expect_close(m, fx()[tag + "_m" + s], rtol, atol, tag + " m after step " + s);
-    expect_close(v, fx()[tag + "_v" + s], rtol, atol * 1e-2, tag + " v after step " + s);
+    ops::adamw_update(p, fx().f64(tag, "g" + s).to(dt).to(dev), m, v, hp);
+    expect_close(p, fx().f64(tag, "p" + s), rtol, atol, tag + " param after step " + s);
+    expect_close(m, fx().f64(tag, "m" + s), rtol, atol, tag + " m after step " + s);
+    expect_close(v, fx().f64(tag, "v" + s), rtol, atol * 1e-2, tag + " v after step " + s);
   }
 }
 

@@ -13,13 +13,13 @@ namespace waffle::test {
 namespace {
 
 const LossFixture& fx() {
-  static LossFixture f("lovasz.txt");
+  static const LossFixture f("lovasz.txt");
   return f;
 }
 
 std::pair<Tensor, Tensor> run_lovasz(const std::string& tag, DType dt, Device dev) {
-  Tensor p = fx()["lv_" + tag + "_probs"].to(dt).to(dev).detach().set_requires_grad(true);
-  Tensor loss = ops::lovasz_softmax(p, fx()["lv_" + tag + "_labels"].to(dev));
+  Tensor p = fx().f64("lv_" + tag, "probs").to(dt).to(dev).detach().set_requires_grad(true);
+  Tensor loss = ops::lovasz_softmax(p, fx().i32("lv_" + tag, "labels").to(dev));
   loss.backward();
   return {loss, p.grad()};
 }
@@ -30,18 +30,18 @@ TEST(Lovasz, MatchesTorchFloat64) {
   for (const auto& tag : kTags) {
     auto [loss, g] = run_lovasz(tag, DType::F64, Device::CPU);
     EXPECT_EQ(loss.ndim(), 0);
-    expect_close(loss, fx()["lv_" + tag + "_loss"], 1e-12, 0, "lv_" + tag + " loss");
-    expect_close(g, fx()["lv_" + tag + "_grad"], 1e-10, 1e-14, "lv_" + tag + " gradient");
+    expect_close(loss, fx().f64("lv_" + tag, "loss"), 1e-12, 0, "lv_" + tag + " loss");
+    expect_close(g, fx().f64("lv_" + tag, "grad"), 1e-10, 1e-14, "lv_" + tag + " gradient");
   }
 }
 
 TEST(Lovasz, MatchesTorchFloat32) {
   for (const auto& tag : kTags) {
     auto [loss, g] = run_lovasz(tag, DType::F32, Device::CPU);
-    expect_close(loss, fx()["lv_" + tag + "_loss"], 1e-5, 0, "lv_" + tag + " f32 loss");
+    expect_close(loss, fx().f64("lv_" + tag, "loss"), 1e-5, 0, "lv_" + tag + " f32 loss");
     // Rounding the probabilities to f32 can swap two nearly equal errors, which moves a
     // gradient entry; the 1/8-grid ("ties") case is exact in f32, so its order is certain.
-    if (tag == "ties") expect_close(g, fx()["lv_ties_grad"], 1e-6, 1e-8, "lv_ties f32 gradient");
+    if (tag == "ties") expect_close(g, fx().f64("lv_ties", "grad"), 1e-6, 1e-8, "lv_ties f32 gradient");
   }
 }
 
@@ -50,14 +50,14 @@ TEST(Lovasz, CudaMatchesCpuExactlyOnTies) {
   for (const auto& tag : kTags) {
     auto [lc, gc] = run_lovasz(tag, DType::F32, Device::CPU);
     auto [lg, gg] = run_lovasz(tag, DType::F32, Device::CUDA);
-    expect_close(lg, fx()["lv_" + tag + "_loss"], 1e-5, 0, "lv_" + tag + " cuda loss");
+    expect_close(lg, fx().f64("lv_" + tag, "loss"), 1e-5, 0, "lv_" + tag + " cuda loss");
     expect_close(lg, lc, 1e-6, 0, "lv_" + tag + " cuda vs cpu loss");
     // Same stable order and the same double-precision weights on both devices: the
     // gradients agree bit for bit.
     EXPECT_TRUE(bitwise_equal(gg, gc)) << "lv_" + tag + " gradient differs between CUDA and CPU";
   }
   auto [lg, gg] = run_lovasz("ties", DType::F32, Device::CUDA);
-  expect_close(gg, fx()["lv_ties_grad"], 1e-6, 1e-8, "lv_ties cuda gradient");
+  expect_close(gg, fx().f64("lv_ties", "grad"), 1e-6, 1e-8, "lv_ties cuda gradient");
 }
 
 TEST(Lovasz, AllIgnoredGivesZero) {

@@ -12,27 +12,27 @@ namespace waffle::test {
 namespace {
 
 const LossFixture& fx() {
-  static LossFixture f("softmax.txt");
+  static const LossFixture f("softmax.txt");
   return f;
 }
 
 // y = fn(x) and d sum(y * up) / dx, in dtype on device.
-std::pair<Tensor, Tensor> run_softmax(bool log, const Tensor& x64, const Tensor& up64, DType dt, Device dev) {
-  Tensor x = x64.to(dt).to(dev).detach().set_requires_grad(true);
+std::pair<Tensor, Tensor> run_softmax(bool log, const std::string& c, DType dt, Device dev) {
+  Tensor x = fx().f64(c, "x").to(dt).to(dev).detach().set_requires_grad(true);
   Tensor y = log ? ops::log_softmax(x) : ops::softmax(x);
-  ops::sum(ops::mul(y, up64.to(dt).to(dev))).backward();
+  ops::sum(ops::mul(y, fx().f64(c, "up").to(dt).to(dev))).backward();
   return {y, x.grad()};
 }
 
 TEST(Softmax, MatchesTorchFloat64) {
   for (std::string tag : {"odd", "big"}) {
     for (bool log : {false, true}) {
-      const std::string n = std::string(log ? "lsm_" : "sm_") + tag;
-      auto [y, g] = run_softmax(log, fx()["sm_" + tag + "_x"], fx()["sm_" + tag + "_up"], DType::F64, Device::CPU);
+      const std::string n = std::string(log ? "lsm" : "sm"), c = "softmax_" + tag;
+      auto [y, g] = run_softmax(log, c, DType::F64, Device::CPU);
       // x - lse cancels for the dominant class: errors scale with |x| (~1e3 in "big")
       const double atol = tag == "big" ? 1e-12 : 1e-15;
-      expect_close(y, fx()[n + "_y"], 1e-12, atol, n + " value");
-      expect_close(g, fx()[n + "_grad"], 1e-10, 1e-13, n + " gradient");
+      expect_close(y, fx().f64(c, n + "_y"), 1e-12, atol, c + " " + n + " value");
+      expect_close(g, fx().f64(c, n + "_grad"), 1e-10, 1e-13, c + " " + n + " gradient");
     }
   }
 }
@@ -40,12 +40,12 @@ TEST(Softmax, MatchesTorchFloat64) {
 TEST(Softmax, MatchesTorchFloat32) {
   for (std::string tag : {"odd", "big"}) {
     for (bool log : {false, true}) {
-      const std::string n = std::string(log ? "lsm_" : "sm_") + tag;
-      auto [y, g] = run_softmax(log, fx()["sm_" + tag + "_x"], fx()["sm_" + tag + "_up"], DType::F32, Device::CPU);
+      const std::string n = std::string(log ? "lsm" : "sm"), c = "softmax_" + tag;
+      auto [y, g] = run_softmax(log, c, DType::F32, Device::CPU);
       // the inputs themselves are rounded to f32: errors scale with |x| (up to ~1.6e3 in "big")
       const double atol = tag == "big" ? 1e-4 : 1e-6;
-      expect_close(y, fx()[n + "_y"], 1e-5, atol, n + " f32 value");
-      expect_close(g, fx()[n + "_grad"], 1e-4, atol, n + " f32 gradient");
+      expect_close(y, fx().f64(c, n + "_y"), 1e-5, atol, c + " " + n + " f32 value");
+      expect_close(g, fx().f64(c, n + "_grad"), 1e-4, atol, c + " " + n + " f32 gradient");
     }
   }
 }
@@ -54,19 +54,20 @@ TEST(Softmax, CudaMatchesTorch) {
   if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
   for (std::string tag : {"odd", "big"}) {
     for (bool log : {false, true}) {
-      const std::string n = std::string(log ? "lsm_" : "sm_") + tag;
-      auto [y, g] = run_softmax(log, fx()["sm_" + tag + "_x"], fx()["sm_" + tag + "_up"], DType::F32, Device::CUDA);
+      const std::string n = std::string(log ? "lsm" : "sm"), c = "softmax_" + tag;
+      auto [y, g] = run_softmax(log, c, DType::F32, Device::CUDA);
       const double atol = tag == "big" ? 1e-4 : 1e-6;
-      expect_close(y, fx()[n + "_y"], 1e-5, atol, n + " cuda value");
-      expect_close(g, fx()[n + "_grad"], 1e-4, atol, n + " cuda gradient");
+      expect_close(y, fx().f64(c, n + "_y"), 1e-5, atol, c + " " + n + " cuda value");
+      expect_close(g, fx().f64(c, n + "_grad"), 1e-4, atol, c + " " + n + " cuda gradient");
     }
   }
 }
 
 std::pair<Tensor, Tensor> run_ce(const std::string& tag, DType dt, Device dev) {
-  Tensor x = fx()["ce_" + tag + "_logits"].to(dt).to(dev).detach().set_requires_grad(true);
-  const int ignore = static_cast<int>(fx()["ce_" + tag + "_ignore"].item());
-  Tensor loss = ops::cross_entropy(x, fx()["ce_" + tag + "_labels"].to(dev), ignore);
+  const std::string c = "ce_" + tag;
+  Tensor x = fx().f64(c, "logits").to(dt).to(dev).detach().set_requires_grad(true);
+  const int ignore = static_cast<int>(fx().param(c, "ignore"));
+  Tensor loss = ops::cross_entropy(x, fx().i32(c, "labels").to(dev), ignore);
   loss.backward();
   return {loss, x.grad()};
 }
@@ -75,11 +76,11 @@ TEST(CrossEntropy, MatchesTorch) {
   for (std::string tag : {"odd", "ign3", "big"}) {
     auto [loss, g] = run_ce(tag, DType::F64, Device::CPU);
     EXPECT_EQ(loss.ndim(), 0);
-    expect_close(loss, fx()["ce_" + tag + "_loss"], 1e-12, 0, "ce_" + tag + " loss");
-    expect_close(g, fx()["ce_" + tag + "_grad"], 1e-10, 1e-14, "ce_" + tag + " gradient");
+    expect_close(loss, fx().f64("ce_" + tag, "loss"), 1e-12, 0, "ce_" + tag + " loss");
+    expect_close(g, fx().f64("ce_" + tag, "grad"), 1e-10, 1e-14, "ce_" + tag + " gradient");
     auto [l32, g32] = run_ce(tag, DType::F32, Device::CPU);
-    expect_close(l32, fx()["ce_" + tag + "_loss"], 1e-5, 0, "ce_" + tag + " f32 loss");
-    expect_close(g32, fx()["ce_" + tag + "_grad"], 1e-4, 1e-6, "ce_" + tag + " f32 gradient");
+    expect_close(l32, fx().f64("ce_" + tag, "loss"), 1e-5, 0, "ce_" + tag + " f32 loss");
+    expect_close(g32, fx().f64("ce_" + tag, "grad"), 1e-4, 1e-6, "ce_" + tag + " f32 gradient");
   }
 }
 
@@ -87,14 +88,14 @@ TEST(CrossEntropy, CudaMatchesTorch) {
   if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
   for (std::string tag : {"odd", "ign3", "big"}) {
     auto [loss, g] = run_ce(tag, DType::F32, Device::CUDA);
-    expect_close(loss, fx()["ce_" + tag + "_loss"], 1e-5, 0, "ce_" + tag + " cuda loss");
-    expect_close(g, fx()["ce_" + tag + "_grad"], 1e-4, 1e-6, "ce_" + tag + " cuda gradient");
+    expect_close(loss, fx().f64("ce_" + tag, "loss"), 1e-5, 0, "ce_" + tag + " cuda loss");
+    expect_close(g, fx().f64("ce_" + tag, "grad"), 1e-4, 1e-6, "ce_" + tag + " cuda gradient");
   }
 }
 
 // PyTorch returns NaN (0 / 0) when every label is ignored; we return 0 and a zero gradient.
 TEST(CrossEntropy, AllIgnoredGivesZeroNotNaN) {
-  EXPECT_EQ(fx()["ce_all_ignored_torch_isnan"].item(), 1.0) << "the fixture records what PyTorch does";
+  EXPECT_EQ(fx().param("ce_all_ignored", "torch_isnan"), 1.0) << "the fixture records what PyTorch does";
   std::vector<Device> devs{Device::CPU};
   if (have_cuda()) devs.push_back(Device::CUDA);
   for (Device dev : devs) {
