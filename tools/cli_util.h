@@ -1,5 +1,6 @@
 // Small helpers shared by the subcommands: flag parsing and a terminal progress bar.
 #pragma once
+#include <cctype>
 #include <chrono>
 #include <cstdio>
 #include <map>
@@ -27,11 +28,12 @@ inline ParsedArgs parse_args(const std::vector<std::string>& args, const std::ma
   ParsedArgs p;
   for (size_t i = 0; i < args.size(); ++i) {
     const std::string& a = args[i];
-    if (a.rfind("--", 0) != 0 || a == "--") {
+    const bool short_opt = a.size() == 2 && a[0] == '-' && std::isalpha(static_cast<unsigned char>(a[1]));
+    if ((a.rfind("--", 0) != 0 || a == "--") && !short_opt) {
       p.positional.push_back(a);
       continue;
     }
-    std::string name = a.substr(2), value;
+    std::string name = a.substr(short_opt ? 1 : 2), value;
     if (auto eq = name.find('='); eq != std::string::npos) {
       value = name.substr(eq + 1);
       name = name.substr(0, eq);
