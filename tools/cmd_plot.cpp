@@ -174,11 +174,9 @@ std::vector<double> smooth(const std::vector<double>& y, size_t window) {
 
 }  // namespace
 
-int cmd_plot(const Args& args_in) {
+int cmd_plot(const Args& args) {
   const char* usage = "usage: waffle plot RUN_DIR/metrics.csv [-o curves.png]   (default: curves.png next to it)\n";
-  Args args;
-  for (const auto& s : args_in) args.push_back(s == "-o" ? "--out" : s);
-  auto a = parse_args(args, {{"out", true}, {"help", false}}, "plot");
+  auto a = parse_args(args, {{"o", true}, {"out", true}, {"help", false}}, "plot");
   if (a.has("help")) {
     std::fputs(usage, stdout);
     return 0;
@@ -249,7 +247,7 @@ int cmd_plot(const Args& args_in) {
   for (double v : miou) mhi = std::max(mhi, v);
   panel(cv, 0, 400, 1000, 360, "VALIDATION MIOU (%)", "%", {{vst, miou, kMiou, "MIOU", 2, true}}, xmax, 0,
         mhi > 0 ? std::min(100.0, std::ceil(mhi * 1.15 / 5) * 5) : 10);
-  const std::string out = a.get("out", (fs::path(path).parent_path() / "curves.png").string());
+  const std::string out = a.get("o", a.get("out", (fs::path(path).parent_path() / "curves.png").string()));
   io::write_png(out, cv.image());
   std::printf("%s: %zu steps, %zu validations%s\n", out.c_str(), st.size(), vst.size(),
               miou.empty() ? "" : str(", last mIoU ", miou.back(), "%").c_str());

@@ -28,7 +28,7 @@ mkdir -p "$OUT"
 rm -rf "$OUT/ours"
 
 echo "== initial weights"
-"$WAFFLE" init --config "$CONFIG" --o "$OUT/init.safetensors" --seed 1
+"$WAFFLE" init --config "$CONFIG" -o "$OUT/init.safetensors" --seed 1
 echo "== waffle ($DEVICE)"
 t0=$(date +%s.%N)
 "$WAFFLE" train --config "$CONFIG" --data "$DATA" --train-seqs "$SEQS" --val-seqs none \
