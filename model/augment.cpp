@@ -60,6 +60,7 @@ AugmentConfig AugmentConfig::from_yaml(const std::string& text, const std::strin
     throw Error(str(src, ": not valid YAML (", e.what(), ")"));
   }
   YAML::Node aug = root.IsMap() ? root["augmentations"] : YAML::Node();
+  c.from_config = bool(aug);
   if (!aug || aug.IsNull()) return c;
   WAFFLE_CHECK(aug.IsMap(), src, ": 'augmentations' must be a mapping (rotation, flip_xy, scale, ...)");
   try {

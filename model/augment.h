@@ -37,6 +37,7 @@ struct AugmentConfig {
   // instance_cutmix and polarmix keys are read into the flags below, not into ops.
   static AugmentConfig from_yaml(const std::string& yaml_text, const std::string& source);
   bool instance_cutmix = false, polarmix = false;
+  bool from_config = false;  // the YAML had an `augmentations` key (even if empty)
 };
 
 // xyz [n, 3] rows and features [5, n] channel-major, both modified in place.

@@ -104,7 +104,7 @@ Trainer::Trainer(const ModelConfig& cfg, TrainOptions opt, const Dataset& train,
     : cfg_(cfg), opt_(std::move(opt)), train_(train), val_(val) {
   prep_ = preprocess_config(cfg_);
   aug_ = AugmentConfig::from_yaml(cfg_.yaml.empty() ? std::string("{}") : cfg_.yaml, "config");
-  if (cfg_.yaml.find("augmentations") == std::string::npos) aug_ = AugmentConfig::recipe();
+  if (!aug_.from_config) aug_ = AugmentConfig::recipe();  // no section: SPEC 5's recipe
   if ((aug_.instance_cutmix || aug_.polarmix || cfg_.train.instance_cutmix) && !opt_.quiet)
     std::fprintf(stderr, "waffle train: warning: instance CutMix / PolarMix are not implemented; "
                          "training without them\n");
@@ -319,7 +319,8 @@ TrainState Trainer::run() {
     };
     // The first steps include start-up (allocations, the loader filling its queue).
     const size_t skip = std::min<size_t>(3, step_times.size() - 1);
-    std::vector<double> st(step_times.begin() + skip, step_times.end()), wt(wait_times.begin() + skip, wait_times.end());
+    std::vector<double> st(step_times.begin() + skip, step_times.end());
+    std::vector<double> wt(wait_times.begin() + skip, wait_times.end());
     std::printf("run: %zu steps in %.1f s; median step %.1f ms (waiting for data %.1f ms), peak %s memory of "
                 "tensors %.1f MiB\n", step_times.size(),
                 std::chrono::duration<double>(Clock::now() - t_run).count(), 1e3 * median(st), 1e3 * median(wt),

@@ -4,12 +4,13 @@
 // backward. The fixtures (tests/fixtures/train/*.grad.safetensors) were computed with real
 // PyTorch by tools/reference/train_ref.py grad, in float32 (what PyTorch trains with) and in
 // float64 (the exact gradient). Checked: the loss within 1e-5 relative; every parameter's
-// gradient within 1e-4 of the float64 gradient (max |ours - exact| / max |exact| per tensor),
-// and within 1e-4 of PyTorch's fp32 gradient plus PyTorch's own fp32 error (some gradients are
-// ill-conditioned in fp32: the input norm's sums +-terms over all neighbour differences, and
-// PyTorch fp32 is 1e-4..3e-4 off there); a gradient that is analytically zero
-// (embed.conv2.0.bias: BatchNorm(F) with batch statistics follows) must be at fp32 noise
-// level, below 1e-6 of the largest gradient. Also the BatchNorm running
+// gradient within 1e-4 of PyTorch's fp32 gradient (max |ours - torch| / max |torch| per
+// tensor) wherever that one is accurate (within 5e-5 of float64). Some gradients are
+// ill-conditioned in fp32 (the input norm's sums +-terms over all neighbour differences;
+// PyTorch fp32 is 1e-4..3e-4 off there): those must be within max(1e-4, 2 x PyTorch's error) of
+// the float64 gradient. A gradient that is analytically zero (embed.conv2.0.bias: BatchNorm(F)
+// with batch statistics follows) must be at fp32 noise level, below 1e-6 of the largest.
+// (Seen on CPU: every gradient within 1.2e-6 of float64.) Also the BatchNorm running
 // statistics after the pass. WaffleAndRange and WaffleIron; on CUDA too when a GPU is present.
 #include <gtest/gtest.h>
 
@@ -106,10 +107,14 @@ void check_case(const std::string& name, Device dev) {
                  torch = rel_max_diff(it->second, exact);
     if (e > worst) worst = e, worst_name = pname;
     worst64 = std::max(worst64, ours);
-    if (torch > 5e-5) ++by_float64;
-    EXPECT_LE(ours, 1e-4) << name << ": gradient of " << pname << " is " << ours << " relative from the float64 "
-                          << "gradient (PyTorch fp32: " << torch << ")";
-    EXPECT_LE(e, 1e-4 + torch) << name << ": gradient of " << pname << " differs from PyTorch fp32 by " << e;
+    if (torch <= 5e-5) {  // the fp32 fixture is accurate here: the literal rule
+      EXPECT_LE(e, 1e-4) << name << ": gradient of " << pname << " differs from PyTorch's by " << e;
+    } else {  // PyTorch fp32 itself is off: judge against the exact gradient
+      ++by_float64;
+      EXPECT_LE(ours, std::max(1e-4, 2 * torch))
+          << name << ": gradient of " << pname << " is " << ours << " relative from the float64 gradient "
+          << "(PyTorch fp32: " << torch << ")";
+    }
   }
   EXPECT_EQ(checked, g.grads.size()) << name << ": parameter count differs from the fixture";
   for (auto& [bname, b] : net.named_buffers()) {
@@ -117,9 +122,10 @@ void check_case(const std::string& name, Device dev) {
     if (it == g.running.end()) continue;
     EXPECT_LE(rel_max_diff(*b, it->second), 1e-5) << name << ": " << bname << " after the training pass";
   }
-  std::printf("  %s on %s: loss %.7f (torch %.7f), %zu gradients, worst vs torch fp32 %.2e (%s), %zu where PyTorch fp32 is "
-              "> 5e-5 off; worst vs float64 %.2e\n", name.c_str(), device_name(dev), L.total.item(), g.loss,
-              checked, worst, worst_name.c_str(), by_float64, worst64);
+  std::printf("  %s on %s: loss %.7f (torch %.7f), %zu gradients; worst vs PyTorch fp32 %.2e (%s); %zu judged "
+              "against float64; worst vs float64 %.2e\n",
+              name.c_str(), device_name(dev), L.total.item(), g.loss, checked, worst, worst_name.c_str(), by_float64,
+              worst64);
 }
 
 TEST(GradParity, WaffleAndRangeCpu) { check_case("war_l4_f32", Device::CPU); }

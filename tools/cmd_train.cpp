@@ -1,6 +1,5 @@
 // `waffle train --config C --data ROOT ...`: trains a model with the authors' recipe (SPEC
 // section 5) on SemanticKITTI or nuScenes-lidarseg; see model/trainer.h for what it writes.
-#include <cmath>
 #include <cstdio>
 #include <filesystem>
 
@@ -133,11 +132,11 @@ int cmd_train(const Args& args) {
   std::fflush(stdout);
   model::Trainer trainer(cfg, opt, train, with_val ? &val : nullptr);
   model::TrainState s = trainer.run();
+  char best[96] = "";
+  if (s.best_miou >= 0)
+    std::snprintf(best, sizeof best, "best val mIoU %.2f%% (best_model.safetensors); ", 100 * s.best_miou);
   std::printf("done: %lld steps, %lld epochs; %s%s/model.safetensors holds the weights\n", (long long)s.step,
-              (long long)s.epoch,
-              s.best_miou >= 0 ? str("best val mIoU ", std::round(1000 * s.best_miou) / 10, "% (best_model.safetensors); ").c_str()
-                               : "",
-              opt.out_dir.c_str());
+              (long long)s.epoch, best, opt.out_dir.c_str());
   return 0;
 }
 
