@@ -20,6 +20,20 @@ build-gpu/dist/waffle_bench --benchmark_filter="${WAFFLE_BENCH_FILTER:-cuda}" --
   --benchmark_out="$OUT/bench.json" --benchmark_out_format=json > "$OUT/bench.log" 2>&1
 echo "bench exit $?"
 
+if [ "${WAFFLE_SKIP_SEGMENT:-0}" != 1 ] && [ -x build-gpu/dist/waffle ]; then
+  echo "== waffle segment end to end (00/000000-000005, read -> labels written), placeholder weights"
+  seg=.devdata/semantickitti/sequences/00
+  for m in 12 48; do
+    w=/tmp/war$m.safetensors
+    build-gpu/dist/waffle init --config configs/WaffleAndRange-$m-256__kitti.yaml -o $w >/dev/null
+    for prec in strict tf32; do
+      echo "-- WaffleAndRange L$m F256, cuda, $prec"
+      build-gpu/dist/waffle segment --weights $w --input $seg --output /tmp/pred$m --device cuda \
+        --precision $prec --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -vE '^\[' | tail -7
+    done
+  done 2>&1 | tee "$OUT/segment.log"
+fi
+
 if [ "${WAFFLE_SKIP_TORCH:-0}" != 1 ] && [ -f tools/reference/bench_ref.py ]; then
   echo "== PyTorch reference (same GPU, same session)"
   PYTHONUNBUFFERED=1 timeout "${WAFFLE_TORCH_TIMEOUT:-240}" python3 tools/reference/bench_ref.py \
