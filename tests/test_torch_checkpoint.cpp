@@ -107,7 +107,8 @@ INSTANTIATE_TEST_SUITE_P(
                       ValidCase{"shared_storage", "shared_storage"},
                       ValidCase{"int_dtypes", "int_dtypes"}, ValidCase{"zip64", "war_f8_l2"},
                       ValidCase{"zip64_pyzip", "war_f8_l2"},
-                      ValidCase{"archive_prefix", "war_f8_l2"}, ValidCase{"parameter", "parameter"}),
+                      ValidCase{"archive_prefix", "war_f8_l2"}, ValidCase{"parameter", "parameter"},
+                      ValidCase{"tensor_metric", "tensor_metric"}),
     [](const auto& info) { return std::string(info.param.file); });
 
 // SPEC section 4 names and shapes at F=8, C=5, depth 3.

@@ -339,6 +339,11 @@ def main():
                                       ("q", torch.ones(2, dtype=torch.float64))])
     save_valid("parameter", params, params, "")
 
+    # A metric stored as a 0-dim tensor, an entry that is None.
+    small = collections.OrderedDict(w=torch.arange(6.0).reshape(2, 3), b=torch.zeros(3))
+    ck = {"epoch": 3, "net": small, "best_miou": torch.tensor(0.625), "optim": None}
+    save_valid("tensor_metric", ck, small, "net")
+
     # The other allow-listed globals, as Python pickles them: torch.device and numpy scalars.
     scalars = [torch.device("cuda", 0), torch.device("cpu"), np.float32(0.5), np.int64(-7),
                np.float16(1.5), np.bool_(True), np.int32(-2), np.float64(0.1), np.uint8(200)]
