@@ -2,7 +2,8 @@
 // files (.safetensors): every tensor (name, dtype, shape), the parameter count, and the other
 // entries (epoch, best_miou, optimizer/scheduler summaries) or the file's metadata.
 // Nothing is materialized: the readers' byte-level layers validate the file and list it.
-// The waffle command dispatcher calls cmd_inspect(args) with the arguments after "inspect".
+// The waffle command dispatcher calls cmd_inspect(args) with the arguments after "inspect";
+// a file it cannot read throws waffle::Error (printed by main, exit 1); usage errors exit 2.
 #include <algorithm>
 #include <cstdio>
 #include <iostream>
@@ -13,6 +14,7 @@
 #include "io/mapped_file.h"
 #include "io/safetensors.h"
 #include "io/torch_checkpoint.h"
+#include "tools/commands.h"
 
 namespace waffle {
 namespace {
@@ -107,7 +109,7 @@ void inspect_safetensors(const io::MappedFile& f) {
 
 }  // namespace
 
-int cmd_inspect(const std::vector<std::string>& args) {
+int cmd_inspect(const Args& args) {
   if (args.size() == 1 && (args[0] == "-h" || args[0] == "--help")) {
     std::fputs(kUsage, stdout);
     return 0;
@@ -118,19 +120,13 @@ int cmd_inspect(const std::vector<std::string>& args) {
                  kUsage);
     return 2;
   }
-  try {
-    const io::MappedFile f(args[0]);
-    const io::Bytes b = f.bytes();
-    const bool zip = b.size() >= 4 && b[0] == 'P' && b[1] == 'K';
-    if (!zip && !io::is_legacy_torch_file(b) && (looks_like_safetensors(b) || args[0].ends_with(".safetensors")))
-      inspect_safetensors(f);
-    else
-      inspect_torch(f);
-  } catch (const Error& e) {
-    std::fflush(stdout);
-    std::fprintf(stderr, "waffle inspect: %s\n", e.what());
-    return 1;
-  }
+  const io::MappedFile f(args[0]);
+  const io::Bytes b = f.bytes();
+  const bool zip = b.size() >= 4 && b[0] == 'P' && b[1] == 'K';
+  if (!zip && !io::is_legacy_torch_file(b) && (looks_like_safetensors(b) || args[0].ends_with(".safetensors")))
+    inspect_safetensors(f);
+  else
+    inspect_torch(f);
   return 0;
 }
 
