@@ -9,11 +9,14 @@ written here with numpy bytes and a hand-made header, independently of torch's s
 Its __metadata__ records epoch, best_miou, the state dict key and the other top-level entries.
 Variants: both depths; authors' dict (real AdamW + LambdaLR state) and bare state dict; a
 'module.' prefix; fp16; bf16; location 'cuda:0'; strided views with storage offsets; shared
-storages; int/bool dtypes; ZIP64 (two ways); an 'archive/' prefix. Refusals: legacy format,
+storages; int/bool dtypes; an nn.Parameter (_rebuild_parameter); a 0-dim tensor metric and a None
+entry; ZIP64 (two ways); an 'archive/' prefix. Refusals: legacy format,
 os.system, builtins.eval, truncated, storage shorter than its tensor, short storage entry,
 deflate-compressed entries, big-endian byteorder, no state dict, a non-tensor state dict entry.
-Also writes dtypes.safetensors (every dtype, values from a formula the C++ test recomputes) and
-fuzz seeds (raw data.pkl pickles) into tests/fuzz/seeds/.
+Also writes dtypes.safetensors (every dtype, values from a formula the C++ test recomputes),
+scalars.pkl (torch.device and numpy scalars as CPython pickles them) and fuzz seeds (raw
+data.pkl pickles) into tests/fuzz/seeds/. legacy.pth differs between runs (torch names legacy
+storages by object id); everything else is byte-for-byte reproducible.
 """
 import collections
 import io
