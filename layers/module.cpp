@@ -127,6 +127,7 @@ void Module::to(Device d) {
       if (rg) moved.set_requires_grad(true);
       *t = moved;
     }
+  on_to(d);
   for (auto& [n, m] : children_) m->to(d);
 }
 

@@ -46,6 +46,7 @@ class Module {
   }
   // Hook for modules whose state is not a plain tensor (BatchNorm's batch counter).
   virtual void on_train(bool) {}
+  virtual void on_to(Device) {}  // for tensors a module keeps outside its parameters
   virtual void collect_extra(const std::string& prefix, StateDict& out) const { (void)prefix; (void)out; }
   virtual bool load_extra(const std::string& key, const Tensor& t) { (void)key; (void)t; return false; }
 

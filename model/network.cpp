@@ -128,6 +128,13 @@ void Embedding::fold() {
   folded_ = true;
 }
 
+void Embedding::on_to(Device d) {
+  if (folded_w_.defined()) {
+    folded_w_ = folded_w_.to(d);
+    folded_b_ = folded_b_.to(d);
+  }
+}
+
 // ---------------------------------------------------------------- ChannelMix
 ChannelMix::ChannelMix(int64_t f, double drop, bool layer_norm, Generator& g) {
   norm_ = &child("norm", make_norm(f, layer_norm));

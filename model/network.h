@@ -44,6 +44,7 @@ class Embedding : public Module {
   void fold();
 
  private:
+  void on_to(Device d) override;
   BatchNorm *norm_, *bn_rel_, *bn_hidden_;  // norm, conv2.0, conv2.2
   Conv1x1 *conv1_, *conv_rel_, *conv_out_, *final_;  // conv1, conv2.1, conv2.4, final
   bool folded_ = false;

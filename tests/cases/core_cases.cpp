@@ -66,10 +66,11 @@ RegisterCases core_cases({
     {"narrow", "narrow_middle", {normal({2, 7, 3})}, [](V& in) { return V{in[0].narrow(1, 2, 3)}; }},
     {"narrow", "narrow_model", {normal({1, 2 * kF, kN})}, [](V& in) { return V{in[0].narrow(1, kF, kF)}; },
      true, 1e-6, 1e-6, 3},
+    // Through the host and back: a round trip on CUDA, the identity on the CPU.
     {"to_device", "to_device_roundtrip", {normal({2, 3, 4})},
-     [](V& in) { return V{ops::scale(in[0].to(Device::CPU), 2.0)}; }},
+     [](V& in) { return V{ops::scale(in[0].to(Device::CPU), 2.0).to(in[0].device())}; }},
     {"to_device", "to_device_model", {normal({1, kF, kN})},
-     [](V& in) { return V{in[0].to(Device::CPU)}; }, true, 1e-6, 1e-6, 3},
+     [](V& in) { return V{in[0].to(Device::CPU).to(in[0].device())}; }, true, 1e-6, 1e-6, 3},
     {"cast", "cast_f16_roundtrip", {normal({2, 3, 4})}, [](V& in) {
        return V{in[0].to(DType::F16).to(in[0].dtype())};
      }, false, 1e-7, 2e-2, 24, 0.25},

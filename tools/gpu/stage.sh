@@ -18,5 +18,5 @@ strip build-gpu/dist/waffle_* build-gpu/dist/waffle 2>/dev/null || true
 data=../shared/data
 rm -rf .devdata && mkdir -p .devdata
 cp -r "$data"/semantickitti "$data"/semantickitti_tiny "$data"/nuscenes_lidarseg "$data"/nuscenes_tiny \
-      "$data"/nuscenes_mmdet3d_demo "$data"/semantic-kitti.yaml .devdata/
+      "$data"/nuscenes_mmdet3d_demo "$data"/kitti_object "$data"/rellis3d "$data"/semantic-kitti.yaml .devdata/
 du -sh build-gpu/dist .devdata
