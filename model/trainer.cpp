@@ -76,29 +76,6 @@ LossParts segmentation_loss(const Tensor& logits, const Tensor& labels, double l
   return p;
 }
 
-IoU iou_from_confusion(const std::vector<int64_t>& conf, int classes) {
-  WAFFLE_CHECK(int64_t(conf.size()) == int64_t(classes) * classes, "iou: confusion of ", conf.size(),
-               " entries for ", classes, " classes");
-  IoU r;
-  r.per_class.assign(size_t(classes), std::nan(""));
-  double sum = 0;
-  int present = 0;
-  for (int c = 0; c < classes; ++c) {
-    int64_t tp = conf[size_t(c) * classes + c], row = 0, col = 0;
-    for (int k = 0; k < classes; ++k) {
-      row += conf[size_t(c) * classes + k];
-      col += conf[size_t(k) * classes + c];
-    }
-    r.points += row;
-    const int64_t uni = row + col - tp;
-    if (uni == 0) continue;  // absent from both: left out of the mean (SPEC section 1)
-    r.per_class[size_t(c)] = double(tp) / double(uni);
-    sum += r.per_class[size_t(c)];
-    ++present;
-  }
-  r.miou = present ? sum / present : 0.0;
-  return r;
-}
 
 Trainer::Trainer(const ModelConfig& cfg, TrainOptions opt, const Dataset& train, const Dataset* val)
     : cfg_(cfg), opt_(std::move(opt)), train_(train), val_(val) {

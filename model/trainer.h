@@ -32,6 +32,7 @@
 
 #include "engine/state_dict.h"
 #include "model/config.h"
+#include "model/metrics.h"
 #include "model/dataset.h"
 #include "model/loader.h"
 #include "model/network.h"
@@ -51,13 +52,6 @@ struct LossParts {
 };
 LossParts segmentation_loss(const Tensor& logits, const Tensor& labels, double lovasz_weight);
 
-struct IoU {
-  std::vector<double> per_class;  // NaN where the class is absent from prediction and truth
-  double miou = 0;                // mean over the other classes, in [0, 1]
-  int64_t points = 0;             // evaluated (labeled) points
-};
-// confusion[t * C + p]: points of true class t predicted p.
-IoU iou_from_confusion(const std::vector<int64_t>& confusion, int classes);
 
 struct TrainOptions {
   std::string out_dir = "runs/train";

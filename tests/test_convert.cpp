@@ -88,7 +88,7 @@ TEST(TorchCheckpointModel, ConfigOfAnotherModelIsRefusedWithTheKeysThatDiffer) {
     EXPECT_NE(m.find("wi_l4_f32_ln.pth does not fit the model"), std::string::npos) << m;
     EXPECT_NE(m.find("shape mismatches"), std::string::npos) << m;
     EXPECT_NE(m.find("missing keys"), std::string::npos) << m;
-    EXPECT_NE(m.find("running_mean"), std::string::npos) << m;  // BatchNorm buffers the LN model lacks
+    EXPECT_NE(m.find("embed.conv1.weight: file [32, 5, 1], model [64, 5, 1]"), std::string::npos) << m;
   }
 }
 

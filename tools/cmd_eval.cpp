@@ -3,6 +3,7 @@
 // id 0 ("unlabeled") is removed from both predictions and labels; IoU = TP / (TP + FP + FN).
 // Two means are printed: over the classes present in labels or predictions (SPEC section 1)
 // and over all classes (the official evaluator's, where an absent class counts as 0).
+#include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <map>
@@ -11,6 +12,7 @@
 #include "io/point_cloud.h"
 #include "tools/cli_util.h"
 #include "tools/commands.h"
+#include "model/metrics.h"
 #include "tools/label_files.h"
 
 namespace waffle {
@@ -23,33 +25,30 @@ const char* kUsage =
     "  sequence's predictions/ and labels/). SemanticKITTI files hold uint32 raw ids; nuScenes\n"
     "  labels are lidarseg .bin (uint8, 32 classes) and predictions uint8 challenge ids 1..16.\n";
 
-// Learning ids (0 = ignored, 1..C) of one file.
-std::vector<int32_t> read_learning(const fs::path& p, bool nuscenes, bool is_prediction, const io::LabelMap& map) {
+// Training ids (0..C-1, 255 = ignored) of one labels or predictions file.
+std::vector<int32_t> read_train_ids(const fs::path& p, bool nuscenes, bool is_prediction, const io::LabelMap& map) {
+  std::vector<int32_t> out;
   if (!nuscenes) {
     auto raw = io::read_kitti_labels(p.string());
-    std::vector<int32_t> out(raw.size());
     for (size_t i = 0; i < raw.size(); ++i) {
       const uint32_t id = raw[i] & 0xFFFFu;
       WAFFLE_CHECK(id < map.learning_map.size() && map.learning_map[id] >= 0, p.string(), ": point ", i,
                    " has label id ", id, ", which the label map does not know");
-      out[i] = map.learning_map[id];
     }
-    return out;
+    auto train = io::kitti_labels_to_train(raw, map);
+    return std::vector<int32_t>(train.begin(), train.end());
   }
   std::string bytes = io::read_file_bytes(p.string(), "labels");
-  std::vector<int32_t> out(bytes.size());
+  std::vector<uint8_t> raw(bytes.begin(), bytes.end());
   if (is_prediction) {
-    for (size_t i = 0; i < bytes.size(); ++i) {
-      const int v = static_cast<uint8_t>(bytes[i]);
-      WAFFLE_CHECK(v <= 16, p.string(), ": prediction ", v, " at point ", i, " is not a challenge id 0..16");
-      out[i] = v;
+    for (size_t i = 0; i < raw.size(); ++i) {
+      WAFFLE_CHECK(raw[i] <= 16, p.string(), ": prediction ", int(raw[i]), " at point ", i, " is not a challenge id 0..16");
+      out.push_back(raw[i] == 0 ? 255 : raw[i] - 1);
     }
     return out;
   }
-  std::vector<uint8_t> raw(bytes.begin(), bytes.end());
   auto train = io::nuscenes_labels_to_train(raw);
-  for (size_t i = 0; i < train.size(); ++i) out[i] = train[i] == io::kIgnoreLabel ? 0 : train[i] + 1;
-  return out;
+  return std::vector<int32_t>(train.begin(), train.end());
 }
 
 }  // namespace
@@ -93,36 +92,28 @@ int cmd_eval(const Args& args) {
     pairs.emplace_back(P, L);
   }
 
-  std::vector<std::vector<int64_t>> conf(C + 1, std::vector<int64_t>(C + 1, 0));  // [pred][gt]
+  std::vector<int64_t> conf(size_t(C) * C, 0), unpredicted;
   for (auto& [p, l] : pairs) {
-    auto pred = read_learning(p, nus, true, map), gt = read_learning(l, nus, false, map);
+    auto pred = read_train_ids(p, nus, true, map), gt = read_train_ids(l, nus, false, map);
     WAFFLE_CHECK(pred.size() == gt.size(), "eval: ", p.string(), " has ", pred.size(), " points but ",
                  l.string(), " has ", gt.size());
-    for (size_t i = 0; i < pred.size(); ++i) ++conf[pred[i]][gt[i]];
+    add_to_confusion(gt, pred, C, conf, unpredicted);
   }
-  std::printf("%zu scan(s)\n%-20s %8s\n", pairs.size(), "class", "IoU");
-  double sum_present = 0, sum_all = 0;
+  const IoU iou = iou_from_confusion(conf, C, &unpredicted);
+  std::printf("%zu scan(s), %lld labeled points\n%-20s %8s\n", pairs.size(), (long long)iou.points, "class", "IoU");
+  double sum_all = 0;
   int present = 0;
-  for (int c = 1; c <= C; ++c) {
-    int64_t tp = conf[c][c], fp = 0, fn = 0;
-    for (int o = 1; o <= C; ++o)
-      if (o != c) {
-        fp += conf[c][o];
-        fn += conf[o][c];
-      }
-    const int64_t uni = tp + fp + fn;
-    const double iou = uni > 0 ? double(tp) / double(uni) : 0.0;
-    const std::string name = nus ? io::nuscenes_class_names()[c - 1] : map.class_name(c - 1);
-    if (uni > 0) {
-      std::printf("%-20s %8.2f\n", name.c_str(), 100 * iou);
-      sum_present += iou;
-      ++present;
-    } else {
+  for (int c = 0; c < C; ++c) {
+    const std::string name = nus ? io::nuscenes_class_names()[c] : map.class_name(c);
+    if (std::isnan(iou.per_class[c])) {
       std::printf("%-20s %8s\n", name.c_str(), "absent");
+      continue;
     }
-    sum_all += iou;
+    std::printf("%-20s %8.2f\n", name.c_str(), 100 * iou.per_class[c]);
+    sum_all += iou.per_class[c];
+    ++present;
   }
-  std::printf("mIoU (%d present classes)   %.2f\n", present, present ? 100 * sum_present / present : 0.0);
+  std::printf("mIoU (%d present classes)   %.2f\n", present, 100 * iou.miou);
   std::printf("mIoU (all %d, official)     %.2f\n", C, 100 * sum_all / C);
   return 0;
 }
