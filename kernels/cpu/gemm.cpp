@@ -20,8 +20,12 @@ template <class T> void conv1x1_fwd(const T* x, const T* w, const T* bias, T* y,
       CMap<T> W(w + gr * cog * cig, cog, cig);
       CMap<T> X(x + (b * g.Ci + gr * cig) * g.S, cig, g.S);
       Map<T> Y(y + (b * g.Co + gr * cog) * g.S, cog, g.S);
-      Y.noalias() = W * X;
-      if (bias) Y.colwise() += Eigen::Map<const Eigen::Matrix<T, Eigen::Dynamic, 1>>(bias + gr * cog, cog);
+      if (bias) {  // start from the bias, row by row (Y is row-major), and accumulate the product
+        for (int64_t o = 0; o < cog; ++o) Y.row(o).setConstant(bias[gr * cog + o]);
+        Y.noalias() += W * X;
+      } else {
+        Y.noalias() = W * X;
+      }
     }
 }
 

@@ -8,7 +8,7 @@
 #   bash tools/gpu/run_on_device.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-cmake -S . -B build-gpu -G Ninja -DCMAKE_BUILD_TYPE=Release -DWAFFLE_CUDA=ON >/dev/null
+cmake -S . -B build-gpu -G Ninja -DCMAKE_BUILD_TYPE=Release -DWAFFLE_CUDA=ON -DWAFFLE_CPU_ARCH=x86-64-v3 >/dev/null
 cmake --build build-gpu -j"$(nproc)"
 rm -rf build-gpu/dist && mkdir -p build-gpu/dist/lib
 cp build-gpu/tests/waffle_tests build-gpu/bench/waffle_bench build-gpu/dist/
