@@ -381,4 +381,26 @@ PointCloud read_point_cloud(const std::string& path, const ReadOptions& opt) {
   throw Error("read_point_cloud: unreachable format");
 }
 
+namespace detail {
+
+void append_points(std::string& out, const PointCloud& cloud, int fields, bool ascii) {
+  const int64_t n = cloud.size();
+  if (ascii) {
+    char buf[32];
+    for (int64_t i = 0; i < n; ++i) {
+      for (int a = 0; a < fields; ++a) {
+        if (a) out += ' ';
+        auto r = std::to_chars(buf, buf + sizeof(buf), cloud.row(i)[a]);  // shortest exact text
+        out.append(buf, r.ptr);
+      }
+      out += '\n';
+    }
+    return;
+  }
+  const size_t h = out.size(), row = size_t(fields) * 4;
+  out.resize(h + size_t(n) * row);
+  for (int64_t i = 0; i < n; ++i) std::memcpy(&out[h + size_t(i) * row], cloud.row(i), row);
+}
+
+}  // namespace detail
 }  // namespace waffle::io

@@ -69,4 +69,8 @@ bool next_line(const std::string& s, size_t& pos, std::string_view& line);
 // Parses a number of a text body; throws an Error naming the file, the line and the token.
 double parse_number(std::string_view tok, const std::string& path, int64_t line);
 
+// Appends the first `fields` values of every point: text rows ("x y z i\n", shortest
+// round-trip floats) or raw little-endian float32. Shared by the PCD and PLY writers.
+void append_points(std::string& out, const PointCloud& cloud, int fields, bool ascii);
+
 }  // namespace waffle::io::detail

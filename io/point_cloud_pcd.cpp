@@ -26,12 +26,6 @@ bool is_intensity_name(const std::string& n) {
   return n == "intensity" || n == "i" || n == "reflectance" || n == "remission";
 }
 
-void append_float(std::string& out, float v) {
-  char buf[32];
-  auto r = std::to_chars(buf, buf + sizeof(buf), v);  // shortest text that reads back exactly
-  out.append(buf, r.ptr);
-}
-
 }  // namespace
 
 PointCloud read_pcd(const std::string& path, bool drop_invalid) {
@@ -178,20 +172,7 @@ void write_pcd(const std::string& path, const PointCloud& cloud, Encoding enc) {
                  : "FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n";
   out += str("WIDTH ", n, "\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS ", n, "\nDATA ",
              enc == Encoding::Ascii ? "ascii" : "binary", "\n");
-  if (enc == Encoding::Ascii) {
-    for (int64_t i = 0; i < n; ++i) {
-      for (int a = 0; a < nf; ++a) {
-        if (a) out += ' ';
-        append_float(out, cloud.row(i)[a]);
-      }
-      out += '\n';
-    }
-  } else {
-    const size_t h = out.size();
-    out.resize(h + size_t(n) * size_t(nf) * 4);
-    for (int64_t i = 0; i < n; ++i)
-      std::memcpy(&out[h + size_t(i) * size_t(nf) * 4], cloud.row(i), size_t(nf) * 4);
-  }
+  detail::append_points(out, cloud, nf, enc == Encoding::Ascii);
   write_file_atomic(path, out.data(), out.size(), "pcd");
 }
 

@@ -60,12 +60,6 @@ struct Tokens {
   }
 };
 
-void append_float(std::string& out, float v) {
-  char buf[32];
-  auto r = std::to_chars(buf, buf + sizeof(buf), v);
-  out.append(buf, r.ptr);
-}
-
 }  // namespace
 
 PointCloud read_ply(const std::string& path, bool drop_invalid) {
@@ -232,20 +226,7 @@ void write_ply(const std::string& path, const PointCloud& cloud, Encoding enc) {
                         "\nproperty float x\nproperty float y\nproperty float z\n");
   if (nf == 4) out += "property float intensity\n";
   out += "end_header\n";
-  if (enc == Encoding::Ascii) {
-    for (int64_t i = 0; i < n; ++i) {
-      for (int a = 0; a < nf; ++a) {
-        if (a) out += ' ';
-        append_float(out, cloud.row(i)[a]);
-      }
-      out += '\n';
-    }
-  } else {
-    const size_t h = out.size();
-    out.resize(h + size_t(n) * size_t(nf) * 4);
-    for (int64_t i = 0; i < n; ++i)
-      std::memcpy(&out[h + size_t(i) * size_t(nf) * 4], cloud.row(i), size_t(nf) * 4);
-  }
+  detail::append_points(out, cloud, nf, enc == Encoding::Ascii);
   write_file_atomic(path, out.data(), out.size(), "ply");
 }
 

@@ -2,6 +2,8 @@
 // from formulas recomputed here), round trips of every dtype, the atomic writer (an existing
 // file survives a failed write), and refusal of corrupt headers with specific messages.
 #include <gtest/gtest.h>
+
+#include "tests/test_util.h"
 #include <signal.h>
 #include <stdlib.h>
 #include <sys/resource.h>
@@ -23,19 +25,9 @@ namespace {
 
 namespace fs = std::filesystem;
 
-std::string fixture(const std::string& name) {
-  return std::string(WAFFLE_SOURCE_DIR) + "/tests/fixtures/pth/" + name;
-}
+const auto fixture = test::pth_fixture;
 
-std::string error_of(const std::function<void()>& fn) {
-  try {
-    fn();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  ADD_FAILURE() << "expected a waffle::Error";
-  return "";
-}
+using test::error_of;
 
 std::string read_file(const std::string& path) {
   std::ifstream f(path, std::ios::binary);

@@ -5,6 +5,8 @@
 // also tested on hand-made bytes whose meaning comes from CPython's pickle.
 #include <gtest/gtest.h>
 
+#include "tests/test_util.h"
+
 #include <cstring>
 #include <fstream>
 #include <functional>
@@ -21,20 +23,9 @@
 namespace waffle::io {
 namespace {
 
-std::string fixture(const std::string& name) {
-  return std::string(WAFFLE_SOURCE_DIR) + "/tests/fixtures/pth/" + name;
-}
+const auto fixture = test::pth_fixture;
 
-// The message of the waffle::Error that fn throws; a test failure if it throws nothing.
-std::string error_of(const std::function<void()>& fn) {
-  try {
-    fn();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  ADD_FAILURE() << "expected a waffle::Error";
-  return "";
-}
+using test::error_of;
 
 std::vector<uint8_t> read_all(const std::string& path) {
   std::ifstream f(path, std::ios::binary);
