@@ -31,6 +31,19 @@ struct KnnParams {
 
 constexpr int knn_columns(const KnnParams& p) { return p.k + (p.self_first ? 1 : 0); }
 
+// The embedding's neighbour graph of n points (SPEC 2.5): self first, then the k nearest
+// others, output [k + 1, n].
+constexpr KnnParams knn_graph_params(int64_t n, int k) {
+  KnnParams p;
+  p.n_points = n;
+  p.n_queries = n;
+  p.k = k;
+  p.exclude_self = true;
+  p.self_first = true;
+  p.neighbour_major = true;
+  return p;
+}
+
 // Throws waffle::Error (naming `op`) unless the params are consistent: n_points >= 1,
 // 1 <= k <= n_points (n_points - 1 with exclude_self), self_first only with exclude_self,
 // exclude_self only with n_queries == n_points.

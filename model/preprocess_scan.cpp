@@ -79,13 +79,7 @@ std::vector<int32_t> knn_graph(const float* xyz, int64_t n, int k, Device device
     for (int r = 0; r <= k; ++r)
       if (r == 0 || r > keff) out[size_t(r) * size_t(n) + size_t(i)] = int32_t(i);
   if (keff == 0) return out;
-  kernels::KnnParams p;
-  p.n_points = n;
-  p.n_queries = n;
-  p.k = keff;
-  p.exclude_self = true;
-  p.self_first = true;
-  p.neighbour_major = true;
+  const kernels::KnnParams p = kernels::knn_graph_params(n, keff);
   if (device == Device::CUDA) {
     std::vector<int32_t> tmp(size_t(keff + 1) * size_t(n));
     knn_on_cuda(xyz, n, xyz, n, p, tmp.data(), "knn_graph (cuda)");

@@ -34,13 +34,7 @@ Tensor knn_graph_tensor(const Tensor& xyz, int k) {
   }
 #ifdef WAFFLE_WITH_CUDA
   Tensor out = Tensor::empty({int64_t(k) + 1, n}, DType::I32, Device::CUDA);
-  kernels::KnnParams p;
-  p.n_points = n;
-  p.n_queries = n;
-  p.k = k;
-  p.exclude_self = true;
-  p.self_first = true;
-  p.neighbour_major = true;
+  const kernels::KnnParams p = kernels::knn_graph_params(n, k);
   const float* d = x.data<float>();
   kernels::cuda::knn(d, d, p, out.data<int32_t>(), nullptr, kernels::cuda::current_stream());
   return out;
