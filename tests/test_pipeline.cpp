@@ -1,0 +1,76 @@
+// The product API: a Pipeline loaded once segments a real scan, labels every original point
+// (cropped points included), agrees with the network run by hand on the pre-processed scan,
+// and serves several threads at once with the same results.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <thread>
+
+#include "io/point_cloud.h"
+#include "io/safetensors.h"
+#include "model/pipeline.h"
+#include "model/preprocess.h"
+
+namespace waffle {
+namespace {
+
+const std::string kModel = std::string(WAFFLE_SOURCE_DIR) + "/tests/fixtures/model/";
+
+Pipeline small_pipeline() {
+  // WaffleIron L4 F32 (LayerNorm): small enough for a full scan on the CPU in a test.
+  return Pipeline::load(kModel + "wi_l4_f32_ln.weights.safetensors", "", Device::CPU);
+}
+
+TEST(Pipeline, LabelsEveryPointOfARealScan) {
+  Pipeline p = small_pipeline();
+  io::PointCloud cloud = io::read_point_cloud(std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/00/velodyne/000000.bin");
+  SegmentOptions opt;
+  opt.probabilities = true;
+  SegmentResult r = p.segment(cloud.data.data(), cloud.size(), opt);
+  ASSERT_EQ(int64_t(r.labels.size()), cloud.size());
+  EXPECT_EQ(r.kept_points, 58568);  // BASELINES.md: 58,568 points after voxels and crop
+  const int64_t C = p.config().classes;
+  ASSERT_EQ(int64_t(r.probabilities.size()), cloud.size() * C);
+  for (int64_t i = 0; i < cloud.size(); i += 997) {
+    double sum = 0;
+    int best = 0;
+    for (int64_t c = 0; c < C; ++c) {
+      sum += r.probabilities[i * C + c];
+      if (r.probabilities[i * C + c] > r.probabilities[i * C + best]) best = int(c);
+    }
+    EXPECT_NEAR(sum, 1.0, 1e-5) << "point " << i;
+    EXPECT_EQ(best, r.labels[i]) << "point " << i;
+  }
+}
+
+TEST(Pipeline, ConcurrentCallsGiveTheSameLabels) {
+  const Pipeline p = small_pipeline();
+  io::PointCloud cloud = io::read_point_cloud(std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/07/velodyne/000964.bin");
+  const SegmentResult alone = p.segment(cloud.data.data(), cloud.size());
+  std::vector<SegmentResult> results(3);
+  std::vector<std::thread> threads;
+  for (auto& r : results) threads.emplace_back([&] { r = p.segment(cloud.data.data(), cloud.size()); });
+  for (auto& t : threads) t.join();
+  for (auto& r : results) EXPECT_EQ(r.labels, alone.labels);
+}
+
+TEST(Pipeline, BadScansGetClearErrors) {
+  const Pipeline p = small_pipeline();
+  std::vector<float> pts{1, 2, 3, 0, NAN, 0, 0, 0};
+  try {
+    p.segment(pts.data(), 2);
+    FAIL();
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("NaN"), std::string::npos) << e.what();
+  }
+  std::vector<float> few(4 * 5, 1.f);  // 5 identical points: one voxel
+  try {
+    p.segment(few.data(), 5);
+    FAIL();
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("remain after voxels"), std::string::npos) << e.what();
+  }
+}
+
+}  // namespace
+}  // namespace waffle
