@@ -7,6 +7,7 @@
 #include <cstdint>
 #include <span>
 #include <string>
+#include <vector>
 
 namespace waffle::io {
 
@@ -28,5 +29,10 @@ class MappedFile {
   void* data_ = nullptr;
   size_t size_ = 0;
 };
+
+// Writes the concatenation of `pieces` to `path` atomically: a temporary file in the same
+// folder, fsync, rename over the target, fsync of the folder. A failure leaves the target as it
+// was and no temporary file behind. The one atomic writer of io (weights, labels, points).
+void write_file_atomic(const std::string& path, const std::vector<Bytes>& pieces);
 
 }  // namespace waffle::io

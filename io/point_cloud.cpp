@@ -17,6 +17,7 @@
 #include <random>
 
 #include "engine/error.h"
+#include "io/mapped_file.h"
 #include "io/point_cloud_detail.h"
 
 static_assert(std::endian::native == std::endian::little,
@@ -57,27 +58,7 @@ void write_file_atomic(const std::string& path, const void* bytes, size_t size, 
     WAFFLE_CHECK(!ec, what, ": cannot create folder '", target.parent_path().string(), "': ",
                  ec.message());
   }
-  std::random_device rd;
-  const std::string tmp =
-      str(path, ".tmp.", ::getpid(), ".", std::hex, (uint64_t(rd()) << 32 | rd()));
-  {
-    std::FILE* f = std::fopen(tmp.c_str(), "wb");
-    WAFFLE_CHECK(f != nullptr, what, ": cannot write '", tmp, "': ", std::strerror(errno),
-                 "; check that the folder exists and is writable");
-    const size_t wrote = size ? std::fwrite(bytes, 1, size, f) : 0;
-    const bool flushed = std::fflush(f) == 0 && ::fsync(::fileno(f)) == 0;
-    const bool closed = std::fclose(f) == 0;
-    if (wrote != size || !flushed || !closed) {
-      std::remove(tmp.c_str());
-      throw Error(str(what, ": writing '", tmp, "' failed (", wrote, " of ", size,
-                      " bytes); is the disk full?"));
-    }
-  }
-  fs::rename(tmp, target, ec);
-  if (ec) {
-    std::remove(tmp.c_str());
-    throw Error(str(what, ": cannot rename '", tmp, "' to '", path, "': ", ec.message()));
-  }
+  write_file_atomic(path, {Bytes(static_cast<const uint8_t*>(bytes), size)});
 }
 
 namespace detail {

@@ -194,49 +194,5 @@ std::string make_safetensors_header(const std::vector<SafetensorsEntry>& tensors
   return s;
 }
 
-void write_file_atomic(const std::string& path, const std::vector<Bytes>& pieces) {
-  const size_t slash = path.rfind('/');
-  const std::string dir = slash == std::string::npos ? "." : slash == 0 ? "/" : path.substr(0, slash);
-  std::string tmp = path + ".tmp.XXXXXX";
-  const int fd = ::mkstemp(tmp.data());
-  if (fd < 0)
-    throw Error(str(path, ": cannot create a temporary file in '", dir, "': ", std::strerror(errno)));
-  auto abandon = [&](const std::string& what, int err) {
-    ::close(fd);
-    ::unlink(tmp.c_str());
-    throw Error(str(path, ": ", what, ": ", std::strerror(err), " (the target was left untouched)"));
-  };
-  for (Bytes piece : pieces) {
-    const uint8_t* p = piece.data();
-    size_t left = piece.size();
-    while (left > 0) {
-      const ssize_t w = ::write(fd, p, left);
-      if (w < 0) {
-        if (errno == EINTR) continue;
-        abandon("write failed", errno);
-      }
-      p += w;
-      left -= static_cast<size_t>(w);
-    }
-  }
-  if (::fchmod(fd, 0644) != 0) abandon("chmod failed", errno);
-  if (::fsync(fd) != 0) abandon("fsync failed", errno);
-  if (::close(fd) != 0) {
-    const int e = errno;
-    ::unlink(tmp.c_str());
-    throw Error(str(path, ": close failed: ", std::strerror(e), " (the target was left untouched)"));
-  }
-  if (::rename(tmp.c_str(), path.c_str()) != 0) {
-    const int e = errno;
-    ::unlink(tmp.c_str());
-    throw Error(str(path, ": cannot rename the temporary file over it: ", std::strerror(e)));
-  }
-  // Make the rename itself durable.
-  const int dfd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
-  if (dfd >= 0) {
-    ::fsync(dfd);
-    ::close(dfd);
-  }
-}
 
 }  // namespace waffle::io

@@ -49,8 +49,6 @@ SafetensorsHeader parse_safetensors(Bytes file, const std::string& name);
 std::string make_safetensors_header(const std::vector<SafetensorsEntry>& tensors,
                                     const Metadata& metadata);
 
-// Writes the concatenation of `pieces` to `path` atomically (temp file + fsync + rename).
-void write_file_atomic(const std::string& path, const std::vector<Bytes>& pieces);
 
 struct SafetensorsFile {
   StateDict tensors;  // contiguous CPU tensors, in data order
