@@ -11,12 +11,8 @@ struct SumBackward : Node {
   double factor;
   SumBackward(const char* op, Shape s, double f) : Node(op), in(std::move(s)), factor(f) {}
   std::vector<Tensor> backward(const Tensor& g) override {
-    // d sum / dx = g everywhere: broadcast the scalar gradient on the device.
-    Tensor gs = factor == 1.0 ? g : scale(g, factor);
-    Tensor ones = Tensor::full({shape_numel(in)}, 1.0, g.dtype(), g.device());
-    Tensor gv = gs.reshape({1}).to(Device::CPU);
-    double v = gv.item();
-    return {ones.fill_(v).reshape(in)};
+    // d sum / dx = g everywhere (times 1/n for the mean): one fill with the scalar.
+    return {Tensor::full(in, g.item() * factor, g.dtype(), g.device())};
   }
 };
 
