@@ -108,6 +108,117 @@ if(WAFFLE_MODEL_SRC)
   if(TARGET waffle_io)
     target_link_libraries(waffle_model PUBLIC waffle_io)
   endif()
+  set_property(SOURCE model/waffle_c.cpp APPEND PROPERTY COMPILE_DEFINITIONS
+               WAFFLE_VERSION_STRING="${PROJECT_VERSION}")
+endif()
+
+# The library a product links, libwaffle.a and libwaffle.so, and `cmake --install` with a CMake
+# package (find_package(waffle) + waffle::waffle). Both are made of the object files of the
+# internal libraries above, so nothing is compiled twice: the default build only gains an
+# archive and one shared link.
+option(WAFFLE_BUILD_LIBRARY "Build libwaffle.a and libwaffle.so and their install rules" ON)
+if(WAFFLE_BUILD_LIBRARY AND TARGET waffle_model AND TARGET waffle_io)
+  include(GNUInstallDirs)
+  include(CMakePackageConfigHelpers)
+  set(WAFFLE_OBJECTS)
+  foreach(part waffle_kernels waffle_engine waffle_io waffle_model)
+    list(APPEND WAFFLE_OBJECTS $<TARGET_OBJECTS:${part}>)
+  endforeach()
+  add_library(waffle_static STATIC ${WAFFLE_OBJECTS})
+  add_library(waffle_shared SHARED ${WAFFLE_OBJECTS})
+  set_target_properties(waffle_static waffle_shared PROPERTIES OUTPUT_NAME waffle LINKER_LANGUAGE CXX)
+  set_target_properties(waffle_static PROPERTIES EXPORT_NAME waffle_static)
+  set_target_properties(waffle_shared PROPERTIES EXPORT_NAME waffle_shared
+                        VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}.${PROJECT_VERSION_MINOR})
+
+  # What users of the package need beyond libwaffle: one line per dependency, giving the
+  # package config's find_dependency() arguments and the targets both libraries link.
+  set(WAFFLE_PACKAGE_DEPS "")
+  macro(waffle_package_dependency find_args)
+    string(APPEND WAFFLE_PACKAGE_DEPS "find_dependency(${find_args})\n")
+    target_link_libraries(waffle_static PRIVATE ${ARGN})  # exported as $<LINK_ONLY:...>
+    target_link_libraries(waffle_shared PRIVATE ${ARGN})
+  endmacro()
+  waffle_package_dependency("OpenMP COMPONENTS CXX" OpenMP::OpenMP_CXX)
+  if(WAFFLE_HAVE_CUDA)
+    waffle_package_dependency("CUDAToolkit" CUDA::cudart_static CUDA::cublas CUDA::cublasLt)
+  endif()
+
+  # yaml-cpp, libpng and zlib, linked statically in-tree, travel inside libwaffle.a (their
+  # members are added by a GNU ar MRI script after it is archived), so its users need neither.
+  # Debian's libyaml-cpp.a and libpng16.a are not position-independent, so libwaffle.so links
+  # their shared libraries (runtime packages libyaml-cpp0.7, libpng16-16, zlib1g).
+  set(WAFFLE_BUNDLED ${WAFFLE_YAML_CPP_STATIC} ${WAFFLE_PNG_STATIC} ${WAFFLE_ZLIB_STATIC})
+  find_library(WAFFLE_YAML_CPP_SHARED NAMES libyaml-cpp.so REQUIRED)
+  find_library(WAFFLE_PNG_SHARED NAMES libpng16.so libpng.so REQUIRED)
+  find_library(WAFFLE_ZLIB_SHARED NAMES libz.so REQUIRED)
+  target_link_libraries(waffle_shared PRIVATE ${WAFFLE_YAML_CPP_SHARED} ${WAFFLE_PNG_SHARED}
+                        ${WAFFLE_ZLIB_SHARED})
+  # Complete (every symbol resolved at its link), and what static archives it takes in
+  # (cudart_static) stays hidden.
+  target_link_options(waffle_shared PRIVATE -Wl,--exclude-libs,ALL -Wl,--no-undefined)
+  set(mri "create $<TARGET_FILE:waffle_static>.tmp\naddlib $<TARGET_FILE:waffle_static>\n")
+  foreach(lib ${WAFFLE_BUNDLED})
+    string(APPEND mri "addlib ${lib}\n")
+  endforeach()
+  file(GENERATE OUTPUT ${PROJECT_BINARY_DIR}/waffle_static_bundle.mri CONTENT "${mri}save\nend\n")
+  file(WRITE ${PROJECT_BINARY_DIR}/waffle_static_bundle.cmake
+       "execute_process(COMMAND \"${CMAKE_AR}\" -M INPUT_FILE \"\${MRI}\" COMMAND_ERROR_IS_FATAL ANY)\n"
+       "file(RENAME \"\${LIB}.tmp\" \"\${LIB}\")\n")
+  add_custom_command(TARGET waffle_static POST_BUILD
+    COMMAND ${CMAKE_COMMAND} -DMRI=${PROJECT_BINARY_DIR}/waffle_static_bundle.mri
+            -DLIB=$<TARGET_FILE:waffle_static> -P ${PROJECT_BINARY_DIR}/waffle_static_bundle.cmake
+    VERBATIM)
+
+  # Installed headers: model/pipeline.h and what it includes, transitively (checked by the
+  # consumer test, which compiles against the install prefix only), plus the C API as
+  # waffle.h. Not the whole tree: the rest is internal and free to change. They go under
+  # include/waffle/ so that engine/ and model/ do not land in a shared include folder; the
+  # targets put include/waffle on the path, so a user writes #include "model/pipeline.h"
+  # (as in-tree) and #include <waffle.h>.
+  set(WAFFLE_INSTALL_INCLUDE ${CMAKE_INSTALL_INCLUDEDIR}/waffle)
+  foreach(h model/pipeline.h model/config.h engine/dtype.h engine/state_dict.h engine/tensor.h
+            engine/error.h)
+    get_filename_component(dir ${h} DIRECTORY)
+    install(FILES ${h} DESTINATION ${WAFFLE_INSTALL_INCLUDE}/${dir})
+  endforeach()
+  install(FILES model/waffle_c.h DESTINATION ${WAFFLE_INSTALL_INCLUDE} RENAME waffle.h)
+  foreach(lib waffle_static waffle_shared)
+    target_include_directories(${lib} INTERFACE $<INSTALL_INTERFACE:${WAFFLE_INSTALL_INCLUDE}>)
+    target_compile_features(${lib} INTERFACE cxx_std_17)
+    if(WAFFLE_HAVE_CUDA)
+      target_compile_definitions(${lib} INTERFACE WAFFLE_WITH_CUDA)
+    endif()
+  endforeach()
+  install(TARGETS waffle_static waffle_shared EXPORT waffleTargets
+          ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR})
+  set(WAFFLE_CMAKE_DIR ${CMAKE_INSTALL_LIBDIR}/cmake/waffle)
+  install(EXPORT waffleTargets NAMESPACE waffle:: DESTINATION ${WAFFLE_CMAKE_DIR})
+  file(CONFIGURE OUTPUT ${PROJECT_BINARY_DIR}/waffleConfig.cmake @ONLY CONTENT [=[
+# The waffle package (written by waffle's CMakeLists.txt):
+#   find_package(waffle REQUIRED)
+#   target_link_libraries(app PRIVATE waffle::waffle)
+# waffle::waffle is libwaffle.so (waffle::waffle_shared), or libwaffle.a (waffle::waffle_static)
+# when waffle_USE_STATIC is ON; a C program links through the C++ linker: project(app C CXX).
+# waffle_WITH_CUDA says whether this waffle has its CUDA backend.
+include(CMakeFindDependencyMacro)
+@WAFFLE_PACKAGE_DEPS@
+include("${CMAKE_CURRENT_LIST_DIR}/waffleTargets.cmake")
+set(waffle_WITH_CUDA @WAFFLE_HAVE_CUDA@)
+if(NOT TARGET waffle::waffle)
+  add_library(waffle::waffle INTERFACE IMPORTED)
+  if(waffle_USE_STATIC)
+    set_target_properties(waffle::waffle PROPERTIES INTERFACE_LINK_LIBRARIES waffle::waffle_static)
+  else()
+    set_target_properties(waffle::waffle PROPERTIES INTERFACE_LINK_LIBRARIES waffle::waffle_shared)
+  endif()
+endif()
+]=])
+  # 0.x: a minor version may break the API.
+  write_basic_package_version_file(${PROJECT_BINARY_DIR}/waffleConfigVersion.cmake
+                                   COMPATIBILITY SameMinorVersion)
+  install(FILES ${PROJECT_BINARY_DIR}/waffleConfig.cmake ${PROJECT_BINARY_DIR}/waffleConfigVersion.cmake
+          DESTINATION ${WAFFLE_CMAKE_DIR})
 endif()
 
 if(WAFFLE_BUILD_TOOLS AND EXISTS ${PROJECT_SOURCE_DIR}/tools/CMakeLists.txt)
