@@ -101,6 +101,29 @@ TEST(CApi, AnExplicitConfigGivesTheSameModelAsTheStoredOne) {
   EXPECT_EQ(a, b);
 }
 
+TEST(CApi, OnTheGpuTheSameAsTheCppPipelineOnTheGpu) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  const io::PointCloud cloud = io::read_point_cloud(scan_path("00/velodyne/000000"));
+  const int64_t n = cloud.size();
+  const Pipeline p = Pipeline::load(kWeights, "", Device::CUDA);
+  SegmentOptions opt;
+  opt.probabilities = true;
+  const SegmentResult want = p.segment(cloud.data.data(), n, opt);
+  waffle_model* m = nullptr;
+  ASSERT_EQ(waffle_model_create(kWeights.c_str(), nullptr, WAFFLE_DEVICE_CUDA, WAFFLE_PRECISION_STRICT, &m),
+            WAFFLE_OK)
+      << waffle_last_error();
+  const int32_t C = waffle_model_classes(m);
+  std::vector<int32_t> labels(n, -1);
+  std::vector<float> probs(n * C, -1.f);
+  EXPECT_EQ(waffle_model_segment(m, cloud.data.data(), n, labels.data(), probs.data()), WAFFLE_OK)
+      << waffle_last_error();
+  waffle_model_free(m);
+  // The CUDA ops are bitwise deterministic (tests/test_op_cuda.cpp), so the same calls agree exactly.
+  EXPECT_EQ(labels, want.labels);
+  EXPECT_EQ(probs, want.probabilities);
+}
+
 TEST(CApi, BadModelFilesGiveAStatusAndTheCppMessage) {
   const std::string missing = kModel + "no_such_model.safetensors";
   waffle_model* m = reinterpret_cast<waffle_model*>(&m);  // must be reset to NULL on failure
