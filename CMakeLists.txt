@@ -131,11 +131,16 @@ if(WAFFLE_BUILD_LIBRARY AND TARGET waffle_model AND TARGET waffle_io)
   set_target_properties(waffle_shared PROPERTIES EXPORT_NAME waffle_shared
                         VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}.${PROJECT_VERSION_MINOR})
 
-  # What users of the package need beyond libwaffle: one line per dependency, giving the
-  # package config's find_dependency() arguments and the targets both libraries link.
+  # What users of the package need beyond libwaffle: one line per dependency of the internal
+  # libraries, giving the package config's find_dependency() arguments ("" for none, e.g. for a
+  # plain library path) and what both libraries link, e.g. for Debian's OpenBLAS:
+  #   waffle_package_dependency("BLAS" BLAS::BLAS)
+  # A dependency left out here fails libwaffle.so's link (--no-undefined) and the consumer test.
   set(WAFFLE_PACKAGE_DEPS "")
   macro(waffle_package_dependency find_args)
-    string(APPEND WAFFLE_PACKAGE_DEPS "find_dependency(${find_args})\n")
+    if(NOT "${find_args}" STREQUAL "")
+      string(APPEND WAFFLE_PACKAGE_DEPS "find_dependency(${find_args})\n")
+    endif()
     target_link_libraries(waffle_static PRIVATE ${ARGN})  # exported as $<LINK_ONLY:...>
     target_link_libraries(waffle_shared PRIVATE ${ARGN})
   endmacro()
@@ -154,9 +159,12 @@ if(WAFFLE_BUILD_LIBRARY AND TARGET waffle_model AND TARGET waffle_io)
   find_library(WAFFLE_ZLIB_SHARED NAMES libz.so REQUIRED)
   target_link_libraries(waffle_shared PRIVATE ${WAFFLE_YAML_CPP_SHARED} ${WAFFLE_PNG_SHARED}
                         ${WAFFLE_ZLIB_SHARED})
-  # Complete (every symbol resolved at its link), and what static archives it takes in
-  # (cudart_static) stays hidden.
-  target_link_options(waffle_shared PRIVATE -Wl,--exclude-libs,ALL -Wl,--no-undefined)
+  # What static archives it takes in (cudart_static) stays hidden; and it is complete, every
+  # symbol resolved at its link (not under sanitizers: clang leaves their runtime to the program).
+  target_link_options(waffle_shared PRIVATE -Wl,--exclude-libs,ALL)
+  if(NOT CMAKE_CXX_FLAGS MATCHES "-fsanitize")
+    target_link_options(waffle_shared PRIVATE -Wl,--no-undefined)
+  endif()
   set(mri "create $<TARGET_FILE:waffle_static>.tmp\naddlib $<TARGET_FILE:waffle_static>\n")
   foreach(lib ${WAFFLE_BUNDLED})
     string(APPEND mri "addlib ${lib}\n")
