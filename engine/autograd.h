@@ -53,6 +53,19 @@ class NoGradGuard {
   bool prev_;
 };
 
+// Turns grad mode on for a scope (a backward that recomputes through other ops, whose own
+// backward runs inside the outer one).
+class EnableGradGuard {
+ public:
+  EnableGradGuard();
+  ~EnableGradGuard();
+  EnableGradGuard(const EnableGradGuard&) = delete;
+  EnableGradGuard& operator=(const EnableGradGuard&) = delete;
+
+ private:
+  bool prev_;
+};
+
 // True when grad mode is on and some input requires grad.
 bool any_requires_grad(std::initializer_list<const Tensor*> inputs);
 

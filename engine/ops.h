@@ -81,6 +81,14 @@ Tensor scatter_add(const Tensor& x, const ScatterPlan& plan, const Tensor& weigh
 // x [B, C, N, K] -> [B, C, N], max over K; the gradient goes to the (first) argmax.
 Tensor max_k(const Tensor& x);
 
+// --- fused inference blocks (kernels/fused) ---
+// x [B, C, N], nbr [B, N*K] int32 (neighbour k of point n at n*K + k), w1 [F, C], b1 [F],
+// w2 [G, F] -> [B, G, N]: max over k of w2 relu(w1 (x[nbr] - x[n]) + b1), without the
+// [B, F, N, K] neighbourhood tensor (the embedding's local branch, folded).
+Tensor edge_conv_max(const Tensor& x, const Tensor& nbr, const Tensor& w1, const Tensor& b1, const Tensor& w2);
+// x [B, F, N], w1 [H, F], b1 [H], w2 [F, H], b2 [F] -> x + w2 relu(w1 x + b1) + b2 (the channel mix, folded).
+Tensor channel_mlp(const Tensor& x, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2);
+
 // --- softmax and losses (kernels/softmax, kernels/lovasz) ---
 Tensor softmax(const Tensor& x);      // over dim 1
 Tensor log_softmax(const Tensor& x);  // over dim 1

@@ -94,10 +94,14 @@ std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const Prepared
   // differences of raw features feed one conv that holds BN(5) -> conv -> BN(F).
   Tensor x = folded_ ? feats : norm_->forward(feats);
   Tensor point = conv1_->forward(x);
-  Tensor rel = ops::sub(ops::gather(x, p.nbr_idx), ops::gather(x, p.self_idx)).reshape({p.B, C, p.N, p.K});
-  Tensor h = folded_ ? ops::relu(ops::conv1x1(rel, folded_w_, folded_b_))
-                     : ops::relu(bn_hidden_->forward(conv_rel_->forward(bn_rel_->forward(rel))));
-  Tensor local = ops::max_k(conv_out_->forward(h));
+  Tensor local;
+  if (folded_) {  // one fused op: the [B, F, N, K] neighbourhood tensor never exists
+    local = ops::edge_conv_max(x, p.nbr_idx, folded_w_, folded_b_, conv_out_->weight);
+  } else {
+    Tensor rel = ops::sub(ops::gather(x, p.nbr_idx), ops::gather(x, p.self_idx)).reshape({p.B, C, p.N, p.K});
+    Tensor h = ops::relu(bn_hidden_->forward(conv_rel_->forward(bn_rel_->forward(rel))));
+    local = ops::max_k(conv_out_->forward(h));
+  }
   return {final_->forward(ops::concat({point, local}, 1)), local};
 }
 
@@ -146,6 +150,8 @@ ChannelMix::ChannelMix(int64_t f, double drop, bool layer_norm, Generator& g) {
 }
 
 Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng) {
+  if (norm_folded_ && folded_ && !training())  // the whole mix as one fused op
+    return ops::channel_mlp(tokens, fc1_->weight, fc1_->bias, fc2_->weight, fc2_->bias);
   Tensor h = norm_folded_ ? tokens : norm_->forward(tokens);
   h = fc2_->forward(ops::relu(fc1_->forward(h)));
   if (!folded_) h = scale_->forward(h);

@@ -7,6 +7,7 @@
 // position in a device word, read back once per call (a plan carries its validation with it).
 #include <limits>
 
+#include "engine/ops/index_check.h"
 #include "engine/ops/op_util.h"
 #include "kernels/index.h"
 
@@ -18,39 +19,6 @@ using namespace waffle::detail;
 namespace {
 
 constexpr int64_t kInt32Max = std::numeric_limits<int32_t>::max();
-
-// "idx[1, 42] = -3 is outside [0, 100)": the flat position split as [b, rest].
-[[noreturn]] void throw_bad_index(const char* op, const Tensor& idx, int64_t pos, int64_t limit,
-                                  const char* what) {
-  const int64_t per_batch = idx.numel() / std::max<int64_t>(1, idx.size(0));
-  int32_t value = 0;
-  const int32_t* p = idx.data<int32_t>() + pos;
-  if (idx.is_cuda())
-    kg::memcpy_d2h(&value, p, sizeof value, stream());
-  else
-    value = *p;
-  throw Error(str(op, ": idx[", pos / per_batch, ", ", pos % per_batch, "] = ", value, " is outside [0, ",
-                  limit, ") (", what, "); idx is ", idx.describe(), ", fix the index or the ", what));
-}
-
-// The CUDA bad-index word: all ones until a kernel records a position.
-struct BadIndexWord {
-  Tensor word;
-  BadIndexWord() : word(Tensor::empty({1}, DType::I64, Device::CUDA)) {
-    kg::memset_async(word.data_ptr(), 0xff, sizeof(uint64_t), stream());
-  }
-  uint64_t* ptr() const { return static_cast<uint64_t*>(word.data_ptr()); }
-  void check(const char* op, const Tensor& idx, int64_t limit, const char* what) const {
-    uint64_t pos = kernels::kNoBadIndex;
-    kg::memcpy_d2h(&pos, word.data_ptr(), sizeof pos, stream());
-    if (pos != kernels::kNoBadIndex) throw_bad_index(op, idx, static_cast<int64_t>(pos), limit, what);
-  }
-};
-
-void check_cpu_range(const char* op, const Tensor& idx, int64_t limit, const char* what) {
-  const int64_t pos = kc::index_first_out_of_range(idx.data<int32_t>(), idx.numel(), limit);
-  if (pos >= 0) throw_bad_index(op, idx, pos, limit, what);
-}
 
 // idx: contiguous i32 [B, N]. `validate` (CUDA): read back the bad-index word, a host sync;
 // false only where the index was checked already (the CPU always checks, it costs nothing).

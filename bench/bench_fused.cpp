@@ -1,0 +1,108 @@
+// The fused inference blocks at the model's shapes (scan 00/000000: N = 58,568, K = 16, F = 256):
+// edge_conv_max (the embedding's local branch, ~123 GFLOP, against the same work through the
+// unfused ops) and channel_mlp (one channel mix, 15.4 GFLOP). FLOP counts: the two products.
+#include "bench/bench_util.h"
+#include "engine/autograd.h"
+#include "engine/ops.h"
+#include "engine/precision.h"
+
+namespace waffle::bench {
+namespace {
+
+constexpr int64_t kF = 256, kN = 58568, kK = 16, kC = 5;
+
+Tensor random_neighbours(Device dev) {
+  Generator g(7);
+  std::vector<int32_t> v(kN * kK);
+  for (auto& i : v) i = static_cast<int32_t>(g.next_u64() % kN);
+  return Tensor::from_vector(v, {1, kN * kK}, dev);
+}
+
+double edge_flops() { return 2.0 * kN * kK * (kF * kC + kF * kF); }
+
+void run_edge(benchmark::State& state, Device dev, bool fused) {
+  if (dev == Device::CUDA && skip_without_cuda(state)) return;
+  NoGradGuard ng;
+  Tensor x = random_tensor({1, kC, kN}, dev, 1), nbr = random_neighbours(dev);
+  Tensor w1 = random_tensor({kF, kC}, dev, 2), b1 = random_tensor({kF}, dev, 3), w2 = random_tensor({kF, kF}, dev, 4);
+  std::vector<int32_t> self(kN * kK);
+  for (int64_t i = 0; i < kN * kK; ++i) self[i] = static_cast<int32_t>(i / kK);
+  Tensor self_idx = Tensor::from_vector(self, {1, kN * kK}, dev);
+  auto unfused = [&] {
+    Tensor rel = ops::sub(ops::gather(x, nbr), ops::gather(x, self_idx)).reshape({1, kC, kN, kK});
+    return ops::max_k(ops::conv1x1(ops::relu(ops::conv1x1(rel, w1, b1)), w2));
+  };
+  auto run = [&] { return fused ? ops::edge_conv_max(x, nbr, w1, b1, w2) : unfused(); };
+  for (auto _ : state) {
+    if (dev == Device::CUDA)
+      cuda_time(state, [&] { benchmark::DoNotOptimize(run()); });
+    else
+      benchmark::DoNotOptimize(run());
+  }
+  report(state, 4.0 * (kC * kN + kN * kK + kF * kF + kF * kN), edge_flops());
+}
+
+void BM_edge_conv_max_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, true); }
+void BM_edge_conv_max_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true); }
+void BM_edge_conv_unfused_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, false); }
+void BM_edge_conv_unfused_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, false); }
+
+void run_mlp(benchmark::State& state, Device dev, bool tf32) {
+  if (dev == Device::CUDA && skip_without_cuda(state)) return;
+  NoGradGuard ng;
+  MatmulPrecisionGuard pg(tf32 ? MatmulPrecision::TF32 : MatmulPrecision::Strict);
+  Tensor x = random_tensor({1, kF, kN}, dev, 1), w1 = random_tensor({kF, kF}, dev, 2), b1 = random_tensor({kF}, dev, 3),
+         w2 = random_tensor({kF, kF}, dev, 4), b2 = random_tensor({kF}, dev, 5);
+  for (auto _ : state) {
+    if (dev == Device::CUDA)
+      cuda_time(state, [&] { benchmark::DoNotOptimize(ops::channel_mlp(x, w1, b1, w2, b2)); });
+    else
+      benchmark::DoNotOptimize(ops::channel_mlp(x, w1, b1, w2, b2));
+  }
+  report(state, 4.0 * (2 * kF * kN + 2 * kF * kF), 4.0 * kF * kF * kN);
+}
+void BM_channel_mlp_fwd_cpu(benchmark::State& s) { run_mlp(s, Device::CPU, false); }
+void BM_channel_mlp_fwd_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false); }
+void BM_channel_mlp_fwd_tf32_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, true); }
+
+// Backwards (a recompute through the unfused ops), on the GPU only: on this CPU they take seconds.
+void BM_edge_conv_max_bwd_cuda(benchmark::State& state) {
+  if (skip_without_cuda(state)) return;
+  const Device dev = Device::CUDA;
+  Tensor x = random_tensor({1, kC, kN}, dev, 1).set_requires_grad(), nbr = random_neighbours(dev);
+  Tensor w1 = random_tensor({kF, kC}, dev, 2).set_requires_grad(), b1 = random_tensor({kF}, dev, 3).set_requires_grad();
+  Tensor w2 = random_tensor({kF, kF}, dev, 4).set_requires_grad(), g = random_tensor({1, kF, kN}, dev, 5);
+  for (auto _ : state) {
+    Tensor y = ops::edge_conv_max(x, nbr, w1, b1, w2);
+    cuda_time(state, [&] { y.backward(g); });
+    x.zero_grad(); w1.zero_grad(); b1.zero_grad(); w2.zero_grad();
+  }
+  report(state, 4.0 * (kC * kN + kN * kK + kF * kF + kF * kN), 2.0 * edge_flops());
+}
+void BM_channel_mlp_bwd_cuda(benchmark::State& state) {
+  if (skip_without_cuda(state)) return;
+  const Device dev = Device::CUDA;
+  Tensor x = random_tensor({1, kF, kN}, dev, 1).set_requires_grad();
+  Tensor w1 = random_tensor({kF, kF}, dev, 2).set_requires_grad(), b1 = random_tensor({kF}, dev, 3).set_requires_grad();
+  Tensor w2 = random_tensor({kF, kF}, dev, 4).set_requires_grad(), b2 = random_tensor({kF}, dev, 5).set_requires_grad();
+  Tensor g = random_tensor({1, kF, kN}, dev, 6);
+  for (auto _ : state) {
+    Tensor y = ops::channel_mlp(x, w1, b1, w2, b2);
+    cuda_time(state, [&] { y.backward(g); });
+    x.zero_grad(); w1.zero_grad(); b1.zero_grad(); w2.zero_grad(); b2.zero_grad();
+  }
+  report(state, 4.0 * (4 * kF * kN + 2 * kF * kF), 12.0 * kF * kF * kN);  // recompute + 4 products
+}
+
+BENCHMARK(BM_edge_conv_max_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_edge_conv_unfused_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_edge_conv_max_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_edge_conv_unfused_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_edge_conv_max_bwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_channel_mlp_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_channel_mlp_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_channel_mlp_fwd_tf32_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_channel_mlp_bwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+
+}  // namespace
+}  // namespace waffle::bench

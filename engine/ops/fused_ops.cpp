@@ -1,0 +1,173 @@
+// Fused inference blocks over kernels/fused: edge_conv_max (the embedding's neighbourhood
+// branch) and channel_mlp (the channel mix). Their forwards never hold the wide intermediates;
+// their backwards recompute the block through the unfused ops (gather, conv1x1, relu, max_k, add)
+// and run those ops' backwards, so training through them costs what the unfused graph costs.
+// (The network trains through the unfused ops anyway: BatchNorm statistics in training need the
+// neighbourhood tensor; the fused forms serve the folded inference model.)
+#include "engine/ops/index_check.h"
+#include "engine/ops/op_util.h"
+#include "kernels/fused.h"
+
+namespace waffle::ops {
+using namespace waffle::detail;
+
+namespace {
+
+// A [rows, cols] weight, also accepted in conv form [rows, cols, 1, ...].
+void check_matrix(const char* op, const char* name, const Tensor& w, int64_t rows, int64_t cols) {
+  bool ok = w.ndim() >= 2 && w.size(0) == rows && w.size(1) == cols;
+  for (int d = 2; ok && d < w.ndim(); ++d) ok = w.size(d) == 1;
+  WAFFLE_CHECK(ok, op, ": '", name, "' is ", w.describe(), ", expected [", rows, ", ", cols, "] (or [", rows,
+               ", ", cols, ", 1])");
+}
+
+void check_vector(const char* op, const char* name, const Tensor& v, int64_t n) {
+  WAFFLE_CHECK(v.numel() == n, op, ": '", name, "' is ", v.describe(), ", expected ", n, " elements");
+}
+
+// Leaf copies for a recomputing backward: detached, requiring grad only where asked.
+Tensor leaf(const Tensor& t, bool grad) {
+  Tensor l = t.detach();
+  if (grad) l.set_requires_grad(true);
+  return l;
+}
+
+Tensor self_index(int64_t B, int64_t N, int64_t K, Device device) {  // [B, N*K]: n at n*K + k
+  std::vector<int32_t> v(B * N * K);
+  for (int64_t i = 0; i < B * N * K; ++i) v[i] = static_cast<int32_t>((i / K) % N);
+  return Tensor::from_vector(v, {B, N * K}, device);
+}
+
+Tensor edge_conv_max_unfused(const Tensor& x, const Tensor& nbr, const Tensor& w1, const Tensor& b1,
+                             const Tensor& w2, int64_t K) {
+  const int64_t B = x.size(0), C = x.size(1), N = x.size(2);
+  Tensor rel = sub(gather(x, nbr), gather(x, self_index(B, N, K, x.device()))).reshape({B, C, N, K});
+  Tensor h = relu(conv1x1(rel, w1.reshape({w1.size(0), C}), b1));
+  return max_k(conv1x1(h, w2.reshape({w2.size(0), w2.size(1)})));
+}
+
+struct EdgeConvMaxBackward : Node {
+  Tensor x, nbr, w1, b1, w2;
+  int64_t K = 0;
+  EdgeConvMaxBackward() : Node("edge_conv_max") {}
+  std::vector<Tensor> backward(const Tensor& g) override {
+    EnableGradGuard on;
+    Tensor lx = leaf(x, needs_grad(0)), lw1 = leaf(w1, needs_grad(2)), lb1 = leaf(b1, needs_grad(3)),
+           lw2 = leaf(w2, needs_grad(4));
+    run_backward(edge_conv_max_unfused(lx, nbr, lw1, lb1, lw2, K), g);
+    return {lx.grad(), Tensor(), lw1.grad(), lb1.grad(), lw2.grad()};
+  }
+  void release() override { x = nbr = w1 = b1 = w2 = Tensor(); }
+};
+
+Tensor channel_mlp_unfused(const Tensor& x, const Tensor& w1, const Tensor& b1, const Tensor& w2,
+                           const Tensor& b2) {
+  Tensor h = relu(conv1x1(x, w1.reshape({w1.size(0), w1.size(1)}), b1));
+  return add(conv1x1(h, w2.reshape({w2.size(0), w2.size(1)}), b2), x);
+}
+
+struct ChannelMlpBackward : Node {
+  Tensor x, w1, b1, w2, b2;
+  ChannelMlpBackward() : Node("channel_mlp") {}
+  std::vector<Tensor> backward(const Tensor& g) override {
+    EnableGradGuard on;
+    Tensor lx = leaf(x, needs_grad(0)), lw1 = leaf(w1, needs_grad(1)), lb1 = leaf(b1, needs_grad(2)),
+           lw2 = leaf(w2, needs_grad(3)), lb2 = leaf(b2, needs_grad(4));
+    run_backward(channel_mlp_unfused(lx, lw1, lb1, lw2, lb2), g);
+    return {lx.grad(), lw1.grad(), lb1.grad(), lw2.grad(), lb2.grad()};
+  }
+  void release() override { x = w1 = b1 = w2 = b2 = Tensor(); }
+};
+
+}  // namespace
+
+Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_in, const Tensor& b1_in,
+                     const Tensor& w2_in) {
+  const char* op = "edge_conv_max";
+  check_float(op, "x", x_in);
+  WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), ", expected [B, C, N]");
+  check_index(op, "nbr", nbr_in, x_in);
+  kernels::EdgeConvShape s;
+  s.B = x_in.size(0);
+  s.C = x_in.size(1);
+  s.N = x_in.size(2);
+  WAFFLE_CHECK(nbr_in.ndim() == 2 && nbr_in.size(0) == s.B && s.N > 0 && nbr_in.size(1) % s.N == 0 &&
+                   nbr_in.size(1) > 0,
+               op, ": nbr is ", nbr_in.describe(), ", expected [", s.B, ", N*K] with N = ", s.N);
+  s.K = nbr_in.size(1) / s.N;
+  check_defined(op, "w1", w1_in);
+  check_defined(op, "w2", w2_in);
+  s.F = w1_in.size(0);
+  s.G = w2_in.size(0);
+  check_matrix(op, "w1", w1_in, s.F, s.C);
+  check_matrix(op, "w2", w2_in, s.G, s.F);
+  check_vector(op, "b1", b1_in, s.F);
+  for (auto [t, name] : {std::pair{&w1_in, "w1"}, {&b1_in, "b1"}, {&w2_in, "w2"}}) check_same(op, x_in, "x", *t, name);
+  Tensor x = x_in.contiguous(), nbr = nbr_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(),
+         w2 = w2_in.contiguous();
+  Tensor y = Tensor::empty({s.B, s.G, s.N}, x.dtype(), x.device());
+  if (!x.is_cuda()) check_cpu_range(op, nbr, s.N, "the points of x");
+  WAFFLE_DISPATCH(op, x, T,
+                  kernels::cpu::edge_conv_max_fwd<T>(x.data<T>(), nbr.data<int32_t>(), w1.data<T>(), b1.data<T>(),
+                                                     w2.data<T>(), y.data<T>(), s),
+                  {
+                    BadIndexWord bad;
+                    kernels::cuda::edge_conv_max_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(),
+                                                     b1.data<float>(), w2.data<float>(), y.data<float>(), s,
+                                                     bad.ptr(), stream);
+                    bad.check(op, nbr, s.N, "the points of x");
+                  });
+  if (auto n = make_node<EdgeConvMaxBackward>({&x_in, &nbr_in, &w1_in, &b1_in, &w2_in})) {
+    n->x = x.detach();
+    n->nbr = nbr;
+    n->w1 = w1.detach();
+    n->b1 = b1.detach();
+    n->w2 = w2.detach();
+    n->K = s.K;
+    attach(y, n);
+  }
+  return y;
+}
+
+Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
+                   const Tensor& b2_in) {
+  const char* op = "channel_mlp";
+  check_float(op, "x", x_in);
+  WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), ", expected [B, F, N]");
+  check_defined(op, "w1", w1_in);
+  kernels::MlpShape s;
+  s.B = x_in.size(0);
+  s.F = x_in.size(1);
+  s.N = x_in.size(2);
+  s.H = w1_in.size(0);
+  s.tf32 = use_tf32();
+  check_matrix(op, "w1", w1_in, s.H, s.F);
+  check_matrix(op, "w2", w2_in, s.F, s.H);
+  check_vector(op, "b1", b1_in, s.H);
+  check_vector(op, "b2", b2_in, s.F);
+  for (auto [t, name] : {std::pair{&w1_in, "w1"}, {&b1_in, "b1"}, {&w2_in, "w2"}, {&b2_in, "b2"}})
+    check_same(op, x_in, "x", *t, name);
+  Tensor x = x_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
+         b2 = b2_in.contiguous();
+  Tensor y = empty_like(x);
+  WAFFLE_DISPATCH(op, x, T,
+                  kernels::cpu::channel_mlp_fwd<T>(x.data<T>(), w1.data<T>(), b1.data<T>(), w2.data<T>(),
+                                                   b2.data<T>(), y.data<T>(), s),
+                  {
+                    Tensor hidden = Tensor::empty({s.B, s.H, s.N}, x.dtype(), x.device());
+                    kernels::cuda::channel_mlp_fwd(x.data<float>(), w1.data<float>(), b1.data<float>(),
+                                                   w2.data<float>(), b2.data<float>(), y.data<float>(),
+                                                   hidden.data<float>(), s, stream);
+                  });
+  if (auto n = make_node<ChannelMlpBackward>({&x_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
+    n->x = x.detach();
+    n->w1 = w1.detach();
+    n->b1 = b1.detach();
+    n->w2 = w2.detach();
+    n->b2 = b2.detach();
+    attach(y, n);
+  }
+  return y;
+}
+
+}  // namespace waffle::ops

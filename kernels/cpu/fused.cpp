@@ -1,0 +1,110 @@
+// CPU fused blocks (see kernels/fused.h): OpenMP over tiles of points, Eigen products inside
+// a tile. Eigen runs single-threaded inside the parallel region, and a tile's intermediates
+// (a 256 x 512 hidden layer is 512 KB) stay in the core's L2 instead of streaming through memory.
+// GCC 12 reports a false -Wmaybe-uninitialized inside Eigen's AVX-512 packing of a double
+// row-major operand (the instantiation the float64 gradient checks use).
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#include <Eigen/Core>
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+#include "kernels/fused.h"
+
+namespace waffle::kernels::cpu {
+namespace {
+template <class T>
+using ColMat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::ColMajor>;
+template <class T>
+using RowMat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+template <class T>
+using CRowMap = Eigen::Map<const RowMat<T>>;
+template <class T>
+using Vec = Eigen::Matrix<T, Eigen::Dynamic, 1>;
+// A column block of a row-major [rows, N] matrix.
+template <class T>
+using StridedRows = Eigen::Map<RowMat<T>, 0, Eigen::OuterStride<>>;
+template <class T>
+using CStridedRows = Eigen::Map<const RowMat<T>, 0, Eigen::OuterStride<>>;
+
+constexpr int64_t kEdgeTilePoints = 32;
+constexpr int64_t kMlpTileColumns = 256;
+
+// Same rule as max_k: strictly greater keeps the first of equals; a NaN is taken once and kept.
+template <class T> bool beats(T v, T best) { return v > best || (std::isnan(v) && !std::isnan(best)); }
+}  // namespace
+
+template <class T>
+void edge_conv_max_fwd(const T* x, const int32_t* nbr, const T* w1, const T* b1, const T* w2, T* y,
+                       const EdgeConvShape& s) {
+  const int64_t tiles_per_batch = (s.N + kEdgeTilePoints - 1) / kEdgeTilePoints;
+  CRowMap<T> W1(w1, s.F, s.C), W2(w2, s.G, s.F);
+  Eigen::Map<const Vec<T>> B1(b1, s.F);
+#pragma omp parallel
+  {
+    const int64_t cols_max = kEdgeTilePoints * s.K;
+    ColMat<T> rel(s.C, cols_max), hidden(s.F, cols_max), out(s.G, cols_max);
+    Vec<T> best(s.G);
+#pragma omp for schedule(static)
+    for (int64_t t = 0; t < s.B * tiles_per_batch; ++t) {
+      const int64_t b = t / tiles_per_batch, n0 = (t % tiles_per_batch) * kEdgeTilePoints;
+      const int64_t pts = std::min(kEdgeTilePoints, s.N - n0), cols = pts * s.K;
+      const T* xb = x + b * s.C * s.N;
+      const int32_t* nb = nbr + b * s.N * s.K + n0 * s.K;
+      for (int64_t j = 0; j < cols; ++j) {
+        const int64_t n = n0 + j / s.K, m = nb[j];
+        for (int64_t c = 0; c < s.C; ++c) rel(c, j) = xb[c * s.N + m] - xb[c * s.N + n];
+      }
+      auto h = hidden.leftCols(cols);
+      auto o = out.leftCols(cols);
+      h.noalias() = W1 * rel.leftCols(cols);
+      h = (h.colwise() + B1).cwiseMax(T(0));
+      o.noalias() = W2 * h;
+      for (int64_t p = 0; p < pts; ++p) {
+        best = o.col(p * s.K);
+        for (int64_t k = 1; k < s.K; ++k) {
+          const T* v = o.col(p * s.K + k).data();
+          for (int64_t g = 0; g < s.G; ++g)
+            if (beats(v[g], best[g])) best[g] = v[g];
+        }
+        T* yb = y + b * s.G * s.N + n0 + p;
+        for (int64_t g = 0; g < s.G; ++g) yb[g * s.N] = best[g];
+      }
+    }
+  }
+}
+
+template <class T>
+void channel_mlp_fwd(const T* x, const T* w1, const T* b1, const T* w2, const T* b2, T* y, const MlpShape& s) {
+  const int64_t tiles_per_batch = (s.N + kMlpTileColumns - 1) / kMlpTileColumns;
+  CRowMap<T> W1(w1, s.H, s.F), W2(w2, s.F, s.H);
+  Eigen::Map<const Vec<T>> B1(b1, s.H), B2(b2, s.F);
+#pragma omp parallel
+  {
+    ColMat<T> hidden(s.H, kMlpTileColumns), out(s.F, kMlpTileColumns);
+#pragma omp for schedule(static)
+    for (int64_t t = 0; t < s.B * tiles_per_batch; ++t) {
+      const int64_t b = t / tiles_per_batch, n0 = (t % tiles_per_batch) * kMlpTileColumns;
+      const int64_t cols = std::min(kMlpTileColumns, s.N - n0);
+      CStridedRows<T> X(x + b * s.F * s.N + n0, s.F, cols, Eigen::OuterStride<>(s.N));
+      StridedRows<T> Y(y + b * s.F * s.N + n0, s.F, cols, Eigen::OuterStride<>(s.N));
+      auto h = hidden.leftCols(cols);
+      auto o = out.leftCols(cols);
+      h.noalias() = W1 * X;
+      h = (h.colwise() + B1).cwiseMax(T(0));
+      o.noalias() = W2 * h;
+      // bias then residual, in the unfused order: (W2 h + b2) + x
+      Y = (o.colwise() + B2) + X;
+    }
+  }
+}
+
+#define WAFFLE_INSTANTIATE(T)                                                                         \
+  template void edge_conv_max_fwd<T>(const T*, const int32_t*, const T*, const T*, const T*, T*, \
+                                     const EdgeConvShape&);                                          \
+  template void channel_mlp_fwd<T>(const T*, const T*, const T*, const T*, const T*, T*, const MlpShape&);
+WAFFLE_INSTANTIATE(float)
+WAFFLE_INSTANTIATE(double)
+#undef WAFFLE_INSTANTIATE
+
+}  // namespace waffle::kernels::cpu

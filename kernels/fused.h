@@ -1,0 +1,48 @@
+// Fused inference blocks of the network (SPEC section 3): each reads its input once and keeps
+// its wide intermediates in cache (CPU) or registers and shared memory (CUDA).
+//
+// edge_conv_max: the embedding's neighbourhood branch without the [B, F, N, K] tensor.
+//   x [B, C, N], nbr [B, N*K] (neighbour k of point n at n*K + k), w1 [F, C], b1 [F], w2 [G, F]:
+//   y[b, g, n] = max_k sum_f w2[g, f] relu(b1[f] + sum_c w1[f, c] (x[b, c, nbr] - x[b, c, n]))
+//   (the max keeps the first of equal values and lets a NaN win, the rule of max_k).
+// channel_mlp: the channel mix's two products with the ReLU and the residual between them.
+//   x [B, F, N], w1 [H, F], b1 [H], w2 [F, H], b2 [F]:  y = x + w2 relu(w1 x + b1) + b2.
+// cpu: tiles of points (edge_conv_max: 32 points x K; channel_mlp: 256 columns) per OpenMP
+//   thread, Eigen products on the tiles, so the intermediates never leave the core's cache.
+// cuda: edge_conv_max is one kernel, a 128 x 128 tiled SGEMM whose right operand (the hidden
+//   ReLU layer) is computed on the fly from the C-channel differences (C <= 8), with the max
+//   over k in its epilogue (K <= 128); strict fp32. channel_mlp is the two cuBLAS products of
+//   kernels/gemm.h with an in-place ReLU and residual add (the products dominate).
+#pragma once
+#include <cstdint>
+
+#include "kernels/common.h"
+
+namespace waffle::kernels {
+
+struct EdgeConvShape {
+  int64_t B = 1, C = 1, N = 1, K = 1, F = 1, G = 1;
+};
+struct MlpShape {
+  int64_t B = 1, F = 1, H = 1, N = 1;
+  bool tf32 = false;  // CUDA only: TF32 tensor cores for the products
+};
+
+namespace cpu {
+template <class T>
+void edge_conv_max_fwd(const T* x, const int32_t* nbr, const T* w1, const T* b1, const T* w2, T* y,
+                       const EdgeConvShape& s);
+template <class T>
+void channel_mlp_fwd(const T* x, const T* w1, const T* b1, const T* w2, const T* b2, T* y, const MlpShape& s);
+}  // namespace cpu
+
+namespace cuda {
+// bad: the bad-index word of kernels/index.h (first out-of-range position of nbr), or null.
+void edge_conv_max_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
+                       float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
+// hidden: scratch of B * H * N floats.
+void channel_mlp_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
+                     float* y, float* hidden, const MlpShape& s, Stream st);
+}  // namespace cuda
+
+}  // namespace waffle::kernels

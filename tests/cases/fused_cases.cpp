@@ -1,0 +1,31 @@
+// Registry cases for the fused inference blocks: edge_conv_max (small odd shapes, K not
+// dividing the CUDA tile, and the embedding's real shape) and channel_mlp.
+#include "tests/cases/model_shapes.h"
+#include "tests/op_registry.h"
+
+namespace waffle::test {
+namespace {
+using V = std::vector<Tensor>;
+
+RegisterCases fused_cases({
+    {"edge_conv_max", "edge_conv_max_small",
+     {normal({2, 5, 9}), index({2, 9 * 3}, 9), normal({6, 5}), normal({6}), normal({4, 6})},
+     [](V& in) { return V{ops::edge_conv_max(in[0], in[1], in[2], in[3], in[4])}; }},
+    {"edge_conv_max", "edge_conv_max_tiles",  // several CUDA tiles in both directions, K = 7
+     {normal({1, 3, 61}), index({1, 61 * 7}, 61), normal({20, 3, 1}), normal({20}), normal({131, 20, 1})},
+     [](V& in) { return V{ops::edge_conv_max(in[0], in[1], in[2], in[3], in[4])}; }},
+    {"edge_conv_max", "edge_conv_max_model",
+     {normal({1, 5, kN}), index({1, kN * kK}, kN), normal({kF, 5}), normal({kF}), normal({kF, kF})},
+     // One sample and a 1e-7 step: a perturbed weight moves 15 M maxima and 240 M ReLU inputs,
+     // and at 1e-6 one of them crosses its kink often enough to spoil the difference.
+     [](V& in) { return V{ops::edge_conv_max(in[0], in[1], in[2], in[3], in[4])}; }, true, 1e-5, 1e-6, 1, 1e-7},
+    {"channel_mlp", "channel_mlp_small",
+     {normal({2, 6, 7}), normal({5, 6}), normal({5}), normal({6, 5, 1}), normal({6})},
+     [](V& in) { return V{ops::channel_mlp(in[0], in[1], in[2], in[3], in[4])}; }},
+    {"channel_mlp", "channel_mlp_model",
+     {normal({1, kF, kN}), normal({kF, kF}), normal({kF}), normal({kF, kF}), normal({kF})},
+     [](V& in) { return V{ops::channel_mlp(in[0], in[1], in[2], in[3], in[4])}; }, true, 1e-5, 1e-6, 3},
+});
+
+}  // namespace
+}  // namespace waffle::test
