@@ -63,6 +63,7 @@ AugmentConfig AugmentConfig::from_yaml(const std::string& text, const std::strin
   c.from_config = bool(aug);
   if (!aug || aug.IsNull()) return c;
   WAFFLE_CHECK(aug.IsMap(), src, ": 'augmentations' must be a mapping (rotation, flip_xy, scale, ...)");
+  bool polarmix_key = false;
   try {
     for (const auto& kv : aug) {  // yaml-cpp keeps the file's key order
       const std::string key = kv.first.as<std::string>();
@@ -91,13 +92,27 @@ AugmentConfig AugmentConfig::from_yaml(const std::string& text, const std::strin
                      " must be in [0, 1)");
         c.ops.push_back(op);
       } else if (key == "instance_cutmix") {
-        c.instance_cutmix = !v.IsNull() && v.as<bool>();
+        c.mix.cutmix = !v.IsNull() && v.as<bool>();
       } else if (key == "polarmix") {
-        c.polarmix = !v.IsNull() && v.as<bool>();
+        polarmix_key = true;
+        c.mix.polarmix = !v.IsNull() && v.as<bool>();
+      } else if (key == "instance_classes") {
+        WAFFLE_CHECK(v.IsSequence() && v.size() >= 1, src, ": augmentations.instance_classes must be a list of "
+                     "training ids, e.g. [1, 2, 4, 5, 6]");
+        c.mix.classes.clear();
+        for (const auto& d : v) {
+          const int cls = d.as<int>();
+          WAFFLE_CHECK(cls >= 0 && cls < 255, src, ": augmentations.instance_classes entry ", cls,
+                       " is not a training id (0..254)");
+          c.mix.classes.push_back(cls);
+        }
       } else {
-        throw Error(str(src, ": augmentations.", key, " unknown (rotation, flip_xy, scale, instance_cutmix)"));
+        throw Error(str(src, ": augmentations.", key, " unknown (rotation, flip_xy, scale, instance_cutmix, "
+                        "polarmix, instance_classes)"));
       }
     }
+    // The authors' instance_cutmix: True means CutMix and PolarMix; `polarmix` overrides.
+    if (c.mix.cutmix && !polarmix_key) c.mix.polarmix = true;
   } catch (const YAML::Exception& e) {
     throw Error(str(src, ": malformed 'augmentations' section (", e.what(), ")"));
   }

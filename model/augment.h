@@ -10,14 +10,20 @@
 //   scale [[4,5,6,7], 0.1]  multiply those columns (x, y, z, radius features) by 1 + U(-0.1, 0.1)
 // Every operation takes its own draws from the generator, so a sample's augmentation is a
 // function of its generator's seed only.
-// Not implemented (TODO): instance CutMix and PolarMix (a config asking for instance_cutmix is
-// accepted with a warning from the trainer).
+// Scene mixing (model/mix.h; SemanticKITTI only), applied by the loader to the raw scan before
+// all of the above:
+//   instance_cutmix: True   instance CutMix and PolarMix, as the authors' flag ("Will apply
+//                           Cutmix *and* Polarmix")
+//   polarmix: False / True  (our extension) drop PolarMix from the above / PolarMix alone
+//   instance_classes: [...] (our extension) the training ids mixed; default the authors'
+//                           [1, 2, 4, 5, 6] (bicycle, motorcycle, other-vehicle, person, bicyclist)
 #pragma once
 #include <cstdint>
 #include <string>
 #include <vector>
 
 #include "engine/random.h"
+#include "model/mix.h"
 
 namespace waffle::model {
 
@@ -30,17 +36,17 @@ struct AugmentOp {
 
 struct AugmentConfig {
   std::vector<AugmentOp> ops;
-  bool empty() const { return ops.empty(); }
+  MixConfig mix;  // off unless the YAML asks for it
+  bool empty() const { return ops.empty() && !mix.any(); }
   // SPEC section 5: rotation [2, 6], flip_xy, scale [4, 5, 6, 7] by 0.1.
   static AugmentConfig recipe();
   // The `augmentations` section of an authors' YAML (none / null: no augmentation);
-  // instance_cutmix and polarmix keys are read into the flags below, not into ops.
+  // instance_cutmix, polarmix and instance_classes are read into `mix`, not into ops.
   static AugmentConfig from_yaml(const std::string& yaml_text, const std::string& source);
-  bool instance_cutmix = false, polarmix = false;
   bool from_config = false;  // the YAML had an `augmentations` key (even if empty)
 };
 
-// xyz [n, 3] rows and features [5, n] channel-major, both modified in place.
+// The ops (not the mixing): xyz [n, 3] rows and features [5, n] channel-major, in place.
 void augment_scan(std::vector<float>& xyz, std::vector<float>& features, int64_t n,
                   const AugmentConfig& cfg, Generator& gen);
 

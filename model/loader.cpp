@@ -32,6 +32,8 @@ uint64_t sample_seed(uint64_t seed, int64_t epoch, int64_t index) {
   return splitmix64(h ^ (uint64_t(index) * 0x8cb92ba72f3d8dd7ull + 1));
 }
 
+uint64_t mix_seed(uint64_t sample_seed) { return splitmix64(sample_seed ^ 0x6d69782d73656564ull); }
+
 std::vector<int64_t> epoch_order(int64_t n, uint64_t seed, int64_t epoch, bool shuffle) {
   std::vector<int64_t> order(static_cast<size_t>(n));
   std::iota(order.begin(), order.end(), 0);
@@ -61,9 +63,13 @@ std::vector<int64_t> crop_nearest_origin(const float* xyz, int64_t n, int64_t ma
 Sample make_sample(const Dataset& ds, int64_t scan_index, const PreprocessConfig& prep, const LoaderOptions& opt,
                    uint64_t seed) {
   LabeledScan raw = ds.load(scan_index);
-  const int64_t n = raw.size();
   Sample out;
   try {
+    if (opt.train && opt.augment.mix.any()) {  // on the raw scan, before everything else
+      Generator mix_gen(mix_seed(seed));
+      mix_scan(raw, ds, opt.bank.get(), opt.augment.mix, mix_gen);
+    }
+    const int64_t n = raw.size();
     if (!opt.train) {
       PreprocessOptions po;
       po.upsample = true;

@@ -4,9 +4,12 @@
 // however the threads are scheduled and wherever a run (re)starts:
 //   the scans of an epoch are permutation(seed, e) cut into batches (drop_last in training);
 //   sample i of the epoch uses a Generator seeded by sample_seed(seed, e, i) for, in order,
-//   the voxel permutation, the crop centre and each augmentation.
-// Training sample: voxels (random point per voxel) -> crop to max_points nearest a random
-// point -> augmentations -> field-of-view crop, cells, kNN (the authors' order). Validation
+//   the voxel permutation, the crop centre and each augmentation; the scene mixing (CutMix,
+//   PolarMix) draws from its own Generator seeded by mix_seed(that seed), so switching it on
+//   leaves the other draws as they were.
+// Training sample: [PolarMix, CutMix on the raw scan] -> voxels (random point per voxel) ->
+// crop to max_points nearest a random point -> augmentations -> field-of-view crop, cells,
+// kNN (the authors' order). Validation
 // sample: the whole scan as at inference (first point per voxel, no crop), plus the
 // up-sampling map and every original point's label.
 // Shapes: ReadyBatch::batch as model::Batch ([B, 5, Nmax] ...); labels [B, Nmax].
@@ -36,6 +39,7 @@ struct LoaderOptions {
                              // first point per voxel, crop to the points nearest the sensor
   int64_t max_points = 20000;  // training crop (0: none)
   AugmentConfig augment;     // training only; empty = none
+  std::shared_ptr<const InstanceBank> bank;  // for augment.mix.cutmix (build_instance_bank)
   uint64_t seed = 0;
 };
 
@@ -51,6 +55,7 @@ struct ReadyBatch {
 };
 
 uint64_t sample_seed(uint64_t seed, int64_t epoch, int64_t index);
+uint64_t mix_seed(uint64_t sample_seed);  // the scene mixing's generator (see above)
 // The scans of epoch `epoch` in order: a seeded permutation, or 0..n-1 when !shuffle.
 std::vector<int64_t> epoch_order(int64_t n, uint64_t seed, int64_t epoch, bool shuffle);
 // One sample as the loader makes it (exposed for tests and for the reference comparison).

@@ -79,12 +79,14 @@ LossParts segmentation_loss(const Tensor& logits, const Tensor& labels, double l
 
 Trainer::Trainer(const ModelConfig& cfg, TrainOptions opt, const Dataset& train, const Dataset* val)
     : cfg_(cfg), opt_(std::move(opt)), train_(train), val_(val) {
+  if (!opt_.mix.empty()) {  // validated and spelled as checkpoints record it
+    MixConfig m;
+    m.set_mode(opt_.mix);
+    opt_.mix = m.mode();
+  }
   prep_ = preprocess_config(cfg_);
   aug_ = AugmentConfig::from_yaml(cfg_.yaml.empty() ? std::string("{}") : cfg_.yaml, "config");
   if (!aug_.from_config) aug_ = AugmentConfig::recipe();  // no section: SPEC 5's recipe
-  if ((aug_.instance_cutmix || aug_.polarmix || cfg_.train.instance_cutmix) && !opt_.quiet)
-    std::fprintf(stderr, "waffle train: warning: instance CutMix / PolarMix are not implemented; "
-                         "training without them\n");
   WAFFLE_CHECK(train_.classes() == cfg_.classes, "train: the dataset has ", train_.classes(),
                " classes but the config's classif.nb_class is ", cfg_.classes);
   batch_size_ = opt_.batch_size > 0 ? opt_.batch_size : cfg_.train.batch_size;
@@ -113,11 +115,52 @@ Trainer::Trainer(const ModelConfig& cfg, TrainOptions opt, const Dataset& train,
   }
   if (opt_.resume) {
     WAFFLE_CHECK(fs::exists(last), "train --resume: no checkpoint ", last, " (start the run without --resume)");
-    load_checkpoint(last);
+    load_checkpoint(last);  // may restore opt_.mix
   } else {
     WAFFLE_CHECK(!fs::exists(last), "train: ", opt_.out_dir, " already holds a run (", last,
                  "); pass --resume to continue it or choose another --out");
   }
+  if (!opt_.mix.empty()) aug_.mix.set_mode(opt_.mix);
+  opt_.mix = aug_.mix.mode();  // what the checkpoints record
+  if (opt_.augment && aug_.mix.any()) prepare_mix();
+}
+
+void Trainer::prepare_mix() {
+  WAFFLE_CHECK(train_.kind() == DatasetKind::SemanticKitti, "train: instance CutMix / PolarMix (the config's "
+               "augmentations.instance_cutmix, or --mix ", aug_.mix.mode(), ") are implemented for SemanticKITTI "
+               "only, as in the authors' code; set instance_cutmix: False or pass --mix none for ",
+               dataset_kind_name(train_.kind()));
+  for (int c : aug_.mix.classes)
+    WAFFLE_CHECK(c < cfg_.classes, "train: augmentations.instance_classes names class ", c, " but the config has ",
+                 cfg_.classes, " classes");
+  if (!aug_.mix.cutmix) return;
+  const auto t0 = Clock::now();
+  const int threads = std::max(1, int(opt_.workers >= 0 ? opt_.workers : cfg_.train.num_workers));
+  if (!opt_.quiet) {
+    std::printf("instance CutMix: cutting the instances of the %lld training scans...\n", (long long)train_.size());
+    std::fflush(stdout);
+  }
+  auto progress = [&](int64_t done) {
+    if (opt_.progress && (done % 200 == 0 || done == train_.size())) {
+      std::fprintf(stderr, "\rinstance bank: %lld/%lld scans", (long long)done, (long long)train_.size());
+      if (done == train_.size()) std::fprintf(stderr, "\n");
+    }
+  };
+  auto bank = std::make_shared<InstanceBank>(build_instance_bank(train_, aug_.mix, threads, progress));
+  if (!opt_.quiet) {
+    std::string per;
+    for (size_t s = 0; s < bank->classes.size(); ++s)
+      per += str(s ? ", " : "", train_.class_name(bank->classes[s]), " ", bank->by_class[s].size());
+    std::printf("instance bank: %lld instances (%s), %.1f MiB, in %.1f s%s\n", (long long)bank->instances(),
+                per.c_str(), bank->total_points() * 16.0 / 1048576.0,
+                std::chrono::duration<double>(Clock::now() - t0).count(),
+                bank->dropped ? str("; ", bank->dropped, " left out to stay within the point budget").c_str() : "");
+    if (bank->instances() == 0)
+      std::fprintf(stderr, "waffle train: warning: no instance of the mixed classes in the training set: CutMix "
+                           "pastes nothing\n");
+    std::fflush(stdout);
+  }
+  bank_ = std::move(bank);
 }
 
 Trainer::~Trainer() {
@@ -132,7 +175,10 @@ LoaderOptions Trainer::loader_options(bool train) const {
   o.shuffle = opt_.shuffle;
   o.random_data = opt_.augment;
   o.max_points = cfg_.train.max_points;
-  if (opt_.augment) o.augment = aug_;
+  if (opt_.augment) {
+    o.augment = aug_;
+    o.bank = bank_;
+  }
   o.seed = opt_.seed;
   return o;
 }

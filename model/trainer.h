@@ -6,6 +6,8 @@
 //   schedule per iteration: lr(i) = base * i / W for i < W (W = warm-up epochs x steps per
 //            epoch), then min + (base - min) * (1 + cos(pi * (i - W) / (T - W))) / 2, T = the
 //            last epoch x steps per epoch: the authors' LambdaLR(WarmupCosine); step i uses lr(i)
+//   mixing   instance CutMix / PolarMix when the config or --mix asks (SemanticKITTI only):
+//            the instance bank is cut from the training set when the trainer starts
 //   model    training mode: BatchNorm batch statistics (running statistics updated), DropPath
 //            with the config's drop (the model's own generator)
 //   validation every N epochs on whole scans (eval mode), predictions up-sampled to every
@@ -65,6 +67,9 @@ struct TrainOptions {
   int64_t val_every = 1;   // epochs; 0: never
   std::string init_weights;
   bool augment = true;     // false: no augmentation, no random voxel point or crop centre
+  // Scene mixing (model/mix.h): "" = the config's augmentations.instance_cutmix (CutMix and
+  // PolarMix) / polarmix; else none, cutmix, polarmix or both. SemanticKITTI only.
+  std::string mix;
   bool shuffle = true;     // false: scans in dataset order every epoch
   bool tf32 = false;       // TF32 tensor cores for matrix products on the GPU
   bool progress = true;    // progress line on stderr
@@ -108,6 +113,7 @@ class Trainer {
 
  private:
   LoaderOptions loader_options(bool train) const;
+  void prepare_mix();  // checks, and the CutMix instance bank
   void write_metrics_row(const std::string& row);
   void write_val_iou(const IoU& iou);
   void open_metrics();
@@ -120,6 +126,7 @@ class Trainer {
   const Dataset* val_;
   PreprocessConfig prep_;
   AugmentConfig aug_;
+  std::shared_ptr<const InstanceBank> bank_;  // CutMix only
   std::unique_ptr<Segmenter> net_;
   std::vector<std::pair<std::string, Tensor*>> params_;
   std::vector<Tensor> m_, v_;

@@ -81,6 +81,7 @@ void Trainer::save_checkpoint(const std::string& path) {
                     {"batch_size", std::to_string(batch_size_)},
                     {"train_scans", std::to_string(train_.size())},
                     {"augment", opt_.augment ? "1" : "0"},
+                    {"mix", opt_.mix},
                     {"shuffle", opt_.shuffle ? "1" : "0"},
                     {"max_epoch", std::to_string(max_epoch_)}};
   io::save_safetensors(path, sd, meta);
@@ -124,6 +125,12 @@ void Trainer::load_checkpoint(const std::string& path) {
   // The data stream and the sampling flags of the run being continued.
   opt_.seed = uint64_t(std::stoull(meta["seed"]));
   opt_.augment = meta["augment"] == "1";
+  if (meta.count("mix")) {  // older checkpoints: the config's
+    if (!opt_.mix.empty() && opt_.mix != meta["mix"] && !opt_.quiet)
+      std::fprintf(stderr, "waffle train: warning: --mix %s ignored: the run being resumed mixes with '%s'\n",
+                   opt_.mix.c_str(), meta["mix"].c_str());
+    opt_.mix = meta["mix"];
+  }
   opt_.shuffle = meta["shuffle"] == "1";
   net_->rng().set_state(meta["rng_model"]);
   last_saved_step_ = state_.step;

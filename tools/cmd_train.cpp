@@ -33,6 +33,8 @@ const char* kUsage =
     "  --init WEIGHTS            start from these weights (.safetensors or .pth) instead of fresh ones\n"
     "  --batch-size B --workers W   override the config's dataloader values\n"
     "  --no-augment              no augmentation, first point per voxel, crop around the sensor\n"
+    "  --mix none|cutmix|polarmix|both   scene mixing, overriding the config's augmentations.instance_cutmix\n"
+    "                            (True = both: instance CutMix and PolarMix; SemanticKITTI only)\n"
     "  --deterministic-order     scans in dataset order every epoch (with --no-augment: a fixed\n"
     "                            data stream, for comparing against the PyTorch reference)\n"
     "  --tf32                    TF32 tensor cores for matrix products on the GPU\n"
@@ -63,7 +65,7 @@ int cmd_train(const Args& args) {
                        {"train-list", true}, {"val-list", true}, {"label-map", true}, {"out", true},
                        {"device", true}, {"epochs", true}, {"max-steps", true}, {"resume", false}, {"seed", true},
                        {"val-every", true}, {"init", true}, {"batch-size", true}, {"workers", true},
-                       {"no-augment", false}, {"deterministic-order", false}, {"tf32", false},
+                       {"no-augment", false}, {"mix", true}, {"deterministic-order", false}, {"tf32", false},
                        {"no-progress", false}, {"help", false}},
                       "train");
   if (a.has("help")) {
@@ -93,6 +95,7 @@ int cmd_train(const Args& args) {
   opt.batch_size = parse_int(a, "batch-size", 0);
   opt.workers = int(parse_int(a, "workers", -1));
   opt.augment = !a.has("no-augment");
+  opt.mix = a.get("mix");
   opt.shuffle = !a.has("deterministic-order");
   opt.tf32 = a.has("tf32");
   opt.progress = !a.has("no-progress");

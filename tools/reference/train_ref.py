@@ -284,9 +284,10 @@ def augment_ops(raw):
             ops.append(("flip", None))
         elif key == "scale":
             ops.append(("scale", (list(v[0]), float(v[1]))))
-        elif key in ("instance_cutmix", "polarmix"):
-            if v:
-                print(f"note: {key} not implemented here (nor in waffle); training without it")
+        elif key in ("instance_cutmix", "polarmix", "instance_classes"):
+            if v and key != "instance_classes":
+                print(f"note: {key} not implemented in this reference (waffle has it, model/mix.h); "
+                      "training without it")
         else:
             raise SystemExit(f"unknown augmentation {key}")
     return ops
