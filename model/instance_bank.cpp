@@ -4,7 +4,8 @@
 // Reading is parallel over scans; the bank does not depend on the threads: instances are
 // admitted by their key (a hash of scan name and raw label value) -- whenever the points held
 // pass the budget, the largest keys are evicted and no larger key is admitted afterwards, which
-// ends with exactly the smallest keys whose points fit -- and laid out by class, scan, value.
+// ends with the smallest keys, in key order, as many as fit -- and laid out by class, scan, value.
+// Shapes: scans [n, 4] rows (x, y, z, intensity), raw labels [n] uint32; instances [m, 4].
 #include <algorithm>
 #include <atomic>
 #include <exception>

@@ -87,8 +87,8 @@ std::vector<CutInstance> cut_instances(const float* points, const uint32_t* raw,
                                        int64_t n, const MixConfig& cfg);
 
 // The bank of a SemanticKITTI training set, read with `threads` threads. Above the point
-// budget, a deterministic subset is kept: the instances with the smallest hash of (scan name,
-// raw value) whose points fit (the same bank whatever the threads or the order of reading).
+// budget, a deterministic subset is kept: in the order of a hash of (scan name, raw value),
+// the first instances whose points fit (the same bank whatever the threads or reading order).
 // `progress` (optional) is called with the number of scans read so far.
 InstanceBank build_instance_bank(const Dataset& ds, const MixConfig& cfg, int threads = 1,
                                  const std::function<void(int64_t)>& progress = nullptr);
