@@ -4,6 +4,9 @@
 // model within float rounding of the unfolded one; CUDA (strict fp32) within 1e-5.
 #include <gtest/gtest.h>
 
+#include <cstdio>
+#include <cstdlib>
+
 #include "engine/autograd.h"
 #include "io/safetensors.h"
 #include "kernels/device.h"
@@ -20,8 +23,8 @@ struct Fixture {
   Tensor logits, logits_folded;
 };
 
-Fixture load_fixture(const std::string& io_case, const std::string& weights_case) {
-  const std::string dir = std::string(WAFFLE_SOURCE_DIR) + "/tests/fixtures/model/";
+Fixture load_fixture(const std::string& io_case, const std::string& weights_case,
+                     std::string dir = std::string(WAFFLE_SOURCE_DIR) + "/tests/fixtures/model/") {
   Fixture f;
   f.cfg = load_model_config(dir + weights_case + ".yaml");
   f.weights = io::load_safetensors(dir + weights_case + ".weights.safetensors").tensors;
@@ -83,6 +86,23 @@ INSTANTIATE_TEST_SUITE_P(Fixtures, ModelReference,
                                            std::make_pair(std::string("wi_l8_f64"), std::string("wi_l8_f64")),
                                            std::make_pair(std::string("wi_l4_f32_ln"), std::string("wi_l4_f32_ln"))),
                          [](const auto& info) { return info.param.first; });
+
+// The full-size model on the whole scan (L48 F256, 58,568 points), once on the GPU machine:
+// the fixture is made there by `make_fixtures.py --large DIR` (PyTorch, strict fp32 on the GPU)
+// and is too large to commit, so the test runs only where WAFFLE_LARGE_FIXTURES names it.
+TEST(ModelReferenceLarge, CudaLogitsMatchPyTorch) {
+  const char* dir = std::getenv("WAFFLE_LARGE_FIXTURES");
+  if (!dir) GTEST_SKIP() << "WAFFLE_LARGE_FIXTURES not set (made on the GPU machine, see make_fixtures.py --large)";
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  Fixture f = load_fixture("war_l48_f256", "war_l48_f256", std::string(dir) + "/");
+  const double unfolded = test::rel_l2(run(f, Device::CUDA, false), f.logits);
+  const double folded = test::rel_l2(run(f, Device::CUDA, true), f.logits_folded);
+  RecordProperty("rel_l2_unfolded", std::to_string(unfolded));
+  RecordProperty("rel_l2_folded", std::to_string(folded));
+  std::printf("L48 F256 whole scan: relative L2 error unfolded %.3g, folded %.3g\n", unfolded, folded);
+  EXPECT_LE(unfolded, 1e-5);
+  EXPECT_LE(folded, 1e-5);
+}
 
 TEST(ModelWeights, MismatchedCheckpointListsEveryProblem) {
   Fixture f = load_fixture("wi_l8_f64", "wi_l8_f64");

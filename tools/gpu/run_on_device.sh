@@ -2,7 +2,10 @@
 # Run ON the GPU machine (through the device tool), after tools/gpu/stage.sh here:
 # prints the machine, runs every CUDA test, every CUDA benchmark, and the PyTorch reference
 # timings in the same session, then a short table. Full logs and JSON go to $OUT.
-#   WAFFLE_BENCH_FILTER (default "cuda") narrows the benchmarks; WAFFLE_SKIP_TORCH=1 skips PyTorch.
+#   WAFFLE_TEST_FILTER (default: every CUDA test; '-*' none), WAFFLE_BENCH_FILTER (default "cuda";
+#   "none" skips), WAFFLE_BENCH_MIN_TIME (0.05 s), WAFFLE_SKIP_SEGMENT=1, WAFFLE_SKIP_TORCH=1,
+#   WAFFLE_TORCH_ARGS, WAFFLE_LARGE=1 (the L48 F256 whole-scan parity check against PyTorch made
+#   here), WAFFLE_TRAIN_STEPS=1 (training step time and peak memory, ours and PyTorch's).
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${OUT:-/tmp/waffle-out}; mkdir -p "$OUT"
@@ -10,13 +13,21 @@ export WAFFLE_SOURCE=$PWD WAFFLE_DATA=$PWD/.devdata LD_LIBRARY_PATH=$PWD/build-g
 echo "== machine"; nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader
 nproc; python3 -c "import torch; print('torch', torch.__version__, torch.version.cuda)" 2>/dev/null
 
+if [ "${WAFFLE_LARGE:-0}" = 1 ]; then
+  echo "== L48 F256 whole scan against PyTorch (strict fp32 on this GPU)"
+  python3 tools/reference/make_fixtures.py --data .devdata --large /tmp/large-fixture 2>&1 | tail -2
+  WAFFLE_LARGE_FIXTURES=/tmp/large-fixture build-gpu/dist/waffle_tests --gtest_filter='ModelReferenceLarge.*' 2>&1 |
+    grep -E "relative L2|OK|FAILED|Failure|Expected|actual" | tee "$OUT/large.log"
+fi
+
 echo "== CUDA tests"
-build-gpu/dist/waffle_tests --gtest_filter="${WAFFLE_TEST_FILTER:-*Cuda*:*CUDA*:*cuda*}" \
+[ "${WAFFLE_TEST_FILTER:-}" = "-*" ] || build-gpu/dist/waffle_tests --gtest_filter="${WAFFLE_TEST_FILTER:-*Cuda*:*CUDA*:*cuda*}" \
   --gtest_output=json:"$OUT/tests.json" > "$OUT/tests.log" 2>&1
 echo "tests exit $?"; grep -E "^\[  (PASSED|FAILED|SKIPPED) |FAILED  \]" "$OUT/tests.log" | tail -40
 
 echo "== CUDA benchmarks"
-build-gpu/dist/waffle_bench --benchmark_filter="${WAFFLE_BENCH_FILTER:-cuda}" --benchmark_min_time=0.3 \
+[ "${WAFFLE_BENCH_FILTER:-}" = none ] || build-gpu/dist/waffle_bench --benchmark_filter="${WAFFLE_BENCH_FILTER:-cuda}" \
+  --benchmark_min_time="${WAFFLE_BENCH_MIN_TIME:-0.05}" \
   --benchmark_out="$OUT/bench.json" --benchmark_out_format=json > "$OUT/bench.log" 2>&1
 echo "bench exit $?"
 
@@ -40,6 +51,21 @@ if [ "${WAFFLE_SKIP_TORCH:-0}" != 1 ] && [ -f tools/reference/bench_ref.py ]; th
     ${WAFFLE_TORCH_ARGS:---scan .devdata/semantickitti/sequences/00/velodyne/000000.bin} \
     --json "$OUT/torch.json" > "$OUT/torch.log" 2>&1
   echo "torch exit $?"; tail -25 "$OUT/torch.log"
+fi
+if [ "${WAFFLE_TRAIN_STEPS:-0}" = 1 ]; then
+  echo "== training step, 20,000-point crops (ours: median of the steps after the first 3)"
+  for m in 48 12; do
+    for b in 1 4; do
+      echo "-- WaffleAndRange L$m F256, batch $b"
+      build-gpu/dist/waffle train --config configs/WaffleAndRange-$m-256__kitti.yaml --data .devdata/semantickitti \
+        --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size $b \
+        --max-steps 12 --out /tmp/train-$m-$b --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
+    done
+  done 2>&1 | tee "$OUT/train_steps.log"
+  PYTHONUNBUFFERED=1 timeout 300 python3 tools/reference/bench_ref.py \
+    --scan .devdata/semantickitti/sequences/00/velodyne/000000.bin --models war48,war12 --train --no-forward \
+    --runs 10 --warmup 3 --label-yaml .devdata/semantic-kitti.yaml --json "$OUT/torch_train.json" > "$OUT/torch_train.log" 2>&1
+  echo "torch train exit $?"; tail -12 "$OUT/torch_train.log"
 fi
 echo "== summary"
 python3 tools/gpu/summarize.py "$OUT/bench.json" | tee "$OUT/summary.txt"

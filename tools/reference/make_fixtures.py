@@ -9,6 +9,7 @@ Writes
   tests/fixtures/model/<case>.weights.safetensors   random weights + non-trivial BN statistics
   tests/fixtures/model/<case>.yaml                  the case's config, authors' format
   tests/fixtures/model/<case>.io.safetensors        inputs and eval-mode logits on a real crop
+--large DIR writes war_l48_f256 (the whole scan, L48 F256) for the one-off check on the GPU.
 Cases: war_l8_f64 (WaffleAndRange L8 F64), wi_l8_f64 (WaffleIron L8 F64), wi_l4_f32_ln
 (WaffleIron L4 F32, LayerNorm), and war_l8_f64_b2 (batch of two crops, weights of war_l8_f64).
 Model work runs on one CPU thread in strict fp32 so the bytes do not depend on the machine's
@@ -274,12 +275,54 @@ def make_batch_case(full, params, cfg, model, outdir):
     return name
 
 
+def make_large(data, outdir, device):
+    """war_l48_f256 on the whole scan 00/000000 (58,568 points), for the one L48 F256 check on
+    the GPU machine (too large to commit): strict fp32 (no TF32). Weights and the BatchNorm
+    calibration pass on the CPU (as for the small cases), logits on `device`."""
+    torch.backends.cudnn.allow_tf32 = False
+    torch.backends.cuda.matmul.allow_tf32 = False
+    name, seed = "war_l48_f256", 505
+    points = pre.load_scan(os.path.join(data, SCAN_00), "kitti_bin")
+    text = case_yaml(name, "waffleandrange", 256, 48, False)
+    cfg = wr.parse_config(text)
+    params = pre.scene_params(config=cfg)
+    full = pre.preprocess(points, params, with_knn=True, with_upsample=False)
+    batch = pre.collate([full])
+    dev = torch.device(device)
+    torch.manual_seed(seed)
+    model = wr.build_model(cfg)
+    randomize(model, to_torch(batch), seed)
+    model = model.to(dev)
+    inputs = tuple(t.to(dev) for t in to_torch(batch))
+    with torch.no_grad():
+        logits = model(*inputs).cpu()
+    folded, err = wr.check_folding(model, inputs)
+    st.write_weights(os.path.join(outdir, f"{name}.weights.safetensors"),
+                     {k: v.cpu() for k, v in model.state_dict().items()}, text)
+    with open(os.path.join(outdir, f"{name}.yaml"), "w") as f:
+        f.write(text)
+    meta_io = {"format": "waffle-io-1", "case": name, "scan": SCAN_00, "points": str(len(full["xyz"])),
+               "fold_max_rel_err": "%.3g" % err, "torch": torch.__version__, "device": device}
+    st.write(os.path.join(outdir, f"{name}.io.safetensors"),
+             io_tensors(batch, logits, folded.cpu(), source_rows([full], len(full["xyz"]))), meta_io)
+    print(f"  {name}: {len(full['xyz'])} points on {device}, |logits| max {float(logits.abs().max()):.3f}, "
+          f"fold rel err {err:.2e}", flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=os.environ.get("WAFFLE_SHARED_DATA", "/work/shared/data"))
     ap.add_argument("--out", default=os.path.join(REPO, "tests", "fixtures"))
     ap.add_argument("--only", choices=["tsv", "model"])
+    ap.add_argument("--large", metavar="DIR", help="only write the L48 F256 whole-scan case to DIR "
+                    "(the GPU machine's check; test: WAFFLE_LARGE_FIXTURES=DIR waffle_tests "
+                    "--gtest_filter=ModelReferenceLarge.*)")
+    ap.add_argument("--device", default="cuda", help="for --large")
     a = ap.parse_args(argv)
+    if a.large:
+        os.makedirs(a.large, exist_ok=True)
+        make_large(a.data, a.large, a.device)
+        return 0
     if a.only in (None, "tsv"):
         os.makedirs(os.path.join(a.out, "preprocess"), exist_ok=True)
         n = make_tsv(a.data, os.path.join(a.out, "preprocess", "reference.tsv"))
