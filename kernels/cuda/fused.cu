@@ -29,7 +29,7 @@ edge_conv_max_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, co
   const int tid = threadIdx.x, tx = tid % 16, ty = tid / 16;
   const int64_t b = blockIdx.z, n0 = (int64_t)blockIdx.x * tile_points, g0 = (int64_t)blockIdx.y * kBM;
   const int64_t N = s.N, K = s.K, C = s.C, F = s.F, G = s.G;
-  const int points = (int)min<int64_t>(tile_points, N - n0);
+  const int points = (int)(N - n0 < tile_points ? N - n0 : (int64_t)tile_points);
   const int cols = points * (int)K;
   const float* xb = x + b * C * N;
   const int32_t* nb = nbr + (b * N + n0) * K;
