@@ -3,6 +3,8 @@
 
 #include <atomic>
 #include <cstdlib>
+#include <map>
+#include <mutex>
 #include <new>
 
 #include "engine/error.h"
@@ -26,12 +28,60 @@ Counter& counter(Device d) {
   return d == Device::CPU ? cpu : cuda;
 }
 
+// Host blocks of 1 MiB and more are recycled: a fresh 60 MB block from the OS costs ~15,000
+// page faults on first touch (~30 ms here), which every op of the network would otherwise pay
+// for its output. Freed blocks wait in exact 1 MiB size classes, at most kHostCacheBytes in all
+// (the oldest class entries go first). The cache is never destroyed: storages may outlive it.
+constexpr size_t kHostCacheMin = size_t(1) << 20, kHostCacheBytes = size_t(1) << 30;
+
+size_t host_class(size_t bytes) {
+  return bytes < kHostCacheMin ? (bytes + 63) / 64 * 64 : (bytes + kHostCacheMin - 1) / kHostCacheMin * kHostCacheMin;
+}
+
+class HostCache {
+ public:
+  static HostCache& get() {
+    static HostCache* c = new HostCache;
+    return *c;
+  }
+  void* take(size_t cls) {
+    std::lock_guard<std::mutex> lock(m_);
+    auto it = free_.find(cls);
+    if (it == free_.end()) return nullptr;
+    void* p = it->second;
+    free_.erase(it);
+    cached_ -= cls;
+    return p;
+  }
+  void give(void* p, size_t cls) {
+    std::lock_guard<std::mutex> lock(m_);
+    while (cached_ + cls > kHostCacheBytes && !free_.empty()) {
+      std::free(free_.begin()->second);
+      cached_ -= free_.begin()->first;
+      free_.erase(free_.begin());
+    }
+    if (cls > kHostCacheBytes) {
+      std::free(p);
+      return;
+    }
+    free_.emplace(cls, p);
+    cached_ += cls;
+  }
+
+ private:
+  std::mutex m_;
+  std::multimap<size_t, void*> free_;
+  size_t cached_ = 0;
+};
+
 }  // namespace
 
 Storage::Storage(size_t bytes, Device device) : bytes_(bytes), device_(device) {
   size_t request = bytes == 0 ? 64 : bytes;
   if (device == Device::CPU) {
-    data_ = std::aligned_alloc(64, (request + 63) / 64 * 64);
+    const size_t cls = host_class(request);
+    data_ = cls >= kHostCacheMin ? HostCache::get().take(cls) : nullptr;
+    if (!data_) data_ = std::aligned_alloc(64, cls);
     if (!data_) throw Error(str("out of host memory allocating ", bytes, " bytes"));
   } else {
     WAFFLE_CUDA_ONLY(data_ = kernels::cuda::malloc_async(request, kernels::cuda::current_stream()));
@@ -41,7 +91,11 @@ Storage::Storage(size_t bytes, Device device) : bytes_(bytes), device_(device) {
 
 Storage::~Storage() {
   if (device_ == Device::CPU) {
-    std::free(data_);
+    const size_t cls = host_class(bytes_ == 0 ? 64 : bytes_);
+    if (cls >= kHostCacheMin)
+      HostCache::get().give(data_, cls);
+    else
+      std::free(data_);
   } else {
 #ifdef WAFFLE_WITH_CUDA
     try {

@@ -1,0 +1,71 @@
+// Pointwise, copy and reduction ops at the model's activation shape [1, 256, 58,568] (60 MB in
+// fp32): every one is bound by memory, so each reports the bytes it must read and write.
+#include "bench/bench_util.h"
+#include "engine/autograd.h"
+#include "engine/ops.h"
+
+namespace waffle::bench {
+namespace {
+
+constexpr int64_t kF = 256, kN = 58568;
+constexpr double kAct = 4.0 * kF * kN;  // bytes of one activation
+
+// fn(x, y) -> result; `bytes`: activations read + written, in units of kAct.
+template <class Fn>
+void run(benchmark::State& state, Device dev, double acts, Fn fn) {
+  if (dev == Device::CUDA && skip_without_cuda(state)) return;
+  NoGradGuard ng;
+  Tensor x = random_tensor({1, kF, kN}, dev, 1), y = random_tensor({1, kF, kN}, dev, 2);
+  Tensor w = random_tensor({kF, 1, 1}, dev, 3);
+  for (auto _ : state) {
+    if (dev == Device::CUDA)
+      cuda_time(state, [&] { benchmark::DoNotOptimize(fn(x, y, w)); });
+    else
+      benchmark::DoNotOptimize(fn(x, y, w));
+  }
+  report(state, acts * kAct);
+}
+
+#define WAFFLE_BENCH_PAIR(name, acts, expr)                                                          \
+  void BM_##name##_cpu(benchmark::State& s) {                                                      \
+    run(s, Device::CPU, acts, [](const Tensor& x, const Tensor& y, const Tensor& w) { return expr; });  \
+  }                                                                                                \
+  void BM_##name##_cuda(benchmark::State& s) {                                                     \
+    run(s, Device::CUDA, acts, [](const Tensor& x, const Tensor& y, const Tensor& w) { return expr; }); \
+  }                                                                                                \
+  BENCHMARK(BM_##name##_cpu)->UseRealTime()->Unit(benchmark::kMicrosecond);                         \
+  BENCHMARK(BM_##name##_cuda)->UseManualTime()->Unit(benchmark::kMicrosecond);
+
+WAFFLE_BENCH_PAIR(relu_fwd, 2, ops::relu(x))
+WAFFLE_BENCH_PAIR(gelu_fwd, 2, ops::gelu(x))
+WAFFLE_BENCH_PAIR(add_fwd, 3, ops::add(x, y))
+WAFFLE_BENCH_PAIR(mul_fwd, 3, ops::mul(x, y))
+WAFFLE_BENCH_PAIR(scale_fwd, 2, ops::scale(x, 0.5))
+WAFFLE_BENCH_PAIR(channel_scale_fwd, 2, ops::channel_scale(x, w))
+WAFFLE_BENCH_PAIR(concat_fwd, 4, ops::concat({x, y}, 1))
+WAFFLE_BENCH_PAIR(transpose_contiguous, 2, x.transpose(1, 2).contiguous())
+WAFFLE_BENCH_PAIR(cast_f16, 1.5, x.to(DType::F16))
+WAFFLE_BENCH_PAIR(sum, 1, ops::sum(x))
+#undef WAFFLE_BENCH_PAIR
+
+// DropPath in training: a per-sample scale (batch 4 of 20,000-point crops, the training shape).
+void run_drop_path(benchmark::State& state, Device dev) {
+  if (dev == Device::CUDA && skip_without_cuda(state)) return;
+  NoGradGuard ng;
+  Tensor x = random_tensor({4, kF, 20000}, dev, 1);
+  Generator g(5);
+  for (auto _ : state) {
+    if (dev == Device::CUDA)
+      cuda_time(state, [&] { benchmark::DoNotOptimize(ops::drop_path(x, 0.2, true, g)); });
+    else
+      benchmark::DoNotOptimize(ops::drop_path(x, 0.2, true, g));
+  }
+  report(state, 2.0 * 4 * kF * 20000 * 4);
+}
+void BM_drop_path_fwd_cpu(benchmark::State& s) { run_drop_path(s, Device::CPU); }
+void BM_drop_path_fwd_cuda(benchmark::State& s) { run_drop_path(s, Device::CUDA); }
+BENCHMARK(BM_drop_path_fwd_cpu)->UseRealTime()->Unit(benchmark::kMicrosecond);
+BENCHMARK(BM_drop_path_fwd_cuda)->UseManualTime()->Unit(benchmark::kMicrosecond);
+
+}  // namespace
+}  // namespace waffle::bench
