@@ -88,6 +88,12 @@ Tensor max_k(const Tensor& x);
 Tensor edge_conv_max(const Tensor& x, const Tensor& nbr, const Tensor& w1, const Tensor& b1, const Tensor& w2);
 // x [B, F, N], w1 [H, F], b1 [H], w2 [F, H], b2 [F] -> x + w2 relu(w1 x + b1) + b2 (the channel mix, folded).
 Tensor channel_mlp(const Tensor& x, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2);
+// The spatial mix (its BatchNorm as a per-channel affine): x [B, C, N], plan over H x W cells,
+// weight [B, N] (not differentiated), scale / shift [C], w1 / w2 [C, 1, 3, 3], b1 / b2 [C] ->
+// x + gather(conv_dw3x3(relu(conv_dw3x3(scatter_add(x * scale + shift, plan, weight), w1, b1)), w2, b2), plan).
+Tensor spatial_mix(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,
+                   const Tensor& shift, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
+                   int64_t H, int64_t W);
 
 // --- softmax and losses (kernels/softmax, kernels/lovasz) ---
 Tensor softmax(const Tensor& x);      // over dim 1

@@ -7,6 +7,13 @@
 //   (the max keeps the first of equal values and lets a NaN win, the rule of max_k).
 // channel_mlp: the channel mix's two products with the ReLU and the residual between them.
 //   x [B, F, N], w1 [H, F], b1 [H], w2 [F, H], b2 [F]:  y = x + w2 relu(w1 x + b1) + b2.
+// spatial_mix: the spatial mix of one layer (BatchNorm folded to a per-channel affine).
+//   x [B, C, N], plan (kernels/index.h) of the cell index idx [B, N] into H x W cells,
+//   weight [B, N], scale / shift [C], w1 / w2 [C, 3, 3], b1 / b2 [C]:
+//   g = scatter_add(x * scale + shift, plan, weight) -> [B, C, H, W]
+//   y = x + gather(dw3x3(relu(dw3x3(g, w1, b1)), w2, b2), idx)      (dw3x3: depth-wise, zero pad 1)
+// cpu: one (b, c) plane at a time per OpenMP thread: scatter, both convolutions, gather and the
+//   residual add happen on planes that stay in L2 (a 250 x 250 plane is 250 KB).
 // cpu: tiles of points (edge_conv_max: 32 points x K; channel_mlp: 256 columns) per OpenMP
 //   thread, Eigen products on the tiles, so the intermediates never leave the core's cache.
 // cuda: edge_conv_max is one kernel, a 128 x 128 tiled SGEMM whose right operand (the hidden
@@ -28,7 +35,16 @@ struct MlpShape {
   bool tf32 = false;  // CUDA only: TF32 tensor cores for the products
 };
 
+struct SpatialMixShape {
+  int64_t B = 1, C = 1, N = 1, H = 1, W = 1;
+};
+struct ScatterPlanView;
+
 namespace cpu {
+template <class T>
+void spatial_mix_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* scale,
+                     const T* shift, const T* w1, const T* b1, const T* w2, const T* b2, T* y,
+                     const SpatialMixShape& s);
 template <class T>
 void edge_conv_max_fwd(const T* x, const int32_t* nbr, const T* w1, const T* b1, const T* w2, T* y,
                        const EdgeConvShape& s);

@@ -49,10 +49,10 @@ PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg) {
     for (int64_t b = 0; b < p.B; ++b)
       for (int64_t n = 0; n < p.N; ++n) {
         int32_t c = cells[(b * P + j) * p.N + n];
-        check_input(c >= 0 && c < ncell, str("cell index ", c, " of point ", n, " (batch ", b, ", projection ",
-                                              j, ", ", projection_name(cfg.projections[j].kind),
-                                              ") is outside its ", cfg.projections[j].grid_h, "x",
-                                              cfg.projections[j].grid_w, " grid"));
+        if (c < 0 || c >= ncell)  // the message is built only for a bad index (it costs per point)
+          check_input(false, str("cell index ", c, " of point ", n, " (batch ", b, ", projection ", j, ", ",
+                                 projection_name(cfg.projections[j].kind), ") is outside its ",
+                                 cfg.projections[j].grid_h, "x", cfg.projections[j].grid_w, " grid"));
         idx[b * p.N + n] = c;
         count[b * ncell + c] += occ[b * p.N + n];
       }
@@ -61,13 +61,15 @@ PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg) {
         weight[b * p.N + n] = occ[b * p.N + n] / (count[b * ncell + idx[b * p.N + n]] + 1e-6f);
     p.cell_idx.push_back(Tensor::from_vector(idx, {p.B, p.N}, dev));
     p.cell_weight.push_back(Tensor::from_vector(weight, {p.B, p.N}, dev));
+    p.plans.push_back(ops::scatter_plan(p.cell_idx.back(), ncell));
   }
   std::vector<int32_t> ni(p.B * p.N * p.K), si(p.B * p.N * p.K);
   for (int64_t b = 0; b < p.B; ++b)
     for (int64_t n = 0; n < p.N; ++n)
       for (int64_t k = 0; k < p.K; ++k) {
         int32_t m = nbr[(b * (p.K + 1) + 1 + k) * p.N + n];
-        check_input(m >= 0 && m < p.N, str("neighbour index ", m, " of point ", n, " is outside [0, ", p.N, ")"));
+        if (m < 0 || m >= p.N)
+          check_input(false, str("neighbour index ", m, " of point ", n, " is outside [0, ", p.N, ")"));
         ni[(b * p.N + n) * p.K + k] = m;
         si[(b * p.N + n) * p.K + k] = static_cast<int32_t>(n);
       }
@@ -193,15 +195,18 @@ SpatialMix::SpatialMix(int64_t f, Projection proj, double drop, bool layer_norm,
   drop_.p = drop;
 }
 
-Tensor SpatialMix::forward(const Tensor& tokens, const Tensor& cell_idx, const Tensor& cell_weight,
+Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, const Tensor& cell_weight,
                            Generator& rng) {
   const int64_t B = tokens.size(0), F = tokens.size(1);
-  // The norm stays unfolded: it feeds a per-cell mean, where empty cells stay 0.
-  Tensor grid = ops::scatter_add(norm_->forward(tokens), cell_idx, cell_weight, proj_.cells());
+  if (folded_ && norm_scale_.defined() && !training())  // the whole mix as one fused op
+    return ops::spatial_mix(tokens, plan, cell_weight, norm_scale_, norm_shift_, dw1_->weight, dw1_->bias,
+                            dw2_->weight, dw2_->bias, proj_.grid_h, proj_.grid_w);
+  // The norm is not folded into a conv: it feeds a per-cell mean, where empty cells stay 0.
+  Tensor grid = ops::scatter_add(norm_->forward(tokens), plan, cell_weight);
   grid = grid.reshape({B, F, proj_.grid_h, proj_.grid_w});
   grid = dw2_->forward(ops::relu(dw1_->forward(grid))).reshape({B, F, proj_.cells()});
   if (!folded_) grid = scale_->forward(grid);  // per channel, so it commutes with the gather
-  return ops::add(tokens, drop_.forward(ops::gather(grid, cell_idx), training(), rng));
+  return ops::add(tokens, drop_.forward(ops::gather(grid, plan), training(), rng));
 }
 
 void SpatialMix::fold() {
@@ -213,7 +218,21 @@ void SpatialMix::fold() {
   }
   set_from(dw2_->weight, w);
   set_from(dw2_->bias, b);
+  if (auto* bn = dynamic_cast<BatchNorm*>(norm_)) {  // LayerNorm is per point: it stays a layer
+    std::vector<double> sc, sh;
+    bn->eval_affine(sc, sh);
+    const Device d = dw2_->weight.device();
+    norm_scale_ = Tensor::from_vector(sc, {F}).to(dw2_->weight.dtype()).to(d);
+    norm_shift_ = Tensor::from_vector(sh, {F}).to(dw2_->weight.dtype()).to(d);
+  }
   folded_ = true;
+}
+
+void SpatialMix::on_to(Device d) {
+  if (norm_scale_.defined()) {
+    norm_scale_ = norm_scale_.to(d);
+    norm_shift_ = norm_shift_.to(d);
+  }
 }
 
 // ---------------------------------------------------------------- Segmenter
@@ -237,7 +256,7 @@ Tensor Segmenter::forward(const NetworkInput& in) {
   auto [tokens, local] = embed_->forward(in.feats, p);
   const size_t P = cfg_.projections.size();
   for (size_t d = 0; d < spatial_.size(); ++d) {
-    tokens = spatial_[d]->forward(tokens, p.cell_idx[d % P], p.cell_weight[d % P], rng_);
+    tokens = spatial_[d]->forward(tokens, p.plans[d % P], p.cell_weight[d % P], rng_);
     tokens = channel_[d]->forward(tokens, rng_);
   }
   if (cfg_.arch == Arch::WaffleAndRange) tokens = ops::add(tokens, local);  // the local-feature skip

@@ -7,6 +7,7 @@
 #include <memory>
 #include <vector>
 
+#include "engine/ops.h"
 #include "engine/random.h"
 #include "layers/layers.h"
 #include "model/config.h"
@@ -22,6 +23,7 @@ struct NetworkInput {
 struct PreparedInput {
   std::vector<Tensor> cell_idx;     // P x [B, N] int32
   std::vector<Tensor> cell_weight;  // P x [B, N] f32
+  std::vector<ops::ScatterPlan> plans;  // P: the cell index sorted by cell, built once per forward
   Tensor nbr_idx;                   // [B, N*K] int32: neighbour k of point n at n*K + k
   Tensor self_idx;                  // [B, N*K] int32: n at n*K + k
   int64_t B = 0, N = 0, K = 0;
@@ -68,8 +70,11 @@ class ChannelMix : public Module {
 class SpatialMix : public Module {
  public:
   SpatialMix(int64_t channels, Projection proj, double drop, bool layer_norm, Generator& init);
-  Tensor forward(const Tensor& tokens, const Tensor& cell_idx, const Tensor& cell_weight, Generator& rng);
+  Tensor forward(const Tensor& tokens, const ops::ScatterPlan& plan, const Tensor& cell_weight, Generator& rng);
   void fold();
+
+ protected:
+  void on_to(Device d) override;
 
  private:
   NormLayer* norm_;
@@ -78,6 +83,7 @@ class SpatialMix : public Module {
   Projection proj_;
   DropPath drop_;
   bool folded_ = false;
+  Tensor norm_scale_, norm_shift_;  // folded BatchNorm as x * scale + shift (BatchNorm models)
 };
 
 class Segmenter : public Module {

@@ -1,5 +1,8 @@
 // Fused inference blocks over kernels/fused: edge_conv_max (the embedding's neighbourhood
-// branch) and channel_mlp (the channel mix). Their forwards never hold the wide intermediates;
+// branch), channel_mlp (the channel mix) and spatial_mix (the spatial mix). On CUDA, channel_mlp
+// and spatial_mix are compositions of the engine's CUDA kernels (cuBLAS products dominate the
+// first; the second's planned scatter, depth-wise convolutions and gather are the ones the
+// unfused ops use). Their forwards never hold the wide intermediates;
 // their backwards recompute the block through the unfused ops (gather, conv1x1, relu, max_k, add)
 // and run those ops' backwards, so training through them costs what the unfused graph costs.
 // (The network trains through the unfused ops anyway: BatchNorm statistics in training need the
@@ -7,6 +10,7 @@
 #include "engine/ops/index_check.h"
 #include "engine/ops/op_util.h"
 #include "kernels/fused.h"
+#include "kernels/index.h"
 
 namespace waffle::ops {
 using namespace waffle::detail;
@@ -79,7 +83,95 @@ struct ChannelMlpBackward : Node {
   void release() override { x = w1 = b1 = w2 = b2 = Tensor(); }
 };
 
+Tensor spatial_mix_unfused(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,
+                           const Tensor& shift, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
+                           int64_t H, int64_t W) {
+  const int64_t B = x.size(0), C = x.size(1);
+  Tensor r = conv1x1(x, scale.reshape({C, 1, 1}), shift, static_cast<int>(C));  // per-channel affine
+  Tensor g = scatter_add(r, plan, weight).reshape({B, C, H, W});
+  g = conv_dw3x3(relu(conv_dw3x3(g, w1, b1)), w2, b2).reshape({B, C, H * W});
+  return add(x, gather(g, plan));
+}
+
+struct SpatialMixBackward : Node {
+  Tensor x, weight, scale, shift, w1, b1, w2, b2;
+  ScatterPlan plan;
+  int64_t H = 0, W = 0;
+  SpatialMixBackward() : Node("spatial_mix") {}
+  std::vector<Tensor> backward(const Tensor& g) override {
+    EnableGradGuard on;
+    Tensor lx = leaf(x, needs_grad(0)), ls = leaf(scale, needs_grad(2)), lt = leaf(shift, needs_grad(3)),
+           lw1 = leaf(w1, needs_grad(4)), lb1 = leaf(b1, needs_grad(5)), lw2 = leaf(w2, needs_grad(6)),
+           lb2 = leaf(b2, needs_grad(7));
+    run_backward(spatial_mix_unfused(lx, plan, weight, ls, lt, lw1, lb1, lw2, lb2, H, W), g);
+    return {lx.grad(), Tensor(), ls.grad(), lt.grad(), lw1.grad(), lb1.grad(), lw2.grad(), lb2.grad()};
+  }
+  void release() override {
+    x = weight = scale = shift = w1 = b1 = w2 = b2 = Tensor();
+    plan = ScatterPlan();
+  }
+};
+
 }  // namespace
+
+Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& weight_in, const Tensor& scale_in,
+                   const Tensor& shift_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
+                   const Tensor& b2_in, int64_t H, int64_t W) {
+  const char* op = "spatial_mix";
+  check_float(op, "x", x_in);
+  WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), ", expected [B, C, N]");
+  kernels::SpatialMixShape s{x_in.size(0), x_in.size(1), x_in.size(2), H, W};
+  const bool plan_ok = plan.defined() && plan.cells == H * W && plan.idx.shape() == Shape{s.B, s.N} &&
+                       plan.idx.device() == x_in.device();
+  WAFFLE_CHECK(plan_ok,
+               op, ": the plan must index x's ", s.B, " x ", s.N, " points into ", H, " x ", W, " cells on ",
+               device_name(x_in.device()), ", got ", plan.defined() ? plan.idx.describe() : "no plan", " with ",
+               plan.cells, " cells");
+  check_defined(op, "weight", weight_in);
+  check_shape(op, "weight", weight_in, {s.B, s.N});
+  for (auto [t, name] : {std::pair{&scale_in, "scale"}, {&shift_in, "shift"}, {&b1_in, "b1"}, {&b2_in, "b2"}}) {
+    check_defined(op, name, *t);
+    check_vector(op, name, *t, s.C);
+  }
+  for (auto [t, name] : {std::pair{&w1_in, "w1"}, {&w2_in, "w2"}}) {
+    check_defined(op, name, *t);
+    check_shape(op, name, *t, {s.C, 1, 3, 3});
+  }
+  for (auto [t, name] : {std::pair{&weight_in, "weight"}, {&scale_in, "scale"}, {&shift_in, "shift"}, {&w1_in, "w1"},
+                         {&b1_in, "b1"}, {&w2_in, "w2"}, {&b2_in, "b2"}})
+    check_same(op, x_in, "x", *t, name);
+  Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), scale = scale_in.contiguous(),
+         shift = shift_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
+         b2 = b2_in.contiguous();
+  Tensor y;
+  if (x.is_cuda()) {
+    NoGradGuard ng;
+    y = spatial_mix_unfused(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W);
+  } else {
+    y = empty_like(x);
+    kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), s.B, s.N, plan.cells};
+    WAFFLE_DISPATCH(op, x, T,
+                    kernels::cpu::spatial_mix_fwd<T>(x.data<T>(), plan.idx.data<int32_t>(), v, weight.data<T>(),
+                                                     scale.data<T>(), shift.data<T>(), w1.data<T>(), b1.data<T>(),
+                                                     w2.data<T>(), b2.data<T>(), y.data<T>(), s),
+                    {});
+  }
+  if (auto n = make_node<SpatialMixBackward>({&x_in, &weight_in, &scale_in, &shift_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
+    n->x = x.detach();
+    n->weight = weight.detach();
+    n->scale = scale.detach();
+    n->shift = shift.detach();
+    n->w1 = w1.detach();
+    n->b1 = b1.detach();
+    n->w2 = w2.detach();
+    n->b2 = b2.detach();
+    n->plan = plan;
+    n->H = H;
+    n->W = W;
+    attach(y, n);
+  }
+  return y;
+}
 
 Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_in, const Tensor& b1_in,
                      const Tensor& w2_in) {

@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "kernels/fused.h"
+#include "kernels/index.h"
 
 namespace waffle::kernels::cpu {
 namespace {
@@ -99,10 +100,69 @@ void channel_mlp_fwd(const T* x, const T* w1, const T* b1, const T* w2, const T*
   }
 }
 
+namespace {
+// out = bias + sum of the 3 x 3 taps over `in`, a plane with a zero border of one cell
+// ((H + 2) x (W + 2)); out has row stride `ostride` and offset `ooff` (to write a bordered plane).
+template <class T>
+void dw3x3_plane(const T* in, const T* w, T bias, T* out, int64_t H, int64_t W, int64_t ostride, int64_t ooff,
+                 bool relu) {
+  const int64_t P = W + 2;
+  for (int64_t i = 0; i < H; ++i) {
+    T* o = out + ooff + i * ostride;
+    const T* r0 = in + i * P;
+    const T* r1 = r0 + P;
+    const T* r2 = r1 + P;
+    for (int64_t j = 0; j < W; ++j) {
+      T acc = bias;
+      acc += w[0] * r0[j] + w[1] * r0[j + 1] + w[2] * r0[j + 2];
+      acc += w[3] * r1[j] + w[4] * r1[j + 1] + w[5] * r1[j + 2];
+      acc += w[6] * r2[j] + w[7] * r2[j + 1] + w[8] * r2[j + 2];
+      o[j] = relu ? std::max(acc, T(0)) : acc;
+    }
+  }
+}
+}  // namespace
+
+template <class T>
+void spatial_mix_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* scale,
+                     const T* shift, const T* w1, const T* b1, const T* w2, const T* b2, T* y,
+                     const SpatialMixShape& s) {
+  const int64_t H = s.H, W = s.W, P = W + 2, cells = H * W;
+#pragma omp parallel
+  {
+    std::vector<T> grid((H + 2) * P, T(0)), hidden((H + 2) * P, T(0)), out(cells);
+#pragma omp for schedule(static)
+    for (int64_t bc = 0; bc < s.B * s.C; ++bc) {
+      const int64_t b = bc / s.C, c = bc % s.C;
+      const T* xr = x + bc * s.N;
+      const T* wb = weight + b * s.N;
+      const int32_t* ob = plan.offsets + b * cells;
+      const double sc = scale[c], sh = shift[c];
+      for (int64_t i = 0; i < H; ++i)  // the per-cell weighted sum, in plan order, in double
+        for (int64_t j = 0; j < W; ++j) {
+          const int64_t cell = i * W + j;
+          double acc = 0;
+          for (int32_t k = ob[cell]; k < ob[cell + 1]; ++k) {
+            const int32_t n = plan.order[k];
+            acc += double(wb[n]) * double(static_cast<T>(double(xr[n]) * sc + sh));
+          }
+          grid[(i + 1) * P + j + 1] = static_cast<T>(acc);
+        }
+      dw3x3_plane(grid.data(), w1 + c * 9, b1[c], hidden.data(), H, W, P, P + 1, true);
+      dw3x3_plane(hidden.data(), w2 + c * 9, b2[c], out.data(), H, W, W, 0, false);
+      const int32_t* ib = idx + b * s.N;
+      T* yr = y + bc * s.N;
+      for (int64_t n = 0; n < s.N; ++n) yr[n] = xr[n] + out[ib[n]];
+    }
+  }
+}
+
 #define WAFFLE_INSTANTIATE(T)                                                                         \
   template void edge_conv_max_fwd<T>(const T*, const int32_t*, const T*, const T*, const T*, T*, \
                                      const EdgeConvShape&);                                          \
-  template void channel_mlp_fwd<T>(const T*, const T*, const T*, const T*, const T*, T*, const MlpShape&);
+  template void channel_mlp_fwd<T>(const T*, const T*, const T*, const T*, const T*, T*, const MlpShape&); \
+  template void spatial_mix_fwd<T>(const T*, const int32_t*, const ScatterPlanView&, const T*, const T*, const T*, \
+                                   const T*, const T*, const T*, const T*, T*, const SpatialMixShape&);
 WAFFLE_INSTANTIATE(float)
 WAFFLE_INSTANTIATE(double)
 #undef WAFFLE_INSTANTIATE

@@ -1,5 +1,6 @@
 // Registry cases for the fused inference blocks: edge_conv_max (small odd shapes, K not
-// dividing the CUDA tile, and the embedding's real shape) and channel_mlp.
+// dividing the CUDA tile, and the embedding's real shape), channel_mlp and spatial_mix (an odd
+// small grid, a batch of two, and the XY plane's real shape).
 #include "tests/cases/model_shapes.h"
 #include "tests/op_registry.h"
 
@@ -25,6 +26,20 @@ RegisterCases fused_cases({
     {"channel_mlp", "channel_mlp_model",
      {normal({1, kF, kN}), normal({kF, kF}), normal({kF}), normal({kF, kF}), normal({kF})},
      [](V& in) { return V{ops::channel_mlp(in[0], in[1], in[2], in[3], in[4])}; }, true, 1e-5, 1e-6, 3},
+    {"spatial_mix", "spatial_mix_small",
+     {normal({2, 4, 11}), index({2, 11}, 15), uniform01({2, 11}, false), normal({4}), normal({4}),
+      normal({4, 1, 3, 3}), normal({4}), normal({4, 1, 3, 3}), normal({4})},
+     [](V& in) {
+       return V{ops::spatial_mix(in[0], ops::scatter_plan(in[1], 15), in[2], in[3], in[4], in[5], in[6], in[7],
+                                 in[8], 3, 5)};
+     }},
+    {"spatial_mix", "spatial_mix_model",
+     {normal({1, kF, kN}), index({1, kN}, kGridXY * kGridXY), uniform01({1, kN}, false), normal({kF}),
+      normal({kF}), normal({kF, 1, 3, 3}), normal({kF}), normal({kF, 1, 3, 3}), normal({kF})},
+     [](V& in) {
+       return V{ops::spatial_mix(in[0], ops::scatter_plan(in[1], kGridXY * kGridXY), in[2], in[3], in[4], in[5],
+                                 in[6], in[7], in[8], kGridXY, kGridXY)};
+     }, true, 1e-5, 1e-6, 3},
 });
 
 }  // namespace

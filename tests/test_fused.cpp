@@ -1,0 +1,86 @@
+// The fused inference ops against the unfused ops they replace, forward values on the CPU (the
+// registry checks their gradients by finite differences and their CUDA paths against the CPU;
+// this pins the CPU forwards themselves). Shapes cross the CPU tile sizes (32 points, 256
+// columns) and use a real-sized hidden width; f32 sums in other orders: 1e-6 relative (L2).
+#include <gtest/gtest.h>
+
+#include "engine/autograd.h"
+#include "engine/ops.h"
+#include "engine/random.h"
+#include "tests/op_registry.h"
+
+namespace waffle {
+namespace {
+
+Tensor rnd(const Shape& s, uint64_t seed) {
+  Generator g(seed);
+  return randn(s, g, DType::F32, Device::CPU);
+}
+
+Tensor random_index(const Shape& s, int64_t range, uint64_t seed) {
+  Generator g(seed);
+  int64_t n = 1;
+  for (auto d : s) n *= d;
+  std::vector<int32_t> v(n);
+  for (auto& i : v) i = static_cast<int32_t>(g.next_u64() % range);
+  return Tensor::from_vector(v, s);
+}
+
+TEST(FusedOps, EdgeConvMaxEqualsTheUnfusedOps) {
+  NoGradGuard ng;
+  const int64_t B = 2, C = 5, N = 203, K = 16, F = 96, G = 80;
+  Tensor x = rnd({B, C, N}, 1), nbr = random_index({B, N * K}, N, 2);
+  Tensor w1 = rnd({F, C}, 3), b1 = rnd({F}, 4), w2 = rnd({G, F}, 5);
+  std::vector<int32_t> self(B * N * K);
+  for (int64_t i = 0; i < B * N * K; ++i) self[i] = static_cast<int32_t>((i / K) % N);
+  Tensor rel = ops::sub(ops::gather(x, nbr), ops::gather(x, Tensor::from_vector(self, {B, N * K}))).reshape({B, C, N, K});
+  Tensor want = ops::max_k(ops::conv1x1(ops::relu(ops::conv1x1(rel, w1, b1)), w2));
+  EXPECT_LE(test::rel_l2(ops::edge_conv_max(x, nbr, w1, b1, w2), want), 1e-6);
+}
+
+TEST(FusedOps, ChannelMlpEqualsTheUnfusedOps) {
+  NoGradGuard ng;
+  const int64_t B = 2, F = 64, H = 48, N = 700;
+  Tensor x = rnd({B, F, N}, 1), w1 = rnd({H, F}, 2), b1 = rnd({H}, 3), w2 = rnd({F, H}, 4), b2 = rnd({F}, 5);
+  Tensor want = ops::add(ops::conv1x1(ops::relu(ops::conv1x1(x, w1, b1)), w2, b2), x);
+  EXPECT_LE(test::rel_l2(ops::channel_mlp(x, w1, b1, w2, b2), want), 1e-6);
+}
+
+TEST(FusedOps, SpatialMixEqualsTheUnfusedOps) {
+  NoGradGuard ng;
+  const int64_t B = 2, C = 12, N = 900, H = 17, W = 23;
+  Tensor x = rnd({B, C, N}, 1), idx = random_index({B, N}, H * W, 2);
+  Generator g(3);
+  Tensor weight = rand_uniform({B, N}, 0.0, 1.0, g);
+  Tensor scale = rnd({C}, 4), shift = rnd({C}, 5), w1 = rnd({C, 1, 3, 3}, 6), b1 = rnd({C}, 7),
+         w2 = rnd({C, 1, 3, 3}, 8), b2 = rnd({C}, 9);
+  ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
+  Tensor r = ops::conv1x1(x, scale.reshape({C, 1, 1}), shift, static_cast<int>(C));
+  Tensor grid = ops::scatter_add(r, idx, weight, H * W).reshape({B, C, H, W});
+  grid = ops::conv_dw3x3(ops::relu(ops::conv_dw3x3(grid, w1, b1)), w2, b2).reshape({B, C, H * W});
+  Tensor want = ops::add(x, ops::gather(grid, idx));
+  EXPECT_LE(test::rel_l2(ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W), want), 1e-6);
+}
+
+TEST(FusedOps, BadInputsGetClearErrors) {
+  NoGradGuard ng;
+  Tensor x = rnd({1, 5, 10}, 1), w1 = rnd({8, 5}, 2), b1 = rnd({8}, 3), w2 = rnd({4, 8}, 4);
+  Tensor bad = random_index({1, 10 * 3}, 10, 5);
+  bad.data<int32_t>()[7] = 10;
+  EXPECT_THROW(
+      {
+        try {
+          ops::edge_conv_max(x, bad, w1, b1, w2);
+        } catch (const Error& e) {
+          EXPECT_NE(std::string(e.what()).find("edge_conv_max: idx[0, 7] = 10 is outside [0, 10)"), std::string::npos)
+              << e.what();
+          throw;
+        }
+      },
+      Error);
+  EXPECT_THROW(ops::edge_conv_max(x, random_index({1, 10 * 3}, 10, 5), w1, b1, rnd({4, 7}, 6)), Error);
+  EXPECT_THROW(ops::channel_mlp(rnd({1, 6, 5}, 1), rnd({4, 6}, 2), rnd({4}, 3), rnd({6, 4}, 4), rnd({5}, 5)), Error);
+}
+
+}  // namespace
+}  // namespace waffle
