@@ -39,8 +39,8 @@ template <class T>
 void edge_conv_max_fwd(const T* x, const int32_t* nbr, const T* w1, const T* b1, const T* w2, T* y,
                        const EdgeConvShape& s) {
   const int64_t tiles_per_batch = (s.N + kEdgeTilePoints - 1) / kEdgeTilePoints;
-  CRowMap<T> W1(w1, s.F, s.C), W2(w2, s.G, s.F);
-  Eigen::Map<const Vec<T>> B1(b1, s.F);
+  CRowMap<T> W2(w2, s.G, s.F);
+  const ColMat<T> w1t = CRowMap<T>(w1, s.F, s.C);  // column c = w1[:, c], contiguous
 #pragma omp parallel
   {
     const int64_t cols_max = kEdgeTilePoints * s.K;
@@ -56,17 +56,25 @@ void edge_conv_max_fwd(const T* x, const int32_t* nbr, const T* w1, const T* b1,
         const int64_t n = n0 + j / s.K, m = nb[j];
         for (int64_t c = 0; c < s.C; ++c) rel(c, j) = xb[c * s.N + m] - xb[c * s.N + n];
       }
-      auto h = hidden.leftCols(cols);
+      // hidden column j = relu(b1 + sum_c w1[:, c] rel[c, j]): C axpys over contiguous columns
+      for (int64_t j = 0; j < cols; ++j) {
+        T* hj = hidden.col(j).data();
+        for (int64_t f = 0; f < s.F; ++f) hj[f] = b1[f];
+        for (int64_t c = 0; c < s.C; ++c) {
+          const T r = rel(c, j);
+          const T* wc = w1t.col(c).data();
+          for (int64_t f = 0; f < s.F; ++f) hj[f] += wc[f] * r;
+        }
+        for (int64_t f = 0; f < s.F; ++f) hj[f] = std::max(hj[f], T(0));
+      }
       auto o = out.leftCols(cols);
-      h.noalias() = W1 * rel.leftCols(cols);
-      h = (h.colwise() + B1).cwiseMax(T(0));
-      o.noalias() = W2 * h;
+      o.noalias() = W2 * hidden.leftCols(cols);
       for (int64_t p = 0; p < pts; ++p) {
         best = o.col(p * s.K);
+        T* bp = best.data();
         for (int64_t k = 1; k < s.K; ++k) {
           const T* v = o.col(p * s.K + k).data();
-          for (int64_t g = 0; g < s.G; ++g)
-            if (beats(v[g], best[g])) best[g] = v[g];
+          for (int64_t g = 0; g < s.G; ++g) bp[g] = beats(v[g], bp[g]) ? v[g] : bp[g];
         }
         T* yb = y + b * s.G * s.N + n0 + p;
         for (int64_t g = 0; g < s.G; ++g) yb[g * s.N] = best[g];
