@@ -87,7 +87,12 @@ Tensor spatial_mix_unfused(const Tensor& x, const ScatterPlan& plan, const Tenso
                            const Tensor& shift, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
                            int64_t H, int64_t W) {
   const int64_t B = x.size(0), C = x.size(1);
-  Tensor r = conv1x1(x, scale.reshape({C, 1, 1}), shift, static_cast<int>(C));  // per-channel affine
+  // The per-channel affine x * scale + shift as an eval-mode batch norm with mean 0 and
+  // variance + eps = (1 - 2^-10) + 2^-10 = 1 exactly (so its inverse deviation is exactly 1):
+  // one pointwise kernel on CUDA, where a grouped 1x1 convolution issues one product per channel.
+  const double eps = 1.0 / 1024;
+  Tensor zeros = Tensor::zeros({C}, x.dtype(), x.device()), var = Tensor::full({C}, 1.0 - eps, x.dtype(), x.device());
+  Tensor r = batch_norm(x, scale, shift, zeros, var, false, 0.1, eps);
   Tensor g = scatter_add(r, plan, weight).reshape({B, C, H, W});
   g = conv_dw3x3(relu(conv_dw3x3(g, w1, b1)), w2, b2).reshape({B, C, H * W});
   return add(x, gather(g, plan));

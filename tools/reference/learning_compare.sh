@@ -35,5 +35,5 @@ PYTHONUNBUFFERED=1 "$PYTHON" tools/reference/train_ref.py recipe --config "$CONF
   --train-seqs "$TRAIN_SEQS" --val-seqs "$VAL_SEQS" --device "$DEVICE" --seed "$SEED" --out "$OUT/ref" \
   "${EPOCHS_ARG[@]}" | tail -3
 t2=$(date +%s.%N)
-echo "== waffle:  final val mIoU $(tail -1 "$OUT/ours/val_iou.csv" | cut -d, -f3) %, $(echo "$t1 - $t0" | bc) s"
-echo "== PyTorch: final val mIoU $(tail -1 "$OUT/ref/metrics.csv" | cut -d, -f4) %, $(echo "$t2 - $t1" | bc) s"
+echo "== waffle:  final val mIoU $(tail -1 "$OUT/ours/val_iou.csv" | cut -d, -f3) %, $(awk "BEGIN{printf \"%.1f\", $t1 - $t0}") s"
+echo "== PyTorch: final val mIoU $(tail -1 "$OUT/ref/metrics.csv" | cut -d, -f4) %, $(awk "BEGIN{printf \"%.1f\", $t2 - $t1}") s"

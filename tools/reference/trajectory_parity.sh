@@ -40,6 +40,6 @@ PYTHONUNBUFFERED=1 "$PYTHON" tools/reference/train_ref.py trajectory --config "$
   --init "$OUT/init.safetensors" --data "$DATA" --seqs "$SEQS" --steps "$STEPS" --device "$DEVICE" \
   --out "$OUT/ref.csv" | tail -3
 t2=$(date +%s.%N)
-echo "== wall clock: waffle $(echo "$t1 - $t0" | bc) s, PyTorch $(echo "$t2 - $t1" | bc) s (incl. pre-processing)"
+echo "== wall clock: waffle $(awk "BEGIN{printf \"%.1f\", $t1 - $t0}") s, PyTorch $(awk "BEGIN{printf \"%.1f\", $t2 - $t1}") s (incl. pre-processing)"
 echo "== compare"
 "$PYTHON" tools/reference/train_ref.py compare "$OUT/ours/metrics.csv" "$OUT/ref.csv" --tol "$TOL"
