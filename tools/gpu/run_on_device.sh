@@ -5,7 +5,8 @@
 #   WAFFLE_TEST_FILTER (default: every CUDA test; '-*' none), WAFFLE_BENCH_FILTER (default "cuda";
 #   "none" skips), WAFFLE_BENCH_MIN_TIME (0.05 s), WAFFLE_SKIP_SEGMENT=1, WAFFLE_SKIP_TORCH=1,
 #   WAFFLE_TORCH_ARGS, WAFFLE_LARGE=1 (the L48 F256 whole-scan parity check against PyTorch made
-#   here), WAFFLE_TRAIN_STEPS=1 (training step time and peak memory, ours and PyTorch's).
+#   here), WAFFLE_TRAIN_STEPS=1 (training step time and peak memory, ours and PyTorch's),
+#   WAFFLE_LEARNING=1 (learning_compare.sh, EPOCHS=...), WAFFLE_TRAJECTORY=1 (trajectory_parity.sh).
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${OUT:-/tmp/waffle-out}; mkdir -p "$OUT"
@@ -66,6 +67,19 @@ if [ "${WAFFLE_TRAIN_STEPS:-0}" = 1 ]; then
     --scan .devdata/semantickitti/sequences/00/velodyne/000000.bin --models war48,war12 --train --no-forward \
     --runs 10 --warmup 3 --label-yaml .devdata/semantic-kitti.yaml --json "$OUT/torch_train.json" > "$OUT/torch_train.log" 2>&1
   echo "torch train exit $?"; tail -12 "$OUT/torch_train.log"
+fi
+if [ "${WAFFLE_LEARNING:-0}" = 1 ]; then  # issue 5: L12 on 00's labelled scans, validated on 07
+  echo "== learning comparison (EPOCHS=${EPOCHS:-config})"
+  OUT=/tmp/waffle-learning bash tools/reference/learning_compare.sh 2>&1 | grep "^==" | tee "$OUT/learning.log"
+  mkdir -p "$OUT/learning" && cp /tmp/waffle-learning/learning/ours/metrics.csv "$OUT/learning/ours_metrics.csv" &&
+    cp /tmp/waffle-learning/learning/ours/val_iou.csv "$OUT/learning/ours_val_iou.csv" &&
+    cp /tmp/waffle-learning/learning/ref/metrics.csv "$OUT/learning/ref_metrics.csv"
+fi
+if [ "${WAFFLE_TRAJECTORY:-0}" = 1 ]; then  # issue 5: 100 AdamW steps against PyTorch
+  echo "== trajectory parity"
+  OUT=/tmp/waffle-traj bash tools/reference/trajectory_parity.sh 2>&1 | grep -vE "^\[" | tail -8 | tee "$OUT/trajectory.log"
+  mkdir -p "$OUT/trajectory" && cp /tmp/waffle-traj/trajectory/ours/metrics.csv "$OUT/trajectory/ours_metrics.csv" &&
+    cp /tmp/waffle-traj/trajectory/ref.csv "$OUT/trajectory/ref.csv"
 fi
 echo "== summary"
 python3 tools/gpu/summarize.py "$OUT/bench.json" | tee "$OUT/summary.txt"
