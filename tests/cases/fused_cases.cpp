@@ -36,9 +36,14 @@ RegisterCases fused_cases({
     {"spatial_mix", "spatial_mix_model",
      {normal({1, kF, kN}), index({1, kN}, kGridXY * kGridXY), uniform01({1, kN}, false), normal({kF}),
       normal({kF}), normal({kF, 1, 3, 3}), normal({kF}), normal({kF, 1, 3, 3}), normal({kF})},
+     // b1 + 6: the ReLU's inputs are computed on each device in its own order, and at this size a
+     // few of them sit within rounding of 0 and flip the ReLU's mask between CPU and CUDA (seen on
+     // the H100: 1e-4 relative in the gradients below the ReLU). Shifted, its inputs stay clear of 0
+     // except in the rare cells that need it; the small case keeps both sides of the ReLU.
      [](V& in) {
+       Tensor b1 = ops::add(in[6], Tensor::full(in[6].shape(), 6.0, in[6].dtype(), in[6].device()));
        return V{ops::spatial_mix(in[0], ops::scatter_plan(in[1], kGridXY * kGridXY), in[2], in[3], in[4], in[5],
-                                 in[6], in[7], in[8], kGridXY, kGridXY)};
+                                 b1, in[7], in[8], kGridXY, kGridXY)};
      }, true, 1e-5, 1e-6, 3},
 });
 
