@@ -17,17 +17,12 @@
 #include "engine/error.h"
 #include "io/label_io.h"
 #include "io/point_cloud.h"
+#include "model/loader.h"
 #include "model/mix.h"
 
 namespace waffle::model {
 namespace {
 
-uint64_t splitmix64(uint64_t x) {
-  x += 0x9e3779b97f4a7c15ull;
-  x = (x ^ (x >> 30)) * 0xbf58476d1ce4e5b9ull;
-  x = (x ^ (x >> 27)) * 0x94d049bb133111ebull;
-  return x ^ (x >> 31);
-}
 
 void check_config(const MixConfig& cfg) {
   WAFFLE_CHECK(!cfg.classes.empty(), "instance bank: no class to cut instances of (augmentations.instance_classes)");

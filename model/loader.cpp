@@ -9,7 +9,6 @@
 #include "engine/error.h"
 
 namespace waffle::model {
-namespace {
 
 uint64_t splitmix64(uint64_t x) {
   x += 0x9e3779b97f4a7c15ull;
@@ -17,8 +16,6 @@ uint64_t splitmix64(uint64_t x) {
   x = (x ^ (x >> 27)) * 0x94d049bb133111ebull;
   return x ^ (x >> 31);
 }
-
-}  // namespace
 
 int64_t ReadyBatch::points() const {
   int64_t n = 0;

@@ -54,6 +54,8 @@ struct ReadyBatch {
   int64_t points() const;        // real (unpadded) points
 };
 
+// A 64-bit mixing function (SplitMix64's finalizer): seeds and hashes derived from it.
+uint64_t splitmix64(uint64_t x);
 uint64_t sample_seed(uint64_t seed, int64_t epoch, int64_t index);
 uint64_t mix_seed(uint64_t sample_seed);  // the scene mixing's generator (see above)
 // The scans of epoch `epoch` in order: a seeded permutation, or 0..n-1 when !shuffle.
