@@ -65,6 +65,35 @@ void BM_channel_mlp_fwd_cpu(benchmark::State& s) { run_mlp(s, Device::CPU, false
 void BM_channel_mlp_fwd_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false); }
 void BM_channel_mlp_fwd_tf32_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, true); }
 
+// One spatial mix on the real cell index of scan 00/000000 is not needed for speed: a random
+// index with the scan's point count and the grid's cell count moves the same bytes.
+void run_spatial(benchmark::State& state, Device dev, int64_t H, int64_t W) {
+  if (dev == Device::CUDA && skip_without_cuda(state)) return;
+  NoGradGuard ng;
+  Generator g(11);
+  std::vector<int32_t> cells(kN);
+  for (auto& c : cells) c = static_cast<int32_t>(g.next_u64() % (H * W));
+  Tensor idx = Tensor::from_vector(cells, {1, kN}, dev);
+  ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
+  Tensor x = random_tensor({1, kF, kN}, dev, 1), weight = rand_uniform({1, kN}, 0.0, 1.0, g).to(dev);
+  Tensor scale = random_tensor({kF}, dev, 2), shift = random_tensor({kF}, dev, 3);
+  Tensor w1 = random_tensor({kF, 1, 3, 3}, dev, 4), b1 = random_tensor({kF}, dev, 5);
+  Tensor w2 = random_tensor({kF, 1, 3, 3}, dev, 6), b2 = random_tensor({kF}, dev, 7);
+  auto run = [&] { return ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W); };
+  for (auto _ : state) {
+    if (dev == Device::CUDA)
+      cuda_time(state, [&] { benchmark::DoNotOptimize(run()); });
+    else
+      benchmark::DoNotOptimize(run());
+  }
+  // the tokens in and out, the point index and weight, the grid written and read by each step
+  report(state, 4.0 * (2 * kF * kN + 2 * kN + 4 * kF * H * W));
+}
+void BM_spatial_mix_fwd_cpu(benchmark::State& s) { run_spatial(s, Device::CPU, s.range(0), s.range(1)); }
+void BM_spatial_mix_fwd_cuda(benchmark::State& s) { run_spatial(s, Device::CUDA, s.range(0), s.range(1)); }
+BENCHMARK(BM_spatial_mix_fwd_cpu)->Args({250, 250})->Args({64, 1024})->Args({250, 12})->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_spatial_mix_fwd_cuda)->Args({250, 250})->Args({64, 1024})->Args({250, 12})->UseManualTime()->Unit(benchmark::kMillisecond);
+
 // Backwards (a recompute through the unfused ops), on the GPU only: on this CPU they take seconds.
 void BM_edge_conv_max_bwd_cuda(benchmark::State& state) {
   if (skip_without_cuda(state)) return;

@@ -111,12 +111,12 @@ void channel_mlp_fwd(const T* x, const T* w1, const T* b1, const T* w2, const T*
 namespace {
 // out = bias + sum of the 3 x 3 taps over `in`, a plane with a zero border of one cell
 // ((H + 2) x (W + 2)); out has row stride `ostride` and offset `ooff` (to write a bordered plane).
-template <class T>
-void dw3x3_plane(const T* in, const T* w, T bias, T* out, int64_t H, int64_t W, int64_t ostride, int64_t ooff,
-                 bool relu) {
+template <bool kRelu, class T>
+void dw3x3_plane(const T* __restrict__ in, const T* __restrict__ w, T bias, T* __restrict__ out, int64_t H,
+                 int64_t W, int64_t ostride, int64_t ooff) {
   const int64_t P = W + 2;
   for (int64_t i = 0; i < H; ++i) {
-    T* o = out + ooff + i * ostride;
+    T* __restrict__ o = out + ooff + i * ostride;
     const T* r0 = in + i * P;
     const T* r1 = r0 + P;
     const T* r2 = r1 + P;
@@ -125,7 +125,7 @@ void dw3x3_plane(const T* in, const T* w, T bias, T* out, int64_t H, int64_t W, 
       acc += w[0] * r0[j] + w[1] * r0[j + 1] + w[2] * r0[j + 2];
       acc += w[3] * r1[j] + w[4] * r1[j + 1] + w[5] * r1[j + 2];
       acc += w[6] * r2[j] + w[7] * r2[j + 1] + w[8] * r2[j + 2];
-      o[j] = relu ? std::max(acc, T(0)) : acc;
+      o[j] = kRelu ? std::max(acc, T(0)) : acc;
     }
   }
 }
@@ -136,28 +136,43 @@ void spatial_mix_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan
                      const T* shift, const T* w1, const T* b1, const T* w2, const T* b2, T* y,
                      const SpatialMixShape& s) {
   const int64_t H = s.H, W = s.W, P = W + 2, cells = H * W;
+  // Per batch, the plan's points with their cell (bordered-plane position) and weight, in plan
+  // order: every channel then walks them without branching on segment ends.
+  std::vector<int32_t> at(s.B * s.N);
+  std::vector<T> wsorted(s.B * s.N);
+  for (int64_t b = 0; b < s.B; ++b)
+    for (int64_t k = 0; k < s.N; ++k) {
+      const int32_t n = plan.order[b * s.N + k], cell = idx[b * s.N + n];
+      at[b * s.N + k] = static_cast<int32_t>((cell / W + 1) * P + cell % W + 1);
+      wsorted[b * s.N + k] = weight[b * s.N + n];
+    }
 #pragma omp parallel
   {
-    std::vector<T> grid((H + 2) * P, T(0)), hidden((H + 2) * P, T(0)), out(cells);
+    std::vector<T> grid((H + 2) * P), hidden((H + 2) * P, T(0)), out(cells);
+    std::vector<double> sums((H + 2) * P);
 #pragma omp for schedule(static)
     for (int64_t bc = 0; bc < s.B * s.C; ++bc) {
       const int64_t b = bc / s.C, c = bc % s.C;
       const T* xr = x + bc * s.N;
-      const T* wb = weight + b * s.N;
-      const int32_t* ob = plan.offsets + b * cells;
+      const int32_t* order = plan.order + b * s.N;
+      const int32_t* ab = at.data() + b * s.N;
+      const T* wb = wsorted.data() + b * s.N;
       const double sc = scale[c], sh = shift[c];
-      for (int64_t i = 0; i < H; ++i)  // the per-cell weighted sum, in plan order, in double
-        for (int64_t j = 0; j < W; ++j) {
-          const int64_t cell = i * W + j;
-          double acc = 0;
-          for (int32_t k = ob[cell]; k < ob[cell + 1]; ++k) {
-            const int32_t n = plan.order[k];
-            acc += double(wb[n]) * double(static_cast<T>(double(xr[n]) * sc + sh));
-          }
-          grid[(i + 1) * P + j + 1] = static_cast<T>(acc);
-        }
-      dw3x3_plane(grid.data(), w1 + c * 9, b1[c], hidden.data(), H, W, P, P + 1, true);
-      dw3x3_plane(hidden.data(), w2 + c * 9, b2[c], out.data(), H, W, W, 0, false);
+      // The per-cell weighted sum in plan order, in double: a running sum that restarts where
+      // the cell changes, stored at every point, so each cell keeps its full segment's sum.
+      std::fill(sums.begin(), sums.end(), 0.0);
+      double acc = 0;
+      int32_t prev = -1;
+      for (int64_t k = 0; k < s.N; ++k) {
+        const int32_t a = ab[k];
+        acc = a == prev ? acc : 0.0;
+        acc += double(wb[k]) * double(static_cast<T>(double(xr[order[k]]) * sc + sh));
+        sums[a] = acc;
+        prev = a;
+      }
+      for (size_t i = 0; i < grid.size(); ++i) grid[i] = static_cast<T>(sums[i]);
+      dw3x3_plane<true>(grid.data(), w1 + c * 9, b1[c], hidden.data(), H, W, P, P + 1);
+      dw3x3_plane<false>(hidden.data(), w2 + c * 9, b2[c], out.data(), H, W, W, 0);
       const int32_t* ib = idx + b * s.N;
       T* yr = y + bc * s.N;
       for (int64_t n = 0; n < s.N; ++n) yr[n] = xr[n] + out[ib[n]];
