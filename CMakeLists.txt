@@ -185,7 +185,7 @@ if(WAFFLE_BUILD_LIBRARY AND TARGET waffle_model AND TARGET waffle_io)
   # targets put include/waffle on the path, so a user writes #include "model/pipeline.h"
   # (as in-tree) and #include <waffle.h>.
   set(WAFFLE_INSTALL_INCLUDE ${CMAKE_INSTALL_INCLUDEDIR}/waffle)
-  foreach(h model/pipeline.h model/config.h engine/dtype.h engine/state_dict.h engine/tensor.h
+  foreach(h model/pipeline.h model/block_times.h model/config.h engine/dtype.h engine/state_dict.h engine/tensor.h
             engine/error.h)
     get_filename_component(dir ${h} DIRECTORY)
     install(FILES ${h} DESTINATION ${WAFFLE_INSTALL_INCLUDE}/${dir})

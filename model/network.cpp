@@ -1,8 +1,11 @@
 // The network's modules and forward passes (see model/network.h), and inference folding.
 #include "model/network.h"
 
+#include <chrono>
+
 #include "engine/autograd.h"
 #include "engine/ops.h"
+#include "kernels/device.h"
 
 namespace waffle {
 namespace {
@@ -251,16 +254,36 @@ Segmenter::Segmenter(const ModelConfig& cfg, uint64_t seed) : cfg_(cfg), rng_(se
   classif_ = &child("classif", std::make_unique<Conv1x1>(cfg.channels, cfg.classes, true, 1, init));
 }
 
-Tensor Segmenter::forward(const NetworkInput& in) {
-  PreparedInput p = prepare_input(in, cfg_);
-  auto [tokens, local] = embed_->forward(in.feats, p);
+namespace {
+// Milliseconds since `since`, after the device finished its queued work.
+double block_ms(std::chrono::steady_clock::time_point& since, Device d) {
+  if (d == Device::CUDA) WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));
+  const auto now = std::chrono::steady_clock::now();
+  const double ms = std::chrono::duration<double, std::milli>(now - since).count();
+  since = now;
+  return ms;
+}
+}  // namespace
+
+Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
+  auto t = std::chrono::steady_clock::now();
+  const Device dev = in.feats.defined() ? in.feats.device() : Device::CPU;
   const size_t P = cfg_.projections.size();
+  if (times) *times = BlockTimes{0, 0, std::vector<double>(P, 0.0), 0, 0};
+  PreparedInput p = prepare_input(in, cfg_);
+  if (times) times->prepare = block_ms(t, dev);
+  auto [tokens, local] = embed_->forward(in.feats, p);
+  if (times) times->embedding = block_ms(t, dev);
   for (size_t d = 0; d < spatial_.size(); ++d) {
     tokens = spatial_[d]->forward(tokens, p.plans[d % P], p.cell_weight[d % P], rng_);
+    if (times) times->spatial_mix[d % P] += block_ms(t, dev);
     tokens = channel_[d]->forward(tokens, rng_);
+    if (times) times->channel_mix += block_ms(t, dev);
   }
   if (cfg_.arch == Arch::WaffleAndRange) tokens = ops::add(tokens, local);  // the local-feature skip
-  return classif_->forward(tokens);
+  Tensor logits = classif_->forward(tokens);
+  if (times) times->head = block_ms(t, dev);
+  return logits;
 }
 
 void Segmenter::fold() {

@@ -10,6 +10,7 @@
 #include "engine/ops.h"
 #include "engine/random.h"
 #include "layers/layers.h"
+#include "model/block_times.h"
 #include "model/config.h"
 
 namespace waffle {
@@ -89,7 +90,8 @@ class SpatialMix : public Module {
 class Segmenter : public Module {
  public:
   explicit Segmenter(const ModelConfig& cfg, uint64_t seed = 0);
-  Tensor forward(const NetworkInput& in);
+  // times: when given, filled with the time of each block (the device is synchronized between blocks).
+  Tensor forward(const NetworkInput& in, BlockTimes* times = nullptr);
   // Inference folding ("compress"): BatchNorms feeding linear layers and every LayerScale are
   // folded into the convolutions (in double, rounded once). Eval only; not reversible.
   void fold();

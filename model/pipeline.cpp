@@ -119,7 +119,7 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
     in.cells = Tensor::from_vector(scan.cells, {1, static_cast<int64_t>(cfg_.projections.size()), N}, device_);
     in.occupied = Tensor::full({1, N}, 1.0, DType::F32, device_);
     in.neighbors = Tensor::from_vector(scan.neighbors, {1, cfg_.neighbors + 1, N}, device_);
-    logits = net_->forward(in).to_vector<float>();  // [1, C, N]
+    logits = net_->forward(in, opt.profile ? &r.blocks : nullptr).to_vector<float>();  // [1, C, N]
   }
   r.times.network = ms_since(t1);
 

@@ -14,6 +14,7 @@
 
 #include "engine/dtype.h"
 #include "engine/state_dict.h"
+#include "model/block_times.h"
 #include "model/config.h"
 
 namespace waffle {
@@ -29,6 +30,7 @@ struct StageTimes {  // milliseconds
 
 struct SegmentOptions {
   bool probabilities = false;  // also return per-class probabilities for every point
+  bool profile = false;        // fill SegmentResult::blocks (synchronizes the GPU between blocks)
 };
 
 struct SegmentResult {
@@ -36,6 +38,7 @@ struct SegmentResult {
   std::vector<float> probabilities;  // [n, classes] when asked
   int64_t kept_points = 0;           // points the network saw (after voxels and crop)
   StageTimes times;
+  BlockTimes blocks;                 // the network's time per block, when SegmentOptions::profile
 };
 
 enum class Precision { Strict, TF32 };

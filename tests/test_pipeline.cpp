@@ -54,6 +54,28 @@ TEST(Pipeline, ConcurrentCallsGiveTheSameLabels) {
   for (auto& r : results) EXPECT_EQ(r.labels, alone.labels);
 }
 
+TEST(Pipeline, ProfileAccountsForTheNetworkWithoutChangingIt) {
+  const Pipeline p = small_pipeline();
+  io::PointCloud cloud = io::read_point_cloud(std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/07/velodyne/000964.bin");
+  SegmentOptions opt;
+  opt.profile = true;
+  const SegmentResult plain = p.segment(cloud.data.data(), cloud.size());
+  const SegmentResult r = p.segment(cloud.data.data(), cloud.size(), opt);
+  EXPECT_EQ(r.labels, plain.labels);
+  ASSERT_EQ(r.blocks.spatial_mix.size(), p.config().projections.size());
+  double sum = r.blocks.prepare + r.blocks.embedding + r.blocks.channel_mix + r.blocks.head;
+  for (double v : r.blocks.spatial_mix) {
+    EXPECT_GT(v, 0.0);
+    sum += v;
+  }
+  for (double v : {r.blocks.prepare, r.blocks.embedding, r.blocks.channel_mix, r.blocks.head}) EXPECT_GT(v, 0.0);
+  // The blocks are consecutive slices of the network's time (its tensor uploads and logits
+  // download are outside them), so they add up to no more than it.
+  EXPECT_LE(sum, r.times.network);
+  EXPECT_GT(sum, 0.5 * r.times.network);
+  EXPECT_EQ(plain.blocks.spatial_mix.size(), 0u);  // not asked, not filled
+}
+
 TEST(Pipeline, BadScansGetClearErrors) {
   const Pipeline p = small_pipeline();
   std::vector<float> pts{1, 2, 3, 0, NAN, 0, 0, 0};

@@ -32,6 +32,8 @@ const char* kUsage =
     "  --png IMAGE        bird's-eye view and range image coloured by class (one scan only)\n"
     "  --label-map YAML   semantic-kitti.yaml (default: configs/semantic-kitti.yaml)\n"
     "  --format F         force the point format (kitti_bin, nuscenes_bin, pcd, ply, npy)\n"
+    "  --profile          also print the network's time per block (mean over the scans; the GPU\n"
+    "                     is synchronized between blocks)\n"
     "Writes one uint32 per input point in SemanticKITTI raw ids (learning_map_inv); nuScenes\n"
     "models write uint8 challenge ids 1..16.\n";
 
@@ -51,7 +53,7 @@ double percentile(std::vector<double> v, double q) {
 int cmd_segment(const Args& args) {
   auto a = parse_args(args, {{"weights", true}, {"config", true}, {"input", true}, {"output", true},
                              {"device", true}, {"png", true}, {"label-map", true}, {"format", true},
-                             {"precision", true}, {"help", false}},
+                             {"precision", true}, {"profile", false}, {"help", false}},
                       "segment");
   if (a.has("help")) {
     std::fputs(kUsage, stdout);
@@ -102,11 +104,21 @@ int cmd_segment(const Args& args) {
   for (int c = 0; c < cfg.classes; ++c)
     palette.push_back(c < map.num_classes() ? map.class_rgb(c) : std::array<uint8_t, 3>{200, 200, 200});
   std::vector<double> t_pre, t_net, t_up, t_total;
+  SegmentOptions sopt;
+  sopt.profile = a.has("profile");
+  BlockTimes block_sum{0, 0, std::vector<double>(cfg.projections.size(), 0.0), 0, 0};
   ProgressBar bar(jobs.size(), "scans");
   for (size_t j = 0; j < jobs.size(); ++j) {
     const auto& [src, dst] = jobs[j];
     io::PointCloud cloud = io::read_point_cloud(src.string(), ro);
-    SegmentResult r = pipe.segment(cloud.data.data(), cloud.size());
+    SegmentResult r = pipe.segment(cloud.data.data(), cloud.size(), sopt);
+    if (sopt.profile) {
+      block_sum.prepare += r.blocks.prepare;
+      block_sum.embedding += r.blocks.embedding;
+      for (size_t i = 0; i < block_sum.spatial_mix.size(); ++i) block_sum.spatial_mix[i] += r.blocks.spatial_mix[i];
+      block_sum.channel_mix += r.blocks.channel_mix;
+      block_sum.head += r.blocks.head;
+    }
     write_predictions(dst.string(), r.labels, static_cast<int>(cfg.classes), &map);
     if (a.has("png")) render_segmentation_png(a.get("png"), cloud.data.data(), cloud.size(), r.labels, cfg, palette);
     t_pre.push_back(r.times.preprocess);
@@ -128,6 +140,20 @@ int cmd_segment(const Args& args) {
       std::fprintf(stderr, "  %-24s %8.1f %8.1f %8.1f\n", name, percentile(*v, 0.5), percentile(*v, 0.95),
                    percentile(*v, 1.0));
     std::fprintf(stderr, "a 10 Hz sensor needs p95 total under 100 ms\n");
+  }
+  if (sopt.profile) {
+    const double k = 1.0 / static_cast<double>(jobs.size());
+    std::fprintf(stderr, "network per block (ms, mean over %zu scan(s))\n", jobs.size());
+    std::fprintf(stderr, "  %-34s %8.1f\n", "prepare (cells, plans, neighbours)", block_sum.prepare * k);
+    std::fprintf(stderr, "  %-34s %8.1f\n", "embedding", block_sum.embedding * k);
+    for (size_t i = 0; i < cfg.projections.size(); ++i) {
+      const auto& pr = cfg.projections[i];
+      const std::string name = std::string("spatial mixes, ") + projection_name(pr.kind) + " " +
+                               std::to_string(pr.grid_h) + "x" + std::to_string(pr.grid_w);
+      std::fprintf(stderr, "  %-34s %8.1f\n", name.c_str(), block_sum.spatial_mix[i] * k);
+    }
+    std::fprintf(stderr, "  %-34s %8.1f\n", "channel mixes", block_sum.channel_mix * k);
+    std::fprintf(stderr, "  %-34s %8.1f\n", "head", block_sum.head * k);
   }
   return 0;
 }
