@@ -41,8 +41,11 @@ if [ "${WAFFLE_SKIP_SEGMENT:-0}" != 1 ] && [ -x build-gpu/dist/waffle ]; then
     for prec in strict tf32; do
       echo "-- WaffleAndRange L$m F256, cuda, $prec"
       build-gpu/dist/waffle segment --weights $w --input $seg --output /tmp/pred$m --device cuda \
-        --precision $prec --label-map .devdata/semantic-kitti.yaml --profile 2>&1 | grep -vE '^\[' | tail -16
+        --precision $prec --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -vE '^\[' | tail -7
     done
+    echo "-- WaffleAndRange L$m F256, cuda, strict, time per block (synchronized, so a little slower)"
+    build-gpu/dist/waffle segment --weights $w --input $seg --output /tmp/pred$m --device cuda \
+      --label-map .devdata/semantic-kitti.yaml --profile 2>&1 | grep -A9 "per block"
   done 2>&1 | tee "$OUT/segment.log"
 fi
 
