@@ -30,8 +30,10 @@ Counter& counter(Device d) {
 
 // Host blocks of 1 MiB and more are recycled: a fresh 60 MB block from the OS costs ~15,000
 // page faults on first touch (~30 ms here), which every op of the network would otherwise pay
-// for its output. Freed blocks wait in exact 1 MiB size classes, at most kHostCacheBytes in all
-// (the oldest class entries go first). The cache is never destroyed: storages may outlive it.
+// for its output. Freed blocks wait in 1 MiB size classes, at most kHostCacheBytes in all (the
+// smallest go first when it is full); a request takes the smallest waiting block of its class
+// or up to 25 % larger, so scans of different sizes (N changes every scan) reuse each other's
+// blocks. The cache is never destroyed: storages may outlive it.
 constexpr size_t kHostCacheMin = size_t(1) << 20, kHostCacheBytes = size_t(1) << 30;
 
 size_t host_class(size_t bytes) {
@@ -44,13 +46,19 @@ class HostCache {
     static HostCache* c = new HostCache;
     return *c;
   }
-  void* take(size_t cls) {
+  // A waiting block of at least `cls` bytes and at most 25 % more, and its size; null if none.
+  void* take(size_t cls, size_t* got) {
     std::lock_guard<std::mutex> lock(m_);
-    auto it = free_.find(cls);
-    if (it == free_.end()) return nullptr;
+    auto it = free_.lower_bound(cls);
+    if (it == free_.end() || it->first > cls + cls / 4) {
+      ++stats_.fresh;
+      return nullptr;
+    }
     void* p = it->second;
+    *got = it->first;
+    cached_ -= it->first;
     free_.erase(it);
-    cached_ -= cls;
+    ++stats_.recycled;
     return p;
   }
   void give(void* p, size_t cls) {
@@ -67,11 +75,16 @@ class HostCache {
     free_.emplace(cls, p);
     cached_ += cls;
   }
+  HostBlockStats stats() {
+    std::lock_guard<std::mutex> lock(m_);
+    return stats_;
+  }
 
  private:
   std::mutex m_;
   std::multimap<size_t, void*> free_;
   size_t cached_ = 0;
+  HostBlockStats stats_;
 };
 
 }  // namespace
@@ -80,7 +93,8 @@ Storage::Storage(size_t bytes, Device device) : bytes_(bytes), device_(device) {
   size_t request = bytes == 0 ? 64 : bytes;
   if (device == Device::CPU) {
     const size_t cls = host_class(request);
-    data_ = cls >= kHostCacheMin ? HostCache::get().take(cls) : nullptr;
+    block_bytes_ = cls;
+    data_ = cls >= kHostCacheMin ? HostCache::get().take(cls, &block_bytes_) : nullptr;
     if (!data_) data_ = std::aligned_alloc(64, cls);
     if (!data_) throw Error(str("out of host memory allocating ", bytes, " bytes"));
   } else {
@@ -91,9 +105,8 @@ Storage::Storage(size_t bytes, Device device) : bytes_(bytes), device_(device) {
 
 Storage::~Storage() {
   if (device_ == Device::CPU) {
-    const size_t cls = host_class(bytes_ == 0 ? 64 : bytes_);
-    if (cls >= kHostCacheMin)
-      HostCache::get().give(data_, cls);
+    if (block_bytes_ >= kHostCacheMin)
+      HostCache::get().give(data_, block_bytes_);
     else
       std::free(data_);
   } else {
@@ -110,6 +123,7 @@ Storage::~Storage() {
 MemoryStats memory_stats(Device d) {
   return {counter(d).current.load(), counter(d).peak.load()};
 }
+HostBlockStats host_block_stats() { return HostCache::get().stats(); }
 void reset_peak_memory(Device d) { counter(d).peak.store(counter(d).current.load()); }
 
 }  // namespace waffle

@@ -3,6 +3,8 @@
 // crop, cells, kNN), the network and the up-sampling to every original point.
 // Thread safety: one Pipeline may serve several threads at once, each call with its own
 // working memory; the network's weights are only read. (Tested in tests/test_pipeline.cpp.)
+// Memory: after the first scan, later scans take their working memory from caches (host blocks
+// recycled by size, the CUDA stream-ordered pool), not from the OS (tested, host side).
 //
 //   auto p = waffle::Pipeline::load("model.safetensors", "", waffle::Device::CUDA);
 //   waffle::SegmentResult r = p.segment(points, n);   // points: n rows of x, y, z, intensity

@@ -6,6 +6,7 @@
 #include <cmath>
 #include <thread>
 
+#include "engine/storage.h"
 #include "io/point_cloud.h"
 #include "io/safetensors.h"
 #include "model/pipeline.h"
@@ -74,6 +75,21 @@ TEST(Pipeline, ProfileAccountsForTheNetworkWithoutChangingIt) {
   EXPECT_LE(sum, r.times.network);
   EXPECT_GT(sum, 0.5 * r.times.network);
   EXPECT_EQ(plain.blocks.spatial_mix.size(), 0u);  // not asked, not filled
+}
+
+// Steady state: a model that has segmented one scan segments the next (a different scan, with
+// 3 % fewer points) with no host block of 1 MiB or more taken from the OS.
+TEST(Pipeline, LaterScansReuseTheWorkingMemory) {
+  const Pipeline p = small_pipeline();
+  const std::string seq = std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/00/velodyne/";
+  io::PointCloud first = io::read_point_cloud(seq + "000000.bin"), next = io::read_point_cloud(seq + "000005.bin");
+  const SegmentResult a = p.segment(first.data.data(), first.size());
+  const HostBlockStats before = host_block_stats();
+  const SegmentResult b = p.segment(next.data.data(), next.size());
+  const HostBlockStats after = host_block_stats();
+  ASSERT_LT(b.kept_points, a.kept_points);
+  EXPECT_EQ(after.fresh - before.fresh, 0) << "the second scan took new blocks from the OS";
+  EXPECT_GT(after.recycled - before.recycled, 0);
 }
 
 TEST(Pipeline, BadScansGetClearErrors) {
