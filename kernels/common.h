@@ -4,6 +4,13 @@
 #pragma once
 #include <cstdint>
 
+// Functions shared by host and device code (headers compiled by both g++ and nvcc).
+#if defined(__CUDACC__)
+#define WAFFLE_HD __host__ __device__
+#else
+#define WAFFLE_HD
+#endif
+
 namespace waffle::kernels {
 using Stream = void*;
 }  // namespace waffle::kernels

@@ -11,11 +11,7 @@
 #include <cmath>
 #include <cstdint>
 
-#if defined(__CUDACC__)
-#define WAFFLE_HD __host__ __device__
-#else
-#define WAFFLE_HD
-#endif
+#include "kernels/common.h"
 
 namespace waffle::kernels::knn_grid {
 

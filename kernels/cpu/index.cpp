@@ -1,6 +1,7 @@
 // CPU indexing kernels (see kernels/index.h): the reference. OpenMP over (b, c) rows, sums in
 // double, scatter plan by a stable counting sort per batch.
 #include "kernels/index.h"
+#include "kernels/max_rule.h"
 
 #include <cmath>
 #include <vector>
@@ -78,8 +79,7 @@ template <class T> void max_k_fwd(const T* x, T* y, int32_t* arg, MaxKShape sh) 
     int32_t a = 0;
     for (int64_t k = 1; k < sh.K; ++k) {
       const T v = xr[k];
-      // Strictly greater keeps the first of equal values; a NaN is taken once and kept.
-      if (v > best || (std::isnan(v) && !std::isnan(best))) {
+      if (max_beats(v, best)) {
         best = v;
         a = static_cast<int32_t>(k);
       }

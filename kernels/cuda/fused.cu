@@ -10,13 +10,13 @@
 #include "kernels/fused.h"
 #include "kernels/gemm.h"
 #include "kernels/index.h"
+#include "kernels/max_rule.h"
 
 namespace waffle::kernels::cuda {
 namespace {
 
 constexpr int kBM = 128, kBN = 128, kBK = 8, kThreads = 256, kMaxC = 8, kStage = 32;
 
-__device__ __forceinline__ bool beats(float v, float best) { return v > best || (isnan(v) && !isnan(best)); }
 
 __global__ void __launch_bounds__(kThreads)
 edge_conv_max_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, const float* __restrict__ w1,
@@ -104,7 +104,7 @@ edge_conv_max_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, co
       float best = Ys[lr][p * K];
       for (int k = 1; k < K; ++k) {
         const float v = Ys[lr][p * K + k];
-        if (beats(v, best)) best = v;
+        if (max_beats(v, best)) best = v;
       }
       y[(b * G + g) * N + n0 + p] = best;
     }

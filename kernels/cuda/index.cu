@@ -9,6 +9,7 @@
 #include "kernels/cuda/reduce_util.cuh"
 #include "kernels/device.h"
 #include "kernels/index.h"
+#include "kernels/max_rule.h"
 
 namespace waffle::kernels::cuda {
 namespace {
@@ -121,7 +122,7 @@ __global__ void scatter_add_fwd_k(const float* __restrict__ x, ScatterPlanView p
 
 // ---- max over K ----
 __device__ inline void take_max(float v, int32_t k, float& best, int32_t& a) {
-  if (v > best || (isnan(v) && !isnan(best))) {  // first of equals; a NaN is taken and kept
+  if (max_beats(v, best)) {
     best = v;
     a = k;
   }
