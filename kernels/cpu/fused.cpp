@@ -1,38 +1,24 @@
 // CPU fused blocks (see kernels/fused.h): OpenMP over tiles of points, Eigen products inside
 // a tile. Eigen runs single-threaded inside the parallel region, and a tile's intermediates
 // (a 256 x 512 hidden layer is 512 KB) stay in the core's L2 instead of streaming through memory.
-// GCC 12 reports a false -Wmaybe-uninitialized inside Eigen's AVX-512 packing of a double
-// row-major operand (the instantiation the float64 gradient checks use).
-#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-#include <Eigen/Core>
 #include <algorithm>
-#include <cmath>
 #include <vector>
 
+#include "kernels/cpu/eigen_maps.h"
 #include "kernels/fused.h"
 #include "kernels/index.h"
+#include "kernels/max_rule.h"
 
 namespace waffle::kernels::cpu {
 namespace {
 template <class T>
 using ColMat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::ColMajor>;
 template <class T>
-using RowMat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
-template <class T>
-using CRowMap = Eigen::Map<const RowMat<T>>;
-template <class T>
 using Vec = Eigen::Matrix<T, Eigen::Dynamic, 1>;
-// A column block of a row-major [rows, N] matrix.
-template <class T>
-using StridedRows = Eigen::Map<RowMat<T>, 0, Eigen::OuterStride<>>;
-template <class T>
-using CStridedRows = Eigen::Map<const RowMat<T>, 0, Eigen::OuterStride<>>;
 
 constexpr int64_t kEdgeTilePoints = 32;
 constexpr int64_t kMlpTileColumns = 256;
 
-// Same rule as max_k: strictly greater keeps the first of equals; a NaN is taken once and kept.
-template <class T> bool beats(T v, T best) { return v > best || (std::isnan(v) && !std::isnan(best)); }
 }  // namespace
 
 template <class T>
@@ -74,7 +60,7 @@ void edge_conv_max_fwd(const T* x, const int32_t* nbr, const T* w1, const T* b1,
         T* bp = best.data();
         for (int64_t k = 1; k < s.K; ++k) {
           const T* v = o.col(p * s.K + k).data();
-          for (int64_t g = 0; g < s.G; ++g) bp[g] = beats(v[g], bp[g]) ? v[g] : bp[g];
+          for (int64_t g = 0; g < s.G; ++g) bp[g] = max_beats(v[g], bp[g]) ? v[g] : bp[g];
         }
         T* yb = y + b * s.G * s.N + n0 + p;
         for (int64_t g = 0; g < s.G; ++g) yb[g * s.N] = best[g];
