@@ -25,9 +25,7 @@ void run_edge(benchmark::State& state, Device dev, bool fused) {
   NoGradGuard ng;
   Tensor x = random_tensor({1, kC, kN}, dev, 1), nbr = random_neighbours(dev);
   Tensor w1 = random_tensor({kF, kC}, dev, 2), b1 = random_tensor({kF}, dev, 3), w2 = random_tensor({kF, kF}, dev, 4);
-  std::vector<int32_t> self(kN * kK);
-  for (int64_t i = 0; i < kN * kK; ++i) self[i] = static_cast<int32_t>(i / kK);
-  Tensor self_idx = Tensor::from_vector(self, {1, kN * kK}, dev);
+  Tensor self_idx = ops::self_index(1, kN, kK, dev);
   auto unfused = [&] {
     Tensor rel = ops::sub(ops::gather(x, nbr), ops::gather(x, self_idx)).reshape({1, kC, kN, kK});
     return ops::max_k(ops::conv1x1(ops::relu(ops::conv1x1(rel, w1, b1)), w2));

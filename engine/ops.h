@@ -60,6 +60,9 @@ Tensor layer_norm(const Tensor& x, const Tensor& weight, const Tensor& bias, dou
 // (idx may have more trailing dims, e.g. neighbours [B, N, K] -> [B, C, N, K].)
 // An index out of range throws, naming the first bad position.
 Tensor gather(const Tensor& x, const Tensor& idx);
+// [B, N*K] int32 holding n at n*K + k: pairs each of a point's K neighbours (an index laid out
+// like the neighbour index) with the point itself, e.g. gather(x, nbr) - gather(x, self_index).
+Tensor self_index(int64_t B, int64_t N, int64_t K, Device device);
 // x [B, C, N], idx [B, N] int32 in [0, cells), weight [B, N] or undefined (= 1), not
 // differentiated -> [B, C, cells]: out[b, c, idx[b, n]] += weight[b, n] * x[b, c, n].
 // Deterministic on CUDA: points are sorted by cell and each cell reduces its segment.

@@ -66,7 +66,7 @@ PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg) {
     p.cell_weight.push_back(Tensor::from_vector(weight, {p.B, p.N}, dev));
     p.plans.push_back(ops::scatter_plan(p.cell_idx.back(), ncell));
   }
-  std::vector<int32_t> ni(p.B * p.N * p.K), si(p.B * p.N * p.K);
+  std::vector<int32_t> ni(p.B * p.N * p.K);
   for (int64_t b = 0; b < p.B; ++b)
     for (int64_t n = 0; n < p.N; ++n)
       for (int64_t k = 0; k < p.K; ++k) {
@@ -74,10 +74,8 @@ PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg) {
         if (m < 0 || m >= p.N)
           check_input(false, str("neighbour index ", m, " of point ", n, " is outside [0, ", p.N, ")"));
         ni[(b * p.N + n) * p.K + k] = m;
-        si[(b * p.N + n) * p.K + k] = static_cast<int32_t>(n);
       }
   p.nbr_idx = Tensor::from_vector(ni, {p.B, p.N * p.K}, dev);
-  p.self_idx = Tensor::from_vector(si, {p.B, p.N * p.K}, dev);
   return p;
 }
 
@@ -103,7 +101,8 @@ std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const Prepared
   if (folded_) {  // one fused op: the [B, F, N, K] neighbourhood tensor never exists
     local = ops::edge_conv_max(x, p.nbr_idx, folded_w_, folded_b_, conv_out_->weight);
   } else {
-    Tensor rel = ops::sub(ops::gather(x, p.nbr_idx), ops::gather(x, p.self_idx)).reshape({p.B, C, p.N, p.K});
+    Tensor self = ops::self_index(p.B, p.N, p.K, x.device());
+    Tensor rel = ops::sub(ops::gather(x, p.nbr_idx), ops::gather(x, self)).reshape({p.B, C, p.N, p.K});
     Tensor h = ops::relu(bn_hidden_->forward(conv_rel_->forward(bn_rel_->forward(rel))));
     local = ops::max_k(conv_out_->forward(h));
   }
@@ -269,7 +268,7 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
   auto t = std::chrono::steady_clock::now();
   const Device dev = in.feats.defined() ? in.feats.device() : Device::CPU;
   const size_t P = cfg_.projections.size();
-  if (times) *times = BlockTimes{0, 0, std::vector<double>(P, 0.0), 0, 0};
+  if (times) *times = BlockTimes(P);
   PreparedInput p = prepare_input(in, cfg_);
   if (times) times->prepare = block_ms(t, dev);
   auto [tokens, local] = embed_->forward(in.feats, p);

@@ -26,7 +26,6 @@ struct PreparedInput {
   std::vector<Tensor> cell_weight;  // P x [B, N] f32
   std::vector<ops::ScatterPlan> plans;  // P: the cell index sorted by cell, built once per forward
   Tensor nbr_idx;                   // [B, N*K] int32: neighbour k of point n at n*K + k
-  Tensor self_idx;                  // [B, N*K] int32: n at n*K + k
   int64_t B = 0, N = 0, K = 0;
 };
 // Validates shapes, dtypes and index ranges against the config (clear errors), on any device.

@@ -31,9 +31,7 @@ TEST(FusedOps, EdgeConvMaxEqualsTheUnfusedOps) {
   const int64_t B = 2, C = 5, N = 203, K = 16, F = 96, G = 80;
   Tensor x = rnd({B, C, N}, 1), nbr = random_index({B, N * K}, N, 2);
   Tensor w1 = rnd({F, C}, 3), b1 = rnd({F}, 4), w2 = rnd({G, F}, 5);
-  std::vector<int32_t> self(B * N * K);
-  for (int64_t i = 0; i < B * N * K; ++i) self[i] = static_cast<int32_t>((i / K) % N);
-  Tensor rel = ops::sub(ops::gather(x, nbr), ops::gather(x, Tensor::from_vector(self, {B, N * K}))).reshape({B, C, N, K});
+  Tensor rel = ops::sub(ops::gather(x, nbr), ops::gather(x, ops::self_index(B, N, K, Device::CPU))).reshape({B, C, N, K});
   Tensor want = ops::max_k(ops::conv1x1(ops::relu(ops::conv1x1(rel, w1, b1)), w2));
   EXPECT_LE(test::rel_l2(ops::edge_conv_max(x, nbr, w1, b1, w2), want), 1e-6);
 }

@@ -36,12 +36,6 @@ Tensor leaf(const Tensor& t, bool grad) {
   return l;
 }
 
-Tensor self_index(int64_t B, int64_t N, int64_t K, Device device) {  // [B, N*K]: n at n*K + k
-  std::vector<int32_t> v(B * N * K);
-  for (int64_t i = 0; i < B * N * K; ++i) v[i] = static_cast<int32_t>((i / K) % N);
-  return Tensor::from_vector(v, {B, N * K}, device);
-}
-
 Tensor edge_conv_max_unfused(const Tensor& x, const Tensor& nbr, const Tensor& w1, const Tensor& b1,
                              const Tensor& w2, int64_t K) {
   const int64_t B = x.size(0), C = x.size(1), N = x.size(2);

@@ -184,6 +184,12 @@ struct MaxKBackward : Node {
 
 }  // namespace
 
+Tensor self_index(int64_t B, int64_t N, int64_t K, Device device) {
+  std::vector<int32_t> v(B * N * K);
+  for (int64_t i = 0; i < B * N * K; ++i) v[i] = static_cast<int32_t>((i / K) % N);
+  return Tensor::from_vector(v, {B, N * K}, device);
+}
+
 Tensor gather(const Tensor& x_in, const Tensor& idx_in) {
   const char* op = "gather";
   check_gather_args(op, x_in, idx_in);
