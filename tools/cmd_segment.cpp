@@ -106,19 +106,13 @@ int cmd_segment(const Args& args) {
   std::vector<double> t_pre, t_net, t_up, t_total;
   SegmentOptions sopt;
   sopt.profile = a.has("profile");
-  BlockTimes block_sum{0, 0, std::vector<double>(cfg.projections.size(), 0.0), 0, 0};
+  BlockTimes block_sum(cfg.projections.size());
   ProgressBar bar(jobs.size(), "scans");
   for (size_t j = 0; j < jobs.size(); ++j) {
     const auto& [src, dst] = jobs[j];
     io::PointCloud cloud = io::read_point_cloud(src.string(), ro);
     SegmentResult r = pipe.segment(cloud.data.data(), cloud.size(), sopt);
-    if (sopt.profile) {
-      block_sum.prepare += r.blocks.prepare;
-      block_sum.embedding += r.blocks.embedding;
-      for (size_t i = 0; i < block_sum.spatial_mix.size(); ++i) block_sum.spatial_mix[i] += r.blocks.spatial_mix[i];
-      block_sum.channel_mix += r.blocks.channel_mix;
-      block_sum.head += r.blocks.head;
-    }
+    if (sopt.profile) block_sum += r.blocks;
     write_predictions(dst.string(), r.labels, static_cast<int>(cfg.classes), &map);
     if (a.has("png")) render_segmentation_png(a.get("png"), cloud.data.data(), cloud.size(), r.labels, cfg, palette);
     t_pre.push_back(r.times.preprocess);
