@@ -37,7 +37,7 @@ std::string device_description() {
   if (device_count() == 0) return "none";
   cudaDeviceProp p;
   WAFFLE_CUDA_CHECK(cudaGetDeviceProperties(&p, 0));
-  char buf[256];
+  char buf[sizeof p.name + 64];  // the name (up to 256 bytes) and the numbers after it
   std::snprintf(buf, sizeof buf, "%s (sm_%d%d, %d SMs, %.1f GB)", p.name, p.major, p.minor,
                 p.multiProcessorCount, p.totalGlobalMem / 1e9);
   return buf;
