@@ -10,17 +10,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${OUT:-/tmp/waffle-out}/learning
-WAFFLE=${WAFFLE:-build-gpu/dist/waffle}
-if [ -z "${DATA:-}" ]; then
-  DATA=.devdata/semantickitti
-  [ -d "$DATA" ] || DATA=../shared/data/semantickitti
-fi
+source tools/reference/run_defaults.sh
 CONFIG=${CONFIG:-configs/WaffleAndRange-12-256__kitti.yaml}
 TRAIN_SEQS=${TRAIN_SEQS:-00}
 VAL_SEQS=${VAL_SEQS:-07}
 SEED=${SEED:-0}
-DEVICE=${DEVICE:-cuda}
-PYTHON=${PYTHON:-python3}
 EPOCHS_ARG=()
 [ -n "${EPOCHS:-}" ] && EPOCHS_ARG=(--epochs "$EPOCHS")
 mkdir -p "$OUT"

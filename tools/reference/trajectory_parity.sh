@@ -13,15 +13,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${OUT:-/tmp/waffle-out}/trajectory
-WAFFLE=${WAFFLE:-build-gpu/dist/waffle}
-if [ -z "${DATA:-}" ]; then
-  DATA=.devdata/semantickitti
-  [ -d "$DATA" ] || DATA=../shared/data/semantickitti
-fi
+source tools/reference/run_defaults.sh
 SEQS=${SEQS:-00,07}
 STEPS=${STEPS:-100}
-DEVICE=${DEVICE:-cuda}
-PYTHON=${PYTHON:-python3}
 TOL=${TOL:-0.01}
 CONFIG=tests/fixtures/train/trajectory_war_l4_f64.yaml
 mkdir -p "$OUT"
