@@ -42,28 +42,25 @@ class Node {
 };
 
 bool grad_enabled();
-class NoGradGuard {
+// Sets grad mode for a scope and restores the previous mode when it ends.
+class GradModeGuard {
  public:
-  NoGradGuard();
-  ~NoGradGuard();
-  NoGradGuard(const NoGradGuard&) = delete;
-  NoGradGuard& operator=(const NoGradGuard&) = delete;
+  explicit GradModeGuard(bool enabled);
+  ~GradModeGuard();
+  GradModeGuard(const GradModeGuard&) = delete;
+  GradModeGuard& operator=(const GradModeGuard&) = delete;
 
  private:
   bool prev_;
 };
-
-// Turns grad mode on for a scope (a backward that recomputes through other ops, whose own
-// backward runs inside the outer one).
-class EnableGradGuard {
- public:
-  EnableGradGuard();
-  ~EnableGradGuard();
-  EnableGradGuard(const EnableGradGuard&) = delete;
-  EnableGradGuard& operator=(const EnableGradGuard&) = delete;
-
- private:
-  bool prev_;
+// No graph is recorded in its scope (inference, optimizer updates, backward itself).
+struct NoGradGuard : GradModeGuard {
+  NoGradGuard() : GradModeGuard(false) {}
+};
+// Grad mode on for a scope: a backward that recomputes through other ops, whose own backward
+// runs inside the outer one.
+struct EnableGradGuard : GradModeGuard {
+  EnableGradGuard() : GradModeGuard(true) {}
 };
 
 // True when grad mode is on and some input requires grad.
