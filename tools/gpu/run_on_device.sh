@@ -6,7 +6,9 @@
 #   "none" skips), WAFFLE_BENCH_MIN_TIME (0.05 s), WAFFLE_SKIP_SEGMENT=1, WAFFLE_SKIP_TORCH=1,
 #   WAFFLE_TORCH_ARGS, WAFFLE_LARGE=1 (the L48 F256 whole-scan parity check against PyTorch made
 #   here), WAFFLE_TRAIN_STEPS=1 (training step time and peak memory, ours and PyTorch's),
-#   WAFFLE_LEARNING=1 (learning_compare.sh, EPOCHS=...), WAFFLE_TRAJECTORY=1 (trajectory_parity.sh).
+#   WAFFLE_LEARNING=1 (learning_compare.sh, EPOCHS=...), WAFFLE_TRAJECTORY=1 (trajectory_parity.sh),
+#   WAFFLE_THREADS="1 2 4 8 16" (CPU thread scaling of L12 and L48 on this machine's cores, PyTorch
+#   CPU beside it; the carried build's CPU kernels are x86-64-v3).
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${OUT:-/tmp/waffle-out}; mkdir -p "$OUT"
@@ -83,6 +85,21 @@ if [ "${WAFFLE_TRAJECTORY:-0}" = 1 ]; then  # issue 5: 100 AdamW steps against P
   OUT=/tmp/waffle-traj bash tools/reference/trajectory_parity.sh 2>&1 | grep -vE "^\[" | tail -8 | tee "$OUT/trajectory.log"
   mkdir -p "$OUT/trajectory" && cp /tmp/waffle-traj/trajectory/ours/metrics.csv "$OUT/trajectory/ours_metrics.csv" &&
     cp /tmp/waffle-traj/trajectory/ref.csv "$OUT/trajectory/ref.csv"
+fi
+if [ -n "${WAFFLE_THREADS:-}" ]; then  # issue 7: forward time against threads, ours and PyTorch's
+  echo "== CPU thread scaling, scan 00/000000, placeholder weights"
+  scan=.devdata/semantickitti/sequences/00/velodyne/000000.bin
+  for m in 12 48; do
+    w=/tmp/war$m.safetensors
+    [ -f $w ] || build-gpu/dist/waffle init --config configs/WaffleAndRange-$m-256__kitti.yaml -o $w >/dev/null
+    for t in $WAFFLE_THREADS; do
+      echo "-- WaffleAndRange L$m F256, cpu, $t thread(s)"
+      OMP_NUM_THREADS=$t build-gpu/dist/waffle segment --weights $w --input $scan --output /tmp/predcpu.label \
+        --device cpu --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -E "after voxels"
+      PYTHONUNBUFFERED=1 timeout 300 python3 tools/reference/bench_ref.py --scan $scan --device cpu --threads $t \
+        --models war$m --runs 1 --warmup 1 2>&1 | grep -vE "^scan|^device"
+    done
+  done 2>&1 | tee "$OUT/threads.log"
 fi
 echo "== summary"
 python3 tools/gpu/summarize.py "$OUT/bench.json" | tee "$OUT/summary.txt"
