@@ -18,5 +18,11 @@ strip build-gpu/dist/waffle_* build-gpu/dist/waffle 2>/dev/null || true
 data=../shared/data
 rm -rf .devdata && mkdir -p .devdata
 cp -r "$data"/semantickitti "$data"/semantickitti_tiny "$data"/nuscenes_lidarseg "$data"/nuscenes_tiny \
-      "$data"/nuscenes_mmdet3d_demo "$data"/kitti_object "$data"/rellis3d "$data"/semantic-kitti.yaml .devdata/
+      "$data"/nuscenes_mmdet3d_demo "$data"/semantic-kitti.yaml .devdata/
+# Only the scans of KITTI object and RELLIS-3D that the CUDA kNN tests read: the device tool
+# carries at most 64 MiB with the tree.
+for f in kitti_object/training/velodyne_reduced/000008.bin kitti_object/training/velodyne/000000.bin \
+         rellis3d/example/000104.bin; do
+  mkdir -p ".devdata/$(dirname $f)" && cp "$data/$f" ".devdata/$f"
+done
 du -sh build-gpu/dist .devdata
