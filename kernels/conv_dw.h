@@ -31,6 +31,10 @@ template <class T> void conv_dw3x3_bwd_weight(const T* x, const T* dy, T* dw, T*
 namespace cuda {
 void conv_dw3x3_fwd(const float* x, const float* w, const float* bias, float* y, const ConvDwShape& sh, Stream s);
 void conv_dw3x3_bwd_input(const float* dy, const float* w, float* dx, const ConvDwShape& sh, Stream s);
+// y = conv_dw3x3(relu(conv_dw3x3(x, w1, b1)), w2, b2) in one pass (the spatial mix's filter,
+// inference only): the hidden layer lives in shared memory with the tile and its border.
+void conv_dw3x3_pair_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
+                         float* y, const ConvDwShape& sh, Stream s);
 // `workspace`: conv_dw3x3_workspace_doubles(sh) doubles of device memory (tile partials).
 int64_t conv_dw3x3_workspace_doubles(const ConvDwShape& sh);
 void conv_dw3x3_bwd_weight(const float* x, const float* dy, float* dw, float* dbias, const ConvDwShape& sh,

@@ -18,7 +18,9 @@
 //   thread, Eigen products on the tiles, so the intermediates never leave the core's cache.
 // cuda: edge_conv_max is one kernel, a 128 x 128 tiled SGEMM whose right operand (the hidden
 //   ReLU layer) is computed on the fly from the C-channel differences (C <= 8), with the max
-//   over k in its epilogue (K <= 128); strict fp32. channel_mlp is the two cuBLAS products of
+//   over k in its epilogue (K <= 128); strict fp32. spatial_mix is three passes
+//   (kernels/cuda/spatial_mix.cu): the scatter with the affine, both convolutions with the ReLU
+//   in shared memory, the gather with the residual add. channel_mlp is the two cuBLAS products of
 //   kernels/gemm.h with an in-place ReLU and residual add (the products dominate).
 #pragma once
 #include <cstdint>
@@ -56,6 +58,11 @@ namespace cuda {
 // bad: the bad-index word of kernels/index.h (first out-of-range position of nbr), or null.
 void edge_conv_max_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
                        float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
+// grid, filtered: scratch of B * C * H * W floats each; idx must be in range (a plan's is).
+void spatial_mix_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
+                     const float* scale, const float* shift, const float* w1, const float* b1, const float* w2,
+                     const float* b2, float* y, float* grid, float* filtered, const SpatialMixShape& s,
+                     Stream st);
 // hidden: scratch of B * H * N floats.
 void channel_mlp_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                      float* y, float* hidden, const MlpShape& s, Stream st);

@@ -78,6 +78,16 @@ void gather_fwd(const float* x, const int32_t* idx, const float* w, float* y, Ga
 void scatter_plan_build(const int32_t* idx, int64_t B, int64_t N, int64_t cells, int32_t* order,
                         int32_t* offsets, uint64_t* bad, Stream st);
 void scatter_add_fwd(const float* x, ScatterPlanView plan, const float* w, float* y, int64_t C, Stream st);
+// The spatial mix's two ends. scatter_affine: each point contributes w[b, n] * (x[b, c, n] *
+// scale[c] + shift[c]) (the folded BatchNorm). gather_add: y = res + gather (res [B, C, P]).
+void scatter_affine_fwd(const float* x, ScatterPlanView plan, const float* w, const float* scale,
+                        const float* shift, float* y, int64_t C, Stream st);
+void gather_add_fwd(const float* x, const int32_t* idx, const float* w, const float* res, float* y,
+                    GatherShape sh, uint64_t* bad, Stream st);
+// The per-point weight of a per-cell mean: w[b, n] = occ[b, n] / (count[b, idx[b, n]] + 1e-6),
+// count [B, cells] the per-cell sums of occ (idx must be in range: a plan's is).
+void cell_mean_weights(const float* occ, const int32_t* idx, const float* count, float* w, int64_t B, int64_t N,
+                       int64_t cells, Stream st);
 void max_k_fwd(const float* x, float* y, int32_t* arg, MaxKShape sh, Stream st);
 void max_k_bwd(const float* dy, const int32_t* arg, float* dx, MaxKShape sh, Stream st);
 }  // namespace cuda

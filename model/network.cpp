@@ -6,6 +6,7 @@
 #include "engine/autograd.h"
 #include "engine/ops.h"
 #include "kernels/device.h"
+#include "kernels/index.h"
 
 namespace waffle {
 namespace {
@@ -19,6 +20,38 @@ void set_from(Tensor& dst, const std::vector<double>& v) {
 
 void check_input(bool ok, const std::string& what) {
   WAFFLE_CHECK(ok, "network input: ", what);
+}
+
+// The CUDA path of prepare_input: the same cells, weights and neighbour table, built on the
+// device without a host round trip. Index ranges are checked by the plan (cells) and by the
+// ops that read the neighbour table.
+void prepare_on_device(const NetworkInput& in, const ModelConfig& cfg, PreparedInput& p) {
+#ifdef WAFFLE_WITH_CUDA
+  NoGradGuard ng;
+  const int64_t P = static_cast<int64_t>(cfg.projections.size());
+  Tensor occ = in.occupied.contiguous();
+  for (int64_t j = 0; j < P; ++j) {
+    const Projection& proj = cfg.projections[j];
+    Tensor idx = in.cells.narrow(1, j, 1).reshape({p.B, p.N}).contiguous();
+    try {
+      p.plans.push_back(ops::scatter_plan(idx, proj.cells()));
+    } catch (const Error& e) {
+      check_input(false, str("projection ", j, " (", projection_name(proj.kind), ", ", proj.grid_h, "x",
+                             proj.grid_w, " grid): ", e.what()));
+    }
+    Tensor count = ops::scatter_add(occ.reshape({p.B, 1, p.N}), p.plans.back(), Tensor());
+    Tensor weight = Tensor::empty({p.B, p.N}, DType::F32, Device::CUDA);
+    kernels::cuda::cell_mean_weights(occ.data<float>(), idx.data<int32_t>(), count.data<float>(),
+                                     weight.data<float>(), p.B, p.N, proj.cells(), kernels::cuda::current_stream());
+    p.cell_idx.push_back(idx);
+    p.cell_weight.push_back(weight);
+  }
+  // [B, K+1, N] (row 0 is the point itself) -> [B, N*K], neighbour k of point n at n*K + k.
+  p.nbr_idx = in.neighbors.narrow(1, 1, p.K).transpose(1, 2).contiguous().reshape({p.B, p.N * p.K});
+#else
+  (void)in, (void)cfg, (void)p;
+  throw Error("prepare_input: a CUDA tensor in a build without CUDA");
+#endif
 }
 
 }  // namespace
@@ -42,6 +75,10 @@ PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg) {
   check_input(in.neighbors.defined() && in.neighbors.dtype() == DType::I32 &&
                   in.neighbors.shape() == Shape{p.B, p.K + 1, p.N},
               str("neighbors must be i32 [", p.B, ", ", p.K + 1, ", ", p.N, "], got ", in.neighbors.describe()));
+  if (dev == Device::CUDA) {
+    prepare_on_device(in, cfg, p);
+    return p;
+  }
   auto cells = in.cells.to_vector<int32_t>();
   auto occ = in.occupied.to_vector<float>();
   auto nbr = in.neighbors.to_vector<int32_t>();

@@ -1,8 +1,7 @@
 // Fused inference blocks over kernels/fused: edge_conv_max (the embedding's neighbourhood
 // branch), channel_mlp (the channel mix) and spatial_mix (the spatial mix). On CUDA, channel_mlp
-// and spatial_mix are compositions of the engine's CUDA kernels (cuBLAS products dominate the
-// first; the second's planned scatter, depth-wise convolutions and gather are the ones the
-// unfused ops use). Their forwards never hold the wide intermediates;
+// is a composition of the engine's CUDA kernels (cuBLAS products dominate it) and spatial_mix
+// three passes (kernels/cuda/spatial_mix.cu). Their forwards never hold the wide intermediates;
 // their backwards recompute the block through the unfused ops (gather, conv1x1, relu, max_k, add)
 // and run those ops' backwards, so training through them costs what the unfused graph costs.
 // (The network trains through the unfused ops anyway: BatchNorm statistics in training need the
@@ -142,19 +141,22 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), scale = scale_in.contiguous(),
          shift = shift_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
          b2 = b2_in.contiguous();
-  Tensor y;
-  if (x.is_cuda()) {
-    NoGradGuard ng;
-    y = spatial_mix_unfused(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W);
-  } else {
-    y = empty_like(x);
-    kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), s.B, s.N, plan.cells};
-    WAFFLE_DISPATCH(op, x, T,
-                    kernels::cpu::spatial_mix_fwd<T>(x.data<T>(), plan.idx.data<int32_t>(), v, weight.data<T>(),
-                                                     scale.data<T>(), shift.data<T>(), w1.data<T>(), b1.data<T>(),
-                                                     w2.data<T>(), b2.data<T>(), y.data<T>(), s),
-                    {});
-  }
+  Tensor y = empty_like(x);
+  kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), s.B, s.N, plan.cells};
+  WAFFLE_DISPATCH(op, x, T,
+                  kernels::cpu::spatial_mix_fwd<T>(x.data<T>(), plan.idx.data<int32_t>(), v, weight.data<T>(),
+                                                   scale.data<T>(), shift.data<T>(), w1.data<T>(), b1.data<T>(),
+                                                   w2.data<T>(), b2.data<T>(), y.data<T>(), s),
+                  {
+                    Tensor grid = Tensor::empty({s.B, s.C, H * W}, x.dtype(), x.device());
+                    Tensor filtered = Tensor::empty({s.B, s.C, H * W}, x.dtype(), x.device());
+                    // The plan checked idx when it was built: no bad-index word, no sync.
+                    kernels::cuda::spatial_mix_fwd(x.data<float>(), plan.idx.data<int32_t>(), v,
+                                                   weight.data<float>(), scale.data<float>(), shift.data<float>(),
+                                                   w1.data<float>(), b1.data<float>(), w2.data<float>(),
+                                                   b2.data<float>(), y.data<float>(), grid.data<float>(),
+                                                   filtered.data<float>(), s, stream);
+                  });
   if (auto n = make_node<SpatialMixBackward>({&x_in, &weight_in, &scale_in, &shift_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
     n->x = x.detach();
     n->weight = weight.detach();

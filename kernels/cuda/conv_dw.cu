@@ -68,6 +68,69 @@ __global__ void __launch_bounds__(TW * TY) dw3x3_k(const float* x, const float* 
   }
 }
 
+// The spatial mix's filter pair y = dw(relu(dw(x, w1, b1)), w2, b2) in one pass: the tile with
+// a two-pixel halo is staged, the hidden layer over the tile plus a one-pixel border is computed
+// into shared memory (0 outside the plane: the second convolution's zero padding), and the
+// outputs are taken from it exactly as dw3x3_k takes them from its staged tile.
+template <int TW, int TY, int RPT>
+__global__ void __launch_bounds__(TW * TY) dw3x3_pair_k(const float* x, const float* w1, const float* b1,
+                                                        const float* w2, const float* b2, float* y, int64_t planes,
+                                                        int C, int H, int W, int tiles_x) {
+  constexpr int TH = TY * RPT, NT = TW * TY;
+  __shared__ float in[TH + 4][TW + 4];
+  __shared__ float mid[TH + 2][TW + 2];
+  const int tx = threadIdx.x % TW, ty = threadIdx.x / TW;
+  const int h0 = (blockIdx.x / tiles_x) * TH, v0 = (blockIdx.x % tiles_x) * TW;
+  const int64_t hw = (int64_t)H * W;
+  for (int64_t pl = blockIdx.y; pl < planes; pl += gridDim.y) {
+    const int c = static_cast<int>(pl % C);
+    float k1[9], k2[9];
+#pragma unroll
+    for (int i = 0; i < 9; ++i) {
+      k1[i] = w1[c * 9 + i];
+      k2[i] = w2[c * 9 + i];
+    }
+    const float bias1 = b1[c], bias2 = b2[c];
+    const float* xp = x + pl * hw;
+    __syncthreads();  // the previous plane's tiles have been read
+    for (int e = threadIdx.x; e < (TH + 4) * (TW + 4); e += NT) {
+      const int r = e / (TW + 4), q = e % (TW + 4);
+      const int h = h0 + r - 2, v = v0 + q - 2;
+      in[r][q] = (h >= 0 && h < H && v >= 0 && v < W) ? xp[(int64_t)h * W + v] : 0.f;
+    }
+    __syncthreads();
+    for (int e = threadIdx.x; e < (TH + 2) * (TW + 2); e += NT) {
+      const int r = e / (TW + 2), q = e % (TW + 2);
+      const int h = h0 + r - 1, v = v0 + q - 1;
+      float acc = bias1;
+#pragma unroll
+      for (int i = 0; i < 3; ++i) acc += k1[3 * i] * in[r + i][q] + k1[3 * i + 1] * in[r + i][q + 1] + k1[3 * i + 2] * in[r + i][q + 2];
+      mid[r][q] = (h >= 0 && h < H && v >= 0 && v < W) ? fmaxf(acc, 0.f) : 0.f;
+    }
+    __syncthreads();
+    float acc[RPT];
+#pragma unroll
+    for (int r = 0; r < RPT; ++r) acc[r] = bias2;
+#pragma unroll
+    for (int i = 0; i < RPT + 2; ++i) {
+      const float a0 = mid[ty * RPT + i][tx], a1 = mid[ty * RPT + i][tx + 1], a2 = mid[ty * RPT + i][tx + 2];
+#pragma unroll
+      for (int r = 0; r < RPT; ++r) {
+        const int ki = i - r;
+        if (ki >= 0 && ki < 3) acc[r] += k2[3 * ki] * a0 + k2[3 * ki + 1] * a1 + k2[3 * ki + 2] * a2;
+      }
+    }
+    const int v = v0 + tx;
+    if (v < W) {
+#pragma unroll
+      for (int r = 0; r < RPT; ++r) {
+        const int h = h0 + ty * RPT + r;
+        if (h < H) y[pl * hw + (int64_t)h * W + v] = acc[r];
+      }
+    }
+  }
+}
+
 // Per tile: the 9 tap sums  sum dy[h, v] x[h + i - 1, v + j - 1]  and sum dy, written to
 // partial[(c * 10 + t) * P + (b * tiles + tile)], P = B * tiles.
 template <int TW, int TY, int RPT>
@@ -172,6 +235,21 @@ void conv_dw3x3_fwd(const float* x, const float* w, const float* bias, float* y,
 
 void conv_dw3x3_bwd_input(const float* dy, const float* w, float* dx, const ConvDwShape& sh, Stream s) {
   correlate("conv_dw3x3_bwd_input", dy, w, nullptr, dx, sh, true, s);
+}
+
+void conv_dw3x3_pair_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
+                         float* y, const ConvDwShape& sh, Stream s) {
+  if (sh.B * sh.C * sh.H * sh.W == 0) return;
+  check_shape("conv_dw3x3_pair_fwd", sh);
+  const Tiling t = tiling(sh);
+  const int C = (int)sh.C, H = (int)sh.H, W = (int)sh.W;
+  if (narrow(sh))
+    dw3x3_pair_k<kNarrowTW, kNarrowTY, kNarrowRPT><<<grid(sh), kNarrowTW * kNarrowTY, 0, as_cuda(s)>>>(
+        x, w1, b1, w2, b2, y, sh.B * sh.C, C, H, W, t.tiles_x);
+  else
+    dw3x3_pair_k<kWideTW, kWideTY, kWideRPT><<<grid(sh), kWideTW * kWideTY, 0, as_cuda(s)>>>(
+        x, w1, b1, w2, b2, y, sh.B * sh.C, C, H, W, t.tiles_x);
+  WAFFLE_CUDA_LAUNCH_CHECK("conv_dw3x3_pair_fwd");
 }
 
 int64_t conv_dw3x3_workspace_doubles(const ConvDwShape& sh) {

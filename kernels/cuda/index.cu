@@ -24,9 +24,10 @@ __device__ inline void record_bad(uint64_t* bad, int64_t pos) {
 constexpr int kGatherThreads = 256;
 constexpr int kGatherChannels = 16;  // channels per thread: idx and w are read once for all of them
 
+// res (may be null): y = res + the gathered value (the spatial mix's residual add).
 __global__ void gather_fwd_k(const float* __restrict__ x, const int32_t* __restrict__ idx,
-                             const float* __restrict__ w, float* __restrict__ y, GatherShape sh,
-                             uint64_t* bad) {
+                             const float* __restrict__ w, const float* __restrict__ res, float* __restrict__ y,
+                             GatherShape sh, uint64_t* bad) {
   const int64_t p = blockIdx.x * (int64_t)blockDim.x + threadIdx.x;
   if (p >= sh.P) return;
   const int64_t b = blockIdx.z;
@@ -39,7 +40,8 @@ __global__ void gather_fwd_k(const float* __restrict__ x, const int32_t* __restr
 #pragma unroll 4
   for (int64_t c = c0; c < c1; ++c) {
     const float v = ok ? x[(b * sh.C + c) * sh.M + m] : 0.f;  // never read outside the row
-    y[(b * sh.C + c) * sh.P + p] = w ? s * v : v;
+    const int64_t o = (b * sh.C + c) * sh.P + p;
+    y[o] = res ? res[o] + (w ? s * v : v) : (w ? s * v : v);
   }
 }
 
@@ -78,8 +80,10 @@ constexpr int kScatterWarps = 8;      // warps per block, each over a slice of t
 constexpr int kScatterChannels = 32;  // channels per block
 constexpr int kLongSegment = 16;      // longer segments are summed by the whole warp
 
+// scale and shift (both or neither): each point contributes w * (x * scale[c] + shift[c]).
 __global__ void scatter_add_fwd_k(const float* __restrict__ x, ScatterPlanView plan,
-                                  const float* __restrict__ w, float* __restrict__ y, int64_t C) {
+                                  const float* __restrict__ w, const float* __restrict__ scale,
+                                  const float* __restrict__ shift, float* __restrict__ y, int64_t C) {
   const int lane = threadIdx.x;
   const int64_t b = blockIdx.z;
   const int64_t cell = (int64_t)blockIdx.x * 32 + lane;
@@ -96,12 +100,14 @@ __global__ void scatter_add_fwd_k(const float* __restrict__ x, ScatterPlanView p
   const int64_t c1 = min(C, c0 + kScatterChannels);
   for (int64_t c = c0 + threadIdx.y; c < c1; c += kScatterWarps) {
     const float* xr = x + (b * C + c) * plan.N;
+    const float sc = scale ? scale[c] : 1.f, sh = scale ? shift[c] : 0.f;
+    auto value = [&](int32_t n) {
+      const float v = scale ? xr[n] * sc + sh : xr[n];
+      return wb ? wb[n] * v : v;
+    };
     float acc = 0.f;
     if (!is_long) {
-      for (int32_t j = start; j < end; ++j) {
-        const int32_t n = plan.order[j];
-        acc += wb ? wb[n] * xr[n] : xr[n];
-      }
+      for (int32_t j = start; j < end; ++j) acc += value(plan.order[j]);
     }
     // Long segments, one at a time: lanes take every 32nd element, then a fixed shuffle tree.
     for (unsigned m = long_mask; m; m &= m - 1) {
@@ -109,15 +115,20 @@ __global__ void scatter_add_fwd_k(const float* __restrict__ x, ScatterPlanView p
       const int32_t s = __shfl_sync(0xffffffffu, start, src);
       const int32_t e = __shfl_sync(0xffffffffu, end, src);
       float part = 0.f;
-      for (int32_t j = s + lane; j < e; j += 32) {
-        const int32_t n = plan.order[j];
-        part += wb ? wb[n] * xr[n] : xr[n];
-      }
+      for (int32_t j = s + lane; j < e; j += 32) part += value(plan.order[j]);
       part = warp_sum(part);
       if (lane == src) acc = part;
     }
     if (live) y[(b * C + c) * plan.cells + cell] = acc;
   }
+}
+
+// ---- per-cell mean weights ----
+__global__ void cell_mean_weights_k(const float* __restrict__ occ, const int32_t* __restrict__ idx,
+                                    const float* __restrict__ count, float* __restrict__ w, int64_t B, int64_t N,
+                                    int64_t cells) {
+  for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < B * N; i += (int64_t)gridDim.x * blockDim.x)
+    w[i] = occ[i] / (count[(i / N) * cells + idx[i]] + 1e-6f);  // the CPU path's expression
 }
 
 // ---- max over K ----
@@ -169,12 +180,17 @@ size_t align_up(size_t n) { return (n + 255) & ~size_t(255); }
 
 void gather_fwd(const float* x, const int32_t* idx, const float* w, float* y, GatherShape sh,
                 uint64_t* bad, Stream st) {
+  gather_add_fwd(x, idx, w, nullptr, y, sh, bad, st);
+}
+
+void gather_add_fwd(const float* x, const int32_t* idx, const float* w, const float* res, float* y,
+                    GatherShape sh, uint64_t* bad, Stream st) {
   if (sh.B == 0 || sh.C == 0 || sh.P == 0) return;
   WAFFLE_CHECK(sh.B <= 65535 && (sh.C + kGatherChannels - 1) / kGatherChannels <= 65535,
                "gather_fwd: B = ", sh.B, ", C = ", sh.C, " exceed the CUDA grid");
   dim3 grid(static_cast<unsigned>((sh.P + kGatherThreads - 1) / kGatherThreads),
             static_cast<unsigned>((sh.C + kGatherChannels - 1) / kGatherChannels), static_cast<unsigned>(sh.B));
-  gather_fwd_k<<<grid, kGatherThreads, 0, as_cuda(st)>>>(x, idx, w, y, sh, bad);
+  gather_fwd_k<<<grid, kGatherThreads, 0, as_cuda(st)>>>(x, idx, w, res, y, sh, bad);
   WAFFLE_CUDA_LAUNCH_CHECK("gather_fwd");
 }
 
@@ -210,13 +226,25 @@ void scatter_plan_build(const int32_t* idx, int64_t B, int64_t N, int64_t cells,
 }
 
 void scatter_add_fwd(const float* x, ScatterPlanView plan, const float* w, float* y, int64_t C, Stream st) {
+  scatter_affine_fwd(x, plan, w, nullptr, nullptr, y, C, st);
+}
+
+void scatter_affine_fwd(const float* x, ScatterPlanView plan, const float* w, const float* scale,
+                        const float* shift, float* y, int64_t C, Stream st) {
   if (plan.B == 0 || C == 0 || plan.cells == 0) return;
   WAFFLE_CHECK(plan.B <= 65535 && (C + kScatterChannels - 1) / kScatterChannels <= 65535,
                "scatter_add_fwd: B = ", plan.B, ", C = ", C, " exceed the CUDA grid");
   dim3 grid(static_cast<unsigned>((plan.cells + 31) / 32),
             static_cast<unsigned>((C + kScatterChannels - 1) / kScatterChannels), static_cast<unsigned>(plan.B));
-  scatter_add_fwd_k<<<grid, dim3(32, kScatterWarps), 0, as_cuda(st)>>>(x, plan, w, y, C);
+  scatter_add_fwd_k<<<grid, dim3(32, kScatterWarps), 0, as_cuda(st)>>>(x, plan, w, scale, shift, y, C);
   WAFFLE_CUDA_LAUNCH_CHECK("scatter_add_fwd");
+}
+
+void cell_mean_weights(const float* occ, const int32_t* idx, const float* count, float* w, int64_t B, int64_t N,
+                       int64_t cells, Stream st) {
+  if (B * N == 0) return;
+  cell_mean_weights_k<<<grid_for(B * N, 256), 256, 0, as_cuda(st)>>>(occ, idx, count, w, B, N, cells);
+  WAFFLE_CUDA_LAUNCH_CHECK("cell_mean_weights");
 }
 
 void max_k_fwd(const float* x, float* y, int32_t* arg, MaxKShape sh, Stream st) {

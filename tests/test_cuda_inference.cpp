@@ -1,0 +1,125 @@
+// The CUDA inference path (issue 6): prepare_input built on the device gives the host path's
+// cells, weights, plans and neighbour table bit for bit, and the fast (TF32) mode labels agree
+// with strict fp32 on at least 99.9 % of the points of every real scan in the shared data.
+#include <gtest/gtest.h>
+
+#include <cstdio>
+
+#include "io/point_cloud.h"
+#include "kernels/device.h"
+#include "model/network.h"
+#include "model/pipeline.h"
+#include "model/preprocess.h"
+
+namespace waffle {
+namespace {
+
+const std::string kData = std::string(WAFFLE_SHARED_DATA) + "/";
+const std::string kTrained =
+    std::string(WAFFLE_SOURCE_DIR) + "/configs/weights/WaffleAndRange-12-256__kitti-seq00.safetensors";
+
+// Every whole scan of the shared data that read_point_cloud reads (the *_tiny folders hold
+// excerpts of 40-50 points; squeezeseg_kitti_raw's .npy is a range image, not a point list).
+std::vector<std::string> real_scans() {
+  std::vector<std::string> v;
+  for (const char* f : {"000000", "000001", "000002", "000003", "000004", "000005"})
+    v.push_back(std::string("semantickitti/sequences/00/velodyne/") + f + ".bin");
+  v.push_back("semantickitti/sequences/07/velodyne/000964.bin");
+  for (int i = 0; i < 10; ++i) v.push_back("nuscenes_lidarseg/data/data" + std::to_string(i) + "/points.bin");
+  v.push_back("nuscenes_mmdet3d_demo/samples/LIDAR_TOP/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin");
+  for (const char* f : {"velodyne/000000.bin", "velodyne/000001.bin", "velodyne/000002.bin", "velodyne_reduced/000008.bin"})
+    v.push_back(std::string("kitti_object/training/") + f);
+  v.push_back("rellis3d/example/000104.bin");
+  v.push_back("semantickitti_open3d_npy/kitti_01_points_000000.npy");
+  return v;
+}
+
+bool have_cuda() { return kernels::cuda::device_count() > 0; }
+
+// The list above is what the CUDA test reads: check here, without a GPU, that every entry is a
+// readable scan of real size.
+TEST(RealScans, EveryListedScanReads) {
+  for (const std::string& rel : real_scans()) {
+    const io::PointCloud c = io::read_point_cloud(kData + rel);
+    EXPECT_GT(c.size(), 1000) << rel;
+  }
+}
+
+NetworkInput scan_input(const std::string& rel, const ModelConfig& cfg) {
+  const io::PointCloud c = io::read_point_cloud(kData + rel);
+  const model::PreparedScan s = model::preprocess_scan(c.data.data(), c.size(), preprocess_config(cfg));
+  const model::PreparedScan t = model::preprocess_scan(c.data.data(), c.size() / 2, preprocess_config(cfg));
+  const model::BatchTensors b = model::batch_to_tensors(model::collate({&s, &t}));  // B = 2, one padded
+  return NetworkInput{b.features, b.cells, b.occupied, b.neighbors};
+}
+
+template <class T>
+void expect_same(const Tensor& host, const Tensor& device, const std::string& what) {
+  ASSERT_EQ(host.shape(), device.shape()) << what;
+  EXPECT_EQ(host.to_vector<T>(), device.to(Device::CPU).to_vector<T>()) << what;
+}
+
+TEST(CudaPrepare, DeviceInputsMatchTheHostPathBitwise) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  const ModelConfig cfg = load_model_config(std::string(WAFFLE_SOURCE_DIR) + "/configs/WaffleAndRange-12-256__kitti.yaml");
+  const NetworkInput in = scan_input("semantickitti/sequences/00/velodyne/000000.bin", cfg);
+  const NetworkInput dev{in.feats.to(Device::CUDA), in.cells.to(Device::CUDA), in.occupied.to(Device::CUDA),
+                         in.neighbors.to(Device::CUDA)};
+  const PreparedInput h = prepare_input(in, cfg), d = prepare_input(dev, cfg);
+  ASSERT_EQ(d.plans.size(), h.plans.size());
+  for (size_t j = 0; j < h.plans.size(); ++j) {
+    const std::string what = "projection " + std::to_string(j);
+    expect_same<int32_t>(h.cell_idx[j], d.cell_idx[j], what + " cells");
+    expect_same<float>(h.cell_weight[j], d.cell_weight[j], what + " weights");
+    expect_same<int32_t>(h.plans[j].order, d.plans[j].order, what + " plan order");
+    expect_same<int32_t>(h.plans[j].offsets, d.plans[j].offsets, what + " plan offsets");
+  }
+  expect_same<int32_t>(h.nbr_idx, d.nbr_idx, "neighbours");
+}
+
+TEST(CudaPrepare, BadCellIndexNamesTheProjection) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  const ModelConfig cfg = load_model_config(std::string(WAFFLE_SOURCE_DIR) + "/configs/WaffleAndRange-12-256__kitti.yaml");
+  NetworkInput in = scan_input("semantickitti/sequences/00/velodyne/000005.bin", cfg);
+  std::vector<int32_t> cells = in.cells.to_vector<int32_t>();
+  cells[cells.size() / 2] = 1 << 20;  // batch 1, inside its range-image projection's row
+  in.cells = Tensor::from_vector(cells, in.cells.shape(), Device::CUDA);
+  in.feats = in.feats.to(Device::CUDA);
+  in.occupied = in.occupied.to(Device::CUDA);
+  in.neighbors = in.neighbors.to(Device::CUDA);
+  try {
+    prepare_input(in, cfg);
+    FAIL() << "a cell index outside its grid was accepted";
+  } catch (const Error& e) {
+    const std::string m = e.what();
+    EXPECT_NE(m.find("projection"), std::string::npos) << m;
+    EXPECT_NE(m.find("1048576"), std::string::npos) << m;
+  }
+}
+
+// The issue's accuracy bar for the fast modes, with the trained L12 weights (the labels of an
+// untrained network sit on near ties that say nothing about a real model).
+TEST(CudaFastMode, Tf32LabelsAgreeWithStrictOnEveryRealScan) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  const Pipeline strict = Pipeline::load(kTrained, "", Device::CUDA, Precision::Strict);
+  const Pipeline fast = Pipeline::load(kTrained, "", Device::CUDA, Precision::TF32);
+  int64_t total = 0, same_total = 0;
+  for (const std::string& rel : real_scans()) {
+    const io::PointCloud c = io::read_point_cloud(kData + rel);
+    const SegmentResult a = strict.segment(c.data.data(), c.size()), b = fast.segment(c.data.data(), c.size());
+    ASSERT_EQ(a.labels.size(), b.labels.size()) << rel;
+    int64_t same = 0;
+    for (size_t i = 0; i < a.labels.size(); ++i) same += a.labels[i] == b.labels[i];
+    const double agree = double(same) / double(a.labels.size());
+    std::printf("tf32 vs strict, %s: %lld points, %.4f %% agree\n", rel.c_str(), (long long)a.labels.size(),
+                100 * agree);
+    EXPECT_GE(agree, 0.999) << rel;
+    total += int64_t(a.labels.size());
+    same_total += same;
+  }
+  std::printf("tf32 vs strict, all scans: %lld points, %.4f %% agree\n", (long long)total,
+              100.0 * double(same_total) / double(total));
+}
+
+}  // namespace
+}  // namespace waffle
