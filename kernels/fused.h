@@ -58,6 +58,9 @@ namespace cuda {
 // bad: the bad-index word of kernels/index.h (first out-of-range position of nbr), or null.
 void edge_conv_max_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
                        float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
+// The same on TF32 tensor cores (kernels/cuda/edge_conv_tf32.cu; sm_80 or newer).
+void edge_conv_max_tf32_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
+                            float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
 // grid, filtered: scratch of B * C * H * W floats each; idx must be in range (a plan's is).
 void spatial_mix_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                      const float* scale, const float* shift, const float* w1, const float* b1, const float* w2,

@@ -205,9 +205,9 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
                                                      w2.data<T>(), y.data<T>(), s),
                   {
                     BadIndexWord bad;
-                    kernels::cuda::edge_conv_max_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(),
-                                                     b1.data<float>(), w2.data<float>(), y.data<float>(), s,
-                                                     bad.ptr(), stream);
+                    auto* kernel = use_tf32() ? kernels::cuda::edge_conv_max_tf32_fwd : kernels::cuda::edge_conv_max_fwd;
+                    kernel(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
+                           y.data<float>(), s, bad.ptr(), stream);
                     bad.check(op, nbr, s.N, "the points of x");
                   });
   if (auto n = make_node<EdgeConvMaxBackward>({&x_in, &nbr_in, &w1_in, &b1_in, &w2_in})) {

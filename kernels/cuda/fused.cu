@@ -6,6 +6,7 @@
 // never exists in memory. The epilogue stages 32 rows at a time in shared memory and takes the
 // max over each point's K columns. Summation order is fixed: bitwise deterministic.
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/edge_conv_tile.cuh"
 #include "kernels/elementwise.h"
 #include "kernels/fused.h"
 #include "kernels/gemm.h"
@@ -15,7 +16,8 @@
 namespace waffle::kernels::cuda {
 namespace {
 
-constexpr int kBM = 128, kBN = 128, kBK = 8, kThreads = 256, kMaxC = 8, kStage = 32;
+constexpr int kBM = 128, kBN = edge_tile::kCols, kBK = 8, kThreads = 256, kMaxC = edge_tile::kMaxC;
+constexpr int kStage = 32;
 
 
 __global__ void __launch_bounds__(kThreads)
@@ -28,21 +30,10 @@ edge_conv_max_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, co
   __shared__ float Ys[kStage][kBN + 1];
   const int tid = threadIdx.x, tx = tid % 16, ty = tid / 16;
   const int64_t b = blockIdx.z, n0 = (int64_t)blockIdx.x * tile_points, g0 = (int64_t)blockIdx.y * kBM;
-  const int64_t N = s.N, K = s.K, C = s.C, F = s.F, G = s.G;
+  const int64_t N = s.N, K = s.K, F = s.F;
   const int points = (int)(N - n0 < tile_points ? N - n0 : (int64_t)tile_points);
   const int cols = points * (int)K;
-  const float* xb = x + b * C * N;
-  const int32_t* nb = nbr + (b * N + n0) * K;
-  for (int j = tid; j < kBN; j += kThreads) {
-    const bool valid = j < cols;
-    const int64_t n = valid ? n0 + j / K : 0;
-    int64_t m = valid ? nb[j] : 0;
-    if (m < 0 || m >= N) {  // record it, read something valid: the op throws after the launch
-      if (bad) atomicMin(reinterpret_cast<unsigned long long*>(bad), (unsigned long long)((b * N + n0) * K + j));
-      m = n;
-    }
-    for (int c = 0; c < C; ++c) rel[c][j] = valid ? xb[c * N + m] - xb[c * N + n] : 0.f;
-  }
+  edge_tile::load_differences<kThreads>(rel, x, nbr, s, b, n0, cols, bad);
   __syncthreads();
 
   float acc[8][8];
@@ -55,18 +46,12 @@ edge_conv_max_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, co
     for (int e = tid; e < kBK * kBM; e += kThreads) {
       const int m = e / kBK, kk = e % kBK;
       const int64_t g = g0 + m, f = f0 + kk;
-      As[kk][m] = (g < G && f < F) ? w2[g * F + f] : 0.f;
+      As[kk][m] = (g < s.G && f < F) ? w2[g * F + f] : 0.f;
     }
     for (int e = tid; e < kBK * kBN; e += kThreads) {
       const int kk = e / kBN, j = e % kBN;
       const int64_t f = f0 + kk;
-      float v = 0.f;
-      if (f < F && j < cols) {
-        float z = 0.f;
-        for (int c = 0; c < C; ++c) z += __ldg(w1 + f * C + c) * rel[c][j];
-        v = fmaxf(z + __ldg(b1 + f), 0.f);
-      }
-      Bs[kk][j] = v;
+      Bs[kk][j] = (f < F && j < cols) ? edge_tile::hidden(w1, b1, rel, f, j, s.C) : 0.f;
     }
     __syncthreads();
 #pragma unroll
@@ -97,17 +82,7 @@ edge_conv_max_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, co
     }
     __syncthreads();
     const int64_t row0 = g0 + (q / 2) * 64 + (q % 2) * 32;
-    for (int e = tid; e < kStage * tile_points; e += kThreads) {
-      const int lr = e / tile_points, p = e % tile_points;
-      const int64_t g = row0 + lr;
-      if (p >= points || g >= G) continue;
-      float best = Ys[lr][p * K];
-      for (int k = 1; k < K; ++k) {
-        const float v = Ys[lr][p * K + k];
-        if (max_beats(v, best)) best = v;
-      }
-      y[(b * G + g) * N + n0 + p] = best;
-    }
+    edge_tile::store_max<kThreads>(&Ys[0][0], kBN + 1, kStage, row0, s, b, n0, points, tile_points, y);
     __syncthreads();
   }
 }
