@@ -47,6 +47,22 @@ void BM_voxelize_crop_cpu(benchmark::State& state) {
 }
 BENCHMARK(BM_voxelize_crop_cpu)->Unit(benchmark::kMillisecond);
 
+// The voxel choice alone, on each device (CUDA: upload of the scan, sort, download of the kept
+// indices, as the pipeline runs it).
+void run_voxelize(benchmark::State& state, waffle::Device d) {
+  const auto& c = scan();
+  const double voxel = PreprocessConfig::semantickitti().voxel_size;
+  for (auto _ : state) benchmark::DoNotOptimize(waffle::model::voxelize_on(c.data.data(), c.size(), 4, voxel, d).data());
+  state.SetItemsProcessed(state.iterations() * c.size());
+}
+void BM_voxelize_cpu(benchmark::State& s) { run_voxelize(s, waffle::Device::CPU); }
+void BM_voxelize_cuda(benchmark::State& s) {
+  if (waffle::bench::skip_without_cuda(s)) return;
+  run_voxelize(s, waffle::Device::CUDA);
+}
+BENCHMARK(BM_voxelize_cpu)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_voxelize_cuda)->Unit(benchmark::kMillisecond)->UseRealTime();
+
 void BM_projection_cells_cpu(benchmark::State& state) {
   const auto& s = prepared();
   const auto cfg = PreprocessConfig::semantickitti();

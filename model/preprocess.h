@@ -63,6 +63,9 @@ std::vector<float> point_features(const float* points, int64_t n);
 // Voxel down-sampling of xyz rows (row stride `stride` floats): original indices of the first
 // point of every occupied voxel, voxels in lexicographic (qx, qy, qz) order.
 std::vector<int64_t> voxelize(const float* xyz, int64_t n, int64_t stride, double voxel_size);
+// The same on `device`: CUDA sorts on the GPU (kernels/voxel.h), with the host's result, and
+// takes the host path for a scan over 2^21 voxels wide.
+std::vector<int64_t> voxelize_on(const float* xyz, int64_t n, int64_t stride, double voxel_size, Device device);
 // Training: points are randomly permuted first, so the kept point of a voxel is random.
 std::vector<int64_t> voxelize_random(const float* xyz, int64_t n, int64_t stride,
                                      double voxel_size, uint64_t seed);
@@ -121,7 +124,7 @@ struct PreprocessOptions {
   bool random_voxel = false;    // training: permute before voxelization, with `seed`
   uint64_t seed = 0;
   int64_t max_points = 0;       // > 0: training crop to this many points after the FOV crop
-  Device knn_device = Device::CPU;
+  Device knn_device = Device::CPU;  // where the kNN, the up-sampling search and the voxel sort run
 };
 
 // points [n, 4] -> features, voxelization, crop, (training crop), cells, kNN, up-sampling map.

@@ -157,7 +157,7 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
                    " has a NaN or Inf value; read the scan with drop_invalid to skip such points");
   std::vector<int64_t> vox =
       opt.random_voxel ? voxelize_random(points, n, 4, cfg.voxel_size, opt.seed)
-                       : voxelize(points, n, 4, cfg.voxel_size);
+                       : voxelize_on(points, n, 4, cfg.voxel_size, opt.knn_device);
   const int64_t nv = int64_t(vox.size());
   std::vector<float> xyz(size_t(3 * nv)), pts4(size_t(4 * nv));
   for (int64_t i = 0; i < nv; ++i)

@@ -1,11 +1,12 @@
 // Thin Tensor wrappers over the pre-processing arrays (model/preprocess.h): a batch as
-// Tensors on a device, and the kNN graph computed on the device of its input (the GPU path
-// the model uses when it runs on CUDA).
+// Tensors on a device, and the voxels and kNN graph computed on a device (the GPU path the
+// model uses when it runs on CUDA).
 //   features f32 [B, 5, Nmax], cells i32 [B, P, Nmax], occupied f32 [B, Nmax],
 //   neighbours i32 [B, K + 1, Nmax]; knn_graph_tensor: xyz f32 [N, 3] -> i32 [K + 1, N].
 #include "engine/error.h"
 #include "kernels/device.h"
 #include "kernels/knn.h"
+#include "kernels/voxel.h"
 #include "model/preprocess.h"
 
 namespace waffle::model {
@@ -18,6 +19,21 @@ BatchTensors batch_to_tensors(const Batch& b, Device device) {
   t.occupied = Tensor::from_host(b.occupied.data(), {B, N}, DType::F32, device);
   t.neighbors = Tensor::from_host(b.neighbors.data(), {B, int64_t(b.k) + 1, N}, DType::I32, device);
   return t;
+}
+
+std::vector<int64_t> voxelize_on(const float* xyz, int64_t n, int64_t stride, double voxel_size, Device device) {
+  if (device != Device::CUDA || voxel_size <= 0 || n == 0) return voxelize(xyz, n, stride, voxel_size);
+#ifdef WAFFLE_WITH_CUDA
+  const Tensor pts = Tensor::from_host(xyz, {n, stride}, DType::F32, Device::CUDA);
+  Tensor kept = Tensor::empty({n}, DType::I32, Device::CUDA);
+  const int64_t count = kernels::cuda::voxelize(pts.data<float>(), n, stride, float(voxel_size),
+                                                kept.data<int32_t>(), kernels::cuda::current_stream());
+  if (count < 0) return voxelize(xyz, n, stride, voxel_size);  // too wide for 21-bit keys
+  const std::vector<int32_t> idx = kept.narrow(0, 0, count).to_vector<int32_t>();
+  return std::vector<int64_t>(idx.begin(), idx.end());
+#else
+  throw Error("voxelize_on: CUDA in a build without CUDA");
+#endif
 }
 
 Tensor knn_graph_tensor(const Tensor& xyz, int k) {

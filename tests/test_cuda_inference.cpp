@@ -1,5 +1,5 @@
-// The CUDA inference path (issue 6): prepare_input built on the device gives the host path's
-// cells, weights, plans and neighbour table bit for bit, and the fast (TF32) mode labels agree
+// The CUDA inference path (issue 6): voxels sorted on the device and prepare_input built there
+// give the host path's results bit for bit, and the fast (TF32) mode labels agree
 // with strict fp32 on at least 99.9 % of the points of every real scan in the shared data.
 #include <gtest/gtest.h>
 
@@ -95,6 +95,20 @@ TEST(CudaPrepare, BadCellIndexNamesTheProjection) {
     EXPECT_NE(m.find("projection"), std::string::npos) << m;
     EXPECT_NE(m.find("1048576"), std::string::npos) << m;
   }
+}
+
+TEST(CudaVoxelize, MatchesTheHostOnEveryRealScan) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  for (const std::string& rel : real_scans()) {
+    const io::PointCloud c = io::read_point_cloud(kData + rel);
+    for (double voxel : {0.1, 0.05})
+      EXPECT_EQ(model::voxelize_on(c.data.data(), c.size(), 4, voxel, Device::CUDA),
+                model::voxelize(c.data.data(), c.size(), 4, voxel))
+          << rel << ", voxel " << voxel;
+  }
+  // 1 um voxels over a 100 m scan need 27-bit keys: the host's general sort takes over.
+  const io::PointCloud c = io::read_point_cloud(kData + real_scans()[0]);
+  EXPECT_EQ(model::voxelize_on(c.data.data(), 5000, 4, 1e-6, Device::CUDA), model::voxelize(c.data.data(), 5000, 4, 1e-6));
 }
 
 // The issue's accuracy bar for the fast modes, with the trained L12 weights (the labels of an
