@@ -18,8 +18,11 @@
 //   thread, Eigen products on the tiles, so the intermediates never leave the core's cache.
 // cuda: edge_conv_max is one kernel, a 128 x 128 tiled SGEMM whose right operand (the hidden
 //   ReLU layer) is computed on the fly from the C-channel differences (C <= 8), with the max
-//   over k in its epilogue (K <= 128); strict fp32. channel_mlp is the two cuBLAS products of
-//   kernels/gemm.h with an in-place ReLU and residual add (the products dominate).
+//   over k in its epilogue (K <= 128); strict fp32 (kernels/cuda/fused.cu). channel_mlp
+//   (kernels/cuda/channel_mlp.cu) in TF32 is one tensor-core kernel that keeps a 64-point tile
+//   of x and of the hidden layer in shared memory (F, H multiples of 16 up to 256); in strict
+//   fp32, or for other widths, the two cuBLAS products of kernels/gemm.h with an in-place ReLU
+//   and residual add (the products dominate).
 #pragma once
 #include <cstdint>
 
@@ -56,7 +59,10 @@ namespace cuda {
 // bad: the bad-index word of kernels/index.h (first out-of-range position of nbr), or null.
 void edge_conv_max_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
                        float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
-// hidden: scratch of B * H * N floats.
+// Whether channel_mlp_fwd takes the fused TF32 kernel for this shape on the current device
+// (then it needs no hidden scratch).
+bool channel_mlp_fused(const MlpShape& s);
+// hidden: scratch of B * H * N floats; may be null when channel_mlp_fused(s).
 void channel_mlp_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                      float* y, float* hidden, const MlpShape& s, Stream st);
 }  // namespace cuda

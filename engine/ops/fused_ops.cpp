@@ -1,10 +1,11 @@
 // Fused inference blocks over kernels/fused: edge_conv_max (the embedding's neighbourhood
-// branch), channel_mlp (the channel mix) and spatial_mix (the spatial mix). On CUDA, channel_mlp
-// and spatial_mix are compositions of the engine's CUDA kernels (cuBLAS products dominate the
-// first; the second's planned scatter, depth-wise convolutions and gather are the ones the
-// unfused ops use). Their forwards never hold the wide intermediates;
-// their backwards recompute the block through the unfused ops (gather, conv1x1, relu, max_k, add)
-// and run those ops' backwards, so training through them costs what the unfused graph costs.
+// branch), channel_mlp (the channel mix) and spatial_mix (the spatial mix). On CUDA, spatial_mix,
+// and channel_mlp in strict fp32, are compositions of the engine's CUDA kernels (cuBLAS products
+// dominate the second; the first's planned scatter, depth-wise convolutions and gather are the
+// ones the unfused ops use); channel_mlp in TF32 is one kernel (kernels/cuda/channel_mlp.cu).
+// Their forwards never hold the wide intermediates; their backwards recompute the block through
+// the unfused ops (gather, conv1x1, relu, max_k, add) and run those ops' backwards, so training
+// through them costs what the unfused graph costs.
 // (The network trains through the unfused ops anyway: BatchNorm statistics in training need the
 // neighbourhood tensor; the fused forms serve the folded inference model.)
 #include "engine/ops/index_check.h"
@@ -245,10 +246,12 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
                   kernels::cpu::channel_mlp_fwd<T>(x.data<T>(), w1.data<T>(), b1.data<T>(), w2.data<T>(),
                                                    b2.data<T>(), y.data<T>(), s),
                   {
-                    Tensor hidden = Tensor::empty({s.B, s.H, s.N}, x.dtype(), x.device());
+                    Tensor hidden;  // the fused TF32 kernel keeps the hidden layer in shared memory
+                    if (!kernels::cuda::channel_mlp_fused(s))
+                      hidden = Tensor::empty({s.B, s.H, s.N}, x.dtype(), x.device());
                     kernels::cuda::channel_mlp_fwd(x.data<float>(), w1.data<float>(), b1.data<float>(),
                                                    w2.data<float>(), b2.data<float>(), y.data<float>(),
-                                                   hidden.data<float>(), s, stream);
+                                                   hidden.defined() ? hidden.data<float>() : nullptr, s, stream);
                   });
   if (auto n = make_node<ChannelMlpBackward>({&x_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
     n->x = x.detach();

@@ -1,4 +1,5 @@
-// CUDA fused blocks (see kernels/fused.h).
+// CUDA edge_conv_max (see kernels/fused.h; channel_mlp is in channel_mlp.cu, spatial_mix is a
+// composition in the engine).
 // edge_conv_max_k: block = 128 output channels (g) x 128 columns (128 / K points x K neighbours),
 // 256 threads, each accumulating an 8 x 8 register tile over the hidden width F in steps of 8.
 // The right operand of each step, relu(b1 + w1 (x[nbr] - x[n])), is computed into shared memory
@@ -6,9 +7,7 @@
 // never exists in memory. The epilogue stages 32 rows at a time in shared memory and takes the
 // max over each point's K columns. Summation order is fixed: bitwise deterministic.
 #include "kernels/cuda/check.cuh"
-#include "kernels/elementwise.h"
 #include "kernels/fused.h"
-#include "kernels/gemm.h"
 #include "kernels/index.h"
 #include "kernels/max_rule.h"
 
@@ -124,15 +123,6 @@ void edge_conv_max_fwd(const float* x, const int32_t* nbr, const float* w1, cons
   dim3 grid((unsigned)((s.N + tile_points - 1) / tile_points), (unsigned)((s.G + kBM - 1) / kBM), (unsigned)s.B);
   edge_conv_max_k<<<grid, kThreads, 0, as_cuda(st)>>>(x, nbr, w1, b1, w2, y, s, tile_points, bad);
   WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max");
-}
-
-void channel_mlp_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
-                     float* y, float* hidden, const MlpShape& s, Stream st) {
-  GemmShape g1{s.B, s.F, s.H, s.N, 1, s.tf32}, g2{s.B, s.H, s.F, s.N, 1, s.tf32};
-  conv1x1_fwd(x, w1, b1, hidden, g1, st);
-  relu_fwd(hidden, hidden, s.B * s.H * s.N, st);
-  conv1x1_fwd(hidden, w2, b2, y, g2, st);
-  binary_fwd(BinaryOp::Add, y, x, y, s.B * s.F * s.N, st);
 }
 
 }  // namespace waffle::kernels::cuda

@@ -1,0 +1,110 @@
+// channel_mlp on CUDA in TF32 (the fused tensor-core kernel of kernels/cuda/channel_mlp.cu)
+// against a float64 CPU reference, element by element within a bound derived from TF32
+// rounding, at small odd shapes (ragged tiles, N not a multiple of 4, B > 1, F != H, a partial
+// k-slice) and at the model's shape. The bound, for y = x + w2 h + b2, h = relu(w1 x + b1):
+// TF32 rounds each product operand (x, w1, h, w2) to nearest with unit roundoff u = 2^-11 and
+// multiplies exactly; to first order a product sum_k a_k b_k is off by at most 2u sum_k |a_k b_k|,
+// and h's error (relu is 1-Lipschitz) reaches y through |w2|. So
+//   |y_i - y_ref_i| <= 2u (S2_i + S12_i),  S2 = |w2| h,  S12 = |w2| (|w1| |x|)   (entrywise | |)
+// plus fp32 accumulation over at most 256 terms (<= 256 * 2^-23 = 2^-15 relative to the same
+// sums, far below 2u = 2^-10) and second-order terms: we allow 4u (S2 + S12). The fp32 adds of
+// b2 and the residual x are covered by 2^-22 (|b2_i| + |y_ref_i|) (each rounds by <= 2^-24).
+// The bound is a worst case: a CPU simulation of these roundings (normal inputs, these scales)
+// gives errors of 0.6-3 % of it, while a wrong index or tile gives errors of order |y|. The
+// relative L2 error is statistical, not a bound: independent roundings mostly cancel, so it is
+// of order u (the simulation: 2.4e-4 at every shape here), and must stay below 4u = 2^-9.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+
+#include "engine/autograd.h"
+#include "engine/ops.h"
+#include "engine/precision.h"
+#include "engine/random.h"
+#include "kernels/fused.h"
+#include "tests/op_registry.h"
+
+namespace waffle {
+namespace {
+
+constexpr double kU = 1.0 / 2048;  // TF32 unit roundoff, 2^-11
+
+Tensor abs_f64(const Tensor& t) {
+  Tensor a = t.contiguous().to(DType::F64);
+  Tensor r = Tensor::empty(a.shape(), DType::F64);
+  const double* p = a.data<double>();
+  double* q = r.data<double>();
+  for (int64_t i = 0; i < a.numel(); ++i) q[i] = std::fabs(p[i]);
+  return r;
+}
+
+void check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed) {
+  SCOPED_TRACE(::testing::Message() << "B " << B << " F " << F << " H " << H << " N " << N);
+  NoGradGuard ng;
+  Generator g(seed);
+  // Weights at the scale of a trained layer (1 / sqrt(fan-in)), so h and y are O(1).
+  Tensor x = randn({B, F, N}, g), w1 = ops::scale(randn({H, F}, g), 1 / std::sqrt(double(F))),
+         b1 = ops::scale(randn({H}, g), 0.1), w2 = ops::scale(randn({F, H}, g), 1 / std::sqrt(double(H))),
+         b2 = ops::scale(randn({F}, g), 0.1);
+  Tensor cx = x.to(Device::CUDA), cw1 = w1.to(Device::CUDA), cb1 = b1.to(Device::CUDA), cw2 = w2.to(Device::CUDA),
+         cb2 = b2.to(Device::CUDA);
+  Tensor tf32, strict;
+  {
+    MatmulPrecisionGuard pg(MatmulPrecision::TF32);
+    tf32 = ops::channel_mlp(cx, cw1, cb1, cw2, cb2).to(Device::CPU);
+  }
+  {
+    MatmulPrecisionGuard pg(MatmulPrecision::Strict);
+    strict = ops::channel_mlp(cx, cw1, cb1, cw2, cb2).to(Device::CPU);
+  }
+
+  Tensor x64 = x.to(DType::F64), w164 = w1.to(DType::F64), b164 = b1.to(DType::F64), w264 = w2.to(DType::F64),
+         b264 = b2.to(DType::F64);
+  Tensor ref = ops::channel_mlp(x64, w164, b164, w264, b264);
+  Tensor h = ops::relu(ops::conv1x1(x64, w164, b164));
+  // S2 + S12 = |w2| (h + |w1| |x|): one product (h >= 0).
+  Tensor sums = ops::conv1x1(ops::add(h, ops::conv1x1(abs_f64(x64), abs_f64(w164))), abs_f64(w264));
+
+  Tensor got = tf32.to(DType::F64);
+  const double *y = got.data<double>(), *r = ref.data<double>(), *s = sums.data<double>(), *bias = b264.data<double>();
+  int64_t bad = 0;
+  double worst = 0;  // max |error| / bound
+  for (int64_t i = 0; i < got.numel(); ++i) {
+    const int64_t f = (i / N) % F;
+    const double bound = 4 * kU * s[i] + std::ldexp(1.0, -22) * (std::fabs(bias[f]) + std::fabs(r[i]));
+    const double err = std::fabs(y[i] - r[i]);
+    worst = std::max(worst, err / bound);
+    if (!(err <= bound) && bad++ < 5)
+      ADD_FAILURE() << "y[" << i << "] = " << y[i] << ", float64 " << r[i] << ", error " << err << " > bound " << bound;
+  }
+  EXPECT_EQ(bad, 0) << "elements outside the TF32 bound";
+  const double rel = test::rel_l2(tf32, ref), rel_strict = test::rel_l2(strict, ref);
+  EXPECT_LE(rel, 4 * kU);
+  // Without this the test would pass on the strict path too: TF32 must actually have run.
+  EXPECT_FALSE(test::bitwise_equal(tf32, strict)) << "TF32 result equals the strict fp32 one";
+#ifdef WAFFLE_WITH_CUDA
+  const bool fused = kernels::cuda::channel_mlp_fused(kernels::MlpShape{B, F, H, N, true});
+#else
+  const bool fused = false;
+#endif
+  std::printf("  channel_mlp TF32 B %lld F %lld H %lld N %lld (%s): worst error / bound %.3g, relative L2 %.3g "
+              "(strict fp32 %.3g)\n",
+              static_cast<long long>(B), static_cast<long long>(F), static_cast<long long>(H),
+              static_cast<long long>(N), fused ? "fused kernel" : "cuBLAS composition", worst, rel, rel_strict);
+}
+
+TEST(ChannelMlpTf32, SmallOddShapesWithinTheTf32Bound) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  check_tf32(2, 48, 48, 333, 1);
+  check_tf32(3, 64, 112, 130, 2);
+}
+
+TEST(ChannelMlpTf32, ModelShapeWithinTheTf32Bound) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  check_tf32(1, 256, 256, 58568, 3);
+}
+
+}  // namespace
+}  // namespace waffle
