@@ -18,10 +18,14 @@
 //   thread, Eigen products on the tiles, so the intermediates never leave the core's cache.
 // cuda: edge_conv_max is one kernel, a 128 x 128 tiled SGEMM whose right operand (the hidden
 //   ReLU layer) is computed on the fly from the C-channel differences (C <= 8), with the max
-//   over k in its epilogue (K <= 128); strict fp32. spatial_mix is three passes
+//   over k in its epilogue (K <= 128); strict fp32 (kernels/cuda/fused.cu); in TF32 the same
+//   tiling on wmma tensor cores (kernels/cuda/edge_conv_tf32.cu). spatial_mix is three passes
 //   (kernels/cuda/spatial_mix.cu): the scatter with the affine, both convolutions with the ReLU
-//   in shared memory, the gather with the residual add. channel_mlp is the two cuBLAS products of
-//   kernels/gemm.h with an in-place ReLU and residual add (the products dominate).
+//   in shared memory, the gather with the residual add. channel_mlp
+//   (kernels/cuda/channel_mlp.cu) in TF32 is one tensor-core kernel that keeps a 64-point tile
+//   of x and of the hidden layer in shared memory (F, H multiples of 16 up to 256); in strict
+//   fp32, or for other widths, the two cuBLAS products of kernels/gemm.h with an in-place ReLU
+//   and residual add (the products dominate).
 #pragma once
 #include <cstdint>
 
@@ -66,7 +70,10 @@ void spatial_mix_fwd(const float* x, const int32_t* idx, const ScatterPlanView& 
                      const float* scale, const float* shift, const float* w1, const float* b1, const float* w2,
                      const float* b2, float* y, float* grid, float* filtered, const SpatialMixShape& s,
                      Stream st);
-// hidden: scratch of B * H * N floats.
+// Whether channel_mlp_fwd takes the fused TF32 kernel for this shape on the current device
+// (then it needs no hidden scratch).
+bool channel_mlp_fused(const MlpShape& s);
+// hidden: scratch of B * H * N floats; may be null when channel_mlp_fused(s).
 void channel_mlp_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                      float* y, float* hidden, const MlpShape& s, Stream st);
 }  // namespace cuda
