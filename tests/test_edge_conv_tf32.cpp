@@ -13,23 +13,13 @@
 #include "engine/precision.h"
 #include "engine/random.h"
 #include "kernels/device.h"
+#include "tests/test_util.h"
 
 namespace waffle {
 namespace {
 
-Tensor rnd(const Shape& s, uint64_t seed) {
-  Generator g(seed);
-  return randn(s, g, DType::F32, Device::CPU);
-}
-
-Tensor random_index(const Shape& s, int64_t range, uint64_t seed) {
-  Generator g(seed);
-  int64_t n = 1;
-  for (auto d : s) n *= d;
-  std::vector<int32_t> v(n);
-  for (auto& i : v) i = static_cast<int32_t>(g.next_u64() % range);
-  return Tensor::from_vector(v, s);
-}
+using test::randn_cpu;
+using test::random_index;
 
 Tensor abs_of(const Tensor& t) {
   std::vector<double> v = t.to(DType::F64).to_vector<double>();
@@ -39,8 +29,8 @@ Tensor abs_of(const Tensor& t) {
 
 void check_tf32(int64_t B, int64_t C, int64_t N, int64_t K, int64_t F, int64_t G) {
   NoGradGuard ng;
-  Tensor x = rnd({B, C, N}, 11), nbr = random_index({B, N * K}, N, 12);
-  Tensor w1 = rnd({F, C}, 13), b1 = rnd({F}, 14), w2 = ops::scale(rnd({G, F}, 15), 1.0 / std::sqrt(double(F)));
+  Tensor x = randn_cpu({B, C, N}, 11), nbr = random_index({B, N * K}, N, 12);
+  Tensor w1 = randn_cpu({F, C}, 13), b1 = randn_cpu({F}, 14), w2 = ops::scale(randn_cpu({G, F}, 15), 1.0 / std::sqrt(double(F)));
   Tensor got;
   {
     MatmulPrecisionGuard tf32(MatmulPrecision::TF32);

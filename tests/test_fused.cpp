@@ -8,29 +8,19 @@
 #include "engine/ops.h"
 #include "engine/random.h"
 #include "tests/op_registry.h"
+#include "tests/test_util.h"
 
 namespace waffle {
 namespace {
 
-Tensor rnd(const Shape& s, uint64_t seed) {
-  Generator g(seed);
-  return randn(s, g, DType::F32, Device::CPU);
-}
-
-Tensor random_index(const Shape& s, int64_t range, uint64_t seed) {
-  Generator g(seed);
-  int64_t n = 1;
-  for (auto d : s) n *= d;
-  std::vector<int32_t> v(n);
-  for (auto& i : v) i = static_cast<int32_t>(g.next_u64() % range);
-  return Tensor::from_vector(v, s);
-}
+using test::randn_cpu;
+using test::random_index;
 
 TEST(FusedOps, EdgeConvMaxEqualsTheUnfusedOps) {
   NoGradGuard ng;
   const int64_t B = 2, C = 5, N = 203, K = 16, F = 96, G = 80;
-  Tensor x = rnd({B, C, N}, 1), nbr = random_index({B, N * K}, N, 2);
-  Tensor w1 = rnd({F, C}, 3), b1 = rnd({F}, 4), w2 = rnd({G, F}, 5);
+  Tensor x = randn_cpu({B, C, N}, 1), nbr = random_index({B, N * K}, N, 2);
+  Tensor w1 = randn_cpu({F, C}, 3), b1 = randn_cpu({F}, 4), w2 = randn_cpu({G, F}, 5);
   Tensor rel = ops::sub(ops::gather(x, nbr), ops::gather(x, ops::self_index(B, N, K, Device::CPU))).reshape({B, C, N, K});
   Tensor want = ops::max_k(ops::conv1x1(ops::relu(ops::conv1x1(rel, w1, b1)), w2));
   EXPECT_LE(test::rel_l2(ops::edge_conv_max(x, nbr, w1, b1, w2), want), 1e-6);
@@ -39,7 +29,7 @@ TEST(FusedOps, EdgeConvMaxEqualsTheUnfusedOps) {
 TEST(FusedOps, ChannelMlpEqualsTheUnfusedOps) {
   NoGradGuard ng;
   const int64_t B = 2, F = 64, H = 48, N = 700;
-  Tensor x = rnd({B, F, N}, 1), w1 = rnd({H, F}, 2), b1 = rnd({H}, 3), w2 = rnd({F, H}, 4), b2 = rnd({F}, 5);
+  Tensor x = randn_cpu({B, F, N}, 1), w1 = randn_cpu({H, F}, 2), b1 = randn_cpu({H}, 3), w2 = randn_cpu({F, H}, 4), b2 = randn_cpu({F}, 5);
   Tensor want = ops::add(ops::conv1x1(ops::relu(ops::conv1x1(x, w1, b1)), w2, b2), x);
   EXPECT_LE(test::rel_l2(ops::channel_mlp(x, w1, b1, w2, b2), want), 1e-6);
 }
@@ -47,11 +37,11 @@ TEST(FusedOps, ChannelMlpEqualsTheUnfusedOps) {
 TEST(FusedOps, SpatialMixEqualsTheUnfusedOps) {
   NoGradGuard ng;
   const int64_t B = 2, C = 12, N = 900, H = 17, W = 23;
-  Tensor x = rnd({B, C, N}, 1), idx = random_index({B, N}, H * W, 2);
+  Tensor x = randn_cpu({B, C, N}, 1), idx = random_index({B, N}, H * W, 2);
   Generator g(3);
   Tensor weight = rand_uniform({B, N}, 0.0, 1.0, g);
-  Tensor scale = rnd({C}, 4), shift = rnd({C}, 5), w1 = rnd({C, 1, 3, 3}, 6), b1 = rnd({C}, 7),
-         w2 = rnd({C, 1, 3, 3}, 8), b2 = rnd({C}, 9);
+  Tensor scale = randn_cpu({C}, 4), shift = randn_cpu({C}, 5), w1 = randn_cpu({C, 1, 3, 3}, 6), b1 = randn_cpu({C}, 7),
+         w2 = randn_cpu({C, 1, 3, 3}, 8), b2 = randn_cpu({C}, 9);
   ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
   Tensor r = ops::conv1x1(x, scale.reshape({C, 1, 1}), shift, static_cast<int>(C));
   Tensor grid = ops::scatter_add(r, idx, weight, H * W).reshape({B, C, H, W});
@@ -62,7 +52,7 @@ TEST(FusedOps, SpatialMixEqualsTheUnfusedOps) {
 
 TEST(FusedOps, BadInputsGetClearErrors) {
   NoGradGuard ng;
-  Tensor x = rnd({1, 5, 10}, 1), w1 = rnd({8, 5}, 2), b1 = rnd({8}, 3), w2 = rnd({4, 8}, 4);
+  Tensor x = randn_cpu({1, 5, 10}, 1), w1 = randn_cpu({8, 5}, 2), b1 = randn_cpu({8}, 3), w2 = randn_cpu({4, 8}, 4);
   Tensor bad = random_index({1, 10 * 3}, 10, 5);
   bad.data<int32_t>()[7] = 10;
   EXPECT_THROW(
@@ -76,8 +66,8 @@ TEST(FusedOps, BadInputsGetClearErrors) {
         }
       },
       Error);
-  EXPECT_THROW(ops::edge_conv_max(x, random_index({1, 10 * 3}, 10, 5), w1, b1, rnd({4, 7}, 6)), Error);
-  EXPECT_THROW(ops::channel_mlp(rnd({1, 6, 5}, 1), rnd({4, 6}, 2), rnd({4}, 3), rnd({6, 4}, 4), rnd({5}, 5)), Error);
+  EXPECT_THROW(ops::edge_conv_max(x, random_index({1, 10 * 3}, 10, 5), w1, b1, randn_cpu({4, 7}, 6)), Error);
+  EXPECT_THROW(ops::channel_mlp(randn_cpu({1, 6, 5}, 1), randn_cpu({4, 6}, 2), randn_cpu({4}, 3), randn_cpu({6, 4}, 4), randn_cpu({5}, 5)), Error);
 }
 
 }  // namespace

@@ -4,8 +4,11 @@
 
 #include <functional>
 #include <string>
+#include <vector>
 
 #include "engine/error.h"
+#include "engine/random.h"
+#include "engine/tensor.h"
 
 namespace waffle::test {
 
@@ -23,6 +26,22 @@ inline std::string error_of(const std::function<void()>& fn) {
 // A file of tests/fixtures/pth (the torch.save fixtures).
 inline std::string pth_fixture(const std::string& name) {
   return std::string(WAFFLE_SOURCE_DIR) + "/tests/fixtures/pth/" + name;
+}
+
+// A CPU f32 tensor of standard normal values from its own seed.
+inline Tensor randn_cpu(const Shape& s, uint64_t seed) {
+  Generator g(seed);
+  return randn(s, g, DType::F32, Device::CPU);
+}
+
+// A CPU i32 index tensor of values in [0, range) from its own seed.
+inline Tensor random_index(const Shape& s, int64_t range, uint64_t seed) {
+  Generator g(seed);
+  int64_t n = 1;
+  for (auto d : s) n *= d;
+  std::vector<int32_t> v(n);
+  for (auto& i : v) i = static_cast<int32_t>(g.next_u64() % range);
+  return Tensor::from_vector(v, s);
 }
 
 }  // namespace waffle::test

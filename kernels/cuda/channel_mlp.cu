@@ -232,11 +232,10 @@ bool aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0;
 // Asked of the current device once, like the memory pool (kernels/cuda/device.cu).
 int fused_smem_limit() {
   static const int limit = [] {
-    int dev = 0, major = 0, optin = 0;
+    if (device_major() < 8) return 0;
+    int dev = 0, optin = 0;
     WAFFLE_CUDA_CHECK(cudaGetDevice(&dev));
-    WAFFLE_CUDA_CHECK(cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, dev));
     WAFFLE_CUDA_CHECK(cudaDeviceGetAttribute(&optin, cudaDevAttrMaxSharedMemoryPerBlockOptin, dev));
-    if (major < 8) return 0;
     WAFFLE_CUDA_CHECK(
         cudaFuncSetAttribute(channel_mlp_tf32_k, cudaFuncAttributeMaxDynamicSharedMemorySize, optin));
     return optin;

@@ -31,4 +31,15 @@ inline unsigned grid_for(int64_t n, int threads, int64_t cap = 65535LL * 8) {
   if (g < 1) g = 1;
   return static_cast<unsigned>(g < cap ? g : cap);
 }
+// The current device's compute capability major (8 and up: TF32 tensor cores), asked once per
+// process, like the memory pool (kernels/cuda/device.cu): one device.
+inline int device_major() {
+  static const int major = [] {
+    int dev = 0, m = 0;
+    WAFFLE_CUDA_CHECK(cudaGetDevice(&dev));
+    WAFFLE_CUDA_CHECK(cudaDeviceGetAttribute(&m, cudaDevAttrComputeCapabilityMajor, dev));
+    return m;
+  }();
+  return major;
+}
 }  // namespace waffle::kernels::cuda

@@ -17,13 +17,45 @@ struct Tiling {
   int tiles() const { return tiles_x * tiles_y; }
 };
 
-// Stages rows h0-1 .. h0+TH and columns v0-1 .. v0+TW of plane xp (zeros outside).
-template <int TW, int TH, int NT>
-__device__ inline void stage_tile(float (&tile)[TH + 2][TW + 2], const float* xp, int H, int W, int h0, int v0) {
-  for (int e = threadIdx.x; e < (TH + 2) * (TW + 2); e += NT) {
-    const int r = e / (TW + 2), q = e % (TW + 2);
-    const int h = h0 + r - 1, v = v0 + q - 1;
+// Stages rows h0-HALO .. h0+TH+HALO-1 and columns v0-HALO .. v0+TW+HALO-1 of plane xp (zeros
+// outside the plane).
+template <int TW, int TH, int NT, int HALO = 1>
+__device__ inline void stage_tile(float (&tile)[TH + 2 * HALO][TW + 2 * HALO], const float* xp, int H, int W, int h0,
+                                  int v0) {
+  for (int e = threadIdx.x; e < (TH + 2 * HALO) * (TW + 2 * HALO); e += NT) {
+    const int r = e / (TW + 2 * HALO), q = e % (TW + 2 * HALO);
+    const int h = h0 + r - HALO, v = v0 + q - HALO;
     tile[r][q] = (h >= 0 && h < H && v >= 0 && v < W) ? xp[(int64_t)h * W + v] : 0.f;
+  }
+}
+
+// The RPT vertically adjacent outputs of thread (tx, ty): b + the 3x3 correlation of a staged
+// tile with its one-pixel border, reading (RPT + 2) x 3 staged values.
+template <int TW, int TH, int RPT>
+__device__ inline void correlate_column(const float (&tile)[TH + 2][TW + 2], const float (&k)[9], float b, int tx,
+                                        int ty, float (&acc)[RPT]) {
+#pragma unroll
+  for (int r = 0; r < RPT; ++r) acc[r] = b;
+#pragma unroll
+  for (int i = 0; i < RPT + 2; ++i) {
+    const float a0 = tile[ty * RPT + i][tx], a1 = tile[ty * RPT + i][tx + 1], a2 = tile[ty * RPT + i][tx + 2];
+#pragma unroll
+    for (int r = 0; r < RPT; ++r) {
+      const int ki = i - r;  // kernel row that input row i contributes to output row r
+      if (ki >= 0 && ki < 3) acc[r] += k[3 * ki] * a0 + k[3 * ki + 1] * a1 + k[3 * ki + 2] * a2;
+    }
+  }
+}
+
+// Writes those outputs into plane yp where they fall inside it.
+template <int RPT>
+__device__ inline void store_column(float* yp, const float (&acc)[RPT], int H, int W, int h0, int v0, int tx, int ty) {
+  const int v = v0 + tx;
+  if (v >= W) return;
+#pragma unroll
+  for (int r = 0; r < RPT; ++r) {
+    const int h = h0 + ty * RPT + r;
+    if (h < H) yp[(int64_t)h * W + v] = acc[r];
   }
 }
 
@@ -46,25 +78,8 @@ __global__ void __launch_bounds__(TW * TY) dw3x3_k(const float* x, const float* 
     stage_tile<TW, TH, NT>(tile, x + pl * hw, H, W, h0, v0);
     __syncthreads();
     float acc[RPT];
-#pragma unroll
-    for (int r = 0; r < RPT; ++r) acc[r] = b;
-#pragma unroll
-    for (int i = 0; i < RPT + 2; ++i) {
-      const float a0 = tile[ty * RPT + i][tx], a1 = tile[ty * RPT + i][tx + 1], a2 = tile[ty * RPT + i][tx + 2];
-#pragma unroll
-      for (int r = 0; r < RPT; ++r) {
-        const int ki = i - r;  // kernel row that input row i contributes to output row r
-        if (ki >= 0 && ki < 3) acc[r] += k[3 * ki] * a0 + k[3 * ki + 1] * a1 + k[3 * ki + 2] * a2;
-      }
-    }
-    const int v = v0 + tx;
-    if (v < W) {
-#pragma unroll
-      for (int r = 0; r < RPT; ++r) {
-        const int h = h0 + ty * RPT + r;
-        if (h < H) y[pl * hw + (int64_t)h * W + v] = acc[r];
-      }
-    }
+    correlate_column<TW, TH, RPT>(tile, k, b, tx, ty, acc);
+    store_column<RPT>(y + pl * hw, acc, H, W, h0, v0, tx, ty);
   }
 }
 
@@ -90,44 +105,23 @@ __global__ void __launch_bounds__(TW * TY) dw3x3_pair_k(const float* x, const fl
       k1[i] = w1[c * 9 + i];
       k2[i] = w2[c * 9 + i];
     }
-    const float bias1 = b1[c], bias2 = b2[c];
-    const float* xp = x + pl * hw;
+    const float bias1 = b1[c];
     __syncthreads();  // the previous plane's tiles have been read
-    for (int e = threadIdx.x; e < (TH + 4) * (TW + 4); e += NT) {
-      const int r = e / (TW + 4), q = e % (TW + 4);
-      const int h = h0 + r - 2, v = v0 + q - 2;
-      in[r][q] = (h >= 0 && h < H && v >= 0 && v < W) ? xp[(int64_t)h * W + v] : 0.f;
-    }
+    stage_tile<TW, TH, NT, 2>(in, x + pl * hw, H, W, h0, v0);
     __syncthreads();
     for (int e = threadIdx.x; e < (TH + 2) * (TW + 2); e += NT) {
       const int r = e / (TW + 2), q = e % (TW + 2);
       const int h = h0 + r - 1, v = v0 + q - 1;
       float acc = bias1;
 #pragma unroll
-      for (int i = 0; i < 3; ++i) acc += k1[3 * i] * in[r + i][q] + k1[3 * i + 1] * in[r + i][q + 1] + k1[3 * i + 2] * in[r + i][q + 2];
+      for (int i = 0; i < 3; ++i)
+        acc += k1[3 * i] * in[r + i][q] + k1[3 * i + 1] * in[r + i][q + 1] + k1[3 * i + 2] * in[r + i][q + 2];
       mid[r][q] = (h >= 0 && h < H && v >= 0 && v < W) ? fmaxf(acc, 0.f) : 0.f;
     }
     __syncthreads();
     float acc[RPT];
-#pragma unroll
-    for (int r = 0; r < RPT; ++r) acc[r] = bias2;
-#pragma unroll
-    for (int i = 0; i < RPT + 2; ++i) {
-      const float a0 = mid[ty * RPT + i][tx], a1 = mid[ty * RPT + i][tx + 1], a2 = mid[ty * RPT + i][tx + 2];
-#pragma unroll
-      for (int r = 0; r < RPT; ++r) {
-        const int ki = i - r;
-        if (ki >= 0 && ki < 3) acc[r] += k2[3 * ki] * a0 + k2[3 * ki + 1] * a1 + k2[3 * ki + 2] * a2;
-      }
-    }
-    const int v = v0 + tx;
-    if (v < W) {
-#pragma unroll
-      for (int r = 0; r < RPT; ++r) {
-        const int h = h0 + ty * RPT + r;
-        if (h < H) y[pl * hw + (int64_t)h * W + v] = acc[r];
-      }
-    }
+    correlate_column<TW, TH, RPT>(mid, k2, b2[c], tx, ty, acc);
+    store_column<RPT>(y + pl * hw, acc, H, W, h0, v0, tx, ty);
   }
 }
 

@@ -101,10 +101,7 @@ void edge_conv_max_tf32_fwd(const float* x, const int32_t* nbr, const float* w1,
   if (s.C > edge_tile::kMaxC || s.K > kCols)
     throw Error(str("edge_conv_max (CUDA, TF32): at most ", edge_tile::kMaxC, " input channels and ", kCols,
                     " neighbours, got C = ", s.C, ", K = ", s.K));
-  int dev = 0, major = 0;
-  WAFFLE_CUDA_CHECK(cudaGetDevice(&dev));
-  WAFFLE_CUDA_CHECK(cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, dev));
-  if (major < 8) return edge_conv_max_fwd(x, nbr, w1, b1, w2, y, s, bad, st);  // no TF32 tensor cores
+  if (device_major() < 8) return edge_conv_max_fwd(x, nbr, w1, b1, w2, y, s, bad, st);  // no TF32 tensor cores
   const int tile_points = (int)(kCols / s.K);
   dim3 grid((unsigned)((s.N + tile_points - 1) / tile_points), (unsigned)((s.G + kRows - 1) / kRows), (unsigned)s.B);
   edge_conv_max_tf32_k<<<grid, kThreads, 0, as_cuda(st)>>>(x, nbr, w1, b1, w2, y, s, tile_points, bad);
