@@ -3,6 +3,8 @@
 
 #include <cmath>
 
+#include "engine/checkpoint.h"
+
 namespace waffle {
 namespace {
 Tensor uniform_init(const Shape& s, int64_t fan_in, Generator& g) {
@@ -20,6 +22,10 @@ BatchNorm::BatchNorm(int64_t c, double momentum, double eps)
       eps_(eps) {}
 
 Tensor BatchNorm::forward(const Tensor& x) {
+  if (training() && recomputing()) {  // the first run of the block already updated the statistics
+    Tensor none;
+    return ops::batch_norm(x, weight, bias, none, none, true, momentum_, eps_);
+  }
   if (training()) ++num_batches_tracked;
   return ops::batch_norm(x, weight, bias, running_mean, running_var, training(), momentum_, eps_);
 }

@@ -4,6 +4,7 @@
 #include <chrono>
 
 #include "engine/autograd.h"
+#include "engine/checkpoint.h"
 #include "engine/ops.h"
 #include "kernels/device.h"
 #include "kernels/index.h"
@@ -128,8 +129,14 @@ Embedding::Embedding(int64_t in, int64_t f, Generator& g) {
   final_ = &child("final", std::make_unique<Conv1x1>(2 * f, f, true, 1, g));
 }
 
-std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const PreparedInput& p) {
-  const int64_t C = feats.size(1);
+Tensor Embedding::neighbourhood(const Tensor& x, const Tensor& nbr_idx, int64_t B, int64_t N, int64_t K) {
+  Tensor self = ops::self_index(B, N, K, x.device());
+  Tensor rel = ops::sub(ops::gather(x, nbr_idx), ops::gather(x, self)).reshape({B, x.size(1), N, K});
+  Tensor h = ops::relu(bn_hidden_->forward(conv_rel_->forward(bn_rel_->forward(rel))));
+  return ops::max_k(conv_out_->forward(h));
+}
+
+std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const PreparedInput& p, bool recompute) {
   // After folding, the point branch reads raw features (the norm lives in conv1) and the
   // differences of raw features feed one conv that holds BN(5) -> conv -> BN(F).
   Tensor x = folded_ ? feats : norm_->forward(feats);
@@ -137,11 +144,12 @@ std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const Prepared
   Tensor local;
   if (folded_) {  // one fused op: the [B, F, N, K] neighbourhood tensor never exists
     local = ops::edge_conv_max(x, p.nbr_idx, folded_w_, folded_b_, conv_out_->weight);
+  } else if (recompute && training()) {
+    local = checkpoint("embedding.local", [this, nbr = p.nbr_idx, B = p.B, N = p.N, K = p.K](const std::vector<Tensor>& in) {
+      return neighbourhood(in[0], nbr, B, N, K);
+    }, {x});
   } else {
-    Tensor self = ops::self_index(p.B, p.N, p.K, x.device());
-    Tensor rel = ops::sub(ops::gather(x, p.nbr_idx), ops::gather(x, self)).reshape({p.B, C, p.N, p.K});
-    Tensor h = ops::relu(bn_hidden_->forward(conv_rel_->forward(bn_rel_->forward(rel))));
-    local = ops::max_k(conv_out_->forward(h));
+    local = neighbourhood(x, p.nbr_idx, p.B, p.N, p.K);
   }
   return {final_->forward(ops::concat({point, local}, 1)), local};
 }
@@ -308,18 +316,38 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
   if (times) *times = BlockTimes(P);
   PreparedInput p = prepare_input(in, cfg_);
   if (times) times->prepare = block_ms(t, dev);
-  auto [tokens, local] = embed_->forward(in.feats, p);
+  auto [tokens, local] = embed_->forward(in.feats, p, recompute_);
   if (times) times->embedding = block_ms(t, dev);
   for (size_t d = 0; d < spatial_.size(); ++d) {
-    tokens = spatial_[d]->forward(tokens, p.plans[d % P], p.cell_weight[d % P], rng_);
+    // The plan and weights by value: a recomputing backward runs after this forward returned.
+    tokens = run_block("spatial_mix", [s = spatial_[d], plan = p.plans[d % P], w = p.cell_weight[d % P]](
+                                          const Tensor& x, Generator& g) { return s->forward(x, plan, w, g); },
+                       tokens);
     if (times) times->spatial_mix[d % P] += block_ms(t, dev);
-    tokens = channel_[d]->forward(tokens, rng_);
+    tokens = run_block("channel_mix", [c = channel_[d]](const Tensor& x, Generator& g) { return c->forward(x, g); },
+                       tokens);
     if (times) times->channel_mix += block_ms(t, dev);
   }
   if (cfg_.arch == Arch::WaffleAndRange) tokens = ops::add(tokens, local);  // the local-feature skip
   Tensor logits = classif_->forward(tokens);
   if (times) times->head = block_ms(t, dev);
   return logits;
+}
+
+Tensor Segmenter::run_block(const char* name, std::function<Tensor(const Tensor&, Generator&)> block,
+                            const Tensor& x) {
+  if (!recompute_ || !training() || !grad_enabled()) return block(x, rng_);
+  // The first run draws from the model's generator (advancing it as without recompute); the
+  // recomputing run replays the same draws from a copy of the state before the first.
+  auto first = std::make_shared<bool>(true);
+  return checkpoint(name, [block, first, live = &rng_, start = rng_](const std::vector<Tensor>& in) {
+    if (*first) {
+      *first = false;
+      return block(in[0], *live);
+    }
+    Generator again = start;
+    return block(in[0], again);
+  }, {x});
 }
 
 void Segmenter::fold() {

@@ -4,6 +4,7 @@
 // config order), occupied [B, N] (1 real point, 0 padding), neighbors [B, K+1, N] int32 (row 0
 // = the point itself). Output: logits [B, classes, N].
 #pragma once
+#include <functional>
 #include <memory>
 #include <vector>
 
@@ -41,12 +42,14 @@ class Group : public Module {
 class Embedding : public Module {
  public:
   Embedding(int64_t in, int64_t channels, Generator& init);
-  // Returns tokens and the local (max over neighbours) features, both [B, F, N].
-  std::pair<Tensor, Tensor> forward(const Tensor& feats, const PreparedInput& p);
+  // Returns tokens and the local (max over neighbours) features, both [B, F, N]. recompute:
+  // the neighbourhood branch keeps none of its [B, F, N, K] intermediates (engine/checkpoint.h).
+  std::pair<Tensor, Tensor> forward(const Tensor& feats, const PreparedInput& p, bool recompute = false);
   void fold();
 
  private:
   void on_to(Device d) override;
+  Tensor neighbourhood(const Tensor& x, const Tensor& nbr_idx, int64_t B, int64_t N, int64_t K);
   BatchNorm *norm_, *bn_rel_, *bn_hidden_;  // norm, conv2.0, conv2.2
   Conv1x1 *conv1_, *conv_rel_, *conv_out_, *final_;  // conv1, conv2.1, conv2.4, final
   bool folded_ = false;
@@ -95,6 +98,11 @@ class Segmenter : public Module {
   // folded into the convolutions (in double, rounded once). Eval only; not reversible.
   void fold();
   bool folded() const { return folded_; }
+  // Training with activation recomputation (engine/checkpoint.h): each mix block and the
+  // embedding's neighbourhood branch keep only their inputs and run again in backward. Same
+  // gradients and updates, a fraction of the memory, about one more forward of time.
+  void set_recompute(bool on) { recompute_ = on; }
+  bool recompute() const { return recompute_; }
   const ModelConfig& config() const { return cfg_; }
   Generator& rng() { return rng_; }
 
@@ -105,7 +113,9 @@ class Segmenter : public Module {
   std::vector<SpatialMix*> spatial_;
   std::vector<ChannelMix*> channel_;
   Conv1x1* classif_;
-  bool folded_ = false;
+  bool folded_ = false, recompute_ = false;
+  // block(x, rng), through checkpoint() when recomputing in training (random draws replayed).
+  Tensor run_block(const char* name, std::function<Tensor(const Tensor&, Generator&)> block, const Tensor& x);
 };
 
 }  // namespace waffle

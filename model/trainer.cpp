@@ -108,6 +108,7 @@ Trainer::Trainer(const ModelConfig& cfg, TrainOptions opt, const Dataset& train,
   net_->to(opt_.device);
   net_->set_requires_grad(true);
   net_->train(true);
+  net_->set_recompute(opt_.recompute);
   params_ = net_->named_parameters();
   for (auto& [name, p] : params_) {
     m_.push_back(Tensor::zeros(p->shape(), p->dtype(), opt_.device));

@@ -72,6 +72,7 @@ struct TrainOptions {
   std::string mix;
   bool shuffle = true;     // false: scans in dataset order every epoch
   bool tf32 = false;       // TF32 tensor cores for matrix products on the GPU
+  bool recompute = false;  // activation recomputation (Segmenter::set_recompute)
   bool progress = true;    // progress line on stderr
   bool quiet = false;      // no per-epoch lines on stdout either
   // Test hook, called before each step with the 0-based step number.

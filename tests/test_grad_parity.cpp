@@ -11,7 +11,8 @@
 // the float64 gradient. A gradient that is analytically zero (embed.conv2.0.bias: BatchNorm(F)
 // with batch statistics follows) must be at fp32 noise level, below 1e-6 of the largest.
 // (Seen on CPU: every gradient within 1.2e-6 of float64.) Also the BatchNorm running
-// statistics after the pass. WaffleAndRange and WaffleIron; on CUDA too when a GPU is present.
+// statistics after the pass. WaffleAndRange and WaffleIron; on CUDA too when a GPU is present;
+// WaffleAndRange also with activation recomputation.
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -73,7 +74,7 @@ double rel_max_diff(const Tensor& a, const Tensor& b) {
   return den > 0 ? num / den : num;
 }
 
-void check_case(const std::string& name, Device dev) {
+void check_case(const std::string& name, Device dev, bool recompute = false) {
   GradFixture g = load(name);
   ASSERT_EQ(g.cfg.drop, 0.0) << name << ": parity needs drop 0";
   Segmenter net(g.cfg);
@@ -81,6 +82,7 @@ void check_case(const std::string& name, Device dev) {
   net.to(dev);
   net.set_requires_grad(true);
   net.train(true);
+  net.set_recompute(recompute);
   NetworkInput in{g.in.feats.to(dev), g.in.cells.to(dev), g.in.occupied.to(dev), g.in.neighbors.to(dev)};
   Tensor logits = net.forward(in);
   model::LossParts L = model::segmentation_loss(logits, g.labels.to(dev), g.cfg.train.lovasz);
@@ -130,6 +132,8 @@ void check_case(const std::string& name, Device dev) {
 
 TEST(GradParity, WaffleAndRangeCpu) { check_case("war_l4_f32", Device::CPU); }
 TEST(GradParity, WaffleIronCpu) { check_case("wi_l4_f32", Device::CPU); }
+// The same gradients when each block is recomputed in backward (engine/checkpoint.h).
+TEST(GradParity, WaffleAndRangeCpuRecompute) { check_case("war_l4_f32", Device::CPU, true); }
 
 TEST(GradParity, WaffleAndRangeCuda) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
@@ -138,6 +142,10 @@ TEST(GradParity, WaffleAndRangeCuda) {
 TEST(GradParity, WaffleIronCuda) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
   check_case("wi_l4_f32", Device::CUDA);
+}
+TEST(GradParity, WaffleAndRangeCudaRecompute) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  check_case("war_l4_f32", Device::CUDA, true);
 }
 
 }  // namespace

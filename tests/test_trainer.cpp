@@ -1,7 +1,7 @@
 // Training on the CPU with a tiny model (WaffleAndRange L2 F16) on the real labeled scans of
 // SemanticKITTI sequence 00 (../shared/data): datasets and splits, augmentation properties,
 // the loader's determinism, the schedule against its closed form, IoU against a brute-force
-// count, the loss going down, bit-identical resume, and the NaN stop keeping the last
+// count, the loss going down, bit-identical resume and recomputation, and the NaN stop keeping the last
 // checkpoint.
 #include <gtest/gtest.h>
 
@@ -424,6 +424,27 @@ TEST(Trainer, LossDecreasesOverThirtySteps) {
   fs::remove_all(dir);
 }
 
+// The optimizer's moments, every weight and BatchNorm statistic, and the model's generator.
+void expect_same_state(Trainer& ta, Trainer& tc) {
+  StateDict sa = ta.optimizer_state(), sc = tc.optimizer_state();
+  ASSERT_EQ(sa.size(), sc.size());
+  for (size_t i = 0; i < sa.size(); ++i) {
+    ASSERT_EQ(sa[i].first, sc[i].first);
+    EXPECT_EQ(sa[i].second.to_vector<float>(), sc[i].second.to_vector<float>()) << sa[i].first;
+  }
+  StateDict na = ta.model().state_dict(), nc = tc.model().state_dict();  // BatchNorm statistics too
+  ASSERT_EQ(na.size(), nc.size());
+  for (size_t i = 0; i < na.size(); ++i) {
+    if (na[i].second.dtype() != DType::F32) {
+      EXPECT_EQ(na[i].second.item(), nc[i].second.item()) << na[i].first;
+      continue;
+    }
+    EXPECT_EQ(na[i].second.to(Device::CPU).to_vector<float>(), nc[i].second.to(Device::CPU).to_vector<float>())
+        << na[i].first;
+  }
+  EXPECT_EQ(ta.model().rng().state(), tc.model().rng().state());
+}
+
 TEST(Trainer, ResumeIsBitIdentical) {
   Dataset train = seq00(), val = seq07();
   // DropPath on and augmentations on: the model's generator and the data stream must resume.
@@ -448,25 +469,29 @@ TEST(Trainer, ResumeIsBitIdentical) {
   EXPECT_EQ(tc.state().batch, 1);
   tc.run();
   EXPECT_EQ(tc.state().step, 7);
-  StateDict sa = ta.optimizer_state(), sc = tc.optimizer_state();
-  ASSERT_EQ(sa.size(), sc.size());
-  for (size_t i = 0; i < sa.size(); ++i) {
-    ASSERT_EQ(sa[i].first, sc[i].first);
-    EXPECT_EQ(sa[i].second.to_vector<float>(), sc[i].second.to_vector<float>()) << sa[i].first;
-  }
-  StateDict na = ta.model().state_dict(), nc = tc.model().state_dict();  // BatchNorm statistics too
-  ASSERT_EQ(na.size(), nc.size());
-  for (size_t i = 0; i < na.size(); ++i) {
-    if (na[i].second.dtype() != DType::F32) {
-      EXPECT_EQ(na[i].second.item(), nc[i].second.item()) << na[i].first;
-      continue;
-    }
-    EXPECT_EQ(na[i].second.to(Device::CPU).to_vector<float>(), nc[i].second.to(Device::CPU).to_vector<float>())
-        << na[i].first;
-  }
-  EXPECT_EQ(ta.model().rng().state(), tc.model().rng().state());
+  expect_same_state(ta, tc);
   EXPECT_EQ(ta.state().best_miou, tc.state().best_miou);
   EXPECT_EQ(metric_losses(a), metric_losses(b));  // the resumed run's log continues the same curve
+  fs::remove_all(a);
+  fs::remove_all(b);
+}
+
+// Activation recomputation changes what is kept, not what is computed: with DropPath (its
+// draws replayed) and BatchNorm (statistics updated once per step), the same run bit for bit.
+TEST(Trainer, RecomputeGivesTheSameRunBitForBit) {
+  Dataset train = seq00();
+  ModelConfig cfg = parse_model_config(tiny_yaml(0.3, 5e-3, 3, 1), "tiny");
+  const std::string a = fresh_dir("recompute_a"), b = fresh_dir("recompute_b");
+  TrainOptions oa = quiet_options(a), ob = quiet_options(b);
+  oa.max_steps = ob.max_steps = 4;
+  oa.val_every = ob.val_every = 0;
+  ob.recompute = true;
+  Trainer ta(cfg, oa, train, nullptr), tb(cfg, ob, train, nullptr);
+  ta.run();
+  tb.run();
+  EXPECT_TRUE(tb.model().recompute());
+  expect_same_state(ta, tb);
+  EXPECT_EQ(metric_losses(a), metric_losses(b));
   fs::remove_all(a);
   fs::remove_all(b);
 }

@@ -38,6 +38,8 @@ const char* kUsage =
     "  --deterministic-order     scans in dataset order every epoch (with --no-augment: a fixed\n"
     "                            data stream, for comparing against the PyTorch reference)\n"
     "  --tf32                    TF32 tensor cores for matrix products on the GPU\n"
+    "  --recompute               keep only each block's input and run the block again in backward:\n"
+    "                            the same updates in a fraction of the memory, about a third slower\n"
     "  --no-progress             no progress line\n";
 
 Device parse_device(const std::string& s) {
@@ -66,7 +68,7 @@ int cmd_train(const Args& args) {
                        {"device", true}, {"epochs", true}, {"max-steps", true}, {"resume", false}, {"seed", true},
                        {"val-every", true}, {"init", true}, {"batch-size", true}, {"workers", true},
                        {"no-augment", false}, {"mix", true}, {"deterministic-order", false}, {"tf32", false},
-                       {"no-progress", false}, {"help", false}},
+                       {"recompute", false}, {"no-progress", false}, {"help", false}},
                       "train");
   if (a.has("help")) {
     std::fputs(kUsage, stdout);
@@ -98,6 +100,7 @@ int cmd_train(const Args& args) {
   opt.mix = a.get("mix");
   opt.shuffle = !a.has("deterministic-order");
   opt.tf32 = a.has("tf32");
+  opt.recompute = a.has("recompute");
   opt.progress = !a.has("no-progress");
   WAFFLE_CHECK(opt.epochs >= 0 && opt.max_steps >= 0 && opt.val_every >= 0, "train: --epochs, --max-steps and "
                "--val-every must not be negative");
