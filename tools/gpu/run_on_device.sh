@@ -68,6 +68,12 @@ if [ "${WAFFLE_TRAIN_STEPS:-0}" = 1 ]; then
         --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size $b \
         --max-steps 12 --out /tmp/train-$m-$b --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
     done
+    for p in "" --tf32; do
+      echo "-- WaffleAndRange L$m F256, batch 4, --recompute $p"
+      build-gpu/dist/waffle train --config configs/WaffleAndRange-$m-256__kitti.yaml --data .devdata/semantickitti \
+        --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size 4 --recompute $p \
+        --max-steps 12 --out /tmp/train-$m-r$p --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
+    done
   done 2>&1 | tee "$OUT/train_steps.log"
   PYTHONUNBUFFERED=1 timeout 300 python3 tools/reference/bench_ref.py \
     --scan .devdata/semantickitti/sequences/00/velodyne/000000.bin --models war48,war12 --train --no-forward \
