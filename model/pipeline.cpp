@@ -92,10 +92,7 @@ Pipeline Pipeline::load(const std::string& weights_path, const std::string& conf
 }
 
 SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOptions& opt) const {
-  WAFFLE_CHECK(n > 0 && points, "segment: the scan has no points");
-  for (int64_t i = 0; i < n * 4; ++i)
-    WAFFLE_CHECK(std::isfinite(points[i]), "segment: point ", i / 4, " has a NaN or infinite value; "
-                                           "drop invalid returns before segmenting");
+  WAFFLE_CHECK(n > 0 && points, "segment: the scan has no points");  // NaN / Inf: preprocess_scan names it
   const auto t0 = Clock::now();
   SegmentResult r;
   model::PreprocessOptions po;
@@ -125,6 +122,7 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
 
   const auto t2 = Clock::now();
   std::vector<int32_t> pred(N);
+#pragma omp parallel for schedule(static) if (N >= model::kParallelPoints)
   for (int64_t i = 0; i < N; ++i) {
     int32_t best = 0;
     for (int64_t c = 1; c < C; ++c)

@@ -9,6 +9,7 @@
 #include <cmath>
 #include <numeric>
 #include <random>
+#include <utility>
 
 #include "engine/error.h"
 #include "engine/random.h"
@@ -102,6 +103,7 @@ void PreprocessConfig::validate() const {
 
 std::vector<float> point_features(const float* points, int64_t n) {
   std::vector<float> f(size_t(5 * n));
+#pragma omp parallel for schedule(static) if (n >= kParallelPoints)
   for (int64_t i = 0; i < n; ++i) {
     const float* p = points + 4 * i;
     const float x = p[0], y = p[1], z = p[2];
@@ -122,6 +124,27 @@ struct VoxelKey {
   int64_t index;   // original index
 };
 
+// The positions of `keys` sorted by key, equal keys in position order: a least-significant-digit
+// radix sort on 11-bit digits (a scan's 124,668 keys of 33 bits: three passes, several times
+// faster than a comparison sort).
+std::vector<int64_t> stable_radix_order(const std::vector<uint64_t>& keys, int bits) {
+  constexpr int kDigit = 11;
+  const size_t n = keys.size();
+  std::vector<int64_t> order(n), next(n);
+  std::iota(order.begin(), order.end(), 0);
+  std::vector<size_t> start(size_t(1) << kDigit);
+  for (int shift = 0; shift < bits; shift += kDigit) {
+    std::fill(start.begin(), start.end(), 0);
+    const uint64_t mask = (uint64_t(1) << kDigit) - 1;
+    for (uint64_t k : keys) ++start[(k >> shift) & mask];
+    size_t at = 0;
+    for (size_t& c : start) at += std::exchange(c, at);
+    for (int64_t i : order) next[start[(keys[size_t(i)] >> shift) & mask]++] = i;
+    order.swap(next);
+  }
+  return order;
+}
+
 std::vector<int64_t> voxelize_order(const float* xyz, int64_t n, int64_t stride, double voxel,
                                     const int64_t* perm) {
   WAFFLE_CHECK(n >= 0 && stride >= 3, "voxelize: n = ", n, ", stride = ", stride);
@@ -137,43 +160,48 @@ std::vector<int64_t> voxelize_order(const float* xyz, int64_t n, int64_t stride,
   for (int64_t i = 1; i < n; ++i)
     for (int a = 0; a < 3; ++a) mn[a] = std::min(mn[a], xyz[stride * i + a]);
   const float v = float(voxel);
-  std::vector<VoxelKey> keys(static_cast<size_t>(n));
+  std::vector<int64_t> q(static_cast<size_t>(3 * n));  // the voxel coordinates, in input order
   int64_t qmax = 0;
   for (int64_t t = 0; t < n; ++t) {
     const int64_t i = perm ? perm[t] : t;
-    VoxelKey& k = keys[size_t(t)];
     for (int a = 0; a < 3; ++a) {
       // float32 division truncated, as the authors' (d / voxel).astype(int); d >= 0.
       const float d = xyz[stride * i + a] - mn[a];
-      k.q[a] = int64_t(d / v);
-      qmax = std::max(qmax, k.q[a]);
+      q[size_t(3 * t + a)] = int64_t(d / v);
+      qmax = std::max(qmax, q[size_t(3 * t + a)]);
     }
-    k.order = t;
-    k.index = i;
   }
+  auto index = [perm](int64_t t) { return perm ? perm[t] : t; };
   // Lexicographic (qx, qy, qz), then input order so the first point of a voxel leads.
   if (qmax < (int64_t(1) << 21)) {
-    std::vector<std::pair<uint64_t, int64_t>> packed(static_cast<size_t>(n));
-    for (int64_t t = 0; t < n; ++t) {
-      const VoxelKey& k = keys[size_t(t)];
-      packed[size_t(t)] = {uint64_t(k.q[0]) << 42 | uint64_t(k.q[1]) << 21 | uint64_t(k.q[2]), t};
-    }
-    std::sort(packed.begin(), packed.end());
-    for (size_t j = 0; j < packed.size(); ++j)
-      if (j == 0 || packed[j].first != packed[j - 1].first)
-        out.push_back(keys[size_t(packed[j].second)].index);
-  } else {
-    std::sort(keys.begin(), keys.end(), [](const VoxelKey& a, const VoxelKey& b) {
-      if (a.q[0] != b.q[0]) return a.q[0] < b.q[0];
-      if (a.q[1] != b.q[1]) return a.q[1] < b.q[1];
-      if (a.q[2] != b.q[2]) return a.q[2] < b.q[2];
-      return a.order < b.order;
-    });
-    for (size_t j = 0; j < keys.size(); ++j)
-      if (j == 0 || keys[j].q[0] != keys[j - 1].q[0] || keys[j].q[1] != keys[j - 1].q[1] ||
-          keys[j].q[2] != keys[j - 1].q[2])
-        out.push_back(keys[j].index);
+    int bits = 1;  // per axis: the packed key keeps the lexicographic order
+    while ((int64_t(1) << bits) <= qmax) ++bits;
+    std::vector<uint64_t> packed(static_cast<size_t>(n));
+    for (int64_t t = 0; t < n; ++t)
+      packed[size_t(t)] = uint64_t(q[size_t(3 * t)]) << (2 * bits) | uint64_t(q[size_t(3 * t + 1)]) << bits |
+                          uint64_t(q[size_t(3 * t + 2)]);
+    const std::vector<int64_t> order = stable_radix_order(packed, 3 * bits);
+    for (size_t j = 0; j < order.size(); ++j)
+      if (j == 0 || packed[size_t(order[j])] != packed[size_t(order[j - 1])]) out.push_back(index(order[j]));
+    return out;
   }
+  std::vector<VoxelKey> keys(static_cast<size_t>(n));
+  for (int64_t t = 0; t < n; ++t) {
+    VoxelKey& k = keys[size_t(t)];
+    for (int a = 0; a < 3; ++a) k.q[a] = q[size_t(3 * t + a)];
+    k.order = t;
+    k.index = index(t);
+  }
+  std::sort(keys.begin(), keys.end(), [](const VoxelKey& a, const VoxelKey& b) {  // clouds over 2^21 voxels wide
+    if (a.q[0] != b.q[0]) return a.q[0] < b.q[0];
+    if (a.q[1] != b.q[1]) return a.q[1] < b.q[1];
+    if (a.q[2] != b.q[2]) return a.q[2] < b.q[2];
+    return a.order < b.order;
+  });
+  for (size_t j = 0; j < keys.size(); ++j)
+    if (j == 0 || keys[j].q[0] != keys[j - 1].q[0] || keys[j].q[1] != keys[j - 1].q[1] ||
+        keys[j].q[2] != keys[j - 1].q[2])
+      out.push_back(keys[j].index);
   return out;
 }
 
@@ -216,14 +244,18 @@ std::vector<int64_t> crop_to_box(const float* xyz, int64_t n, int64_t stride,
     l[a] = lo[a] + eps;
     h[a] = hi[a] - eps;
   }
-  std::vector<int64_t> out;
-  out.reserve(size_t(n));
+  std::vector<uint8_t> in(static_cast<size_t>(n));  // the tests in parallel, the list in order
+#pragma omp parallel for schedule(static) if (n >= kParallelPoints)
   for (int64_t i = 0; i < n; ++i) {
     const float* p = xyz + stride * i;
-    bool in = true;
-    for (int a = 0; a < 3; ++a) in = in && double(p[a]) > l[a] && double(p[a]) < h[a];
-    if (in) out.push_back(i);
+    bool inside = true;
+    for (int a = 0; a < 3; ++a) inside = inside && double(p[a]) > l[a] && double(p[a]) < h[a];
+    in[size_t(i)] = inside;
   }
+  std::vector<int64_t> out;
+  out.reserve(size_t(n));
+  for (int64_t i = 0; i < n; ++i)
+    if (in[size_t(i)]) out.push_back(i);
   return out;
 }
 
@@ -237,6 +269,7 @@ void projection_cells(const float* xyz, int64_t n, int64_t stride, const Project
     const int64_t g[2] = {proj.grid0, proj.grid1};
     const double r0 = (hi[size_t(a0)] - lo[size_t(a0)]) / double(g[0]);
     const double r1 = (hi[size_t(a1)] - lo[size_t(a1)]) / double(g[1]);
+#pragma omp parallel for schedule(static) if (n >= kParallelPoints)
     for (int64_t i = 0; i < n; ++i) {
       const float* p = xyz + stride * i;
       int64_t q0 = int64_t(std::trunc((double(p[a0]) - lo[size_t(a0)]) / r0));
@@ -253,6 +286,7 @@ void projection_cells(const float* xyz, int64_t n, int64_t stride, const Project
   const float fov = std::fabs(up) + std::fabs(down);
   const float adown = std::fabs(down);
   const float W = float(proj.width), H = float(proj.height);
+#pragma omp parallel for schedule(static) if (n >= kParallelPoints)
   for (int64_t i = 0; i < n; ++i) {
     const float* p = xyz + stride * i;
     const float x = p[0], y = p[1], z = p[2];

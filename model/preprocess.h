@@ -20,6 +20,10 @@ class Generator;
 
 namespace waffle::model {
 
+// Clouds of at least this many points run the per-point loops of pre-processing on OpenMP
+// threads (each point independent, so the results do not depend on the thread count).
+inline constexpr int64_t kParallelPoints = 16384;
+
 enum class ProjectionKind : uint8_t { Plane, Range };
 
 // One projection of the backbone. grid0 x grid1 is the 2-D grid the spatial-mix layer sees.

@@ -51,6 +51,7 @@ template <class T>
 std::vector<T> gather_rows(const std::vector<T>& src, int64_t width,
                            const std::vector<int64_t>& rows) {
   std::vector<T> out(rows.size() * size_t(width));
+#pragma omp parallel for schedule(static) if (int64_t(rows.size()) >= kParallelPoints)
   for (size_t i = 0; i < rows.size(); ++i)
     for (int64_t c = 0; c < width; ++c)
       out[i * size_t(width) + size_t(c)] = src[size_t(rows[i] * width + c)];
@@ -62,6 +63,7 @@ std::vector<float> gather_columns(const std::vector<float>& src, int channels, i
                                   const std::vector<int64_t>& cols) {
   const size_t m = cols.size();
   std::vector<float> out(size_t(channels) * m);
+#pragma omp parallel for collapse(2) schedule(static) if (int64_t(m) >= kParallelPoints)
   for (int c = 0; c < channels; ++c)
     for (size_t i = 0; i < m; ++i) out[size_t(c) * m + i] = src[size_t(c * n + cols[i])];
   return out;
@@ -151,15 +153,19 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
                              const PreprocessOptions& opt) {
   cfg.validate();
   WAFFLE_CHECK(n >= 1, "preprocess: the scan has no points");
+  int64_t bad = n;  // the first point with a NaN or Inf value
+#pragma omp parallel for schedule(static) reduction(min : bad) if (n >= kParallelPoints)
   for (int64_t i = 0; i < n; ++i)
     for (int a = 0; a < 4; ++a)
-      WAFFLE_CHECK(std::isfinite(points[4 * i + a]), "preprocess: point ", i,
-                   " has a NaN or Inf value; read the scan with drop_invalid to skip such points");
+      if (!std::isfinite(points[4 * i + a])) bad = std::min(bad, i);
+  WAFFLE_CHECK(bad == n, "preprocess: point ", bad, " has a NaN or Inf value; drop invalid returns first (the "
+               "point readers do with drop_invalid)");
   std::vector<int64_t> vox =
       opt.random_voxel ? voxelize_random(points, n, 4, cfg.voxel_size, opt.seed)
                        : voxelize_on(points, n, 4, cfg.voxel_size, opt.knn_device);
   const int64_t nv = int64_t(vox.size());
   std::vector<float> xyz(size_t(3 * nv)), pts4(size_t(4 * nv));
+#pragma omp parallel for schedule(static) if (nv >= kParallelPoints)
   for (int64_t i = 0; i < nv; ++i)
     for (int a = 0; a < 4; ++a) {
       const float v = points[4 * vox[size_t(i)] + a];
@@ -187,6 +193,7 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
   s.n_voxels = nv;
   if (opt.upsample) {
     std::vector<float> orig(size_t(3 * n));
+#pragma omp parallel for schedule(static) if (n >= kParallelPoints)
     for (int64_t i = 0; i < n; ++i)
       for (int a = 0; a < 3; ++a) orig[size_t(3 * i + a)] = points[4 * i + a];
     s.upsample = nearest_index(s.xyz.data(), s.size(), orig.data(), n, opt.knn_device);

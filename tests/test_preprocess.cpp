@@ -11,6 +11,7 @@
 #include <tuple>
 #include <cstdio>
 #include <fstream>
+#include <map>
 #include <set>
 #include <sstream>
 #include <string>
@@ -189,6 +190,35 @@ TEST(Preprocess, RandomVoxelizationKeepsTheSameVoxels) {
   }
   EXPECT_GT(differ, det.size() / 10) << "random choice within voxels";
   EXPECT_EQ(det.size(), size_t(r.voxels));
+}
+
+// The first point of each voxel in key order, by a std::map: the voxel choice's definition.
+std::vector<int64_t> first_per_voxel(const std::vector<float>& pts, float voxel) {
+  const int64_t n = int64_t(pts.size() / 4);
+  float mn[3] = {pts[0], pts[1], pts[2]};
+  for (int64_t i = 0; i < n; ++i)
+    for (int k = 0; k < 3; ++k) mn[k] = std::min(mn[k], pts[size_t(4 * i + k)]);
+  std::map<std::array<int64_t, 3>, int64_t> first;
+  for (int64_t i = 0; i < n; ++i) {
+    std::array<int64_t, 3> q;
+    for (int k = 0; k < 3; ++k) q[size_t(k)] = int64_t((pts[size_t(4 * i + k)] - mn[k]) / voxel);
+    first.emplace(q, i);  // keeps the first
+  }
+  std::vector<int64_t> out;
+  for (auto& [q, i] : first) out.push_back(i);
+  return out;
+}
+
+// Both sorts of the voxel choice: the radix sort of packed keys (scans under 2^21 voxels wide)
+// and the comparison sort (a point moved 400 km out makes the scan 4e6 voxels wide).
+TEST(Preprocess, VoxelChoiceIsTheFirstPointPerVoxelInKeyOrder) {
+  const waffle::io::PointCloud c = read(reference_rows()[0]);
+  std::vector<float> pts = c.data;
+  EXPECT_EQ(waffle::model::voxelize(pts.data(), c.size(), 4, 0.1), first_per_voxel(pts, 0.1f));
+  pts[4 * 1000] = 4e5f;
+  const auto wide = waffle::model::voxelize(pts.data(), c.size(), 4, 0.1);
+  EXPECT_EQ(wide, first_per_voxel(pts, 0.1f));
+  EXPECT_EQ(wide.back(), 1000) << "the far point is the last voxel in key order";
 }
 
 TEST(Preprocess, TrainingCropKeepsTheNearestPoints) {
