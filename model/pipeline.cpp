@@ -104,6 +104,7 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
                "metres, in the sensor frame?");
   r.kept_points = scan.size();
   r.times.preprocess = ms_since(t0);
+  r.times.preprocess_stages = scan.times;
 
   const auto t1 = Clock::now();
   const int64_t N = scan.size(), C = cfg_.classes;

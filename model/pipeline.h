@@ -18,6 +18,7 @@
 #include "engine/state_dict.h"
 #include "model/block_times.h"
 #include "model/config.h"
+#include "model/preprocess.h"
 
 namespace waffle {
 
@@ -27,7 +28,8 @@ struct PreprocessConfig;
 }
 
 struct StageTimes {  // milliseconds
-  double preprocess = 0, knn = 0, network = 0, upsample = 0, total = 0;
+  double preprocess = 0, network = 0, upsample = 0, total = 0;
+  model::PreprocessTimes preprocess_stages;  // what preprocess is made of
 };
 
 struct SegmentOptions {

@@ -109,6 +109,19 @@ std::vector<int64_t> training_crop(const float* xyz, int64_t n, int64_t stride,
 
 // --- a whole scan ---
 
+// Where a scan's pre-processing time goes (milliseconds, wall clock on the host; the GPU
+// stages include their transfers).
+struct PreprocessTimes {
+  double voxels = 0;     // the NaN check, the voxel choice, the kept points' rows and features
+  double crop_cells = 0; // the field-of-view (and training) crop and every projection's cells
+  double knn = 0;        // the neighbour graph
+  double upsample = 0;   // the nearest kept point of every original point
+  PreprocessTimes& operator+=(const PreprocessTimes& o) {
+    voxels += o.voxels, crop_cells += o.crop_cells, knn += o.knn, upsample += o.upsample;
+    return *this;
+  }
+};
+
 struct PreparedScan {
   int64_t n_original = 0;
   int64_t n_voxels = 0;            // occupied voxels before the FOV crop
@@ -120,6 +133,7 @@ struct PreparedScan {
   std::vector<int32_t> cells;      // [P, N]
   std::vector<int32_t> neighbors;  // [K + 1, N]
   std::vector<int32_t> upsample;   // [n_original] -> kept point (empty unless asked)
+  PreprocessTimes times;
   int64_t size() const { return int64_t(kept.size()); }
 };
 

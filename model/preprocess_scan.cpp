@@ -3,7 +3,9 @@
 // composed pipeline, and zero-padded batches.
 //   neighbours [K + 1, N] (row 0 = self); upsample [n_original]; batch arrays [B, ..., Nmax].
 #include <algorithm>
+#include <chrono>
 #include <cmath>
+#include <utility>
 
 #include "engine/error.h"
 #include "kernels/device.h"
@@ -12,6 +14,15 @@
 
 namespace waffle::model {
 namespace {
+
+// Milliseconds since the last lap (or since construction).
+struct LapClock {
+  std::chrono::steady_clock::time_point t = std::chrono::steady_clock::now();
+  double lap() {
+    const auto now = std::chrono::steady_clock::now();
+    return std::chrono::duration<double, std::milli>(now - std::exchange(t, now)).count();
+  }
+};
 
 // Runs a knn call on CUDA from host arrays: copies in, runs, copies the results back.
 void knn_on_cuda(const float* points, int64_t n, const float* queries, int64_t m,
@@ -127,6 +138,7 @@ PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> featur
                                std::vector<int64_t> original_index, const PreprocessConfig& cfg,
                                Device knn_device) {
   cfg.validate();
+  LapClock clock;
   const int64_t nv = int64_t(original_index.size());
   WAFFLE_CHECK(int64_t(xyz.size()) == 3 * nv && int64_t(features.size()) == 5 * nv,
                "prepare_voxelized: ", nv, " points but xyz has ", xyz.size(),
@@ -145,13 +157,16 @@ PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> featur
   s.features = gather_columns(features, 5, nv, in);
   const int64_t n = s.size();
   s.cells = all_projection_cells(s.xyz.data(), n, 3, cfg);
+  s.times.crop_cells = clock.lap();
   s.neighbors = knn_graph(s.xyz.data(), n, cfg.k, knn_device);
+  s.times.knn = clock.lap();
   return s;
 }
 
 PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessConfig& cfg,
                              const PreprocessOptions& opt) {
   cfg.validate();
+  LapClock clock;
   WAFFLE_CHECK(n >= 1, "preprocess: the scan has no points");
   int64_t bad = n;  // the first point with a NaN or Inf value
 #pragma omp parallel for schedule(static) reduction(min : bad) if (n >= kParallelPoints)
@@ -173,6 +188,8 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
       if (a < 3) xyz[size_t(3 * i + a)] = v;
     }
   std::vector<float> feat = point_features(pts4.data(), nv);
+  const double t_voxels = clock.lap();
+  double t_crop = 0;
   if (opt.max_points > 0) {
     // Training crop after the FOV crop: crop first, then keep the nearest max_points.
     const std::vector<int64_t> in = crop_to_box(xyz.data(), nv, 3, cfg.box_lo, cfg.box_hi);
@@ -186,9 +203,13 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
     std::vector<int64_t> idx(rows.size());
     for (size_t i = 0; i < rows.size(); ++i) idx[i] = vox[size_t(rows[i])];
     vox = std::move(idx);
+    t_crop = clock.lap();
   }
   PreparedScan s = prepare_voxelized(std::move(xyz), std::move(feat), std::move(vox), cfg,
                                      opt.knn_device);
+  clock.lap();
+  s.times.voxels = t_voxels;
+  s.times.crop_cells += t_crop;
   s.n_original = n;
   s.n_voxels = nv;
   if (opt.upsample) {
@@ -197,6 +218,7 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
     for (int64_t i = 0; i < n; ++i)
       for (int a = 0; a < 3; ++a) orig[size_t(3 * i + a)] = points[4 * i + a];
     s.upsample = nearest_index(s.xyz.data(), s.size(), orig.data(), n, opt.knn_device);
+    s.times.upsample = clock.lap();
   }
   return s;
 }

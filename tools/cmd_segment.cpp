@@ -32,8 +32,8 @@ const char* kUsage =
     "  --png IMAGE        bird's-eye view and range image coloured by class (one scan only)\n"
     "  --label-map YAML   semantic-kitti.yaml (default: configs/semantic-kitti.yaml)\n"
     "  --format F         force the point format (kitti_bin, nuscenes_bin, pcd, ply, npy)\n"
-    "  --profile          also print the network's time per block (mean over the scans; the GPU\n"
-    "                     is synchronized between blocks)\n"
+    "  --profile          also print the time of each pre-processing stage and of each network\n"
+    "                     block (means over the scans; the GPU is synchronized between blocks)\n"
     "Writes one uint32 per input point in SemanticKITTI raw ids (learning_map_inv); nuScenes\n"
     "models write uint8 challenge ids 1..16.\n";
 
@@ -107,12 +107,13 @@ int cmd_segment(const Args& args) {
   SegmentOptions sopt;
   sopt.profile = a.has("profile");
   BlockTimes block_sum(cfg.projections.size());
+  model::PreprocessTimes prep_sum;
   ProgressBar bar(jobs.size(), "scans");
   for (size_t j = 0; j < jobs.size(); ++j) {
     const auto& [src, dst] = jobs[j];
     io::PointCloud cloud = io::read_point_cloud(src.string(), ro);
     SegmentResult r = pipe.segment(cloud.data.data(), cloud.size(), sopt);
-    if (sopt.profile) block_sum += r.blocks;
+    if (sopt.profile) block_sum += r.blocks, prep_sum += r.times.preprocess_stages;
     write_predictions(dst.string(), r.labels, static_cast<int>(cfg.classes), &map);
     if (a.has("png")) render_segmentation_png(a.get("png"), cloud.data.data(), cloud.size(), r.labels, cfg, palette);
     t_pre.push_back(r.times.preprocess);
@@ -137,6 +138,11 @@ int cmd_segment(const Args& args) {
   }
   if (sopt.profile) {
     const double k = 1.0 / static_cast<double>(jobs.size());
+    std::fprintf(stderr, "pre-processing per stage (ms, mean over %zu scan(s))\n", jobs.size());
+    for (auto [name, ms] : {std::pair{"NaN check, voxels, features", prep_sum.voxels},
+                            {"crop, projection cells", prep_sum.crop_cells}, {"kNN graph", prep_sum.knn},
+                            {"up-sampling search", prep_sum.upsample}})
+      std::fprintf(stderr, "  %-34s %8.1f\n", name, ms * k);
     std::fprintf(stderr, "network per block (ms, mean over %zu scan(s))\n", jobs.size());
     std::fprintf(stderr, "  %-34s %8.1f\n", "prepare (cells, plans, neighbours)", block_sum.prepare * k);
     std::fprintf(stderr, "  %-34s %8.1f\n", "embedding", block_sum.embedding * k);
