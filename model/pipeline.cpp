@@ -9,6 +9,7 @@
 #include "engine/precision.h"
 #include "io/safetensors.h"
 #include "io/torch_checkpoint.h"
+#include "kernels/device.h"
 #include "model/network.h"
 #include "model/preprocess.h"
 
@@ -98,13 +99,24 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   model::PreprocessOptions po;
   po.upsample = true;
   po.knn_device = device_;
+  // On the GPU the neighbour graph is built below from the kept points and stays there.
+  po.neighbors = device_ != Device::CUDA;
   model::PreparedScan scan = model::preprocess_scan(points, n, *prep_, po);
   WAFFLE_CHECK(scan.size() > cfg_.neighbors, "segment: only ", scan.size(), " points remain after "
                "voxels and the field-of-view crop (", cfg_.neighbors + 1, " needed); is the scan in "
                "metres, in the sensor frame?");
   r.kept_points = scan.size();
-  r.times.preprocess = ms_since(t0);
   r.times.preprocess_stages = scan.times;
+  Tensor neighbors;  // the GPU's graph of the kept points, without a round trip through the host
+  if (scan.neighbors.empty()) {
+    NoGradGuard ng;
+    const auto tk = Clock::now();
+    const Tensor xyz = Tensor::from_vector(scan.xyz, {scan.size(), 3}, device_);
+    neighbors = model::knn_graph_tensor(xyz, int(cfg_.neighbors)).reshape({1, cfg_.neighbors + 1, scan.size()});
+    WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));  // its time is pre-processing's
+    r.times.preprocess_stages.knn = ms_since(tk);
+  }
+  r.times.preprocess = ms_since(t0);
 
   const auto t1 = Clock::now();
   const int64_t N = scan.size(), C = cfg_.classes;
@@ -116,7 +128,8 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
     in.feats = Tensor::from_vector(scan.features, {1, cfg_.size_input, N}, device_);
     in.cells = Tensor::from_vector(scan.cells, {1, static_cast<int64_t>(cfg_.projections.size()), N}, device_);
     in.occupied = Tensor::full({1, N}, 1.0, DType::F32, device_);
-    in.neighbors = Tensor::from_vector(scan.neighbors, {1, cfg_.neighbors + 1, N}, device_);
+    in.neighbors = neighbors.defined() ? neighbors
+                                       : Tensor::from_vector(scan.neighbors, {1, cfg_.neighbors + 1, N}, device_);
     logits = net_->forward(in, opt.profile ? &r.blocks : nullptr).to_vector<float>();  // [1, C, N]
   }
   r.times.network = ms_since(t1);

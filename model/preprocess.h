@@ -143,6 +143,8 @@ struct PreprocessOptions {
   uint64_t seed = 0;
   int64_t max_points = 0;       // > 0: training crop to this many points after the FOV crop
   Device knn_device = Device::CPU;  // where the kNN, the up-sampling search and the voxel sort run
+  bool neighbors = true;        // false: leave PreparedScan::neighbors empty (the caller builds the
+                                // graph itself, e.g. on the GPU with knn_graph_tensor)
 };
 
 // points [n, 4] -> features, voxelization, crop, (training crop), cells, kNN, up-sampling map.
@@ -153,7 +155,7 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
 // cells, kNN (no up-sampling map; n_original is left 0).
 PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> features,
                                std::vector<int64_t> original_index, const PreprocessConfig& cfg,
-                               Device knn_device = Device::CPU);
+                               Device knn_device = Device::CPU, bool neighbors = true);
 
 // Every original point takes the prediction of its nearest kept point: pred [N] -> [n_original].
 template <class T>

@@ -136,7 +136,7 @@ double nearest_distance_sum(const float* xyz, const float* queries, int64_t m,
 
 PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> features,
                                std::vector<int64_t> original_index, const PreprocessConfig& cfg,
-                               Device knn_device) {
+                               Device knn_device, bool neighbors) {
   cfg.validate();
   LapClock clock;
   const int64_t nv = int64_t(original_index.size());
@@ -158,8 +158,10 @@ PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> featur
   const int64_t n = s.size();
   s.cells = all_projection_cells(s.xyz.data(), n, 3, cfg);
   s.times.crop_cells = clock.lap();
-  s.neighbors = knn_graph(s.xyz.data(), n, cfg.k, knn_device);
-  s.times.knn = clock.lap();
+  if (neighbors) {
+    s.neighbors = knn_graph(s.xyz.data(), n, cfg.k, knn_device);
+    s.times.knn = clock.lap();
+  }
   return s;
 }
 
@@ -206,7 +208,7 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
     t_crop = clock.lap();
   }
   PreparedScan s = prepare_voxelized(std::move(xyz), std::move(feat), std::move(vox), cfg,
-                                     opt.knn_device);
+                                     opt.knn_device, opt.neighbors);
   clock.lap();
   s.times.voxels = t_voxels;
   s.times.crop_cells += t_crop;
