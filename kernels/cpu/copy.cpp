@@ -2,26 +2,68 @@
 // nearest even, as CUDA's __float2half_rn / __float2bfloat16_rn do, so both devices agree.
 #include "kernels/copy.h"
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 
 namespace waffle::kernels::cpu {
 namespace {
 
+// Merges neighbouring dims that are contiguous in both source and destination (so a concat
+// along channels copies whole channel blocks), drops dims of size 1.
+StridedCopyParams coalesce(const StridedCopyParams& p) {
+  StridedCopyParams c;
+  c.elem_size = p.elem_size;
+  for (int d = 0; d < p.ndim; ++d) {
+    if (p.shape[d] == 1) continue;
+    if (c.ndim > 0) {
+      const int l = c.ndim - 1;  // the last kept dim (outer) and d (inner) merge
+      if (c.src_strides[l] == p.shape[d] * p.src_strides[d] && c.dst_strides[l] == p.shape[d] * p.dst_strides[d]) {
+        c.shape[l] *= p.shape[d];
+        c.src_strides[l] = p.src_strides[d];
+        c.dst_strides[l] = p.dst_strides[d];
+        continue;
+      }
+    }
+    c.shape[c.ndim] = p.shape[d];
+    c.src_strides[c.ndim] = p.src_strides[d];
+    c.dst_strides[c.ndim] = p.dst_strides[d];
+    ++c.ndim;
+  }
+  return c;
+}
+
+// Row by row over the innermost dim: the outer index is decomposed once per row, and rows
+// contiguous on both sides are one memcpy.
 template <class E>
-void copy_typed(const E* src, E* dst, const StridedCopyParams& p) {
-  int64_t n = 1;
-  for (int d = 0; d < p.ndim; ++d) n *= p.shape[d];
-#pragma omp parallel for if (n > 65536)
-  for (int64_t i = 0; i < n; ++i) {
-    int64_t rem = i, so = 0, dso = 0;
-    for (int d = p.ndim - 1; d >= 0; --d) {
-      int64_t idx = rem % p.shape[d];
+void copy_typed(const E* src, E* dst, const StridedCopyParams& p_in) {
+  const StridedCopyParams p = coalesce(p_in);
+  if (p.ndim == 0) {
+    dst[0] = src[0];
+    return;
+  }
+  const int last = p.ndim - 1;
+  const int64_t inner = p.shape[last], ss = p.src_strides[last], ds = p.dst_strides[last];
+  int64_t rows = 1;
+  for (int d = 0; d < last; ++d) rows *= p.shape[d];
+  // Few long rows (a concat's channel blocks): split each row between the threads.
+  const int64_t chunk = rows >= 64 ? inner : std::max<int64_t>(4096, inner / 64);
+  const int64_t pieces = (inner + chunk - 1) / chunk;
+#pragma omp parallel for schedule(static) if (rows * inner > 65536)
+  for (int64_t t = 0; t < rows * pieces; ++t) {
+    const int64_t r = t / pieces, j0 = (t % pieces) * chunk, j1 = std::min(inner, j0 + chunk);
+    int64_t rem = r, so = 0, dso = 0;
+    for (int d = last - 1; d >= 0; --d) {
+      const int64_t idx = rem % p.shape[d];
       rem /= p.shape[d];
       so += idx * p.src_strides[d];
       dso += idx * p.dst_strides[d];
     }
-    dst[dso] = src[so];
+    if (ss == 1 && ds == 1) {
+      std::memcpy(dst + dso + j0, src + so + j0, size_t(j1 - j0) * sizeof(E));
+    } else {
+      for (int64_t j = j0; j < j1; ++j) dst[dso + j * ds] = src[so + j * ss];
+    }
   }
 }
 
