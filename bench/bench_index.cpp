@@ -1,5 +1,5 @@
-// gather, scatter_add, their ScatterPlan and max_k at the model's shapes (F = 256 channels,
-// N points, K = 16). Cell indices come from the real scan semantickitti 00/000000 (voxel 0.1 m,
+// gather, scatter_add, their ScatterPlan, max_k and argmax_channels at the model's shapes
+// (F = 256 channels, N points, K = 16). Cell indices come from the real scan semantickitti 00/000000 (voxel 0.1 m,
 // crop, the XY 250 x 250 plane and the released code's 32 x 1024 range image inside a 64 x 1024
 // grid), so the per-cell point counts are those of a real scan; found through $WAFFLE_DATA or
 // shared/data relative to the working directory, else uniform random cells (the label says
@@ -250,6 +250,18 @@ void BM_max_k_fwd_cuda(benchmark::State& s) { run_max_k_fwd(s, Device::CUDA); }
 void BM_max_k_bwd_cpu(benchmark::State& s) { run_max_k_bwd(s, Device::CPU); }
 void BM_max_k_bwd_cuda(benchmark::State& s) { run_max_k_bwd(s, Device::CUDA); }
 
+// ---- argmax_channels: the labels of a scan's logits [1, 19, N] ----
+void run_argmax(benchmark::State& state, Device dev) {
+  if (dev == Device::CUDA && skip_without_cuda(state)) return;
+  NoGradGuard ng;
+  const int64_t N = cells().N, C = 19;
+  Tensor x = random_tensor({1, C, N}, dev, 1);
+  timed(state, dev, [] {}, [&] { benchmark::DoNotOptimize(ops::argmax_channels(x)); });
+  report(state, 4.0 * (C * N + N));
+}
+void BM_argmax_channels_cpu(benchmark::State& s) { run_argmax(s, Device::CPU); }
+void BM_argmax_channels_cuda(benchmark::State& s) { run_argmax(s, Device::CUDA); }
+
 #define CPU_BENCH(f) BENCHMARK(f)->UseRealTime()->Unit(benchmark::kMillisecond)
 #define CUDA_BENCH(f) BENCHMARK(f)->UseManualTime()->Unit(benchmark::kMicrosecond)
 CPU_BENCH(BM_gather_fwd_cpu);
@@ -271,6 +283,8 @@ CPU_BENCH(BM_max_k_fwd_cpu);
 CUDA_BENCH(BM_max_k_fwd_cuda);
 CPU_BENCH(BM_max_k_bwd_cpu);
 CUDA_BENCH(BM_max_k_bwd_cuda);
+CPU_BENCH(BM_argmax_channels_cpu);
+CUDA_BENCH(BM_argmax_channels_cuda);
 
 }  // namespace
 }  // namespace waffle::bench

@@ -83,6 +83,9 @@ Tensor gather(const Tensor& x, const ScatterPlan& plan);
 Tensor scatter_add(const Tensor& x, const ScatterPlan& plan, const Tensor& weight);
 // x [B, C, N, K] -> [B, C, N], max over K; the gradient goes to the (first) argmax.
 Tensor max_k(const Tensor& x);
+// x [B, C, N] -> i32 [B, N]: the first channel of the largest value (labels from logits; NaN
+// wins, as in max_k). Not differentiable.
+Tensor argmax_channels(const Tensor& x);
 
 // --- fused inference blocks (kernels/fused) ---
 // x [B, C, N], nbr [B, N*K] int32 (neighbour k of point n at n*K + k), w1 [F, C], b1 [F],

@@ -66,6 +66,8 @@ template <class T> void scatter_add_fwd(const T* x, ScatterPlanView plan, const 
 template <class T> void max_k_fwd(const T* x, T* y, int32_t* arg, MaxKShape sh);
 // dx[r, k] = (k == arg[r]) ? dy[r] : 0.
 template <class T> void max_k_bwd(const T* dy, const int32_t* arg, T* dx, MaxKShape sh);
+// y[b, n] = the first c with the largest x[b, c, n] (NaN wins, as max_k): labels from logits.
+template <class T> void argmax_channels(const T* x, int32_t* y, int64_t B, int64_t C, int64_t N);
 }  // namespace cpu
 
 namespace cuda {
@@ -90,6 +92,7 @@ void cell_mean_weights(const float* occ, const int32_t* idx, const float* count,
                        int64_t cells, Stream st);
 void max_k_fwd(const float* x, float* y, int32_t* arg, MaxKShape sh, Stream st);
 void max_k_bwd(const float* dy, const int32_t* arg, float* dx, MaxKShape sh, Stream st);
+void argmax_channels(const float* x, int32_t* y, int64_t B, int64_t C, int64_t N, Stream st);
 }  // namespace cuda
 
 }  // namespace waffle::kernels

@@ -120,7 +120,8 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
 
   const auto t1 = Clock::now();
   const int64_t N = scan.size(), C = cfg_.classes;
-  std::vector<float> logits;
+  std::vector<float> logits;  // [C, N] on the host, only for probabilities
+  std::vector<int32_t> pred;  // [N]
   {
     NoGradGuard ng;
     MatmulPrecisionGuard mp(precision_ == Precision::TF32 ? MatmulPrecision::TF32 : MatmulPrecision::Strict);
@@ -130,19 +131,14 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
     in.occupied = Tensor::full({1, N}, 1.0, DType::F32, device_);
     in.neighbors = neighbors.defined() ? neighbors
                                        : Tensor::from_vector(scan.neighbors, {1, cfg_.neighbors + 1, N}, device_);
-    logits = net_->forward(in, opt.profile ? &r.blocks : nullptr).to_vector<float>();  // [1, C, N]
+    const Tensor out = net_->forward(in, opt.profile ? &r.blocks : nullptr);  // [1, C, N]
+    // The labels on the logits' device: a GPU sends back N labels, not C x N logits.
+    pred = ops::argmax_channels(out).to_vector<int32_t>();
+    if (opt.probabilities) logits = out.to_vector<float>();
   }
   r.times.network = ms_since(t1);
 
   const auto t2 = Clock::now();
-  std::vector<int32_t> pred(N);
-#pragma omp parallel for schedule(static) if (N >= model::kParallelPoints)
-  for (int64_t i = 0; i < N; ++i) {
-    int32_t best = 0;
-    for (int64_t c = 1; c < C; ++c)
-      if (logits[c * N + i] > logits[best * N + i]) best = static_cast<int32_t>(c);
-    pred[i] = best;
-  }
   r.labels = model::upsample_predictions(pred, scan);
   if (opt.probabilities) {
     r.probabilities.resize(scan.upsample.size() * C);

@@ -139,6 +139,24 @@ TEST(Index, MaxKGradientGoesToFirstArgmaxCuda) {
   check_max_k_ties(Device::CUDA);
 }
 
+// Labels from logits [B=2, C=4, N=3], written per point (the values are chosen so that
+// ties and a NaN decide): the first largest channel, a NaN winning.
+void check_argmax_channels(Device d) {
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  // point:                          0     1    2
+  const std::vector<float> x = {/* b0 c0 */ 1, -1, 0,  /* c1 */ 3, -1, 2,  /* c2 */ 3, -1, nan, /* c3 */ 2, -1, 9,
+                                /* b1 c0 */ -5, 7, 0, /* c1 */ -6, 1, 0,  /* c2 */ -4, 7, 0,  /* c3 */ -4, 8, 0};
+  const std::vector<int32_t> want = {1, 0, 2, 2, 3, 0};
+  Tensor y = ops::argmax_channels(Tensor::from_vector(x, {2, 4, 3}).to(d));
+  EXPECT_EQ(y.shape(), (Shape{2, 3}));
+  EXPECT_EQ(y.to(Device::CPU).to_vector<int32_t>(), want) << device_name(d);
+}
+TEST(Index, ArgmaxChannelsTakesTheFirstLargestCpu) { check_argmax_channels(Device::CPU); }
+TEST(Index, ArgmaxChannelsTakesTheFirstLargestCuda) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  check_argmax_channels(Device::CUDA);
+}
+
 TEST(Index, MaxKMatchesNaiveLoop) {
   Generator g(5);
   const int64_t rows = 2 * 3 * 7;

@@ -263,4 +263,16 @@ Tensor max_k(const Tensor& x_in) {
   return y;
 }
 
+Tensor argmax_channels(const Tensor& x_in) {
+  const char* op = "argmax_channels";
+  check_float(op, "x", x_in);
+  WAFFLE_CHECK(x_in.ndim() == 3 && x_in.size(1) >= 1, op, ": x ", x_in.describe(), " needs [B, C, N] with C >= 1");
+  Tensor x = x_in.contiguous();
+  const int64_t B = x.size(0), C = x.size(1), N = x.size(2);
+  Tensor y = Tensor::empty({B, N}, DType::I32, x.device());
+  WAFFLE_DISPATCH(op, x, T, kc::argmax_channels<T>(x.data<T>(), y.data<int32_t>(), B, C, N),
+                  kg::argmax_channels(x.data<float>(), y.data<int32_t>(), B, C, N, stream));
+  return y;
+}
+
 }  // namespace waffle::ops

@@ -95,11 +95,25 @@ template <class T> void max_k_bwd(const T* dy, const int32_t* arg, T* dx, MaxKSh
     for (int64_t k = 0; k < sh.K; ++k) dx[r * sh.K + k] = k == arg[r] ? dy[r] : T(0);
 }
 
+template <class T> void argmax_channels(const T* x, int32_t* y, int64_t B, int64_t C, int64_t N) {
+#pragma omp parallel for collapse(2) schedule(static) if (B * C * N > 32768)
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t n = 0; n < N; ++n) {
+      const T* xb = x + b * C * N + n;
+      T best = xb[0];
+      int32_t a = 0;
+      for (int64_t c = 1; c < C; ++c)
+        if (max_beats(xb[c * N], best)) best = xb[c * N], a = static_cast<int32_t>(c);
+      y[b * N + n] = a;
+    }
+}
+
 #define WAFFLE_INSTANTIATE(T)                                                            \
   template void gather_fwd<T>(const T*, const int32_t*, const T*, T*, GatherShape);      \
   template void scatter_add_fwd<T>(const T*, ScatterPlanView, const T*, T*, int64_t);    \
   template void max_k_fwd<T>(const T*, T*, int32_t*, MaxKShape);                         \
-  template void max_k_bwd<T>(const T*, const int32_t*, T*, MaxKShape);
+  template void max_k_bwd<T>(const T*, const int32_t*, T*, MaxKShape);                    \
+  template void argmax_channels<T>(const T*, int32_t*, int64_t, int64_t, int64_t);
 WAFFLE_INSTANTIATE(float)
 WAFFLE_INSTANTIATE(double)
 

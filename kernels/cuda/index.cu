@@ -164,6 +164,19 @@ __global__ void max_k_fwd_k(const float* __restrict__ x, float* __restrict__ y, 
   }
 }
 
+// One thread per point: consecutive threads read consecutive points of each channel.
+__global__ void argmax_channels_k(const float* __restrict__ x, int32_t* __restrict__ y, int64_t B, int64_t C,
+                                  int64_t N) {
+  for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < B * N; i += (int64_t)gridDim.x * blockDim.x) {
+    const int64_t b = i / N, n = i - b * N;
+    const float* xb = x + b * C * N + n;
+    float best = xb[0];
+    int32_t a = 0;
+    for (int32_t c = 1; c < C; ++c) take_max(xb[c * N], c, best, a);
+    y[i] = a;
+  }
+}
+
 // One thread per element of dx (coalesced writes); I is the index type (32-bit when it fits).
 template <class I>
 __global__ void max_k_bwd_k(const float* __restrict__ dy, const int32_t* __restrict__ arg,
@@ -266,6 +279,12 @@ void max_k_bwd(const float* dy, const int32_t* arg, float* dx, MaxKShape sh, Str
   else
     max_k_bwd_k<int64_t><<<grid_for(total, 256), 256, 0, as_cuda(st)>>>(dy, arg, dx, total, sh.K);
   WAFFLE_CUDA_LAUNCH_CHECK("max_k_bwd");
+}
+
+void argmax_channels(const float* x, int32_t* y, int64_t B, int64_t C, int64_t N, Stream st) {
+  if (B * N == 0) return;
+  argmax_channels_k<<<grid_for(B * N, 256), 256, 0, as_cuda(st)>>>(x, y, B, C, N);
+  WAFFLE_CUDA_LAUNCH_CHECK("argmax_channels");
 }
 
 }  // namespace waffle::kernels::cuda

@@ -1,4 +1,4 @@
-// Registry cases for gather, scatter_add and max_k: small odd shapes (repeated indices, empty
+// Registry cases for gather, scatter_add, max_k and argmax_channels: small odd shapes (repeated indices, empty
 // cells, B = 2 with different index sets, long cell segments, padded points) and the model's
 // shapes (neighbour gather, grid read-back, scatter into the XY plane and the range image,
 // the embedding's max over K). Ties of max_k are tested in tests/test_index.cpp (a tie has
@@ -74,6 +74,11 @@ RegisterCases index_cases({
     {"max_k", "max_k_k1", {normal({2, 3, 4, 1})}, [](V& in) { return V{ops::max_k(in[0])}; }},
     {"max_k", "max_k_model", {normal({1, kF, kN, kK})}, [](V& in) { return V{ops::max_k(in[0])}; },
      true, 1e-6, 1e-6, 3},
+    // argmax_channels (labels: integers, not differentiated; CUDA must give the same labels)
+    {"argmax_channels", "argmax_channels_odd", {normal({2, 5, 7}, false)},
+     [](V& in) { return V{ops::argmax_channels(in[0])}; }},
+    {"argmax_channels", "argmax_channels_model", {normal({1, kClasses, kN}, false)},
+     [](V& in) { return V{ops::argmax_channels(in[0])}; }, true},
 });
 
 }  // namespace
