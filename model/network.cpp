@@ -76,6 +76,10 @@ PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg) {
   check_input(in.neighbors.defined() && in.neighbors.dtype() == DType::I32 &&
                   in.neighbors.shape() == Shape{p.B, p.K + 1, p.N},
               str("neighbors must be i32 [", p.B, ", ", p.K + 1, ", ", p.N, "], got ", in.neighbors.describe()));
+  check_input(in.cells.device() == dev && in.occupied.device() == dev && in.neighbors.device() == dev,
+              str("feats, cells, occupied and neighbors must be on one device; feats is on ", device_name(dev),
+                  ", cells on ", device_name(in.cells.device()), ", occupied on ", device_name(in.occupied.device()),
+                  ", neighbors on ", device_name(in.neighbors.device()), " (move them with .to(device))"));
   if (dev == Device::CUDA) {
     prepare_on_device(in, cfg, p);
     return p;

@@ -18,11 +18,13 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <string>
 
 #include "engine/autograd.h"
 #include "engine/ops.h"
 #include "engine/precision.h"
 #include "engine/random.h"
+#include "kernels/device.h"
 #include "kernels/fused.h"
 #include "tests/op_registry.h"
 
@@ -40,7 +42,8 @@ Tensor abs_f64(const Tensor& t) {
   return r;
 }
 
-void check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed) {
+// Returns whether the fused kernel (not the cuBLAS composition) ran.
+bool check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed) {
   SCOPED_TRACE(::testing::Message() << "B " << B << " F " << F << " H " << H << " N " << N);
   NoGradGuard ng;
   Generator g(seed);
@@ -93,6 +96,7 @@ void check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed) {
               "(strict fp32 %.3g)\n",
               static_cast<long long>(B), static_cast<long long>(F), static_cast<long long>(H),
               static_cast<long long>(N), fused ? "fused kernel" : "cuBLAS composition", worst, rel, rel_strict);
+  return fused;
 }
 
 TEST(ChannelMlpTf32, SmallOddShapesWithinTheTf32Bound) {
@@ -103,7 +107,12 @@ TEST(ChannelMlpTf32, SmallOddShapesWithinTheTf32Bound) {
 
 TEST(ChannelMlpTf32, ModelShapeWithinTheTf32Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  check_tf32(1, 256, 256, 58568, 3);
+  const bool fused = check_tf32(1, 256, 256, 58568, 3);
+  // Hopper's 227 KB of shared memory per block holds the kernel's 216 KB: the fused kernel
+  // must serve the model's shape there (else the speed figures would be the fallback's).
+  if (kernels::cuda::device_description().find("sm_9") != std::string::npos) {
+    EXPECT_TRUE(fused) << "the fused TF32 kernel did not run at the model's shape on " << kernels::cuda::device_description();
+  }
 }
 
 }  // namespace

@@ -97,6 +97,20 @@ TEST(CudaPrepare, BadCellIndexNamesTheProjection) {
   }
 }
 
+TEST(CudaPrepare, InputsOnTwoDevicesAreRefused) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  const ModelConfig cfg = load_model_config(std::string(WAFFLE_SOURCE_DIR) + "/configs/WaffleAndRange-12-256__kitti.yaml");
+  NetworkInput in = scan_input("semantickitti/sequences/00/velodyne/000005.bin", cfg);
+  in.feats = in.feats.to(Device::CUDA);
+  in.neighbors = in.neighbors.to(Device::CUDA);  // cells and occupied stay on the host
+  try {
+    prepare_input(in, cfg);
+    FAIL() << "cells on the host with feats on the GPU were accepted";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("one device"), std::string::npos) << e.what();
+  }
+}
+
 TEST(CudaVoxelize, MatchesTheHostOnEveryRealScan) {
   if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
   for (const std::string& rel : real_scans()) {

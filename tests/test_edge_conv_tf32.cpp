@@ -13,6 +13,7 @@
 #include "engine/precision.h"
 #include "engine/random.h"
 #include "kernels/device.h"
+#include "tests/op_registry.h"
 #include "tests/test_util.h"
 
 namespace waffle {
@@ -31,12 +32,16 @@ void check_tf32(int64_t B, int64_t C, int64_t N, int64_t K, int64_t F, int64_t G
   NoGradGuard ng;
   Tensor x = randn_cpu({B, C, N}, 11), nbr = random_index({B, N * K}, N, 12);
   Tensor w1 = randn_cpu({F, C}, 13), b1 = randn_cpu({F}, 14), w2 = ops::scale(randn_cpu({G, F}, 15), 1.0 / std::sqrt(double(F)));
-  Tensor got;
+  Tensor got, strict;
   {
     MatmulPrecisionGuard tf32(MatmulPrecision::TF32);
     got = ops::edge_conv_max(x.to(Device::CUDA), nbr.to(Device::CUDA), w1.to(Device::CUDA), b1.to(Device::CUDA),
                              w2.to(Device::CUDA));
   }
+  strict = ops::edge_conv_max(x.to(Device::CUDA), nbr.to(Device::CUDA), w1.to(Device::CUDA), b1.to(Device::CUDA),
+                              w2.to(Device::CUDA));
+  // Without this the bound below would pass on the strict kernel too: TF32 must have run.
+  EXPECT_FALSE(test::bitwise_equal(got, strict)) << "the TF32 result equals the strict fp32 one";
   auto f64 = [](const Tensor& t) { return t.to(DType::F64); };
   const std::vector<double> want = ops::edge_conv_max(f64(x), nbr, f64(w1), f64(b1), f64(w2)).to_vector<double>();
   const std::vector<double> mag = ops::edge_conv_max(f64(x), nbr, f64(w1), f64(b1), abs_of(w2)).to_vector<double>();

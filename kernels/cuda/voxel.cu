@@ -86,21 +86,26 @@ int64_t voxelize(const float* pts, int64_t n, int64_t stride, float voxel, int32
   uint8_t* head = reinterpret_cast<uint8_t*>(c + 2 * kb + 2 * vb);
   void* cub_temp = c + 2 * kb + 2 * vb + fb;
 
-  WAFFLE_CUDA_CHECK(cudaMemsetAsync(counters, 0, 2 * sizeof(int64_t), s));
-  block_min_k<<<kMinBlocks, kThreads, 0, s>>>(pts, n, stride, part);
-  WAFFLE_CUDA_LAUNCH_CHECK("voxelize_min");
-  fold_min_k<<<1, 32, 0, s>>>(part, kMinBlocks);
-  WAFFLE_CUDA_LAUNCH_CHECK("voxelize_min_fold");
-  voxel_keys_k<<<grid_for(n, kThreads), kThreads, 0, s>>>(pts, n, stride, voxel, part, keys_in, vals_in,
-                                                          reinterpret_cast<unsigned long long*>(counters));
-  WAFFLE_CUDA_LAUNCH_CHECK("voxelize_keys");
-  WAFFLE_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(cub_temp, sort_bytes, keys_in, keys_out, vals_in, vals_out, n32,
-                                                    0, 63, s));
-  run_heads_k<<<grid_for(n, kThreads), kThreads, 0, s>>>(keys_out, n, head);
-  WAFFLE_CUDA_LAUNCH_CHECK("voxelize_heads");
-  WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(cub_temp, select_bytes, vals_out, head, out, counters + 1, n32, s));
   int64_t host[2] = {0, 0};
-  memcpy_d2h(host, counters, sizeof host, st);
+  try {  // the scratch block goes back to the pool on every way out
+    WAFFLE_CUDA_CHECK(cudaMemsetAsync(counters, 0, 2 * sizeof(int64_t), s));
+    block_min_k<<<kMinBlocks, kThreads, 0, s>>>(pts, n, stride, part);
+    WAFFLE_CUDA_LAUNCH_CHECK("voxelize_min");
+    fold_min_k<<<1, 32, 0, s>>>(part, kMinBlocks);
+    WAFFLE_CUDA_LAUNCH_CHECK("voxelize_min_fold");
+    voxel_keys_k<<<grid_for(n, kThreads), kThreads, 0, s>>>(pts, n, stride, voxel, part, keys_in, vals_in,
+                                                            reinterpret_cast<unsigned long long*>(counters));
+    WAFFLE_CUDA_LAUNCH_CHECK("voxelize_keys");
+    WAFFLE_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(cub_temp, sort_bytes, keys_in, keys_out, vals_in, vals_out, n32,
+                                                      0, 63, s));
+    run_heads_k<<<grid_for(n, kThreads), kThreads, 0, s>>>(keys_out, n, head);
+    WAFFLE_CUDA_LAUNCH_CHECK("voxelize_heads");
+    WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(cub_temp, select_bytes, vals_out, head, out, counters + 1, n32, s));
+    memcpy_d2h(host, counters, sizeof host, st);
+  } catch (...) {
+    free_async(base, st);
+    throw;
+  }
   free_async(base, st);
   return host[0] >= (int64_t(1) << 21) ? -1 : host[1];
 }
