@@ -20,9 +20,10 @@ Tensor random_neighbours(Device dev) {
 
 double edge_flops() { return 2.0 * kN * kK * (kF * kC + kF * kF); }
 
-void run_edge(benchmark::State& state, Device dev, bool fused) {
+void run_edge(benchmark::State& state, Device dev, bool fused, bool tf32 = false) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   NoGradGuard ng;
+  MatmulPrecisionGuard pg(tf32 ? MatmulPrecision::TF32 : MatmulPrecision::Strict);
   Tensor x = random_tensor({1, kC, kN}, dev, 1), nbr = random_neighbours(dev);
   Tensor w1 = random_tensor({kF, kC}, dev, 2), b1 = random_tensor({kF}, dev, 3), w2 = random_tensor({kF, kF}, dev, 4);
   Tensor self_idx = ops::self_index(1, kN, kK, dev);
@@ -42,6 +43,7 @@ void run_edge(benchmark::State& state, Device dev, bool fused) {
 
 void BM_edge_conv_max_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, true); }
 void BM_edge_conv_max_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true); }
+void BM_edge_conv_max_fwd_tf32_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true, true); }
 void BM_edge_conv_unfused_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, false); }
 void BM_edge_conv_unfused_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, false); }
 
@@ -124,6 +126,7 @@ void BM_channel_mlp_bwd_cuda(benchmark::State& state) {
 BENCHMARK(BM_edge_conv_max_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_unfused_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_edge_conv_max_fwd_tf32_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_unfused_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_bwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);
