@@ -1,6 +1,7 @@
 // Where a forward's time goes, block by block (milliseconds; on CUDA each block is closed by a
 // stream synchronization, so asking for these costs a little time). Filled by
-// Segmenter::forward and Pipeline::segment when asked (SegmentOptions::profile).
+// Segmenter::forward and Pipeline::segment when asked (SegmentOptions::profile). Also the
+// pre-processing stages of a scan (PreprocessTimes, filled by preprocess_scan).
 #pragma once
 #include <cstddef>
 #include <vector>
@@ -25,5 +26,20 @@ struct BlockTimes {
   double channel_mix = 0;           // summed over every layer
   double head = 0;                  // the local-feature skip and the classifier
 };
+
+namespace model {
+// Where a scan's pre-processing time goes (milliseconds, wall clock on the host; the GPU
+// stages include their transfers).
+struct PreprocessTimes {
+  double voxels = 0;     // the NaN check, the voxel choice, the kept points' rows and features
+  double crop_cells = 0; // the field-of-view (and training) crop and every projection's cells
+  double knn = 0;        // the neighbour graph
+  double upsample = 0;   // the nearest kept point of every original point
+  PreprocessTimes& operator+=(const PreprocessTimes& o) {
+    voxels += o.voxels, crop_cells += o.crop_cells, knn += o.knn, upsample += o.upsample;
+    return *this;
+  }
+};
+}  // namespace model
 
 }  // namespace waffle

@@ -18,7 +18,6 @@
 #include "engine/state_dict.h"
 #include "model/block_times.h"
 #include "model/config.h"
-#include "model/preprocess.h"
 
 namespace waffle {
 

@@ -13,6 +13,7 @@
 
 #include "engine/dtype.h"
 #include "engine/tensor.h"
+#include "model/block_times.h"
 
 namespace waffle {
 class Generator;
@@ -108,19 +109,6 @@ std::vector<int64_t> training_crop(const float* xyz, int64_t n, int64_t stride,
                                    int64_t max_points, Generator& gen, int64_t* center = nullptr);
 
 // --- a whole scan ---
-
-// Where a scan's pre-processing time goes (milliseconds, wall clock on the host; the GPU
-// stages include their transfers).
-struct PreprocessTimes {
-  double voxels = 0;     // the NaN check, the voxel choice, the kept points' rows and features
-  double crop_cells = 0; // the field-of-view (and training) crop and every projection's cells
-  double knn = 0;        // the neighbour graph
-  double upsample = 0;   // the nearest kept point of every original point
-  PreprocessTimes& operator+=(const PreprocessTimes& o) {
-    voxels += o.voxels, crop_cells += o.crop_cells, knn += o.knn, upsample += o.upsample;
-    return *this;
-  }
-};
 
 struct PreparedScan {
   int64_t n_original = 0;
