@@ -9,6 +9,7 @@
 #include <cmath>
 #include <numeric>
 #include <random>
+#include <tuple>
 #include <utility>
 
 #include "engine/error.h"
@@ -118,12 +119,6 @@ std::vector<float> point_features(const float* points, int64_t n) {
 
 namespace {
 
-struct VoxelKey {
-  int64_t q[3];
-  int64_t order;   // position in the (possibly permuted) input order
-  int64_t index;   // original index
-};
-
 // The positions of `keys` sorted by key, equal keys in position order: a least-significant-digit
 // radix sort on 11-bit digits (a scan's 124,668 keys of 33 bits: three passes, several times
 // faster than a comparison sort).
@@ -148,11 +143,12 @@ std::vector<int64_t> stable_radix_order(const std::vector<uint64_t>& keys, int b
 std::vector<int64_t> voxelize_order(const float* xyz, int64_t n, int64_t stride, double voxel,
                                     const int64_t* perm) {
   WAFFLE_CHECK(n >= 0 && stride >= 3, "voxelize: n = ", n, ", stride = ", stride);
+  auto index = [perm](int64_t t) { return perm ? perm[t] : t; };  // position -> original index
   std::vector<int64_t> out;
   if (n == 0) return out;
   if (voxel <= 0) {  // no down-sampling: every point, in input order
     out.resize(size_t(n));
-    for (int64_t i = 0; i < n; ++i) out[size_t(i)] = perm ? perm[i] : i;
+    for (int64_t i = 0; i < n; ++i) out[size_t(i)] = index(i);
     return out;
   }
   float mn[3];
@@ -163,7 +159,7 @@ std::vector<int64_t> voxelize_order(const float* xyz, int64_t n, int64_t stride,
   std::vector<int64_t> q(static_cast<size_t>(3 * n));  // the voxel coordinates, in input order
   int64_t qmax = 0;
   for (int64_t t = 0; t < n; ++t) {
-    const int64_t i = perm ? perm[t] : t;
+    const int64_t i = index(t);
     for (int a = 0; a < 3; ++a) {
       // float32 division truncated, as the authors' (d / voxel).astype(int); d >= 0.
       const float d = xyz[stride * i + a] - mn[a];
@@ -171,7 +167,6 @@ std::vector<int64_t> voxelize_order(const float* xyz, int64_t n, int64_t stride,
       qmax = std::max(qmax, q[size_t(3 * t + a)]);
     }
   }
-  auto index = [perm](int64_t t) { return perm ? perm[t] : t; };
   // Lexicographic (qx, qy, qz), then input order so the first point of a voxel leads.
   if (qmax < (int64_t(1) << 21)) {
     int bits = 1;  // per axis: the packed key keeps the lexicographic order
@@ -185,23 +180,13 @@ std::vector<int64_t> voxelize_order(const float* xyz, int64_t n, int64_t stride,
       if (j == 0 || packed[size_t(order[j])] != packed[size_t(order[j - 1])]) out.push_back(index(order[j]));
     return out;
   }
-  std::vector<VoxelKey> keys(static_cast<size_t>(n));
-  for (int64_t t = 0; t < n; ++t) {
-    VoxelKey& k = keys[size_t(t)];
-    for (int a = 0; a < 3; ++a) k.q[a] = q[size_t(3 * t + a)];
-    k.order = t;
-    k.index = index(t);
-  }
-  std::sort(keys.begin(), keys.end(), [](const VoxelKey& a, const VoxelKey& b) {  // clouds over 2^21 voxels wide
-    if (a.q[0] != b.q[0]) return a.q[0] < b.q[0];
-    if (a.q[1] != b.q[1]) return a.q[1] < b.q[1];
-    if (a.q[2] != b.q[2]) return a.q[2] < b.q[2];
-    return a.order < b.order;
-  });
-  for (size_t j = 0; j < keys.size(); ++j)
-    if (j == 0 || keys[j].q[0] != keys[j - 1].q[0] || keys[j].q[1] != keys[j - 1].q[1] ||
-        keys[j].q[2] != keys[j - 1].q[2])
-      out.push_back(keys[j].index);
+  // Clouds over 2^21 voxels wide: a comparison sort of the positions by their coordinates.
+  auto coords = [&q](int64_t t) { return std::tie(q[size_t(3 * t)], q[size_t(3 * t + 1)], q[size_t(3 * t + 2)]); };
+  std::vector<int64_t> order(static_cast<size_t>(n));
+  std::iota(order.begin(), order.end(), 0);
+  std::stable_sort(order.begin(), order.end(), [&](int64_t a, int64_t b) { return coords(a) < coords(b); });
+  for (size_t j = 0; j < order.size(); ++j)
+    if (j == 0 || coords(order[j]) != coords(order[j - 1])) out.push_back(index(order[j]));
   return out;
 }
 
