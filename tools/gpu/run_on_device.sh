@@ -108,5 +108,7 @@ if [ -n "${WAFFLE_THREADS:-}" ]; then  # issue 7: forward time against threads, 
     done
   done 2>&1 | tee "$OUT/threads.log"
 fi
-echo "== summary"
-python3 tools/gpu/summarize.py "$OUT/bench.json" | tee "$OUT/summary.txt"
+if [ -f "$OUT/bench.json" ]; then  # absent when WAFFLE_BENCH_FILTER=none
+  echo "== summary"
+  python3 tools/gpu/summarize.py "$OUT/bench.json" | tee "$OUT/summary.txt"
+fi
