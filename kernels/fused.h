@@ -65,6 +65,15 @@ void edge_conv_max_fwd(const float* x, const int32_t* nbr, const float* w1, cons
 // The same on TF32 tensor cores (kernels/cuda/edge_conv_tf32.cu; sm_80 or newer).
 void edge_conv_max_tf32_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
                             float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
+// The same through cuBLAS, chunk_cols columns (chunk_cols / K points) at a time
+// (kernels/cuda/edge_conv_gemm.cu); tf32: TF32 tensor-core products. scratch: at least
+// edge_conv_gemm_scratch_floats(s, chunk_cols) floats.
+constexpr int64_t kEdgeConvChunkCols = 16384;  // h and z of a chunk, 2 x 16 MB at F = G = 256, fit in L2
+int64_t edge_conv_gemm_chunk_points(const EdgeConvShape& s, int64_t chunk_cols);
+int64_t edge_conv_gemm_scratch_floats(const EdgeConvShape& s, int64_t chunk_cols);
+void edge_conv_max_gemm_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
+                            float* y, float* scratch, int64_t chunk_cols, bool tf32, const EdgeConvShape& s,
+                            uint64_t* bad, Stream st);
 // grid, filtered: scratch of B * C * H * W floats each; idx must be in range (a plan's is).
 void spatial_mix_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                      const float* scale, const float* shift, const float* w1, const float* b1, const float* w2,

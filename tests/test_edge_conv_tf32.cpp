@@ -1,6 +1,8 @@
-// edge_conv_max on TF32 tensor cores (--precision tf32) against a float64 CPU reference, with
-// an elementwise error bound computed from the data: TF32 keeps 10 explicit mantissa bits
-// (unit roundoff u = 2^-11), so each product w2 * h carries at most (2u + u^2) |w2| |h|, the fp32
+// edge_conv_max's CUDA paths against a float64 CPU reference: the op in TF32 (--precision tf32,
+// cuBLAS chunks on tensor cores) and the cuBLAS-chunk kernel itself in both precisions on ragged
+// chunks. The elementwise error bound is computed from the data: TF32 keeps 10 explicit mantissa
+// bits (unit roundoff u = 2^-11; fp32: u = 2^-24), so each product w2 * h carries at most
+// (2u + u^2) |w2| |h|, the fp32
 // accumulation over F terms at most F 2^-23 of sum |w2| |h| (2^-23: tensor-core accumulation
 // may truncate), and the hidden values' own fp32 error enters through |w2|. h >= 0 (a ReLU), so
 // sum_f |w2| |h| maximized over k is edge_conv_max itself with |w2|: the bound's main term.
@@ -12,6 +14,7 @@
 #include "engine/ops.h"
 #include "engine/precision.h"
 #include "engine/random.h"
+#include "kernels/fused.h"
 #include "kernels/device.h"
 #include "tests/op_registry.h"
 #include "tests/test_util.h"
@@ -28,27 +31,27 @@ Tensor abs_of(const Tensor& t) {
   return Tensor::from_vector(v, t.shape());
 }
 
-void check_tf32(int64_t B, int64_t C, int64_t N, int64_t K, int64_t F, int64_t G) {
+struct EdgeInputs {
+  Tensor x, nbr, w1, b1, w2;  // on the CPU
+};
+
+EdgeInputs edge_inputs(int64_t B, int64_t C, int64_t N, int64_t K, int64_t F, int64_t G) {
+  return {randn_cpu({B, C, N}, 11), random_index({B, N * K}, N, 12), randn_cpu({F, C}, 13), randn_cpu({F}, 14),
+          ops::scale(randn_cpu({G, F}, 15), 1.0 / std::sqrt(double(F)))};
+}
+
+// got (any device) against float64, elementwise within the bound for products rounded at u.
+void expect_within_bound(const EdgeInputs& in, const Tensor& got, double u, const char* what) {
   NoGradGuard ng;
-  Tensor x = randn_cpu({B, C, N}, 11), nbr = random_index({B, N * K}, N, 12);
-  Tensor w1 = randn_cpu({F, C}, 13), b1 = randn_cpu({F}, 14), w2 = ops::scale(randn_cpu({G, F}, 15), 1.0 / std::sqrt(double(F)));
-  Tensor got, strict;
-  {
-    MatmulPrecisionGuard tf32(MatmulPrecision::TF32);
-    got = ops::edge_conv_max(x.to(Device::CUDA), nbr.to(Device::CUDA), w1.to(Device::CUDA), b1.to(Device::CUDA),
-                             w2.to(Device::CUDA));
-  }
-  strict = ops::edge_conv_max(x.to(Device::CUDA), nbr.to(Device::CUDA), w1.to(Device::CUDA), b1.to(Device::CUDA),
-                              w2.to(Device::CUDA));
-  // Without this the bound below would pass on the strict kernel too: TF32 must have run.
-  EXPECT_FALSE(test::bitwise_equal(got, strict)) << "the TF32 result equals the strict fp32 one";
+  const int64_t C = in.x.size(1), N = in.x.size(2), F = in.w1.size(0), G = in.w2.size(0);
   auto f64 = [](const Tensor& t) { return t.to(DType::F64); };
-  const std::vector<double> want = ops::edge_conv_max(f64(x), nbr, f64(w1), f64(b1), f64(w2)).to_vector<double>();
-  const std::vector<double> mag = ops::edge_conv_max(f64(x), nbr, f64(w1), f64(b1), abs_of(w2)).to_vector<double>();
+  const std::vector<double> want = ops::edge_conv_max(f64(in.x), in.nbr, f64(in.w1), f64(in.b1), f64(in.w2)).to_vector<double>();
+  const std::vector<double> mag =
+      ops::edge_conv_max(f64(in.x), in.nbr, f64(in.w1), f64(in.b1), abs_of(in.w2)).to_vector<double>();
   const std::vector<float> y = got.to(Device::CPU).to_vector<float>();
   // The hidden values' fp32 error: (C + 1) 2^-24 (sum_c |w1| |rel| + |b1|), |rel| <= 2 max |x|.
-  const std::vector<float> xs = x.to_vector<float>(), w1v = w1.to_vector<float>(), b1v = b1.to_vector<float>(),
-                           w2v = w2.to_vector<float>();
+  const std::vector<float> xs = in.x.to_vector<float>(), w1v = in.w1.to_vector<float>(), b1v = in.b1.to_vector<float>(),
+                           w2v = in.w2.to_vector<float>();
   double xmax = 0;
   for (float v : xs) xmax = std::max(xmax, double(std::fabs(v)));
   std::vector<double> hidden_err(G, 0.0);
@@ -58,7 +61,7 @@ void check_tf32(int64_t B, int64_t C, int64_t N, int64_t K, int64_t F, int64_t G
       for (int64_t c = 0; c < C; ++c) s += std::fabs(w1v[f * C + c]) * 2 * xmax;
       hidden_err[g] += std::fabs(w2v[g * F + f]) * (C + 1) * std::ldexp(1.0, -24) * s;
     }
-  const double u = std::ldexp(1.0, -11), per_term = 2 * u + u * u + F * std::ldexp(1.0, -23);
+  const double per_term = 2 * u + u * u + F * std::ldexp(1.0, -23);
   ASSERT_EQ(y.size(), want.size());
   double err2 = 0, ref2 = 0, worst = 0;
   int64_t over = 0;
@@ -71,10 +74,78 @@ void check_tf32(int64_t B, int64_t C, int64_t N, int64_t K, int64_t F, int64_t G
     err2 += e * e;
     ref2 += want[i] * want[i];
   }
-  std::printf("edge_conv_max TF32 [%lld x %lld x %lld], K %lld, F %lld: relative L2 %.3g, worst error / bound %.3f\n",
-              (long long)B, (long long)G, (long long)N, (long long)K, (long long)F, std::sqrt(err2 / ref2), worst);
-  EXPECT_EQ(over, 0) << "elements past the TF32 bound (worst at " << worst << " x the bound)";
-  EXPECT_LT(std::sqrt(err2 / ref2), 2e-3);  // the order TF32's 2^-11 rounding gives
+  std::printf("edge_conv_max %s [%lld x %lld], F %lld: relative L2 %.3g, worst error / bound %.3f\n", what,
+              (long long)G, (long long)N, (long long)F, std::sqrt(err2 / ref2), worst);
+  EXPECT_EQ(over, 0) << what << ": elements past the bound (worst at " << worst << " x the bound)";
+}
+
+void check_tf32(int64_t B, int64_t C, int64_t N, int64_t K, int64_t F, int64_t G) {
+  NoGradGuard ng;
+  const EdgeInputs in = edge_inputs(B, C, N, K, F, G);
+  auto run = [&] {
+    return ops::edge_conv_max(in.x.to(Device::CUDA), in.nbr.to(Device::CUDA), in.w1.to(Device::CUDA),
+                              in.b1.to(Device::CUDA), in.w2.to(Device::CUDA));
+  };
+  Tensor got;
+  {
+    MatmulPrecisionGuard tf32(MatmulPrecision::TF32);
+    got = run();
+  }
+  // Without this the bound below would pass on the strict kernel too: TF32 must have run.
+  EXPECT_FALSE(test::bitwise_equal(got, run())) << "the TF32 result equals the strict fp32 one";
+  expect_within_bound(in, got, std::ldexp(1.0, -11), "TF32 op");
+  // the order TF32's 2^-11 rounding gives
+  EXPECT_LT(test::rel_l2(got.to(Device::CPU), ops::edge_conv_max(in.x, in.nbr, in.w1, in.b1, in.w2)), 2e-3);
+}
+
+#ifdef WAFFLE_WITH_CUDA  // CPU-only builds have no kernels::cuda symbols (device_count() is 0 there)
+// The cuBLAS-chunk kernel called directly, chunks of chunk_cols columns (a ragged last one).
+Tensor run_gemm_path(const EdgeInputs& in, int64_t chunk_cols, bool tf32) {
+  kernels::EdgeConvShape s;
+  s.B = in.x.size(0), s.C = in.x.size(1), s.N = in.x.size(2), s.K = in.nbr.size(1) / s.N, s.F = in.w1.size(0),
+  s.G = in.w2.size(0);
+  Tensor x = in.x.to(Device::CUDA), nbr = in.nbr.to(Device::CUDA), w1 = in.w1.to(Device::CUDA),
+         b1 = in.b1.to(Device::CUDA), w2 = in.w2.to(Device::CUDA);
+  Tensor y = Tensor::empty({s.B, s.G, s.N}, DType::F32, Device::CUDA);
+  Tensor scratch = Tensor::empty({kernels::cuda::edge_conv_gemm_scratch_floats(s, chunk_cols)}, DType::F32, Device::CUDA);
+  kernels::cuda::edge_conv_max_gemm_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(), b1.data<float>(),
+                                        w2.data<float>(), y.data<float>(), scratch.data<float>(), chunk_cols, tf32, s,
+                                        nullptr, kernels::cuda::current_stream());
+  return y;
+}
+#endif
+
+TEST(EdgeConvGemm, BothPrecisionsWithinTheirBoundsOnRaggedChunks) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+#ifdef WAFFLE_WITH_CUDA
+  NoGradGuard ng;
+  struct Case { int64_t B, C, N, K, F, G, chunk_cols; };
+  for (const Case c : {Case{2, 5, 203, 16, 40, 200, 100}, Case{1, 3, 97, 7, 64, 64, 50}, Case{1, 5, 300, 16, 96, 80, 16384}}) {
+    const EdgeInputs in = edge_inputs(c.B, c.C, c.N, c.K, c.F, c.G);
+    SCOPED_TRACE(testing::Message() << "N " << c.N << ", K " << c.K << ", chunk " << c.chunk_cols << " columns");
+    expect_within_bound(in, run_gemm_path(in, c.chunk_cols, false), std::ldexp(1.0, -24), "cuBLAS chunks, strict");
+    expect_within_bound(in, run_gemm_path(in, c.chunk_cols, true), std::ldexp(1.0, -11), "cuBLAS chunks, TF32");
+    // Deterministic: a second run gives the same bits.
+    EXPECT_TRUE(test::bitwise_equal(run_gemm_path(in, c.chunk_cols, false), run_gemm_path(in, c.chunk_cols, false)));
+  }
+#endif
+}
+
+TEST(EdgeConvGemm, BadNeighbourIndexNamesItsPositionInTf32) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  NoGradGuard ng;
+  MatmulPrecisionGuard tf32(MatmulPrecision::TF32);
+  Tensor x = randn_cpu({1, 5, 10}, 1), w1 = randn_cpu({8, 5}, 2), b1 = randn_cpu({8}, 3), w2 = randn_cpu({4, 8}, 4);
+  Tensor bad = random_index({1, 10 * 3}, 10, 5);
+  bad.data<int32_t>()[7] = 10;
+  try {
+    ops::edge_conv_max(x.to(Device::CUDA), bad.to(Device::CUDA), w1.to(Device::CUDA), b1.to(Device::CUDA),
+                       w2.to(Device::CUDA));
+    ADD_FAILURE() << "no error for an out-of-range neighbour";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("edge_conv_max: idx[0, 7] = 10 is outside [0, 10)"), std::string::npos)
+        << e.what();
+  }
 }
 
 TEST(EdgeConvTf32, MatchesFloat64WithinTheTf32BoundOnOddShapes) {

@@ -104,6 +104,7 @@ int cmd_segment(const Args& args) {
   for (int c = 0; c < cfg.classes; ++c)
     palette.push_back(c < map.num_classes() ? map.class_rgb(c) : std::array<uint8_t, 3>{200, 200, 200});
   std::vector<double> t_pre, t_net, t_up, t_total;
+  double first_total = 0;
   SegmentOptions sopt;
   sopt.profile = a.has("profile");
   BlockTimes block_sum(cfg.projections.size());
@@ -113,13 +114,19 @@ int cmd_segment(const Args& args) {
     const auto& [src, dst] = jobs[j];
     io::PointCloud cloud = io::read_point_cloud(src.string(), ro);
     SegmentResult r = pipe.segment(cloud.data.data(), cloud.size(), sopt);
-    if (sopt.profile) block_sum += r.blocks, prep_sum += r.times.preprocess_stages;
     write_predictions(dst.string(), r.labels, static_cast<int>(cfg.classes), &map);
     if (a.has("png")) render_segmentation_png(a.get("png"), cloud.data.data(), cloud.size(), r.labels, cfg, palette);
-    t_pre.push_back(r.times.preprocess);
-    t_net.push_back(r.times.network);
-    t_up.push_back(r.times.upsample);
-    t_total.push_back(r.times.total);
+    // Of many scans, the first warms up (cuBLAS, kernel loading, the memory pool): reported
+    // apart, so that the percentiles and the profile describe the steady state.
+    if (jobs.size() > 1 && j == 0) {
+      first_total = r.times.total;
+    } else {
+      if (sopt.profile) block_sum += r.blocks, prep_sum += r.times.preprocess_stages;
+      t_pre.push_back(r.times.preprocess);
+      t_net.push_back(r.times.network);
+      t_up.push_back(r.times.upsample);
+      t_total.push_back(r.times.total);
+    }
     if (jobs.size() == 1)
       std::fprintf(stderr, "%s: %lld points, %lld after voxels and crop -> %s (%.1f ms: pre-process + kNN %.1f, "
                    "network %.1f, up-sample %.1f)\n", src.string().c_str(), (long long)cloud.size(),
@@ -129,7 +136,8 @@ int cmd_segment(const Args& args) {
       bar.update(j + 1);
   }
   if (jobs.size() > 1) {
-    std::fprintf(stderr, "latency per scan (ms)        p50      p95      max\n");
+    std::fprintf(stderr, "first scan (warm-up): %.1f ms total\n", first_total);
+    std::fprintf(stderr, "latency per scan (ms, the other %zu)  p50      p95      max\n", t_total.size());
     for (auto& [name, v] : std::vector<std::pair<const char*, std::vector<double>*>>{
              {"pre-process + kNN", &t_pre}, {"network", &t_net}, {"up-sample", &t_up}, {"total", &t_total}})
       std::fprintf(stderr, "  %-24s %8.1f %8.1f %8.1f\n", name, percentile(*v, 0.5), percentile(*v, 0.95),
@@ -137,13 +145,13 @@ int cmd_segment(const Args& args) {
     std::fprintf(stderr, "a 10 Hz sensor needs p95 total under 100 ms\n");
   }
   if (sopt.profile) {
-    const double k = 1.0 / static_cast<double>(jobs.size());
-    std::fprintf(stderr, "pre-processing per stage (ms, mean over %zu scan(s))\n", jobs.size());
+    const double k = 1.0 / static_cast<double>(t_total.size());
+    std::fprintf(stderr, "pre-processing per stage (ms, mean over %zu scan(s))\n", t_total.size());
     for (auto [name, ms] : {std::pair{"NaN check, voxels, features", prep_sum.voxels},
                             {"crop, projection cells", prep_sum.crop_cells}, {"kNN graph", prep_sum.knn},
                             {"up-sampling search", prep_sum.upsample}})
       std::fprintf(stderr, "  %-34s %8.1f\n", name, ms * k);
-    std::fprintf(stderr, "network per block (ms, mean over %zu scan(s))\n", jobs.size());
+    std::fprintf(stderr, "network per block (ms, mean over %zu scan(s))\n", t_total.size());
     std::fprintf(stderr, "  %-34s %8.1f\n", "prepare (cells, plans, neighbours)", block_sum.prepare * k);
     std::fprintf(stderr, "  %-34s %8.1f\n", "embedding", block_sum.embedding * k);
     for (size_t i = 0; i < cfg.projections.size(); ++i) {
