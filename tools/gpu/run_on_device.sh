@@ -103,8 +103,9 @@ if [ -n "${WAFFLE_THREADS:-}" ]; then  # issue 7: forward time against threads, 
       echo "-- WaffleAndRange L$m F256, cpu, $t thread(s)"
       OMP_NUM_THREADS=$t build-gpu/dist/waffle segment --weights $w --input $scan --output /tmp/predcpu.label \
         --device cpu --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -E "after voxels"
-      PYTHONUNBUFFERED=1 timeout 300 python3 tools/reference/bench_ref.py --scan $scan --device cpu --threads $t \
-        --models war$m --runs 1 --warmup 1 2>&1 | grep -vE "^scan|^device"
+      # PyTorch beside ours for L12 only: its L48 on one thread alone takes minutes of device time
+      [ $m = 12 ] && PYTHONUNBUFFERED=1 timeout 300 python3 tools/reference/bench_ref.py --scan $scan --device cpu \
+        --threads $t --models war$m --runs 1 --warmup 1 2>&1 | grep -vE "^scan|^device"
     done
   done 2>&1 | tee "$OUT/threads.log"
 fi
