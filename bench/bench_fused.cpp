@@ -51,8 +51,9 @@ void BM_edge_conv_unfused_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CU
 
 #ifdef WAFFLE_WITH_CUDA
 // The CUDA variants of edge_conv_max side by side at the kernel level (the op picks one per
-// precision): path 0 = the SIMT tile (strict), 1 = the wmma tile (TF32), 2 = cuBLAS chunks of
-// range(1) columns, strict (range(0) = 0) or TF32 (range(0) = 1).
+// precision): path 0 = the SIMT tile (strict), 2 = cuBLAS chunks of `chunk` columns, strict
+// (tf32 = 0) or TF32 (tf32 = 1). (Path 1, a wmma tile, took 8.8 ms on the H100 in session 5 and
+// is gone: bench/RESULTS.md.)
 void BM_edge_conv_variant_cuda(benchmark::State& state) {
   if (skip_without_cuda(state)) return;
   const Device dev = Device::CUDA;
@@ -69,9 +70,6 @@ void BM_edge_conv_variant_cuda(benchmark::State& state) {
     if (path == 0)
       kernels::cuda::edge_conv_max_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(), b1.data<float>(),
                                        w2.data<float>(), y.data<float>(), s, nullptr, st);
-    else if (path == 1)
-      kernels::cuda::edge_conv_max_tf32_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(), b1.data<float>(),
-                                            w2.data<float>(), y.data<float>(), s, nullptr, st);
     else
       kernels::cuda::edge_conv_max_gemm_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(), b1.data<float>(),
                                             w2.data<float>(), y.data<float>(), scratch.data<float>(), chunk, tf32 != 0,
@@ -82,8 +80,8 @@ void BM_edge_conv_variant_cuda(benchmark::State& state) {
 }
 BENCHMARK(BM_edge_conv_variant_cuda)
     ->ArgNames({"path", "tf32", "chunk"})
-    ->Args({0, 0, 0})->Args({1, 1, 0})
-    ->Args({2, 0, 16384})->Args({2, 1, 8192})->Args({2, 1, 16384})->Args({2, 1, 65536})
+    ->Args({0, 0, 0})->Args({2, 0, 65536})
+    ->Args({2, 1, 16384})->Args({2, 1, 65536})->Args({2, 1, 131072})
     ->UseManualTime()->Unit(benchmark::kMillisecond);
 #endif
 

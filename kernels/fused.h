@@ -18,8 +18,8 @@
 //   thread, Eigen products on the tiles, so the intermediates never leave the core's cache.
 // cuda: edge_conv_max is one kernel, a 128 x 128 tiled SGEMM whose right operand (the hidden
 //   ReLU layer) is computed on the fly from the C-channel differences (C <= 8), with the max
-//   over k in its epilogue (K <= 128); strict fp32 (kernels/cuda/fused.cu); in TF32 the same
-//   tiling on wmma tensor cores (kernels/cuda/edge_conv_tf32.cu). spatial_mix is three passes
+//   over k in its epilogue (K <= 128), in strict fp32 (kernels/cuda/fused.cu); in TF32, chunks
+//   of points through cuBLAS (kernels/cuda/edge_conv_gemm.cu). spatial_mix is three passes
 //   (kernels/cuda/spatial_mix.cu): the scatter with the affine, both convolutions with the ReLU
 //   in shared memory, the gather with the residual add. channel_mlp
 //   (kernels/cuda/channel_mlp.cu) in TF32 is one tensor-core kernel that keeps a 64-point tile
@@ -62,13 +62,14 @@ namespace cuda {
 // bad: the bad-index word of kernels/index.h (first out-of-range position of nbr), or null.
 void edge_conv_max_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
                        float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
-// The same on TF32 tensor cores (kernels/cuda/edge_conv_tf32.cu; sm_80 or newer).
-void edge_conv_max_tf32_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
-                            float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
 // The same through cuBLAS, chunk_cols columns (chunk_cols / K points) at a time
 // (kernels/cuda/edge_conv_gemm.cu); tf32: TF32 tensor-core products. scratch: at least
 // edge_conv_gemm_scratch_floats(s, chunk_cols) floats.
-constexpr int64_t kEdgeConvChunkCols = 16384;  // h and z of a chunk, 2 x 16 MB at F = G = 256, fit in L2
+// Columns per chunk: on the H100 (session 5) 8,192 / 16,384 / 65,536 took 10.1 / 6.5 / 2.8 ms in
+// TF32 at the model's shape: a chunk costs ~86 us beyond its work (the hidden-layer kernel of a
+// small chunk fills few SMs), so few large chunks win over L2 residency. Scratch at F = G = 256:
+// 2 x 64 MB.
+constexpr int64_t kEdgeConvChunkCols = 65536;
 int64_t edge_conv_gemm_chunk_points(const EdgeConvShape& s, int64_t chunk_cols);
 int64_t edge_conv_gemm_scratch_floats(const EdgeConvShape& s, int64_t chunk_cols);
 void edge_conv_max_gemm_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,

@@ -1,9 +1,10 @@
 // edge_conv_max through cuBLAS (see kernels/fused.h), a chunk of points at a time: one kernel
 // writes the chunk's hidden layer h [F, P*K] = relu(b1 + w1 (x[nbr] - x[n])), cuBLAS multiplies
-// z [G, P*K] = w2 h, and one kernel takes each point's max over its K columns. With P*K near
-// 16,384 columns the chunk's h and z (2 x 16 MB at F = G = 256) stay in the H100's 50 MB L2, so
-// the [B, F, N, K] tensor never exists whole; cuBLAS's tensor-core products are what the
-// hand-written wmma tile (edge_conv_tf32.cu) did not reach.
+// z [G, P*K] = w2 h, and one kernel takes each point's max over its K columns, so the
+// [B, F, N, K] tensor never exists whole (chunk size: kEdgeConvChunkCols in kernels/fused.h).
+// cuBLAS's tensor-core products are what a hand-written wmma tile (removed in session 5) did not
+// reach: 2.8 against 8.8 ms on the H100 (bench/RESULTS.md, session 5). In strict fp32 cuBLAS
+// took 108 ms on these shapes there, so strict keeps the SIMT tile (fused.cu).
 // TF32: h and a copy of w2 are rounded to TF32 (round to nearest) before the product, so the
 // result does not depend on how cuBLAS converts fp32 operands; sums stay fp32.
 // Strict: the same with cuBLAS's fp32 products. cuBLAS's products are bitwise reproducible on one

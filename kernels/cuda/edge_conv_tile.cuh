@@ -1,7 +1,6 @@
-// What the two edge_conv_max kernels (fused.cu: strict fp32 SIMT; edge_conv_tf32.cu: TF32
-// tensor cores) share: a block's tile of 128 columns = 128 / K points x K neighbours, the C
-// channel differences of its columns, the hidden value of one (f, column), and the max over each
-// point's K columns of staged output rows.
+// The strict edge_conv_max tile (fused.cu): a block's 128 columns = 128 / K points x K
+// neighbours, the C channel differences of its columns, the hidden value of one (f, column), and
+// the max over each point's K columns of staged output rows.
 #pragma once
 #include "kernels/fused.h"
 #include "kernels/max_rule.h"

@@ -1,4 +1,4 @@
-// CUDA edge_conv_max, strict fp32 (see kernels/fused.h; the TF32 form is edge_conv_tf32.cu,
+// CUDA edge_conv_max, strict fp32 (see kernels/fused.h; the TF32 form is edge_conv_gemm.cu,
 // channel_mlp is channel_mlp.cu, spatial_mix spatial_mix.cu).
 // edge_conv_max_k: block = 128 output channels (g) x 128 columns (128 / K points x K neighbours),
 // 256 threads, each accumulating an 8 x 8 register tile over the hidden width F in steps of 8.
