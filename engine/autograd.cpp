@@ -5,6 +5,7 @@
 #include <unordered_map>
 #include <unordered_set>
 
+#include "engine/op_profile.h"
 #include "engine/ops.h"
 
 namespace waffle {
@@ -72,7 +73,11 @@ void run_backward(const Tensor& root, const Tensor& grad_root) {
     ready.pop_back();
     Tensor g = std::move(pending[node.get()]);
     pending.erase(node.get());
-    std::vector<Tensor> grads = node->backward(g);
+    std::vector<Tensor> grads;
+    {
+      op_profile::Scope prof("backward of ", node->op(), g.device());
+      grads = node->backward(g);
+    }
     node->release();
     WAFFLE_CHECK(grads.size() == node->inputs.size(), "backward of ", node->op(), " returned ",
                  grads.size(), " gradients for ", node->inputs.size(), " inputs");

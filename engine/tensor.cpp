@@ -5,6 +5,7 @@
 #include <numeric>
 
 #include "engine/autograd.h"
+#include "engine/op_profile.h"
 #include "engine/tensor_impl.h"
 #include "kernels/copy.h"
 #include "kernels/device.h"
@@ -57,6 +58,7 @@ void copy_strided(const Tensor& src, const Tensor& dst) {
     p.src_strides[d] = src.strides()[d];
     p.dst_strides[d] = dst.strides()[d];
   }
+  op_profile::Scope prof("", "copy (contiguous, strided)", src.device());
   if (src.is_cuda())
     WAFFLE_CUDA_ONLY(kernels::cuda::strided_copy(src.data_ptr(), dst.data_ptr(), p,
                                                  kernels::cuda::current_stream()));

@@ -8,6 +8,7 @@
 
 #include "io/label_io.h"
 #include "io/point_cloud.h"
+#include "engine/op_profile.h"
 #include "kernels/device.h"
 #include "model/pipeline.h"
 #include "tools/cli_util.h"
@@ -34,6 +35,8 @@ const char* kUsage =
     "  --format F         force the point format (kitti_bin, nuscenes_bin, pcd, ply, npy)\n"
     "  --profile          also print the time of each pre-processing stage and of each network\n"
     "                     block (means over the scans; the GPU is synchronized between blocks)\n"
+    "  --profile-ops      also print the time of each op (of many scans, the first left out; the\n"
+    "                     GPU is synchronized around each op)\n"
     "Writes one uint32 per input point in SemanticKITTI raw ids (learning_map_inv); nuScenes\n"
     "models write uint8 challenge ids 1..16.\n";
 
@@ -53,7 +56,8 @@ double percentile(std::vector<double> v, double q) {
 int cmd_segment(const Args& args) {
   auto a = parse_args(args, {{"weights", true}, {"config", true}, {"input", true}, {"output", true},
                              {"device", true}, {"png", true}, {"label-map", true}, {"format", true},
-                             {"precision", true}, {"profile", false}, {"help", false}},
+                             {"precision", true}, {"profile", false}, {"profile-ops", false},
+                             {"help", false}},
                       "segment");
   if (a.has("help")) {
     std::fputs(kUsage, stdout);
@@ -109,6 +113,7 @@ int cmd_segment(const Args& args) {
   sopt.profile = a.has("profile");
   BlockTimes block_sum(cfg.projections.size());
   model::PreprocessTimes prep_sum;
+  op_profile::enable(a.has("profile-ops"));
   ProgressBar bar(jobs.size(), "scans");
   for (size_t j = 0; j < jobs.size(); ++j) {
     const auto& [src, dst] = jobs[j];
@@ -120,6 +125,7 @@ int cmd_segment(const Args& args) {
     // apart, so that the percentiles and the profile describe the steady state.
     if (jobs.size() > 1 && j == 0) {
       first_total = r.times.total;
+      op_profile::reset();
     } else {
       if (sopt.profile) block_sum += r.blocks, prep_sum += r.times.preprocess_stages;
       t_pre.push_back(r.times.preprocess);
@@ -144,6 +150,7 @@ int cmd_segment(const Args& args) {
                    percentile(*v, 1.0));
     std::fprintf(stderr, "a 10 Hz sensor needs p95 total under 100 ms\n");
   }
+  if (a.has("profile-ops")) std::fprintf(stderr, "%s", op_profile::report().c_str());
   if (sopt.profile) {
     const double k = 1.0 / static_cast<double>(t_total.size());
     std::fprintf(stderr, "pre-processing per stage (ms, mean over %zu scan(s))\n", t_total.size());

@@ -3,6 +3,7 @@
 #include <cstdio>
 #include <filesystem>
 
+#include "engine/op_profile.h"
 #include "kernels/device.h"
 #include "model/config.h"
 #include "model/dataset.h"
@@ -40,6 +41,8 @@ const char* kUsage =
     "  --tf32                    TF32 tensor cores for matrix products on the GPU\n"
     "  --recompute               keep only each block's input and run the block again in backward:\n"
     "                            the same updates in a fraction of the memory, about a third slower\n"
+    "  --profile-ops             print the time of each op and backward node over the steps after\n"
+    "                            the first 3 (the device is synchronized around each: a little slower)\n"
     "  --no-progress             no progress line\n";
 
 Device parse_device(const std::string& s) {
@@ -68,7 +71,7 @@ int cmd_train(const Args& args) {
                        {"device", true}, {"epochs", true}, {"max-steps", true}, {"resume", false}, {"seed", true},
                        {"val-every", true}, {"init", true}, {"batch-size", true}, {"workers", true},
                        {"no-augment", false}, {"mix", true}, {"deterministic-order", false}, {"tf32", false},
-                       {"recompute", false}, {"no-progress", false}, {"help", false}},
+                       {"recompute", false}, {"profile-ops", false}, {"no-progress", false}, {"help", false}},
                       "train");
   if (a.has("help")) {
     std::fputs(kUsage, stdout);
@@ -136,8 +139,17 @@ int cmd_train(const Args& args) {
     }
   }
   std::fflush(stdout);
+  const bool profile_ops = a.has("profile-ops");
+  if (profile_ops) {  // the first 3 steps warm up (allocations, cuBLAS, the loader): left out
+    op_profile::enable(true);
+    opt.before_step = [first = int64_t(-1)](int64_t step, Segmenter&) mutable {
+      if (first < 0) first = step;
+      if (step == first + 3) op_profile::reset();
+    };
+  }
   model::Trainer trainer(cfg, opt, train, with_val ? &val : nullptr);
   model::TrainState s = trainer.run();
+  if (profile_ops) std::printf("%s", op_profile::report().c_str());
   char best[96] = "";
   if (s.best_miou >= 0)
     std::snprintf(best, sizeof best, "best val mIoU %.2f%% (best_model.safetensors); ", 100 * s.best_miou);

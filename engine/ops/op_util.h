@@ -5,6 +5,7 @@
 //   the CPU, cuda_body on CUDA (float only), with `stream` in scope.
 #pragma once
 #include "engine/autograd.h"
+#include "engine/op_profile.h"
 #include "engine/ops.h"
 #include "engine/precision.h"
 #include "engine/tensor.h"
@@ -51,6 +52,7 @@ inline bool use_tf32() { return matmul_precision() == MatmulPrecision::TF32; }
 
 #define WAFFLE_DISPATCH(op, x, T, cpu_body, cuda_body)                              \
   do {                                                                              \
+    ::waffle::op_profile::Scope op_profile_scope_("", (op), (x).device());          \
     if ((x).is_cuda()) {                                                            \
       [[maybe_unused]] auto stream = ::waffle::detail::stream();                    \
       WAFFLE_CUDA_ONLY(cuda_body);                                                  \
