@@ -13,6 +13,10 @@ RegisterCases gemm_cases({
      [](V& in) { return V{ops::conv1x1(in[0], in[1])}; }},
     {"conv1x1", "conv1x1_groups", {normal({2, 6, 5}), normal({4, 3, 1}), normal({4})},
      [](V& in) { return V{ops::conv1x1(in[0], in[1], in[2], 2)}; }},
+    // wide enough for the CPU's column tiles and weight-gradient chunks (a ragged last one), in
+    // two groups over a batch of two
+    {"conv1x1", "conv1x1_tiled_groups", {normal({2, 32, 2500}), normal({8, 16, 1}), normal({8})},
+     [](V& in) { return V{ops::conv1x1(in[0], in[1], in[2], 2)}; }},
     {"conv1x1", "conv1x1_model", {normal({1, kF, kN}), normal({kF, kF, 1}), normal({kF})},
      [](V& in) { return V{ops::conv1x1(in[0], in[1], in[2])}; }, true, 1e-5, 1e-6, 3},
 });
