@@ -11,24 +11,32 @@ namespace waffle::kernels::cpu {
 // inside): a 256-column tile of x and y stays in L2, where the whole-width product streams
 // x and y through memory (87 -> ~150 GFLOP/s at 256 x 256 x 58,568 here).
 constexpr int64_t kColumnTile = 256;
+static bool tiled(const GemmShape& g) { return g.S >= 8 * kColumnTile && g.Ci / g.groups >= 16; }
 
-template <class T> void conv1x1_fwd_tiled(const T* x, const T* w, const T* bias, T* y, const GemmShape& g) {
-  const int64_t cig = g.Ci / g.groups, cog = g.Co / g.groups, tiles = (g.S + kColumnTile - 1) / kColumnTile;
+// body(b, group, first column, columns) for every column tile, one tile per OpenMP iteration.
+template <class Body> void for_column_tiles(const GemmShape& g, Body&& body) {
+  const int64_t tiles = (g.S + kColumnTile - 1) / kColumnTile;
 #pragma omp parallel for schedule(static)
   for (int64_t t = 0; t < g.B * g.groups * tiles; ++t) {
     const int64_t b = t / (g.groups * tiles), gr = (t / tiles) % g.groups, s0 = (t % tiles) * kColumnTile;
-    const int64_t cols = std::min(kColumnTile, g.S - s0);
+    body(b, gr, s0, std::min(kColumnTile, g.S - s0));
+  }
+}
+
+template <class T> void conv1x1_fwd_tiled(const T* x, const T* w, const T* bias, T* y, const GemmShape& g) {
+  const int64_t cig = g.Ci / g.groups, cog = g.Co / g.groups;
+  for_column_tiles(g, [&](int64_t b, int64_t gr, int64_t s0, int64_t cols) {
     CRowMap<T> W(w + gr * cog * cig, cog, cig);
     CStridedRows<T> X(x + (b * g.Ci + gr * cig) * g.S + s0, cig, cols, Eigen::OuterStride<>(g.S));
     StridedRows<T> Y(y + (b * g.Co + gr * cog) * g.S + s0, cog, cols, Eigen::OuterStride<>(g.S));
     Y.noalias() = W * X;
     if (bias) Y.colwise() += Eigen::Map<const Eigen::Matrix<T, Eigen::Dynamic, 1>>(bias + gr * cog, cog);
-  }
+  });
 }
 
 template <class T> void conv1x1_fwd(const T* x, const T* w, const T* bias, T* y, const GemmShape& g) {
   const int64_t cig = g.Ci / g.groups, cog = g.Co / g.groups;
-  if (g.S >= 8 * kColumnTile && cig >= 16) return conv1x1_fwd_tiled(x, w, bias, y, g);
+  if (tiled(g)) return conv1x1_fwd_tiled(x, w, bias, y, g);
   for (int64_t b = 0; b < g.B; ++b)
     for (int gr = 0; gr < g.groups; ++gr) {
       CRowMap<T> W(w + gr * cog * cig, cog, cig);
@@ -47,21 +55,16 @@ template <class T> void conv1x1_fwd(const T* x, const T* w, const T* bias, T* y,
 // weight gradient sums over S: each fixed chunk of columns (its size depends on S only, not on
 // the thread count) gets its own partial product, and the partials are added in chunk order, so
 // the result is the same bits on any number of threads.
-bool tiled(const GemmShape& g) { return g.S >= 8 * kColumnTile && g.Ci / g.groups >= 16; }
 
 template <class T> void conv1x1_bwd_input(const T* dy, const T* w, T* dx, const GemmShape& g) {
   const int64_t cig = g.Ci / g.groups, cog = g.Co / g.groups;
   if (tiled(g)) {
-    const int64_t tiles = (g.S + kColumnTile - 1) / kColumnTile;
-#pragma omp parallel for schedule(static)
-    for (int64_t t = 0; t < g.B * g.groups * tiles; ++t) {
-      const int64_t b = t / (g.groups * tiles), gr = (t / tiles) % g.groups, s0 = (t % tiles) * kColumnTile;
-      const int64_t cols = std::min(kColumnTile, g.S - s0);
+    for_column_tiles(g, [&](int64_t b, int64_t gr, int64_t s0, int64_t cols) {
       CRowMap<T> W(w + gr * cog * cig, cog, cig);
       CStridedRows<T> DY(dy + (b * g.Co + gr * cog) * g.S + s0, cog, cols, Eigen::OuterStride<>(g.S));
       StridedRows<T> DX(dx + (b * g.Ci + gr * cig) * g.S + s0, cig, cols, Eigen::OuterStride<>(g.S));
       DX.noalias() = W.transpose() * DY;
-    }
+    });
     return;
   }
   for (int64_t b = 0; b < g.B; ++b)
