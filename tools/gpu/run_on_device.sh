@@ -49,7 +49,7 @@ if [ "${WAFFLE_SKIP_SEGMENT:-0}" != 1 ] && [ -x build-gpu/dist/waffle ]; then
     done
     echo "-- WaffleAndRange L$m F256, cuda, strict, time per block (synchronized, so a little slower)"
     build-gpu/dist/waffle segment --weights $w --input $seg --output /tmp/pred$m --device cuda \
-      --label-map .devdata/semantic-kitti.yaml --profile 2>&1 | grep -A9 "per block"
+      --label-map .devdata/semantic-kitti.yaml --profile 2>&1 | sed -n "/per stage/,/head/p"
   done 2>&1 | tee "$OUT/segment.log"
 fi
 
