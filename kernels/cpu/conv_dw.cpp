@@ -1,7 +1,8 @@
 // CPU depth-wise 3x3 convolution (see kernels/conv_dw.h): the reference. Planes are
 // independent, so forward and bwd_input run one OpenMP iteration per (b, c) plane;
-// bwd_weight runs one per channel and accumulates its 10 sums in double (in 8 lanes per row).
+// bwd_weight runs one per channel and accumulates its 10 sums in double (lane_sum per row).
 #include "kernels/conv_dw.h"
+#include "kernels/cpu/lane_sum.h"
 
 namespace waffle::kernels::cpu {
 namespace {
@@ -28,25 +29,9 @@ void correlate_plane(const T* x, const T* k, T b, T* y, int64_t H, int64_t W) {
   }
 }
 
-// sum a[v] b[v] over n values in double, in 8 fixed lanes added in a fixed order: the compiler
-// vectorizes the lanes (a single running sum would be one long dependent chain), and the result
-// does not depend on the thread count. A float product is exact in double.
-constexpr int kLanes = 8;
-template <class T> double dot_lanes(const T* a, const T* b, int64_t n) {
-  double l[kLanes] = {};
-  int64_t v = 0;
-  for (; v + kLanes <= n; v += kLanes)
-    for (int j = 0; j < kLanes; ++j) l[j] += double(a[v + j]) * double(b[v + j]);
-  for (; v < n; ++v) l[0] += double(a[v]) * double(b[v]);
-  return ((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7]));
-}
-template <class T> double sum_lanes(const T* a, int64_t n) {
-  double l[kLanes] = {};
-  int64_t v = 0;
-  for (; v + kLanes <= n; v += kLanes)
-    for (int j = 0; j < kLanes; ++j) l[j] += double(a[v + j]);
-  for (; v < n; ++v) l[0] += double(a[v]);
-  return ((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7]));
+// sum over v < n of a[v] b[v] in double (a float product is exact there).
+template <class T> double dot(const T* a, const T* b, int64_t n) {
+  return lane_sum(n, [&](int64_t v) { return double(a[v]) * double(b[v]); });
 }
 
 }  // namespace
@@ -82,15 +67,15 @@ void conv_dw3x3_bwd_weight(const T* x, const T* dy, T* dw, T* dbias, const ConvD
       const T* gp = dy + (b * sh.C + c) * hw;
       for (int64_t h = 0; h < H; ++h) {
         const T* g = gp + h * W;
-        accb += sum_lanes(g, W);
+        accb += lane_sum(W, [&](int64_t v) { return double(g[v]); });
         for (int i = 0; i < 3; ++i) {
           const int64_t r = h + i - 1;
           if (r < 0 || r >= H) continue;
           const T* xr = xp + r * W;
           // taps j = 0, 1, 2 read x[v - 1], x[v], x[v + 1]
-          acc[3 * i] += dot_lanes(g + 1, xr, W - 1);
-          acc[3 * i + 1] += dot_lanes(g, xr, W);
-          acc[3 * i + 2] += dot_lanes(g, xr + 1, W - 1);
+          acc[3 * i] += dot(g + 1, xr, W - 1);
+          acc[3 * i + 1] += dot(g, xr, W);
+          acc[3 * i + 2] += dot(g, xr + 1, W - 1);
         }
       }
     }

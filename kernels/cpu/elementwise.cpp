@@ -3,6 +3,8 @@
 
 #include <cmath>
 
+#include "kernels/cpu/lane_sum.h"
+
 namespace waffle::kernels::cpu {
 
 #define WAFFLE_PARALLEL_FOR _Pragma("omp parallel for if (n > 32768)")
@@ -53,8 +55,9 @@ template <class T> void channel_scale_bwd_weight(const T* x, const T* dy, T* dw,
   for (int64_t c = 0; c < sh.C; ++c) {
     double acc = 0;
     for (int64_t b = 0; b < sh.B; ++b) {
-      const int64_t base = (b * sh.C + c) * sh.S;
-      for (int64_t s = 0; s < sh.S; ++s) acc += double(x[base + s]) * double(dy[base + s]);
+      const T* xr = x + (b * sh.C + c) * sh.S;
+      const T* g = dy + (b * sh.C + c) * sh.S;
+      acc += lane_sum(sh.S, [&](int64_t s) { return double(xr[s]) * double(g[s]); });
     }
     dw[c] = static_cast<T>(acc);
   }

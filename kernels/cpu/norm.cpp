@@ -7,6 +7,8 @@
 #include <algorithm>
 #include <cmath>
 
+#include "kernels/cpu/lane_sum.h"
+
 namespace waffle::kernels::cpu {
 
 template <class T>
@@ -21,16 +23,16 @@ void batch_norm_fwd(const T* x, const T* weight, const T* bias, T* running_mean,
       double s1 = 0;
       for (int64_t b = 0; b < B; ++b) {
         const T* row = x + (b * C + c) * S;
-        for (int64_t s = 0; s < S; ++s) s1 += row[s];
+        s1 += lane_sum(S, [&](int64_t s) { return double(row[s]); });
       }
       mean = s1 / M;
       double s2 = 0;
       for (int64_t b = 0; b < B; ++b) {
         const T* row = x + (b * C + c) * S;
-        for (int64_t s = 0; s < S; ++s) {
+        s2 += lane_sum(S, [&](int64_t s) {
           const double d = double(row[s]) - mean;
-          s2 += d * d;
-        }
+          return d * d;
+        });
       }
       const double var = s2 / M;
       invstd = 1.0 / std::sqrt(var + p.eps);
@@ -69,11 +71,10 @@ void batch_norm_bwd(const T* x, const T* dy, const T* weight, const T* save_mean
     if (need_sums) {
       double sdy_xc = 0;
       for (int64_t b = 0; b < B; ++b) {
-        const int64_t base = (b * C + c) * S;
-        for (int64_t s = 0; s < S; ++s) {
-          sdy += dy[base + s];
-          sdy_xc += double(dy[base + s]) * (double(x[base + s]) - mean);
-        }
+        const T* g = dy + (b * C + c) * S;
+        const T* xr = x + (b * C + c) * S;
+        sdy += lane_sum(S, [&](int64_t s) { return double(g[s]); });
+        sdy_xc += lane_sum(S, [&](int64_t s) { return double(g[s]) * (double(xr[s]) - mean); });
       }
       sdy_xhat = sdy_xc * invstd;
     }
