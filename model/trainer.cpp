@@ -242,20 +242,15 @@ IoU Trainer::validate() {
     ReadyBatch rb;
     while (loader.next(rb)) {
       Tensor logits = net_->forward(to_input(batch_to_tensors(rb.batch, opt_.device)));
-      const std::vector<float> h = logits.to(Device::CPU).contiguous().to_vector<float>();
+      // The labels as `waffle segment` takes them, on the logits' device: [B, N] back, not [B, C, N].
+      const std::vector<int32_t> pred = ops::argmax_channels(logits).to_vector<int32_t>();
       const int64_t N = rb.batch.n_max;
       for (size_t s = 0; s < rb.scans.size(); ++s) {
-        std::vector<int32_t> pred(size_t(rb.batch.sizes[s]));
-        for (int64_t n = 0; n < rb.batch.sizes[s]; ++n) {
-          int best = 0;
-          for (int c = 1; c < C; ++c)
-            if (h[(s * C + c) * N + n] > h[(s * C + best) * N + n]) best = c;
-          pred[size_t(n)] = best;
-        }
+        const int32_t* ps = pred.data() + s * N;
         const auto& up = rb.upsample[s];
         const auto& lab = rb.full_labels[s];
         for (size_t i = 0; i < lab.size(); ++i)
-          if (lab[i] != io::kIgnoreLabel) ++conf[size_t(lab[i]) * C + pred[size_t(up[i])]];
+          if (lab[i] != io::kIgnoreLabel) ++conf[size_t(lab[i]) * C + ps[up[i]]];
       }
     }
   }

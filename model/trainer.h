@@ -75,7 +75,7 @@ struct TrainOptions {
   bool recompute = false;  // activation recomputation (Segmenter::set_recompute)
   bool progress = true;    // progress line on stderr
   bool quiet = false;      // no per-epoch lines on stdout either
-  // Test hook, called before each step with the 0-based step number.
+  // Called before each step with the 0-based step number (tests; `waffle train --profile-ops`).
   std::function<void(int64_t, Segmenter&)> before_step;
 };
 

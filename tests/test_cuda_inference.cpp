@@ -10,6 +10,7 @@
 #include "model/network.h"
 #include "model/pipeline.h"
 #include "model/preprocess.h"
+#include "tests/test_util.h"
 
 namespace waffle {
 namespace {
@@ -87,14 +88,9 @@ TEST(CudaPrepare, BadCellIndexNamesTheProjection) {
   in.feats = in.feats.to(Device::CUDA);
   in.occupied = in.occupied.to(Device::CUDA);
   in.neighbors = in.neighbors.to(Device::CUDA);
-  try {
-    prepare_input(in, cfg);
-    FAIL() << "a cell index outside its grid was accepted";
-  } catch (const Error& e) {
-    const std::string m = e.what();
-    EXPECT_NE(m.find("projection"), std::string::npos) << m;
-    EXPECT_NE(m.find("1048576"), std::string::npos) << m;
-  }
+  const std::string m = test::error_of([&] { prepare_input(in, cfg); });  // a cell index outside its grid
+  EXPECT_NE(m.find("projection"), std::string::npos) << m;
+  EXPECT_NE(m.find("1048576"), std::string::npos) << m;
 }
 
 TEST(CudaPrepare, InputsOnTwoDevicesAreRefused) {
@@ -103,12 +99,8 @@ TEST(CudaPrepare, InputsOnTwoDevicesAreRefused) {
   NetworkInput in = scan_input("semantickitti/sequences/00/velodyne/000005.bin", cfg);
   in.feats = in.feats.to(Device::CUDA);
   in.neighbors = in.neighbors.to(Device::CUDA);  // cells and occupied stay on the host
-  try {
-    prepare_input(in, cfg);
-    FAIL() << "cells on the host with feats on the GPU were accepted";
-  } catch (const Error& e) {
-    EXPECT_NE(std::string(e.what()).find("one device"), std::string::npos) << e.what();
-  }
+  const std::string m = test::error_of([&] { prepare_input(in, cfg); });  // cells on the host, feats on the GPU
+  EXPECT_NE(m.find("one device"), std::string::npos) << m;
 }
 
 TEST(CudaVoxelize, MatchesTheHostOnEveryRealScan) {

@@ -138,14 +138,11 @@ TEST(EdgeConvGemm, BadNeighbourIndexNamesItsPositionInTf32) {
   Tensor x = randn_cpu({1, 5, 10}, 1), w1 = randn_cpu({8, 5}, 2), b1 = randn_cpu({8}, 3), w2 = randn_cpu({4, 8}, 4);
   Tensor bad = random_index({1, 10 * 3}, 10, 5);
   bad.data<int32_t>()[7] = 10;
-  try {
+  const std::string msg = test::error_of([&] {
     ops::edge_conv_max(x.to(Device::CUDA), bad.to(Device::CUDA), w1.to(Device::CUDA), b1.to(Device::CUDA),
                        w2.to(Device::CUDA));
-    ADD_FAILURE() << "no error for an out-of-range neighbour";
-  } catch (const Error& e) {
-    EXPECT_NE(std::string(e.what()).find("edge_conv_max: idx[0, 7] = 10 is outside [0, 10)"), std::string::npos)
-        << e.what();
-  }
+  });
+  EXPECT_NE(msg.find("edge_conv_max: idx[0, 7] = 10 is outside [0, 10)"), std::string::npos) << msg;
 }
 
 TEST(EdgeConvTf32, MatchesFloat64WithinTheTf32BoundOnOddShapes) {

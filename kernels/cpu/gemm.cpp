@@ -51,11 +51,7 @@ template <class T> void conv1x1_fwd(const T* x, const T* w, const T* bias, T* y,
     }
 }
 
-// Wide backwards go tile by tile too. The input gradient is the forward's shape with W^T. The
-// weight gradient sums over S: each fixed chunk of columns (its size depends on S only, not on
-// the thread count) gets its own partial product, and the partials are added in chunk order, so
-// the result is the same bits on any number of threads.
-
+// Wide backwards go tile by tile too: the input gradient is the forward's shape with W^T.
 template <class T> void conv1x1_bwd_input(const T* dy, const T* w, T* dx, const GemmShape& g) {
   const int64_t cig = g.Ci / g.groups, cog = g.Co / g.groups;
   if (tiled(g)) {
@@ -76,6 +72,9 @@ template <class T> void conv1x1_bwd_input(const T* dy, const T* w, T* dx, const 
     }
 }
 
+// The weight gradient sums over S: each fixed chunk of columns (its size depends on S only, not
+// on the thread count) gets its own partial product, and the partials are added in chunk order,
+// so the result is the same bits on any number of threads.
 template <class T>
 void conv1x1_bwd_weight_tiled(const T* x, const T* dy, T* dw, T* dbias, const GemmShape& g) {
   const int64_t cig = g.Ci / g.groups, cog = g.Co / g.groups;

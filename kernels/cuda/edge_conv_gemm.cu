@@ -32,62 +32,63 @@ __device__ __forceinline__ float round_tf32(float v) {
 #endif
 }
 
-// One thread per column j of the chunk (point n0 + j / K, neighbour j % K): its C channel
-// differences in registers, then every hidden row f (coalesced over j). A bad neighbour index is
-// recorded in *bad and read as the point itself (the op throws afterwards).
+// A thread per column j of the chunk (point n0 + j / K, neighbour j % K; grid-stride): its C
+// channel differences in registers, then every hidden row f (coalesced over j). A bad neighbour
+// index is recorded in *bad and read as the point itself (the op throws afterwards).
 __global__ void edge_hidden_k(const float* __restrict__ x, const int32_t* __restrict__ nbr,
                               const float* __restrict__ w1, const float* __restrict__ b1, float* __restrict__ h,
                               EdgeConvShape s, int64_t b, int64_t n0, int64_t cols, bool tf32, uint64_t* bad) {
-  const int64_t j = blockIdx.x * (int64_t)blockDim.x + threadIdx.x;
-  if (j >= cols) return;
-  const int64_t N = s.N, K = s.K, n = n0 + j / K, pos = (b * N + n0) * K + j;
-  int64_t m = nbr[pos];
-  if (m < 0 || m >= N) {
-    if (bad) atomicMin(reinterpret_cast<unsigned long long*>(bad), (unsigned long long)pos);
-    m = n;
-  }
+  const int64_t N = s.N, K = s.K;
   const float* xb = x + b * s.C * N;
-  float rel[kMaxC];
+  for (int64_t j = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; j < cols; j += (int64_t)gridDim.x * blockDim.x) {
+    const int64_t n = n0 + j / K, pos = (b * N + n0) * K + j;
+    int64_t m = nbr[pos];
+    if (m < 0 || m >= N) {
+      if (bad) atomicMin(reinterpret_cast<unsigned long long*>(bad), (unsigned long long)pos);
+      m = n;
+    }
+    float rel[kMaxC];
 #pragma unroll
-  for (int c = 0; c < kMaxC; ++c) rel[c] = c < s.C ? xb[c * N + m] - xb[c * N + n] : 0.f;
-  for (int64_t f = 0; f < s.F; ++f) {
-    float z = 0.f;  // in channel order, as edge_tile::hidden and the CPU kernel
+    for (int c = 0; c < kMaxC; ++c) rel[c] = c < s.C ? xb[c * N + m] - xb[c * N + n] : 0.f;
+    for (int64_t f = 0; f < s.F; ++f) {
+      float z = 0.f;  // in channel order, as edge_tile::hidden and the CPU kernel
 #pragma unroll
-    for (int c = 0; c < kMaxC; ++c)
-      if (c < s.C) z += __ldg(w1 + f * s.C + c) * rel[c];
-    const float v = fmaxf(z + __ldg(b1 + f), 0.f);
-    h[f * cols + j] = tf32 ? round_tf32(v) : v;
+      for (int c = 0; c < kMaxC; ++c)
+        if (c < s.C) z += __ldg(w1 + f * s.C + c) * rel[c];
+      const float v = fmaxf(z + __ldg(b1 + f), 0.f);
+      h[f * cols + j] = tf32 ? round_tf32(v) : v;
+    }
   }
 }
 
 // y[b, g, n0 + p] = the max over point p's K columns of z[g, :] (max_k's rule).
 __global__ void edge_max_k(const float* __restrict__ z, float* __restrict__ y, EdgeConvShape s, int64_t b,
                            int64_t n0, int64_t points, int64_t cols) {
-  const int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x;
-  if (e >= s.G * points) return;
-  const int64_t g = e / points, p = e % points;
-  const float* r = z + g * cols + p * s.K;
-  float best = r[0];
-  for (int64_t k = 1; k < s.K; ++k)
-    if (max_beats(r[k], best)) best = r[k];
-  y[(b * s.G + g) * s.N + n0 + p] = best;
+  for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < s.G * points;
+       e += (int64_t)gridDim.x * blockDim.x) {
+    const int64_t g = e / points, p = e % points;
+    const float* r = z + g * cols + p * s.K;
+    float best = r[0];
+    for (int64_t k = 1; k < s.K; ++k)
+      if (max_beats(r[k], best)) best = r[k];
+    y[(b * s.G + g) * s.N + n0 + p] = best;
+  }
 }
 
 __global__ void round_tf32_k(const float* __restrict__ src, float* __restrict__ dst, int64_t n) {
-  const int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x;
-  if (i < n) dst[i] = round_tf32(src[i]);
+  for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < n; i += (int64_t)gridDim.x * blockDim.x)
+    dst[i] = round_tf32(src[i]);
 }
 
-unsigned blocks(int64_t n, int threads) { return (unsigned)((n + threads - 1) / threads); }
-
-}  // namespace
-
-int64_t edge_conv_gemm_chunk_points(const EdgeConvShape& s, int64_t chunk_cols) {
+// Points per chunk: chunk_cols / K, at least 1, at most all of them.
+int64_t chunk_points(const EdgeConvShape& s, int64_t chunk_cols) {
   return std::max<int64_t>(1, std::min<int64_t>(s.N, chunk_cols / std::max<int64_t>(1, s.K)));
 }
 
+}  // namespace
+
 int64_t edge_conv_gemm_scratch_floats(const EdgeConvShape& s, int64_t chunk_cols) {
-  return edge_conv_gemm_chunk_points(s, chunk_cols) * s.K * (s.F + s.G) + s.G * s.F;
+  return chunk_points(s, chunk_cols) * s.K * (s.F + s.G) + s.G * s.F;
 }
 
 void edge_conv_max_gemm_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
@@ -97,13 +98,13 @@ void edge_conv_max_gemm_fwd(const float* x, const int32_t* nbr, const float* w1,
   if (s.C > kMaxC)
     throw Error(str("edge_conv_max (CUDA, cuBLAS): at most ", kMaxC, " input channels, got C = ", s.C));
   tf32 = tf32 && device_major() >= 8;
-  const int64_t P = edge_conv_gemm_chunk_points(s, chunk_cols), max_cols = P * s.K;
+  const int64_t P = chunk_points(s, chunk_cols), max_cols = P * s.K;
   float* h = scratch;
   float* z = h + max_cols * s.F;
   const float* w = w2;
   if (tf32) {  // a TF32 copy of w2, behind h and z
     float* w_tf32 = z + max_cols * s.G;
-    round_tf32_k<<<blocks(s.G * s.F, 256), 256, 0, as_cuda(st)>>>(w2, w_tf32, s.G * s.F);
+    round_tf32_k<<<grid_for(s.G * s.F, 256), 256, 0, as_cuda(st)>>>(w2, w_tf32, s.G * s.F);
     WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max: round w2 to TF32");
     w = w_tf32;
   }
@@ -114,11 +115,11 @@ void edge_conv_max_gemm_fwd(const float* x, const int32_t* nbr, const float* w1,
   for (int64_t b = 0; b < s.B; ++b)
     for (int64_t n0 = 0; n0 < s.N; n0 += P) {
       const int64_t points = std::min(P, s.N - n0), cols = points * s.K;
-      edge_hidden_k<<<blocks(cols, 128), 128, 0, as_cuda(st)>>>(x, nbr, w1, b1, h, s, b, n0, cols, tf32, bad);
+      edge_hidden_k<<<grid_for(cols, 128), 128, 0, as_cuda(st)>>>(x, nbr, w1, b1, h, s, b, n0, cols, tf32, bad);
       WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max: hidden layer");
       g.S = cols;
       conv1x1_fwd(h, w, nullptr, z, g, st);
-      edge_max_k<<<blocks(s.G * points, 256), 256, 0, as_cuda(st)>>>(z, y, s, b, n0, points, cols);
+      edge_max_k<<<grid_for(s.G * points, 256), 256, 0, as_cuda(st)>>>(z, y, s, b, n0, points, cols);
       WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max: max over the neighbours");
     }
 }
