@@ -81,31 +81,37 @@ void BM_edge_conv_variant_cuda(benchmark::State& state) {
 BENCHMARK(BM_edge_conv_variant_cuda)
     ->ArgNames({"path", "tf32", "chunk"})
     ->Args({0, 0, 0})->Args({2, 0, 65536})
-    ->Args({2, 1, 16384})->Args({2, 1, 65536})->Args({2, 1, 131072})
+    ->Args({2, 1, 16384})->Args({2, 1, 65536})->Args({2, 1, 131072})->Args({2, 1, 262144})->Args({2, 1, 1048576})
     ->UseManualTime()->Unit(benchmark::kMillisecond);
 #endif
 
-void run_mlp(benchmark::State& state, Device dev, bool tf32) {
+constexpr auto kFirst = ops::TokenLayout::ChannelsFirst, kLast = ops::TokenLayout::ChannelsLast;
+Shape tokens_shape(ops::TokenLayout l) { return l == kLast ? Shape{1, kN, kF} : Shape{1, kF, kN}; }
+
+void run_mlp(benchmark::State& state, Device dev, bool tf32, ops::TokenLayout layout = kFirst) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   NoGradGuard ng;
   MatmulPrecisionGuard pg(tf32 ? MatmulPrecision::TF32 : MatmulPrecision::Strict);
-  Tensor x = random_tensor({1, kF, kN}, dev, 1), w1 = random_tensor({kF, kF}, dev, 2), b1 = random_tensor({kF}, dev, 3),
+  Tensor x = random_tensor(tokens_shape(layout), dev, 1), w1 = random_tensor({kF, kF}, dev, 2), b1 = random_tensor({kF}, dev, 3),
          w2 = random_tensor({kF, kF}, dev, 4), b2 = random_tensor({kF}, dev, 5);
   for (auto _ : state) {
     if (dev == Device::CUDA)
-      cuda_time(state, [&] { benchmark::DoNotOptimize(ops::channel_mlp(x, w1, b1, w2, b2)); });
+      cuda_time(state, [&] { benchmark::DoNotOptimize(ops::channel_mlp(x, w1, b1, w2, b2, layout)); });
     else
-      benchmark::DoNotOptimize(ops::channel_mlp(x, w1, b1, w2, b2));
+      benchmark::DoNotOptimize(ops::channel_mlp(x, w1, b1, w2, b2, layout));
   }
   report(state, 4.0 * (2 * kF * kN + 2 * kF * kF), 4.0 * kF * kF * kN);
 }
 void BM_channel_mlp_fwd_cpu(benchmark::State& s) { run_mlp(s, Device::CPU, false); }
 void BM_channel_mlp_fwd_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false); }
 void BM_channel_mlp_fwd_tf32_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, true); }
+void BM_channel_mlp_last_fwd_cpu(benchmark::State& s) { run_mlp(s, Device::CPU, false, kLast); }
+void BM_channel_mlp_last_fwd_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false, kLast); }
+void BM_channel_mlp_last_fwd_tf32_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, true, kLast); }
 
 // One spatial mix on the real cell index of scan 00/000000 is not needed for speed: a random
 // index with the scan's point count and the grid's cell count moves the same bytes.
-void run_spatial(benchmark::State& state, Device dev, int64_t H, int64_t W) {
+void run_spatial(benchmark::State& state, Device dev, int64_t H, int64_t W, ops::TokenLayout layout = kFirst) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   NoGradGuard ng;
   Generator g(11);
@@ -113,11 +119,11 @@ void run_spatial(benchmark::State& state, Device dev, int64_t H, int64_t W) {
   for (auto& c : cells) c = static_cast<int32_t>(g.next_u64() % (H * W));
   Tensor idx = Tensor::from_vector(cells, {1, kN}, dev);
   ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
-  Tensor x = random_tensor({1, kF, kN}, dev, 1), weight = rand_uniform({1, kN}, 0.0, 1.0, g).to(dev);
+  Tensor x = random_tensor(tokens_shape(layout), dev, 1), weight = rand_uniform({1, kN}, 0.0, 1.0, g).to(dev);
   Tensor scale = random_tensor({kF}, dev, 2), shift = random_tensor({kF}, dev, 3);
   Tensor w1 = random_tensor({kF, 1, 3, 3}, dev, 4), b1 = random_tensor({kF}, dev, 5);
   Tensor w2 = random_tensor({kF, 1, 3, 3}, dev, 6), b2 = random_tensor({kF}, dev, 7);
-  auto run = [&] { return ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W); };
+  auto run = [&] { return ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W, layout); };
   for (auto _ : state) {
     if (dev == Device::CUDA)
       cuda_time(state, [&] { benchmark::DoNotOptimize(run()); });
@@ -131,6 +137,10 @@ void BM_spatial_mix_fwd_cpu(benchmark::State& s) { run_spatial(s, Device::CPU, s
 void BM_spatial_mix_fwd_cuda(benchmark::State& s) { run_spatial(s, Device::CUDA, s.range(0), s.range(1)); }
 BENCHMARK(BM_spatial_mix_fwd_cpu)->Args({250, 250})->Args({64, 1024})->Args({250, 12})->UseRealTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_spatial_mix_fwd_cuda)->Args({250, 250})->Args({64, 1024})->Args({250, 12})->UseManualTime()->Unit(benchmark::kMillisecond);
+void BM_spatial_mix_last_fwd_cpu(benchmark::State& s) { run_spatial(s, Device::CPU, s.range(0), s.range(1), kLast); }
+void BM_spatial_mix_last_fwd_cuda(benchmark::State& s) { run_spatial(s, Device::CUDA, s.range(0), s.range(1), kLast); }
+BENCHMARK(BM_spatial_mix_last_fwd_cpu)->Args({250, 250})->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_spatial_mix_last_fwd_cuda)->Args({250, 250})->Args({64, 1024})->Args({250, 12})->UseManualTime()->Unit(benchmark::kMillisecond);
 
 // Backwards (a recompute through the unfused ops), on the GPU only: on this CPU they take seconds.
 void BM_edge_conv_max_bwd_cuda(benchmark::State& state) {
@@ -171,6 +181,9 @@ BENCHMARK(BM_channel_mlp_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_fwd_tf32_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_bwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_channel_mlp_last_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_channel_mlp_last_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_channel_mlp_last_fwd_tf32_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 }  // namespace
 }  // namespace waffle::bench

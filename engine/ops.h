@@ -87,19 +87,25 @@ Tensor max_k(const Tensor& x);
 // wins, as in max_k). Not differentiable.
 Tensor argmax_channels(const Tensor& x);
 
-// --- fused inference blocks (kernels/fused) ---
+// --- fused inference blocks (kernels/fused, kernels/fused_last) ---
+// The token layout of channel_mlp and spatial_mix: [B, C, N] (the checkpoint's, the CPU
+// network's) or [B, N, C] (the CUDA inference trunk's: a point's channels contiguous).
+enum class TokenLayout { ChannelsFirst, ChannelsLast };
 // x [B, C, N], nbr [B, N*K] int32 (neighbour k of point n at n*K + k), w1 [F, C], b1 [F],
 // w2 [G, F] -> [B, G, N]: max over k of w2 relu(w1 (x[nbr] - x[n]) + b1), without the
 // [B, F, N, K] neighbourhood tensor (the embedding's local branch, folded).
 Tensor edge_conv_max(const Tensor& x, const Tensor& nbr, const Tensor& w1, const Tensor& b1, const Tensor& w2);
-// x [B, F, N], w1 [H, F], b1 [H], w2 [F, H], b2 [F] -> x + w2 relu(w1 x + b1) + b2 (the channel mix, folded).
-Tensor channel_mlp(const Tensor& x, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2);
+// x [B, F, N], w1 [H, F], b1 [H], w2 [F, H], b2 [F] -> x + w2 relu(w1 x + b1) + b2 (the channel mix, folded);
+// x and the result [B, N, F] with TokenLayout::ChannelsLast.
+Tensor channel_mlp(const Tensor& x, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
+                   TokenLayout layout = TokenLayout::ChannelsFirst);
 // The spatial mix (its BatchNorm as a per-channel affine): x [B, C, N], plan over H x W cells,
 // weight [B, N] (not differentiated), scale / shift [C], w1 / w2 [C, 1, 3, 3], b1 / b2 [C] ->
-// x + gather(conv_dw3x3(relu(conv_dw3x3(scatter_add(x * scale + shift, plan, weight), w1, b1)), w2, b2), plan).
+// x + gather(conv_dw3x3(relu(conv_dw3x3(scatter_add(x * scale + shift, plan, weight), w1, b1)), w2, b2), plan);
+// x and the result [B, N, C] with TokenLayout::ChannelsLast.
 Tensor spatial_mix(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,
                    const Tensor& shift, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
-                   int64_t H, int64_t W);
+                   int64_t H, int64_t W, TokenLayout layout = TokenLayout::ChannelsFirst);
 
 // --- softmax and losses (kernels/softmax, kernels/lovasz) ---
 Tensor softmax(const Tensor& x);      // over dim 1

@@ -202,9 +202,11 @@ ChannelMix::ChannelMix(int64_t f, double drop, bool layer_norm, Generator& g) {
   drop_.p = drop;
 }
 
-Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng) {
-  if (norm_folded_ && folded_ && !training())  // the whole mix as one fused op
-    return ops::channel_mlp(tokens, fc1_->weight, fc1_->bias, fc2_->weight, fc2_->bias);
+Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng, ops::TokenLayout layout) {
+  if (fused())  // the whole mix as one fused op
+    return ops::channel_mlp(tokens, fc1_->weight, fc1_->bias, fc2_->weight, fc2_->bias, layout);
+  WAFFLE_CHECK(layout == ops::TokenLayout::ChannelsFirst,
+               "channel mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");
   Tensor h = norm_folded_ ? tokens : norm_->forward(tokens);
   h = fc2_->forward(ops::relu(fc1_->forward(h)));
   if (!folded_) h = scale_->forward(h);
@@ -247,11 +249,13 @@ SpatialMix::SpatialMix(int64_t f, Projection proj, double drop, bool layer_norm,
 }
 
 Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, const Tensor& cell_weight,
-                           Generator& rng) {
+                           Generator& rng, ops::TokenLayout layout) {
   const int64_t B = tokens.size(0), F = tokens.size(1);
-  if (folded_ && norm_scale_.defined() && !training())  // the whole mix as one fused op
+  if (fused())  // the whole mix as one fused op
     return ops::spatial_mix(tokens, plan, cell_weight, norm_scale_, norm_shift_, dw1_->weight, dw1_->bias,
-                            dw2_->weight, dw2_->bias, proj_.grid_h, proj_.grid_w);
+                            dw2_->weight, dw2_->bias, proj_.grid_h, proj_.grid_w, layout);
+  WAFFLE_CHECK(layout == ops::TokenLayout::ChannelsFirst,
+               "spatial mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");
   // The norm is not folded into a conv: it feeds a per-cell mean, where empty cells stay 0.
   Tensor grid = ops::scatter_add(norm_->forward(tokens), plan, cell_weight);
   grid = grid.reshape({B, F, proj_.grid_h, proj_.grid_w});
@@ -322,20 +326,33 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
   if (times) times->prepare = block_ms(t, dev);
   auto [tokens, local] = embed_->forward(in.feats, p, recompute_);
   if (times) times->embedding = block_ms(t, dev);
+  const ops::TokenLayout layout = trunk_last(dev) ? ops::TokenLayout::ChannelsLast : ops::TokenLayout::ChannelsFirst;
+  if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2).contiguous();
   for (size_t d = 0; d < spatial_.size(); ++d) {
     // The plan and weights by value: a recomputing backward runs after this forward returned.
-    tokens = run_block("spatial_mix", [s = spatial_[d], plan = p.plans[d % P], w = p.cell_weight[d % P]](
-                                          const Tensor& x, Generator& g) { return s->forward(x, plan, w, g); },
+    tokens = run_block("spatial_mix", [s = spatial_[d], plan = p.plans[d % P], w = p.cell_weight[d % P], layout](
+                                          const Tensor& x, Generator& g) { return s->forward(x, plan, w, g, layout); },
                        tokens);
     if (times) times->spatial_mix[d % P] += block_ms(t, dev);
-    tokens = run_block("channel_mix", [c = channel_[d]](const Tensor& x, Generator& g) { return c->forward(x, g); },
+    tokens = run_block("channel_mix",
+                       [c = channel_[d], layout](const Tensor& x, Generator& g) { return c->forward(x, g, layout); },
                        tokens);
     if (times) times->channel_mix += block_ms(t, dev);
   }
+  if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2).contiguous();
   if (cfg_.arch == Arch::WaffleAndRange) tokens = ops::add(tokens, local);  // the local-feature skip
   Tensor logits = classif_->forward(tokens);
   if (times) times->head = block_ms(t, dev);
   return logits;
+}
+
+bool Segmenter::trunk_last(Device d) const {
+  if (d != Device::CUDA || cuda_trunk_ != ops::TokenLayout::ChannelsLast) return false;
+  for (const auto* s : spatial_)
+    if (!s->fused()) return false;
+  for (const auto* c : channel_)
+    if (!c->fused()) return false;
+  return true;
 }
 
 Tensor Segmenter::run_block(const char* name, std::function<Tensor(const Tensor&, Generator&)> block,

@@ -59,8 +59,11 @@ class Embedding : public Module {
 class ChannelMix : public Module {
  public:
   ChannelMix(int64_t channels, double drop, bool layer_norm, Generator& init);
-  Tensor forward(const Tensor& tokens, Generator& rng);
+  // tokens [B, F, N], or [B, N, F] with TokenLayout::ChannelsLast (only when fused()).
+  Tensor forward(const Tensor& tokens, Generator& rng, ops::TokenLayout layout = ops::TokenLayout::ChannelsFirst);
   void fold();
+  // Whether forward is one ops::channel_mlp (folded, BatchNorm, eval).
+  bool fused() const { return norm_folded_ && folded_ && !training(); }
 
  private:
   NormLayer* norm_;
@@ -73,8 +76,12 @@ class ChannelMix : public Module {
 class SpatialMix : public Module {
  public:
   SpatialMix(int64_t channels, Projection proj, double drop, bool layer_norm, Generator& init);
-  Tensor forward(const Tensor& tokens, const ops::ScatterPlan& plan, const Tensor& cell_weight, Generator& rng);
+  // tokens [B, C, N], or [B, N, C] with TokenLayout::ChannelsLast (only when fused()).
+  Tensor forward(const Tensor& tokens, const ops::ScatterPlan& plan, const Tensor& cell_weight, Generator& rng,
+                 ops::TokenLayout layout = ops::TokenLayout::ChannelsFirst);
   void fold();
+  // Whether forward is one ops::spatial_mix (folded, BatchNorm, eval).
+  bool fused() const { return folded_ && norm_scale_.defined() && !training(); }
 
  protected:
   void on_to(Device d) override;
@@ -103,6 +110,10 @@ class Segmenter : public Module {
   // gradients and updates, a fraction of the memory, about one more forward of time.
   void set_recompute(bool on) { recompute_ = on; }
   bool recompute() const { return recompute_; }
+  // The layout of the mixes' tokens on CUDA when every block is fused (folded BatchNorm models
+  // in eval): channels-last by default (kernels/fused_last.h: coalesced scatters and gathers,
+  // the biases in cuBLASLt's epilogues), channels-first to compare. The CPU keeps channels-first.
+  void set_cuda_trunk_layout(ops::TokenLayout l) { cuda_trunk_ = l; }
   const ModelConfig& config() const { return cfg_; }
   Generator& rng() { return rng_; }
 
@@ -114,6 +125,9 @@ class Segmenter : public Module {
   std::vector<ChannelMix*> channel_;
   Conv1x1* classif_;
   bool folded_ = false, recompute_ = false;
+  ops::TokenLayout cuda_trunk_ = ops::TokenLayout::ChannelsLast;
+  // Whether this forward runs the mixes channels-last (see set_cuda_trunk_layout).
+  bool trunk_last(Device d) const;
   // block(x, rng), through checkpoint() when recomputing in training (random draws replayed).
   Tensor run_block(const char* name, std::function<Tensor(const Tensor&, Generator&)> block, const Tensor& x);
 };

@@ -1,4 +1,5 @@
-// channel_mlp on CUDA in TF32 (the fused tensor-core kernel of kernels/cuda/channel_mlp.cu)
+// channel_mlp on CUDA in TF32 (channels-first: the fused tensor-core kernel of
+// kernels/cuda/channel_mlp.cu; channels-last: the cuBLASLt products of channel_mlp_last.cu)
 // against a float64 CPU reference, element by element within a bound derived from TF32
 // rounding, at small odd shapes (ragged tiles, N not a multiple of 4, B > 1, F != H, a partial
 // k-slice) and at the model's shape. The bound, for y = x + w2 h + b2, h = relu(w1 x + b1):
@@ -43,8 +44,11 @@ Tensor abs_f64(const Tensor& t) {
 }
 
 // Returns whether the fused kernel (not the cuBLAS composition) ran.
-bool check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed) {
-  SCOPED_TRACE(::testing::Message() << "B " << B << " F " << F << " H " << H << " N " << N);
+bool check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed,
+                ops::TokenLayout layout = ops::TokenLayout::ChannelsFirst) {
+  const bool last = layout == ops::TokenLayout::ChannelsLast;
+  SCOPED_TRACE(::testing::Message() << "B " << B << " F " << F << " H " << H << " N " << N
+                                    << (last ? " channels-last" : " channels-first"));
   NoGradGuard ng;
   Generator g(seed);
   // Weights at the scale of a trained layer (1 / sqrt(fan-in)), so h and y are O(1).
@@ -53,15 +57,14 @@ bool check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed) {
          b2 = ops::scale(randn({F}, g), 0.1);
   Tensor cx = x.to(Device::CUDA), cw1 = w1.to(Device::CUDA), cb1 = b1.to(Device::CUDA), cw2 = w2.to(Device::CUDA),
          cb2 = b2.to(Device::CUDA);
-  Tensor tf32, strict;
-  {
-    MatmulPrecisionGuard pg(MatmulPrecision::TF32);
-    tf32 = ops::channel_mlp(cx, cw1, cb1, cw2, cb2).to(Device::CPU);
-  }
-  {
-    MatmulPrecisionGuard pg(MatmulPrecision::Strict);
-    strict = ops::channel_mlp(cx, cw1, cb1, cw2, cb2).to(Device::CPU);
-  }
+  // The result back in [B, F, N] whatever the layout it was computed in.
+  auto run = [&](MatmulPrecision p) {
+    MatmulPrecisionGuard pg(p);
+    if (!last) return ops::channel_mlp(cx, cw1, cb1, cw2, cb2).to(Device::CPU);
+    Tensor y = ops::channel_mlp(cx.transpose(1, 2).contiguous(), cw1, cb1, cw2, cb2, layout);
+    return y.transpose(1, 2).contiguous().to(Device::CPU);
+  };
+  Tensor tf32 = run(MatmulPrecision::TF32), strict = run(MatmulPrecision::Strict);
 
   Tensor x64 = x.to(DType::F64), w164 = w1.to(DType::F64), b164 = b1.to(DType::F64), w264 = w2.to(DType::F64),
          b264 = b2.to(DType::F64);
@@ -88,14 +91,14 @@ bool check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed) {
   // Without this the test would pass on the strict path too: TF32 must actually have run.
   EXPECT_FALSE(test::bitwise_equal(tf32, strict)) << "TF32 result equals the strict fp32 one";
 #ifdef WAFFLE_WITH_CUDA
-  const bool fused = kernels::cuda::channel_mlp_fused(kernels::MlpShape{B, F, H, N, true});
+  const bool fused = !last && kernels::cuda::channel_mlp_fused(kernels::MlpShape{B, F, H, N, true});
 #else
   const bool fused = false;
 #endif
   std::printf("  channel_mlp TF32 B %lld F %lld H %lld N %lld (%s): worst error / bound %.3g, relative L2 %.3g "
               "(strict fp32 %.3g)\n",
               static_cast<long long>(B), static_cast<long long>(F), static_cast<long long>(H),
-              static_cast<long long>(N), fused ? "fused kernel" : "cuBLAS composition", worst, rel, rel_strict);
+              static_cast<long long>(N), last ? "cuBLASLt, channels-last" : fused ? "fused kernel" : "cuBLAS composition", worst, rel, rel_strict);
   return fused;
 }
 
@@ -103,6 +106,13 @@ TEST(ChannelMlpTf32, SmallOddShapesWithinTheTf32Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   check_tf32(2, 48, 48, 333, 1);
   check_tf32(3, 64, 112, 130, 2);
+}
+
+TEST(ChannelMlpTf32, ChannelsLastWithinTheTf32Bound) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  check_tf32(2, 48, 48, 333, 4, ops::TokenLayout::ChannelsLast);
+  check_tf32(3, 64, 112, 130, 5, ops::TokenLayout::ChannelsLast);
+  check_tf32(1, 256, 256, 58568, 6, ops::TokenLayout::ChannelsLast);
 }
 
 TEST(ChannelMlpTf32, ModelShapeWithinTheTf32Bound) {

@@ -50,6 +50,32 @@ TEST(FusedOps, SpatialMixEqualsTheUnfusedOps) {
   EXPECT_LE(test::rel_l2(ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W), want), 1e-6);
 }
 
+// The channels-last forms give the channels-first results, transposed (f32, other orders).
+TEST(FusedOps, ChannelsLastEqualsChannelsFirst) {
+  NoGradGuard ng;
+  const auto last = ops::TokenLayout::ChannelsLast;
+  auto cl = [](const Tensor& t) { return t.transpose(1, 2).contiguous(); };
+  {
+    const int64_t B = 2, F = 64, H = 48, N = 700;  // 700 points: a partial 256-row tile
+    Tensor x = randn_cpu({B, F, N}, 1), w1 = randn_cpu({H, F}, 2), b1 = randn_cpu({H}, 3),
+           w2 = randn_cpu({F, H}, 4), b2 = randn_cpu({F}, 5);
+    EXPECT_LE(test::rel_l2(cl(ops::channel_mlp(cl(x), w1, b1, w2, b2, last)), ops::channel_mlp(x, w1, b1, w2, b2)),
+              1e-6);
+  }
+  const int64_t B = 2, C = 12, N = 900, H = 17, W = 23;
+  Tensor x = randn_cpu({B, C, N}, 1), idx = random_index({B, N}, H * W, 2);
+  Generator g(3);
+  Tensor weight = rand_uniform({B, N}, 0.0, 1.0, g);
+  Tensor scale = randn_cpu({C}, 4), shift = randn_cpu({C}, 5), w1 = randn_cpu({C, 1, 3, 3}, 6), b1 = randn_cpu({C}, 7),
+         w2 = randn_cpu({C, 1, 3, 3}, 8), b2 = randn_cpu({C}, 9);
+  ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
+  Tensor first = ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W);
+  Tensor second = cl(ops::spatial_mix(cl(x), plan, weight, scale, shift, w1, b1, w2, b2, H, W, last));
+  EXPECT_LE(test::rel_l2(second, first), 1e-6);
+  // The layout is checked against the shape: channels-first tokens read as channels-last fail.
+  EXPECT_THROW(ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W, last), Error);
+}
+
 TEST(FusedOps, BadInputsGetClearErrors) {
   NoGradGuard ng;
   Tensor x = randn_cpu({1, 5, 10}, 1), w1 = randn_cpu({8, 5}, 2), b1 = randn_cpu({8}, 3), w2 = randn_cpu({4, 8}, 4);

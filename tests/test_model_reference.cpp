@@ -44,13 +44,14 @@ NetworkInput to_device(const NetworkInput& in, Device d) {
   return {in.feats.to(d), in.cells.to(d), in.occupied.to(d), in.neighbors.to(d)};
 }
 
-Tensor run(const Fixture& f, Device d, bool fold) {
+Tensor run(const Fixture& f, Device d, bool fold, ops::TokenLayout trunk = ops::TokenLayout::ChannelsLast) {
   NoGradGuard ng;
   Segmenter net(f.cfg);
   net.load_state_dict(f.weights, "fixture");
   net.train(false);
   if (fold) net.fold();
   net.to(d);
+  net.set_cuda_trunk_layout(trunk);
   return net.forward(to_device(f.in, d)).to(Device::CPU);
 }
 
@@ -78,6 +79,23 @@ TEST_P(ModelReference, CudaLogitsMatchPyTorch) {
   Fixture f = load_fixture(io_case, w_case);
   EXPECT_LE(test::rel_l2(run(f, Device::CUDA, false), f.logits), 1e-5) << io_case;
   EXPECT_LE(test::rel_l2(run(f, Device::CUDA, true), f.logits_folded), 1e-5) << io_case;
+}
+
+// The folded CUDA trunk channels-last (the default, kernels/fused_last.h) and channels-first:
+// the same network, its sums in other orders (fp32: 1e-5 relative). The LayerNorm fixture has
+// no fused blocks, so it runs channels-first both times and must agree bit for bit.
+TEST_P(ModelReference, CudaChannelsLastTrunkMatchesChannelsFirst) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  auto [io_case, w_case] = GetParam();
+  Fixture f = load_fixture(io_case, w_case);
+  const Tensor last = run(f, Device::CUDA, true, ops::TokenLayout::ChannelsLast);
+  const Tensor first = run(f, Device::CUDA, true, ops::TokenLayout::ChannelsFirst);
+  if (f.cfg.layer_norm) {
+    EXPECT_TRUE(test::bitwise_equal(last, first)) << io_case;
+  } else {
+    EXPECT_LE(test::rel_l2(last, first), 1e-5) << io_case;
+    EXPECT_FALSE(test::bitwise_equal(last, first)) << io_case << ": the channels-last trunk did not run";
+  }
 }
 
 INSTANTIATE_TEST_SUITE_P(Fixtures, ModelReference,

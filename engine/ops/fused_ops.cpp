@@ -5,11 +5,14 @@
 // (kernels/cuda/spatial_mix.cu). Their forwards never hold the wide intermediates;
 // their backwards recompute the block through the unfused ops (gather, conv1x1, relu, max_k, add)
 // and run those ops' backwards, so training through them costs what the unfused graph costs.
+// With TokenLayout::ChannelsLast the tokens are [B, N, C] (kernels/fused_last.h); the backwards
+// transpose them to the unfused ops' layout and back.
 // (The network trains through the unfused ops anyway: BatchNorm statistics in training need the
 // neighbourhood tensor; the fused forms serve the folded inference model.)
 #include "engine/ops/index_check.h"
 #include "engine/ops/op_util.h"
 #include "kernels/fused.h"
+#include "kernels/fused_last.h"
 #include "kernels/index.h"
 
 namespace waffle::ops {
@@ -35,6 +38,10 @@ Tensor leaf(const Tensor& t, bool grad) {
   if (grad) l.set_requires_grad(true);
   return l;
 }
+
+bool is_last(TokenLayout l) { return l == TokenLayout::ChannelsLast; }
+// [B, N, C] <-> [B, C, N] for the channels-last forms' recomputing backwards (a view).
+Tensor swap_layout(const Tensor& t, TokenLayout l) { return is_last(l) ? t.transpose(1, 2) : t; }
 
 Tensor edge_conv_max_unfused(const Tensor& x, const Tensor& nbr, const Tensor& w1, const Tensor& b1,
                              const Tensor& w2, int64_t K) {
@@ -66,12 +73,13 @@ Tensor channel_mlp_unfused(const Tensor& x, const Tensor& w1, const Tensor& b1, 
 
 struct ChannelMlpBackward : Node {
   Tensor x, w1, b1, w2, b2;
+  TokenLayout layout = TokenLayout::ChannelsFirst;
   ChannelMlpBackward() : Node("channel_mlp") {}
   std::vector<Tensor> backward(const Tensor& g) override {
     EnableGradGuard on;
     Tensor lx = leaf(x, needs_grad(0)), lw1 = leaf(w1, needs_grad(1)), lb1 = leaf(b1, needs_grad(2)),
            lw2 = leaf(w2, needs_grad(3)), lb2 = leaf(b2, needs_grad(4));
-    run_backward(channel_mlp_unfused(lx, lw1, lb1, lw2, lb2), g);
+    run_backward(swap_layout(channel_mlp_unfused(swap_layout(lx, layout), lw1, lb1, lw2, lb2), layout), g);
     return {lx.grad(), lw1.grad(), lb1.grad(), lw2.grad(), lb2.grad()};
   }
   void release() override { x = w1 = b1 = w2 = b2 = Tensor(); }
@@ -96,13 +104,16 @@ struct SpatialMixBackward : Node {
   Tensor x, weight, scale, shift, w1, b1, w2, b2;
   ScatterPlan plan;
   int64_t H = 0, W = 0;
+  TokenLayout layout = TokenLayout::ChannelsFirst;
   SpatialMixBackward() : Node("spatial_mix") {}
   std::vector<Tensor> backward(const Tensor& g) override {
     EnableGradGuard on;
     Tensor lx = leaf(x, needs_grad(0)), ls = leaf(scale, needs_grad(2)), lt = leaf(shift, needs_grad(3)),
            lw1 = leaf(w1, needs_grad(4)), lb1 = leaf(b1, needs_grad(5)), lw2 = leaf(w2, needs_grad(6)),
            lb2 = leaf(b2, needs_grad(7));
-    run_backward(spatial_mix_unfused(lx, plan, weight, ls, lt, lw1, lb1, lw2, lb2, H, W), g);
+    run_backward(
+        swap_layout(spatial_mix_unfused(swap_layout(lx, layout), plan, weight, ls, lt, lw1, lb1, lw2, lb2, H, W), layout),
+        g);
     return {lx.grad(), Tensor(), ls.grad(), lt.grad(), lw1.grad(), lb1.grad(), lw2.grad(), lb2.grad()};
   }
   void release() override {
@@ -115,11 +126,12 @@ struct SpatialMixBackward : Node {
 
 Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& weight_in, const Tensor& scale_in,
                    const Tensor& shift_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
-                   const Tensor& b2_in, int64_t H, int64_t W) {
+                   const Tensor& b2_in, int64_t H, int64_t W, TokenLayout layout) {
   const char* op = "spatial_mix";
+  const bool last = is_last(layout);
   check_float(op, "x", x_in);
-  WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), ", expected [B, C, N]");
-  kernels::SpatialMixShape s{x_in.size(0), x_in.size(1), x_in.size(2), H, W};
+  WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), last ? ", expected [B, N, C]" : ", expected [B, C, N]");
+  kernels::SpatialMixShape s{x_in.size(0), x_in.size(last ? 2 : 1), x_in.size(last ? 1 : 2), H, W};
   const bool plan_ok = plan.defined() && plan.cells == H * W && plan.idx.shape() == Shape{s.B, s.N} &&
                        plan.idx.device() == x_in.device();
   WAFFLE_CHECK(plan_ok,
@@ -145,18 +157,19 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   Tensor y = empty_like(x);
   kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), s.B, s.N, plan.cells};
   WAFFLE_DISPATCH(op, x, T,
-                  kernels::cpu::spatial_mix_fwd<T>(x.data<T>(), plan.idx.data<int32_t>(), v, weight.data<T>(),
-                                                   scale.data<T>(), shift.data<T>(), w1.data<T>(), b1.data<T>(),
-                                                   w2.data<T>(), b2.data<T>(), y.data<T>(), s),
                   {
-                    Tensor grid = Tensor::empty({s.B, s.C, H * W}, x.dtype(), x.device());
-                    Tensor filtered = Tensor::empty({s.B, s.C, H * W}, x.dtype(), x.device());
+                    auto* fwd = last ? kernels::cpu::spatial_mix_last_fwd<T> : kernels::cpu::spatial_mix_fwd<T>;
+                    fwd(x.data<T>(), plan.idx.data<int32_t>(), v, weight.data<T>(), scale.data<T>(), shift.data<T>(),
+                        w1.data<T>(), b1.data<T>(), w2.data<T>(), b2.data<T>(), y.data<T>(), s);
+                  },
+                  {
+                    Tensor grid = Tensor::empty({s.B, s.C * H * W}, x.dtype(), x.device());
+                    Tensor filtered = Tensor::empty({s.B, s.C * H * W}, x.dtype(), x.device());
                     // The plan checked idx when it was built: no bad-index word, no sync.
-                    kernels::cuda::spatial_mix_fwd(x.data<float>(), plan.idx.data<int32_t>(), v,
-                                                   weight.data<float>(), scale.data<float>(), shift.data<float>(),
-                                                   w1.data<float>(), b1.data<float>(), w2.data<float>(),
-                                                   b2.data<float>(), y.data<float>(), grid.data<float>(),
-                                                   filtered.data<float>(), s, stream);
+                    auto* fwd = last ? kernels::cuda::spatial_mix_last_fwd : kernels::cuda::spatial_mix_fwd;
+                    fwd(x.data<float>(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
+                        shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
+                        y.data<float>(), grid.data<float>(), filtered.data<float>(), s, stream);
                   });
   if (auto n = make_node<SpatialMixBackward>({&x_in, &weight_in, &scale_in, &shift_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
     n->x = x.detach();
@@ -170,6 +183,7 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
     n->plan = plan;
     n->H = H;
     n->W = W;
+    n->layout = layout;
     attach(y, n);
   }
   return y;
@@ -233,15 +247,16 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
 }
 
 Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
-                   const Tensor& b2_in) {
+                   const Tensor& b2_in, TokenLayout layout) {
   const char* op = "channel_mlp";
+  const bool last = is_last(layout);
   check_float(op, "x", x_in);
-  WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), ", expected [B, F, N]");
+  WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), last ? ", expected [B, N, F]" : ", expected [B, F, N]");
   check_defined(op, "w1", w1_in);
   kernels::MlpShape s;
   s.B = x_in.size(0);
-  s.F = x_in.size(1);
-  s.N = x_in.size(2);
+  s.F = x_in.size(last ? 2 : 1);
+  s.N = x_in.size(last ? 1 : 2);
   s.H = w1_in.size(0);
   s.tf32 = use_tf32();
   check_matrix(op, "w1", w1_in, s.H, s.F);
@@ -254,15 +269,17 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
          b2 = b2_in.contiguous();
   Tensor y = empty_like(x);
   WAFFLE_DISPATCH(op, x, T,
-                  kernels::cpu::channel_mlp_fwd<T>(x.data<T>(), w1.data<T>(), b1.data<T>(), w2.data<T>(),
-                                                   b2.data<T>(), y.data<T>(), s),
                   {
-                    Tensor hidden;  // the fused TF32 kernel keeps the hidden layer in shared memory
-                    if (!kernels::cuda::channel_mlp_fused(s))
-                      hidden = Tensor::empty({s.B, s.H, s.N}, x.dtype(), x.device());
-                    kernels::cuda::channel_mlp_fwd(x.data<float>(), w1.data<float>(), b1.data<float>(),
-                                                   w2.data<float>(), b2.data<float>(), y.data<float>(),
-                                                   hidden.defined() ? hidden.data<float>() : nullptr, s, stream);
+                    auto* fwd = last ? kernels::cpu::channel_mlp_last_fwd<T> : kernels::cpu::channel_mlp_fwd<T>;
+                    fwd(x.data<T>(), w1.data<T>(), b1.data<T>(), w2.data<T>(), b2.data<T>(), y.data<T>(), s);
+                  },
+                  {
+                    // The fused channels-first TF32 kernel keeps the hidden layer in shared memory.
+                    const bool keeps_hidden = !last && kernels::cuda::channel_mlp_fused(s);
+                    Tensor hidden = keeps_hidden ? Tensor() : Tensor::empty({s.B * s.N * s.H}, x.dtype(), x.device());
+                    auto* fwd = last ? kernels::cuda::channel_mlp_last_fwd : kernels::cuda::channel_mlp_fwd;
+                    fwd(x.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
+                        y.data<float>(), keeps_hidden ? nullptr : hidden.data<float>(), s, stream);
                   });
   if (auto n = make_node<ChannelMlpBackward>({&x_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
     n->x = x.detach();
@@ -270,6 +287,7 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
     n->b1 = b1.detach();
     n->w2 = w2.detach();
     n->b2 = b2.detach();
+    n->layout = layout;
     attach(y, n);
   }
   return y;

@@ -1,6 +1,6 @@
 // Registry cases for the fused inference blocks: edge_conv_max (small odd shapes, K not
 // dividing the CUDA tile, and the embedding's real shape), channel_mlp and spatial_mix (an odd
-// small grid, a batch of two, and the XY plane's real shape).
+// small grid, a batch of two, and the XY plane's real shape), each also channels-last.
 #include "tests/cases/model_shapes.h"
 #include "tests/op_registry.h"
 
@@ -26,6 +26,13 @@ RegisterCases fused_cases({
     {"channel_mlp", "channel_mlp_model",
      {normal({1, kF, kN}), normal({kF, kF}), normal({kF}), normal({kF, kF}), normal({kF})},
      [](V& in) { return V{ops::channel_mlp(in[0], in[1], in[2], in[3], in[4])}; }, true, 1e-5, 1e-6, 3},
+    {"channel_mlp", "channel_mlp_last_small",  // channels-last [B, N, F]
+     {normal({2, 7, 6}), normal({5, 6}), normal({5}), normal({6, 5, 1}), normal({6})},
+     [](V& in) { return V{ops::channel_mlp(in[0], in[1], in[2], in[3], in[4], ops::TokenLayout::ChannelsLast)}; }},
+    {"channel_mlp", "channel_mlp_last_model",
+     {normal({1, kN, kF}), normal({kF, kF}), normal({kF}), normal({kF, kF}), normal({kF})},
+     [](V& in) { return V{ops::channel_mlp(in[0], in[1], in[2], in[3], in[4], ops::TokenLayout::ChannelsLast)}; },
+     true, 1e-5, 1e-6, 3},
     {"spatial_mix", "spatial_mix_small",
      {normal({2, 4, 11}), index({2, 11}, 15), uniform01({2, 11}, false), normal({4}), normal({4}),
       normal({4, 1, 3, 3}), normal({4}), normal({4, 1, 3, 3}), normal({4})},
@@ -44,6 +51,28 @@ RegisterCases fused_cases({
        Tensor b1 = ops::add(in[6], Tensor::full(in[6].shape(), 6.0, in[6].dtype(), in[6].device()));
        return V{ops::spatial_mix(in[0], ops::scatter_plan(in[1], kGridXY * kGridXY), in[2], in[3], in[4], in[5],
                                  b1, in[7], in[8], kGridXY, kGridXY)};
+     }, true, 1e-5, 1e-6, 3},
+    {"spatial_mix", "spatial_mix_last_small",  // channels-last [B, N, C]; C = 4: the float4 path
+     {normal({2, 11, 4}), index({2, 11}, 15), uniform01({2, 11}, false), normal({4}), normal({4}),
+      normal({4, 1, 3, 3}), normal({4}), normal({4, 1, 3, 3}), normal({4})},
+     [](V& in) {
+       return V{ops::spatial_mix(in[0], ops::scatter_plan(in[1], 15), in[2], in[3], in[4], in[5], in[6], in[7],
+                                 in[8], 3, 5, ops::TokenLayout::ChannelsLast)};
+     }},
+    {"spatial_mix", "spatial_mix_last_odd",  // C = 3: the scalar path
+     {normal({1, 13, 3}), index({1, 13}, 20), uniform01({1, 13}, false), normal({3}), normal({3}),
+      normal({3, 1, 3, 3}), normal({3}), normal({3, 1, 3, 3}), normal({3})},
+     [](V& in) {
+       return V{ops::spatial_mix(in[0], ops::scatter_plan(in[1], 20), in[2], in[3], in[4], in[5], in[6], in[7],
+                                 in[8], 4, 5, ops::TokenLayout::ChannelsLast)};
+     }},
+    {"spatial_mix", "spatial_mix_last_model",
+     {normal({1, kN, kF}), index({1, kN}, kGridXY * kGridXY), uniform01({1, kN}, false), normal({kF}),
+      normal({kF}), normal({kF, 1, 3, 3}), normal({kF}), normal({kF, 1, 3, 3}), normal({kF})},
+     [](V& in) {  // b1 + 6: as spatial_mix_model
+       Tensor b1 = ops::add(in[6], Tensor::full(in[6].shape(), 6.0, in[6].dtype(), in[6].device()));
+       return V{ops::spatial_mix(in[0], ops::scatter_plan(in[1], kGridXY * kGridXY), in[2], in[3], in[4], in[5],
+                                 b1, in[7], in[8], kGridXY, kGridXY, ops::TokenLayout::ChannelsLast)};
      }, true, 1e-5, 1e-6, 3},
 });
 

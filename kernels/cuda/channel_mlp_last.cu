@@ -1,0 +1,139 @@
+// CUDA channels-last channel mix (see kernels/fused_last.h): two cuBLASLt products.
+// Row-major x [M, F] (M = B * N) is column-major [F, M] with leading dimension F, so
+//   hidden [H, M] = relu(w1 . x + b1)       A = w1 (row-major [H, F] = column-major [F, H], op T)
+//   y      [F, M] = w2 . hidden + b2 + x    A = w2 (op T), C = x with beta = 1
+// and both biases run along D's rows, which is where the BIAS epilogues add them. The hidden
+// layer goes through memory once each way (2 x 60 MB at the model's shape): cheaper than the
+// fused tile kernel of kernels/cuda/channel_mlp.cu, which re-streams the weights per 64 points.
+// A product's descriptors and its heuristic's algorithm are made once per shape, precision and
+// operand alignment (per thread, like the cuBLAS handle) and reused: the heuristic query costs
+// more host time than the launch.
+#include <cublasLt.h>
+
+#include <vector>
+
+#include "kernels/cuda/check.cuh"
+#include "kernels/device.h"
+#include "kernels/fused_last.h"
+
+namespace waffle::kernels::cuda {
+namespace {
+
+#define WAFFLE_CUBLASLT_CHECK(call)                                                    \
+  do {                                                                                 \
+    cublasStatus_t st_ = (call);                                                       \
+    if (st_ != CUBLAS_STATUS_SUCCESS)                                                  \
+      throw ::waffle::Error(::waffle::str(#call, " failed: ", cublasGetStatusString(st_))); \
+  } while (0)
+
+constexpr size_t kWorkspaceBytes = size_t(32) << 20;  // cuBLASLt's recommendation for Hopper
+
+struct LtHandle {
+  cublasLtHandle_t h = nullptr;
+  LtHandle() { WAFFLE_CUBLASLT_CHECK(cublasLtCreate(&h)); }
+  ~LtHandle() { if (h) cublasLtDestroy(h); }
+};
+
+// The largest power of two up to 256 dividing the address: what a product may assume of it.
+uint32_t alignment(const void* p) {
+  const auto a = reinterpret_cast<uintptr_t>(p);
+  uint32_t al = 256;
+  while (al > 4 && a % al != 0) al /= 2;
+  return al;
+}
+
+// One product D [m, n] = op(A) . B (+ C) with a bias epilogue, all fp32 column-major:
+// A [k, m] (op T), B [k, n], C = D's layout.
+struct Product {
+  int64_t m = 0, n = 0, k = 0;
+  bool tf32 = false;
+  cublasLtEpilogue_t epilogue = CUBLASLT_EPILOGUE_DEFAULT;
+  uint32_t align[4] = {};  // A, B, C, D
+  cublasLtMatmulDesc_t desc = nullptr;
+  cublasLtMatrixLayout_t a = nullptr, b = nullptr, d = nullptr;
+  cublasLtMatmulAlgo_t algo{};
+
+  bool same(const Product& o) const {
+    return m == o.m && n == o.n && k == o.k && tf32 == o.tf32 && epilogue == o.epilogue &&
+           std::equal(align, align + 4, o.align);
+  }
+  void create(cublasLtHandle_t lt) {
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescCreate(
+        &desc, tf32 ? CUBLAS_COMPUTE_32F_FAST_TF32 : CUBLAS_COMPUTE_32F, CUDA_R_32F));
+    const cublasOperation_t opT = CUBLAS_OP_T, opN = CUBLAS_OP_N;
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_TRANSA, &opT, sizeof(opT)));
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_TRANSB, &opN, sizeof(opN)));
+    WAFFLE_CUBLASLT_CHECK(
+        cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_EPILOGUE, &epilogue, sizeof(epilogue)));
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&a, CUDA_R_32F, k, m, k));
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&b, CUDA_R_32F, k, n, k));
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&d, CUDA_R_32F, m, n, m));
+    cublasLtMatmulPreference_t pref = nullptr;
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatmulPreferenceCreate(&pref));
+    const uint64_t ws = kWorkspaceBytes;
+    WAFFLE_CUBLASLT_CHECK(
+        cublasLtMatmulPreferenceSetAttribute(pref, CUBLASLT_MATMUL_PREF_MAX_WORKSPACE_BYTES, &ws, sizeof(ws)));
+    const cublasLtMatmulPreferenceAttributes_t which[4] = {
+        CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_A_BYTES, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_B_BYTES,
+        CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_C_BYTES, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_D_BYTES};
+    for (int i = 0; i < 4; ++i)
+      WAFFLE_CUBLASLT_CHECK(cublasLtMatmulPreferenceSetAttribute(pref, which[i], &align[i], sizeof(align[i])));
+    cublasLtMatmulHeuristicResult_t result{};
+    int found = 0;
+    const cublasStatus_t st = cublasLtMatmulAlgoGetHeuristic(lt, desc, a, b, d, d, pref, 1, &result, &found);
+    cublasLtMatmulPreferenceDestroy(pref);
+    if (st != CUBLAS_STATUS_SUCCESS || found == 0)
+      throw Error(str("channel_mlp (CUDA, channels-last): cuBLASLt has no algorithm for the ", m, " x ", n, " x ", k,
+                      tf32 ? " TF32" : " fp32", " product (", cublasGetStatusString(st), ")"));
+    algo = result.algo;
+  }
+};
+
+// The thread's products, made on first use and kept (a handful: one per shape and precision).
+Product& product(cublasLtHandle_t lt, Product want) {
+  thread_local std::vector<Product> made;
+  for (Product& p : made)
+    if (p.same(want)) return p;
+  want.create(lt);
+  made.push_back(want);
+  return made.back();
+}
+
+void run(cublasLtHandle_t lt, Product want, const float* A, const float* B, const float* C, float* D,
+         const float* bias, void* workspace, Stream st) {
+  want.align[0] = alignment(A);
+  want.align[1] = alignment(B);
+  want.align[2] = alignment(C ? C : D);
+  want.align[3] = alignment(D);
+  Product& p = product(lt, want);
+  WAFFLE_CUBLASLT_CHECK(
+      cublasLtMatmulDescSetAttribute(p.desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, &bias, sizeof(bias)));
+  const float alpha = 1.f, beta = C ? 1.f : 0.f;
+  WAFFLE_CUBLASLT_CHECK(cublasLtMatmul(lt, p.desc, &alpha, A, p.a, B, p.b, &beta, C ? C : D, p.d, D, p.d, &p.algo,
+                                       workspace, kWorkspaceBytes, as_cuda(st)));
+}
+
+}  // namespace
+
+void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
+                          float* y, float* hidden, const MlpShape& s, Stream st) {
+  const int64_t M = s.B * s.N;
+  if (M == 0) return;
+  if (!hidden) throw Error("channel_mlp (CUDA, channels-last): needs the hidden scratch of B * N * H floats");
+  thread_local LtHandle lt;
+  void* workspace = malloc_async(kWorkspaceBytes, st);
+  Product p1;
+  p1.m = s.H, p1.n = M, p1.k = s.F, p1.tf32 = s.tf32, p1.epilogue = CUBLASLT_EPILOGUE_RELU_BIAS;
+  Product p2;
+  p2.m = s.F, p2.n = M, p2.k = s.H, p2.tf32 = s.tf32, p2.epilogue = CUBLASLT_EPILOGUE_BIAS;
+  try {
+    run(lt.h, p1, w1, x, nullptr, hidden, b1, workspace, st);
+    run(lt.h, p2, w2, hidden, x, y, b2, workspace, st);
+  } catch (...) {
+    free_async(workspace, st);
+    throw;
+  }
+  free_async(workspace, st);
+}
+
+}  // namespace waffle::kernels::cuda

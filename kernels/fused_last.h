@@ -1,0 +1,46 @@
+// The fused channel and spatial mixes on channels-last tokens (see kernels/fused.h for the
+// channels-first forms and the maths): x [B, N, C], a point's channels contiguous. The CUDA
+// inference trunk runs in this layout (model/network.cpp): a scatter or gather then moves whole
+// 1 KB rows (C = 256) instead of 4-byte elements strided by N, the products fold the batch into
+// their long dimension, and each product's bias lies along the rows of cuBLAS's column-major
+// result, where cuBLASLt's epilogues put it.
+//
+// channel_mlp_last: y = x + w2 relu(w1 x + b1) + b2 per point, x [B*N, F] row-major.
+// spatial_mix_last: y = x + gather(dw3x3(relu(dw3x3(scatter(x * scale + shift, plan, weight),
+//   w1, b1)), w2, b2), idx), the grids channels-last [B, H, W, C].
+// cpu: reference kernels (the CPU network keeps channels-first, whose kernels are tuned):
+//   Eigen products on 256-point tiles; per-cell sums in double, as the channels-first kernel.
+// cuda: channel_mlp_last is two cuBLASLt products (kernels/cuda/channel_mlp_last.cu), the bias
+//   and ReLU in the first's epilogue, the bias and the residual (beta = 1 onto x) in the
+//   second's; strict fp32 or TF32 (MlpShape::tf32). spatial_mix_last is four bandwidth-bound
+//   passes (kernels/cuda/spatial_mix_last.cu): the scatter with the affine, each convolution,
+//   the gather with the residual add; consecutive threads take consecutive channels.
+#pragma once
+#include <cstdint>
+
+#include "kernels/fused.h"
+
+namespace waffle::kernels {
+
+namespace cpu {
+template <class T>
+void channel_mlp_last_fwd(const T* x, const T* w1, const T* b1, const T* w2, const T* b2, T* y,
+                          const MlpShape& s);
+template <class T>
+void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight,
+                          const T* scale, const T* shift, const T* w1, const T* b1, const T* w2, const T* b2,
+                          T* y, const SpatialMixShape& s);
+}  // namespace cpu
+
+namespace cuda {
+// hidden: scratch of B * N * H floats.
+void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
+                          float* y, float* hidden, const MlpShape& s, Stream st);
+// grid, filtered: scratch of B * H * W * C floats each; idx must be in range (a plan's is).
+void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
+                          const float* scale, const float* shift, const float* w1, const float* b1,
+                          const float* w2, const float* b2, float* y, float* grid, float* filtered,
+                          const SpatialMixShape& s, Stream st);
+}  // namespace cuda
+
+}  // namespace waffle::kernels
