@@ -41,6 +41,15 @@ void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanV
                           const float* scale, const float* shift, const float* w1, const float* b1,
                           const float* w2, const float* b2, float* y, float* grid, float* filtered,
                           const SpatialMixShape& s, Stream st);
+// The same with fp16 storage (tokens, grids, the hidden layer, and channel_mlp's weights and
+// biases as __half; scale, shift, the cell weights and the depth-wise taps fp32), fp32
+// arithmetic: the --precision fp16 trunk. void* keeps cuda_fp16.h out of this header.
+void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
+                              void* y, void* hidden, const MlpShape& s, Stream st);
+void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
+                              const float* scale, const float* shift, const float* w1, const float* b1,
+                              const float* w2, const float* b2, void* y, void* grid, void* filtered,
+                              const SpatialMixShape& s, Stream st);
 }  // namespace cuda
 
 }  // namespace waffle::kernels

@@ -203,6 +203,8 @@ ChannelMix::ChannelMix(int64_t f, double drop, bool layer_norm, Generator& g) {
 }
 
 Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng, ops::TokenLayout layout) {
+  if (fused() && tokens.dtype() == DType::F16)
+    return ops::channel_mlp(tokens, half_w1_, half_b1_, half_w2_, half_b2_, layout);
   if (fused())  // the whole mix as one fused op
     return ops::channel_mlp(tokens, fc1_->weight, fc1_->bias, fc2_->weight, fc2_->bias, layout);
   WAFFLE_CHECK(layout == ops::TokenLayout::ChannelsFirst,
@@ -236,6 +238,15 @@ void ChannelMix::fold() {
   set_from(fc2_->weight, w);
   set_from(fc2_->bias, b);
   folded_ = true;
+  half_w1_ = fc1_->weight.to(DType::F16);
+  half_b1_ = fc1_->bias.to(DType::F16);
+  half_w2_ = fc2_->weight.to(DType::F16);
+  half_b2_ = fc2_->bias.to(DType::F16);
+}
+
+void ChannelMix::on_to(Device d) {
+  for (Tensor* t : {&half_w1_, &half_b1_, &half_w2_, &half_b2_})
+    if (t->defined()) *t = t->to(d);
 }
 
 // ---------------------------------------------------------------- SpatialMix
@@ -327,7 +338,9 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
   auto [tokens, local] = embed_->forward(in.feats, p, recompute_);
   if (times) times->embedding = block_ms(t, dev);
   const ops::TokenLayout layout = trunk_last(dev) ? ops::TokenLayout::ChannelsLast : ops::TokenLayout::ChannelsFirst;
+  const bool f16 = layout == ops::TokenLayout::ChannelsLast && trunk_f16_;
   if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2).contiguous();
+  if (f16) tokens = tokens.to(DType::F16);
   for (size_t d = 0; d < spatial_.size(); ++d) {
     // The plan and weights by value: a recomputing backward runs after this forward returned.
     tokens = run_block("spatial_mix", [s = spatial_[d], plan = p.plans[d % P], w = p.cell_weight[d % P], layout](
@@ -339,6 +352,7 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
                        tokens);
     if (times) times->channel_mix += block_ms(t, dev);
   }
+  if (f16) tokens = tokens.to(DType::F32);
   if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2).contiguous();
   if (cfg_.arch == Arch::WaffleAndRange) tokens = ops::add(tokens, local);  // the local-feature skip
   Tensor logits = classif_->forward(tokens);

@@ -65,12 +65,16 @@ class ChannelMix : public Module {
   // Whether forward is one ops::channel_mlp (folded, BatchNorm, eval).
   bool fused() const { return norm_folded_ && folded_ && !training(); }
 
+ protected:
+  void on_to(Device d) override;
+
  private:
   NormLayer* norm_;
   Conv1x1 *fc1_, *fc2_;  // mlp.0, mlp.2
   LayerScale* scale_;
   DropPath drop_;
   bool folded_ = false, norm_folded_ = false;
+  Tensor half_w1_, half_b1_, half_w2_, half_b2_;  // f16 copies of the folded products, for f16 tokens
 };
 
 class SpatialMix : public Module {
@@ -114,6 +118,9 @@ class Segmenter : public Module {
   // in eval): channels-last by default (kernels/fused_last.h: coalesced scatters and gathers,
   // the biases in cuBLASLt's epilogues), channels-first to compare. The CPU keeps channels-first.
   void set_cuda_trunk_layout(ops::TokenLayout l) { cuda_trunk_ = l; }
+  // fp16 storage for that channels-last trunk (Precision::FP16): the tokens, grids and hidden
+  // layers in f16, the arithmetic in fp32. No effect where the trunk runs channels-first.
+  void set_cuda_trunk_f16(bool on) { trunk_f16_ = on; }
   const ModelConfig& config() const { return cfg_; }
   Generator& rng() { return rng_; }
 
@@ -124,7 +131,7 @@ class Segmenter : public Module {
   std::vector<SpatialMix*> spatial_;
   std::vector<ChannelMix*> channel_;
   Conv1x1* classif_;
-  bool folded_ = false, recompute_ = false;
+  bool folded_ = false, recompute_ = false, trunk_f16_ = false;
   ops::TokenLayout cuda_trunk_ = ops::TokenLayout::ChannelsLast;
   // Whether this forward runs the mixes channels-last (see set_cuda_trunk_layout).
   bool trunk_last(Device d) const;

@@ -71,6 +71,7 @@ Pipeline::Pipeline(ModelConfig cfg, const StateDict& weights, const std::string&
   net_->train(false);
   net_->fold();
   net_->to(device_);
+  net_->set_cuda_trunk_f16(precision_ == Precision::FP16);
 }
 
 Pipeline::Pipeline(Pipeline&&) noexcept = default;
@@ -124,7 +125,7 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   std::vector<int32_t> pred;  // [N]
   {
     NoGradGuard ng;
-    MatmulPrecisionGuard mp(precision_ == Precision::TF32 ? MatmulPrecision::TF32 : MatmulPrecision::Strict);
+    MatmulPrecisionGuard mp(precision_ == Precision::Strict ? MatmulPrecision::Strict : MatmulPrecision::TF32);
     NetworkInput in;
     in.feats = Tensor::from_vector(scan.features, {1, cfg_.size_input, N}, device_);
     in.cells = Tensor::from_vector(scan.cells, {1, static_cast<int64_t>(cfg_.projections.size()), N}, device_);

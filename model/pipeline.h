@@ -44,7 +44,10 @@ struct SegmentResult {
   BlockTimes blocks;                 // the network's time per block, when SegmentOptions::profile
 };
 
-enum class Precision { Strict, TF32 };
+// Strict: fp32 everywhere (the default, the parity mode). TF32: TF32 tensor cores for the
+// products. FP16 (CUDA): TF32 products, and the mixes' tokens stored in fp16 with fp32
+// arithmetic (Segmenter::set_cuda_trunk_f16). On the CPU all three compute in fp32.
+enum class Precision { Strict, TF32, FP16 };
 
 class Pipeline {
  public:

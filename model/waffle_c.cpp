@@ -76,9 +76,9 @@ waffle_status waffle_model_create(const char* weights_path, const char* config_p
                                                 "the model's .safetensors (or .pth with config_path)");
   if (device != WAFFLE_DEVICE_CPU && device != WAFFLE_DEVICE_CUDA)
     return set_error(WAFFLE_ERROR_ARGUMENT, fn, "device is neither WAFFLE_DEVICE_CPU nor WAFFLE_DEVICE_CUDA");
-  if (precision != WAFFLE_PRECISION_STRICT && precision != WAFFLE_PRECISION_TF32)
-    return set_error(WAFFLE_ERROR_ARGUMENT, fn, "precision is neither WAFFLE_PRECISION_STRICT nor "
-                                                "WAFFLE_PRECISION_TF32");
+  if (precision != WAFFLE_PRECISION_STRICT && precision != WAFFLE_PRECISION_TF32 && precision != WAFFLE_PRECISION_FP16)
+    return set_error(WAFFLE_ERROR_ARGUMENT, fn, "precision is none of WAFFLE_PRECISION_STRICT, "
+                                                "WAFFLE_PRECISION_TF32, WAFFLE_PRECISION_FP16");
   return guarded(fn, [&] {
     if (device == WAFFLE_DEVICE_CUDA && waffle::kernels::cuda::device_count() == 0) {
 #ifdef WAFFLE_WITH_CUDA
@@ -92,7 +92,9 @@ waffle_status waffle_model_create(const char* weights_path, const char* config_p
     *out = new waffle_model{waffle::Pipeline::load(
         weights_path, config_path ? config_path : "",
         device == WAFFLE_DEVICE_CUDA ? waffle::Device::CUDA : waffle::Device::CPU,
-        precision == WAFFLE_PRECISION_TF32 ? waffle::Precision::TF32 : waffle::Precision::Strict)};
+        precision == WAFFLE_PRECISION_TF32   ? waffle::Precision::TF32
+        : precision == WAFFLE_PRECISION_FP16 ? waffle::Precision::FP16
+                                             : waffle::Precision::Strict)};
     return succeed();
   });
 }

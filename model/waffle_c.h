@@ -45,8 +45,13 @@ typedef enum waffle_status {
 typedef enum waffle_device { WAFFLE_DEVICE_CPU = 0, WAFFLE_DEVICE_CUDA = 1 } waffle_device;
 
 /* STRICT: fp32 matrix products everywhere. TF32: tensor-core products on the GPU (faster,
- * ~1e-3 relative); the CPU always computes in fp32. */
-typedef enum waffle_precision { WAFFLE_PRECISION_STRICT = 0, WAFFLE_PRECISION_TF32 = 1 } waffle_precision;
+ * ~1e-3 relative). FP16: TF32 products and the network's mixing layers storing their
+ * activations in fp16 (fastest; fp32 arithmetic). The CPU always computes in fp32. */
+typedef enum waffle_precision {
+  WAFFLE_PRECISION_STRICT = 0,
+  WAFFLE_PRECISION_TF32 = 1,
+  WAFFLE_PRECISION_FP16 = 2
+} waffle_precision;
 
 typedef struct waffle_model waffle_model; /* opaque */
 

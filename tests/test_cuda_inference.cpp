@@ -119,26 +119,39 @@ TEST(CudaVoxelize, MatchesTheHostOnEveryRealScan) {
 
 // The accuracy bar for the fast modes, with the trained L12 weights (the labels of an
 // untrained network sit on near ties that say nothing about a real model).
-TEST(CudaFastMode, Tf32LabelsAgreeWithStrictOnEveryRealScan) {
-  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+void check_fast_mode(Precision mode, const char* name) {
   const Pipeline strict = Pipeline::load(kTrained, "", Device::CUDA, Precision::Strict);
-  const Pipeline fast = Pipeline::load(kTrained, "", Device::CUDA, Precision::TF32);
-  int64_t total = 0, same_total = 0;
+  const Pipeline fast = Pipeline::load(kTrained, "", Device::CUDA, mode);
+  int64_t total = 0, same_total = 0, differs = 0;
   for (const std::string& rel : real_scans()) {
     const io::PointCloud c = io::read_point_cloud(kData + rel);
-    const SegmentResult a = strict.segment(c.data.data(), c.size()), b = fast.segment(c.data.data(), c.size());
+    const SegmentResult a = strict.segment(c.data.data(), c.size(), {true}),
+                        b = fast.segment(c.data.data(), c.size(), {true});
     ASSERT_EQ(a.labels.size(), b.labels.size()) << rel;
     int64_t same = 0;
     for (size_t i = 0; i < a.labels.size(); ++i) same += a.labels[i] == b.labels[i];
+    differs += a.probabilities != b.probabilities;
     const double agree = double(same) / double(a.labels.size());
-    std::printf("tf32 vs strict, %s: %lld points, %.4f %% agree\n", rel.c_str(), (long long)a.labels.size(),
+    std::printf("%s vs strict, %s: %lld points, %.4f %% agree\n", name, rel.c_str(), (long long)a.labels.size(),
                 100 * agree);
     EXPECT_GE(agree, 0.999) << rel;
     total += int64_t(a.labels.size());
     same_total += same;
   }
-  std::printf("tf32 vs strict, all scans: %lld points, %.4f %% agree\n", (long long)total,
+  // Without this the test would pass if the fast mode silently ran strict.
+  EXPECT_GT(differs, 0) << name << " gave the strict probabilities bit for bit on every scan";
+  std::printf("%s vs strict, all scans: %lld points, %.4f %% agree\n", name, (long long)total,
               100.0 * double(same_total) / double(total));
+}
+
+TEST(CudaFastMode, Tf32LabelsAgreeWithStrictOnEveryRealScan) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  check_fast_mode(Precision::TF32, "tf32");
+}
+
+TEST(CudaFastMode, Fp16LabelsAgreeWithStrictOnEveryRealScan) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  check_fast_mode(Precision::FP16, "fp16");
 }
 
 }  // namespace

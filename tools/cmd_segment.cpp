@@ -29,7 +29,8 @@ const char* kUsage =
     "  --output O         labels file for one scan (default: SCAN's name with .label in the working\n"
     "                     folder); a folder for many (default: SEQUENCE/predictions)\n"
     "  --device cpu|cuda  default: cuda when a GPU is present, else cpu\n"
-    "  --precision strict|tf32   GPU matrix products (default strict fp32)\n"
+    "  --precision strict|tf32|fp16  GPU numerics: strict fp32 (default), TF32 products, or\n"
+    "                            TF32 products with the mixes' tokens stored in fp16\n"
     "  --png IMAGE        bird's-eye view and range image coloured by class (one scan only)\n"
     "  --label-map YAML   semantic-kitti.yaml (default: configs/semantic-kitti.yaml)\n"
     "  --format F         force the point format (kitti_bin, nuscenes_bin, pcd, ply, npy)\n"
@@ -73,10 +74,11 @@ int cmd_segment(const Args& args) {
   WAFFLE_CHECK(dev == Device::CPU || kernels::cuda::device_count() > 0,
                "segment: --device cuda but no CUDA GPU is visible (use --device cpu)");
   const std::string prec = a.get("precision", "strict");
-  WAFFLE_CHECK(prec == "strict" || prec == "tf32", "segment: --precision must be strict or tf32");
+  WAFFLE_CHECK(prec == "strict" || prec == "tf32" || prec == "fp16",
+               "segment: --precision must be strict, tf32 or fp16, got '", prec, "'");
 
   Pipeline pipe = Pipeline::load(a.get("weights"), a.get("config"), dev,
-                                 prec == "tf32" ? Precision::TF32 : Precision::Strict);
+                                 prec == "tf32" ? Precision::TF32 : prec == "fp16" ? Precision::FP16 : Precision::Strict);
   const ModelConfig& cfg = pipe.config();
   io::LabelMap map = io::load_label_map(find_label_map(a.get("label-map")));
   io::ReadOptions ro;

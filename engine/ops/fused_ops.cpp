@@ -40,6 +40,24 @@ Tensor leaf(const Tensor& t, bool grad) {
 }
 
 bool is_last(TokenLayout l) { return l == TokenLayout::ChannelsLast; }
+
+// Tokens are f32 (f64 on the CPU), or f16 for the CUDA channels-last trunk (--precision fp16).
+// Returns whether they are f16.
+bool check_tokens(const char* op, const Tensor& x, TokenLayout l) {
+  check_defined(op, "x", x);
+  if (x.dtype() != DType::F16) {
+    check_float(op, "x", x);
+    return false;
+  }
+  WAFFLE_CHECK(x.is_cuda() && is_last(l), op, ": x is ", x.describe(),
+               "; f16 tokens are for the CUDA channels-last trunk (cast to f32 elsewhere)");
+  return true;
+}
+// A parameter on x's device, of dtype `want`.
+void check_param(const char* op, const Tensor& x, const Tensor& t, const char* name, DType want) {
+  WAFFLE_CHECK(t.device() == x.device() && t.dtype() == want, op, ": '", name, "' is ", t.describe(), ", expected ",
+               dtype_name(want), " on ", device_name(x.device()), " with x ", x.describe());
+}
 // [B, N, C] <-> [B, C, N] for the channels-last forms' recomputing backwards (a view).
 Tensor swap_layout(const Tensor& t, TokenLayout l) { return is_last(l) ? t.transpose(1, 2) : t; }
 
@@ -128,8 +146,7 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
                    const Tensor& shift_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
                    const Tensor& b2_in, int64_t H, int64_t W, TokenLayout layout) {
   const char* op = "spatial_mix";
-  const bool last = is_last(layout);
-  check_float(op, "x", x_in);
+  const bool last = is_last(layout), half = check_tokens(op, x_in, layout);
   WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), last ? ", expected [B, N, C]" : ", expected [B, C, N]");
   kernels::SpatialMixShape s{x_in.size(0), x_in.size(last ? 2 : 1), x_in.size(last ? 1 : 2), H, W};
   const bool plan_ok = plan.defined() && plan.cells == H * W && plan.idx.shape() == Shape{s.B, s.N} &&
@@ -150,7 +167,7 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   }
   for (auto [t, name] : {std::pair{&weight_in, "weight"}, {&scale_in, "scale"}, {&shift_in, "shift"}, {&w1_in, "w1"},
                          {&b1_in, "b1"}, {&w2_in, "w2"}, {&b2_in, "b2"}})
-    check_same(op, x_in, "x", *t, name);
+    check_param(op, x_in, *t, name, half ? DType::F32 : x_in.dtype());  // f16 tokens: f32 parameters
   Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), scale = scale_in.contiguous(),
          shift = shift_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
          b2 = b2_in.contiguous();
@@ -166,11 +183,19 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
                     Tensor grid = Tensor::empty({s.B, s.C * H * W}, x.dtype(), x.device());
                     Tensor filtered = Tensor::empty({s.B, s.C * H * W}, x.dtype(), x.device());
                     // The plan checked idx when it was built: no bad-index word, no sync.
-                    auto* fwd = last ? kernels::cuda::spatial_mix_last_fwd : kernels::cuda::spatial_mix_fwd;
-                    fwd(x.data<float>(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
-                        shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
-                        y.data<float>(), grid.data<float>(), filtered.data<float>(), s, stream);
+                    if (half) {
+                      kernels::cuda::spatial_mix_last_fwd_f16(
+                          x.data_ptr(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
+                          shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
+                          y.data_ptr(), grid.data_ptr(), filtered.data_ptr(), s, stream);
+                    } else {
+                      auto* fwd = last ? kernels::cuda::spatial_mix_last_fwd : kernels::cuda::spatial_mix_fwd;
+                      fwd(x.data<float>(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
+                          shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
+                          b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(), s, stream);
+                    }
                   });
+  if (half) return y;  // not differentiable: an inference storage mode
   if (auto n = make_node<SpatialMixBackward>({&x_in, &weight_in, &scale_in, &shift_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
     n->x = x.detach();
     n->weight = weight.detach();
@@ -249,8 +274,7 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
 Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
                    const Tensor& b2_in, TokenLayout layout) {
   const char* op = "channel_mlp";
-  const bool last = is_last(layout);
-  check_float(op, "x", x_in);
+  const bool last = is_last(layout), half = check_tokens(op, x_in, layout);
   WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), last ? ", expected [B, N, F]" : ", expected [B, F, N]");
   check_defined(op, "w1", w1_in);
   kernels::MlpShape s;
@@ -264,10 +288,18 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
   check_vector(op, "b1", b1_in, s.H);
   check_vector(op, "b2", b2_in, s.F);
   for (auto [t, name] : {std::pair{&w1_in, "w1"}, {&b1_in, "b1"}, {&w2_in, "w2"}, {&b2_in, "b2"}})
-    check_same(op, x_in, "x", *t, name);
+    check_param(op, x_in, *t, name, x_in.dtype());  // f16 tokens: f16 weights and biases (cuBLASLt's rule)
   Tensor x = x_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
          b2 = b2_in.contiguous();
   Tensor y = empty_like(x);
+  if (half) {  // CUDA, channels-last (check_tokens)
+    op_profile::Scope scope("", op, x.device());
+    Tensor hidden = Tensor::empty({s.B * s.N * s.H}, x.dtype(), x.device());
+    WAFFLE_CUDA_ONLY(kernels::cuda::channel_mlp_last_fwd_f16(x.data_ptr(), w1.data_ptr(), b1.data_ptr(),
+                                                             w2.data_ptr(), b2.data_ptr(), y.data_ptr(),
+                                                             hidden.data_ptr(), s, stream()));
+    return y;  // not differentiable: an inference storage mode
+  }
   WAFFLE_DISPATCH(op, x, T,
                   {
                     auto* fwd = last ? kernels::cpu::channel_mlp_last_fwd<T> : kernels::cpu::channel_mlp_fwd<T>;

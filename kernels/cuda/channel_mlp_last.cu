@@ -42,11 +42,13 @@ uint32_t alignment(const void* p) {
   return al;
 }
 
-// One product D [m, n] = op(A) . B (+ C) with a bias epilogue, all fp32 column-major:
-// A [k, m] (op T), B [k, n], C = D's layout.
+// One product D [m, n] = op(A) . B (+ C) with a bias epilogue, column-major, every operand
+// and the bias of one type (fp32, or fp16 with fp32 accumulation): A [k, m] (op T), B [k, n],
+// C = D's layout.
 struct Product {
   int64_t m = 0, n = 0, k = 0;
   bool tf32 = false;
+  cudaDataType_t type = CUDA_R_32F;
   cublasLtEpilogue_t epilogue = CUBLASLT_EPILOGUE_DEFAULT;
   uint32_t align[4] = {};  // A, B, C, D
   cublasLtMatmulDesc_t desc = nullptr;
@@ -54,20 +56,20 @@ struct Product {
   cublasLtMatmulAlgo_t algo{};
 
   bool same(const Product& o) const {
-    return m == o.m && n == o.n && k == o.k && tf32 == o.tf32 && epilogue == o.epilogue &&
+    return m == o.m && n == o.n && k == o.k && tf32 == o.tf32 && type == o.type && epilogue == o.epilogue &&
            std::equal(align, align + 4, o.align);
   }
   void create(cublasLtHandle_t lt) {
     WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescCreate(
-        &desc, tf32 ? CUBLAS_COMPUTE_32F_FAST_TF32 : CUBLAS_COMPUTE_32F, CUDA_R_32F));
+        &desc, tf32 && type == CUDA_R_32F ? CUBLAS_COMPUTE_32F_FAST_TF32 : CUBLAS_COMPUTE_32F, CUDA_R_32F));
     const cublasOperation_t opT = CUBLAS_OP_T, opN = CUBLAS_OP_N;
     WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_TRANSA, &opT, sizeof(opT)));
     WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_TRANSB, &opN, sizeof(opN)));
     WAFFLE_CUBLASLT_CHECK(
         cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_EPILOGUE, &epilogue, sizeof(epilogue)));
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&a, CUDA_R_32F, k, m, k));
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&b, CUDA_R_32F, k, n, k));
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&d, CUDA_R_32F, m, n, m));
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&a, type, k, m, k));
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&b, type, k, n, k));
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&d, type, m, n, m));
     cublasLtMatmulPreference_t pref = nullptr;
     WAFFLE_CUBLASLT_CHECK(cublasLtMatmulPreferenceCreate(&pref));
     const uint64_t ws = kWorkspaceBytes;
@@ -84,7 +86,8 @@ struct Product {
     cublasLtMatmulPreferenceDestroy(pref);
     if (st != CUBLAS_STATUS_SUCCESS || found == 0)
       throw Error(str("channel_mlp (CUDA, channels-last): cuBLASLt has no algorithm for the ", m, " x ", n, " x ", k,
-                      tf32 ? " TF32" : " fp32", " product (", cublasGetStatusString(st), ")"));
+                      type == CUDA_R_16F ? " fp16" : tf32 ? " TF32" : " fp32", " product (",
+                      cublasGetStatusString(st), ")"));
     algo = result.algo;
   }
 };
@@ -99,8 +102,8 @@ Product& product(cublasLtHandle_t lt, Product want) {
   return made.back();
 }
 
-void run(cublasLtHandle_t lt, Product want, const float* A, const float* B, const float* C, float* D,
-         const float* bias, void* workspace, Stream st) {
+void run(cublasLtHandle_t lt, Product want, const void* A, const void* B, const void* C, void* D,
+         const void* bias, void* workspace, Stream st) {
   want.align[0] = alignment(A);
   want.align[1] = alignment(B);
   want.align[2] = alignment(C ? C : D);
@@ -113,19 +116,18 @@ void run(cublasLtHandle_t lt, Product want, const float* A, const float* B, cons
                                        workspace, kWorkspaceBytes, as_cuda(st)));
 }
 
-}  // namespace
-
-void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
-                          float* y, float* hidden, const MlpShape& s, Stream st) {
+// Both products: hidden = relu(w1 x + b1), y = w2 hidden + b2 + x, in `type`.
+void channel_mlp_last(const void* x, const void* w1, const void* b1, const void* w2, const void* b2, void* y,
+                      void* hidden, const MlpShape& s, cudaDataType_t type, Stream st) {
   const int64_t M = s.B * s.N;
   if (M == 0) return;
-  if (!hidden) throw Error("channel_mlp (CUDA, channels-last): needs the hidden scratch of B * N * H floats");
+  if (!hidden) throw Error("channel_mlp (CUDA, channels-last): needs the hidden scratch of B * N * H elements");
   thread_local LtHandle lt;
   void* workspace = malloc_async(kWorkspaceBytes, st);
   Product p1;
-  p1.m = s.H, p1.n = M, p1.k = s.F, p1.tf32 = s.tf32, p1.epilogue = CUBLASLT_EPILOGUE_RELU_BIAS;
-  Product p2;
-  p2.m = s.F, p2.n = M, p2.k = s.H, p2.tf32 = s.tf32, p2.epilogue = CUBLASLT_EPILOGUE_BIAS;
+  p1.m = s.H, p1.n = M, p1.k = s.F, p1.tf32 = s.tf32, p1.type = type, p1.epilogue = CUBLASLT_EPILOGUE_RELU_BIAS;
+  Product p2 = p1;
+  p2.m = s.F, p2.k = s.H, p2.epilogue = CUBLASLT_EPILOGUE_BIAS;
   try {
     run(lt.h, p1, w1, x, nullptr, hidden, b1, workspace, st);
     run(lt.h, p2, w2, hidden, x, y, b2, workspace, st);
@@ -134,6 +136,18 @@ void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, cons
     throw;
   }
   free_async(workspace, st);
+}
+
+}  // namespace
+
+void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
+                          float* y, float* hidden, const MlpShape& s, Stream st) {
+  channel_mlp_last(x, w1, b1, w2, b2, y, hidden, s, CUDA_R_32F, st);
+}
+
+void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
+                              void* y, void* hidden, const MlpShape& s, Stream st) {
+  channel_mlp_last(x, w1, b1, w2, b2, y, hidden, s, CUDA_R_16F, st);
 }
 
 }  // namespace waffle::kernels::cuda

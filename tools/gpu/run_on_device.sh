@@ -7,7 +7,8 @@
 #   WAFFLE_TORCH_ARGS, WAFFLE_LARGE=1 (the L48 F256 whole-scan parity check against PyTorch made
 #   here), WAFFLE_TRAIN_STEPS=1 (training step time and peak memory, ours and PyTorch's),
 #   WAFFLE_LEARNING=1 (learning_compare.sh, EPOCHS=...), WAFFLE_TRAJECTORY=1 (trajectory_parity.sh),
-#   WAFFLE_PROFILE_OPS=1 (--profile-ops tables: L48 inference and training, issue 6),
+#   WAFFLE_PROFILE_OPS=1 (--profile-ops tables: L48 inference and training, issue 6; inference in
+#   WAFFLE_PROFILE_PREC, default fp16), WAFFLE_PRECISIONS (segment's, default "strict tf32 fp16"),
 #   WAFFLE_THREADS="1 2 4 8 16" (CPU thread scaling of L12 and L48 on this machine's cores, PyTorch
 #   CPU beside it; the carried build's CPU kernels are x86-64-v3).
 set -uo pipefail
@@ -42,7 +43,7 @@ if [ "${WAFFLE_SKIP_SEGMENT:-0}" != 1 ] && [ -x build-gpu/dist/waffle ]; then
   for m in 12 48; do
     w=/tmp/war$m.safetensors
     build-gpu/dist/waffle init --config configs/WaffleAndRange-$m-256__kitti.yaml -o $w >/dev/null
-    for prec in strict tf32; do
+    for prec in ${WAFFLE_PRECISIONS:-strict tf32 fp16}; do
       echo "-- WaffleAndRange L$m F256, cuda, $prec"
       build-gpu/dist/waffle segment --weights $w --input $seg --output /tmp/pred$m --device cuda \
         --precision $prec --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -vE '^\[' | tail -7
@@ -95,12 +96,12 @@ if [ "${WAFFLE_TRAJECTORY:-0}" = 1 ]; then  # issue 5: 100 AdamW steps against P
     cp /tmp/waffle-traj/trajectory/ref.csv "$OUT/trajectory/ref.csv"
 fi
 if [ "${WAFFLE_PROFILE_OPS:-0}" = 1 ]; then  # issue 6: where the GPU time goes, per op
-  echo "== time per op: L48 F256 inference (TF32, scans 000000-000005) and training steps 4-6 (B=4, strict)"
+  echo "== time per op: L48 F256 inference (${WAFFLE_PROFILE_PREC:-fp16}, scans 000000-000005) and training steps 4-6 (B=4, strict)"
   w=/tmp/war48.safetensors
   [ -f $w ] || build-gpu/dist/waffle init --config configs/WaffleAndRange-48-256__kitti.yaml -o $w >/dev/null
   {
     build-gpu/dist/waffle segment --weights $w --input .devdata/semantickitti/sequences/00 --output /tmp/pred48 \
-      --device cuda --precision tf32 --label-map .devdata/semantic-kitti.yaml --profile-ops 2>&1 |
+      --device cuda --precision ${WAFFLE_PROFILE_PREC:-fp16} --label-map .devdata/semantic-kitti.yaml --profile-ops 2>&1 |
       sed -n '/time per op/,/timed total/p'
     build-gpu/dist/waffle train --config configs/WaffleAndRange-48-256__kitti.yaml --data .devdata/semantickitti \
       --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size 4 --max-steps 6 \

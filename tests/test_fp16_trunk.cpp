@@ -1,0 +1,132 @@
+// The fp16 storage mode of the CUDA channels-last trunk (Precision::FP16): channel_mlp and
+// spatial_mix on f16 tokens against float64 CPU references computed from the same f16-rounded
+// inputs, so only the kernels' own roundings count. fp16 has unit roundoff u = 2^-11.
+// channel_mlp, y = x + w2 h + b2, h = relu(w1 x + b1): the products are exact on fp16 operands
+// with fp32 sums; h is rounded to fp16 (|dh| <= u |h|, reaching y through |w2|) and y is rounded
+// (u |y|); fp32 sums over <= 256 terms add <= 2^-15 of the same absolute sums. Bound, with a
+// factor 2 for second-order terms and the fp32 epilogue:
+//   |y - ref| <= 2u (|w2| h + |y_ref|) + 2^-14 (|w2| (|w1| |x|) + |w2| h + |b2|).
+// spatial_mix rounds four times (grid, hidden, filtered, y), each <= u relative to its value,
+// and the depth-wise sums mix them with the taps' signs: the relative L2 error is of order u,
+// and must stay below 4u; the elementwise check is max |error| <= 8u max |y|.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstdio>
+
+#include "engine/autograd.h"
+#include "engine/ops.h"
+#include "engine/random.h"
+#include "tests/op_registry.h"
+
+namespace waffle {
+namespace {
+
+constexpr double kU = 1.0 / 2048;  // fp16 unit roundoff, 2^-11
+constexpr auto kLast = ops::TokenLayout::ChannelsLast;
+
+// t rounded to f16 and back (a CPU f32 tensor whose values f16 holds exactly).
+Tensor f16_rounded(const Tensor& t) { return t.to(DType::F16).to(DType::F32); }
+
+Tensor abs64(const Tensor& t) {
+  Tensor a = t.contiguous().to(DType::F64), r = Tensor::empty(a.shape(), DType::F64);
+  for (int64_t i = 0; i < a.numel(); ++i) r.data<double>()[i] = std::fabs(a.data<double>()[i]);
+  return r;
+}
+
+void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed) {
+  SCOPED_TRACE(::testing::Message() << "B " << B << " F " << F << " H " << H << " N " << N);
+  NoGradGuard ng;
+  Generator g(seed);
+  Tensor x = f16_rounded(randn({B, N, F}, g)), w1 = f16_rounded(ops::scale(randn({H, F}, g), 1 / std::sqrt(double(F)))),
+         b1 = f16_rounded(ops::scale(randn({H}, g), 0.1)),
+         w2 = f16_rounded(ops::scale(randn({F, H}, g), 1 / std::sqrt(double(H)))),
+         b2 = f16_rounded(ops::scale(randn({F}, g), 0.1));
+  auto half = [](const Tensor& t) { return t.to(Device::CUDA).to(DType::F16); };
+  Tensor got = ops::channel_mlp(half(x), half(w1), half(b1), half(w2), half(b2), kLast)
+                   .to(DType::F32).to(Device::CPU).to(DType::F64);
+  Tensor x64 = x.to(DType::F64), w164 = w1.to(DType::F64), b164 = b1.to(DType::F64), w264 = w2.to(DType::F64),
+         b264 = b2.to(DType::F64);
+  Tensor ref = ops::channel_mlp(x64, w164, b164, w264, b264, kLast);
+  // The absolute sums, channels-first through conv1x1 and back: [B, N, F].
+  Tensor xf = abs64(x64).transpose(1, 2).contiguous();
+  Tensor h = ops::relu(ops::conv1x1(x64.transpose(1, 2).contiguous(), w164, b164));
+  Tensor s2 = ops::conv1x1(h, abs64(w264)).transpose(1, 2).contiguous();
+  Tensor s12 = ops::conv1x1(ops::conv1x1(xf, abs64(w164)), abs64(w264)).transpose(1, 2).contiguous();
+  const double *y = got.data<double>(), *r = ref.data<double>(), *a2 = s2.data<double>(), *a12 = s12.data<double>(),
+               *bias = b264.data<double>();
+  int64_t bad = 0;
+  double worst = 0;
+  for (int64_t i = 0; i < got.numel(); ++i) {
+    const double bound = 2 * kU * (a2[i] + std::fabs(r[i])) + std::ldexp(1.0, -14) * (a12[i] + a2[i] + std::fabs(bias[i % F]));
+    const double err = std::fabs(y[i] - r[i]);
+    worst = std::max(worst, err / bound);
+    if (!(err <= bound) && bad++ < 5)
+      ADD_FAILURE() << "y[" << i << "] = " << y[i] << ", float64 " << r[i] << ", error " << err << " > bound " << bound;
+  }
+  EXPECT_EQ(bad, 0) << "elements outside the fp16 bound";
+  const double rel = test::rel_l2(got, ref);
+  EXPECT_LE(rel, 4 * kU);
+  std::printf("  channel_mlp fp16 B %lld F %lld H %lld N %lld: worst error / bound %.3g, relative L2 %.3g\n",
+              (long long)B, (long long)F, (long long)H, (long long)N, worst, rel);
+}
+
+TEST(Fp16Trunk, ChannelMlpWithinTheFp16Bound) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  check_channel_mlp(2, 48, 48, 333, 1);  // C not a multiple of the kernels' tiles, B > 1
+  check_channel_mlp(1, 256, 256, 58568, 2);  // the model's shape
+}
+
+void check_spatial_mix(int64_t B, int64_t C, int64_t N, int64_t H, int64_t W, uint64_t seed) {
+  SCOPED_TRACE(::testing::Message() << "B " << B << " C " << C << " N " << N << " grid " << H << " x " << W);
+  NoGradGuard ng;
+  Generator g(seed);
+  Tensor x = f16_rounded(randn({B, N, C}, g));
+  std::vector<int32_t> cells(B * N);
+  for (auto& c : cells) c = static_cast<int32_t>(g.next_u64() % (H * W));
+  Tensor idx = Tensor::from_vector(cells, {B, N});
+  Tensor weight = rand_uniform({B, N}, 0.0, 1.0, g), scale = randn({C}, g), shift = randn({C}, g);
+  Tensor w1 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b1 = randn({C}, g);
+  Tensor w2 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b2 = randn({C}, g);
+  auto cu = [](const Tensor& t) { return t.to(Device::CUDA); };
+  Tensor got = ops::spatial_mix(cu(x).to(DType::F16), ops::scatter_plan(cu(idx), H * W), cu(weight), cu(scale),
+                                cu(shift), cu(w1), cu(b1), cu(w2), cu(b2), H, W, kLast)
+                   .to(DType::F32).to(Device::CPU).to(DType::F64);
+  auto f64 = [](const Tensor& t) { return t.to(DType::F64); };
+  Tensor ref = ops::spatial_mix(f64(x), ops::scatter_plan(idx, H * W), f64(weight), f64(scale), f64(shift), f64(w1),
+                                f64(b1), f64(w2), f64(b2), H, W, kLast);
+  double worst = 0, peak = 0;
+  for (int64_t i = 0; i < got.numel(); ++i) {
+    worst = std::max(worst, std::fabs(got.data<double>()[i] - ref.data<double>()[i]));
+    peak = std::max(peak, std::fabs(ref.data<double>()[i]));
+  }
+  const double rel = test::rel_l2(got, ref);
+  EXPECT_LE(rel, 4 * kU);
+  EXPECT_LE(worst, 8 * kU * peak);
+  std::printf("  spatial_mix fp16 B %lld C %lld N %lld grid %lld x %lld: relative L2 %.3g, max error %.3g of max |y| %.3g\n",
+              (long long)B, (long long)C, (long long)N, (long long)H, (long long)W, rel, worst, peak);
+}
+
+TEST(Fp16Trunk, SpatialMixWithinTheFp16Bound) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  check_spatial_mix(2, 12, 900, 17, 23, 3);       // the 8-half vectors
+  check_spatial_mix(1, 5, 300, 9, 11, 4);         // C = 5: the scalar path
+  check_spatial_mix(1, 256, 58568, 250, 250, 5);  // the XY plane's real shape
+}
+
+TEST(Fp16Trunk, F16TokensElsewhereAreRefused) {
+  NoGradGuard ng;
+  Generator g(6);
+  Tensor w = randn({4, 4}, g), b = randn({4}, g);
+  // channels-first f16 tokens (and any f16 on the CPU) are not a mode
+  const Tensor x = randn({1, 4, 5}, g).to(DType::F16);
+  try {
+    ops::channel_mlp(x, w, b, w, b, kLast);
+    FAIL() << "f16 tokens on the CPU must be refused";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("f16 tokens are for the CUDA channels-last trunk"), std::string::npos) << e.what();
+  }
+}
+
+}  // namespace
+}  // namespace waffle
