@@ -1,6 +1,7 @@
 // The fused inference blocks at the model's shapes (scan 00/000000: N = 58,568, K = 16, F = 256):
 // edge_conv_max (the embedding's local branch, ~123 GFLOP, against the same work through the
 // unfused ops) and channel_mlp (one channel mix, 15.4 GFLOP). FLOP counts: the two products.
+#include "bench/bench_scan.h"
 #include "bench/bench_util.h"
 #include "engine/autograd.h"
 #include "engine/ops.h"
@@ -34,6 +35,7 @@ void run_edge(benchmark::State& state, Device dev, bool fused, bool tf32 = false
     return ops::max_k(ops::conv1x1(ops::relu(ops::conv1x1(rel, w1, b1)), w2));
   };
   auto run = [&] { return fused ? ops::edge_conv_max(x, nbr, w1, b1, w2) : unfused(); };
+  warm_up(dev, run);
   for (auto _ : state) {
     if (dev == Device::CUDA)
       cuda_time(state, [&] { benchmark::DoNotOptimize(run()); });
@@ -75,6 +77,7 @@ void BM_edge_conv_variant_cuda(benchmark::State& state) {
                                             w2.data<float>(), y.data<float>(), scratch.data<float>(), chunk, tf32 != 0,
                                             s, nullptr, st);
   };
+  warm_up(dev, run);
   for (auto _ : state) cuda_time(state, run);
   report(state, 4.0 * (kC * kN + kN * kK + kF * kF + kF * kN), edge_flops());
 }
@@ -88,19 +91,23 @@ BENCHMARK(BM_edge_conv_variant_cuda)
 constexpr auto kFirst = ops::TokenLayout::ChannelsFirst, kLast = ops::TokenLayout::ChannelsLast;
 Shape tokens_shape(ops::TokenLayout l) { return l == kLast ? Shape{1, kN, kF} : Shape{1, kF, kN}; }
 
-void run_mlp(benchmark::State& state, Device dev, bool tf32, ops::TokenLayout layout = kFirst) {
+// f16: the channels-last fp16 storage mode (tokens, weights and biases in f16).
+void run_mlp(benchmark::State& state, Device dev, bool tf32, ops::TokenLayout layout = kFirst, bool f16 = false) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   NoGradGuard ng;
   MatmulPrecisionGuard pg(tf32 ? MatmulPrecision::TF32 : MatmulPrecision::Strict);
-  Tensor x = random_tensor(tokens_shape(layout), dev, 1), w1 = random_tensor({kF, kF}, dev, 2), b1 = random_tensor({kF}, dev, 3),
-         w2 = random_tensor({kF, kF}, dev, 4), b2 = random_tensor({kF}, dev, 5);
+  auto store = [f16](Tensor t) { return f16 ? t.to(DType::F16) : t; };
+  Tensor x = store(random_tensor(tokens_shape(layout), dev, 1)), w1 = store(random_tensor({kF, kF}, dev, 2)),
+         b1 = store(random_tensor({kF}, dev, 3)), w2 = store(random_tensor({kF, kF}, dev, 4)),
+         b2 = store(random_tensor({kF}, dev, 5));
+  warm_up(dev, [&] { ops::channel_mlp(x, w1, b1, w2, b2, layout); });
   for (auto _ : state) {
     if (dev == Device::CUDA)
       cuda_time(state, [&] { benchmark::DoNotOptimize(ops::channel_mlp(x, w1, b1, w2, b2, layout)); });
     else
       benchmark::DoNotOptimize(ops::channel_mlp(x, w1, b1, w2, b2, layout));
   }
-  report(state, 4.0 * (2 * kF * kN + 2 * kF * kF), 4.0 * kF * kF * kN);
+  report(state, (f16 ? 2.0 : 4.0) * (2 * kF * kN + 2 * kF * kF), 4.0 * kF * kF * kN);
 }
 void BM_channel_mlp_fwd_cpu(benchmark::State& s) { run_mlp(s, Device::CPU, false); }
 void BM_channel_mlp_fwd_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false); }
@@ -108,39 +115,53 @@ void BM_channel_mlp_fwd_tf32_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA
 void BM_channel_mlp_last_fwd_cpu(benchmark::State& s) { run_mlp(s, Device::CPU, false, kLast); }
 void BM_channel_mlp_last_fwd_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false, kLast); }
 void BM_channel_mlp_last_fwd_tf32_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, true, kLast); }
+void BM_channel_mlp_last_fwd_f16_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false, kLast, true); }
 
-// One spatial mix on the real cell index of scan 00/000000 is not needed for speed: a random
-// index with the scan's point count and the grid's cell count moves the same bytes.
-void run_spatial(benchmark::State& state, Device dev, int64_t H, int64_t W, ops::TokenLayout layout = kFirst) {
+// One spatial mix on the real cell index of scan 00/000000 for projection `proj` (0 along z
+// 250 x 250, 1 along y 250 x 12, 3 the range image 64 x 1024): the channels-last kernels skip
+// empty cells, so the scan's occupancy, not a uniform random index, sets their work.
+void run_spatial(benchmark::State& state, Device dev, int proj, ops::TokenLayout layout = kFirst, bool f16 = false) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   NoGradGuard ng;
   Generator g(11);
-  std::vector<int32_t> cells(kN);
-  for (auto& c : cells) c = static_cast<int32_t>(g.next_u64() % (H * W));
+  const model::PreparedScan& scan = kitti_prepared();
+  const model::Projection pr = model::PreprocessConfig::semantickitti().projections.at(proj);
+  const int64_t H = pr.grid0, W = pr.grid1, N = scan.size();
+  WAFFLE_CHECK(N == kN, "bench: scan 00/000000 kept ", N, " points, expected ", kN);
+  std::vector<int32_t> cells(scan.cells.begin() + proj * N, scan.cells.begin() + (proj + 1) * N);
   Tensor idx = Tensor::from_vector(cells, {1, kN}, dev);
   ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
-  Tensor x = random_tensor(tokens_shape(layout), dev, 1), weight = rand_uniform({1, kN}, 0.0, 1.0, g).to(dev);
+  Tensor x = random_tensor(tokens_shape(layout), dev, 1).to(f16 ? DType::F16 : DType::F32), weight = rand_uniform({1, kN}, 0.0, 1.0, g).to(dev);
   Tensor scale = random_tensor({kF}, dev, 2), shift = random_tensor({kF}, dev, 3);
   Tensor w1 = random_tensor({kF, 1, 3, 3}, dev, 4), b1 = random_tensor({kF}, dev, 5);
   Tensor w2 = random_tensor({kF, 1, 3, 3}, dev, 6), b2 = random_tensor({kF}, dev, 7);
   auto run = [&] { return ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W, layout); };
+  warm_up(dev, run);
   for (auto _ : state) {
     if (dev == Device::CUDA)
       cuda_time(state, [&] { benchmark::DoNotOptimize(run()); });
     else
       benchmark::DoNotOptimize(run());
   }
-  // the tokens in and out, the point index and weight, the grid written and read by each step
-  report(state, 4.0 * (2 * kF * kN + 2 * kN + 4 * kF * H * W));
+  // Bytes: the tokens in and out, the point index and weight, and a grid row per occupied cell
+  // written and read twice (scatter, convolutions, gather) -- what the channels-last kernels
+  // touch; the channels-first ones move the whole grids, so their rate is understated.
+  std::vector<char> seen(H * W, 0);
+  int64_t occupied = 0;
+  for (int32_t c : cells) occupied += !seen[c]++;
+  state.counters["occupied"] = double(occupied) / double(H * W);
+  report(state, (f16 ? 2.0 : 4.0) * (2 * kF * kN + 4 * kF * occupied) + 8.0 * kN);
 }
-void BM_spatial_mix_fwd_cpu(benchmark::State& s) { run_spatial(s, Device::CPU, s.range(0), s.range(1)); }
-void BM_spatial_mix_fwd_cuda(benchmark::State& s) { run_spatial(s, Device::CUDA, s.range(0), s.range(1)); }
-BENCHMARK(BM_spatial_mix_fwd_cpu)->Args({250, 250})->Args({64, 1024})->Args({250, 12})->UseRealTime()->Unit(benchmark::kMillisecond);
-BENCHMARK(BM_spatial_mix_fwd_cuda)->Args({250, 250})->Args({64, 1024})->Args({250, 12})->UseManualTime()->Unit(benchmark::kMillisecond);
-void BM_spatial_mix_last_fwd_cpu(benchmark::State& s) { run_spatial(s, Device::CPU, s.range(0), s.range(1), kLast); }
-void BM_spatial_mix_last_fwd_cuda(benchmark::State& s) { run_spatial(s, Device::CUDA, s.range(0), s.range(1), kLast); }
-BENCHMARK(BM_spatial_mix_last_fwd_cpu)->Args({250, 250})->UseRealTime()->Unit(benchmark::kMillisecond);
-BENCHMARK(BM_spatial_mix_last_fwd_cuda)->Args({250, 250})->Args({64, 1024})->Args({250, 12})->UseManualTime()->Unit(benchmark::kMillisecond);
+void BM_spatial_mix_fwd_cpu(benchmark::State& s) { run_spatial(s, Device::CPU, int(s.range(0))); }
+void BM_spatial_mix_fwd_cuda(benchmark::State& s) { run_spatial(s, Device::CUDA, int(s.range(0))); }
+void BM_spatial_mix_last_fwd_cpu(benchmark::State& s) { run_spatial(s, Device::CPU, int(s.range(0)), kLast); }
+void BM_spatial_mix_last_fwd_cuda(benchmark::State& s) { run_spatial(s, Device::CUDA, int(s.range(0)), kLast); }
+void BM_spatial_mix_last_fwd_f16_cuda(benchmark::State& s) { run_spatial(s, Device::CUDA, int(s.range(0)), kLast, true); }
+BENCHMARK(BM_spatial_mix_fwd_cpu)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_spatial_mix_fwd_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_spatial_mix_last_fwd_cpu)->ArgName("proj")->Arg(0)->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_spatial_mix_last_fwd_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_spatial_mix_last_fwd_f16_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 // Backwards (a recompute through the unfused ops), on the GPU only: on this CPU they take seconds.
 void BM_edge_conv_max_bwd_cuda(benchmark::State& state) {
@@ -184,6 +205,7 @@ BENCHMARK(BM_channel_mlp_bwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecon
 BENCHMARK(BM_channel_mlp_last_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_last_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_last_fwd_tf32_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_channel_mlp_last_fwd_f16_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 }  // namespace
 }  // namespace waffle::bench

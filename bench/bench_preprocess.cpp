@@ -8,6 +8,7 @@
 #include <string>
 #include <vector>
 
+#include "bench/bench_scan.h"
 #include "bench/bench_util.h"
 #include "io/point_cloud.h"
 #include "model/preprocess.h"
@@ -16,20 +17,8 @@ namespace {
 
 using waffle::model::PreprocessConfig;
 
-const waffle::io::PointCloud& scan() {
-  static const waffle::io::PointCloud c = [] {
-    const char* env = std::getenv("WAFFLE_DATA");
-    const std::string root = env ? env : WAFFLE_SHARED_DATA;
-    return waffle::io::read_kitti_bin(root + "/semantickitti/sequences/00/velodyne/000000.bin");
-  }();
-  return c;
-}
-
-const waffle::model::PreparedScan& prepared() {
-  static const waffle::model::PreparedScan s = waffle::model::preprocess_scan(
-      scan().data.data(), scan().size(), PreprocessConfig::semantickitti());
-  return s;
-}
+const waffle::io::PointCloud& scan() { return waffle::bench::kitti_scan(); }
+const waffle::model::PreparedScan& prepared() { return waffle::bench::kitti_prepared(); }
 
 void BM_voxelize_crop_cpu(benchmark::State& state) {
   const auto& c = scan();

@@ -24,6 +24,14 @@ inline Tensor random_tensor(const Shape& shape, Device device, uint64_t seed = 1
   return randn(shape, g, DType::F32, device);
 }
 
+// One untimed call, finished, before a benchmark's loop: a library's first call in a process
+// loads its kernels and makes its plans (cuBLASLt: 100+ ms, seen in session 6), which is not the
+// op's time and, counted, would end a short run after one iteration. For idempotent calls only.
+inline void warm_up(Device d, const std::function<void()>& fn) {
+  fn();
+  if (d == Device::CUDA) kernels::cuda::synchronize(kernels::cuda::current_stream());
+}
+
 // Times fn on the current stream with CUDA events and reports it as the iteration's time.
 inline void cuda_time(benchmark::State& state, const std::function<void()>& fn) {
   auto s = kernels::cuda::current_stream();

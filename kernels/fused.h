@@ -65,11 +65,13 @@ void edge_conv_max_fwd(const float* x, const int32_t* nbr, const float* w1, cons
 // The same through cuBLAS, chunk_cols columns (chunk_cols / K points) at a time
 // (kernels/cuda/edge_conv_gemm.cu); tf32: TF32 tensor-core products. scratch: at least
 // edge_conv_gemm_scratch_floats(s, chunk_cols) floats.
-// Columns per chunk: on the H100 (session 5) 8,192 / 16,384 / 65,536 / 131,072 took 10.1 / 6.5 / 2.8 / 2.3 ms in
-// TF32 at the model's shape: a chunk costs ~86 us beyond its work (not yet profiled: cuBLAS on
-// short products, or the hidden-layer kernel of a small chunk filling few SMs), so few large
-// chunks beat L2 residency. Scratch at F = G = 256: 2 x 128 MB.
-constexpr int64_t kEdgeConvChunkCols = 131072;
+// Columns per chunk: on the H100 (sessions 5-6) 8,192 / 16,384 / 65,536 / 131,072 / 262,144 /
+// 1,048,576 (one chunk at the model's 937,088 columns) took 10.1 / 6.6 / 2.8 / 2.3 / 2.1 / 1.9 ms
+// in TF32 at the model's shape: a chunk costs ~86 us beyond its work (not yet profiled: cuBLAS
+// on short products, or the hidden-layer kernel of a small chunk filling few SMs), so few large
+// chunks beat L2 residency. 262,144 keeps the scratch at 2 x 256 MB (F = G = 256) for 90 % of
+// one chunk's speed (which needs 2 x 1 GB).
+constexpr int64_t kEdgeConvChunkCols = 262144;
 int64_t edge_conv_gemm_scratch_floats(const EdgeConvShape& s, int64_t chunk_cols);
 void edge_conv_max_gemm_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
                             float* y, float* scratch, int64_t chunk_cols, bool tf32, const EdgeConvShape& s,

@@ -5,9 +5,9 @@
 // and both biases run along D's rows, which is where the BIAS epilogues add them. The hidden
 // layer goes through memory once each way (2 x 60 MB at the model's shape): cheaper than the
 // fused tile kernel of kernels/cuda/channel_mlp.cu, which re-streams the weights per 64 points.
-// A product's descriptors and its heuristic's algorithm are made once per shape, precision and
-// operand alignment (per thread, like the cuBLAS handle) and reused: the heuristic query costs
-// more host time than the launch.
+// A product's descriptors and its algorithm (the fastest of the heuristic's candidates, timed
+// once) are made once per shape, precision and operand alignment (per thread, like the cuBLAS
+// handle) and reused: the query and the timing cost far more than a launch.
 #include <cublasLt.h>
 
 #include <vector>
@@ -27,6 +27,12 @@ namespace {
   } while (0)
 
 constexpr size_t kWorkspaceBytes = size_t(32) << 20;  // cuBLASLt's recommendation for Hopper
+constexpr int kCandidates = 8;                        // heuristic results timed (see Product::fastest)
+
+struct Operands {
+  const void *A, *B, *C, *bias;  // C: null for beta = 0
+  void *D, *workspace;
+};
 
 struct LtHandle {
   cublasLtHandle_t h = nullptr;
@@ -59,7 +65,7 @@ struct Product {
     return m == o.m && n == o.n && k == o.k && tf32 == o.tf32 && type == o.type && epilogue == o.epilogue &&
            std::equal(align, align + 4, o.align);
   }
-  void create(cublasLtHandle_t lt) {
+  void create(cublasLtHandle_t lt, const Operands& o, cudaStream_t s) {
     WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescCreate(
         &desc, tf32 && type == CUDA_R_32F ? CUBLAS_COMPUTE_32F_FAST_TF32 : CUBLAS_COMPUTE_32F, CUDA_R_32F));
     const cublasOperation_t opT = CUBLAS_OP_T, opN = CUBLAS_OP_N;
@@ -80,40 +86,70 @@ struct Product {
         CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_C_BYTES, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_D_BYTES};
     for (int i = 0; i < 4; ++i)
       WAFFLE_CUBLASLT_CHECK(cublasLtMatmulPreferenceSetAttribute(pref, which[i], &align[i], sizeof(align[i])));
-    cublasLtMatmulHeuristicResult_t result{};
+    cublasLtMatmulHeuristicResult_t results[kCandidates] = {};
     int found = 0;
-    const cublasStatus_t st = cublasLtMatmulAlgoGetHeuristic(lt, desc, a, b, d, d, pref, 1, &result, &found);
+    const cublasStatus_t st = cublasLtMatmulAlgoGetHeuristic(lt, desc, a, b, d, d, pref, kCandidates, results, &found);
     cublasLtMatmulPreferenceDestroy(pref);
     if (st != CUBLAS_STATUS_SUCCESS || found == 0)
       throw Error(str("channel_mlp (CUDA, channels-last): cuBLASLt has no algorithm for the ", m, " x ", n, " x ", k,
                       type == CUDA_R_16F ? " fp16" : tf32 ? " TF32" : " fp32", " product (",
                       cublasGetStatusString(st), ")"));
-    algo = result.algo;
+    algo = results[0].algo;
+    const bool fast_mode = tf32 || type != CUDA_R_32F;
+    if (fast_mode && found > 1) algo = fastest(lt, results, found, o, s);
+  }
+  void launch(cublasLtHandle_t lt, const cublasLtMatmulAlgo_t& al, const Operands& o, cudaStream_t s) const {
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, &o.bias,
+                                                         sizeof(o.bias)));
+    const float alpha = 1.f, beta = o.C ? 1.f : 0.f;
+    WAFFLE_CUBLASLT_CHECK(cublasLtMatmul(lt, desc, &alpha, o.A, a, o.B, b, &beta, o.C ? o.C : o.D, d, o.D, d, &al,
+                                         o.workspace, kWorkspaceBytes, s));
+  }
+  // In the fast modes (TF32, fp16) the heuristic's candidates are timed once on the call's own
+  // operands (each run writes the same D; C is only read) and the fastest is kept: its first
+  // choice need not be the fastest at these long, thin shapes. Strict fp32 keeps the first
+  // choice, so that its results are the same in every process (timing noise could pick another
+  // algorithm, another summation order).
+  cublasLtMatmulAlgo_t fastest(cublasLtHandle_t lt, const cublasLtMatmulHeuristicResult_t* r, int n,
+                               const Operands& o, cudaStream_t s) const {
+    cudaEvent_t start, stop;
+    WAFFLE_CUDA_CHECK(cudaEventCreate(&start));
+    WAFFLE_CUDA_CHECK(cudaEventCreate(&stop));
+    int best = 0;
+    float best_ms = 0;
+    for (int i = 0; i < n; ++i) {
+      launch(lt, r[i].algo, o, s);  // warm-up (loads the kernel)
+      WAFFLE_CUDA_CHECK(cudaEventRecord(start, s));
+      for (int rep = 0; rep < 3; ++rep) launch(lt, r[i].algo, o, s);
+      WAFFLE_CUDA_CHECK(cudaEventRecord(stop, s));
+      WAFFLE_CUDA_CHECK(cudaEventSynchronize(stop));
+      float ms = 0;
+      WAFFLE_CUDA_CHECK(cudaEventElapsedTime(&ms, start, stop));
+      if (i == 0 || ms < best_ms) best = i, best_ms = ms;
+    }
+    cudaEventDestroy(start);
+    cudaEventDestroy(stop);
+    return r[best].algo;
   }
 };
 
 // The thread's products, made on first use and kept (a handful: one per shape and precision).
-Product& product(cublasLtHandle_t lt, Product want) {
+Product& product(cublasLtHandle_t lt, Product want, const Operands& o, cudaStream_t s) {
   thread_local std::vector<Product> made;
   for (Product& p : made)
     if (p.same(want)) return p;
-  want.create(lt);
+  want.create(lt, o, s);
   made.push_back(want);
   return made.back();
 }
 
-void run(cublasLtHandle_t lt, Product want, const void* A, const void* B, const void* C, void* D,
-         const void* bias, void* workspace, Stream st) {
-  want.align[0] = alignment(A);
-  want.align[1] = alignment(B);
-  want.align[2] = alignment(C ? C : D);
-  want.align[3] = alignment(D);
-  Product& p = product(lt, want);
-  WAFFLE_CUBLASLT_CHECK(
-      cublasLtMatmulDescSetAttribute(p.desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, &bias, sizeof(bias)));
-  const float alpha = 1.f, beta = C ? 1.f : 0.f;
-  WAFFLE_CUBLASLT_CHECK(cublasLtMatmul(lt, p.desc, &alpha, A, p.a, B, p.b, &beta, C ? C : D, p.d, D, p.d, &p.algo,
-                                       workspace, kWorkspaceBytes, as_cuda(st)));
+void run(cublasLtHandle_t lt, Product want, const Operands& o, Stream st) {
+  want.align[0] = alignment(o.A);
+  want.align[1] = alignment(o.B);
+  want.align[2] = alignment(o.C ? o.C : o.D);
+  want.align[3] = alignment(o.D);
+  const Product& p = product(lt, want, o, as_cuda(st));
+  p.launch(lt, p.algo, o, as_cuda(st));
 }
 
 // Both products: hidden = relu(w1 x + b1), y = w2 hidden + b2 + x, in `type`.
@@ -129,8 +165,8 @@ void channel_mlp_last(const void* x, const void* w1, const void* b1, const void*
   Product p2 = p1;
   p2.m = s.F, p2.k = s.H, p2.epilogue = CUBLASLT_EPILOGUE_BIAS;
   try {
-    run(lt.h, p1, w1, x, nullptr, hidden, b1, workspace, st);
-    run(lt.h, p2, w2, hidden, x, y, b2, workspace, st);
+    run(lt.h, p1, Operands{w1, x, nullptr, b1, hidden, workspace}, st);
+    run(lt.h, p2, Operands{w2, hidden, x, b2, y, workspace}, st);
   } catch (...) {
     free_async(workspace, st);
     throw;
