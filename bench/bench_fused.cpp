@@ -52,39 +52,34 @@ void BM_edge_conv_unfused_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU
 void BM_edge_conv_unfused_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, false); }
 
 #ifdef WAFFLE_WITH_CUDA
-// The CUDA variants of edge_conv_max side by side at the kernel level (the op picks one per
-// precision): path 0 = the SIMT tile (strict), 2 = cuBLAS chunks of `chunk` columns, strict
-// (tf32 = 0) or TF32 (tf32 = 1). (Path 1, a wmma tile, took 8.8 ms on the H100 in session 5 and
-// is gone: bench/RESULTS.md.)
+// edge_conv_max's cuBLAS chunks at the kernel level, by chunk size (`chunk` columns), strict
+// (tf32 = 0) or TF32 (tf32 = 1). (A wmma tile, 8.8 ms TF32, went in session 5; a SIMT tile,
+// 7.2 ms strict, in session 6: bench/RESULTS.md.)
 void BM_edge_conv_variant_cuda(benchmark::State& state) {
   if (skip_without_cuda(state)) return;
   const Device dev = Device::CUDA;
-  const int path = static_cast<int>(state.range(0)), tf32 = static_cast<int>(state.range(1));
-  const int64_t chunk = state.range(2);
+  const int tf32 = static_cast<int>(state.range(0));
+  const int64_t chunk = state.range(1);
   Tensor x = random_tensor({1, kC, kN}, dev, 1), nbr = random_neighbours(dev);
   Tensor w1 = random_tensor({kF, kC}, dev, 2), b1 = random_tensor({kF}, dev, 3), w2 = random_tensor({kF, kF}, dev, 4);
   Tensor y = Tensor::empty({1, kF, kN}, DType::F32, dev);
   kernels::EdgeConvShape s;
   s.C = kC, s.N = kN, s.K = kK, s.F = kF, s.G = kF;
-  Tensor scratch = Tensor::empty({path == 2 ? kernels::cuda::edge_conv_gemm_scratch_floats(s, chunk) : 1}, DType::F32, dev);
+  Tensor scratch = Tensor::empty({kernels::cuda::edge_conv_gemm_scratch_floats(s, chunk)}, DType::F32, dev);
   const kernels::Stream st = kernels::cuda::current_stream();
   auto run = [&] {
-    if (path == 0)
-      kernels::cuda::edge_conv_max_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(), b1.data<float>(),
-                                       w2.data<float>(), y.data<float>(), s, nullptr, st);
-    else
-      kernels::cuda::edge_conv_max_gemm_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(), b1.data<float>(),
-                                            w2.data<float>(), y.data<float>(), scratch.data<float>(), chunk, tf32 != 0,
-                                            s, nullptr, st);
+    kernels::cuda::edge_conv_max_gemm_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(), b1.data<float>(),
+                                          w2.data<float>(), y.data<float>(), scratch.data<float>(), chunk, tf32 != 0,
+                                          s, nullptr, st);
   };
   warm_up(dev, run);
   for (auto _ : state) cuda_time(state, run);
   report(state, 4.0 * (kC * kN + kN * kK + kF * kF + kF * kN), edge_flops());
 }
 BENCHMARK(BM_edge_conv_variant_cuda)
-    ->ArgNames({"path", "tf32", "chunk"})
-    ->Args({0, 0, 0})->Args({2, 0, 65536})
-    ->Args({2, 1, 16384})->Args({2, 1, 65536})->Args({2, 1, 131072})->Args({2, 1, 262144})->Args({2, 1, 1048576})
+    ->ArgNames({"tf32", "chunk"})
+    ->Args({0, 65536})->Args({0, 262144})
+    ->Args({1, 16384})->Args({1, 65536})->Args({1, 262144})
     ->UseManualTime()->Unit(benchmark::kMillisecond);
 #endif
 

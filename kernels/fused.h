@@ -16,10 +16,10 @@
 //   residual add happen on planes that stay in L2 (a 250 x 250 plane is 250 KB).
 // cpu: tiles of points (edge_conv_max: 32 points x K; channel_mlp: 256 columns) per OpenMP
 //   thread, Eigen products on the tiles, so the intermediates never leave the core's cache.
-// cuda: edge_conv_max is one kernel, a 128 x 128 tiled SGEMM whose right operand (the hidden
-//   ReLU layer) is computed on the fly from the C-channel differences (C <= 8), with the max
-//   over k in its epilogue (K <= 128), in strict fp32 (kernels/cuda/fused.cu); in TF32, chunks
-//   of points through cuBLAS (kernels/cuda/edge_conv_gemm.cu). spatial_mix is three passes
+// cuda: edge_conv_max is chunks of points through cuBLAS (kernels/cuda/edge_conv_gemm.cu; C <= 8):
+//   the hidden ReLU layer of a chunk, cuBLAS's product, the max over k. (A 128 x 128 SIMT tile
+//   with the hidden layer computed on the fly took 7.2 ms against cuBLAS's 4.6 strict / 2.2 TF32
+//   and was removed in session 6.) spatial_mix is three passes
 //   (kernels/cuda/spatial_mix.cu): the scatter with the affine, both convolutions with the ReLU
 //   in shared memory, the gather with the residual add. channel_mlp
 //   (kernels/cuda/channel_mlp.cu) in TF32 is one tensor-core kernel that keeps a 64-point tile
@@ -59,12 +59,10 @@ void channel_mlp_fwd(const T* x, const T* w1, const T* b1, const T* w2, const T*
 }  // namespace cpu
 
 namespace cuda {
-// bad: the bad-index word of kernels/index.h (first out-of-range position of nbr), or null.
-void edge_conv_max_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
-                       float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
-// The same through cuBLAS, chunk_cols columns (chunk_cols / K points) at a time
-// (kernels/cuda/edge_conv_gemm.cu); tf32: TF32 tensor-core products. scratch: at least
-// edge_conv_gemm_scratch_floats(s, chunk_cols) floats.
+// edge_conv_max through cuBLAS, chunk_cols columns (chunk_cols / K points) at a time
+// (kernels/cuda/edge_conv_gemm.cu); tf32: TF32 tensor-core products, else strict fp32. scratch:
+// at least edge_conv_gemm_scratch_floats(s, chunk_cols) floats. bad: the bad-index word of
+// kernels/index.h (first out-of-range position of nbr), or null.
 // Columns per chunk: on the H100 (sessions 5-6) 8,192 / 16,384 / 65,536 / 131,072 / 262,144 /
 // 1,048,576 (one chunk at the model's 937,088 columns) took 10.1 / 6.6 / 2.8 / 2.3 / 2.1 / 1.9 ms
 // in TF32 at the model's shape: a chunk costs ~86 us beyond its work (not yet profiled: cuBLAS

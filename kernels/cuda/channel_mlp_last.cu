@@ -40,11 +40,14 @@ struct LtHandle {
   ~LtHandle() { if (h) cublasLtDestroy(h); }
 };
 
-// The largest power of two up to 256 dividing the address: what a product may assume of it.
+// What a product may assume of an operand's address: 16 bytes (what the tensor-core kernels
+// need) or the largest smaller power of two dividing it. Capped at 16, not cuBLASLt's 256: the
+// pool's buffers come at varying alignments above 16, and each new value would make (and time)
+// another product mid-run (seen in session 6: the model's channel mixes 4x slower than alone).
 uint32_t alignment(const void* p) {
   const auto a = reinterpret_cast<uintptr_t>(p);
-  uint32_t al = 256;
-  while (al > 4 && a % al != 0) al /= 2;
+  uint32_t al = 16;
+  while (al > 2 && a % al != 0) al /= 2;
   return al;
 }
 

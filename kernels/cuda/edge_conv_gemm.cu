@@ -2,9 +2,9 @@
 // writes the chunk's hidden layer h [F, P*K] = relu(b1 + w1 (x[nbr] - x[n])), cuBLAS multiplies
 // z [G, P*K] = w2 h, and one kernel takes each point's max over its K columns, so the
 // [B, F, N, K] tensor never exists whole (chunk size: kEdgeConvChunkCols in kernels/fused.h).
-// cuBLAS's tensor-core products are what a hand-written wmma tile (removed in session 5) did not
-// reach: 2.8 against 8.8 ms on the H100 (bench/RESULTS.md, session 5). In strict fp32 cuBLAS
-// took 108 ms on these shapes there, so strict keeps the SIMT tile (fused.cu).
+// cuBLAS's products are what hand-written tiles did not reach: 2.2 ms TF32 against 8.8 for a
+// wmma tile (removed in session 5), 4.6 ms strict against 7.2 for a SIMT tile (removed in
+// session 6; the 108 ms once seen for strict cuBLAS was its first call's kernel loading).
 // TF32: h and a copy of w2 are rounded to TF32 (round to nearest) before the product, so the
 // result does not depend on how cuBLAS converts fp32 operands; sums stay fp32.
 // Strict: the same with cuBLAS's fp32 products. cuBLAS's products are bitwise reproducible on one
@@ -32,15 +32,21 @@ __device__ __forceinline__ float round_tf32(float v) {
 #endif
 }
 
-// A thread per column j of the chunk (point n0 + j / K, neighbour j % K; grid-stride): its C
-// channel differences in registers, then every hidden row f (coalesced over j). A bad neighbour
-// index is recorded in *bad and read as the point itself (the op throws afterwards).
+// A thread per column j of the chunk (point n0 + j / K, neighbour j % K) and group of kRowsPerThread
+// hidden rows (grid-stride; consecutive threads take consecutive columns of one group, so the
+// writes coalesce): its C channel differences in registers, then its rows. Splitting the rows
+// gives a small, L2-resident chunk enough threads (16,384 columns: 131,072 threads, not 16,384).
+// A bad neighbour index is recorded in *bad and read as the point itself (the op throws afterwards).
+constexpr int kRowsPerThread = 32;
+
 __global__ void edge_hidden_k(const float* __restrict__ x, const int32_t* __restrict__ nbr,
                               const float* __restrict__ w1, const float* __restrict__ b1, float* __restrict__ h,
                               EdgeConvShape s, int64_t b, int64_t n0, int64_t cols, bool tf32, uint64_t* bad) {
-  const int64_t N = s.N, K = s.K;
+  const int64_t N = s.N, K = s.K, groups = (s.F + kRowsPerThread - 1) / kRowsPerThread;
   const float* xb = x + b * s.C * N;
-  for (int64_t j = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; j < cols; j += (int64_t)gridDim.x * blockDim.x) {
+  for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < cols * groups;
+       e += (int64_t)gridDim.x * blockDim.x) {
+    const int64_t j = e % cols, f0 = (e / cols) * kRowsPerThread;
     const int64_t n = n0 + j / K, pos = (b * N + n0) * K + j;
     int64_t m = nbr[pos];
     if (m < 0 || m >= N) {
@@ -50,7 +56,8 @@ __global__ void edge_hidden_k(const float* __restrict__ x, const int32_t* __rest
     float rel[kMaxC];
 #pragma unroll
     for (int c = 0; c < kMaxC; ++c) rel[c] = c < s.C ? xb[c * N + m] - xb[c * N + n] : 0.f;
-    for (int64_t f = 0; f < s.F; ++f) {
+    const int64_t f1 = f0 + kRowsPerThread < s.F ? f0 + kRowsPerThread : s.F;
+    for (int64_t f = f0; f < f1; ++f) {
       float z = 0.f;  // in channel order, as edge_tile::hidden and the CPU kernel
 #pragma unroll
       for (int c = 0; c < kMaxC; ++c)
@@ -115,7 +122,8 @@ void edge_conv_max_gemm_fwd(const float* x, const int32_t* nbr, const float* w1,
   for (int64_t b = 0; b < s.B; ++b)
     for (int64_t n0 = 0; n0 < s.N; n0 += P) {
       const int64_t points = std::min(P, s.N - n0), cols = points * s.K;
-      edge_hidden_k<<<grid_for(cols, 128), 128, 0, as_cuda(st)>>>(x, nbr, w1, b1, h, s, b, n0, cols, tf32, bad);
+      const int64_t threads = cols * ((s.F + kRowsPerThread - 1) / kRowsPerThread);
+      edge_hidden_k<<<grid_for(threads, 128), 128, 0, as_cuda(st)>>>(x, nbr, w1, b1, h, s, b, n0, cols, tf32, bad);
       WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max: hidden layer");
       g.S = cols;
       conv1x1_fwd(h, w, nullptr, z, g, st);

@@ -102,14 +102,16 @@ __global__ void __launch_bounds__(kThreads) scatter_affine_last_k(const T* __res
 // occupied cell and stores occupied cells only: both grids are touched in proportion to the
 // occupied cells, and their other cells stay unwritten.
 // Both depth-wise convolutions and the ReLU in one pass, out = dw(relu(dw(in, w1, b1)), w2, b2):
-// a thread takes V channels of a run of kRun cells along a row and slides a window along it,
+// a thread takes V channels of a run of cells along a row (pair_run) and slides a window along it,
 // holding in registers the 5 input rows x 3 columns and the 3 hidden rows x 3 columns around
 // the current column, so each step loads one new input column (5 cells) and computes one
 // hidden column (3 cells, the hidden layer never stored) and one output cell. Zero padding:
 // inputs outside the plane read 0; hidden cells outside it are 0 (the second convolution's
 // padding), not relu(b1). Taps are summed by rows as the CPU kernels sum them.
-constexpr int kRun = 16;
 constexpr int kPairThreads = 128;
+// Cells per thread along a row: 16 (each step loads 5 cells, the run's start 10 more), or 4 where
+// 16 would leave too few blocks to fill the GPU (the 250 x 12 planes: 250 blocks).
+int pair_run(int64_t B, int64_t H, int64_t W) { return B * H * ((W + 15) / 16) >= 2048 ? 16 : 4; }
 
 template <class T, int V>
 __global__ void __launch_bounds__(kPairThreads) dw3x3_pair_last_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
@@ -117,10 +119,10 @@ __global__ void __launch_bounds__(kPairThreads) dw3x3_pair_last_k(const T* __res
                                                                   const float* __restrict__ b1,
                                                                   const float* __restrict__ w2,
                                                                   const float* __restrict__ b2, T* __restrict__ out,
-                                                                  int H, int W, int C) {
-  const int runs = (W + kRun - 1) / kRun, run = blockIdx.x % runs, h = (blockIdx.x / runs) % H;
+                                                                  int H, int W, int C, int run_len) {
+  const int runs = (W + run_len - 1) / run_len, run = blockIdx.x % runs, h = (blockIdx.x / runs) % H;
   const int64_t b = blockIdx.x / (runs * H);
-  const int v0 = run * kRun, v1 = min(v0 + kRun, W);
+  const int v0 = run * run_len, v1 = min(v0 + run_len, W);
   const T* plane = in + b * H * W * C;
   T* oplane = out + b * H * W * C;
   const int32_t* occ = offsets + b * H * W;  // cell i holds points iff occ[i + 1] > occ[i]
@@ -230,11 +232,12 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
   WAFFLE_CUDA_LAUNCH_CHECK("scatter_affine_last");
   // The pair kernel's vectors: 2 channels (its window of 33 vectors must stay in registers).
   constexpr int PV = V == 1 ? 1 : 2;
-  const int64_t pair_blocks = s.B * s.H * ((s.W + kRun - 1) / kRun);
+  const int run_len = pair_run(s.B, s.H, s.W);
+  const int64_t pair_blocks = s.B * s.H * ((s.W + run_len - 1) / run_len);
   WAFFLE_CHECK(pair_blocks < (int64_t(1) << 31) && s.C < (int64_t(1) << 31) && s.W < (int64_t(1) << 30),
                "spatial_mix (CUDA, channels-last): a ", s.B, " x ", s.H, " x ", s.W, " x ", s.C, " grid exceeds the kernels' index range");
   dw3x3_pair_last_k<T, PV><<<static_cast<unsigned>(pair_blocks), kPairThreads, 0, st>>>(
-      grid, plan.offsets, w1, b1, w2, b2, filtered, static_cast<int>(s.H), static_cast<int>(s.W), static_cast<int>(s.C));
+      grid, plan.offsets, w1, b1, w2, b2, filtered, static_cast<int>(s.H), static_cast<int>(s.W), static_cast<int>(s.C), run_len);
   WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_last");
   const unsigned blocks = grid_for(total, kThreads, kMaxBlocks);
   if (total < (int64_t(1) << 31) && s.B * cells < (int64_t(1) << 31))
