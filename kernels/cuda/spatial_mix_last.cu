@@ -114,7 +114,7 @@ constexpr int kPairThreads = 128;
 int pair_run(int64_t B, int64_t H, int64_t W) { return B * H * ((W + 15) / 16) >= 2048 ? 16 : 4; }
 
 template <class T, int V>
-__global__ void __launch_bounds__(kPairThreads) dw3x3_pair_last_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
+__global__ void __launch_bounds__(kPairThreads, 4) dw3x3_pair_last_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
                                                                   const float* __restrict__ w1,
                                                                   const float* __restrict__ b1,
                                                                   const float* __restrict__ w2,
@@ -142,23 +142,37 @@ __global__ void __launch_bounds__(kPairThreads) dw3x3_pair_last_k(const T* __res
       for (int t = 0; t < 9; ++t) k1[t][i] = w1[(c + i) * 9 + t], k2[t][i] = w2[(c + i) * 9 + t];
     }
     float x[5][3][V];        // input rows h-2..h+2 at columns q-1, q, q+1 (q: the hidden column)
+    float next[5][V];         // column q+2, loaded a step ahead so its latency overlaps a step's math
     float hid[3][3][V] = {};  // hidden rows h-1..h+1 at columns q-2, q-1, q
-    auto load_column = [&](int col, int slot) {
+    auto load_column = [&](int col, float (&dst)[5][V]) {
 #pragma unroll
       for (int r = 0; r < 5; ++r) {
         const int hh = h - 2 + r;
         if (hh >= 0 && hh < H && col >= 0 && col < W && occupied(hh, col)) {
-          load<T, V>(plane + (int64_t(hh) * W + col) * C + c, x[r][slot]);
+          load<T, V>(plane + (int64_t(hh) * W + col) * C + c, dst[r]);
         } else {
 #pragma unroll
-          for (int i = 0; i < V; ++i) x[r][slot][i] = 0.f;
+          for (int i = 0; i < V; ++i) dst[r][i] = 0.f;
         }
       }
     };
-    load_column(v0 - 2, 0);
-    load_column(v0 - 1, 1);
+    load_column(v0 - 2, next);
+#pragma unroll
+    for (int r = 0; r < 5; ++r)
+#pragma unroll
+      for (int i = 0; i < V; ++i) x[r][0][i] = next[r][i];
+    load_column(v0 - 1, next);
+#pragma unroll
+    for (int r = 0; r < 5; ++r)
+#pragma unroll
+      for (int i = 0; i < V; ++i) x[r][1][i] = next[r][i];
+    load_column(v0, next);
     for (int q = v0 - 1; q <= v1; ++q) {
-      load_column(q + 1, 2);
+#pragma unroll
+      for (int r = 0; r < 5; ++r)
+#pragma unroll
+        for (int i = 0; i < V; ++i) x[r][2][i] = next[r][i];
+      if (q < v1) load_column(q + 2, next);  // the last step (q = v1) needs no column q + 2
 #pragma unroll
       for (int r = 0; r < 3; ++r) {
         const int hr = h - 1 + r;
