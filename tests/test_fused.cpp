@@ -34,20 +34,31 @@ TEST(FusedOps, ChannelMlpEqualsTheUnfusedOps) {
   EXPECT_LE(test::rel_l2(ops::channel_mlp(x, w1, b1, w2, b2), want), 1e-6);
 }
 
-TEST(FusedOps, SpatialMixEqualsTheUnfusedOps) {
-  NoGradGuard ng;
-  const int64_t B = 2, C = 12, N = 900, H = 17, W = 23;
+// A spatial mix's inputs: [B, C, N] tokens over an odd H x W grid, a batch of two.
+struct SpatialMixInputs {
+  static constexpr int64_t B = 2, C = 12, N = 900, H = 17, W = 23;
   Tensor x = randn_cpu({B, C, N}, 1), idx = random_index({B, N}, H * W, 2);
-  Generator g(3);
-  Tensor weight = rand_uniform({B, N}, 0.0, 1.0, g);
+  Tensor weight = [] {
+    Generator g(3);
+    return rand_uniform({B, N}, 0.0, 1.0, g);
+  }();
   Tensor scale = randn_cpu({C}, 4), shift = randn_cpu({C}, 5), w1 = randn_cpu({C, 1, 3, 3}, 6), b1 = randn_cpu({C}, 7),
          w2 = randn_cpu({C, 1, 3, 3}, 8), b2 = randn_cpu({C}, 9);
   ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
-  Tensor r = ops::conv1x1(x, scale.reshape({C, 1, 1}), shift, static_cast<int>(C));
-  Tensor grid = ops::scatter_add(r, idx, weight, H * W).reshape({B, C, H, W});
-  grid = ops::conv_dw3x3(ops::relu(ops::conv_dw3x3(grid, w1, b1)), w2, b2).reshape({B, C, H * W});
-  Tensor want = ops::add(x, ops::gather(grid, idx));
-  EXPECT_LE(test::rel_l2(ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W), want), 1e-6);
+  Tensor run(const Tensor& tokens, ops::TokenLayout l = ops::TokenLayout::ChannelsFirst) const {
+    return ops::spatial_mix(tokens, plan, weight, scale, shift, w1, b1, w2, b2, H, W, l);
+  }
+};
+
+TEST(FusedOps, SpatialMixEqualsTheUnfusedOps) {
+  NoGradGuard ng;
+  const SpatialMixInputs m;
+  const int64_t B = m.B, C = m.C, H = m.H, W = m.W;
+  Tensor r = ops::conv1x1(m.x, m.scale.reshape({C, 1, 1}), m.shift, static_cast<int>(C));
+  Tensor grid = ops::scatter_add(r, m.idx, m.weight, H * W).reshape({B, C, H, W});
+  grid = ops::conv_dw3x3(ops::relu(ops::conv_dw3x3(grid, m.w1, m.b1)), m.w2, m.b2).reshape({B, C, H * W});
+  Tensor want = ops::add(m.x, ops::gather(grid, m.idx));
+  EXPECT_LE(test::rel_l2(m.run(m.x), want), 1e-6);
 }
 
 // The channels-last forms give the channels-first results, transposed (f32, other orders).
@@ -62,18 +73,10 @@ TEST(FusedOps, ChannelsLastEqualsChannelsFirst) {
     EXPECT_LE(test::rel_l2(cl(ops::channel_mlp(cl(x), w1, b1, w2, b2, last)), ops::channel_mlp(x, w1, b1, w2, b2)),
               1e-6);
   }
-  const int64_t B = 2, C = 12, N = 900, H = 17, W = 23;
-  Tensor x = randn_cpu({B, C, N}, 1), idx = random_index({B, N}, H * W, 2);
-  Generator g(3);
-  Tensor weight = rand_uniform({B, N}, 0.0, 1.0, g);
-  Tensor scale = randn_cpu({C}, 4), shift = randn_cpu({C}, 5), w1 = randn_cpu({C, 1, 3, 3}, 6), b1 = randn_cpu({C}, 7),
-         w2 = randn_cpu({C, 1, 3, 3}, 8), b2 = randn_cpu({C}, 9);
-  ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
-  Tensor first = ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W);
-  Tensor second = cl(ops::spatial_mix(cl(x), plan, weight, scale, shift, w1, b1, w2, b2, H, W, last));
-  EXPECT_LE(test::rel_l2(second, first), 1e-6);
+  const SpatialMixInputs m;
+  EXPECT_LE(test::rel_l2(cl(m.run(cl(m.x), last)), m.run(m.x)), 1e-6);
   // The layout is checked against the shape: channels-first tokens read as channels-last fail.
-  EXPECT_THROW(ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W, last), Error);
+  EXPECT_THROW(m.run(m.x, last), Error);
 }
 
 TEST(FusedOps, BadInputsGetClearErrors) {

@@ -13,18 +13,12 @@
 #include <vector>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/cublas_check.cuh"
 #include "kernels/device.h"
 #include "kernels/fused_last.h"
 
 namespace waffle::kernels::cuda {
 namespace {
-
-#define WAFFLE_CUBLASLT_CHECK(call)                                                    \
-  do {                                                                                 \
-    cublasStatus_t st_ = (call);                                                       \
-    if (st_ != CUBLAS_STATUS_SUCCESS)                                                  \
-      throw ::waffle::Error(::waffle::str(#call, " failed: ", cublasGetStatusString(st_))); \
-  } while (0)
 
 constexpr size_t kWorkspaceBytes = size_t(32) << 20;  // cuBLASLt's recommendation for Hopper
 constexpr int kCandidates = 8;                        // heuristic results timed (see Product::fastest)
@@ -36,7 +30,7 @@ struct Operands {
 
 struct LtHandle {
   cublasLtHandle_t h = nullptr;
-  LtHandle() { WAFFLE_CUBLASLT_CHECK(cublasLtCreate(&h)); }
+  LtHandle() { WAFFLE_CUBLAS_CHECK(cublasLtCreate(&h)); }
   ~LtHandle() { if (h) cublasLtDestroy(h); }
 };
 
@@ -69,26 +63,26 @@ struct Product {
            std::equal(align, align + 4, o.align);
   }
   void create(cublasLtHandle_t lt, const Operands& o, cudaStream_t s) {
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescCreate(
+    WAFFLE_CUBLAS_CHECK(cublasLtMatmulDescCreate(
         &desc, tf32 && type == CUDA_R_32F ? CUBLAS_COMPUTE_32F_FAST_TF32 : CUBLAS_COMPUTE_32F, CUDA_R_32F));
     const cublasOperation_t opT = CUBLAS_OP_T, opN = CUBLAS_OP_N;
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_TRANSA, &opT, sizeof(opT)));
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_TRANSB, &opN, sizeof(opN)));
-    WAFFLE_CUBLASLT_CHECK(
+    WAFFLE_CUBLAS_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_TRANSA, &opT, sizeof(opT)));
+    WAFFLE_CUBLAS_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_TRANSB, &opN, sizeof(opN)));
+    WAFFLE_CUBLAS_CHECK(
         cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_EPILOGUE, &epilogue, sizeof(epilogue)));
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&a, type, k, m, k));
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&b, type, k, n, k));
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatrixLayoutCreate(&d, type, m, n, m));
+    WAFFLE_CUBLAS_CHECK(cublasLtMatrixLayoutCreate(&a, type, k, m, k));
+    WAFFLE_CUBLAS_CHECK(cublasLtMatrixLayoutCreate(&b, type, k, n, k));
+    WAFFLE_CUBLAS_CHECK(cublasLtMatrixLayoutCreate(&d, type, m, n, m));
     cublasLtMatmulPreference_t pref = nullptr;
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatmulPreferenceCreate(&pref));
+    WAFFLE_CUBLAS_CHECK(cublasLtMatmulPreferenceCreate(&pref));
     const uint64_t ws = kWorkspaceBytes;
-    WAFFLE_CUBLASLT_CHECK(
+    WAFFLE_CUBLAS_CHECK(
         cublasLtMatmulPreferenceSetAttribute(pref, CUBLASLT_MATMUL_PREF_MAX_WORKSPACE_BYTES, &ws, sizeof(ws)));
     const cublasLtMatmulPreferenceAttributes_t which[4] = {
         CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_A_BYTES, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_B_BYTES,
         CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_C_BYTES, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_D_BYTES};
     for (int i = 0; i < 4; ++i)
-      WAFFLE_CUBLASLT_CHECK(cublasLtMatmulPreferenceSetAttribute(pref, which[i], &align[i], sizeof(align[i])));
+      WAFFLE_CUBLAS_CHECK(cublasLtMatmulPreferenceSetAttribute(pref, which[i], &align[i], sizeof(align[i])));
     cublasLtMatmulHeuristicResult_t results[kCandidates] = {};
     int found = 0;
     const cublasStatus_t st = cublasLtMatmulAlgoGetHeuristic(lt, desc, a, b, d, d, pref, kCandidates, results, &found);
@@ -102,10 +96,10 @@ struct Product {
     if (fast_mode && found > 1) algo = fastest(lt, results, found, o, s);
   }
   void launch(cublasLtHandle_t lt, const cublasLtMatmulAlgo_t& al, const Operands& o, cudaStream_t s) const {
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, &o.bias,
+    WAFFLE_CUBLAS_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, &o.bias,
                                                          sizeof(o.bias)));
     const float alpha = 1.f, beta = o.C ? 1.f : 0.f;
-    WAFFLE_CUBLASLT_CHECK(cublasLtMatmul(lt, desc, &alpha, o.A, a, o.B, b, &beta, o.C ? o.C : o.D, d, o.D, d, &al,
+    WAFFLE_CUBLAS_CHECK(cublasLtMatmul(lt, desc, &alpha, o.A, a, o.B, b, &beta, o.C ? o.C : o.D, d, o.D, d, &al,
                                          o.workspace, kWorkspaceBytes, s));
   }
   // In the fast modes (TF32, fp16) the heuristic's candidates are timed once on the call's own

@@ -4,18 +4,12 @@
 #include <cublas_v2.h>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/cublas_check.cuh"
 #include "kernels/cuda/reduce_util.cuh"
 #include "kernels/gemm.h"
 
 namespace waffle::kernels::cuda {
 namespace {
-
-#define WAFFLE_CUBLAS_CHECK(call)                                                      \
-  do {                                                                                 \
-    cublasStatus_t st_ = (call);                                                       \
-    if (st_ != CUBLAS_STATUS_SUCCESS)                                                  \
-      throw ::waffle::Error(::waffle::str(#call, " failed: ", cublasGetStatusString(st_))); \
-  } while (0)
 
 struct Handle {
   cublasHandle_t h = nullptr;
