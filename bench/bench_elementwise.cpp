@@ -67,5 +67,22 @@ void BM_drop_path_fwd_cuda(benchmark::State& s) { run_drop_path(s, Device::CUDA)
 BENCHMARK(BM_drop_path_fwd_cpu)->UseRealTime()->Unit(benchmark::kMicrosecond);
 BENCHMARK(BM_drop_path_fwd_cuda)->UseManualTime()->Unit(benchmark::kMicrosecond);
 
+// LayerScale's backward at the training shape (batch 4 of 20,000 points): dx = w dy and the
+// per-channel reduction dw = sum x dy; reads x and dy, writes dx.
+void BM_channel_scale_bwd_cuda(benchmark::State& state) {
+  if (skip_without_cuda(state)) return;
+  const Device dev = Device::CUDA;
+  Tensor x = random_tensor({4, kF, 20000}, dev, 1).set_requires_grad();
+  Tensor w = random_tensor({kF, 1, 1}, dev, 2).set_requires_grad(), g = random_tensor({4, kF, 20000}, dev, 3);
+  for (auto _ : state) {
+    Tensor y = ops::channel_scale(x, w);
+    cuda_time(state, [&] { y.backward(g); });
+    x.zero_grad();
+    w.zero_grad();
+  }
+  report(state, 3.0 * 4 * kF * 20000 * 4);
+}
+BENCHMARK(BM_channel_scale_bwd_cuda)->UseManualTime()->Unit(benchmark::kMicrosecond);
+
 }  // namespace
 }  // namespace waffle::bench

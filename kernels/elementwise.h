@@ -3,7 +3,8 @@
 // Layout for channel_scale: x [B, C, S] (S = product of the trailing dims);
 // for sample_scale: x [B, S].
 // cpu: templated on float/double, OpenMP over elements. cuda: float, grid-stride loops;
-// reductions (channel_scale_bwd_weight) use a fixed tree per channel (deterministic).
+// reductions (channel_scale_bwd_weight) sum fixed chunks per channel in double, then each
+// channel's partials in order (deterministic).
 #pragma once
 #include <cstdint>
 

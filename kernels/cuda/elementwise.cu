@@ -1,6 +1,9 @@
 // CUDA pointwise kernels (see kernels/elementwise.h).
+#include <algorithm>
+
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/reduce_util.cuh"
+#include "kernels/device.h"
 #include "kernels/elementwise.h"
 
 namespace waffle::kernels::cuda {
@@ -37,16 +40,27 @@ __global__ void channel_scale_k(const float* x, const float* w, float* y, Channe
   const int64_t n = sh.B * sh.C * sh.S;
   GRID_STRIDE(i, n) y[i] = w[(i / sh.S) % sh.C] * x[i];
 }
-// One block per channel; a fixed reduction order, so the result is bitwise reproducible.
-__global__ void channel_scale_bwd_weight_k(const float* x, const float* dy, float* dw, ChannelShape sh) {
-  const int64_t c = blockIdx.x;
-  float acc = 0.f;
-  for (int64_t b = 0; b < sh.B; ++b) {
-    const int64_t base = (b * sh.C + c) * sh.S;
-    for (int64_t s = threadIdx.x; s < sh.S; s += blockDim.x) acc += x[base + s] * dy[base + s];
-  }
+// dw[c] = sum over (b, s) of x dy, in two passes with a fixed order (bitwise reproducible):
+// a block per (channel, batch, chunk of kScaleChunk positions) writes its double partial, then a
+// thread per channel adds its partials in order. (One block per channel, as before session 6,
+// left 256 blocks for 80,000 products each: 0.41 ms of the training step's backward per layer.)
+constexpr int64_t kScaleChunk = 4096;
+__global__ void channel_scale_partial_k(const float* __restrict__ x, const float* __restrict__ dy,
+                                        double* __restrict__ partial, ChannelShape sh, int64_t chunks) {
+  const int64_t c = blockIdx.y, part = blockIdx.x, b = part / chunks, s0 = (part % chunks) * kScaleChunk;
+  const int64_t base = (b * sh.C + c) * sh.S, s1 = min(s0 + kScaleChunk, sh.S);
+  double acc = 0;
+  for (int64_t s = s0 + threadIdx.x; s < s1; s += blockDim.x) acc += double(x[base + s]) * double(dy[base + s]);
   acc = block_sum(acc);
-  if (threadIdx.x == 0) dw[c] = acc;
+  if (threadIdx.x == 0) partial[c * gridDim.x + part] = acc;
+}
+__global__ void channel_scale_finalize_k(const double* __restrict__ partial, int64_t parts, int64_t C,
+                                         float* __restrict__ dw) {
+  GRID_STRIDE(c, C) {
+    double acc = 0;
+    for (int64_t p = 0; p < parts; ++p) acc += partial[c * parts + p];
+    dw[c] = static_cast<float>(acc);
+  }
 }
 __global__ void sample_scale_k(const float* x, const float* s, float* y, int64_t B, int64_t S) {
   GRID_STRIDE(i, B * S) y[i] = s[i / S] * x[i];
@@ -80,8 +94,20 @@ void channel_scale_fwd(const float* x, const float* w, float* y, ChannelShape sh
 }
 void channel_scale_bwd_weight(const float* x, const float* dy, float* dw, ChannelShape sh, Stream st) {
   if (sh.C == 0) return;
-  channel_scale_bwd_weight_k<<<static_cast<unsigned>(sh.C), kThreads, 0, as_cuda(st)>>>(x, dy, dw, sh);
-  WAFFLE_CUDA_LAUNCH_CHECK("channel_scale_bwd_weight");
+  const int64_t chunks = std::max<int64_t>(1, (sh.S + kScaleChunk - 1) / kScaleChunk), parts = sh.B * chunks;
+  if (parts == 0) {  // no positions: the sums are empty
+    WAFFLE_CUDA_CHECK(cudaMemsetAsync(dw, 0, sizeof(float) * sh.C, as_cuda(st)));
+    return;
+  }
+  WAFFLE_CHECK(parts < (int64_t(1) << 31) && sh.C <= 65535, "channel_scale backward: B = ", sh.B, ", C = ", sh.C,
+               ", S = ", sh.S, " exceed the CUDA grid");
+  double* partial = static_cast<double*>(malloc_async(sizeof(double) * sh.C * parts, st));
+  channel_scale_partial_k<<<dim3(static_cast<unsigned>(parts), static_cast<unsigned>(sh.C)), kThreads, 0,
+                            as_cuda(st)>>>(x, dy, partial, sh, chunks);
+  WAFFLE_CUDA_LAUNCH_CHECK("channel_scale_bwd_weight (partials)");
+  channel_scale_finalize_k<<<grid_for(sh.C, kThreads), kThreads, 0, as_cuda(st)>>>(partial, parts, sh.C, dw);
+  WAFFLE_CUDA_LAUNCH_CHECK("channel_scale_bwd_weight (finalize)");
+  free_async(partial, st);
 }
 void sample_scale_fwd(const float* x, const float* s, float* y, int64_t B, int64_t S, Stream st) {
   LAUNCH(sample_scale_k, B * S, x, s, y, B, S);
