@@ -12,9 +12,11 @@
 //   Eigen products on 256-point tiles; per-cell sums in double, as the channels-first kernel.
 // cuda: channel_mlp_last is two cuBLASLt products (kernels/cuda/channel_mlp_last.cu), the bias
 //   and ReLU in the first's epilogue, the bias and the residual (beta = 1 onto x) in the
-//   second's; strict fp32 or TF32 (MlpShape::tf32). spatial_mix_last is four bandwidth-bound
-//   passes (kernels/cuda/spatial_mix_last.cu): the scatter with the affine, each convolution,
-//   the gather with the residual add; consecutive threads take consecutive channels.
+//   second's; strict fp32 or TF32 (MlpShape::tf32), the fast modes' algorithm timed once.
+//   spatial_mix_last is three passes (kernels/cuda/spatial_mix_last.cu): the scatter with the
+//   affine, both convolutions in one sliding-window pass, the gather with the residual add;
+//   consecutive threads take consecutive channels, and only occupied cells (and the cells around
+//   them that the convolutions need) are read or written.
 #pragma once
 #include <cstdint>
 
