@@ -168,7 +168,15 @@ TEST(CApi, BadCreateArgumentsGiveAStatusAndNameTheArgument) {
                                 static_cast<waffle_precision>(-1), &m),
             WAFFLE_ERROR_ARGUMENT);
   EXPECT_NE(std::string(waffle_last_error()).find("precision"), std::string::npos) << waffle_last_error();
+  EXPECT_EQ(waffle_model_create(kWeights.c_str(), nullptr, WAFFLE_DEVICE_CPU, static_cast<waffle_precision>(3), &m),
+            WAFFLE_ERROR_ARGUMENT);
   EXPECT_EQ(m, nullptr);
+  // Every listed precision is accepted (the CPU computes all of them in fp32).
+  for (waffle_precision p : {WAFFLE_PRECISION_TF32, WAFFLE_PRECISION_FP16}) {
+    EXPECT_EQ(waffle_model_create(kWeights.c_str(), nullptr, WAFFLE_DEVICE_CPU, p, &m), WAFFLE_OK) << waffle_last_error();
+    waffle_model_free(m);
+    m = nullptr;
+  }
   if (kernels::cuda::device_count() == 0) {  // no GPU (or no CUDA in this build): a clear refusal
     EXPECT_EQ(waffle_model_create(kWeights.c_str(), nullptr, WAFFLE_DEVICE_CUDA, WAFFLE_PRECISION_STRICT, &m),
               WAFFLE_ERROR_FAILED);
