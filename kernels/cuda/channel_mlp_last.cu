@@ -5,9 +5,12 @@
 // and both biases run along D's rows, which is where the BIAS epilogues add them. The hidden
 // layer goes through memory once each way (2 x 60 MB at the model's shape): cheaper than the
 // fused tile kernel of kernels/cuda/channel_mlp.cu, which re-streams the weights per 64 points.
-// A product's descriptors and its algorithm (the fastest of the heuristic's candidates, timed
-// once) are made once per shape, precision and operand alignment (per thread, like the cuBLAS
-// handle) and reused: the query and the timing cost far more than a launch.
+// A product's descriptor and its algorithm (in the fast modes the fastest of the heuristic's
+// candidates, timed once) are made once per shape bucket, precision and operand alignment (per
+// thread, like the cuBLAS handle) and reused: the query and the timing cost far more than a
+// launch. (Session 6 first keyed them by the exact point count and 256-byte alignment: every
+// scan then made and timed new products, and the model's channel mixes ran 4-7x slower than
+// their benchmark.)
 #include <cublasLt.h>
 
 #include <vector>
@@ -36,8 +39,7 @@ struct LtHandle {
 
 // What a product may assume of an operand's address: 16 bytes (what the tensor-core kernels
 // need) or the largest smaller power of two dividing it. Capped at 16, not cuBLASLt's 256: the
-// pool's buffers come at varying alignments above 16, and each new value would make (and time)
-// another product mid-run (seen in session 6: the model's channel mixes 4x slower than alone).
+// pool's buffers come at varying alignments above 16, and each would make another product.
 uint32_t alignment(const void* p) {
   const auto a = reinterpret_cast<uintptr_t>(p);
   uint32_t al = 16;
@@ -45,24 +47,46 @@ uint32_t alignment(const void* p) {
   return al;
 }
 
+// The long dimension's bucket: the power of two at or above n (at least 1,024). Every scan has
+// its own point count, so products are made per bucket (for its upper end: the same algorithm
+// whatever scan came first) and run at each call's own n.
+int64_t bucket(int64_t n) {
+  int64_t b = 1024;
+  while (b < n) b *= 2;
+  return b;
+}
+
+struct Layout {  // a column-major rows x cols matrix layout, destroyed with its scope
+  cublasLtMatrixLayout_t l = nullptr;
+  Layout(cudaDataType_t type, int64_t rows, int64_t cols) {
+    WAFFLE_CUBLAS_CHECK(cublasLtMatrixLayoutCreate(&l, type, rows, cols, rows));
+  }
+  ~Layout() { if (l) cublasLtMatrixLayoutDestroy(l); }
+  Layout(const Layout&) = delete;
+  Layout& operator=(const Layout&) = delete;
+};
+
 // One product D [m, n] = op(A) . B (+ C) with a bias epilogue, column-major, every operand
 // and the bias of one type (fp32, or fp16 with fp32 accumulation): A [k, m] (op T), B [k, n],
-// C = D's layout.
+// C = D's layout. Made once per (m, k, bucket of n, precision, epilogue, alignments).
 struct Product {
-  int64_t m = 0, n = 0, k = 0;
+  int64_t m = 0, nb = 0, k = 0;
   bool tf32 = false;
   cudaDataType_t type = CUDA_R_32F;
   cublasLtEpilogue_t epilogue = CUBLASLT_EPILOGUE_DEFAULT;
   uint32_t align[4] = {};  // A, B, C, D
   cublasLtMatmulDesc_t desc = nullptr;
-  cublasLtMatrixLayout_t a = nullptr, b = nullptr, d = nullptr;
   cublasLtMatmulAlgo_t algo{};
+  int64_t checked_n = -1;  // the last n algo was checked for
+  bool algo_fits = false;  // ... and whether it supports that n
 
   bool same(const Product& o) const {
-    return m == o.m && n == o.n && k == o.k && tf32 == o.tf32 && type == o.type && epilogue == o.epilogue &&
+    return m == o.m && nb == o.nb && k == o.k && tf32 == o.tf32 && type == o.type && epilogue == o.epilogue &&
            std::equal(align, align + 4, o.align);
   }
-  void create(cublasLtHandle_t lt, const Operands& o, cudaStream_t s) {
+  bool fast_mode() const { return tf32 || type != CUDA_R_32F; }
+
+  void create(cublasLtHandle_t lt, const Operands& o, int64_t n, cudaStream_t s) {
     WAFFLE_CUBLAS_CHECK(cublasLtMatmulDescCreate(
         &desc, tf32 && type == CUDA_R_32F ? CUBLAS_COMPUTE_32F_FAST_TF32 : CUBLAS_COMPUTE_32F, CUDA_R_32F));
     const cublasOperation_t opT = CUBLAS_OP_T, opN = CUBLAS_OP_N;
@@ -70,9 +94,18 @@ struct Product {
     WAFFLE_CUBLAS_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_TRANSB, &opN, sizeof(opN)));
     WAFFLE_CUBLAS_CHECK(
         cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_EPILOGUE, &epilogue, sizeof(epilogue)));
-    WAFFLE_CUBLAS_CHECK(cublasLtMatrixLayoutCreate(&a, type, k, m, k));
-    WAFFLE_CUBLAS_CHECK(cublasLtMatrixLayoutCreate(&b, type, k, n, k));
-    WAFFLE_CUBLAS_CHECK(cublasLtMatrixLayoutCreate(&d, type, m, n, m));
+    cublasLtMatmulHeuristicResult_t results[kCandidates] = {};
+    const int found = heuristics(lt, nb, results, kCandidates);
+    algo = results[0].algo;
+    // In the fast modes (TF32, fp16) the candidates are timed once on this call's own operands
+    // (each run writes the same D; C is only read) and the fastest is kept: the heuristic's first
+    // choice need not be the fastest at these long, thin shapes. Strict fp32 keeps the first
+    // choice for the bucket's upper end, so that its results are the same in every process.
+    if (fast_mode() && found > 1) algo = fastest(lt, results, found, o, n, s);
+  }
+  // The heuristic's candidates for n columns (at least one, else an error naming the product).
+  int heuristics(cublasLtHandle_t lt, int64_t n, cublasLtMatmulHeuristicResult_t* results, int want) const {
+    Layout a(type, k, m), b(type, k, n), d(type, m, n);
     cublasLtMatmulPreference_t pref = nullptr;
     WAFFLE_CUBLAS_CHECK(cublasLtMatmulPreferenceCreate(&pref));
     const uint64_t ws = kWorkspaceBytes;
@@ -83,70 +116,88 @@ struct Product {
         CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_C_BYTES, CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_D_BYTES};
     for (int i = 0; i < 4; ++i)
       WAFFLE_CUBLAS_CHECK(cublasLtMatmulPreferenceSetAttribute(pref, which[i], &align[i], sizeof(align[i])));
-    cublasLtMatmulHeuristicResult_t results[kCandidates] = {};
     int found = 0;
-    const cublasStatus_t st = cublasLtMatmulAlgoGetHeuristic(lt, desc, a, b, d, d, pref, kCandidates, results, &found);
+    const cublasStatus_t st = cublasLtMatmulAlgoGetHeuristic(lt, desc, a.l, b.l, d.l, d.l, pref, want, results, &found);
     cublasLtMatmulPreferenceDestroy(pref);
     if (st != CUBLAS_STATUS_SUCCESS || found == 0)
       throw Error(str("channel_mlp (CUDA, channels-last): cuBLASLt has no algorithm for the ", m, " x ", n, " x ", k,
                       type == CUDA_R_16F ? " fp16" : tf32 ? " TF32" : " fp32", " product (",
                       cublasGetStatusString(st), ")"));
-    algo = results[0].algo;
-    const bool fast_mode = tf32 || type != CUDA_R_32F;
-    if (fast_mode && found > 1) algo = fastest(lt, results, found, o, s);
+    return found;
   }
-  void launch(cublasLtHandle_t lt, const cublasLtMatmulAlgo_t& al, const Operands& o, cudaStream_t s) const {
+  void launch(cublasLtHandle_t lt, const cublasLtMatmulAlgo_t& al, const Operands& o, int64_t n,
+              cudaStream_t s) const {
+    Layout a(type, k, m), b(type, k, n), d(type, m, n);
     WAFFLE_CUBLAS_CHECK(cublasLtMatmulDescSetAttribute(desc, CUBLASLT_MATMUL_DESC_BIAS_POINTER, &o.bias,
-                                                         sizeof(o.bias)));
+                                                       sizeof(o.bias)));
     const float alpha = 1.f, beta = o.C ? 1.f : 0.f;
-    WAFFLE_CUBLAS_CHECK(cublasLtMatmul(lt, desc, &alpha, o.A, a, o.B, b, &beta, o.C ? o.C : o.D, d, o.D, d, &al,
-                                         o.workspace, kWorkspaceBytes, s));
+    WAFFLE_CUBLAS_CHECK(cublasLtMatmul(lt, desc, &alpha, o.A, a.l, o.B, b.l, &beta, o.C ? o.C : o.D, d.l, o.D, d.l,
+                                       &al, o.workspace, kWorkspaceBytes, s));
   }
-  // In the fast modes (TF32, fp16) the heuristic's candidates are timed once on the call's own
-  // operands (each run writes the same D; C is only read) and the fastest is kept: its first
-  // choice need not be the fastest at these long, thin shapes. Strict fp32 keeps the first
-  // choice, so that its results are the same in every process (timing noise could pick another
-  // algorithm, another summation order).
-  cublasLtMatmulAlgo_t fastest(cublasLtHandle_t lt, const cublasLtMatmulHeuristicResult_t* r, int n,
-                               const Operands& o, cudaStream_t s) const {
+  // Runs at n columns: the bucket's algorithm where it supports n (checked once per new n),
+  // else the heuristic's first choice for n itself.
+  void run(cublasLtHandle_t lt, const Operands& o, int64_t n, cudaStream_t s) {
+    if (n != checked_n) {
+      Layout a(type, k, m), b(type, k, n), d(type, m, n);
+      cublasLtMatmulHeuristicResult_t check{};
+      algo_fits = cublasLtMatmulAlgoCheck(lt, desc, a.l, b.l, d.l, d.l, &algo, &check) == CUBLAS_STATUS_SUCCESS &&
+                  check.workspaceSize <= kWorkspaceBytes;
+      checked_n = n;
+    }
+    if (algo_fits) {
+      launch(lt, algo, o, n, s);
+    } else {
+      cublasLtMatmulHeuristicResult_t own{};
+      heuristics(lt, n, &own, 1);
+      launch(lt, own.algo, o, n, s);
+    }
+  }
+  cublasLtMatmulAlgo_t fastest(cublasLtHandle_t lt, const cublasLtMatmulHeuristicResult_t* r, int count,
+                               const Operands& o, int64_t n, cudaStream_t s) const {
     cudaEvent_t start, stop;
     WAFFLE_CUDA_CHECK(cudaEventCreate(&start));
     WAFFLE_CUDA_CHECK(cudaEventCreate(&stop));
-    int best = 0;
+    int best = -1;
     float best_ms = 0;
-    for (int i = 0; i < n; ++i) {
-      launch(lt, r[i].algo, o, s);  // warm-up (loads the kernel)
+    for (int i = 0; i < count; ++i) {
+      Layout a(type, k, m), b(type, k, n), d(type, m, n);
+      cublasLtMatmulHeuristicResult_t check{};
+      if (cublasLtMatmulAlgoCheck(lt, desc, a.l, b.l, d.l, d.l, &r[i].algo, &check) != CUBLAS_STATUS_SUCCESS ||
+          check.workspaceSize > kWorkspaceBytes)
+        continue;  // chosen for the bucket's upper end, not usable at this n
+      launch(lt, r[i].algo, o, n, s);  // warm-up (loads the kernel)
       WAFFLE_CUDA_CHECK(cudaEventRecord(start, s));
-      for (int rep = 0; rep < 3; ++rep) launch(lt, r[i].algo, o, s);
+      for (int rep = 0; rep < 3; ++rep) launch(lt, r[i].algo, o, n, s);
       WAFFLE_CUDA_CHECK(cudaEventRecord(stop, s));
       WAFFLE_CUDA_CHECK(cudaEventSynchronize(stop));
       float ms = 0;
       WAFFLE_CUDA_CHECK(cudaEventElapsedTime(&ms, start, stop));
-      if (i == 0 || ms < best_ms) best = i, best_ms = ms;
+      if (best < 0 || ms < best_ms) best = i, best_ms = ms;
     }
     cudaEventDestroy(start);
     cudaEventDestroy(stop);
-    return r[best].algo;
+    return r[best < 0 ? 0 : best].algo;
   }
 };
 
-// The thread's products, made on first use and kept (a handful: one per shape and precision).
-Product& product(cublasLtHandle_t lt, Product want, const Operands& o, cudaStream_t s) {
+// The thread's products, made on first use and kept: one per shape bucket, precision and
+// alignment, so a handful however many scans go through.
+Product& product(cublasLtHandle_t lt, Product want, const Operands& o, int64_t n, cudaStream_t s) {
   thread_local std::vector<Product> made;
   for (Product& p : made)
     if (p.same(want)) return p;
-  want.create(lt, o, s);
+  want.create(lt, o, n, s);
   made.push_back(want);
   return made.back();
 }
 
-void run(cublasLtHandle_t lt, Product want, const Operands& o, Stream st) {
+void run(cublasLtHandle_t lt, Product want, const Operands& o, int64_t n, Stream st) {
   want.align[0] = alignment(o.A);
   want.align[1] = alignment(o.B);
   want.align[2] = alignment(o.C ? o.C : o.D);
   want.align[3] = alignment(o.D);
-  const Product& p = product(lt, want, o, as_cuda(st));
-  p.launch(lt, p.algo, o, as_cuda(st));
+  want.nb = bucket(n);
+  product(lt, want, o, n, as_cuda(st)).run(lt, o, n, as_cuda(st));
 }
 
 // Both products: hidden = relu(w1 x + b1), y = w2 hidden + b2 + x, in `type`.
@@ -158,12 +209,12 @@ void channel_mlp_last(const void* x, const void* w1, const void* b1, const void*
   thread_local LtHandle lt;
   void* workspace = malloc_async(kWorkspaceBytes, st);
   Product p1;
-  p1.m = s.H, p1.n = M, p1.k = s.F, p1.tf32 = s.tf32, p1.type = type, p1.epilogue = CUBLASLT_EPILOGUE_RELU_BIAS;
+  p1.m = s.H, p1.k = s.F, p1.tf32 = s.tf32, p1.type = type, p1.epilogue = CUBLASLT_EPILOGUE_RELU_BIAS;
   Product p2 = p1;
   p2.m = s.F, p2.k = s.H, p2.epilogue = CUBLASLT_EPILOGUE_BIAS;
   try {
-    run(lt.h, p1, Operands{w1, x, nullptr, b1, hidden, workspace}, st);
-    run(lt.h, p2, Operands{w2, hidden, x, b2, y, workspace}, st);
+    run(lt.h, p1, Operands{w1, x, nullptr, b1, hidden, workspace}, M, st);
+    run(lt.h, p2, Operands{w2, hidden, x, b2, y, workspace}, M, st);
   } catch (...) {
     free_async(workspace, st);
     throw;
