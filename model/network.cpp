@@ -338,7 +338,7 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
   auto [tokens, local] = embed_->forward(in.feats, p, recompute_);
   if (times) times->embedding = block_ms(t, dev);
   const ops::TokenLayout layout = trunk_last(dev) ? ops::TokenLayout::ChannelsLast : ops::TokenLayout::ChannelsFirst;
-  const bool f16 = layout == ops::TokenLayout::ChannelsLast && trunk_f16_;
+  const bool f16 = layout == ops::TokenLayout::ChannelsLast && trunk_f16_ && dev == Device::CUDA;
   if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2).contiguous();
   if (f16) tokens = tokens.to(DType::F16);
   for (size_t d = 0; d < spatial_.size(); ++d) {
@@ -361,7 +361,8 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
 }
 
 bool Segmenter::trunk_last(Device d) const {
-  if (d != Device::CUDA || cuda_trunk_ != ops::TokenLayout::ChannelsLast) return false;
+  const bool want = trunk_layout_ == TrunkLayout::ChannelsLast || (trunk_layout_ == TrunkLayout::Auto && d == Device::CUDA);
+  if (!want) return false;
   for (const auto* s : spatial_)
     if (!s->fused()) return false;
   for (const auto* c : channel_)

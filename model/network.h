@@ -114,12 +114,14 @@ class Segmenter : public Module {
   // gradients and updates, a fraction of the memory, about one more forward of time.
   void set_recompute(bool on) { recompute_ = on; }
   bool recompute() const { return recompute_; }
-  // The layout of the mixes' tokens on CUDA when every block is fused (folded BatchNorm models
-  // in eval): channels-last by default (kernels/fused_last.h: coalesced scatters and gathers,
-  // the biases in cuBLASLt's epilogues), channels-first to compare. The CPU keeps channels-first.
-  void set_cuda_trunk_layout(ops::TokenLayout l) { cuda_trunk_ = l; }
-  // fp16 storage for that channels-last trunk (Precision::FP16): the tokens, grids and hidden
-  // layers in f16, the arithmetic in fp32. No effect where the trunk runs channels-first.
+  // The layout of the mixes' tokens when every block is fused (folded BatchNorm models in eval).
+  // Auto: channels-last on CUDA (kernels/fused_last.h: coalesced scatters and gathers, the
+  // biases in cuBLASLt's epilogues), channels-first on the CPU (whose kernels are tuned for it).
+  // The others force a layout on either device (tests compare them).
+  enum class TrunkLayout { Auto, ChannelsFirst, ChannelsLast };
+  void set_trunk_layout(TrunkLayout l) { trunk_layout_ = l; }
+  // fp16 storage for the channels-last trunk on CUDA (Precision::FP16): the tokens, grids and
+  // hidden layers in f16, the arithmetic in fp32. No effect elsewhere.
   void set_cuda_trunk_f16(bool on) { trunk_f16_ = on; }
   const ModelConfig& config() const { return cfg_; }
   Generator& rng() { return rng_; }
@@ -132,8 +134,8 @@ class Segmenter : public Module {
   std::vector<ChannelMix*> channel_;
   Conv1x1* classif_;
   bool folded_ = false, recompute_ = false, trunk_f16_ = false;
-  ops::TokenLayout cuda_trunk_ = ops::TokenLayout::ChannelsLast;
-  // Whether this forward runs the mixes channels-last (see set_cuda_trunk_layout).
+  TrunkLayout trunk_layout_ = TrunkLayout::Auto;
+  // Whether this forward runs the mixes channels-last (see set_trunk_layout).
   bool trunk_last(Device d) const;
   // block(x, rng), through checkpoint() when recomputing in training (random draws replayed).
   Tensor run_block(const char* name, std::function<Tensor(const Tensor&, Generator&)> block, const Tensor& x);

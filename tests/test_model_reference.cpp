@@ -8,6 +8,7 @@
 #include <cstdlib>
 
 #include "engine/autograd.h"
+#include "engine/op_profile.h"
 #include "io/safetensors.h"
 #include "kernels/device.h"
 #include "model/network.h"
@@ -44,14 +45,14 @@ NetworkInput to_device(const NetworkInput& in, Device d) {
   return {in.feats.to(d), in.cells.to(d), in.occupied.to(d), in.neighbors.to(d)};
 }
 
-Tensor run(const Fixture& f, Device d, bool fold, ops::TokenLayout trunk = ops::TokenLayout::ChannelsLast) {
+Tensor run(const Fixture& f, Device d, bool fold, Segmenter::TrunkLayout trunk = Segmenter::TrunkLayout::Auto) {
   NoGradGuard ng;
   Segmenter net(f.cfg);
   net.load_state_dict(f.weights, "fixture");
   net.train(false);
   if (fold) net.fold();
   net.to(d);
-  net.set_cuda_trunk_layout(trunk);
+  net.set_trunk_layout(trunk);
   return net.forward(to_device(f.in, d)).to(Device::CPU);
 }
 
@@ -81,21 +82,44 @@ TEST_P(ModelReference, CudaLogitsMatchPyTorch) {
   EXPECT_LE(test::rel_l2(run(f, Device::CUDA, true), f.logits_folded), 1e-5) << io_case;
 }
 
-// The folded CUDA trunk channels-last (the default, kernels/fused_last.h) and channels-first:
-// the same network, its sums in other orders (fp32: 1e-5 relative). The LayerNorm fixture has
-// no fused blocks, so it runs channels-first both times and must agree bit for bit.
+// The folded trunk channels-last (CUDA's default, kernels/fused_last.h) and channels-first: the
+// same network, its sums in other orders (fp32: 1e-5 relative). The LayerNorm fixture has no
+// fused blocks, so it runs channels-first both times and must agree bit for bit.
+// That the channels-last trunk ran is seen in its two extra copies (the tokens transposed in and
+// out), counted by the op profiler: on the CPU its results can equal the channels-first ones bit
+// for bit (the same sums in the same order).
+void check_trunk_layouts(const Fixture& f, Device d, const std::string& io_case) {
+  auto copies_in = [&](Segmenter::TrunkLayout l, Tensor& out) {
+    op_profile::enable(true);
+    op_profile::reset();
+    out = run(f, d, true, l);
+    op_profile::enable(false);
+    int64_t n = 0;
+    for (const auto& s : op_profile::snapshot())
+      if (s.name.rfind("copy", 0) == 0) n += s.calls;
+    return n;
+  };
+  Tensor last, first;
+  const int64_t copies_last = copies_in(Segmenter::TrunkLayout::ChannelsLast, last);
+  const int64_t copies_first = copies_in(Segmenter::TrunkLayout::ChannelsFirst, first);
+  if (f.cfg.layer_norm) {
+    EXPECT_TRUE(test::bitwise_equal(last, first)) << io_case;
+    EXPECT_EQ(copies_last, copies_first) << io_case << ": no fused blocks, so no channels-last trunk";
+  } else {
+    EXPECT_LE(test::rel_l2(last, first), 1e-5) << io_case;
+    EXPECT_EQ(copies_last, copies_first + 2) << io_case << ": the channels-last trunk did not run";
+  }
+}
+
+TEST_P(ModelReference, ChannelsLastTrunkMatchesChannelsFirstOnTheCpu) {
+  auto [io_case, w_case] = GetParam();
+  check_trunk_layouts(load_fixture(io_case, w_case), Device::CPU, io_case);
+}
+
 TEST_P(ModelReference, CudaChannelsLastTrunkMatchesChannelsFirst) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   auto [io_case, w_case] = GetParam();
-  Fixture f = load_fixture(io_case, w_case);
-  const Tensor last = run(f, Device::CUDA, true, ops::TokenLayout::ChannelsLast);
-  const Tensor first = run(f, Device::CUDA, true, ops::TokenLayout::ChannelsFirst);
-  if (f.cfg.layer_norm) {
-    EXPECT_TRUE(test::bitwise_equal(last, first)) << io_case;
-  } else {
-    EXPECT_LE(test::rel_l2(last, first), 1e-5) << io_case;
-    EXPECT_FALSE(test::bitwise_equal(last, first)) << io_case << ": the channels-last trunk did not run";
-  }
+  check_trunk_layouts(load_fixture(io_case, w_case), Device::CUDA, io_case);
 }
 
 INSTANTIATE_TEST_SUITE_P(Fixtures, ModelReference,
