@@ -28,20 +28,12 @@
 #include "kernels/device.h"
 #include "kernels/fused.h"
 #include "tests/op_registry.h"
+#include "tests/test_util.h"
 
 namespace waffle {
 namespace {
 
 constexpr double kU = 1.0 / 2048;  // TF32 unit roundoff, 2^-11
-
-Tensor abs_f64(const Tensor& t) {
-  Tensor a = t.contiguous().to(DType::F64);
-  Tensor r = Tensor::empty(a.shape(), DType::F64);
-  const double* p = a.data<double>();
-  double* q = r.data<double>();
-  for (int64_t i = 0; i < a.numel(); ++i) q[i] = std::fabs(p[i]);
-  return r;
-}
 
 // Returns whether the fused kernel (not the cuBLAS composition) ran.
 bool check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed,
@@ -71,7 +63,7 @@ bool check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed,
   Tensor ref = ops::channel_mlp(x64, w164, b164, w264, b264);
   Tensor h = ops::relu(ops::conv1x1(x64, w164, b164));
   // S2 + S12 = |w2| (h + |w1| |x|): one product (h >= 0).
-  Tensor sums = ops::conv1x1(ops::add(h, ops::conv1x1(abs_f64(x64), abs_f64(w164))), abs_f64(w264));
+  Tensor sums = ops::conv1x1(ops::add(h, ops::conv1x1(test::abs_f64(x64), test::abs_f64(w164))), test::abs_f64(w264));
 
   Tensor got = tf32.to(DType::F64);
   const double *y = got.data<double>(), *r = ref.data<double>(), *s = sums.data<double>(), *bias = b264.data<double>();

@@ -25,12 +25,6 @@ namespace {
 using test::randn_cpu;
 using test::random_index;
 
-Tensor abs_of(const Tensor& t) {
-  std::vector<double> v = t.to(DType::F64).to_vector<double>();
-  for (double& e : v) e = std::fabs(e);
-  return Tensor::from_vector(v, t.shape());
-}
-
 struct EdgeInputs {
   Tensor x, nbr, w1, b1, w2;  // on the CPU
 };
@@ -47,7 +41,7 @@ void expect_within_bound(const EdgeInputs& in, const Tensor& got, double u, cons
   auto f64 = [](const Tensor& t) { return t.to(DType::F64); };
   const std::vector<double> want = ops::edge_conv_max(f64(in.x), in.nbr, f64(in.w1), f64(in.b1), f64(in.w2)).to_vector<double>();
   const std::vector<double> mag =
-      ops::edge_conv_max(f64(in.x), in.nbr, f64(in.w1), f64(in.b1), abs_of(in.w2)).to_vector<double>();
+      ops::edge_conv_max(f64(in.x), in.nbr, f64(in.w1), f64(in.b1), test::abs_f64(in.w2)).to_vector<double>();
   const std::vector<float> y = got.to(Device::CPU).to_vector<float>();
   // The hidden values' fp32 error: (C + 1) 2^-24 (sum_c |w1| |rel| + |b1|), |rel| <= 2 max |x|.
   const std::vector<float> xs = in.x.to_vector<float>(), w1v = in.w1.to_vector<float>(), b1v = in.b1.to_vector<float>(),

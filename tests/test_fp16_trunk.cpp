@@ -18,6 +18,7 @@
 #include "engine/ops.h"
 #include "engine/random.h"
 #include "tests/op_registry.h"
+#include "tests/test_util.h"
 
 namespace waffle {
 namespace {
@@ -27,12 +28,6 @@ constexpr auto kLast = ops::TokenLayout::ChannelsLast;
 
 // t rounded to f16 and back (a CPU f32 tensor whose values f16 holds exactly).
 Tensor f16_rounded(const Tensor& t) { return t.to(DType::F16).to(DType::F32); }
-
-Tensor abs64(const Tensor& t) {
-  Tensor a = t.contiguous().to(DType::F64), r = Tensor::empty(a.shape(), DType::F64);
-  for (int64_t i = 0; i < a.numel(); ++i) r.data<double>()[i] = std::fabs(a.data<double>()[i]);
-  return r;
-}
 
 void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed) {
   SCOPED_TRACE(::testing::Message() << "B " << B << " F " << F << " H " << H << " N " << N);
@@ -49,10 +44,10 @@ void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed
          b264 = b2.to(DType::F64);
   Tensor ref = ops::channel_mlp(x64, w164, b164, w264, b264, kLast);
   // The absolute sums, channels-first through conv1x1 and back: [B, N, F].
-  Tensor xf = abs64(x64).transpose(1, 2).contiguous();
+  Tensor xf = test::abs_f64(x64).transpose(1, 2).contiguous();
   Tensor h = ops::relu(ops::conv1x1(x64.transpose(1, 2).contiguous(), w164, b164));
-  Tensor s2 = ops::conv1x1(h, abs64(w264)).transpose(1, 2).contiguous();
-  Tensor s12 = ops::conv1x1(ops::conv1x1(xf, abs64(w164)), abs64(w264)).transpose(1, 2).contiguous();
+  Tensor s2 = ops::conv1x1(h, test::abs_f64(w264)).transpose(1, 2).contiguous();
+  Tensor s12 = ops::conv1x1(ops::conv1x1(xf, test::abs_f64(w164)), test::abs_f64(w264)).transpose(1, 2).contiguous();
   const double *y = got.data<double>(), *r = ref.data<double>(), *a2 = s2.data<double>(), *a12 = s12.data<double>(),
                *bias = b264.data<double>();
   int64_t bad = 0;

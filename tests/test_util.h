@@ -2,6 +2,7 @@
 #pragma once
 #include <gtest/gtest.h>
 
+#include <cmath>
 #include <functional>
 #include <string>
 #include <vector>
@@ -26,6 +27,15 @@ inline std::string error_of(const std::function<void()>& fn) {
 // A file of tests/fixtures/pth (the torch.save fixtures).
 inline std::string pth_fixture(const std::string& name) {
   return std::string(WAFFLE_SOURCE_DIR) + "/tests/fixtures/pth/" + name;
+}
+
+// |t| elementwise, as a contiguous CPU f64 tensor (the absolute sums of rounding-error bounds).
+inline Tensor abs_f64(const Tensor& t) {
+  Tensor a = t.contiguous().to(Device::CPU).to(DType::F64), r = Tensor::empty(a.shape(), DType::F64);
+  const double* p = a.data<double>();
+  double* q = r.data<double>();
+  for (int64_t i = 0; i < a.numel(); ++i) q[i] = std::fabs(p[i]);
+  return r;
 }
 
 // A CPU f32 tensor of standard normal values from its own seed.

@@ -289,14 +289,6 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
   Tensor x = x_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
          b2 = b2_in.contiguous();
   Tensor y = empty_like(x);
-  if (half) {  // CUDA, channels-last (check_tokens)
-    op_profile::Scope scope("", op, x.device());
-    Tensor hidden = Tensor::empty({s.B * s.N * s.H}, x.dtype(), x.device());
-    WAFFLE_CUDA_ONLY(kernels::cuda::channel_mlp_last_fwd_f16(x.data_ptr(), w1.data_ptr(), b1.data_ptr(),
-                                                             w2.data_ptr(), b2.data_ptr(), y.data_ptr(),
-                                                             hidden.data_ptr(), s, stream()));
-    return y;  // not differentiable: an inference storage mode
-  }
   WAFFLE_DISPATCH(op, x, T,
                   {
                     auto* fwd = last ? kernels::cpu::channel_mlp_last_fwd<T> : kernels::cpu::channel_mlp_fwd<T>;
@@ -306,10 +298,17 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
                     // The fused channels-first TF32 kernel keeps the hidden layer in shared memory.
                     const bool keeps_hidden = !last && kernels::cuda::channel_mlp_fused(s);
                     Tensor hidden = keeps_hidden ? Tensor() : Tensor::empty({s.B * s.N * s.H}, x.dtype(), x.device());
-                    auto* fwd = last ? kernels::cuda::channel_mlp_last_fwd : kernels::cuda::channel_mlp_fwd;
-                    fwd(x.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
-                        y.data<float>(), keeps_hidden ? nullptr : hidden.data<float>(), s, stream);
+                    if (half) {  // channels-last (check_tokens)
+                      kernels::cuda::channel_mlp_last_fwd_f16(x.data_ptr(), w1.data_ptr(), b1.data_ptr(),
+                                                              w2.data_ptr(), b2.data_ptr(), y.data_ptr(),
+                                                              hidden.data_ptr(), s, stream);
+                    } else {
+                      auto* fwd = last ? kernels::cuda::channel_mlp_last_fwd : kernels::cuda::channel_mlp_fwd;
+                      fwd(x.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
+                          y.data<float>(), keeps_hidden ? nullptr : hidden.data<float>(), s, stream);
+                    }
                   });
+  if (half) return y;  // not differentiable: an inference storage mode
   if (auto n = make_node<ChannelMlpBackward>({&x_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
     n->x = x.detach();
     n->w1 = w1.detach();

@@ -226,8 +226,6 @@ channel_mlp_tf32_k(const float* __restrict__ x, const float* __restrict__ w1, co
 #endif
 }
 
-bool aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
-
 // The largest dynamic shared memory a block may have, 0 without TF32 tensor cores (sm_80+).
 // Asked of the current device once, like the memory pool (kernels/cuda/device.cu).
 int fused_smem_limit() {

@@ -3,6 +3,8 @@
 #pragma once
 #include <cuda_runtime.h>
 
+#include <cstdint>
+
 #include "engine/error.h"
 #include "kernels/common.h"
 
@@ -31,6 +33,8 @@ inline unsigned grid_for(int64_t n, int threads, int64_t cap = 65535LL * 8) {
   if (g < 1) g = 1;
   return static_cast<unsigned>(g < cap ? g : cap);
 }
+// Whether a pointer allows 16-byte vector accesses (float4, 8 halves).
+inline bool aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
 // The current device's compute capability major (8 and up: TF32 tensor cores), asked once per
 // process, like the memory pool (kernels/cuda/device.cu): one device.
 inline int device_major() {

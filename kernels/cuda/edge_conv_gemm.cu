@@ -8,7 +8,7 @@
 // TF32: h and a copy of w2 are rounded to TF32 (round to nearest) before the product, so the
 // result does not depend on how cuBLAS converts fp32 operands; sums stay fp32.
 // Strict: the same with cuBLAS's fp32 products. cuBLAS's products are bitwise reproducible on one
-// GPU model and toolkit, and the two kernels here have a fixed order: deterministic.
+// GPU model and toolkit, and the kernels here have a fixed order: deterministic.
 #include <mma.h>
 
 #include <algorithm>
@@ -58,7 +58,7 @@ __global__ void edge_hidden_k(const float* __restrict__ x, const int32_t* __rest
     for (int c = 0; c < kMaxC; ++c) rel[c] = c < s.C ? xb[c * N + m] - xb[c * N + n] : 0.f;
     const int64_t f1 = f0 + kRowsPerThread < s.F ? f0 + kRowsPerThread : s.F;
     for (int64_t f = f0; f < f1; ++f) {
-      float z = 0.f;  // in channel order, as edge_tile::hidden and the CPU kernel
+      float z = 0.f;  // in channel order, as the CPU kernel
 #pragma unroll
       for (int c = 0; c < kMaxC; ++c)
         if (c < s.C) z += __ldg(w1 + f * s.C + c) * rel[c];

@@ -262,7 +262,7 @@ void cell_mean_weights(const float* occ, const int32_t* idx, const float* count,
 
 void max_k_fwd(const float* x, float* y, int32_t* arg, MaxKShape sh, Stream st) {
   if (sh.rows == 0) return;
-  const bool vec4 = sh.K % 4 == 0 && reinterpret_cast<uintptr_t>(x) % 16 == 0;
+  const bool vec4 = sh.K % 4 == 0 && aligned16(x);
   if (vec4)
     max_k_fwd_k<true><<<grid_for(sh.rows, 256), 256, 0, as_cuda(st)>>>(x, y, arg, sh);
   else

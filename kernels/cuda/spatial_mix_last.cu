@@ -234,8 +234,6 @@ __global__ void __launch_bounds__(kThreads) gather_add_last_k(const T* __restric
   }
 }
 
-bool aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
-
 template <class T, int V>
 void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* scale,
             const float* shift, const float* w1, const float* b1, const float* w2, const float* b2, T* y, T* grid,
