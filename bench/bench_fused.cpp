@@ -8,6 +8,8 @@
 #include "engine/precision.h"
 #include "kernels/device.h"
 #include "kernels/fused.h"
+#include "kernels/fused_last.h"
+#include "kernels/index.h"
 
 namespace waffle::bench {
 namespace {
@@ -157,6 +159,55 @@ BENCHMARK(BM_spatial_mix_fwd_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->Use
 BENCHMARK(BM_spatial_mix_last_fwd_cpu)->ArgName("proj")->Arg(0)->UseRealTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_spatial_mix_last_fwd_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_spatial_mix_last_fwd_f16_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
+
+#ifdef WAFFLE_WITH_CUDA
+// One pass of the channels-last spatial mix alone (stage 1 scatter, 2 the convolution pair, 4
+// the gather), on scan 00/000000's cells for projection `proj`, f32 or f16 storage: where the
+// op's time goes. The grids hold a full run's values (one untimed run of all three first).
+void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
+  if (skip_without_cuda(state)) return;
+  const Device dev = Device::CUDA;
+  const int proj = int(state.range(0));
+  const unsigned stage = unsigned(state.range(1));
+  const bool f16 = state.range(2) != 0;
+  const model::PreparedScan& scan = kitti_prepared();
+  const model::Projection pr = model::PreprocessConfig::semantickitti().projections.at(proj);
+  const int64_t H = pr.grid0, W = pr.grid1;
+  std::vector<int32_t> cells(scan.cells.begin() + proj * kN, scan.cells.begin() + (proj + 1) * kN);
+  Tensor idx = Tensor::from_vector(cells, {1, kN}, dev);
+  ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
+  Generator g(11);
+  const DType dt = f16 ? DType::F16 : DType::F32;
+  Tensor x = random_tensor({1, kN, kF}, dev, 1).to(dt), weight = rand_uniform({1, kN}, 0.0, 1.0, g).to(dev);
+  Tensor scale = random_tensor({kF}, dev, 2), shift = random_tensor({kF}, dev, 3);
+  Tensor w1 = random_tensor({kF * 9}, dev, 4), b1 = random_tensor({kF}, dev, 5);
+  Tensor w2 = random_tensor({kF * 9}, dev, 6), b2 = random_tensor({kF}, dev, 7);
+  Tensor y = Tensor::empty({1, kN, kF}, dt, dev), grid = Tensor::empty({H * W * kF}, dt, dev),
+         filtered = Tensor::empty({H * W * kF}, dt, dev);
+  const kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), 1, kN, H * W};
+  const kernels::SpatialMixShape sh{1, kF, kN, H, W};
+  const kernels::Stream st = kernels::cuda::current_stream();
+  auto run = [&](unsigned stages) {
+    if (f16)
+      kernels::cuda::spatial_mix_last_fwd_f16(x.data_ptr(), idx.data<int32_t>(), v, weight.data<float>(),
+                                              scale.data<float>(), shift.data<float>(), w1.data<float>(),
+                                              b1.data<float>(), w2.data<float>(), b2.data<float>(), y.data_ptr(),
+                                              grid.data_ptr(), filtered.data_ptr(), sh, st, stages);
+    else
+      kernels::cuda::spatial_mix_last_fwd(x.data<float>(), idx.data<int32_t>(), v, weight.data<float>(),
+                                          scale.data<float>(), shift.data<float>(), w1.data<float>(), b1.data<float>(),
+                                          w2.data<float>(), b2.data<float>(), y.data<float>(), grid.data<float>(),
+                                          filtered.data<float>(), sh, st, stages);
+  };
+  warm_up(dev, [&] { run(kernels::cuda::kAllSpatialStages); });
+  for (auto _ : state) cuda_time(state, [&] { run(stage); });
+  state.SetLabel(stage == kernels::cuda::kScatterStage ? "scatter" : stage == kernels::cuda::kPairStage ? "pair" : "gather");
+}
+BENCHMARK(BM_spatial_mix_last_stage_cuda)
+    ->ArgNames({"proj", "stage", "f16"})
+    ->ArgsProduct({{0, 3, 1}, {1, 2, 4}, {0, 1}})
+    ->UseManualTime()->Unit(benchmark::kMicrosecond);
+#endif
 
 // Backwards (a recompute through the unfused ops), on the GPU only: on this CPU they take seconds.
 void BM_edge_conv_max_bwd_cuda(benchmark::State& state) {

@@ -35,6 +35,8 @@ void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView&
 }  // namespace cpu
 
 namespace cuda {
+// The spatial mix's passes, for benchmarks that time one alone (the op runs all three).
+enum SpatialMixStage : unsigned { kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7 };
 // hidden: scratch of B * N * H floats.
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                           float* y, float* hidden, const MlpShape& s, Stream st);
@@ -42,7 +44,7 @@ void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, cons
 void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                           const float* scale, const float* shift, const float* w1, const float* b1,
                           const float* w2, const float* b2, float* y, float* grid, float* filtered,
-                          const SpatialMixShape& s, Stream st);
+                          const SpatialMixShape& s, Stream st, unsigned stages = kAllSpatialStages);
 // The same with fp16 storage (tokens, grids, the hidden layer, and channel_mlp's weights and
 // biases as __half; scale, shift, the cell weights and the depth-wise taps fp32), fp32
 // arithmetic: the --precision fp16 trunk. void* keeps cuda_fp16.h out of this header.
@@ -51,7 +53,7 @@ void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, con
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,
                               const float* w2, const float* b2, void* y, void* grid, void* filtered,
-                              const SpatialMixShape& s, Stream st);
+                              const SpatialMixShape& s, Stream st, unsigned stages = kAllSpatialStages);
 }  // namespace cuda
 
 }  // namespace waffle::kernels

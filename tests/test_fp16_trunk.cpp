@@ -106,6 +106,7 @@ TEST(Fp16Trunk, SpatialMixWithinTheFp16Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   check_spatial_mix(2, 12, 900, 17, 23, 3);       // the 8-half vectors
   check_spatial_mix(1, 5, 300, 9, 11, 4);         // C = 5: the scalar path
+  check_spatial_mix(1, 256, 20000, 3, 40, 6);     // ~170 points a cell, as the scans' crowded cells
   check_spatial_mix(1, 256, 58568, 250, 250, 5);  // the XY plane's real shape
 }
 

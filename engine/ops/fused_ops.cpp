@@ -189,10 +189,16 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
                           shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
                           y.data_ptr(), grid.data_ptr(), filtered.data_ptr(), s, stream);
                     } else {
-                      auto* fwd = last ? kernels::cuda::spatial_mix_last_fwd : kernels::cuda::spatial_mix_fwd;
-                      fwd(x.data<float>(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
-                          shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
-                          b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(), s, stream);
+                      if (last)
+                        kernels::cuda::spatial_mix_last_fwd(
+                            x.data<float>(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
+                            shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
+                            b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(), s, stream);
+                      else
+                        kernels::cuda::spatial_mix_fwd(
+                            x.data<float>(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
+                            shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
+                            b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(), s, stream);
                     }
                   });
   if (half) return y;  // not differentiable: an inference storage mode

@@ -10,6 +10,8 @@
 // reproducible.
 #include <cuda_fp16.h>
 
+#include <algorithm>
+
 #include "kernels/cuda/check.cuh"
 #include "kernels/fused_last.h"
 #include "kernels/index.h"
@@ -66,12 +68,19 @@ __device__ __forceinline__ void store(T* p, const float (&v)[V]) {
   }
 }
 
-template <class T, int V>
-__global__ void __launch_bounds__(kThreads) scatter_affine_last_k(const T* __restrict__ x, ScatterPlanView plan,
+// A warp per occupied cell. Cells are uneven (scan 00/000000: up to 175 points in a cell of the
+// 250 x 250 plane, 693 in a 250 x 12 one), and a point's row load waits on its index load, so a
+// warp walks its cell kPointsAhead points at a time with their loads issued together, and holds
+// P passes of 32 * V channels at once (fp32: both halves of 256 channels) so that it walks the
+// cell once. The sum still runs over the cell's points in plan order.
+constexpr int kPointsAhead = 4;  // 8 took 128-140 registers (ptxas), too few warps
+template <class T, int V, int P>
+__global__ void __launch_bounds__(kThreads, 2) scatter_affine_last_k(const T* __restrict__ x, ScatterPlanView plan,
                                                                   const float* __restrict__ w,
                                                                   const float* __restrict__ scale,
                                                                   const float* __restrict__ shift,
                                                                   T* __restrict__ grid, int64_t C) {
+  constexpr int U = kPointsAhead;
   const int lane = threadIdx.x & 31;
   const int64_t keys = plan.B * plan.cells, warps = (int64_t)gridDim.x * (kThreads / 32);
   for (int64_t key = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; key < keys; key += warps) {
@@ -80,18 +89,42 @@ __global__ void __launch_bounds__(kThreads) scatter_affine_last_k(const T* __res
     if (beg == end) continue;  // an empty cell is never read (see dw3x3_pair_last_k): not written
     const T* xb = x + b * plan.N * C;
     const float* wb = w + b * plan.N;
-    for (int64_t c = lane * V; c < C; c += 32 * V) {
-      float sc[V], sh[V], acc[V] = {}, v[V];
+    for (int64_t c0 = lane * V; c0 < C; c0 += 32 * V * P) {
+      bool live[P];
+      float sc[P][V], sh[P][V], acc[P][V] = {};
 #pragma unroll
-      for (int i = 0; i < V; ++i) sc[i] = scale[c + i], sh[i] = shift[c + i];
-      for (int32_t k = beg; k < end; ++k) {
-        const int32_t n = plan.order[k];
-        const float wt = wb[n];
-        load<T, V>(xb + n * C + c, v);
+      for (int p = 0; p < P; ++p) {
+        live[p] = c0 + p * 32 * V < C;
 #pragma unroll
-        for (int i = 0; i < V; ++i) acc[i] += wt * (v[i] * sc[i] + sh[i]);
+        for (int i = 0; i < V; ++i) {
+          sc[p][i] = live[p] ? scale[c0 + p * 32 * V + i] : 0.f;
+          sh[p][i] = live[p] ? shift[c0 + p * 32 * V + i] : 0.f;
+        }
       }
-      store<T, V>(grid + key * C + c, acc);
+      for (int32_t k = beg; k < end; k += U) {
+        const int m = min(U, end - k);
+        int32_t n[U];
+        float wt[U], v[U][P][V];
+#pragma unroll
+        for (int u = 0; u < U; ++u) n[u] = u < m ? plan.order[k + u] : 0;
+#pragma unroll
+        for (int u = 0; u < U; ++u) {
+          wt[u] = u < m ? wb[n[u]] : 0.f;
+#pragma unroll
+          for (int p = 0; p < P; ++p)
+            if (u < m && live[p]) load<T, V>(xb + int64_t(n[u]) * C + c0 + p * 32 * V, v[u][p]);
+        }
+#pragma unroll
+        for (int u = 0; u < U; ++u)
+#pragma unroll
+          for (int p = 0; p < P; ++p)
+#pragma unroll
+            for (int i = 0; i < V; ++i)
+              if (u < m) acc[p][i] += wt[u] * (v[u][p][i] * sc[p][i] + sh[p][i]);
+      }
+#pragma unroll
+      for (int p = 0; p < P; ++p)
+        if (live[p]) store<T, V>(grid + key * C + c0 + p * 32 * V, acc[p]);
     }
   }
 }
@@ -108,13 +141,17 @@ __global__ void __launch_bounds__(kThreads) scatter_affine_last_k(const T* __res
 // hidden column (3 cells, the hidden layer never stored) and one output cell. Zero padding:
 // inputs outside the plane read 0; hidden cells outside it are 0 (the second convolution's
 // padding), not relu(b1). Taps are summed by rows as the CPU kernels sum them.
-constexpr int kPairThreads = 128;
+// A thread holds one channel so that the window stays in registers without spills at 3 blocks
+// of 256 threads an SM (ptxas: 76 registers; 2 channels took 206, 2 halves spilled); the block first marks which cells of its
+// 5 rows x (run + 4) columns are occupied, in shared memory, so no load waits on the offsets.
+constexpr int kPairMaxThreads = 256;
+constexpr int kPairMaxRun = 16;
 // Cells per thread along a row: 16 (each step loads 5 cells, the run's start 10 more), or 4 where
 // 16 would leave too few blocks to fill the GPU (the 250 x 12 planes: 250 blocks).
-int pair_run(int64_t B, int64_t H, int64_t W) { return B * H * ((W + 15) / 16) >= 2048 ? 16 : 4; }
+int pair_run(int64_t B, int64_t H, int64_t W) { return B * H * ((W + 15) / 16) >= 2048 ? kPairMaxRun : 4; }
 
 template <class T, int V>
-__global__ void __launch_bounds__(kPairThreads, 4) dw3x3_pair_last_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
+__global__ void __launch_bounds__(kPairMaxThreads, 3) dw3x3_pair_last_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
                                                                   const float* __restrict__ w1,
                                                                   const float* __restrict__ b1,
                                                                   const float* __restrict__ w2,
@@ -122,18 +159,25 @@ __global__ void __launch_bounds__(kPairThreads, 4) dw3x3_pair_last_k(const T* __
                                                                   int H, int W, int C, int run_len) {
   const int runs = (W + run_len - 1) / run_len, run = blockIdx.x % runs, h = (blockIdx.x / runs) % H;
   const int64_t b = blockIdx.x / (runs * H);
-  const int v0 = run * run_len, v1 = min(v0 + run_len, W);
+  const int v0 = run * run_len, v1 = min(v0 + run_len, W), cols = v1 - v0 + 4;
   const T* plane = in + b * H * W * C;
   T* oplane = out + b * H * W * C;
+  // occ_s[r][j]: cell (h - 2 + r, v0 - 2 + j) holds points (0 outside the plane).
+  __shared__ bool occ_s[5][kPairMaxRun + 4];
+  __shared__ int any_s;
+  if (threadIdx.x == 0) any_s = 0;
+  __syncthreads();
   const int32_t* occ = offsets + b * H * W;  // cell i holds points iff occ[i + 1] > occ[i]
-  auto occupied = [&](int hh, int col) {
-    const int i = hh * W + col;
-    return occ[i + 1] > occ[i];
-  };
-  bool any = false;  // the gather reads only occupied cells: a run without one is not needed
-  for (int v = v0; v < v1; ++v) any |= occupied(h, v);
-  if (!any) return;
-  for (int c = threadIdx.x * V; c < C; c += kPairThreads * V) {
+  for (int t = threadIdx.x; t < 5 * cols; t += blockDim.x) {
+    const int r = t / cols, j = t - r * cols, hh = h - 2 + r, col = v0 - 2 + j;
+    const bool o = hh >= 0 && hh < H && col >= 0 && col < W && occ[hh * W + col + 1] > occ[hh * W + col];
+    occ_s[r][j] = o;
+    if (o && r == 2 && j >= 2 && j < cols - 2) any_s = 1;
+  }
+  __syncthreads();
+  if (!any_s) return;  // the gather reads only occupied cells: a run without one is not needed
+#pragma unroll 1
+  for (int c = threadIdx.x * V; c < C; c += blockDim.x * V) {
     float k1[9][V], k2[9][V], c1[V], c2[V];
 #pragma unroll
     for (int i = 0; i < V; ++i) {
@@ -147,9 +191,8 @@ __global__ void __launch_bounds__(kPairThreads, 4) dw3x3_pair_last_k(const T* __
     auto load_column = [&](int col, float (&dst)[5][V]) {
 #pragma unroll
       for (int r = 0; r < 5; ++r) {
-        const int hh = h - 2 + r;
-        if (hh >= 0 && hh < H && col >= 0 && col < W && occupied(hh, col)) {
-          load<T, V>(plane + (int64_t(hh) * W + col) * C + c, dst[r]);
+        if (occ_s[r][col - (v0 - 2)]) {
+          load<T, V>(plane + (int64_t(h - 2 + r) * W + col) * C + c, dst[r]);
         } else {
 #pragma unroll
           for (int i = 0; i < V; ++i) dst[r][i] = 0.f;
@@ -167,6 +210,7 @@ __global__ void __launch_bounds__(kPairThreads, 4) dw3x3_pair_last_k(const T* __
 #pragma unroll
       for (int i = 0; i < V; ++i) x[r][1][i] = next[r][i];
     load_column(v0, next);
+#pragma unroll 1
     for (int q = v0 - 1; q <= v1; ++q) {
 #pragma unroll
       for (int r = 0; r < 5; ++r)
@@ -192,7 +236,7 @@ __global__ void __launch_bounds__(kPairThreads, 4) dw3x3_pair_last_k(const T* __
           hid[r][2][i] = inside ? fmaxf(acc, 0.f) : 0.f;
         }
       }
-      if (q - 1 >= v0 && occupied(h, q - 1)) {  // the output cell (h, q - 1): hidden columns q-2, q-1, q
+      if (q - 1 >= v0 && occ_s[2][q - 1 - (v0 - 2)]) {  // the output cell (h, q - 1): hidden columns q-2, q-1, q
         float o[V];
 #pragma unroll
         for (int i = 0; i < V; ++i) {
@@ -237,38 +281,44 @@ __global__ void __launch_bounds__(kThreads) gather_add_last_k(const T* __restric
 template <class T, int V>
 void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* scale,
             const float* shift, const float* w1, const float* b1, const float* w2, const float* b2, T* y, T* grid,
-            T* filtered, const SpatialMixShape& s, cudaStream_t st) {
+            T* filtered, const SpatialMixShape& s, unsigned stages, cudaStream_t st) {
   const int64_t cells = s.H * s.W, total = s.B * s.N * (s.C / V);
-  scatter_affine_last_k<T, V><<<grid_for(s.B * cells * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-      x, plan, weight, scale, shift, grid, s.C);
-  WAFFLE_CUDA_LAUNCH_CHECK("scatter_affine_last");
-  // The pair kernel's vectors: 2 channels (its window of 33 vectors must stay in registers).
-  constexpr int PV = V == 1 ? 1 : 2;
-  const int run_len = pair_run(s.B, s.H, s.W);
-  const int64_t pair_blocks = s.B * s.H * ((s.W + run_len - 1) / run_len);
-  WAFFLE_CHECK(pair_blocks < (int64_t(1) << 31) && s.C < (int64_t(1) << 31) && s.W < (int64_t(1) << 30),
-               "spatial_mix (CUDA, channels-last): a ", s.B, " x ", s.H, " x ", s.W, " x ", s.C, " grid exceeds the kernels' index range");
-  dw3x3_pair_last_k<T, PV><<<static_cast<unsigned>(pair_blocks), kPairThreads, 0, st>>>(
-      grid, plan.offsets, w1, b1, w2, b2, filtered, static_cast<int>(s.H), static_cast<int>(s.W), static_cast<int>(s.C), run_len);
-  WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_last");
-  const unsigned blocks = grid_for(total, kThreads, kMaxBlocks);
-  if (total < (int64_t(1) << 31) && s.B * cells < (int64_t(1) << 31))
-    gather_add_last_k<T, V, uint32_t><<<blocks, kThreads, 0, st>>>(filtered, idx, x, y, s.N, cells, s.C, total);
-  else
-    gather_add_last_k<T, V, int64_t><<<blocks, kThreads, 0, st>>>(filtered, idx, x, y, s.N, cells, s.C, total);
-  WAFFLE_CUDA_LAUNCH_CHECK("gather_add_last");
+  if (stages & kScatterStage) {
+    constexpr int P = V >= 8 ? 1 : 8 / V;  // 32 floats or halves of channels a lane at once
+    scatter_affine_last_k<T, V, P><<<grid_for(s.B * cells * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
+        x, plan, weight, scale, shift, grid, s.C);
+    WAFFLE_CUDA_LAUNCH_CHECK("scatter_affine_last");
+  }
+  if (stages & kPairStage) {
+    const int threads = static_cast<int>(std::min<int64_t>(kPairMaxThreads, (s.C + 31) / 32 * 32));
+    const int run_len = pair_run(s.B, s.H, s.W);
+    const int64_t pair_blocks = s.B * s.H * ((s.W + run_len - 1) / run_len);
+    WAFFLE_CHECK(pair_blocks < (int64_t(1) << 31) && s.C < (int64_t(1) << 31) && s.W < (int64_t(1) << 30),
+                 "spatial_mix (CUDA, channels-last): a ", s.B, " x ", s.H, " x ", s.W, " x ", s.C, " grid exceeds the kernels' index range");
+    dw3x3_pair_last_k<T, 1><<<static_cast<unsigned>(pair_blocks), threads, 0, st>>>(
+        grid, plan.offsets, w1, b1, w2, b2, filtered, static_cast<int>(s.H), static_cast<int>(s.W), static_cast<int>(s.C), run_len);
+    WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_last");
+  }
+  if (stages & kGatherStage) {
+    const unsigned blocks = grid_for(total, kThreads, kMaxBlocks);
+    if (total < (int64_t(1) << 31) && s.B * cells < (int64_t(1) << 31))
+      gather_add_last_k<T, V, uint32_t><<<blocks, kThreads, 0, st>>>(filtered, idx, x, y, s.N, cells, s.C, total);
+    else
+      gather_add_last_k<T, V, int64_t><<<blocks, kThreads, 0, st>>>(filtered, idx, x, y, s.N, cells, s.C, total);
+    WAFFLE_CUDA_LAUNCH_CHECK("gather_add_last");
+  }
 }
 
 template <class T>
 void dispatch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* scale,
               const float* shift, const float* w1, const float* b1, const float* w2, const float* b2, T* y, T* grid,
-              T* filtered, const SpatialMixShape& s, cudaStream_t st) {
+              T* filtered, const SpatialMixShape& s, unsigned stages, cudaStream_t st) {
   constexpr int V = 16 / sizeof(T);
   const bool vec = s.C % V == 0 && aligned16(x) && aligned16(y) && aligned16(grid) && aligned16(filtered);
   if (vec)
-    launch<T, V>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, s, st);
+    launch<T, V>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, s, stages, st);
   else
-    launch<T, 1>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, s, st);
+    launch<T, 1>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, s, stages, st);
 }
 
 }  // namespace
@@ -276,18 +326,18 @@ void dispatch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const
 void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                           const float* scale, const float* shift, const float* w1, const float* b1,
                           const float* w2, const float* b2, float* y, float* grid, float* filtered,
-                          const SpatialMixShape& s, Stream st) {
+                          const SpatialMixShape& s, Stream st, unsigned stages) {
   if (s.B * s.N * s.C == 0) return;
-  dispatch(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, s, as_cuda(st));
+  dispatch(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, s, stages, as_cuda(st));
 }
 
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,
                               const float* w2, const float* b2, void* y, void* grid, void* filtered,
-                              const SpatialMixShape& s, Stream st) {
+                              const SpatialMixShape& s, Stream st, unsigned stages) {
   if (s.B * s.N * s.C == 0) return;
   dispatch(static_cast<const __half*>(x), idx, plan, weight, scale, shift, w1, b1, w2, b2, static_cast<__half*>(y),
-           static_cast<__half*>(grid), static_cast<__half*>(filtered), s, as_cuda(st));
+           static_cast<__half*>(grid), static_cast<__half*>(filtered), s, stages, as_cuda(st));
 }
 
 }  // namespace waffle::kernels::cuda

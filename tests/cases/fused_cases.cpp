@@ -66,6 +66,14 @@ RegisterCases fused_cases({
        return V{ops::spatial_mix(in[0], ops::scatter_plan(in[1], 20), in[2], in[3], in[4], in[5], in[6], in[7],
                                  in[8], 4, 5, ops::TokenLayout::ChannelsLast)};
      }},
+    {"spatial_mix", "spatial_mix_last_crowded",  // ~25 points a cell (the CUDA scatter walks 4 at a
+     // time: whole groups and tails), C = 160: its second 128-channel pass partly live
+     {normal({1, 300, 160}), index({1, 300}, 12), uniform01({1, 300}, false), normal({160}), normal({160}),
+      normal({160, 1, 3, 3}), normal({160}), normal({160, 1, 3, 3}), normal({160})},
+     [](V& in) {
+       return V{ops::spatial_mix(in[0], ops::scatter_plan(in[1], 12), in[2], in[3], in[4], in[5], in[6], in[7],
+                                 in[8], 3, 4, ops::TokenLayout::ChannelsLast)};
+     }, false, 1e-5, 1e-6, 8},
     {"spatial_mix", "spatial_mix_last_model",
      {normal({1, kN, kF}), index({1, kN}, kGridXY * kGridXY), uniform01({1, kN}, false), normal({kF}),
       normal({kF}), normal({kF, 1, 3, 3}), normal({kF}), normal({kF, 1, 3, 3}), normal({kF})},
