@@ -25,7 +25,8 @@ Tensor random_neighbours(Device dev) {
 
 double edge_flops() { return 2.0 * kN * kK * (kF * kC + kF * kF); }
 
-void run_edge(benchmark::State& state, Device dev, bool fused, bool tf32 = false) {
+// f16: w2 in f16, the one-kernel fp16 path (kernels/cuda/edge_conv_f16.cu).
+void run_edge(benchmark::State& state, Device dev, bool fused, bool tf32 = false, bool f16 = false) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   NoGradGuard ng;
   MatmulPrecisionGuard pg(tf32 ? MatmulPrecision::TF32 : MatmulPrecision::Strict);
@@ -36,7 +37,8 @@ void run_edge(benchmark::State& state, Device dev, bool fused, bool tf32 = false
     Tensor rel = ops::sub(ops::gather(x, nbr), ops::gather(x, self_idx)).reshape({1, kC, kN, kK});
     return ops::max_k(ops::conv1x1(ops::relu(ops::conv1x1(rel, w1, b1)), w2));
   };
-  auto run = [&] { return fused ? ops::edge_conv_max(x, nbr, w1, b1, w2) : unfused(); };
+  const Tensor w2_used = f16 ? w2.to(DType::F16) : w2;
+  auto run = [&] { return fused ? ops::edge_conv_max(x, nbr, w1, b1, w2_used) : unfused(); };
   warm_up(dev, run);
   for (auto _ : state) {
     if (dev == Device::CUDA)
@@ -50,6 +52,7 @@ void run_edge(benchmark::State& state, Device dev, bool fused, bool tf32 = false
 void BM_edge_conv_max_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, true); }
 void BM_edge_conv_max_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true); }
 void BM_edge_conv_max_fwd_tf32_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true, true); }
+void BM_edge_conv_max_fwd_f16_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true, false, true); }
 void BM_edge_conv_unfused_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, false); }
 void BM_edge_conv_unfused_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, false); }
 
@@ -242,6 +245,7 @@ BENCHMARK(BM_edge_conv_max_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond
 BENCHMARK(BM_edge_conv_unfused_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_fwd_tf32_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_edge_conv_max_fwd_f16_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_unfused_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_bwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);

@@ -140,14 +140,16 @@ Tensor Embedding::neighbourhood(const Tensor& x, const Tensor& nbr_idx, int64_t 
   return ops::max_k(conv_out_->forward(h));
 }
 
-std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const PreparedInput& p, bool recompute) {
+std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const PreparedInput& p, bool recompute,
+                                             bool half_products) {
   // After folding, the point branch reads raw features (the norm lives in conv1) and the
   // differences of raw features feed one conv that holds BN(5) -> conv -> BN(F).
   Tensor x = folded_ ? feats : norm_->forward(feats);
   Tensor point = conv1_->forward(x);
   Tensor local;
   if (folded_) {  // one fused op: the [B, F, N, K] neighbourhood tensor never exists
-    local = ops::edge_conv_max(x, p.nbr_idx, folded_w_, folded_b_, conv_out_->weight);
+    const bool half = half_products && x.is_cuda() && half_w2_.defined();  // the op widens it if it must
+    local = ops::edge_conv_max(x, p.nbr_idx, folded_w_, folded_b_, half ? half_w2_ : conv_out_->weight);
   } else if (recompute && training()) {
     local = checkpoint("embedding.local", [this, nbr = p.nbr_idx, B = p.B, N = p.N, K = p.K](const std::vector<Tensor>& in) {
       return neighbourhood(in[0], nbr, B, N, K);
@@ -182,6 +184,7 @@ void Embedding::fold() {
   set_from(conv1_->bias, b1);
   folded_w_ = Tensor::from_vector(fw, {F, C}).to(conv1_->weight.dtype()).to(conv1_->weight.device());
   folded_b_ = Tensor::from_vector(fb, {F}).to(conv1_->weight.dtype()).to(conv1_->weight.device());
+  half_w2_ = conv_out_->weight.reshape({conv_out_->weight.size(0), conv_out_->weight.size(1)}).to(DType::F16);
   folded_ = true;
 }
 
@@ -189,6 +192,7 @@ void Embedding::on_to(Device d) {
   if (folded_w_.defined()) {
     folded_w_ = folded_w_.to(d);
     folded_b_ = folded_b_.to(d);
+    half_w2_ = half_w2_.to(d);
   }
 }
 
@@ -336,10 +340,10 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
   if (times) *times = BlockTimes(P);
   PreparedInput p = prepare_input(in, cfg_);
   if (times) times->prepare = block_ms(t, dev);
-  auto [tokens, local] = embed_->forward(in.feats, p, recompute_);
-  if (times) times->embedding = block_ms(t, dev);
   const ops::TokenLayout layout = trunk_last(dev) ? ops::TokenLayout::ChannelsLast : ops::TokenLayout::ChannelsFirst;
   const bool f16 = layout == ops::TokenLayout::ChannelsLast && trunk_f16_ && dev == Device::CUDA;
+  auto [tokens, local] = embed_->forward(in.feats, p, recompute_, f16);
+  if (times) times->embedding = block_ms(t, dev);
   if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2).contiguous();
   if (f16) tokens = tokens.to(DType::F16);
   for (size_t d = 0; d < spatial_.size(); ++d) {

@@ -44,7 +44,10 @@ class Embedding : public Module {
   Embedding(int64_t in, int64_t channels, Generator& init);
   // Returns tokens and the local (max over neighbours) features, both [B, F, N]. recompute:
   // the neighbourhood branch keeps none of its [B, F, N, K] intermediates (engine/checkpoint.h).
-  std::pair<Tensor, Tensor> forward(const Tensor& feats, const PreparedInput& p, bool recompute = false);
+  // half_products: the folded branch's second product in fp16 (the CUDA fp16 trunk; where the
+  // shapes allow it, see kernels::cuda::edge_conv_f16_supported).
+  std::pair<Tensor, Tensor> forward(const Tensor& feats, const PreparedInput& p, bool recompute = false,
+                                    bool half_products = false);
   void fold();
 
  private:
@@ -54,6 +57,7 @@ class Embedding : public Module {
   Conv1x1 *conv1_, *conv_rel_, *conv_out_, *final_;  // conv1, conv2.1, conv2.4, final
   bool folded_ = false;
   Tensor folded_w_, folded_b_;  // BN(5) -> conv -> BN(F) as one conv, on raw differences
+  Tensor half_w2_;              // conv_out_'s weight in f16, for half_products
 };
 
 class ChannelMix : public Module {

@@ -9,6 +9,11 @@
 // spatial_mix rounds four times (grid, hidden, filtered, y), each <= u relative to its value,
 // and the depth-wise sums mix them with the taps' signs: the relative L2 error is of order u,
 // and must stay below 4u; the elementwise check is max |error| <= 8u max |y|.
+// edge_conv_max with an f16 w2 (the fp16 embedding): per column, h = relu(b1 + w1 (x[m] - x[n]))
+// in fp32 (error e32 <= 8 * 2^-24 (|b1| + |w1| (|x[m]| + |x[n]|)), the ReLU 1-Lipschitz), rounded
+// once to fp16 (u |h|), then w2 h with fp32 sums over F terms (gamma = F 2^-24 of |w2| |h|); the
+// max over k moves no error beyond the largest column's:
+//   |y - ref| <= max_k sum_f |w2| ((u + 2 gamma) |h| + 2 e32).
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -110,6 +115,95 @@ TEST(Fp16Trunk, SpatialMixWithinTheFp16Bound) {
   check_spatial_mix(1, 256, 58568, 250, 250, 5);  // the XY plane's real shape
 }
 
+void check_edge_conv(int64_t N, uint64_t seed) {
+  SCOPED_TRACE(::testing::Message() << "N " << N);
+  NoGradGuard ng;
+  Generator g(seed);
+  constexpr int64_t C = 5, K = 16, F = 256, G = 256;
+  Tensor x = randn({1, C, N}, g), w1 = ops::scale(randn({F, C}, g), 0.5), b1 = ops::scale(randn({F}, g), 0.1);
+  Tensor w2 = f16_rounded(ops::scale(randn({G, F}, g), 1 / std::sqrt(double(F))));
+  std::vector<int32_t> nbr(N * K);
+  for (auto& m : nbr) m = static_cast<int32_t>(g.next_u64() % N);
+  Tensor idx = Tensor::from_vector(nbr, {1, N * K});
+  auto cu = [](const Tensor& t) { return t.to(Device::CUDA); };
+  Tensor got = ops::edge_conv_max(cu(x), cu(idx), cu(w1), cu(b1), cu(w2).to(DType::F16)).to(Device::CPU).to(DType::F64);
+  auto f64 = [](const Tensor& t) { return t.to(DType::F64); };
+  Tensor ref = ops::edge_conv_max(f64(x), idx, f64(w1), f64(b1), f64(w2));
+  // The bound, from the hidden layer in float64: sum_f |w2[o, f]| ((u + 2 gamma) |h| + 2 e32) per column.
+  const auto xv = f64(x).to_vector<double>(), w1v = f64(w1).to_vector<double>(), b1v = f64(b1).to_vector<double>(),
+             w2v = f64(w2).to_vector<double>();
+  const double gamma = F * std::ldexp(1.0, -24), e_unit = 8 * std::ldexp(1.0, -24);
+  std::vector<double> bound(G * N, 0.0), h(F), e(F);
+  for (int64_t n = 0; n < N; ++n)
+    for (int64_t k = 0; k < K; ++k) {
+      const int64_t m = nbr[n * K + k];
+      for (int64_t f = 0; f < F; ++f) {
+        double z = b1v[f], mag = std::fabs(b1v[f]);
+        for (int64_t c = 0; c < C; ++c) {
+          z += w1v[f * C + c] * (xv[c * N + m] - xv[c * N + n]);
+          mag += std::fabs(w1v[f * C + c]) * (std::fabs(xv[c * N + m]) + std::fabs(xv[c * N + n]));
+        }
+        h[f] = std::max(z, 0.0);
+        e[f] = e_unit * mag;
+      }
+      for (int64_t o = 0; o < G; ++o) {
+        double acc = 0;
+        for (int64_t f = 0; f < F; ++f) acc += std::fabs(w2v[o * F + f]) * ((kU + 2 * gamma) * h[f] + 2 * e[f]);
+        bound[o * N + n] = std::max(bound[o * N + n], acc);
+      }
+    }
+  const double *y = got.data<double>(), *r = ref.data<double>();
+  int64_t bad = 0;
+  double worst = 0;
+  for (int64_t i = 0; i < G * N; ++i) {
+    const double err = std::fabs(y[i] - r[i]);
+    worst = std::max(worst, err / bound[i]);
+    if (!(err <= bound[i]) && ++bad <= 5)
+      ADD_FAILURE() << "y[" << i << "] = " << y[i] << ", float64 " << r[i] << ", error " << err << " > bound " << bound[i];
+  }
+  EXPECT_EQ(bad, 0) << "elements outside the fp16 bound";
+  std::printf("  edge_conv_max fp16 N %lld: worst error / bound %.3g, relative L2 %.3g\n", (long long)N, worst,
+              test::rel_l2(got, ref));
+}
+
+TEST(Fp16Trunk, EdgeConvWithinTheFp16Bound) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  check_edge_conv(1001, 7);  // not a whole number of 4-point tiles
+  check_edge_conv(3000, 8);
+}
+
+TEST(Fp16Trunk, EdgeConvF16OutsideItsShapesIsTheF32Product) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  NoGradGuard ng;
+  Generator g(9);
+  const int64_t N = 300, K = 7;  // K != 16: no fp16 kernel; w2 widened, the f32 products run
+  Tensor x = randn({1, 5, N}, g).to(Device::CUDA), w1 = randn({32, 5}, g).to(Device::CUDA),
+         b1 = randn({32}, g).to(Device::CUDA), w2 = f16_rounded(randn({24, 32}, g)).to(Device::CUDA);
+  std::vector<int32_t> nbr(N * K);
+  for (auto& m : nbr) m = static_cast<int32_t>(g.next_u64() % N);
+  Tensor idx = Tensor::from_vector(nbr, {1, N * K}, Device::CUDA);
+  const auto half = ops::edge_conv_max(x, idx, w1, b1, w2.to(DType::F16)).to_vector<float>();
+  const auto full = ops::edge_conv_max(x, idx, w1, b1, w2).to_vector<float>();
+  EXPECT_EQ(half, full);
+}
+
+TEST(Fp16Trunk, EdgeConvF16ReportsABadNeighbour) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  NoGradGuard ng;
+  Generator g(10);
+  const int64_t N = 64, K = 16;
+  std::vector<int32_t> nbr(N * K, 3);
+  nbr[37] = static_cast<int32_t>(N);  // one past the last point
+  try {
+    ops::edge_conv_max(randn({1, 5, N}, g).to(Device::CUDA), Tensor::from_vector(nbr, {1, N * K}, Device::CUDA),
+                       randn({256, 5}, g).to(Device::CUDA), randn({256}, g).to(Device::CUDA),
+                       randn({256, 256}, g).to(Device::CUDA).to(DType::F16));
+    FAIL() << "an out-of-range neighbour must be refused";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("idx[0, 37] = 64 is outside [0, 64)"), std::string::npos) << e.what();
+  }
+}
+
 TEST(Fp16Trunk, F16TokensElsewhereAreRefused) {
   NoGradGuard ng;
   Generator g(6);
@@ -121,6 +215,13 @@ TEST(Fp16Trunk, F16TokensElsewhereAreRefused) {
     FAIL() << "f16 tokens on the CPU must be refused";
   } catch (const Error& e) {
     EXPECT_NE(std::string(e.what()).find("f16 tokens are for the CUDA channels-last trunk"), std::string::npos) << e.what();
+  }
+  try {  // nor is an f16 w2 for edge_conv_max on the CPU
+    ops::edge_conv_max(randn({1, 5, 20}, g), Tensor::from_vector(std::vector<int32_t>(20 * 16, 0), {1, 20 * 16}),
+                       randn({8, 5}, g), randn({8}, g), randn({8, 8}, g).to(DType::F16));
+    FAIL() << "an f16 w2 on the CPU must be refused";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("an f16 w2 (fp16 products) is for f32 x on CUDA"), std::string::npos) << e.what();
   }
 }
 

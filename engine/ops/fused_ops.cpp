@@ -241,9 +241,19 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
   check_matrix(op, "w1", w1_in, s.F, s.C);
   check_matrix(op, "w2", w2_in, s.G, s.F);
   check_vector(op, "b1", b1_in, s.F);
-  for (auto [t, name] : {std::pair{&w1_in, "w1"}, {&b1_in, "b1"}, {&w2_in, "w2"}}) check_same(op, x_in, "x", *t, name);
+  for (auto [t, name] : {std::pair{&w1_in, "w1"}, {&b1_in, "b1"}}) check_same(op, x_in, "x", *t, name);
+  // An f16 w2 asks for fp16 products (the --precision fp16 embedding; f32 x on CUDA, not
+  // differentiable) where the fp16 kernel takes the shapes; elsewhere it is widened to f32.
+  bool half = w2_in.dtype() == DType::F16;
+  if (half) {
+    WAFFLE_CHECK(x_in.is_cuda() && w2_in.is_cuda() && x_in.dtype() == DType::F32, op, ": w2 is ", w2_in.describe(),
+                 " and x ", x_in.describe(), "; an f16 w2 (fp16 products) is for f32 x on CUDA");
+    WAFFLE_CUDA_ONLY(half = kernels::cuda::edge_conv_f16_supported(s));
+  } else {
+    check_same(op, x_in, "x", w2_in, "w2");
+  }
   Tensor x = x_in.contiguous(), nbr = nbr_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(),
-         w2 = w2_in.contiguous();
+         w2 = w2_in.dtype() == DType::F16 && !half ? w2_in.to(DType::F32) : w2_in.contiguous();
   Tensor y = Tensor::empty({s.B, s.G, s.N}, x.dtype(), x.device());
   if (!x.is_cuda()) check_cpu_range(op, nbr, s.N, "the points of x");
   WAFFLE_DISPATCH(op, x, T,
@@ -251,6 +261,13 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
                                                      w2.data<T>(), y.data<T>(), s),
                   {
                     BadIndexWord bad;
+                    if (half) {
+                      kernels::cuda::edge_conv_max_f16_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(),
+                                                           b1.data<float>(), w2.data_ptr(), y.data<float>(), s,
+                                                           bad.ptr(), stream);
+                      bad.check(op, nbr, s.N, "the points of x");
+                      return y;  // not differentiable: an inference precision mode
+                    }
                     // cuBLAS's products in chunks of points, TF32 or strict: 2.2 / 4.6 ms against the
                     // SIMT tile's 7.2 ms at the model's shape (bench/RESULTS.md, session 6).
                     const int64_t chunk = kernels::cuda::kEdgeConvChunkCols;

@@ -1,0 +1,166 @@
+// edge_conv_max in one kernel with fp16 tensor-core products (the --precision fp16 embedding;
+// see kernels/fused.h). The cuBLAS path (edge_conv_gemm.cu) writes each chunk's hidden layer and
+// product to memory and reads them back: 4 x 58,568 x 16 x 256 floats, ~3.8 GB a scan, most of
+// its 2.2 ms. Here a block holds w2 in shared memory (fp16) for its whole life and takes tiles of
+// 4 points x K = 16 neighbours (64 columns) in turn: it builds the tile's hidden layer
+// h = relu(b1 + w1 (x[nbr] - x[n])) in shared memory (fp32 sums, rounded once to fp16), multiplies
+// w2 h with wmma (fp32 accumulators), and takes each point's max over its 16 columns straight
+// from the accumulators. Nothing but x, nbr and y touches memory.
+// Two groups of 8 warps a block work on different tiles with their own hidden buffers and named
+// barriers, so one group's hidden layer and max overlap the other's products.
+// Fixed order everywhere (hidden sums in channel order, wmma's fixed accumulation, the max in
+// column order by max_k's rule): deterministic.
+#include <cuda_fp16.h>
+#include <mma.h>
+
+#include <algorithm>
+
+#include "kernels/cuda/check.cuh"
+#include "kernels/fused.h"
+#include "kernels/max_rule.h"
+
+namespace waffle::kernels::cuda {
+namespace {
+
+namespace wmma = nvcuda::wmma;
+
+constexpr int kK = 16;                      // neighbours a point: one 16-column fragment
+constexpr int kTilePoints = 4;              // points a tile
+constexpr int kCols = kTilePoints * kK;     // 64 columns a tile
+constexpr int kG = 256;                     // output channels: 8 warps x 32 rows
+constexpr int kGroupWarps = 8, kGroups = 2;
+constexpr int kGroupThreads = kGroupWarps * 32, kThreads = kGroups * kGroupThreads;
+constexpr int kMaxF = 256, kMaxC = 8;
+constexpr int kPad = 8;                     // halves after each shared row: 16-byte aligned rows, fewer bank conflicts
+constexpr int kEpiLd = 20;                  // floats a row of a warp's 16 x 16 max scratch
+
+__host__ __device__ constexpr int64_t w2_halves(int F) { return int64_t(kG) * (F + kPad); }
+__host__ __device__ constexpr int64_t hidden_halves(int F) { return int64_t(F) * (kCols + kPad); }
+int64_t smem_bytes(int F) { return 2 * (w2_halves(F) + kGroups * hidden_halves(F)); }
+
+// The group's barrier (ids 1 and 2; 0 is __syncthreads).
+__device__ __forceinline__ void group_sync(int group) {
+  asm volatile("bar.sync %0, %1;" ::"r"(group + 1), "r"(kGroupThreads) : "memory");
+}
+
+__global__ void __launch_bounds__(kThreads, 1)
+    edge_conv_f16_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, const float* __restrict__ w1,
+                    const float* __restrict__ b1, const __half* __restrict__ w2, float* __restrict__ y,
+                    EdgeConvShape s, uint64_t* bad) {
+  extern __shared__ __align__(128) unsigned char smem[];
+  const int F = static_cast<int>(s.F), C = static_cast<int>(s.C), ldw = F + kPad, ldh = kCols + kPad;
+  __half* w2s = reinterpret_cast<__half*>(smem);  // [kG][F + kPad]
+  const int group = threadIdx.x / kGroupThreads, gt = threadIdx.x % kGroupThreads;
+  const int warp = gt / 32, lane = gt % 32;
+  __half* hs = w2s + w2_halves(F) + group * hidden_halves(F);  // [F][kCols + kPad]
+  // The max scratch reuses the group's hidden buffer once its products are done.
+  float* es = reinterpret_cast<float*>(hs) + warp * 16 * kEpiLd;
+
+  for (int i = threadIdx.x; i < kG * F / 8; i += kThreads) {  // w2 in 16-byte pieces
+    const int g = i / (F / 8), f = (i % (F / 8)) * 8;
+    *reinterpret_cast<uint4*>(w2s + g * ldw + f) = *reinterpret_cast<const uint4*>(w2 + g * F + f);
+  }
+  __syncthreads();
+
+  const int64_t N = s.N, per_batch = (N + kTilePoints - 1) / kTilePoints, tiles = s.B * per_batch;
+  for (int64_t t = int64_t(blockIdx.x) * kGroups + group; t < tiles; t += int64_t(gridDim.x) * kGroups) {
+    const int64_t b = t / per_batch, n0 = (t % per_batch) * kTilePoints;
+    const float* xb = x + b * s.C * N;
+    // Hidden layer: thread -> column j, rows j0, j0 + 4, ... (a warp writes 32 consecutive halves of a row).
+    {
+      const int j = gt % kCols, r0 = gt / kCols;  // 4 row phases
+      const int64_t n = n0 + j / kK;
+      float rel[kMaxC];
+      if (n < N) {
+        const int64_t pos = (b * N + n) * kK + j % kK;
+        int64_t m = nbr[pos];
+        if (m < 0 || m >= N) {  // recorded; read as the point itself (the op throws afterwards)
+          if (bad) atomicMin(reinterpret_cast<unsigned long long*>(bad), (unsigned long long)pos);
+          m = n;
+        }
+#pragma unroll
+        for (int c = 0; c < kMaxC; ++c) rel[c] = c < C ? xb[c * N + m] - xb[c * N + n] : 0.f;
+      }
+      for (int f = r0; f < F; f += kGroupThreads / kCols) {
+        float z = 0.f;  // in channel order, as the CPU kernel
+#pragma unroll
+        for (int c = 0; c < kMaxC; ++c)
+          if (c < C) z += __ldg(w1 + f * C + c) * rel[c];
+        // a column past the last point: zeros (its products are computed, never stored)
+        hs[f * ldh + j] = __float2half_rn(n < N ? fmaxf(z + __ldg(b1 + f), 0.f) : 0.f);
+      }
+    }
+    group_sync(group);
+    // Products: warp -> output rows g0 .. g0 + 31 (two fragments) x the tile's 4 points.
+    const int g0 = warp * 32;
+    wmma::fragment<wmma::accumulator, 16, 16, 16, float> acc[2][kTilePoints];
+#pragma unroll
+    for (int i = 0; i < 2; ++i)
+#pragma unroll
+      for (int p = 0; p < kTilePoints; ++p) wmma::fill_fragment(acc[i][p], 0.f);
+    for (int k = 0; k < F; k += 16) {
+      wmma::fragment<wmma::matrix_a, 16, 16, 16, __half, wmma::row_major> a0, a1;
+      wmma::load_matrix_sync(a0, w2s + g0 * ldw + k, ldw);
+      wmma::load_matrix_sync(a1, w2s + (g0 + 16) * ldw + k, ldw);
+#pragma unroll
+      for (int p = 0; p < kTilePoints; ++p) {
+        wmma::fragment<wmma::matrix_b, 16, 16, 16, __half, wmma::row_major> bf;
+        wmma::load_matrix_sync(bf, hs + k * ldh + p * kK, ldh);
+        wmma::mma_sync(acc[0][p], a0, bf, acc[0][p]);
+        wmma::mma_sync(acc[1][p], a1, bf, acc[1][p]);
+      }
+    }
+    group_sync(group);  // every warp of the group is done reading hs: its rows become the max scratch
+    // Max over each point's 16 columns: a fragment is 16 output rows x one point's neighbours.
+#pragma unroll
+    for (int i = 0; i < 2; ++i)
+#pragma unroll
+      for (int p = 0; p < kTilePoints; ++p) {
+        wmma::store_matrix_sync(es, acc[i][p], kEpiLd, wmma::mem_row_major);
+        __syncwarp();
+        const int64_t n = n0 + p;
+        if (lane < 16 && n < N) {
+          const float* r = es + lane * kEpiLd;
+          float best = r[0];
+#pragma unroll
+          for (int k = 1; k < kK; ++k)
+            if (max_beats(r[k], best)) best = r[k];
+          y[(b * kG + g0 + 16 * i + lane) * N + n] = best;
+        }
+        __syncwarp();
+      }
+    group_sync(group);  // the scratch is read before the next tile's hidden layer overwrites it
+  }
+}
+
+}  // namespace
+
+bool edge_conv_f16_supported(const EdgeConvShape& s) {
+  return s.K == kK && s.G == kG && s.F % 16 == 0 && s.F > 0 && s.F <= kMaxF && s.C >= 1 && s.C <= kMaxC &&
+         device_major() >= 7;
+}
+
+void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
+                           float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
+  if (s.B * s.G * s.N == 0) return;
+  WAFFLE_CHECK(edge_conv_f16_supported(s), "edge_conv_max (CUDA, fp16): needs K = ", kK, ", G = ", kG,
+               ", F a multiple of 16 up to ", kMaxF, " and C <= ", kMaxC, "; got K = ", s.K, ", G = ", s.G,
+               ", F = ", s.F, ", C = ", s.C);
+  const int64_t bytes = smem_bytes(static_cast<int>(s.F));
+  static const bool opted_in = [] {  // the kernel's shared memory above 48 KB, asked once
+    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(edge_conv_f16_k, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                           static_cast<int>(smem_bytes(kMaxF))));
+    return true;
+  }();
+  (void)opted_in;
+  int sms = 0, dev = 0;
+  WAFFLE_CUDA_CHECK(cudaGetDevice(&dev));
+  WAFFLE_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
+  const int64_t tiles = s.B * ((s.N + kTilePoints - 1) / kTilePoints);
+  const int64_t blocks = std::min<int64_t>(sms, (tiles + kGroups - 1) / kGroups);
+  edge_conv_f16_k<<<static_cast<unsigned>(blocks), kThreads, static_cast<size_t>(bytes), as_cuda(st)>>>(
+      x, nbr, w1, b1, static_cast<const __half*>(w2), y, s, bad);
+  WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max (fp16)");
+}
+
+}  // namespace waffle::kernels::cuda
