@@ -187,20 +187,21 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   Tensor w2 = random_tensor({kF * 9}, dev, 6), b2 = random_tensor({kF}, dev, 7);
   Tensor y = Tensor::empty({1, kN, kF}, dt, dev), grid = Tensor::empty({H * W * kF}, dt, dev),
          filtered = Tensor::empty({H * W * kF}, dt, dev);
-  const kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), 1, kN, H * W};
   const kernels::SpatialMixShape sh{1, kF, kN, H, W};
+  Tensor part = Tensor::empty({kernels::cuda::spatial_mix_last_part_floats(sh)}, DType::F32, dev);
+  const kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), 1, kN, H * W};
   const kernels::Stream st = kernels::cuda::current_stream();
   auto run = [&](unsigned stages) {
     if (f16)
       kernels::cuda::spatial_mix_last_fwd_f16(x.data_ptr(), idx.data<int32_t>(), v, weight.data<float>(),
                                               scale.data<float>(), shift.data<float>(), w1.data<float>(),
                                               b1.data<float>(), w2.data<float>(), b2.data<float>(), y.data_ptr(),
-                                              grid.data_ptr(), filtered.data_ptr(), sh, st, stages);
+                                              grid.data_ptr(), filtered.data_ptr(), part.data<float>(), sh, st, stages);
     else
       kernels::cuda::spatial_mix_last_fwd(x.data<float>(), idx.data<int32_t>(), v, weight.data<float>(),
                                           scale.data<float>(), shift.data<float>(), w1.data<float>(), b1.data<float>(),
                                           w2.data<float>(), b2.data<float>(), y.data<float>(), grid.data<float>(),
-                                          filtered.data<float>(), sh, st, stages);
+                                          filtered.data<float>(), part.data<float>(), sh, st, stages);
   };
   warm_up(dev, [&] { run(kernels::cuda::kAllSpatialStages); });
   for (auto _ : state) cuda_time(state, [&] { run(stage); });

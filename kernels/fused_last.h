@@ -40,10 +40,12 @@ enum SpatialMixStage : unsigned { kScatterStage = 1, kPairStage = 2, kGatherStag
 // hidden: scratch of B * N * H floats.
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                           float* y, float* hidden, const MlpShape& s, Stream st);
-// grid, filtered: scratch of B * H * W * C floats each; idx must be in range (a plan's is).
+// grid, filtered: scratch of B * H * W * C floats each; part: spatial_mix_last_part_floats(s)
+// floats (the scatter's sums of cells cut by its chunks); idx must be in range (a plan's is).
+int64_t spatial_mix_last_part_floats(const SpatialMixShape& s);
 void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                           const float* scale, const float* shift, const float* w1, const float* b1,
-                          const float* w2, const float* b2, float* y, float* grid, float* filtered,
+                          const float* w2, const float* b2, float* y, float* grid, float* filtered, float* part,
                           const SpatialMixShape& s, Stream st, unsigned stages = kAllSpatialStages);
 // The same with fp16 storage (tokens, grids, the hidden layer, and channel_mlp's weights and
 // biases as __half; scale, shift, the cell weights and the depth-wise taps fp32), fp32
@@ -52,7 +54,7 @@ void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, con
                               void* y, void* hidden, const MlpShape& s, Stream st);
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,
-                              const float* w2, const float* b2, void* y, void* grid, void* filtered,
+                              const float* w2, const float* b2, void* y, void* grid, void* filtered, float* part,
                               const SpatialMixShape& s, Stream st, unsigned stages = kAllSpatialStages);
 }  // namespace cuda
 

@@ -182,18 +182,21 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
                   {
                     Tensor grid = Tensor::empty({s.B, s.C * H * W}, x.dtype(), x.device());
                     Tensor filtered = Tensor::empty({s.B, s.C * H * W}, x.dtype(), x.device());
+                    Tensor part = last ? Tensor::empty({kernels::cuda::spatial_mix_last_part_floats(s)}, DType::F32, x.device())
+                                       : Tensor();
                     // The plan checked idx when it was built: no bad-index word, no sync.
                     if (half) {
                       kernels::cuda::spatial_mix_last_fwd_f16(
                           x.data_ptr(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
                           shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
-                          y.data_ptr(), grid.data_ptr(), filtered.data_ptr(), s, stream);
+                          y.data_ptr(), grid.data_ptr(), filtered.data_ptr(), part.data<float>(), s, stream);
                     } else {
                       if (last)
                         kernels::cuda::spatial_mix_last_fwd(
                             x.data<float>(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
                             shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
-                            b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(), s, stream);
+                            b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(),
+                            part.data<float>(), s, stream);
                       else
                         kernels::cuda::spatial_mix_fwd(
                             x.data<float>(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),

@@ -2,12 +2,12 @@
 // x [B, N, C] and the grids [B, H, W, C], consecutive threads on consecutive channels (16-byte
 // vectors when C allows: 4 floats or 8 halves; 2 in the convolutions), so every access is a
 // coalesced row segment:
-//   1. scatter_affine_last: a warp per occupied cell sums its plan segment of w * (x * scale + shift);
+//   1. scatter_chunks_last + scatter_fixup_last: w * (x * scale + shift) summed per cell, a warp
+//      per fixed chunk of the plan's order (balanced), parts of cells cut by chunks summed after;
 //   2. dw3x3_pair_last: both convolutions and the ReLU, a sliding window along each row;
 //   3. gather_add_last: a thread per point and V channels, y = x + filtered[cell].
 // Storage is float or half (Storage::F16: tokens and grids rounded to fp16 once per pass);
-// arithmetic is fp32. Every output element is summed by one thread in a fixed order: bitwise
-// reproducible.
+// arithmetic is fp32. Every output element is summed in a fixed order: bitwise reproducible.
 #include <cuda_fp16.h>
 
 #include <algorithm>
@@ -68,27 +68,36 @@ __device__ __forceinline__ void store(T* p, const float (&v)[V]) {
   }
 }
 
-// A warp per occupied cell. Cells are uneven (scan 00/000000: up to 175 points in a cell of the
-// 250 x 250 plane, 693 in a 250 x 12 one), and a point's row load waits on its index load, so a
-// warp walks its cell kPointsAhead points at a time with their loads issued together, and holds
-// P passes of 32 * V channels at once (fp32: both halves of 256 channels) so that it walks the
-// cell once. The sum still runs over the cell's points in plan order.
+// The scatter, balanced: cells are uneven (scan 00/000000: up to 175 points in a cell of the
+// 250 x 250 plane, 693 in a 250 x 12 one, and a warp per cell waits on each of its points' loads
+// in turn), so a warp takes a fixed chunk of kChunk consecutive positions of the plan's order
+// instead (points sorted by cell) and sums them cell by cell, kPointsAhead points' loads issued
+// together, P passes of 32 * V channels held at once (fp32: all 256 channels in one walk).
+// A cell that lies inside the chunk is stored; a cell cut by a chunk boundary leaves its part
+// in the chunk's slot 0 (the chunk's first cell) or 1 (its last), and scatter_fixup_last_k sums
+// those parts in chunk order. Fixed orders: deterministic.
+constexpr int kChunk = 16;
 constexpr int kPointsAhead = 4;  // 8 took 128-140 registers (ptxas), too few warps
+
+__device__ __forceinline__ int64_t key_at(const ScatterPlanView& plan, const int32_t* idx, int64_t k) {
+  const int64_t b = k / plan.N;
+  return b * plan.cells + idx[b * plan.N + plan.order[k]];
+}
+
 template <class T, int V, int P>
-__global__ void __launch_bounds__(kThreads, 2) scatter_affine_last_k(const T* __restrict__ x, ScatterPlanView plan,
-                                                                  const float* __restrict__ w,
-                                                                  const float* __restrict__ scale,
-                                                                  const float* __restrict__ shift,
-                                                                  T* __restrict__ grid, int64_t C) {
+__global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __restrict__ x,
+                                                                     const int32_t* __restrict__ idx,
+                                                                     ScatterPlanView plan, const float* __restrict__ w,
+                                                                     const float* __restrict__ scale,
+                                                                     const float* __restrict__ shift,
+                                                                     T* __restrict__ grid, float* __restrict__ part,
+                                                                     int64_t C) {
   constexpr int U = kPointsAhead;
   const int lane = threadIdx.x & 31;
-  const int64_t keys = plan.B * plan.cells, warps = (int64_t)gridDim.x * (kThreads / 32);
-  for (int64_t key = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; key < keys; key += warps) {
-    const int64_t b = key / plan.cells;
-    const int32_t beg = plan.offsets[key], end = plan.offsets[key + 1];
-    if (beg == end) continue;  // an empty cell is never read (see dw3x3_pair_last_k): not written
-    const T* xb = x + b * plan.N * C;
-    const float* wb = w + b * plan.N;
+  const int64_t total = plan.B * plan.N, chunks = (total + kChunk - 1) / kChunk;
+  const int64_t warps = (int64_t)gridDim.x * (kThreads / 32);
+  for (int64_t chunk = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; chunk < chunks; chunk += warps) {
+    const int64_t k0 = chunk * kChunk, k1 = min(k0 + kChunk, total), first = key_at(plan, idx, k0);
     for (int64_t c0 = lane * V; c0 < C; c0 += 32 * V * P) {
       bool live[P];
       float sc[P][V], sh[P][V], acc[P][V] = {};
@@ -101,30 +110,82 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_affine_last_k(const T* __
           sh[p][i] = live[p] ? shift[c0 + p * 32 * V + i] : 0.f;
         }
       }
-      for (int32_t k = beg; k < end; k += U) {
-        const int m = min(U, end - k);
-        int32_t n[U];
+      int64_t cur = first;
+      auto flush = [&] {  // the sum of cell `cur`'s points in this chunk
+        const int64_t beg = plan.offsets[cur], end = plan.offsets[cur + 1];
+        const bool whole = beg >= k0 && end <= k1;
+        const int slot = cur == first ? 0 : 1;
+#pragma unroll
+        for (int p = 0; p < P; ++p) {
+          if (!live[p]) continue;
+          const int64_t c = c0 + p * 32 * V;
+          if (whole) {
+            store<T, V>(grid + cur * C + c, acc[p]);
+          } else {
+            float* dst = part + (chunk * 2 + slot) * C + c;
+#pragma unroll
+            for (int i = 0; i < V; ++i) dst[i] = acc[p][i];
+          }
+#pragma unroll
+          for (int i = 0; i < V; ++i) acc[p][i] = 0.f;
+        }
+      };
+      for (int64_t k = k0; k < k1; k += U) {
+        const int m = static_cast<int>(k1 - k < U ? k1 - k : U);
+        int64_t key[U];
         float wt[U], v[U][P][V];
 #pragma unroll
-        for (int u = 0; u < U; ++u) n[u] = u < m ? plan.order[k + u] : 0;
-#pragma unroll
         for (int u = 0; u < U; ++u) {
-          wt[u] = u < m ? wb[n[u]] : 0.f;
+          key[u] = 0, wt[u] = 0.f;
+          if (u < m) {
+            const int64_t b = (k + u) / plan.N, n = plan.order[k + u];
+            key[u] = b * plan.cells + idx[b * plan.N + n];
+            wt[u] = w[b * plan.N + n];
+            const T* row = x + (b * plan.N + n) * C + c0;
 #pragma unroll
-          for (int p = 0; p < P; ++p)
-            if (u < m && live[p]) load<T, V>(xb + int64_t(n[u]) * C + c0 + p * 32 * V, v[u][p]);
+            for (int p = 0; p < P; ++p)
+              if (live[p]) load<T, V>(row + p * 32 * V, v[u][p]);
+          }
         }
 #pragma unroll
-        for (int u = 0; u < U; ++u)
+        for (int u = 0; u < U; ++u) {
+          if (u >= m) break;
+          if (key[u] != cur) {
+            flush();
+            cur = key[u];
+          }
 #pragma unroll
           for (int p = 0; p < P; ++p)
 #pragma unroll
-            for (int i = 0; i < V; ++i)
-              if (u < m) acc[p][i] += wt[u] * (v[u][p][i] * sc[p][i] + sh[p][i]);
+            for (int i = 0; i < V; ++i) acc[p][i] += wt[u] * (v[u][p][i] * sc[p][i] + sh[p][i]);
+        }
       }
+      flush();
+    }
+  }
+}
+
+// A warp per cell cut by chunk boundaries: the sum of its parts, chunk by chunk.
+template <class T, int V>
+__global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView plan, const int32_t* __restrict__ idx,
+                                                                 const float* __restrict__ part, T* __restrict__ grid,
+                                                                 int64_t C) {
+  const int lane = threadIdx.x & 31;
+  const int64_t keys = plan.B * plan.cells, warps = (int64_t)gridDim.x * (kThreads / 32);
+  for (int64_t key = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; key < keys; key += warps) {
+    const int64_t beg = plan.offsets[key], end = plan.offsets[key + 1];
+    if (beg == end || beg / kChunk == (end - 1) / kChunk) continue;  // empty, or stored whole
+    const int64_t c_first = beg / kChunk, c_last = (end - 1) / kChunk;
+    // In its first chunk the cell is slot 0 if it opens the chunk, else slot 1; after it, slot 0.
+    const int first_slot = key_at(plan, idx, c_first * kChunk) == key ? 0 : 1;
+    for (int64_t c = lane * V; c < C; c += 32 * V) {
+      float acc[V] = {};
+      for (int64_t ch = c_first; ch <= c_last; ++ch) {
+        const float* src = part + (ch * 2 + (ch == c_first ? first_slot : 0)) * C + c;
 #pragma unroll
-      for (int p = 0; p < P; ++p)
-        if (live[p]) store<T, V>(grid + key * C + c0 + p * 32 * V, acc[p]);
+        for (int i = 0; i < V; ++i) acc[i] += src[i];
+      }
+      store<T, V>(grid + key * C + c, acc);
     }
   }
 }
@@ -281,13 +342,17 @@ __global__ void __launch_bounds__(kThreads) gather_add_last_k(const T* __restric
 template <class T, int V>
 void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* scale,
             const float* shift, const float* w1, const float* b1, const float* w2, const float* b2, T* y, T* grid,
-            T* filtered, const SpatialMixShape& s, unsigned stages, cudaStream_t st) {
+            T* filtered, float* part, const SpatialMixShape& s, unsigned stages, cudaStream_t st) {
   const int64_t cells = s.H * s.W, total = s.B * s.N * (s.C / V);
   if (stages & kScatterStage) {
     constexpr int P = V >= 8 ? 1 : 8 / V;  // 32 floats or halves of channels a lane at once
-    scatter_affine_last_k<T, V, P><<<grid_for(s.B * cells * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-        x, plan, weight, scale, shift, grid, s.C);
-    WAFFLE_CUDA_LAUNCH_CHECK("scatter_affine_last");
+    const int64_t chunks = (s.B * s.N + kChunk - 1) / kChunk;
+    scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
+        x, idx, plan, weight, scale, shift, grid, part, s.C);
+    WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
+    scatter_fixup_last_k<T, V><<<grid_for(s.B * cells * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
+        plan, idx, part, grid, s.C);
+    WAFFLE_CUDA_LAUNCH_CHECK("scatter_fixup_last");
   }
   if (stages & kPairStage) {
     const int threads = static_cast<int>(std::min<int64_t>(kPairMaxThreads, (s.C + 31) / 32 * 32));
@@ -312,32 +377,36 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
 template <class T>
 void dispatch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* scale,
               const float* shift, const float* w1, const float* b1, const float* w2, const float* b2, T* y, T* grid,
-              T* filtered, const SpatialMixShape& s, unsigned stages, cudaStream_t st) {
+              T* filtered, float* part, const SpatialMixShape& s, unsigned stages, cudaStream_t st) {
   constexpr int V = 16 / sizeof(T);
   const bool vec = s.C % V == 0 && aligned16(x) && aligned16(y) && aligned16(grid) && aligned16(filtered);
   if (vec)
-    launch<T, V>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, s, stages, st);
+    launch<T, V>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, part, s, stages, st);
   else
-    launch<T, 1>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, s, stages, st);
+    launch<T, 1>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, part, s, stages, st);
 }
 
 }  // namespace
 
+int64_t spatial_mix_last_part_floats(const SpatialMixShape& s) {
+  return 2 * ((s.B * s.N + kChunk - 1) / kChunk) * s.C;
+}
+
 void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                           const float* scale, const float* shift, const float* w1, const float* b1,
                           const float* w2, const float* b2, float* y, float* grid, float* filtered,
-                          const SpatialMixShape& s, Stream st, unsigned stages) {
+                          float* part, const SpatialMixShape& s, Stream st, unsigned stages) {
   if (s.B * s.N * s.C == 0) return;
-  dispatch(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, s, stages, as_cuda(st));
+  dispatch(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, part, s, stages, as_cuda(st));
 }
 
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,
                               const float* w2, const float* b2, void* y, void* grid, void* filtered,
-                              const SpatialMixShape& s, Stream st, unsigned stages) {
+                              float* part, const SpatialMixShape& s, Stream st, unsigned stages) {
   if (s.B * s.N * s.C == 0) return;
   dispatch(static_cast<const __half*>(x), idx, plan, weight, scale, shift, w1, b1, w2, b2, static_cast<__half*>(y),
-           static_cast<__half*>(grid), static_cast<__half*>(filtered), s, stages, as_cuda(st));
+           static_cast<__half*>(grid), static_cast<__half*>(filtered), part, s, stages, as_cuda(st));
 }
 
 }  // namespace waffle::kernels::cuda
