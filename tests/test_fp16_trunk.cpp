@@ -22,6 +22,7 @@
 #include "engine/autograd.h"
 #include "engine/ops.h"
 #include "engine/random.h"
+#include "kernels/fused.h"
 #include "tests/op_registry.h"
 #include "tests/test_util.h"
 
@@ -115,61 +116,84 @@ TEST(Fp16Trunk, SpatialMixWithinTheFp16Bound) {
   check_spatial_mix(1, 256, 58568, 250, 250, 5);  // the XY plane's real shape
 }
 
-void check_edge_conv(int64_t N, uint64_t seed) {
-  SCOPED_TRACE(::testing::Message() << "N " << N);
+// Whether the fp16 kernel takes these shapes here (else the op widens w2: a test would then
+// pass on the f32 products, so the fp16 tests assert it).
+bool edge_f16_kernel(int64_t B, int64_t C, int64_t N, int64_t K, int64_t F, int64_t G) {
+#ifdef WAFFLE_WITH_CUDA
+  kernels::EdgeConvShape s;
+  s.B = B, s.C = C, s.N = N, s.K = K, s.F = F, s.G = G;
+  return kernels::cuda::edge_conv_f16_supported(s);
+#else
+  (void)B, (void)C, (void)N, (void)K, (void)F, (void)G;
+  return false;
+#endif
+}
+
+void check_edge_conv(int64_t B, int64_t C, int64_t F, int64_t N, uint64_t seed) {
+  SCOPED_TRACE(::testing::Message() << "B " << B << " C " << C << " F " << F << " N " << N);
   NoGradGuard ng;
   Generator g(seed);
-  constexpr int64_t C = 5, K = 16, F = 256, G = 256;
-  Tensor x = randn({1, C, N}, g), w1 = ops::scale(randn({F, C}, g), 0.5), b1 = ops::scale(randn({F}, g), 0.1);
+  constexpr int64_t K = 16, G = 256;
+  ASSERT_TRUE(edge_f16_kernel(B, C, N, K, F, G)) << "the fp16 kernel must take the model's shapes";
+  Tensor x = randn({B, C, N}, g), w1 = ops::scale(randn({F, C}, g), 0.5), b1 = ops::scale(randn({F}, g), 0.1);
   Tensor w2 = f16_rounded(ops::scale(randn({G, F}, g), 1 / std::sqrt(double(F))));
-  std::vector<int32_t> nbr(N * K);
+  std::vector<int32_t> nbr(B * N * K);
   for (auto& m : nbr) m = static_cast<int32_t>(g.next_u64() % N);
-  Tensor idx = Tensor::from_vector(nbr, {1, N * K});
+  Tensor idx = Tensor::from_vector(nbr, {B, N * K});
   auto cu = [](const Tensor& t) { return t.to(Device::CUDA); };
   Tensor got = ops::edge_conv_max(cu(x), cu(idx), cu(w1), cu(b1), cu(w2).to(DType::F16)).to(Device::CPU).to(DType::F64);
   auto f64 = [](const Tensor& t) { return t.to(DType::F64); };
   Tensor ref = ops::edge_conv_max(f64(x), idx, f64(w1), f64(b1), f64(w2));
-  // The bound, from the hidden layer in float64: sum_f |w2[o, f]| ((u + 2 gamma) |h| + 2 e32) per column.
+  // The bound, from the hidden layer in float64: sum_f |w2[o, f]| ((u + 2 gamma) |h| + 2 e32 + 2^-25)
+  // per column (2^-25: the absolute rounding of an h below fp16's normal range).
   const auto xv = f64(x).to_vector<double>(), w1v = f64(w1).to_vector<double>(), b1v = f64(b1).to_vector<double>(),
              w2v = f64(w2).to_vector<double>();
-  const double gamma = F * std::ldexp(1.0, -24), e_unit = 8 * std::ldexp(1.0, -24);
-  std::vector<double> bound(G * N, 0.0), h(F), e(F);
-  for (int64_t n = 0; n < N; ++n)
-    for (int64_t k = 0; k < K; ++k) {
-      const int64_t m = nbr[n * K + k];
-      for (int64_t f = 0; f < F; ++f) {
-        double z = b1v[f], mag = std::fabs(b1v[f]);
-        for (int64_t c = 0; c < C; ++c) {
-          z += w1v[f * C + c] * (xv[c * N + m] - xv[c * N + n]);
-          mag += std::fabs(w1v[f * C + c]) * (std::fabs(xv[c * N + m]) + std::fabs(xv[c * N + n]));
+  const double gamma = F * std::ldexp(1.0, -24), e_unit = 8 * std::ldexp(1.0, -24), sub = std::ldexp(1.0, -25);
+  std::vector<double> bound(B * G * N, 0.0), h(F), e(F);
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t n = 0; n < N; ++n)
+      for (int64_t k = 0; k < K; ++k) {
+        const int64_t m = nbr[(b * N + n) * K + k];
+        const double* xb = xv.data() + b * C * N;
+        for (int64_t f = 0; f < F; ++f) {
+          double z = b1v[f], mag = std::fabs(b1v[f]);
+          for (int64_t c = 0; c < C; ++c) {
+            z += w1v[f * C + c] * (xb[c * N + m] - xb[c * N + n]);
+            mag += std::fabs(w1v[f * C + c]) * (std::fabs(xb[c * N + m]) + std::fabs(xb[c * N + n]));
+          }
+          h[f] = std::max(z, 0.0);
+          e[f] = e_unit * mag;
         }
-        h[f] = std::max(z, 0.0);
-        e[f] = e_unit * mag;
+        for (int64_t o = 0; o < G; ++o) {
+          double acc = 0;
+          for (int64_t f = 0; f < F; ++f)
+            acc += std::fabs(w2v[o * F + f]) * ((kU + 2 * gamma) * h[f] + 2 * e[f] + sub);
+          double& bo = bound[(b * G + o) * N + n];
+          bo = std::max(bo, acc);
+        }
       }
-      for (int64_t o = 0; o < G; ++o) {
-        double acc = 0;
-        for (int64_t f = 0; f < F; ++f) acc += std::fabs(w2v[o * F + f]) * ((kU + 2 * gamma) * h[f] + 2 * e[f]);
-        bound[o * N + n] = std::max(bound[o * N + n], acc);
-      }
-    }
+  // And not the f32 products: fp16's rounding of h shows (about 1e-4 relative; f32 is near 1e-7).
+  Tensor full = ops::edge_conv_max(cu(x), cu(idx), cu(w1), cu(b1), cu(w2)).to(Device::CPU).to(DType::F64);
+  EXPECT_GT(test::rel_l2(got, full), 1e-5) << "the fp16 kernel's result equals the f32 products'";
   const double *y = got.data<double>(), *r = ref.data<double>();
   int64_t bad = 0;
   double worst = 0;
-  for (int64_t i = 0; i < G * N; ++i) {
+  for (int64_t i = 0; i < B * G * N; ++i) {
     const double err = std::fabs(y[i] - r[i]);
     worst = std::max(worst, err / bound[i]);
     if (!(err <= bound[i]) && ++bad <= 5)
       ADD_FAILURE() << "y[" << i << "] = " << y[i] << ", float64 " << r[i] << ", error " << err << " > bound " << bound[i];
   }
   EXPECT_EQ(bad, 0) << "elements outside the fp16 bound";
-  std::printf("  edge_conv_max fp16 N %lld: worst error / bound %.3g, relative L2 %.3g\n", (long long)N, worst,
-              test::rel_l2(got, ref));
+  std::printf("  edge_conv_max fp16 B %lld C %lld F %lld N %lld: worst error / bound %.3g, relative L2 %.3g\n",
+              (long long)B, (long long)C, (long long)F, (long long)N, worst, test::rel_l2(got, ref));
 }
 
 TEST(Fp16Trunk, EdgeConvWithinTheFp16Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  check_edge_conv(1001, 7);  // not a whole number of 4-point tiles
-  check_edge_conv(3000, 8);
+  check_edge_conv(1, 5, 256, 1001, 7);  // the model's channels; not a whole number of 4-point tiles
+  check_edge_conv(2, 8, 64, 999, 8);    // a batch of two, C = 8, F = 64: the max scratch outgrows the hidden layer
+  check_edge_conv(1, 3, 80, 3000, 9);
 }
 
 TEST(Fp16Trunk, EdgeConvF16OutsideItsShapesIsTheF32Product) {
@@ -192,6 +216,7 @@ TEST(Fp16Trunk, EdgeConvF16ReportsABadNeighbour) {
   NoGradGuard ng;
   Generator g(10);
   const int64_t N = 64, K = 16;
+  ASSERT_TRUE(edge_f16_kernel(1, 5, N, K, 256, 256));
   std::vector<int32_t> nbr(N * K, 3);
   nbr[37] = static_cast<int32_t>(N);  // one past the last point
   try {

@@ -9,6 +9,8 @@
 // transpose them to the unfused ops' layout and back.
 // (The network trains through the unfused ops anyway: BatchNorm statistics in training need the
 // neighbourhood tensor; the fused forms serve the folded inference model.)
+#include <cstdint>
+
 #include "engine/ops/index_check.h"
 #include "engine/ops/op_util.h"
 #include "kernels/fused.h"
@@ -256,7 +258,9 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
     check_same(op, x_in, "x", w2_in, "w2");
   }
   Tensor x = x_in.contiguous(), nbr = nbr_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(),
-         w2 = w2_in.dtype() == DType::F16 && !half ? w2_in.to(DType::F32) : w2_in.contiguous();
+         w2 = w2_in.contiguous();
+  half = half && reinterpret_cast<uintptr_t>(w2.data_ptr()) % 16 == 0;  // the kernel reads w2 in 16-byte pieces
+  if (w2.dtype() == DType::F16 && !half) w2 = w2.to(DType::F32);
   Tensor y = Tensor::empty({s.B, s.G, s.N}, x.dtype(), x.device());
   if (!x.is_cuda()) check_cpu_range(op, nbr, s.N, "the points of x");
   WAFFLE_DISPATCH(op, x, T,

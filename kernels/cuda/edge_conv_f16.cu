@@ -35,8 +35,23 @@ constexpr int kPad = 8;                     // halves after each shared row: 16-
 constexpr int kEpiLd = 20;                  // floats a row of a warp's 16 x 16 max scratch
 
 __host__ __device__ constexpr int64_t w2_halves(int F) { return int64_t(kG) * (F + kPad); }
-__host__ __device__ constexpr int64_t hidden_halves(int F) { return int64_t(F) * (kCols + kPad); }
-int64_t smem_bytes(int F) { return 2 * (w2_halves(F) + kGroups * hidden_halves(F)); }
+// A group's region: its hidden layer, and after the products its warps' max scratch (which
+// needs more than the hidden layer when F < 72).
+__host__ __device__ constexpr int64_t group_halves(int F) {
+  const int64_t hidden = int64_t(F) * (kCols + kPad), scratch = int64_t(kGroupWarps) * 16 * kEpiLd * 2;
+  return hidden > scratch ? hidden : scratch;
+}
+int64_t smem_bytes(int F) { return 2 * (w2_halves(F) + kGroups * group_halves(F)); }
+// The device's shared memory a block may opt in to (227 KB on sm_90, less on sm_8x), asked once.
+int64_t smem_optin_bytes() {
+  static const int64_t bytes = [] {
+    int dev = 0, v = 0;
+    WAFFLE_CUDA_CHECK(cudaGetDevice(&dev));
+    WAFFLE_CUDA_CHECK(cudaDeviceGetAttribute(&v, cudaDevAttrMaxSharedMemoryPerBlockOptin, dev));
+    return int64_t(v);
+  }();
+  return bytes;
+}
 
 // The group's barrier (ids 1 and 2; 0 is __syncthreads).
 __device__ __forceinline__ void group_sync(int group) {
@@ -52,7 +67,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   __half* w2s = reinterpret_cast<__half*>(smem);  // [kG][F + kPad]
   const int group = threadIdx.x / kGroupThreads, gt = threadIdx.x % kGroupThreads;
   const int warp = gt / 32, lane = gt % 32;
-  __half* hs = w2s + w2_halves(F) + group * hidden_halves(F);  // [F][kCols + kPad]
+  __half* hs = w2s + w2_halves(F) + group * group_halves(F);  // [F][kCols + kPad]
   // The max scratch reuses the group's hidden buffer once its products are done.
   float* es = reinterpret_cast<float*>(hs) + warp * 16 * kEpiLd;
 
@@ -70,7 +85,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     {
       const int j = gt % kCols, r0 = gt / kCols;  // 4 row phases
       const int64_t n = n0 + j / kK;
-      float rel[kMaxC];
+      float rel[kMaxC] = {};
       if (n < N) {
         const int64_t pos = (b * N + n) * kK + j % kK;
         int64_t m = nbr[pos];
@@ -137,7 +152,7 @@ __global__ void __launch_bounds__(kThreads, 1)
 
 bool edge_conv_f16_supported(const EdgeConvShape& s) {
   return s.K == kK && s.G == kG && s.F % 16 == 0 && s.F > 0 && s.F <= kMaxF && s.C >= 1 && s.C <= kMaxC &&
-         device_major() >= 7;
+         device_major() >= 7 && smem_bytes(static_cast<int>(s.F)) <= smem_optin_bytes();
 }
 
 void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
@@ -149,7 +164,7 @@ void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, 
   const int64_t bytes = smem_bytes(static_cast<int>(s.F));
   static const bool opted_in = [] {  // the kernel's shared memory above 48 KB, asked once
     WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(edge_conv_f16_k, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                           static_cast<int>(smem_bytes(kMaxF))));
+                                           static_cast<int>(std::min(smem_bytes(kMaxF), smem_optin_bytes()))));
     return true;
   }();
   (void)opted_in;

@@ -1,6 +1,6 @@
 // CUDA channels-last spatial mix (see kernels/fused_last.h): four bandwidth-bound passes over
 // x [B, N, C] and the grids [B, H, W, C], consecutive threads on consecutive channels (16-byte
-// vectors when C allows: 4 floats or 8 halves; 2 in the convolutions), so every access is a
+// vectors when C allows: 4 floats or 8 halves; 1 in the convolutions), so every access is a
 // coalesced row segment:
 //   1. scatter_chunks_last + scatter_fixup_last: w * (x * scale + shift) summed per cell, a warp
 //      per fixed chunk of the plan's order (balanced), parts of cells cut by chunks summed after;
