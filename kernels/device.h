@@ -23,8 +23,10 @@ void check_last_launch(const char* kernel);  // throws waffle::Error naming the 
 
 Stream current_stream();         // the thread's stream (default: the legacy stream 0)
 void set_current_stream(Stream s);
-Stream create_stream();
+Stream create_stream();  // non-blocking: runs beside the legacy stream 0
 void destroy_stream(Stream s);
+// Work queued on `waiter` after this call starts only once `on`'s work queued so far is done.
+void stream_wait(Stream waiter, Stream on);
 
 // Events for timing device work (benchmarks).
 void* event_create();

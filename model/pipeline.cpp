@@ -4,6 +4,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <memory>
 
 #include "engine/autograd.h"
 #include "engine/precision.h"
@@ -98,7 +99,7 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   const auto t0 = Clock::now();
   SegmentResult r;
   model::PreprocessOptions po;
-  po.upsample = true;
+  po.upsample = device_ != Device::CUDA;  // the GPU searches the map beside the network (below)
   po.knn_device = device_;
   // On the GPU the neighbour graph is built below from the kept points and stays there.
   po.neighbors = device_ != Device::CUDA;
@@ -109,6 +110,7 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   r.kept_points = scan.size();
   r.times.preprocess_stages = scan.times;
   Tensor neighbors;  // the GPU's graph of the kept points, without a round trip through the host
+  std::unique_ptr<model::AsyncNearest> nearest;  // the up-sampling map, searched beside the network
   if (scan.neighbors.empty()) {
     NoGradGuard ng;
     const auto tk = Clock::now();
@@ -116,6 +118,7 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
     neighbors = model::knn_graph_tensor(xyz, int(cfg_.neighbors)).reshape({1, cfg_.neighbors + 1, scan.size()});
     WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));  // its time is pre-processing's
     r.times.preprocess_stages.knn = ms_since(tk);
+    nearest = std::make_unique<model::AsyncNearest>(xyz, points, n);
   }
   r.times.preprocess = ms_since(t0);
 
@@ -140,6 +143,10 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   r.times.network = ms_since(t1);
 
   const auto t2 = Clock::now();
+  if (nearest) {  // what the network's time did not hide of the search
+    scan.upsample = nearest->wait();
+    r.times.preprocess_stages.upsample = ms_since(t2);
+  }
   r.labels = model::upsample_predictions(pred, scan);
   if (opt.probabilities) {
     r.probabilities.resize(scan.upsample.size() * C);

@@ -13,6 +13,7 @@
 
 #include "engine/dtype.h"
 #include "engine/tensor.h"
+#include "kernels/common.h"
 #include "model/block_times.h"
 
 namespace waffle {
@@ -176,5 +177,23 @@ struct BatchTensors {
 BatchTensors batch_to_tensors(const Batch& b, Device device = Device::CPU);
 // kNN graph of xyz (f32 [N, 3], CPU or CUDA) on its device -> i32 [K + 1, N] on that device.
 Tensor knn_graph_tensor(const Tensor& xyz, int k);
+
+// The up-sampling map (PreparedScan::upsample: the nearest kept point of every original point)
+// searched on the GPU on a stream of its own, so that it runs beside the network on the
+// thread's stream: the constructor starts it and returns; wait() gives the map.
+// kept_xyz: CUDA f32 [N, 3]; points: the original scan on the host, [n, 4] (x, y, z, intensity).
+class AsyncNearest {
+ public:
+  AsyncNearest(const Tensor& kept_xyz, const float* points, int64_t n);
+  ~AsyncNearest();
+  AsyncNearest(const AsyncNearest&) = delete;
+  AsyncNearest& operator=(const AsyncNearest&) = delete;
+  std::vector<int32_t> wait();
+
+ private:
+  kernels::Stream stream_ = nullptr;
+  Tensor kept_, queries_, idx_;  // alive until the search is done
+  bool done_ = false;
+};
 
 }  // namespace waffle::model

@@ -59,4 +59,51 @@ Tensor knn_graph_tensor(const Tensor& xyz, int k) {
 #endif
 }
 
+AsyncNearest::AsyncNearest(const Tensor& kept_xyz, const float* points, int64_t n) : kept_(kept_xyz) {
+  WAFFLE_CHECK(kept_xyz.is_cuda() && kept_xyz.dtype() == DType::F32 && kept_xyz.ndim() == 2 && kept_xyz.size(1) == 3 &&
+                   kept_xyz.size(0) >= 1 && kept_xyz.is_contiguous(),
+               "AsyncNearest: kept points must be contiguous CUDA f32 [N, 3], got ", kept_xyz.describe());
+  WAFFLE_CHECK(n >= 0 && (points || n == 0), "AsyncNearest: no points");
+#ifdef WAFFLE_WITH_CUDA
+  std::vector<float> q(size_t(3 * n));
+#pragma omp parallel for schedule(static) if (n >= 65536)
+  for (int64_t i = 0; i < n; ++i)
+    for (int a = 0; a < 3; ++a) q[size_t(3 * i + a)] = points[4 * i + a];
+  queries_ = Tensor::from_vector(q, {n, 3}, Device::CUDA);
+  idx_ = Tensor::empty({n}, DType::I32, Device::CUDA);
+  stream_ = kernels::cuda::create_stream();
+  // The search's stream does not wait on the thread's by itself (non-blocking): its inputs, and
+  // the pool's reuse of these buffers, are ordered on the thread's stream up to here.
+  kernels::cuda::stream_wait(stream_, kernels::cuda::current_stream());
+  if (n > 0)
+    kernels::cuda::nearest(kept_.data<float>(), kept_.size(0), queries_.data<float>(), n, idx_.data<int32_t>(),
+                           nullptr, stream_);
+#else
+  throw Error("AsyncNearest: a build without CUDA");
+#endif
+}
+
+std::vector<int32_t> AsyncNearest::wait() {
+  WAFFLE_CHECK(!done_, "AsyncNearest::wait: called twice");
+  done_ = true;
+  std::vector<int32_t> out(size_t(idx_.numel()));
+#ifdef WAFFLE_WITH_CUDA
+  if (!out.empty()) kernels::cuda::memcpy_d2h(out.data(), idx_.data_ptr(), out.size() * sizeof(int32_t), stream_);
+  kernels::cuda::synchronize(stream_);
+#endif
+  return out;
+}
+
+AsyncNearest::~AsyncNearest() {
+#ifdef WAFFLE_WITH_CUDA
+  if (stream_) {
+    try {  // the buffers go back to the pool only after the search is done
+      kernels::cuda::synchronize(stream_);
+      kernels::cuda::destroy_stream(stream_);
+    } catch (...) {
+    }
+  }
+#endif
+}
+
 }  // namespace waffle::model

@@ -117,6 +117,26 @@ TEST(CudaVoxelize, MatchesTheHostOnEveryRealScan) {
   EXPECT_EQ(model::voxelize_on(c.data.data(), 5000, 4, 1e-6, Device::CUDA), model::voxelize(c.data.data(), 5000, 4, 1e-6));
 }
 
+// The up-sampling map the CUDA pipeline searches beside the network (AsyncNearest) is the
+// host's nearest_index on every real scan (exact search: the same indices, ties included).
+TEST(CudaUpsample, AsyncNearestMatchesTheHostOnEveryRealScan) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
+  model::PreprocessOptions po;
+  po.upsample = false;
+  po.neighbors = false;
+  for (const std::string& rel : real_scans()) {
+    const io::PointCloud c = io::read_point_cloud(kData + rel);
+    const model::PreparedScan scan = model::preprocess_scan(c.data.data(), c.size(), cfg, po);
+    std::vector<float> orig(size_t(3 * c.size()));
+    for (int64_t i = 0; i < c.size(); ++i)
+      for (int a = 0; a < 3; ++a) orig[size_t(3 * i + a)] = c.data[size_t(4 * i + a)];
+    const std::vector<int32_t> want = model::nearest_index(scan.xyz.data(), scan.size(), orig.data(), c.size(), Device::CPU);
+    model::AsyncNearest search(Tensor::from_vector(scan.xyz, {scan.size(), 3}, Device::CUDA), c.data.data(), c.size());
+    EXPECT_EQ(search.wait(), want) << rel;
+  }
+}
+
 // The accuracy bar for the fast modes, with the trained L12 weights (the labels of an
 // untrained network sit on near ties that say nothing about a real model).
 void check_fast_mode(Precision mode, const char* name) {

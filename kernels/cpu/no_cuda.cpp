@@ -22,6 +22,7 @@ void destroy_stream(Stream) {}
 void* event_create() { throw_no_cuda("cuda event"); }
 void event_destroy(void*) {}
 void event_record(void*, Stream) { throw_no_cuda("cuda event"); }
+void stream_wait(Stream, Stream) { throw_no_cuda("cuda stream"); }
 float event_elapsed_ms(void*, void*) { throw_no_cuda("cuda event"); }
 
 }  // namespace waffle::kernels::cuda

@@ -81,6 +81,14 @@ Stream create_stream() {
   return s;
 }
 void destroy_stream(Stream s) { WAFFLE_CUDA_CHECK(cudaStreamDestroy(as_cuda(s))); }
+void stream_wait(Stream waiter, Stream on) {
+  cudaEvent_t e;
+  WAFFLE_CUDA_CHECK(cudaEventCreateWithFlags(&e, cudaEventDisableTiming));
+  const cudaError_t rec = cudaEventRecord(e, as_cuda(on));
+  const cudaError_t wait = rec == cudaSuccess ? cudaStreamWaitEvent(as_cuda(waiter), e, 0) : rec;
+  cudaEventDestroy(e);  // released once the wait is done
+  WAFFLE_CUDA_CHECK(wait);
+}
 
 void* event_create() {
   cudaEvent_t e;
