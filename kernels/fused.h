@@ -74,17 +74,14 @@ int64_t edge_conv_gemm_scratch_floats(const EdgeConvShape& s, int64_t chunk_cols
 void edge_conv_max_gemm_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
                             float* y, float* scratch, int64_t chunk_cols, bool tf32, const EdgeConvShape& s,
                             uint64_t* bad, Stream st);
-// edge_conv_max in one kernel on tensor cores (kernels/cuda/edge_conv_fused.cu), for K = 16,
-// G = 256, F a multiple of 16 up to 256, C <= 8 (the model's shapes; *_supported says whether
-// this device takes them): fp16 products with w2 [G, F] as __half (void* keeps cuda_fp16.h out
-// of this header), or TF32 products with w2 and the hidden layer rounded to TF32 (the op's TF32
-// path where supported). x, w1, b1, y fp32; the hidden layer rounded once; fp32 sums.
+// edge_conv_max in one kernel with fp16 tensor-core products (kernels/cuda/edge_conv_fused.cu;
+// the --precision fp16 embedding): w2 [G, F] as __half (void* keeps cuda_fp16.h out of this
+// header); x, w1, b1, y fp32; the hidden layer rounded once to fp16; fp32 sums. For K = 16,
+// G = 256, F a multiple of 16 up to 256, C <= 8 (the model's shapes; edge_conv_f16_supported
+// says whether this device takes them).
 bool edge_conv_f16_supported(const EdgeConvShape& s);
 void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
                            float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
-bool edge_conv_tf32_fused_supported(const EdgeConvShape& s);
-void edge_conv_max_tf32_fused_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1,
-                                  const float* w2, float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
 // grid, filtered: scratch of B * C * H * W floats each; idx must be in range (a plan's is).
 void spatial_mix_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                      const float* scale, const float* shift, const float* w1, const float* b1, const float* w2,

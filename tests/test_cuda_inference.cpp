@@ -7,6 +7,7 @@
 
 #include "io/point_cloud.h"
 #include "kernels/device.h"
+#include "kernels/knn_grid.h"
 #include "model/network.h"
 #include "model/pipeline.h"
 #include "model/preprocess.h"
@@ -117,8 +118,10 @@ TEST(CudaVoxelize, MatchesTheHostOnEveryRealScan) {
   EXPECT_EQ(model::voxelize_on(c.data.data(), 5000, 4, 1e-6, Device::CUDA), model::voxelize(c.data.data(), 5000, 4, 1e-6));
 }
 
-// The up-sampling map the CUDA pipeline searches beside the network (AsyncNearest) is the
-// host's nearest_index on every real scan (exact search: the same indices, ties included).
+// The up-sampling map the CUDA pipeline searches beside the network (AsyncNearest) is exact on
+// every real scan: each original point's chosen kept point is as near (the kernels' own float
+// distance) as the host's nearest_index's choice. Equidistant kept points are both exact, and the
+// two searches may pick either (seen on 4 of the scans).
 TEST(CudaUpsample, AsyncNearestMatchesTheHostOnEveryRealScan) {
   if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
   const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
@@ -133,7 +136,21 @@ TEST(CudaUpsample, AsyncNearestMatchesTheHostOnEveryRealScan) {
       for (int a = 0; a < 3; ++a) orig[size_t(3 * i + a)] = c.data[size_t(4 * i + a)];
     const std::vector<int32_t> want = model::nearest_index(scan.xyz.data(), scan.size(), orig.data(), c.size(), Device::CPU);
     model::AsyncNearest search(Tensor::from_vector(scan.xyz, {scan.size(), 3}, Device::CUDA), c.data.data(), c.size());
-    EXPECT_EQ(search.wait(), want) << rel;
+    const std::vector<int32_t> got = search.wait();
+    ASSERT_EQ(got.size(), want.size()) << rel;
+    int64_t farther = 0, same = 0;
+    auto d2 = [&](int64_t q, int32_t k) {
+      const float* a = orig.data() + 3 * q;
+      const float* b = scan.xyz.data() + 3 * int64_t(k);
+      return kernels::knn_grid::dist2(a[0], a[1], a[2], b[0], b[1], b[2]);
+    };
+    for (size_t q = 0; q < got.size(); ++q) {
+      ASSERT_TRUE(got[q] >= 0 && got[q] < scan.size()) << rel << " query " << q << ": " << got[q];
+      farther += d2(int64_t(q), got[q]) != d2(int64_t(q), want[q]);
+      same += got[q] == want[q];
+    }
+    EXPECT_EQ(farther, 0) << rel << ": queries whose kept point is not the nearest";
+    EXPECT_GT(same, int64_t(0.99 * double(got.size()))) << rel;  // ties are rare
   }
 }
 

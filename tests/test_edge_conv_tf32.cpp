@@ -1,5 +1,5 @@
-// edge_conv_max's CUDA paths against a float64 CPU reference: the op in TF32 (--precision tf32:
-// one fused kernel at K = 16, G = 256, else cuBLAS chunks, both on tensor cores) and the cuBLAS-chunk kernel itself in both precisions on ragged
+// edge_conv_max's CUDA paths against a float64 CPU reference: the op in TF32 (--precision tf32,
+// cuBLAS chunks on tensor cores) and the cuBLAS-chunk kernel itself in both precisions on ragged
 // chunks. The elementwise error bound is computed from the data: TF32 keeps 10 explicit mantissa
 // bits (unit roundoff u = 2^-11; fp32: u = 2^-24), so each product w2 * h carries at most
 // (2u + u^2) |w2| |h|, the fp32
@@ -143,13 +143,7 @@ TEST(EdgeConvTf32, MatchesFloat64WithinTheTf32BoundOnOddShapes) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
   check_tf32(2, 5, 203, 16, 40, 200);  // F and G off the 32 / 128 tile, a ragged last tile
   check_tf32(1, 3, 97, 7, 64, 64);     // K that does not divide the 128 columns
-#ifdef WAFFLE_WITH_CUDA
-  // The one-kernel TF32 path's shapes (K = 16, G = 256): a batch of two, a ragged last tile, F = 80.
-  kernels::EdgeConvShape fused;
-  fused.B = 2, fused.C = 8, fused.N = 999, fused.K = 16, fused.F = 80, fused.G = 256;
-  ASSERT_TRUE(kernels::cuda::edge_conv_tf32_fused_supported(fused));
-  check_tf32(2, 8, 999, 16, 80, 256);
-#endif
+  check_tf32(2, 8, 999, 16, 80, 256);  // a batch of two, C = 8, G = 256
 }
 
 TEST(EdgeConvTf32, MatchesFloat64WithinTheTf32BoundAtTheModelShape) {

@@ -1,18 +1,17 @@
-// edge_conv_max in one kernel on tensor cores (see kernels/fused.h): fp16 products (the
-// --precision fp16 embedding) or TF32 (--precision tf32). The cuBLAS path (edge_conv_gemm.cu)
+// edge_conv_max in one kernel with fp16 tensor-core products (see kernels/fused.h; the
+// --precision fp16 embedding). The cuBLAS path (edge_conv_gemm.cu)
 // writes each chunk's hidden layer and product to memory and reads them back: 4 x 58,568 x 16 x
 // 256 floats, ~3.8 GB a scan, most of its 2.2 ms. Here a block holds its rows of w2 in shared
 // memory for its whole life and takes tiles of 4 points x K = 16 neighbours (64 columns) in
 // turn: it builds the tile's hidden layer h = relu(b1 + w1 (x[nbr] - x[n])) in shared memory (fp32
-// sums, rounded once to fp16 or TF32), multiplies w2 h with wmma (fp32 accumulators), and takes
+// sums, rounded once to fp16), multiplies w2 h with wmma (fp32 accumulators), and takes
 // each point's max over its 16 columns straight from the accumulators. Nothing but x, nbr and y
 // touches memory.
-//   fp16: all 256 rows of w2 (128 KB) in a block; two groups of 8 warps work on different tiles
-//     with their own hidden buffers and named barriers, so one group's hidden layer and max
-//     overlap the other's products.
-//   TF32: w2 in fp32 is 256 KB, so a block holds 128 of its rows (blocks alternate halves) and
-//     one group of 8 warps; w2 and h are rounded to TF32 (round to nearest) when they enter
-//     shared memory, so the products do not depend on how the tensor cores drop low bits.
+// All 256 rows of w2 (128 KB) sit in a block; two groups of 8 warps work on different tiles with
+// their own hidden buffers and named barriers, so one group's hidden layer and max overlap the
+// other's products. 1.39 ms at the model's shape against 2.2 ms for cuBLAS's TF32 chunks (H200,
+// session 7). A TF32 form (fp32 w2 is 256 KB: 128 rows a block, one group) took 6.4 ms, slower
+// than cuBLAS's TF32 chunks, and was removed; the traits below keep the layout parametrized.
 // Fixed order everywhere (hidden sums in channel order, wmma's fixed accumulation, the max in
 // column order by max_k's rule): deterministic.
 #include <cuda_fp16.h>
@@ -44,21 +43,8 @@ struct HalfTraits {
   static constexpr int kStep = 16, kGroups = 2, kRowFrags = 2, kRows = 256, kPad = 8;
   static __device__ Elem round(float v) { return __float2half_rn(v); }
 };
-struct Tf32Traits {
-  using Elem = float;
-  using Prec = wmma::precision::tf32;
-  static constexpr int kStep = 8, kGroups = 1, kRowFrags = 1, kRows = 128, kPad = 4;
-  static __device__ Elem round(float v) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-    return wmma::__float_to_tf32(v);
-#else
-    return v;
-#endif
-  }
-};
 // Each block: kRows rows of w2 (kGroupWarps warps x kRowFrags fragments of 16 rows).
 static_assert(HalfTraits::kRows == kGroupWarps * HalfTraits::kRowFrags * 16, "fp16 rows");
-static_assert(Tf32Traits::kRows == kGroupWarps * Tf32Traits::kRowFrags * 16, "TF32 rows");
 
 template <class Tr> constexpr int64_t w2_elems(int F) { return int64_t(Tr::kRows) * (F + Tr::kPad); }
 // A group's region: its hidden layer, and after the products its warps' max scratch (which
@@ -87,7 +73,7 @@ __device__ __forceinline__ void group_sync(int group) {
   asm volatile("bar.sync %0, %1;" ::"r"(group + 1), "r"(kGroupThreads) : "memory");
 }
 
-// w2 rows [r0, r0 + kRows) into shared memory [kRows][F + kPad], rounded to the storage type.
+// w2 rows [r0, r0 + kRows) into shared memory [kRows][F + kPad].
 __device__ __forceinline__ void load_w2(const __half* w2, __half* w2s, int F, int r0) {
   for (int i = threadIdx.x; i < HalfTraits::kRows * F / 8; i += blockDim.x) {  // 16-byte pieces
     const int g = i / (F / 8), f = (i % (F / 8)) * 8;
@@ -95,13 +81,6 @@ __device__ __forceinline__ void load_w2(const __half* w2, __half* w2s, int F, in
         *reinterpret_cast<const uint4*>(w2 + int64_t(r0 + g) * F + f);
   }
 }
-__device__ __forceinline__ void load_w2(const float* w2, float* w2s, int F, int r0) {
-  for (int i = threadIdx.x; i < Tf32Traits::kRows * F; i += blockDim.x) {
-    const int g = i / F, f = i % F;
-    w2s[g * (F + Tf32Traits::kPad) + f] = Tf32Traits::round(w2[int64_t(r0 + g) * F + f]);
-  }
-}
-
 template <class Tr>
 __global__ void __launch_bounds__(Tr::kGroups * kGroupThreads, 1)
     edge_conv_fused_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, const float* __restrict__ w1,
@@ -162,7 +141,6 @@ __global__ void __launch_bounds__(Tr::kGroups * kGroupThreads, 1)
 #pragma unroll
       for (int p = 0; p < kTilePoints; ++p) wmma::fill_fragment(acc[i][p], 0.f);
     for (int k = 0; k < F; k += Tr::kStep) {
-      // (TF32: the values are already rounded to TF32 in shared memory.)
       wmma::fragment<wmma::matrix_a, 16, 16, Tr::kStep, typename Tr::Prec, wmma::row_major> a[Tr::kRowFrags];
 #pragma unroll
       for (int i = 0; i < Tr::kRowFrags; ++i) wmma::load_matrix_sync(a[i], w2s + (g0 + 16 * i) * ldw + k, ldw);
@@ -228,7 +206,6 @@ const char* kShapes = "K = 16, G = 256, F a multiple of 16 up to 256 and C <= 8"
 }  // namespace
 
 bool edge_conv_f16_supported(const EdgeConvShape& s) { return supported<HalfTraits>(s, 7); }
-bool edge_conv_tf32_fused_supported(const EdgeConvShape& s) { return supported<Tf32Traits>(s, 8); }
 
 void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
                            float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
@@ -236,14 +213,6 @@ void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, 
   WAFFLE_CHECK(edge_conv_f16_supported(s), "edge_conv_max (CUDA, fp16): needs ", kShapes, "; got K = ", s.K,
                ", G = ", s.G, ", F = ", s.F, ", C = ", s.C);
   launch<HalfTraits>(x, nbr, w1, b1, static_cast<const __half*>(w2), y, s, bad, st);
-}
-
-void edge_conv_max_tf32_fused_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1,
-                                  const float* w2, float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
-  if (s.B * s.G * s.N == 0) return;
-  WAFFLE_CHECK(edge_conv_tf32_fused_supported(s), "edge_conv_max (CUDA, TF32 fused): needs ", kShapes,
-               "; got K = ", s.K, ", G = ", s.G, ", F = ", s.F, ", C = ", s.C);
-  launch<Tf32Traits>(x, nbr, w1, b1, w2, y, s, bad, st);
 }
 
 }  // namespace waffle::kernels::cuda
