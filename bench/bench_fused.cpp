@@ -164,8 +164,8 @@ BENCHMARK(BM_spatial_mix_last_fwd_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)
 BENCHMARK(BM_spatial_mix_last_fwd_f16_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 #ifdef WAFFLE_WITH_CUDA
-// One pass of the channels-last spatial mix alone (stage 1 scatter, 2 the convolution pair, 4
-// the gather), on scan 00/000000's cells for projection `proj`, f32 or f16 storage: where the
+// One pass of the channels-last spatial mix alone (stage 1 scatter, 2 the convolution pair on
+// tiles, 4 the gather, 8 the pair as a sliding window: a variant), on scan 00/000000's cells for projection `proj`, f32 or f16 storage: where the
 // op's time goes. The grids hold a full run's values (one untimed run of all three first).
 void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   if (skip_without_cuda(state)) return;
@@ -205,11 +205,13 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   };
   warm_up(dev, [&] { run(kernels::cuda::kAllSpatialStages); });
   for (auto _ : state) cuda_time(state, [&] { run(stage); });
-  state.SetLabel(stage == kernels::cuda::kScatterStage ? "scatter" : stage == kernels::cuda::kPairStage ? "pair" : "gather");
+  state.SetLabel(stage == kernels::cuda::kScatterStage ? "scatter"
+                 : stage == kernels::cuda::kPairStage ? "pair (tiles)"
+                 : stage == kernels::cuda::kPairSlidingStage ? "pair (sliding window)" : "gather");
 }
 BENCHMARK(BM_spatial_mix_last_stage_cuda)
     ->ArgNames({"proj", "stage", "f16"})
-    ->ArgsProduct({{0, 3, 1}, {1, 2, 4}, {0, 1}})
+    ->ArgsProduct({{0, 3, 1}, {1, 2, 4, 8}, {0, 1}})
     ->UseManualTime()->Unit(benchmark::kMicrosecond);
 #endif
 

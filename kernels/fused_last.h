@@ -35,8 +35,11 @@ void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView&
 }  // namespace cpu
 
 namespace cuda {
-// The spatial mix's passes, for benchmarks that time one alone (the op runs all three).
-enum SpatialMixStage : unsigned { kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7 };
+// The spatial mix's passes, for benchmarks that time one alone (the op runs all three);
+// kPairSlidingStage: the convolution pair as a sliding window instead of tiles (a variant).
+enum SpatialMixStage : unsigned {
+  kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7, kPairSlidingStage = 8
+};
 // hidden: scratch of B * N * H floats.
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                           float* y, float* hidden, const MlpShape& s, Stream st);

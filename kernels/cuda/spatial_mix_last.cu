@@ -4,7 +4,7 @@
 // coalesced row segment:
 //   1. scatter_chunks_last + scatter_fixup_last: w * (x * scale + shift) summed per cell, a warp
 //      per fixed chunk of the plan's order (balanced), parts of cells cut by chunks summed after;
-//   2. dw3x3_pair_last: both convolutions and the ReLU, a sliding window along each row;
+//   2. dw3x3_pair_tile: both convolutions and the ReLU on 8 x 8 tiles in shared memory;
 //   3. gather_add_last: a thread per point and V channels, y = x + filtered[cell].
 // Storage is float or half (Storage::F16: tokens and grids rounded to fp16 once per pass);
 // arithmetic is fp32. Every output element is summed in a fixed order: bitwise reproducible.
@@ -195,8 +195,8 @@ __global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView
 // occupied (else 0, from the plan's offsets, without touching memory), skips runs without an
 // occupied cell and stores occupied cells only: both grids are touched in proportion to the
 // occupied cells, and their other cells stay unwritten.
-// Both depth-wise convolutions and the ReLU in one pass, out = dw(relu(dw(in, w1, b1)), w2, b2):
-// a thread takes V channels of a run of cells along a row (pair_run) and slides a window along it,
+// Both depth-wise convolutions and the ReLU in one pass, out = dw(relu(dw(in, w1, b1)), w2, b2),
+// as a sliding window (the benchmark variant; the op runs dw3x3_pair_tile_k below): a thread takes V channels of a run of cells along a row (pair_run) and slides a window along it,
 // holding in registers the 5 input rows x 3 columns and the 3 hidden rows x 3 columns around
 // the current column, so each step loads one new input column (5 cells) and computes one
 // hidden column (3 cells, the hidden layer never stored) and one output cell. Zero padding:
@@ -321,6 +321,98 @@ __global__ void __launch_bounds__(kPairMaxThreads, 3) dw3x3_pair_last_k(const T*
   }
 }
 
+// The same pair of convolutions on 2-D tiles (the op's pass; the sliding window above stays as
+// a benchmark variant, kPairSlidingStage): a block takes kTile x kTile output cells and
+// kTileChannels channels (a lane a channel, a warp a cell: 128-byte rows), loads the
+// (kTile + 4)^2 input cells around them into shared memory (empty cells as 0, without a load),
+// computes the (kTile + 2)^2 hidden cells once each into shared memory, then the occupied output
+// cells. The sliding window recomputed each hidden row for three rows' runs and walked its run
+// one column at a time (71-77 us on the big planes, session 7); here every step is parallel over
+// the block's cells. Tiles with no occupied output cell return at once. The taps sum as above.
+constexpr int kTile = 8, kTileIn = kTile + 4, kTileHid = kTile + 2, kTileChannels = 32, kTileThreads = 256;
+
+template <class T>
+__global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
+                                                                  const float* __restrict__ w1,
+                                                                  const float* __restrict__ b1,
+                                                                  const float* __restrict__ w2,
+                                                                  const float* __restrict__ b2, T* __restrict__ out,
+                                                                  int H, int W, int C) {
+  __shared__ bool occ_s[kTileIn * kTileIn];                   // (h0 - 2 + r, w0 - 2 + c) holds points
+  __shared__ float in_s[kTileIn * kTileIn][kTileChannels];    // the input tile, 0 where empty
+  __shared__ float hid_s[kTileHid * kTileHid][kTileChannels];  // hidden cells (h0 - 1 + r, w0 - 1 + c)
+  __shared__ int any_s;
+  const int tiles_w = (W + kTile - 1) / kTile, tiles_h = (H + kTile - 1) / kTile;
+  const int chunks = (C + kTileChannels - 1) / kTileChannels;
+  int64_t id = blockIdx.x;
+  const int chunk = static_cast<int>(id % chunks);
+  id /= chunks;
+  const int w0 = static_cast<int>(id % tiles_w) * kTile;
+  id /= tiles_w;
+  const int h0 = static_cast<int>(id % tiles_h) * kTile;
+  const int64_t b = id / tiles_h;
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, warps = kTileThreads / 32;
+  const int c = chunk * kTileChannels + lane;
+  const bool live = c < C;
+  const int32_t* occ = offsets + b * H * W;  // cell i holds points iff occ[i + 1] > occ[i]
+  if (threadIdx.x == 0) any_s = 0;
+  __syncthreads();
+  for (int i = threadIdx.x; i < kTileIn * kTileIn; i += kTileThreads) {
+    const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
+    const bool o = hh >= 0 && hh < H && ww >= 0 && ww < W && occ[hh * W + ww + 1] > occ[hh * W + ww];
+    occ_s[i] = o;
+    const int r = i / kTileIn - 2, q = i % kTileIn - 2;
+    if (o && r >= 0 && r < kTile && q >= 0 && q < kTile) any_s = 1;
+  }
+  __syncthreads();
+  if (!any_s) return;  // the gather reads only occupied cells
+  const T* plane = in + b * H * W * C;
+  for (int i = warp; i < kTileIn * kTileIn; i += warps) {
+    float v = 0.f;
+    if (live && occ_s[i]) {
+      const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
+      v = static_cast<float>(plane[(int64_t(hh) * W + ww) * C + c]);
+    }
+    in_s[i][lane] = v;
+  }
+  float k[9], bias = 0.f;
+#pragma unroll
+  for (int t = 0; t < 9; ++t) k[t] = live ? w1[c * 9 + t] : 0.f;
+  if (live) bias = b1[c];
+  __syncthreads();
+  for (int j = warp; j < kTileHid * kTileHid; j += warps) {
+    const int r = j / kTileHid, q = j % kTileHid, hh = h0 - 1 + r, ww = w0 - 1 + q;
+    float acc = bias;
+#pragma unroll
+    for (int dr = 0; dr < 3; ++dr) {
+      float row = 0.f;
+#pragma unroll
+      for (int dc = 0; dc < 3; ++dc) row += k[dr * 3 + dc] * in_s[(r + dr) * kTileIn + q + dc][lane];
+      acc += row;
+    }
+    // outside the plane the hidden layer is the second convolution's zero padding
+    hid_s[j][lane] = hh >= 0 && hh < H && ww >= 0 && ww < W ? fmaxf(acc, 0.f) : 0.f;
+  }
+#pragma unroll
+  for (int t = 0; t < 9; ++t) k[t] = live ? w2[c * 9 + t] : 0.f;
+  bias = live ? b2[c] : 0.f;
+  __syncthreads();
+  T* oplane = out + b * H * W * C;
+  for (int o = warp; o < kTile * kTile; o += warps) {
+    const int r = o / kTile, q = o % kTile;
+    if (!live || !occ_s[(r + 2) * kTileIn + q + 2]) continue;  // empty or outside: never read
+    float acc = bias;
+#pragma unroll
+    for (int dr = 0; dr < 3; ++dr) {
+      float row = 0.f;
+#pragma unroll
+      for (int dc = 0; dc < 3; ++dc) row += k[dr * 3 + dc] * hid_s[(r + dr) * kTileHid + q + dc][lane];
+      acc += row;
+    }
+    oplane[(int64_t(h0 + r) * W + w0 + q) * C + c] = static_cast<T>(acc);
+  }
+}
+
 // I: the index type of the flat loop (32-bit when B * N * C / V fits: cheaper divisions).
 template <class T, int V, class I>
 __global__ void __launch_bounds__(kThreads) gather_add_last_k(const T* __restrict__ filtered,
@@ -355,6 +447,15 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_fixup_last");
   }
   if (stages & kPairStage) {
+    const int64_t tiles = s.B * ((s.H + kTile - 1) / kTile) * ((s.W + kTile - 1) / kTile) *
+                          ((s.C + kTileChannels - 1) / kTileChannels);
+    WAFFLE_CHECK(tiles < (int64_t(1) << 31) && s.H * s.W < (int64_t(1) << 31),
+                 "spatial_mix (CUDA, channels-last): a ", s.B, " x ", s.H, " x ", s.W, " x ", s.C, " grid exceeds the kernels' index range");
+    dw3x3_pair_tile_k<T><<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(
+        grid, plan.offsets, w1, b1, w2, b2, filtered, static_cast<int>(s.H), static_cast<int>(s.W), static_cast<int>(s.C));
+    WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_tile");
+  }
+  if (stages & kPairSlidingStage) {  // the sliding-window variant (benchmarks)
     const int threads = static_cast<int>(std::min<int64_t>(kPairMaxThreads, (s.C + 31) / 32 * 32));
     const int run_len = pair_run(s.B, s.H, s.W);
     const int64_t pair_blocks = s.B * s.H * ((s.W + run_len - 1) / run_len);
