@@ -13,6 +13,7 @@
 #include "kernels/fused_last.h"
 #include "kernels/index.h"
 #include "model/preprocess.h"
+#include "tests/op_registry.h"
 #include "tests/test_util.h"
 
 namespace waffle {
