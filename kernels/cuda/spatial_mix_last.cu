@@ -331,6 +331,21 @@ __global__ void __launch_bounds__(kPairMaxThreads, 3) dw3x3_pair_last_k(const T*
 // the block's cells. Tiles with no occupied output cell return at once. The taps sum as above.
 constexpr int kTile = 8, kTileIn = kTile + 4, kTileHid = kTile + 2, kTileChannels = 32, kTileThreads = 256;
 
+// bias + the 3 x 3 taps around tile cell (r + 1, q + 1) of a [LD * LD][kTileChannels] tile, by rows.
+template <int LD>
+__device__ __forceinline__ float tile_taps(const float (&k)[9], float bias, const float (*tile)[kTileChannels], int r,
+                                           int q, int lane) {
+  float acc = bias;
+#pragma unroll
+  for (int dr = 0; dr < 3; ++dr) {
+    float row = 0.f;
+#pragma unroll
+    for (int dc = 0; dc < 3; ++dc) row += k[dr * 3 + dc] * tile[(r + dr) * LD + q + dc][lane];
+    acc += row;
+  }
+  return acc;
+}
+
 template <class T>
 __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
                                                                   const float* __restrict__ w1,
@@ -382,14 +397,7 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   __syncthreads();
   for (int j = warp; j < kTileHid * kTileHid; j += warps) {
     const int r = j / kTileHid, q = j % kTileHid, hh = h0 - 1 + r, ww = w0 - 1 + q;
-    float acc = bias;
-#pragma unroll
-    for (int dr = 0; dr < 3; ++dr) {
-      float row = 0.f;
-#pragma unroll
-      for (int dc = 0; dc < 3; ++dc) row += k[dr * 3 + dc] * in_s[(r + dr) * kTileIn + q + dc][lane];
-      acc += row;
-    }
+    const float acc = tile_taps<kTileIn>(k, bias, in_s, r, q, lane);
     // outside the plane the hidden layer is the second convolution's zero padding
     hid_s[j][lane] = hh >= 0 && hh < H && ww >= 0 && ww < W ? fmaxf(acc, 0.f) : 0.f;
   }
@@ -401,14 +409,7 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   for (int o = warp; o < kTile * kTile; o += warps) {
     const int r = o / kTile, q = o % kTile;
     if (!live || !occ_s[(r + 2) * kTileIn + q + 2]) continue;  // empty or outside: never read
-    float acc = bias;
-#pragma unroll
-    for (int dr = 0; dr < 3; ++dr) {
-      float row = 0.f;
-#pragma unroll
-      for (int dc = 0; dc < 3; ++dc) row += k[dr * 3 + dc] * hid_s[(r + dr) * kTileHid + q + dc][lane];
-      acc += row;
-    }
+    const float acc = tile_taps<kTileHid>(k, bias, hid_s, r, q, lane);
     oplane[(int64_t(h0 + r) * W + w0 + q) * C + c] = static_cast<T>(acc);
   }
 }
