@@ -25,7 +25,7 @@ Tensor random_neighbours(Device dev) {
 
 double edge_flops() { return 2.0 * kN * kK * (kF * kC + kF * kF); }
 
-// f16: w2 in f16, the one-kernel fp16 path (kernels/cuda/edge_conv_f16.cu).
+// f16: w2 in f16, the one-kernel fp16 path (kernels/cuda/edge_conv_fused.cu).
 void run_edge(benchmark::State& state, Device dev, bool fused, bool tf32 = false, bool f16 = false) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   NoGradGuard ng;

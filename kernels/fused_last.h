@@ -14,7 +14,8 @@
 //   and ReLU in the first's epilogue, the bias and the residual (beta = 1 onto x) in the
 //   second's; strict fp32 or TF32 (MlpShape::tf32), the fast modes' algorithm timed once.
 //   spatial_mix_last is three passes (kernels/cuda/spatial_mix_last.cu): the scatter with the
-//   affine, both convolutions in one sliding-window pass, the gather with the residual add;
+//   affine (balanced chunks of the plan's order), both convolutions in one pass over 8 x 8 tiles
+//   in shared memory, the gather with the residual add;
 //   consecutive threads take consecutive channels, and only occupied cells (and the cells around
 //   them that the convolutions need) are read or written.
 #pragma once
