@@ -154,6 +154,15 @@ TEST(CudaUpsample, AsyncNearestMatchesTheHostOnEveryRealScan) {
   }
 }
 
+// Without a GPU too: the search takes its kept points on the device, and says so otherwise.
+TEST(CudaUpsample, AsyncNearestRefusesKeptPointsOnTheHost) {
+  const std::vector<float> pts = {0, 0, 0, 1, 1, 1, 1, 1};
+  const std::string msg = test::error_of([&] {
+    model::AsyncNearest search(Tensor::from_vector(std::vector<float>{0, 0, 0}, {1, 3}), pts.data(), 2);
+  });
+  EXPECT_NE(msg.find("AsyncNearest: kept points must be contiguous CUDA f32 [N, 3]"), std::string::npos) << msg;
+}
+
 // The accuracy bar for the fast modes, with the trained L12 weights (the labels of an
 // untrained network sit on near ties that say nothing about a real model).
 void check_fast_mode(Precision mode, const char* name) {
