@@ -205,6 +205,17 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   };
   warm_up(dev, [&] { run(kernels::cuda::kAllSpatialStages); });
   for (auto _ : state) cuda_time(state, [&] { run(stage); });
+  // Bytes each pass must move at least: the scatter reads the tokens and writes a row per
+  // occupied cell; the pair reads and writes those rows; the gather reads the tokens and the
+  // rows and writes the tokens (plus the 4-byte index, order and weight per point).
+  std::vector<char> seen(H * W, 0);
+  int64_t occupied = 0;
+  for (int32_t c : cells) occupied += !seen[c]++;
+  const double e = f16 ? 2.0 : 4.0, row = e * kF;
+  const double bytes = stage == kernels::cuda::kScatterStage ? row * (kN + occupied) + 12.0 * kN
+                       : stage == kernels::cuda::kGatherStage ? row * (2 * kN + occupied) + 4.0 * kN
+                                                             : row * 2 * occupied;
+  report(state, bytes);
   state.SetLabel(stage == kernels::cuda::kScatterStage ? "scatter"
                  : stage == kernels::cuda::kPairStage ? "pair (tiles)"
                  : stage == kernels::cuda::kPairSlidingStage ? "pair (sliding window)" : "gather");
