@@ -145,12 +145,16 @@ std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const Prepared
   // After folding, the point branch reads raw features (the norm lives in conv1) and the
   // differences of raw features feed one conv that holds BN(5) -> conv -> BN(F).
   Tensor x = folded_ ? feats : norm_->forward(feats);
+  if (folded_) {
+    // One fused op: the [B, F, N, K] neighbourhood tensor never exists. The point branch is
+    // folded into the final conv too (its [B, 2F, N] concatenation never exists either).
+    const bool half = half_products && x.is_cuda() && half_w2_.defined();  // the op widens it if it must
+    Tensor local = ops::edge_conv_max(x, p.nbr_idx, folded_w_, folded_b_, half ? half_w2_ : conv_out_->weight);
+    return {ops::add(ops::conv1x1(local, final_local_w_, final_b_), ops::conv1x1(x, final_point_w_)), local};
+  }
   Tensor point = conv1_->forward(x);
   Tensor local;
-  if (folded_) {  // one fused op: the [B, F, N, K] neighbourhood tensor never exists
-    const bool half = half_products && x.is_cuda() && half_w2_.defined();  // the op widens it if it must
-    local = ops::edge_conv_max(x, p.nbr_idx, folded_w_, folded_b_, half ? half_w2_ : conv_out_->weight);
-  } else if (recompute && training()) {
+  if (recompute && training()) {
     local = checkpoint("embedding.local", [this, nbr = p.nbr_idx, B = p.B, N = p.N, K = p.K](const std::vector<Tensor>& in) {
       return neighbourhood(in[0], nbr, B, N, K);
     }, {x});
@@ -182,6 +186,23 @@ void Embedding::fold() {
   }
   set_from(conv1_->weight, w1);
   set_from(conv1_->bias, b1);
+  // final(concat(point, local)) = Wp (w1 x + b1) + Wl local + b = (Wp w1) x + Wl local + (Wp b1 + b),
+  // Wp and Wl the final conv's halves over point and local channels.
+  const auto wf = host_f64(final_->weight), bf = host_f64(final_->bias);
+  std::vector<double> wx(F * C, 0.0), wl(F * F), bx(bf);
+  for (int64_t o = 0; o < F; ++o) {
+    for (int64_t i = 0; i < F; ++i) {
+      const double wp = wf[o * 2 * F + i];
+      for (int64_t c = 0; c < C; ++c) wx[o * C + c] += wp * w1[i * C + c];
+      bx[o] += wp * b1[i];
+      wl[o * F + i] = wf[o * 2 * F + F + i];
+    }
+  }
+  const DType dt = final_->weight.dtype();
+  const Device dev = final_->weight.device();
+  final_point_w_ = Tensor::from_vector(wx, {F, C}).to(dt).to(dev);
+  final_local_w_ = Tensor::from_vector(wl, {F, F}).to(dt).to(dev);
+  final_b_ = Tensor::from_vector(bx, {F}).to(dt).to(dev);
   folded_w_ = Tensor::from_vector(fw, {F, C}).to(conv1_->weight.dtype()).to(conv1_->weight.device());
   folded_b_ = Tensor::from_vector(fb, {F}).to(conv1_->weight.dtype()).to(conv1_->weight.device());
   half_w2_ = conv_out_->weight.reshape({conv_out_->weight.size(0), conv_out_->weight.size(1)}).to(DType::F16);
@@ -193,6 +214,9 @@ void Embedding::on_to(Device d) {
     folded_w_ = folded_w_.to(d);
     folded_b_ = folded_b_.to(d);
     half_w2_ = half_w2_.to(d);
+    final_point_w_ = final_point_w_.to(d);
+    final_local_w_ = final_local_w_.to(d);
+    final_b_ = final_b_.to(d);
   }
 }
 

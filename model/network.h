@@ -58,6 +58,7 @@ class Embedding : public Module {
   bool folded_ = false;
   Tensor folded_w_, folded_b_;  // BN(5) -> conv -> BN(F) as one conv, on raw differences
   Tensor half_w2_;              // conv_out_'s weight in f16, for half_products
+  Tensor final_point_w_, final_local_w_, final_b_;  // the final conv with conv1 folded in
 };
 
 class ChannelMix : public Module {
