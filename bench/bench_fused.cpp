@@ -164,8 +164,9 @@ BENCHMARK(BM_spatial_mix_last_fwd_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)
 BENCHMARK(BM_spatial_mix_last_fwd_f16_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 #ifdef WAFFLE_WITH_CUDA
-// One pass of the channels-last spatial mix alone (stage 1 scatter, 2 the convolution pair on
-// tiles, 4 the gather, 8 the pair as a sliding window: a variant), on scan 00/000000's cells for projection `proj`, f32 or f16 storage: where the
+// One pass of the channels-last spatial mix alone (stage 1 scatter, 17 / 33 the scatter on 32 /
+// 64 positions a warp, 2 the convolution pair on tiles, 8 the pair as a sliding window, 4 the
+// gather), on scan 00/000000's cells for projection `proj`, f32 or f16 storage: where the
 // op's time goes. The grids hold a full run's values (one untimed run of all three first).
 void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   if (skip_without_cuda(state)) return;
@@ -212,17 +213,19 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   int64_t occupied = 0;
   for (int32_t c : cells) occupied += !seen[c]++;
   const double e = f16 ? 2.0 : 4.0, row = e * kF;
-  const double bytes = stage == kernels::cuda::kScatterStage ? row * (kN + occupied) + 12.0 * kN
+  const bool scatter = stage & kernels::cuda::kScatterStage;
+  const double bytes = scatter ? row * (kN + occupied) + 12.0 * kN
                        : stage == kernels::cuda::kGatherStage ? row * (2 * kN + occupied) + 4.0 * kN
                                                              : row * 2 * occupied;
   report(state, bytes);
-  state.SetLabel(stage == kernels::cuda::kScatterStage ? "scatter"
+  state.SetLabel(stage == kernels::cuda::kScatterStage ? "scatter, 16 positions a warp"
+                 : scatter ? (stage & kernels::cuda::kScatterChunk64 ? "scatter, 64 positions a warp" : "scatter, 32 positions a warp")
                  : stage == kernels::cuda::kPairStage ? "pair (tiles)"
                  : stage == kernels::cuda::kPairSlidingStage ? "pair (sliding window)" : "gather");
 }
 BENCHMARK(BM_spatial_mix_last_stage_cuda)
     ->ArgNames({"proj", "stage", "f16"})
-    ->ArgsProduct({{0, 3, 1}, {1, 2, 4, 8}, {0, 1}})
+    ->ArgsProduct({{0, 3, 1}, {1, 17, 33, 2, 8, 4}, {0, 1}})
     ->UseManualTime()->Unit(benchmark::kMicrosecond);
 #endif
 

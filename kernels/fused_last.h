@@ -36,10 +36,12 @@ void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView&
 }  // namespace cpu
 
 namespace cuda {
-// The spatial mix's passes, for benchmarks that time one alone (the op runs all three);
-// kPairSlidingStage: the convolution pair as a sliding window instead of tiles (a variant).
+// The spatial mix's passes, for benchmarks that time one alone (the op runs all three), and
+// variants: kPairSlidingStage, the convolution pair as a sliding window instead of tiles;
+// kScatterChunk32 / 64 (with kScatterStage), the scatter's warps on 32 or 64 positions, not 16.
 enum SpatialMixStage : unsigned {
-  kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7, kPairSlidingStage = 8
+  kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7, kPairSlidingStage = 8,
+  kScatterChunk32 = 16, kScatterChunk64 = 32
 };
 // hidden: scratch of B * N * H floats.
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,

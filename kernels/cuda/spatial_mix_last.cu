@@ -76,7 +76,7 @@ __device__ __forceinline__ void store(T* p, const float (&v)[V]) {
 // A cell that lies inside the chunk is stored; a cell cut by a chunk boundary leaves its part
 // in the chunk's slot 0 (the chunk's first cell) or 1 (its last), and scatter_fixup_last_k sums
 // those parts in chunk order. Fixed orders: deterministic.
-constexpr int kChunk = 16;
+constexpr int kChunk = 16;  // the op's; 32 and 64 are benchmark variants (kScatterChunk32 / 64)
 constexpr int kPointsAhead = 4;  // 8 took 128-140 registers (ptxas), too few warps
 
 __device__ __forceinline__ int64_t key_at(const ScatterPlanView& plan, const int32_t* idx, int64_t k) {
@@ -91,13 +91,13 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
                                                                      const float* __restrict__ scale,
                                                                      const float* __restrict__ shift,
                                                                      T* __restrict__ grid, float* __restrict__ part,
-                                                                     int64_t C) {
+                                                                     int64_t C, int chunk_len) {
   constexpr int U = kPointsAhead;
   const int lane = threadIdx.x & 31;
-  const int64_t total = plan.B * plan.N, chunks = (total + kChunk - 1) / kChunk;
+  const int64_t total = plan.B * plan.N, chunks = (total + chunk_len - 1) / chunk_len;
   const int64_t warps = (int64_t)gridDim.x * (kThreads / 32);
   for (int64_t chunk = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; chunk < chunks; chunk += warps) {
-    const int64_t k0 = chunk * kChunk, k1 = min(k0 + kChunk, total), first = key_at(plan, idx, k0);
+    const int64_t k0 = chunk * chunk_len, k1 = min(k0 + chunk_len, total), first = key_at(plan, idx, k0);
     for (int64_t c0 = lane * V; c0 < C; c0 += 32 * V * P) {
       bool live[P];
       float sc[P][V], sh[P][V], acc[P][V] = {};
@@ -169,15 +169,15 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
 template <class T, int V>
 __global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView plan, const int32_t* __restrict__ idx,
                                                                  const float* __restrict__ part, T* __restrict__ grid,
-                                                                 int64_t C) {
+                                                                 int64_t C, int chunk_len) {
   const int lane = threadIdx.x & 31;
   const int64_t keys = plan.B * plan.cells, warps = (int64_t)gridDim.x * (kThreads / 32);
   for (int64_t key = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; key < keys; key += warps) {
     const int64_t beg = plan.offsets[key], end = plan.offsets[key + 1];
-    if (beg == end || beg / kChunk == (end - 1) / kChunk) continue;  // empty, or stored whole
-    const int64_t c_first = beg / kChunk, c_last = (end - 1) / kChunk;
+    if (beg == end || beg / chunk_len == (end - 1) / chunk_len) continue;  // empty, or stored whole
+    const int64_t c_first = beg / chunk_len, c_last = (end - 1) / chunk_len;
     // In its first chunk the cell is slot 0 if it opens the chunk, else slot 1; after it, slot 0.
-    const int first_slot = key_at(plan, idx, c_first * kChunk) == key ? 0 : 1;
+    const int first_slot = key_at(plan, idx, c_first * chunk_len) == key ? 0 : 1;
     for (int64_t c = lane * V; c < C; c += 32 * V) {
       float acc[V] = {};
       for (int64_t ch = c_first; ch <= c_last; ++ch) {
@@ -439,12 +439,14 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
   const int64_t cells = s.H * s.W, total = s.B * s.N * (s.C / V);
   if (stages & kScatterStage) {
     constexpr int P = V >= 8 ? 1 : 8 / V;  // 32 floats or halves of channels a lane at once
-    const int64_t chunks = (s.B * s.N + kChunk - 1) / kChunk;
+    // (larger chunks than the op's need fewer parts: the op's part buffer holds them)
+    const int chunk_len = stages & kScatterChunk64 ? 64 : stages & kScatterChunk32 ? 32 : kChunk;
+    const int64_t chunks = (s.B * s.N + chunk_len - 1) / chunk_len;
     scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-        x, idx, plan, weight, scale, shift, grid, part, s.C);
+        x, idx, plan, weight, scale, shift, grid, part, s.C, chunk_len);
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
     scatter_fixup_last_k<T, V><<<grid_for(s.B * cells * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-        plan, idx, part, grid, s.C);
+        plan, idx, part, grid, s.C, chunk_len);
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_fixup_last");
   }
   if (stages & kPairStage) {
