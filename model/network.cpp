@@ -142,8 +142,8 @@ Tensor Embedding::neighbourhood(const Tensor& x, const Tensor& nbr_idx, int64_t 
 
 std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const PreparedInput& p, bool recompute,
                                              bool half_products) {
-  // After folding, the point branch reads raw features (the norm lives in conv1) and the
-  // differences of raw features feed one conv that holds BN(5) -> conv -> BN(F).
+  // After folding, both branches read raw features: the norm lives in final_point_w_ (the
+  // point branch) and in the one conv that holds BN(5) -> conv -> BN(F) over their differences.
   Tensor x = folded_ ? feats : norm_->forward(feats);
   if (folded_) {
     // One fused op: the [B, F, N, K] neighbourhood tensor never exists. The point branch is
@@ -184,8 +184,7 @@ void Embedding::fold() {
     b1[o] += acc;
     fb[o] = s3[o] * acc2 + t3[o];
   }
-  set_from(conv1_->weight, w1);
-  set_from(conv1_->bias, b1);
+  // w1, b1: conv1 with the norm folded in, never stored: it lives on only inside the final conv.
   // final(concat(point, local)) = Wp (w1 x + b1) + Wl local + b = (Wp w1) x + Wl local + (Wp b1 + b),
   // Wp and Wl the final conv's halves over point and local channels.
   const auto wf = host_f64(final_->weight), bf = host_f64(final_->bias);
@@ -198,13 +197,15 @@ void Embedding::fold() {
       wl[o * F + i] = wf[o * 2 * F + F + i];
     }
   }
-  const DType dt = final_->weight.dtype();
-  const Device dev = final_->weight.device();
-  final_point_w_ = Tensor::from_vector(wx, {F, C}).to(dt).to(dev);
-  final_local_w_ = Tensor::from_vector(wl, {F, F}).to(dt).to(dev);
-  final_b_ = Tensor::from_vector(bx, {F}).to(dt).to(dev);
-  folded_w_ = Tensor::from_vector(fw, {F, C}).to(conv1_->weight.dtype()).to(conv1_->weight.device());
-  folded_b_ = Tensor::from_vector(fb, {F}).to(conv1_->weight.dtype()).to(conv1_->weight.device());
+  // As the model's parameters are held: their dtype, on their device.
+  auto held = [like = final_->weight](const std::vector<double>& v, const Shape& s) {
+    return Tensor::from_vector(v, s).to(like.dtype()).to(like.device());
+  };
+  final_point_w_ = held(wx, {F, C});
+  final_local_w_ = held(wl, {F, F});
+  final_b_ = held(bx, {F});
+  folded_w_ = held(fw, {F, C});
+  folded_b_ = held(fb, {F});
   half_w2_ = conv_out_->weight.reshape({conv_out_->weight.size(0), conv_out_->weight.size(1)}).to(DType::F16);
   folded_ = true;
 }

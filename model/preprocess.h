@@ -94,6 +94,8 @@ std::vector<int32_t> all_projection_cells(const float* xyz, int64_t n, int64_t s
 // (ascending). A cloud of n <= k points repeats the point itself in the missing rows.
 std::vector<int32_t> knn_graph(const float* xyz, int64_t n, int k, Device device = Device::CPU);
 
+// x, y, z of each point of a scan [n, 4] (x, y, z, intensity) -> [n, 3].
+std::vector<float> scan_xyz(const float* points, int64_t n);
 // For every query point [m, 3], the index of its nearest point of xyz [n, 3] -> [m].
 std::vector<int32_t> nearest_index(const float* xyz, int64_t n, const float* queries, int64_t m,
                                    Device device = Device::CPU);

@@ -58,6 +58,18 @@ void knn_on_cuda(const float* points, int64_t n, const float* queries, int64_t m
 #endif
 }
 
+}  // namespace
+
+std::vector<float> scan_xyz(const float* points, int64_t n) {
+  std::vector<float> xyz(size_t(3 * n));
+#pragma omp parallel for schedule(static) if (n >= kParallelPoints)
+  for (int64_t i = 0; i < n; ++i)
+    for (int a = 0; a < 3; ++a) xyz[size_t(3 * i + a)] = points[4 * i + a];
+  return xyz;
+}
+
+namespace {
+
 template <class T>
 std::vector<T> gather_rows(const std::vector<T>& src, int64_t width,
                            const std::vector<int64_t>& rows) {
@@ -215,11 +227,7 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
   s.n_original = n;
   s.n_voxels = nv;
   if (opt.upsample) {
-    std::vector<float> orig(size_t(3 * n));
-#pragma omp parallel for schedule(static) if (n >= kParallelPoints)
-    for (int64_t i = 0; i < n; ++i)
-      for (int a = 0; a < 3; ++a) orig[size_t(3 * i + a)] = points[4 * i + a];
-    s.upsample = nearest_index(s.xyz.data(), s.size(), orig.data(), n, opt.knn_device);
+    s.upsample = nearest_index(s.xyz.data(), s.size(), scan_xyz(points, n).data(), n, opt.knn_device);
     s.times.upsample = clock.lap();
   }
   return s;

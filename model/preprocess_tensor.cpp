@@ -65,11 +65,7 @@ AsyncNearest::AsyncNearest(const Tensor& kept_xyz, const float* points, int64_t 
                "AsyncNearest: kept points must be contiguous CUDA f32 [N, 3], got ", kept_xyz.describe());
   WAFFLE_CHECK(n >= 0 && (points || n == 0), "AsyncNearest: no points");
 #ifdef WAFFLE_WITH_CUDA
-  std::vector<float> q(size_t(3 * n));
-#pragma omp parallel for schedule(static) if (n >= 65536)
-  for (int64_t i = 0; i < n; ++i)
-    for (int a = 0; a < 3; ++a) q[size_t(3 * i + a)] = points[4 * i + a];
-  queries_ = Tensor::from_vector(q, {n, 3}, Device::CUDA);
+  queries_ = Tensor::from_vector(scan_xyz(points, n), {n, 3}, Device::CUDA);
   idx_ = Tensor::empty({n}, DType::I32, Device::CUDA);
   stream_ = kernels::cuda::create_stream();
   // The search's stream does not wait on the thread's by itself (non-blocking): its inputs, and

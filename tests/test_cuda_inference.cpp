@@ -131,9 +131,7 @@ TEST(CudaUpsample, AsyncNearestMatchesTheHostOnEveryRealScan) {
   for (const std::string& rel : real_scans()) {
     const io::PointCloud c = io::read_point_cloud(kData + rel);
     const model::PreparedScan scan = model::preprocess_scan(c.data.data(), c.size(), cfg, po);
-    std::vector<float> orig(size_t(3 * c.size()));
-    for (int64_t i = 0; i < c.size(); ++i)
-      for (int a = 0; a < 3; ++a) orig[size_t(3 * i + a)] = c.data[size_t(4 * i + a)];
+    const std::vector<float> orig = model::scan_xyz(c.data.data(), c.size());
     const std::vector<int32_t> want = model::nearest_index(scan.xyz.data(), scan.size(), orig.data(), c.size(), Device::CPU);
     model::AsyncNearest search(Tensor::from_vector(scan.xyz, {scan.size(), 3}, Device::CUDA), c.data.data(), c.size());
     const std::vector<int32_t> got = search.wait();

@@ -231,9 +231,7 @@ channel_mlp_tf32_k(const float* __restrict__ x, const float* __restrict__ w1, co
 int fused_smem_limit() {
   static const int limit = [] {
     if (device_major() < 8) return 0;
-    int dev = 0, optin = 0;
-    WAFFLE_CUDA_CHECK(cudaGetDevice(&dev));
-    WAFFLE_CUDA_CHECK(cudaDeviceGetAttribute(&optin, cudaDevAttrMaxSharedMemoryPerBlockOptin, dev));
+    const int optin = device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>();
     WAFFLE_CUDA_CHECK(
         cudaFuncSetAttribute(channel_mlp_tf32_k, cudaFuncAttributeMaxDynamicSharedMemorySize, optin));
     return optin;

@@ -35,15 +35,18 @@ inline unsigned grid_for(int64_t n, int threads, int64_t cap = 65535LL * 8) {
 }
 // Whether a pointer allows 16-byte vector accesses (float4, 8 halves).
 inline bool aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
-// The current device's compute capability major (8 and up: TF32 tensor cores), asked once per
-// process, like the memory pool (kernels/cuda/device.cu): one device.
-inline int device_major() {
-  static const int major = [] {
-    int dev = 0, m = 0;
+// An attribute of the current device, asked once per process and attribute, like the memory
+// pool (kernels/cuda/device.cu): one device.
+template <cudaDeviceAttr kAttr>
+int device_attribute() {
+  static const int value = [] {
+    int dev = 0, v = 0;
     WAFFLE_CUDA_CHECK(cudaGetDevice(&dev));
-    WAFFLE_CUDA_CHECK(cudaDeviceGetAttribute(&m, cudaDevAttrComputeCapabilityMajor, dev));
-    return m;
+    WAFFLE_CUDA_CHECK(cudaDeviceGetAttribute(&v, kAttr, dev));
+    return v;
   }();
-  return major;
+  return value;
 }
+// The compute capability major (8 and up: TF32 tensor cores).
+inline int device_major() { return device_attribute<cudaDevAttrComputeCapabilityMajor>(); }
 }  // namespace waffle::kernels::cuda

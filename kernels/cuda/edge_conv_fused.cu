@@ -11,7 +11,7 @@
 // their own hidden buffers and named barriers, so one group's hidden layer and max overlap the
 // other's products. 1.39 ms at the model's shape against 2.2 ms for cuBLAS's TF32 chunks (H200,
 // session 7). A TF32 form (fp32 w2 is 256 KB: 128 rows a block, one group) took 6.4 ms, slower
-// than cuBLAS's TF32 chunks, and was removed; the traits below keep the layout parametrized.
+// than cuBLAS's TF32 chunks, and was removed (git history: 9ef4784).
 // Fixed order everywhere (hidden sums in channel order, wmma's fixed accumulation, the max in
 // column order by max_k's rule): deterministic.
 #include <cuda_fp16.h>
@@ -36,79 +36,51 @@ constexpr int kGroupWarps = 8, kGroupThreads = kGroupWarps * 32;
 constexpr int kMaxF = 256, kMaxC = 8;
 constexpr int kEpiLd = 20;               // floats a row of a warp's 16 x 16 max scratch
 
-// The two precisions' storage, fragments and layout.
-struct HalfTraits {
-  using Elem = __half;
-  using Prec = __half;
-  static constexpr int kStep = 16, kGroups = 2, kRowFrags = 2, kRows = 256, kPad = 8;
-  static __device__ Elem round(float v) { return __float2half_rn(v); }
-};
-// Each block: kRows rows of w2 (kGroupWarps warps x kRowFrags fragments of 16 rows).
-static_assert(HalfTraits::kRows == kGroupWarps * HalfTraits::kRowFrags * 16, "fp16 rows");
+constexpr int kGroups = 2, kThreads = kGroups * kGroupThreads;
+constexpr int kRowFrags = 2;  // a warp: 2 fragments of 16 rows of w2 (8 warps: all 256)
+constexpr int kPad = 8;       // halves after each shared row: 16-byte aligned rows, fewer bank conflicts
+static_assert(kG == kGroupWarps * kRowFrags * 16, "a group's warps cover w2's rows");
 
-template <class Tr> constexpr int64_t w2_elems(int F) { return int64_t(Tr::kRows) * (F + Tr::kPad); }
+constexpr int64_t w2_halves(int F) { return int64_t(kG) * (F + kPad); }
 // A group's region: its hidden layer, and after the products its warps' max scratch (which
 // can need more than the hidden layer when F is small).
-template <class Tr> constexpr int64_t group_bytes(int F) {
-  const int64_t hidden = int64_t(F) * (kCols + Tr::kPad) * sizeof(typename Tr::Elem);
+constexpr int64_t group_bytes(int F) {
+  const int64_t hidden = int64_t(F) * (kCols + kPad) * sizeof(__half);
   const int64_t scratch = int64_t(kGroupWarps) * 16 * kEpiLd * sizeof(float);
   return hidden > scratch ? hidden : scratch;
 }
-template <class Tr> int64_t smem_bytes(int F) {
-  return w2_elems<Tr>(F) * int64_t(sizeof(typename Tr::Elem)) + Tr::kGroups * group_bytes<Tr>(F);
-}
-// The device's shared memory a block may opt in to (227 KB on sm_90, less on sm_8x), asked once.
-int64_t smem_optin_bytes() {
-  static const int64_t bytes = [] {
-    int dev = 0, v = 0;
-    WAFFLE_CUDA_CHECK(cudaGetDevice(&dev));
-    WAFFLE_CUDA_CHECK(cudaDeviceGetAttribute(&v, cudaDevAttrMaxSharedMemoryPerBlockOptin, dev));
-    return int64_t(v);
-  }();
-  return bytes;
-}
+constexpr int64_t smem_bytes(int F) { return w2_halves(F) * int64_t(sizeof(__half)) + kGroups * group_bytes(F); }
 
 // The group's barrier (ids 1 and 2; 0 is __syncthreads).
 __device__ __forceinline__ void group_sync(int group) {
   asm volatile("bar.sync %0, %1;" ::"r"(group + 1), "r"(kGroupThreads) : "memory");
 }
 
-// w2 rows [r0, r0 + kRows) into shared memory [kRows][F + kPad].
-__device__ __forceinline__ void load_w2(const __half* w2, __half* w2s, int F, int r0) {
-  for (int i = threadIdx.x; i < HalfTraits::kRows * F / 8; i += blockDim.x) {  // 16-byte pieces
-    const int g = i / (F / 8), f = (i % (F / 8)) * 8;
-    *reinterpret_cast<uint4*>(w2s + g * (F + HalfTraits::kPad) + f) =
-        *reinterpret_cast<const uint4*>(w2 + int64_t(r0 + g) * F + f);
-  }
-}
-template <class Tr>
-__global__ void __launch_bounds__(Tr::kGroups * kGroupThreads, 1)
-    edge_conv_fused_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, const float* __restrict__ w1,
-                      const float* __restrict__ b1, const typename Tr::Elem* __restrict__ w2,
-                      float* __restrict__ y, EdgeConvShape s, uint64_t* bad) {
-  using Elem = typename Tr::Elem;
+__global__ void __launch_bounds__(kThreads, 1)
+    edge_conv_f16_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, const float* __restrict__ w1,
+                    const float* __restrict__ b1, const __half* __restrict__ w2, float* __restrict__ y,
+                    EdgeConvShape s, uint64_t* bad) {
   extern __shared__ __align__(128) unsigned char smem[];
-  constexpr int kSplits = kG / Tr::kRows;  // blocks alternate w2's row ranges
-  const int F = static_cast<int>(s.F), C = static_cast<int>(s.C), ldw = F + Tr::kPad, ldh = kCols + Tr::kPad;
-  const int split = blockIdx.x % kSplits, r0 = split * Tr::kRows;
-  Elem* w2s = reinterpret_cast<Elem*>(smem);  // [kRows][F + kPad]
+  const int F = static_cast<int>(s.F), C = static_cast<int>(s.C), ldw = F + kPad, ldh = kCols + kPad;
+  __half* w2s = reinterpret_cast<__half*>(smem);  // [kG][F + kPad]
   const int group = threadIdx.x / kGroupThreads, gt = threadIdx.x % kGroupThreads;
   const int warp = gt / 32, lane = gt % 32;
-  unsigned char* region = smem + w2_elems<Tr>(F) * sizeof(Elem) + group * group_bytes<Tr>(F);
-  Elem* hs = reinterpret_cast<Elem*>(region);  // [F][kCols + kPad]
+  unsigned char* region = smem + w2_halves(F) * sizeof(__half) + group * group_bytes(F);
+  __half* hs = reinterpret_cast<__half*>(region);  // [F][kCols + kPad]
   // The max scratch reuses the group's region once its products are done.
   float* es = reinterpret_cast<float*>(region) + warp * 16 * kEpiLd;
 
-  load_w2(w2, w2s, F, r0);
+  for (int i = threadIdx.x; i < kG * F / 8; i += kThreads) {  // w2 in 16-byte pieces
+    const int g = i / (F / 8), f = (i % (F / 8)) * 8;
+    *reinterpret_cast<uint4*>(w2s + g * ldw + f) = *reinterpret_cast<const uint4*>(w2 + int64_t(g) * F + f);
+  }
   __syncthreads();
 
   const int64_t N = s.N, per_batch = (N + kTilePoints - 1) / kTilePoints, tiles = s.B * per_batch;
-  const int64_t first = int64_t(blockIdx.x / kSplits) * Tr::kGroups + group;
-  const int64_t stride = int64_t(gridDim.x / kSplits) * Tr::kGroups;
-  for (int64_t t = first; t < tiles; t += stride) {
+  for (int64_t t = int64_t(blockIdx.x) * kGroups + group; t < tiles; t += int64_t(gridDim.x) * kGroups) {
     const int64_t b = t / per_batch, n0 = (t % per_batch) * kTilePoints;
     const float* xb = x + b * s.C * N;
-    // Hidden layer: thread -> column j, rows r, r + 4, ... (a warp writes 32 consecutive elements of a row).
+    // Hidden layer: thread -> column j, rows r, r + 4, ... (a warp writes 32 consecutive halves of a row).
     {
       const int j = gt % kCols, rphase = gt / kCols;
       const int64_t n = n0 + j / kK;
@@ -129,33 +101,33 @@ __global__ void __launch_bounds__(Tr::kGroups * kGroupThreads, 1)
         for (int c = 0; c < kMaxC; ++c)
           if (c < C) z += __ldg(w1 + f * C + c) * rel[c];
         // a column past the last point: zeros (its products are computed, never stored)
-        hs[f * ldh + j] = Tr::round(n < N ? fmaxf(z + __ldg(b1 + f), 0.f) : 0.f);
+        hs[f * ldh + j] = __float2half_rn(n < N ? fmaxf(z + __ldg(b1 + f), 0.f) : 0.f);
       }
     }
     group_sync(group);
     // Products: warp -> kRowFrags fragments of 16 rows x the tile's 4 points.
-    const int g0 = warp * Tr::kRowFrags * 16;
-    wmma::fragment<wmma::accumulator, 16, 16, Tr::kStep, float> acc[Tr::kRowFrags][kTilePoints];
+    const int g0 = warp * kRowFrags * 16;
+    wmma::fragment<wmma::accumulator, 16, 16, 16, float> acc[kRowFrags][kTilePoints];
 #pragma unroll
-    for (int i = 0; i < Tr::kRowFrags; ++i)
+    for (int i = 0; i < kRowFrags; ++i)
 #pragma unroll
       for (int p = 0; p < kTilePoints; ++p) wmma::fill_fragment(acc[i][p], 0.f);
-    for (int k = 0; k < F; k += Tr::kStep) {
-      wmma::fragment<wmma::matrix_a, 16, 16, Tr::kStep, typename Tr::Prec, wmma::row_major> a[Tr::kRowFrags];
+    for (int k = 0; k < F; k += 16) {
+      wmma::fragment<wmma::matrix_a, 16, 16, 16, __half, wmma::row_major> a[kRowFrags];
 #pragma unroll
-      for (int i = 0; i < Tr::kRowFrags; ++i) wmma::load_matrix_sync(a[i], w2s + (g0 + 16 * i) * ldw + k, ldw);
+      for (int i = 0; i < kRowFrags; ++i) wmma::load_matrix_sync(a[i], w2s + (g0 + 16 * i) * ldw + k, ldw);
 #pragma unroll
       for (int p = 0; p < kTilePoints; ++p) {
-        wmma::fragment<wmma::matrix_b, 16, 16, Tr::kStep, typename Tr::Prec, wmma::row_major> bf;
+        wmma::fragment<wmma::matrix_b, 16, 16, 16, __half, wmma::row_major> bf;
         wmma::load_matrix_sync(bf, hs + k * ldh + p * kK, ldh);
 #pragma unroll
-        for (int i = 0; i < Tr::kRowFrags; ++i) wmma::mma_sync(acc[i][p], a[i], bf, acc[i][p]);
+        for (int i = 0; i < kRowFrags; ++i) wmma::mma_sync(acc[i][p], a[i], bf, acc[i][p]);
       }
     }
     group_sync(group);  // every warp of the group is done reading hs: its region becomes the max scratch
     // Max over each point's 16 columns: a fragment is 16 output rows x one point's neighbours.
 #pragma unroll
-    for (int i = 0; i < Tr::kRowFrags; ++i)
+    for (int i = 0; i < kRowFrags; ++i)
 #pragma unroll
       for (int p = 0; p < kTilePoints; ++p) {
         wmma::store_matrix_sync(es, acc[i][p], kEpiLd, wmma::mem_row_major);
@@ -167,7 +139,7 @@ __global__ void __launch_bounds__(Tr::kGroups * kGroupThreads, 1)
 #pragma unroll
           for (int k = 1; k < kK; ++k)
             if (max_beats(r[k], best)) best = r[k];
-          y[(b * kG + r0 + g0 + 16 * i + lane) * N + n] = best;
+          y[(b * kG + g0 + 16 * i + lane) * N + n] = best;
         }
         __syncwarp();
       }
@@ -175,44 +147,34 @@ __global__ void __launch_bounds__(Tr::kGroups * kGroupThreads, 1)
   }
 }
 
-template <class Tr> bool supported(const EdgeConvShape& s, int min_major) {
-  return s.K == kK && s.G == kG && s.F % 16 == 0 && s.F > 0 && s.F <= kMaxF && s.C >= 1 && s.C <= kMaxC &&
-         device_major() >= min_major && smem_bytes<Tr>(static_cast<int>(s.F)) <= smem_optin_bytes();
-}
-
-template <class Tr>
-void launch(const float* x, const int32_t* nbr, const float* w1, const float* b1, const typename Tr::Elem* w2,
-            float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
-  static const bool opted_in = [] {  // the kernel's shared memory above 48 KB, asked once
-    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(edge_conv_fused_k<Tr>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                           static_cast<int>(std::min(smem_bytes<Tr>(kMaxF), smem_optin_bytes()))));
-    return true;
-  }();
-  (void)opted_in;
-  int sms = 0, dev = 0;
-  WAFFLE_CUDA_CHECK(cudaGetDevice(&dev));
-  WAFFLE_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
-  constexpr int kSplits = kG / Tr::kRows;
-  const int64_t tiles = s.B * ((s.N + kTilePoints - 1) / kTilePoints);
-  const int64_t per_split = std::max<int64_t>(1, std::min<int64_t>(sms / kSplits, (tiles + Tr::kGroups - 1) / Tr::kGroups));
-  edge_conv_fused_k<Tr><<<static_cast<unsigned>(per_split * kSplits), Tr::kGroups * kGroupThreads,
-                          static_cast<size_t>(smem_bytes<Tr>(static_cast<int>(s.F))), as_cuda(st)>>>(
-      x, nbr, w1, b1, w2, y, s, bad);
-  WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max (fused)");
-}
+int smem_optin() { return device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>(); }
 
 const char* kShapes = "K = 16, G = 256, F a multiple of 16 up to 256 and C <= 8";
 
 }  // namespace
 
-bool edge_conv_f16_supported(const EdgeConvShape& s) { return supported<HalfTraits>(s, 7); }
+bool edge_conv_f16_supported(const EdgeConvShape& s) {
+  return s.K == kK && s.G == kG && s.F % 16 == 0 && s.F > 0 && s.F <= kMaxF && s.C >= 1 && s.C <= kMaxC &&
+         device_major() >= 7 && smem_bytes(static_cast<int>(s.F)) <= smem_optin();
+}
 
 void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
                            float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
   if (s.B * s.G * s.N == 0) return;
   WAFFLE_CHECK(edge_conv_f16_supported(s), "edge_conv_max (CUDA, fp16): needs ", kShapes, "; got K = ", s.K,
                ", G = ", s.G, ", F = ", s.F, ", C = ", s.C);
-  launch<HalfTraits>(x, nbr, w1, b1, static_cast<const __half*>(w2), y, s, bad, st);
+  static const bool opted_in = [] {  // the kernel's shared memory above 48 KB, asked once
+    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(edge_conv_f16_k, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                           static_cast<int>(std::min<int64_t>(smem_bytes(kMaxF), smem_optin()))));
+    return true;
+  }();
+  (void)opted_in;
+  const int64_t tiles = s.B * ((s.N + kTilePoints - 1) / kTilePoints);
+  const int64_t blocks = std::max<int64_t>(
+      1, std::min<int64_t>(device_attribute<cudaDevAttrMultiProcessorCount>(), (tiles + kGroups - 1) / kGroups));
+  edge_conv_f16_k<<<static_cast<unsigned>(blocks), kThreads, static_cast<size_t>(smem_bytes(static_cast<int>(s.F))),
+                    as_cuda(st)>>>(x, nbr, w1, b1, static_cast<const __half*>(w2), y, s, bad);
+  WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max (fp16)");
 }
 
 }  // namespace waffle::kernels::cuda

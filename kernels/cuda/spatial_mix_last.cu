@@ -1,4 +1,4 @@
-// CUDA channels-last spatial mix (see kernels/fused_last.h): four bandwidth-bound passes over
+// CUDA channels-last spatial mix (see kernels/fused_last.h): three passes over
 // x [B, N, C] and the grids [B, H, W, C], consecutive threads on consecutive channels (16-byte
 // vectors when C allows: 4 floats or 8 halves; 1 in the convolutions), so every access is a
 // coalesced row segment:
@@ -196,15 +196,17 @@ __global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView
 // occupied cell and stores occupied cells only: both grids are touched in proportion to the
 // occupied cells, and their other cells stay unwritten.
 // Both depth-wise convolutions and the ReLU in one pass, out = dw(relu(dw(in, w1, b1)), w2, b2),
-// as a sliding window (the benchmark variant; the op runs dw3x3_pair_tile_k below): a thread takes V channels of a run of cells along a row (pair_run) and slides a window along it,
+// as a sliding window (the benchmark variant; the op runs dw3x3_pair_tile_k below): a thread
+// takes V channels of a run of cells along a row (pair_run) and slides a window along it,
 // holding in registers the 5 input rows x 3 columns and the 3 hidden rows x 3 columns around
 // the current column, so each step loads one new input column (5 cells) and computes one
 // hidden column (3 cells, the hidden layer never stored) and one output cell. Zero padding:
 // inputs outside the plane read 0; hidden cells outside it are 0 (the second convolution's
 // padding), not relu(b1). Taps are summed by rows as the CPU kernels sum them.
 // A thread holds one channel so that the window stays in registers without spills at 3 blocks
-// of 256 threads an SM (ptxas: 76 registers; 2 channels took 206, 2 halves spilled); the block first marks which cells of its
-// 5 rows x (run + 4) columns are occupied, in shared memory, so no load waits on the offsets.
+// of 256 threads an SM (ptxas: 76 registers; 2 channels took 206, 2 halves spilled); the block
+// first marks which cells of its 5 rows x (run + 4) columns are occupied, in shared memory, so
+// no load waits on the offsets.
 constexpr int kPairMaxThreads = 256;
 constexpr int kPairMaxRun = 16;
 // Cells per thread along a row: 16 (each step loads 5 cells, the run's start 10 more), or 4 where
