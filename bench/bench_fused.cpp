@@ -117,6 +117,33 @@ void BM_channel_mlp_last_fwd_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA
 void BM_channel_mlp_last_fwd_tf32_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, true, kLast); }
 void BM_channel_mlp_last_fwd_f16_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false, kLast, true); }
 
+#ifdef WAFFLE_WITH_CUDA
+// The fp16 channel mix at the kernel level: the one kernel (fused = 1) against the two cuBLASLt
+// products it replaces (fused = 0), the operands alike.
+void BM_channel_mlp_last_f16_variant_cuda(benchmark::State& state) {
+  if (skip_without_cuda(state)) return;
+  const bool fused = state.range(0) != 0;
+  const Device dev = Device::CUDA;
+  auto half = [](Tensor t) { return t.to(DType::F16); };
+  Tensor x = half(random_tensor({1, kN, kF}, dev, 1)), w1 = half(random_tensor({kF, kF}, dev, 2)),
+         b1 = half(random_tensor({kF}, dev, 3)), w2 = half(random_tensor({kF, kF}, dev, 4)),
+         b2 = half(random_tensor({kF}, dev, 5));
+  Tensor y = Tensor::empty({1, kN, kF}, DType::F16, dev), hidden = Tensor::empty({kN * kF}, DType::F16, dev);
+  kernels::MlpShape s;
+  s.B = 1, s.N = kN, s.F = kF, s.H = kF;
+  const kernels::Stream st = kernels::cuda::current_stream();
+  auto run = [&] {
+    kernels::cuda::channel_mlp_last_fwd_f16(x.data_ptr(), w1.data_ptr(), b1.data_ptr(), w2.data_ptr(), b2.data_ptr(),
+                                            y.data_ptr(), hidden.data_ptr(), s, st, fused);
+  };
+  warm_up(dev, run);
+  for (auto _ : state) cuda_time(state, run);
+  report(state, 2.0 * (2 * kF * kN + 2 * kF * kF), 4.0 * kF * kF * kN);
+}
+BENCHMARK(BM_channel_mlp_last_f16_variant_cuda)->ArgName("fused")->Arg(0)->Arg(1)
+    ->UseManualTime()->Unit(benchmark::kMillisecond);
+#endif
+
 // One spatial mix on the real cell index of scan 00/000000 for projection `proj` (0 along z
 // 250 x 250, 1 along y 250 x 12, 3 the range image 64 x 1024): the channels-last kernels skip
 // empty cells, so the scan's occupancy, not a uniform random index, sets their work.

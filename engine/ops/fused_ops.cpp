@@ -326,13 +326,16 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
                     fwd(x.data<T>(), w1.data<T>(), b1.data<T>(), w2.data<T>(), b2.data<T>(), y.data<T>(), s);
                   },
                   {
-                    // The fused channels-first TF32 kernel keeps the hidden layer in shared memory.
-                    const bool keeps_hidden = !last && kernels::cuda::channel_mlp_fused(s);
+                    // The fused kernels (channels-first TF32, channels-last fp16) keep the hidden
+                    // layer in shared memory.
+                    const bool keeps_hidden = half ? kernels::cuda::channel_mlp_last_f16_fused(s)
+                                                   : !last && kernels::cuda::channel_mlp_fused(s);
                     Tensor hidden = keeps_hidden ? Tensor() : Tensor::empty({s.B * s.N * s.H}, x.dtype(), x.device());
                     if (half) {  // channels-last (check_tokens)
                       kernels::cuda::channel_mlp_last_fwd_f16(x.data_ptr(), w1.data_ptr(), b1.data_ptr(),
                                                               w2.data_ptr(), b2.data_ptr(), y.data_ptr(),
-                                                              hidden.data_ptr(), s, stream);
+                                                              keeps_hidden ? nullptr : hidden.data_ptr(), s,
+                                                              stream);
                     } else {
                       auto* fwd = last ? kernels::cuda::channel_mlp_last_fwd : kernels::cuda::channel_mlp_fwd;
                       fwd(x.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
