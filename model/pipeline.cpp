@@ -101,25 +101,29 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   model::PreprocessOptions po;
   po.upsample = device_ != Device::CUDA;  // the GPU searches the map beside the network (below)
   po.knn_device = device_;
-  // On the GPU the neighbour graph is built below from the kept points and stays there.
+  // On the GPU the neighbour graph is built from the kept points and stays there; it and the
+  // up-sampling search are queued as soon as the kept points are known, so they run while the
+  // host computes the projection cells (the graph) and the network (the search).
   po.neighbors = device_ != Device::CUDA;
+  Tensor neighbors;  // the GPU's graph of the kept points, without a round trip through the host
+  std::unique_ptr<model::AsyncNearest> nearest;  // the up-sampling map, searched beside the network
+  double queue_ms = 0;
+  if (device_ == Device::CUDA)
+    po.on_kept = [&](const model::PreparedScan& kept) {
+      NoGradGuard ng;
+      const auto tk = Clock::now();
+      const Tensor xyz = Tensor::from_vector(kept.xyz, {kept.size(), 3}, device_);
+      neighbors = model::knn_graph_tensor(xyz, int(cfg_.neighbors)).reshape({1, cfg_.neighbors + 1, kept.size()});
+      nearest = std::make_unique<model::AsyncNearest>(xyz, points, n);
+      queue_ms = ms_since(tk);
+    };
   model::PreparedScan scan = model::preprocess_scan(points, n, *prep_, po);
   WAFFLE_CHECK(scan.size() > cfg_.neighbors, "segment: only ", scan.size(), " points remain after "
                "voxels and the field-of-view crop (", cfg_.neighbors + 1, " needed); is the scan in "
                "metres, in the sensor frame?");
   r.kept_points = scan.size();
   r.times.preprocess_stages = scan.times;
-  Tensor neighbors;  // the GPU's graph of the kept points, without a round trip through the host
-  std::unique_ptr<model::AsyncNearest> nearest;  // the up-sampling map, searched beside the network
-  if (scan.neighbors.empty()) {
-    NoGradGuard ng;
-    const auto tk = Clock::now();
-    const Tensor xyz = Tensor::from_vector(scan.xyz, {scan.size(), 3}, device_);
-    neighbors = model::knn_graph_tensor(xyz, int(cfg_.neighbors)).reshape({1, cfg_.neighbors + 1, scan.size()});
-    WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));  // its time is pre-processing's
-    r.times.preprocess_stages.knn = ms_since(tk);
-    nearest = std::make_unique<model::AsyncNearest>(xyz, points, n);
-  }
+  if (device_ == Device::CUDA) r.times.preprocess_stages.knn = queue_ms;  // queued: runs beside the cells
   r.times.preprocess = ms_since(t0);
 
   const auto t1 = Clock::now();

@@ -3,6 +3,8 @@
 // with strict fp32 on at least 99.9 % of the points of every real scan in the shared data.
 #include <gtest/gtest.h>
 
+#include <algorithm>
+#include <cmath>
 #include <cstdio>
 
 #include "io/point_cloud.h"
@@ -159,6 +161,33 @@ TEST(CudaUpsample, AsyncNearestRefusesKeptPointsOnTheHost) {
     model::AsyncNearest search(Tensor::from_vector(std::vector<float>{0, 0, 0}, {1, 3}), pts.data(), 2);
   });
   EXPECT_NE(msg.find("AsyncNearest: kept points must be contiguous CUDA f32 [N, 3]"), std::string::npos) << msg;
+}
+
+// The CUDA pipeline (voxels sorted there, the kNN graph and the up-sampling search queued from
+// the pre-processing's hook beside the host's cells) against the CPU pipeline, both strict fp32:
+// the same kept points, and labels that differ only at near-ties of the logits (the networks'
+// logits each lie within 1e-5 relative L2 of PyTorch's, tests/test_model_reference.cpp).
+TEST(CudaPipeline, StrictLabelsMatchTheCpuPipeline) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  const Pipeline gpu = Pipeline::load(kTrained, "", Device::CUDA, Precision::Strict);
+  const Pipeline cpu = Pipeline::load(kTrained, "", Device::CPU, Precision::Strict);
+  for (const char* rel : {"semantickitti/sequences/00/velodyne/000000.bin", "nuscenes_lidarseg/data/data0/points.bin"}) {
+    const io::PointCloud c = io::read_point_cloud(kData + rel);
+    const SegmentResult a = gpu.segment(c.data.data(), c.size(), {true}), b = cpu.segment(c.data.data(), c.size(), {true});
+    EXPECT_EQ(a.kept_points, b.kept_points) << rel;
+    ASSERT_EQ(a.labels.size(), b.labels.size()) << rel;
+    ASSERT_EQ(a.probabilities.size(), b.probabilities.size()) << rel;
+    int64_t same = 0;
+    for (size_t i = 0; i < a.labels.size(); ++i) same += a.labels[i] == b.labels[i];
+    double worst = 0;
+    for (size_t i = 0; i < a.probabilities.size(); ++i)
+      worst = std::max(worst, double(std::fabs(a.probabilities[i] - b.probabilities[i])));
+    const double agree = double(same) / double(a.labels.size());
+    std::printf("cuda vs cpu, strict, %s: %.4f %% of %zu labels agree, max |dp| %.3g\n", rel, 100 * agree,
+                a.labels.size(), worst);
+    EXPECT_GE(agree, 0.9999) << rel;
+    EXPECT_LE(worst, 1e-3) << rel;
+  }
 }
 
 // The accuracy bar for the fast modes, with the trained L12 weights (the labels of an

@@ -156,8 +156,9 @@ int cmd_segment(const Args& args) {
   if (sopt.profile) {
     const double k = 1.0 / static_cast<double>(t_total.size());
     std::fprintf(stderr, "pre-processing per stage (ms, mean over %zu scan(s))\n", t_total.size());
+    const char* knn_name = dev == Device::CUDA ? "kNN graph + search, queued" : "kNN graph";
     for (auto [name, ms] : {std::pair{"NaN check, voxels, features", prep_sum.voxels},
-                            {"crop, projection cells", prep_sum.crop_cells}, {"kNN graph", prep_sum.knn},
+                            {"crop, projection cells", prep_sum.crop_cells}, {knn_name, prep_sum.knn},
                             {"up-sampling search", prep_sum.upsample}})
       std::fprintf(stderr, "  %-34s %8.1f\n", name, ms * k);
     std::fprintf(stderr, "network per block (ms, mean over %zu scan(s))\n", t_total.size());
