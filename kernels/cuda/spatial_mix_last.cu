@@ -79,8 +79,12 @@ __device__ __forceinline__ void store(T* p, const float (&v)[V]) {
 constexpr int kChunk = 16;  // the op's; 32 and 64 are benchmark variants (kScatterChunk32 / 64)
 constexpr int kPointsAhead = 4;  // 8 took 128-140 registers (ptxas), too few warps
 
+// The batch of plan position k (no 64-bit division for the usual single scan).
+__device__ __forceinline__ int64_t batch_at(const ScatterPlanView& plan, int64_t k) {
+  return plan.B == 1 ? 0 : k / plan.N;
+}
 __device__ __forceinline__ int64_t key_at(const ScatterPlanView& plan, const int32_t* idx, int64_t k) {
-  const int64_t b = k / plan.N;
+  const int64_t b = batch_at(plan, k);
   return b * plan.cells + idx[b * plan.N + plan.order[k]];
 }
 
@@ -138,7 +142,7 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
         for (int u = 0; u < U; ++u) {
           key[u] = 0, wt[u] = 0.f;
           if (u < m) {
-            const int64_t b = (k + u) / plan.N, n = plan.order[k + u];
+            const int64_t b = batch_at(plan, k + u), n = plan.order[k + u];
             key[u] = b * plan.cells + idx[b * plan.N + n];
             wt[u] = w[b * plan.N + n];
             const T* row = x + (b * plan.N + n) * C + c0;
@@ -165,17 +169,22 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
   }
 }
 
-// A warp per cell cut by chunk boundaries: the sum of its parts, chunk by chunk.
+// A cell cut by chunk boundaries: the sum of its parts, chunk by chunk. A warp per boundary
+// j (positions j L - 1 and j L), which takes the cell across it if j is the first boundary that
+// the cell crosses: chunks - 1 warps, not one per cell of the planes.
 template <class T, int V>
 __global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView plan, const int32_t* __restrict__ idx,
                                                                  const float* __restrict__ part, T* __restrict__ grid,
                                                                  int64_t C, int chunk_len) {
   const int lane = threadIdx.x & 31;
-  const int64_t keys = plan.B * plan.cells, warps = (int64_t)gridDim.x * (kThreads / 32);
-  for (int64_t key = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; key < keys; key += warps) {
+  const int64_t total = plan.B * plan.N, boundaries = (total - 1) / chunk_len;
+  const int64_t warps = (int64_t)gridDim.x * (kThreads / 32);
+  for (int64_t j = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32 + 1; j <= boundaries; j += warps) {
+    const int64_t key = key_at(plan, idx, j * chunk_len);
+    if (key_at(plan, idx, j * chunk_len - 1) != key) continue;  // no cell across this boundary
     const int64_t beg = plan.offsets[key], end = plan.offsets[key + 1];
-    if (beg == end || beg / chunk_len == (end - 1) / chunk_len) continue;  // empty, or stored whole
     const int64_t c_first = beg / chunk_len, c_last = (end - 1) / chunk_len;
+    if (c_first + 1 != j) continue;  // taken at the cell's first boundary
     // In its first chunk the cell is slot 0 if it opens the chunk, else slot 1; after it, slot 0.
     const int first_slot = key_at(plan, idx, c_first * chunk_len) == key ? 0 : 1;
     for (int64_t c = lane * V; c < C; c += 32 * V) {
@@ -447,9 +456,11 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
     scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
         x, idx, plan, weight, scale, shift, grid, part, s.C, chunk_len);
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
-    scatter_fixup_last_k<T, V><<<grid_for(s.B * cells * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-        plan, idx, part, grid, s.C, chunk_len);
-    WAFFLE_CUDA_LAUNCH_CHECK("scatter_fixup_last");
+    if (chunks > 1) {
+      scatter_fixup_last_k<T, V><<<grid_for((chunks - 1) * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
+          plan, idx, part, grid, s.C, chunk_len);
+      WAFFLE_CUDA_LAUNCH_CHECK("scatter_fixup_last");
+    }
   }
   if (stages & kPairStage) {
     const int64_t tiles = s.B * ((s.H + kTile - 1) / kTile) * ((s.W + kTile - 1) / kTile) *
