@@ -62,6 +62,15 @@ void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanV
 // products (allow_fused = false: always the products, for benchmarks). hidden: scratch of
 // B * N * H halves, or null (then made when the products run).
 bool channel_mlp_last_f16_fused(const MlpShape& s);
+// The one kernel alone: false (nothing run) where it does not take these operands. _gathered:
+// after a spatial mix's convolutions (spatial_mix_last_fwd_f16 without kGatherStage), with
+// x + filtered[b * cells + idx] as the channel mix's input, rounded to fp16 as the gather rounds
+// it: channel_mlp(spatial_mix(x)) bit for bit, the spatial mix's output never in memory.
+bool channel_mlp_last_f16_fused_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
+                                    void* y, const MlpShape& s, Stream st);
+bool channel_mlp_last_f16_gathered_fwd(const void* x, const void* filtered, const int32_t* idx, int64_t cells,
+                                       const void* w1, const void* b1, const void* w2, const void* b2, void* y,
+                                       const MlpShape& s, Stream st);
 void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
                               void* y, void* hidden, const MlpShape& s, Stream st, bool allow_fused = true);
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,

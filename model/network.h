@@ -4,6 +4,7 @@
 // config order), occupied [B, N] (1 real point, 0 padding), neighbors [B, K+1, N] int32 (row 0
 // = the point itself). Output: logits [B, classes, N].
 #pragma once
+#include <array>
 #include <functional>
 #include <memory>
 #include <vector>
@@ -69,6 +70,11 @@ class ChannelMix : public Module {
   void fold();
   // Whether forward is one ops::channel_mlp (folded, BatchNorm, eval).
   bool fused() const { return norm_folded_ && folded_ && !training(); }
+  // The fused op's w1, b1, w2, b2 (the f16 copies for f16 tokens).
+  std::array<Tensor, 4> mlp(bool half) const {
+    return half ? std::array<Tensor, 4>{half_w1_, half_b1_, half_w2_, half_b2_}
+                : std::array<Tensor, 4>{fc1_->weight, fc1_->bias, fc2_->weight, fc2_->bias};
+  }
 
  protected:
   void on_to(Device d) override;
@@ -91,6 +97,9 @@ class SpatialMix : public Module {
   void fold();
   // Whether forward is one ops::spatial_mix (folded, BatchNorm, eval).
   bool fused() const { return folded_ && norm_scale_.defined() && !training(); }
+  // This mix and the channel mix after it as one ops::spatial_channel_mix (both fused()).
+  Tensor forward_with(const ChannelMix& next, const Tensor& tokens, const ops::ScatterPlan& plan,
+                      const Tensor& cell_weight, ops::TokenLayout layout) const;
 
  protected:
   void on_to(Device d) override;

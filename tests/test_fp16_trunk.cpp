@@ -56,7 +56,9 @@ void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed
          b2 = f16_rounded(ops::scale(randn({F}, g), 0.1));
   auto half = [](const Tensor& t) { return t.to(Device::CUDA).to(DType::F16); };
   const Tensor xc = odd_offset ? half_at_odd_offset(x) : half(x);
-  if (odd_offset) ASSERT_NE(reinterpret_cast<uintptr_t>(xc.data_ptr()) % 16, 0u);
+  if (odd_offset) {
+    ASSERT_NE(reinterpret_cast<uintptr_t>(xc.data_ptr()) % 16, 0u);
+  }
   Tensor got = ops::channel_mlp(xc, half(w1), half(b1), half(w2), half(b2), kLast)
                    .to(DType::F32).to(Device::CPU).to(DType::F64);
   Tensor x64 = x.to(DType::F64), w164 = w1.to(DType::F64), b164 = b1.to(DType::F64), w264 = w2.to(DType::F64),

@@ -2,8 +2,11 @@
 // tiles in shared memory, the op's; a sliding window, the benchmark variant) give the same bits
 // on the real cells of every projection of scan 00/000000, in fp32 and fp16 storage: the same
 // taps in the same order, only the work split differs. (Each form against the CPU: the
-// registry's spatial_mix_last cases.)
+// registry's spatial_mix_last cases.) And the fp16 spatial mix with its gather folded into the
+// channel mix after it against the two ops.
 #include <gtest/gtest.h>
+
+#include <cmath>
 
 #include "engine/autograd.h"
 #include "engine/ops.h"
@@ -71,6 +74,60 @@ TEST(SpatialMixCuda, TiledPairEqualsTheSlidingWindowOnRealCells) {
     }
   }
 #endif
+}
+
+// ops::spatial_channel_mix (the fp16 trunk's spatial mix with its gather folded into the
+// channel-mix kernel) against the two ops it replaces: the same bits, on the real cells of every
+// projection of scan 00/000000, and on a batch of two with a point count that is no whole number
+// of the kernel's 128-point blocks. C = 48 (no one-kernel channel mix) takes the two ops.
+TEST(SpatialMixCuda, SpatialChannelMixIsTheTwoOpsBitForBit) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  NoGradGuard ng;
+  const io::PointCloud c =
+      io::read_kitti_bin(std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/00/velodyne/000000.bin");
+  const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
+  model::PreprocessOptions po;
+  po.upsample = false;
+  po.neighbors = false;
+  const model::PreparedScan scan = model::preprocess_scan(c.data.data(), c.size(), cfg, po);
+  const Device dev = Device::CUDA;
+  const auto last = ops::TokenLayout::ChannelsLast;
+  Generator g(22);
+  auto check = [&](const Tensor& idx, int64_t H, int64_t W, int64_t C, bool folds) {
+    const int64_t B = idx.size(0), N = idx.size(1);
+    auto half = [&](const Tensor& t) { return t.to(dev).to(DType::F16); };
+    Tensor x = half(randn({B, N, C}, g)), weight = rand_uniform({B, N}, 0.0, 1.0, g).to(dev);
+    Tensor scale = randn({C}, g).to(dev), shift = randn({C}, g).to(dev);
+    Tensor dw1 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3).to(dev), db1 = randn({C}, g).to(dev);
+    Tensor dw2 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3).to(dev), db2 = randn({C}, g).to(dev);
+    Tensor w1 = half(ops::scale(randn({C, C}, g), 1 / std::sqrt(double(C)))), b1 = half(ops::scale(randn({C}, g), 0.1));
+    Tensor w2 = half(ops::scale(randn({C, C}, g), 1 / std::sqrt(double(C)))), b2 = half(ops::scale(randn({C}, g), 0.1));
+    ASSERT_EQ(ops::spatial_channel_mix_folds(x, w1, b1, w2, b2, last), folds);
+    const ops::ScatterPlan plan = ops::scatter_plan(idx.to(dev), H * W);
+    const Tensor one = ops::spatial_channel_mix(x, plan, weight, scale, shift, dw1, db1, dw2, db2, H, W, w1, b1, w2,
+                                                b2, last);
+    const Tensor two = ops::channel_mlp(ops::spatial_mix(x, plan, weight, scale, shift, dw1, db1, dw2, db2, H, W, last),
+                                        w1, b1, w2, b2, last);
+    const Tensor a = one.to(DType::F32).to(Device::CPU), b = two.to(DType::F32).to(Device::CPU);
+    EXPECT_TRUE(test::bitwise_equal(a, b)) << "relative L2 " << test::rel_l2(a, b);
+  };
+  const int64_t N = scan.size();
+  for (size_t p = 0; p < cfg.projections.size(); ++p) {
+    SCOPED_TRACE(testing::Message() << "projection " << p);
+    std::vector<int32_t> cells(scan.cells.begin() + int64_t(p) * N, scan.cells.begin() + int64_t(p + 1) * N);
+    check(Tensor::from_vector(cells, {1, N}), cfg.projections[p].grid0, cfg.projections[p].grid1, 256, true);
+  }
+  std::vector<int32_t> cells(2 * 333);
+  for (auto& v : cells) v = static_cast<int32_t>(g.next_u64() % (17 * 23));
+  const Tensor idx = Tensor::from_vector(cells, {2, 333});
+  {
+    SCOPED_TRACE("a batch of two, 17 x 23 cells");
+    check(idx, 17, 23, 256, true);
+  }
+  {
+    SCOPED_TRACE("C = 48");
+    check(idx, 17, 23, 48, false);
+  }
 }
 
 }  // namespace

@@ -229,10 +229,6 @@ void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, cons
   channel_mlp_last(x, w1, b1, w2, b2, y, hidden, s, CUDA_R_32F, st);
 }
 
-// kernels/cuda/channel_mlp_last_f16.cu: false when it does not take these operands.
-bool channel_mlp_last_f16_fused_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
-                                    void* y, const MlpShape& s, Stream st);
-
 void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
                               void* y, void* hidden, const MlpShape& s, Stream st, bool allow_fused) {
   if (allow_fused && channel_mlp_last_f16_fused_fwd(x, w1, b1, w2, b2, y, s, st)) return;

@@ -10,6 +10,9 @@
 //   h = fp16(relu(acc + b1)) into the hidden tile (the cuBLASLt path also rounds h to fp16);
 //   y = fp16(acc + b2 + x) over the x tile (x is read there, already fp16), then copied out in
 //   16-byte row segments.
+// With a spatial mix's filtered grids (channel_mlp_last_f16_gathered_fwd) the x tile is loaded
+// as x + filtered[cell], the gather that would end the spatial mix, so the mix's output never
+// goes through memory (2 x 30 MB at the model's shape).
 // The ReLU keeps a NaN (v < 0 ? 0 : v). Fixed summation order: deterministic.
 #include <cuda_fp16.h>
 
@@ -63,10 +66,17 @@ __device__ __forceinline__ void mma16816(float (&d)[4], const unsigned (&a)[4], 
       : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
 }
 
+// The gather that ends a spatial mix, folded into the x tile's load (see Gathered below).
+struct Gathered {
+  const __half* filtered = nullptr;  // null: x is the tokens themselves
+  const int32_t* idx = nullptr;      // [M]: each point's cell in its scan's plane
+  int64_t N = 0, cells = 0;          // points a scan, cells a plane
+};
+
 __global__ void __launch_bounds__(kThreads, 1)
-    channel_mlp_last_f16_k(const __half* __restrict__ x, const __half* __restrict__ w1, const __half* __restrict__ b1,
-                           const __half* __restrict__ w2, const __half* __restrict__ b2, __half* __restrict__ y,
-                           int64_t M) {
+    channel_mlp_last_f16_k(const __half* __restrict__ x, Gathered g, const __half* __restrict__ w1,
+                           const __half* __restrict__ b1, const __half* __restrict__ w2,
+                           const __half* __restrict__ b2, __half* __restrict__ y, int64_t M) {
   extern __shared__ __align__(128) unsigned char smem[];
   __half* xs = reinterpret_cast<__half*>(smem);  // [kBM][kLdT]: x, then y
   __half* hs = xs + kTileHalves;                 // [kBM][kLdT]: the hidden layer
@@ -84,15 +94,36 @@ __global__ void __launch_bounds__(kThreads, 1)
       cp_async16(dst + n * kLdW + q * 8, w + n * kWidth + q * 8, true);
     }
   };
-  for (int c = tid; c < kBM * kWidth / 8; c += kThreads) {  // the x tile, rows past M zero
-    const int r = c / (kWidth / 8), q = c % (kWidth / 8);
-    const bool valid = m0 + r < M;
-    cp_async16(xs + r * kLdT + q * 8, x + (valid ? (m0 + r) * kWidth + q * 8 : 0), valid);
+  if (!g.filtered) {
+    for (int c = tid; c < kBM * kWidth / 8; c += kThreads) {  // the x tile, rows past M zero
+      const int r = c / (kWidth / 8), q = c % (kWidth / 8);
+      const bool valid = m0 + r < M;
+      cp_async16(xs + r * kLdT + q * 8, x + (valid ? (m0 + r) * kWidth + q * 8 : 0), valid);
+    }
   }
 #pragma unroll
   for (int s = 0; s < kStages - 1; ++s) {  // the x tile lands with slice 0's group
     load_slice(s);
     cp_async_commit();
+  }
+  if (g.filtered) {  // x + filtered[cell], rounded once to fp16 as gather_add_last rounds it
+    for (int c = tid; c < kBM * kWidth / 8; c += kThreads) {
+      const int r = c / (kWidth / 8), q = c % (kWidth / 8);
+      uint4 out = make_uint4(0, 0, 0, 0);
+      if (m0 + r < M) {
+        const int64_t p = m0 + r, b = g.N >= M ? 0 : p / g.N;
+        const uint4 xv = *reinterpret_cast<const uint4*>(x + p * kWidth + q * 8);
+        const uint4 fv = *reinterpret_cast<const uint4*>(g.filtered + (b * g.cells + g.idx[p]) * kWidth + q * 8);
+        const __half2 *xh = reinterpret_cast<const __half2*>(&xv), *fh = reinterpret_cast<const __half2*>(&fv);
+        __half2* oh = reinterpret_cast<__half2*>(&out);
+#pragma unroll
+        for (int i = 0; i < 4; ++i) {
+          const float2 a = __half22float2(xh[i]), f = __half22float2(fh[i]);
+          oh[i] = __floats2half2_rn(a.x + f.x, a.y + f.y);
+        }
+      }
+      *reinterpret_cast<uint4*>(xs + r * kLdT + q * 8) = out;  // seen by all after the first barrier
+    }
   }
 
   float acc[4][8][4];
@@ -173,11 +204,13 @@ bool channel_mlp_last_f16_fused(const MlpShape& s) {
          device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>() >= kSmemBytes;
 }
 
-bool channel_mlp_last_f16_fused_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
-                                    void* y, const MlpShape& s, Stream st) {
+namespace {
+
+bool launch(const void* x, const Gathered& g, const void* w1, const void* b1, const void* w2, const void* b2, void* y,
+            const MlpShape& s, Stream st) {
   if (!channel_mlp_last_f16_fused(s)) return false;
-  for (const void* p : {x, w1, b1, w2, b2, static_cast<const void*>(y)})
-    if (!aligned16(p)) return false;
+  for (const void* p : {x, static_cast<const void*>(g.filtered), w1, b1, w2, b2, static_cast<const void*>(y)})
+    if (!aligned16(p)) return false;  // (a null filtered is aligned)
   const int64_t M = s.B * s.N;
   if (M == 0) return true;
   static const bool opted_in = [] {  // the kernel's shared memory above 48 KB, asked once
@@ -189,10 +222,24 @@ bool channel_mlp_last_f16_fused_fwd(const void* x, const void* w1, const void* b
   const int64_t blocks = (M + kBM - 1) / kBM;
   WAFFLE_CHECK(blocks <= 0x7fffffff, "channel_mlp (CUDA, fp16): ", M, " points is more than one launch takes");
   channel_mlp_last_f16_k<<<static_cast<unsigned>(blocks), kThreads, kSmemBytes, as_cuda(st)>>>(
-      static_cast<const __half*>(x), static_cast<const __half*>(w1), static_cast<const __half*>(b1),
+      static_cast<const __half*>(x), g, static_cast<const __half*>(w1), static_cast<const __half*>(b1),
       static_cast<const __half*>(w2), static_cast<const __half*>(b2), static_cast<__half*>(y), M);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (fp16, one kernel)");
   return true;
+}
+
+}  // namespace
+
+bool channel_mlp_last_f16_fused_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
+                                    void* y, const MlpShape& s, Stream st) {
+  return launch(x, Gathered{}, w1, b1, w2, b2, y, s, st);
+}
+
+bool channel_mlp_last_f16_gathered_fwd(const void* x, const void* filtered, const int32_t* idx, int64_t cells,
+                                       const void* w1, const void* b1, const void* w2, const void* b2, void* y,
+                                       const MlpShape& s, Stream st) {
+  WAFFLE_CHECK(filtered && idx && cells > 0, "channel_mlp (fp16, gathered): needs the filtered grids and cell index");
+  return launch(x, Gathered{static_cast<const __half*>(filtered), idx, s.N, cells}, w1, b1, w2, b2, y, s, st);
 }
 
 }  // namespace waffle::kernels::cuda
