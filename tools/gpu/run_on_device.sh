@@ -2,7 +2,8 @@
 # Run ON the GPU machine (through the device tool), after tools/gpu/stage.sh here:
 # prints the machine, runs every CUDA test, every CUDA benchmark, and the PyTorch reference
 # timings in the same session, then a short table. Full logs and JSON go to $OUT.
-#   WAFFLE_TEST_FILTER (default: every CUDA test; '-*' none), WAFFLE_BENCH_FILTER (default "cuda";
+#   WAFFLE_TEST_FILTER (default: every CUDA test; '-*' none), WAFFLE_TEST_FIRST (tests run before
+#   those, in a process of their own), WAFFLE_BENCH_FILTER (default "cuda";
 #   "none" skips), WAFFLE_BENCH_MIN_TIME (0.05 s), WAFFLE_SKIP_SEGMENT=1, WAFFLE_SKIP_TORCH=1,
 #   WAFFLE_TORCH_ARGS, WAFFLE_LARGE=1 (the L48 F256 whole-scan parity check against PyTorch made
 #   here), WAFFLE_TRAIN_STEPS=1 (training step time and peak memory, ours and PyTorch's),
@@ -26,6 +27,11 @@ if [ "${WAFFLE_LARGE:-0}" = 1 ]; then
     grep -E "relative L2|OK|FAILED|Failure|Expected|actual" | tee "$OUT/large.log"
 fi
 
+if [ -n "${WAFFLE_TEST_FIRST:-}" ]; then  # new kernels' tests in their own process: a fault there spares the rest
+  echo "== CUDA tests first: $WAFFLE_TEST_FIRST"
+  build-gpu/dist/waffle_tests --gtest_filter="$WAFFLE_TEST_FIRST" > "$OUT/tests_first.log" 2>&1
+  echo "tests exit $?"; grep -E "^\[  (PASSED|FAILED|SKIPPED) |FAILED  \]|bound|rror" "$OUT/tests_first.log" | tail -30
+fi
 echo "== CUDA tests"
 [ "${WAFFLE_TEST_FILTER:-}" = "-*" ] || build-gpu/dist/waffle_tests --gtest_filter="${WAFFLE_TEST_FILTER:-*Cuda*:*CUDA*:*cuda*}" \
   --gtest_output=json:"$OUT/tests.json" > "$OUT/tests.log" 2>&1
