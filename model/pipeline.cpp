@@ -123,7 +123,11 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
                "metres, in the sensor frame?");
   r.kept_points = scan.size();
   r.times.preprocess_stages = scan.times;
-  if (device_ == Device::CUDA) r.times.preprocess_stages.knn = queue_ms;  // queued: runs beside the cells
+  if (device_ == Device::CUDA) {
+    r.times.preprocess_stages.knn = queue_ms;  // queued: it ran beside the cells
+    // What the cells did not hide of the graph is pre-processing's time, not the network's.
+    WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));
+  }
   r.times.preprocess = ms_since(t0);
 
   const auto t1 = Clock::now();
