@@ -22,17 +22,22 @@
 namespace waffle {
 namespace {
 
+// Scan 00/000000 pre-processed with cfg (its cells; no kNN graph or up-sampling map).
+model::PreparedScan kitti00(const model::PreprocessConfig& cfg) {
+  const io::PointCloud c =
+      io::read_kitti_bin(std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/00/velodyne/000000.bin");
+  model::PreprocessOptions po;
+  po.upsample = false;
+  po.neighbors = false;
+  return model::preprocess_scan(c.data.data(), c.size(), cfg, po);
+}
+
 TEST(SpatialMixCuda, TiledPairEqualsTheSlidingWindowOnRealCells) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
 #ifdef WAFFLE_WITH_CUDA
   NoGradGuard ng;
-  const io::PointCloud c =
-      io::read_kitti_bin(std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/00/velodyne/000000.bin");
   const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
-  model::PreprocessOptions po;
-  po.upsample = false;
-  po.neighbors = false;
-  const model::PreparedScan scan = model::preprocess_scan(c.data.data(), c.size(), cfg, po);
+  const model::PreparedScan scan = kitti00(cfg);
   const int64_t N = scan.size(), C = 256;
   Generator g(21);
   const Device dev = Device::CUDA;
@@ -83,13 +88,8 @@ TEST(SpatialMixCuda, TiledPairEqualsTheSlidingWindowOnRealCells) {
 TEST(SpatialMixCuda, SpatialChannelMixIsTheTwoOpsBitForBit) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
   NoGradGuard ng;
-  const io::PointCloud c =
-      io::read_kitti_bin(std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/00/velodyne/000000.bin");
   const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
-  model::PreprocessOptions po;
-  po.upsample = false;
-  po.neighbors = false;
-  const model::PreparedScan scan = model::preprocess_scan(c.data.data(), c.size(), cfg, po);
+  const model::PreparedScan scan = kitti00(cfg);
   const Device dev = Device::CUDA;
   const auto last = ops::TokenLayout::ChannelsLast;
   Generator g(22);
