@@ -233,9 +233,8 @@ ChannelMix::ChannelMix(int64_t f, double drop, bool layer_norm, Generator& g) {
 
 Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng, ops::TokenLayout layout) {
   if (fused()) {  // the whole mix as one fused op; f16 tokens take the f16 copies
-    const bool half = tokens.dtype() == DType::F16;
-    return ops::channel_mlp(tokens, half ? half_w1_ : fc1_->weight, half ? half_b1_ : fc1_->bias,
-                            half ? half_w2_ : fc2_->weight, half ? half_b2_ : fc2_->bias, layout);
+    const auto [w1, b1, w2, b2] = mlp(tokens.dtype() == DType::F16);
+    return ops::channel_mlp(tokens, w1, b1, w2, b2, layout);
   }
   WAFFLE_CHECK(layout == ops::TokenLayout::ChannelsFirst,
                "channel mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");

@@ -60,6 +60,8 @@ void check_param(const char* op, const Tensor& x, const Tensor& t, const char* n
   WAFFLE_CHECK(t.device() == x.device() && t.dtype() == want, op, ": '", name, "' is ", t.describe(), ", expected ",
                dtype_name(want), " on ", device_name(x.device()), " with x ", x.describe());
 }
+// Whether t's data allows the CUDA kernels' 16-byte vector accesses.
+bool aligned16(const Tensor& t) { return reinterpret_cast<uintptr_t>(t.data_ptr()) % 16 == 0; }
 // [B, N, C] <-> [B, C, N] for the channels-last forms' recomputing backwards (a view).
 Tensor swap_layout(const Tensor& t, TokenLayout l) { return is_last(l) ? t.transpose(1, 2) : t; }
 
@@ -177,7 +179,7 @@ Tensor spatial_mix_impl(const Tensor& x_in, const ScatterPlan& plan, const Tenso
   Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), scale = scale_in.contiguous(),
          shift = shift_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
          b2 = b2_in.contiguous();
-  Tensor y = empty_like(x);
+  Tensor y = filtered_out ? Tensor() : empty_like(x);  // no gather, no y
   kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), s.B, s.N, plan.cells};
   WAFFLE_DISPATCH(op, x, T,
                   {
@@ -197,7 +199,8 @@ Tensor spatial_mix_impl(const Tensor& x_in, const ScatterPlan& plan, const Tenso
                       kernels::cuda::spatial_mix_last_fwd_f16(
                           x.data_ptr(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
                           shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
-                          y.data_ptr(), grid.data_ptr(), filtered.data_ptr(), part.data<float>(), s, stream, stages);
+                          filtered_out ? nullptr : y.data_ptr(), grid.data_ptr(), filtered.data_ptr(),
+                          part.data<float>(), s, stream, stages);
                       if (filtered_out) *filtered_out = filtered;
                     } else {
                       if (last)
@@ -213,7 +216,7 @@ Tensor spatial_mix_impl(const Tensor& x_in, const ScatterPlan& plan, const Tenso
                             b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(), s, stream);
                     }
                   });
-  if (half) return filtered_out ? Tensor() : y;  // not differentiable: an inference storage mode
+  if (half) return y;  // not differentiable: an inference storage mode (undefined with filtered_out)
   WAFFLE_CHECK(!filtered_out, op, ": the filtered grids are handed back for f16 tokens only");
   if (auto n = make_node<SpatialMixBackward>({&x_in, &weight_in, &scale_in, &shift_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
     n->x = x.detach();
@@ -275,7 +278,7 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
   }
   Tensor x = x_in.contiguous(), nbr = nbr_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(),
          w2 = w2_in.contiguous();
-  half = half && reinterpret_cast<uintptr_t>(w2.data_ptr()) % 16 == 0;  // the kernel reads w2 in 16-byte pieces
+  half = half && aligned16(w2);  // the kernel reads w2 in 16-byte pieces
   if (w2.dtype() == DType::F16 && !half) w2 = w2.to(DType::F32);
   Tensor y = Tensor::empty({s.B, s.G, s.N}, x.dtype(), x.device());
   if (!x.is_cuda()) check_cpu_range(op, nbr, s.N, "the points of x");
@@ -391,7 +394,7 @@ bool spatial_channel_mix_folds(const Tensor& x, const Tensor& w1, const Tensor& 
   bool ok = x.defined() && x.dtype() == DType::F16 && x.is_cuda() && is_last(layout) && x.ndim() == 3 &&
             x.is_contiguous();
   for (const Tensor* t : {&w1, &b1, &w2, &b2}) ok = ok && t->defined() && t->is_contiguous();
-  for (const Tensor* t : {&x, &w1, &b1, &w2, &b2}) ok = ok && reinterpret_cast<uintptr_t>(t->data_ptr()) % 16 == 0;
+  for (const Tensor* t : {&x, &w1, &b1, &w2, &b2}) ok = ok && aligned16(*t);
   if (!ok) return false;
   kernels::MlpShape s;
   s.B = x.size(0), s.N = x.size(1), s.F = x.size(2), s.H = w1.size(0);
