@@ -117,69 +117,25 @@ void BM_channel_mlp_last_fwd_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA
 void BM_channel_mlp_last_fwd_tf32_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, true, kLast); }
 void BM_channel_mlp_last_fwd_f16_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false, kLast, true); }
 
-#ifdef WAFFLE_WITH_CUDA
-// The fp16 channel mix at the kernel level: the one kernel (fused = 1) against the two cuBLASLt
-// products it replaces (fused = 0), the operands alike.
-void BM_channel_mlp_last_f16_variant_cuda(benchmark::State& state) {
-  if (skip_without_cuda(state)) return;
-  const bool fused = state.range(0) != 0;
-  const Device dev = Device::CUDA;
-  auto half = [](Tensor t) { return t.to(DType::F16); };
-  Tensor x = half(random_tensor({1, kN, kF}, dev, 1)), w1 = half(random_tensor({kF, kF}, dev, 2)),
-         b1 = half(random_tensor({kF}, dev, 3)), w2 = half(random_tensor({kF, kF}, dev, 4)),
-         b2 = half(random_tensor({kF}, dev, 5));
-  Tensor y = Tensor::empty({1, kN, kF}, DType::F16, dev), hidden = Tensor::empty({kN * kF}, DType::F16, dev);
-  kernels::MlpShape s;
-  s.B = 1, s.N = kN, s.F = kF, s.H = kF;
-  const kernels::Stream st = kernels::cuda::current_stream();
-  auto run = [&] {
-    kernels::cuda::channel_mlp_last_fwd_f16(x.data_ptr(), w1.data_ptr(), b1.data_ptr(), w2.data_ptr(), b2.data_ptr(),
-                                            y.data_ptr(), hidden.data_ptr(), s, st, fused);
-  };
-  warm_up(dev, run);
-  for (auto _ : state) cuda_time(state, run);
-  report(state, 2.0 * (2 * kF * kN + 2 * kF * kF), 4.0 * kF * kF * kN);
-}
-BENCHMARK(BM_channel_mlp_last_f16_variant_cuda)->ArgName("fused")->Arg(0)->Arg(1)
-    ->UseManualTime()->Unit(benchmark::kMillisecond);
-#endif
-
 // One spatial mix on the real cell index of scan 00/000000 for projection `proj` (0 along z
 // 250 x 250, 1 along y 250 x 12, 3 the range image 64 x 1024): the channels-last kernels skip
 // empty cells, so the scan's occupancy, not a uniform random index, sets their work.
-struct SpatialInputs {
-  std::vector<int32_t> cells;
-  int64_t H = 0, W = 0;
-  ops::ScatterPlan plan;
-  Tensor x, weight, scale, shift, w1, b1, w2, b2;
-};
-SpatialInputs spatial_inputs(Device dev, int proj, ops::TokenLayout layout, bool f16) {
-  Generator g(11);
-  const model::PreparedScan& scan = kitti_prepared();
-  const model::Projection pr = model::PreprocessConfig::semantickitti().projections.at(proj);
-  const int64_t N = scan.size();
-  WAFFLE_CHECK(N == kN, "bench: scan 00/000000 kept ", N, " points, expected ", kN);
-  SpatialInputs in;
-  in.H = pr.grid0, in.W = pr.grid1;
-  in.cells.assign(scan.cells.begin() + proj * N, scan.cells.begin() + (proj + 1) * N);
-  in.plan = ops::scatter_plan(Tensor::from_vector(in.cells, {1, kN}, dev), in.H * in.W);
-  in.x = random_tensor(tokens_shape(layout), dev, 1).to(f16 ? DType::F16 : DType::F32);
-  in.weight = rand_uniform({1, kN}, 0.0, 1.0, g).to(dev);
-  in.scale = random_tensor({kF}, dev, 2), in.shift = random_tensor({kF}, dev, 3);
-  in.w1 = random_tensor({kF, 1, 3, 3}, dev, 4), in.b1 = random_tensor({kF}, dev, 5);
-  in.w2 = random_tensor({kF, 1, 3, 3}, dev, 6), in.b2 = random_tensor({kF}, dev, 7);
-  return in;
-}
-
 void run_spatial(benchmark::State& state, Device dev, int proj, ops::TokenLayout layout = kFirst, bool f16 = false) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   NoGradGuard ng;
-  const SpatialInputs in = spatial_inputs(dev, proj, layout, f16);
-  const int64_t H = in.H, W = in.W;
-  const std::vector<int32_t>& cells = in.cells;
-  auto run = [&] {
-    return ops::spatial_mix(in.x, in.plan, in.weight, in.scale, in.shift, in.w1, in.b1, in.w2, in.b2, H, W, layout);
-  };
+  Generator g(11);
+  const model::PreparedScan& scan = kitti_prepared();
+  const model::Projection pr = model::PreprocessConfig::semantickitti().projections.at(proj);
+  const int64_t H = pr.grid0, W = pr.grid1, N = scan.size();
+  WAFFLE_CHECK(N == kN, "bench: scan 00/000000 kept ", N, " points, expected ", kN);
+  std::vector<int32_t> cells(scan.cells.begin() + proj * N, scan.cells.begin() + (proj + 1) * N);
+  Tensor idx = Tensor::from_vector(cells, {1, kN}, dev);
+  ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
+  Tensor x = random_tensor(tokens_shape(layout), dev, 1).to(f16 ? DType::F16 : DType::F32), weight = rand_uniform({1, kN}, 0.0, 1.0, g).to(dev);
+  Tensor scale = random_tensor({kF}, dev, 2), shift = random_tensor({kF}, dev, 3);
+  Tensor w1 = random_tensor({kF, 1, 3, 3}, dev, 4), b1 = random_tensor({kF}, dev, 5);
+  Tensor w2 = random_tensor({kF, 1, 3, 3}, dev, 6), b2 = random_tensor({kF}, dev, 7);
+  auto run = [&] { return ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W, layout); };
   warm_up(dev, run);
   for (auto _ : state) {
     if (dev == Device::CUDA)
@@ -207,38 +163,9 @@ BENCHMARK(BM_spatial_mix_last_fwd_cpu)->ArgName("proj")->Arg(0)->UseRealTime()->
 BENCHMARK(BM_spatial_mix_last_fwd_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_spatial_mix_last_fwd_f16_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 
-// The fp16 trunk's spatial mix and the channel mix after it, on scan 00/000000's cells for
-// projection `proj`: as the two ops (fold = 0), or as ops::spatial_channel_mix, the spatial mix's
-// gather folded into the channel-mix kernel (fold = 1).
-void BM_spatial_channel_mix_f16_cuda(benchmark::State& state) {
-  if (skip_without_cuda(state)) return;
-  NoGradGuard ng;
-  const Device dev = Device::CUDA;
-  const SpatialInputs in = spatial_inputs(dev, int(state.range(0)), kLast, true);
-  const bool fold = state.range(1) != 0;
-  auto half = [](Tensor t) { return t.to(DType::F16); };
-  const Tensor w1 = half(random_tensor({kF, kF}, dev, 8)), b1 = half(random_tensor({kF}, dev, 9)),
-               w2 = half(random_tensor({kF, kF}, dev, 10)), b2 = half(random_tensor({kF}, dev, 11));
-  auto run = [&] {
-    if (fold)
-      return ops::spatial_channel_mix(in.x, in.plan, in.weight, in.scale, in.shift, in.w1, in.b1, in.w2, in.b2, in.H,
-                                      in.W, w1, b1, w2, b2, kLast);
-    return ops::channel_mlp(ops::spatial_mix(in.x, in.plan, in.weight, in.scale, in.shift, in.w1, in.b1, in.w2, in.b2,
-                                             in.H, in.W, kLast),
-                            w1, b1, w2, b2, kLast);
-  };
-  warm_up(dev, run);
-  for (auto _ : state) cuda_time(state, [&] { benchmark::DoNotOptimize(run()); });
-  report(state, 2.0 * 2 * kF * kN, 4.0 * kF * kF * kN);  // bytes: the tokens in and out, once
-}
-BENCHMARK(BM_spatial_channel_mix_f16_cuda)->ArgNames({"proj", "fold"})
-    ->Args({0, 0})->Args({0, 1})->Args({3, 0})->Args({3, 1})->Args({1, 0})->Args({1, 1})
-    ->UseManualTime()->Unit(benchmark::kMillisecond);
-
 #ifdef WAFFLE_WITH_CUDA
-// One pass of the channels-last spatial mix alone (stage 1 scatter, 17 / 33 the scatter on 32 /
-// 64 positions a warp, 2 the convolution pair on tiles, 8 the pair as a sliding window, 4 the
-// gather), on scan 00/000000's cells for projection `proj`, f32 or f16 storage: where the
+// One pass of the channels-last spatial mix alone (stage 1 scatter, 2 the convolution pair,
+// 4 the gather), on scan 00/000000's cells for projection `proj`, f32 or f16 storage: where the
 // op's time goes. The grids hold a full run's values (one untimed run of all three first).
 void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   if (skip_without_cuda(state)) return;
@@ -285,19 +212,16 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   int64_t occupied = 0;
   for (int32_t c : cells) occupied += !seen[c]++;
   const double e = f16 ? 2.0 : 4.0, row = e * kF;
-  const bool scatter = stage & kernels::cuda::kScatterStage;
+  const bool scatter = stage == kernels::cuda::kScatterStage;
   const double bytes = scatter ? row * (kN + occupied) + 12.0 * kN
                        : stage == kernels::cuda::kGatherStage ? row * (2 * kN + occupied) + 4.0 * kN
                                                              : row * 2 * occupied;
   report(state, bytes);
-  state.SetLabel(stage == kernels::cuda::kScatterStage ? "scatter, 16 positions a warp"
-                 : scatter ? (stage & kernels::cuda::kScatterChunk64 ? "scatter, 64 positions a warp" : "scatter, 32 positions a warp")
-                 : stage == kernels::cuda::kPairStage ? "pair (tiles)"
-                 : stage == kernels::cuda::kPairSlidingStage ? "pair (sliding window)" : "gather");
+  state.SetLabel(scatter ? "scatter" : stage == kernels::cuda::kPairStage ? "convolution pair" : "gather");
 }
 BENCHMARK(BM_spatial_mix_last_stage_cuda)
     ->ArgNames({"proj", "stage", "f16"})
-    ->ArgsProduct({{0, 3, 1}, {1, 17, 33, 2, 8, 4}, {0, 1}})
+    ->ArgsProduct({{0, 3, 1}, {1, 2, 4}, {0, 1}})
     ->UseManualTime()->Unit(benchmark::kMicrosecond);
 #endif
 

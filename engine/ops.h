@@ -106,16 +106,6 @@ Tensor channel_mlp(const Tensor& x, const Tensor& w1, const Tensor& b1, const Te
 Tensor spatial_mix(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,
                    const Tensor& shift, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
                    int64_t H, int64_t W, TokenLayout layout = TokenLayout::ChannelsFirst);
-// channel_mlp(spatial_mix(x, plan, weight, scale, shift, dw1, db1, dw2, db2, H, W), w1, b1, w2, b2),
-// the result bit for bit; for f16 CUDA tokens at F = H = 256 the spatial mix's gather is the
-// channel-mix kernel's load of its input, so the spatial mix's output never goes through memory.
-Tensor spatial_channel_mix(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,
-                           const Tensor& shift, const Tensor& dw1, const Tensor& db1, const Tensor& dw2,
-                           const Tensor& db2, int64_t H, int64_t W, const Tensor& w1, const Tensor& b1,
-                           const Tensor& w2, const Tensor& b2, TokenLayout layout = TokenLayout::ChannelsFirst);
-// Whether spatial_channel_mix folds the gather for these tokens and channel-mix operands.
-bool spatial_channel_mix_folds(const Tensor& x, const Tensor& w1, const Tensor& b1, const Tensor& w2,
-                               const Tensor& b2, TokenLayout layout);
 
 // --- softmax and losses (kernels/softmax, kernels/lovasz) ---
 Tensor softmax(const Tensor& x);      // over dim 1

@@ -12,8 +12,7 @@
 //   Eigen products on 256-point tiles; per-cell sums in double, as the channels-first kernel.
 // cuda: channel_mlp_last is two cuBLASLt products (kernels/cuda/channel_mlp_last.cu), the bias
 //   and ReLU in the first's epilogue, the bias and the residual (beta = 1 onto x) in the
-//   second's; strict fp32 or TF32 (MlpShape::tf32), the fast modes' algorithm timed once; in
-//   fp16 at F = H = 256, one kernel with the hidden layer in shared memory.
+//   second's; strict fp32 or TF32 (MlpShape::tf32), the fast modes' algorithm timed once.
 //   spatial_mix_last is three passes (kernels/cuda/spatial_mix_last.cu): the scatter with the
 //   affine (balanced chunks of the plan's order), both convolutions in one pass over 8 x 8 tiles
 //   in shared memory, the gather with the residual add;
@@ -37,13 +36,8 @@ void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView&
 }  // namespace cpu
 
 namespace cuda {
-// The spatial mix's passes, for benchmarks that time one alone (the op runs all three), and
-// variants: kPairSlidingStage, the convolution pair as a sliding window instead of tiles;
-// kScatterChunk32 / 64 (with kScatterStage), the scatter's warps on 32 or 64 positions, not 16.
-enum SpatialMixStage : unsigned {
-  kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7, kPairSlidingStage = 8,
-  kScatterChunk32 = 16, kScatterChunk64 = 32
-};
+// The spatial mix's passes, for benchmarks that time one alone (the op runs all three).
+enum SpatialMixStage : unsigned { kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7 };
 // hidden: scratch of B * N * H floats.
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                           float* y, float* hidden, const MlpShape& s, Stream st);
@@ -57,22 +51,8 @@ void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanV
 // The same with fp16 storage (tokens, grids, the hidden layer, and channel_mlp's weights and
 // biases as __half; scale, shift, the cell weights and the depth-wise taps fp32), fp32
 // arithmetic: the --precision fp16 trunk. void* keeps cuda_fp16.h out of this header.
-// channel_mlp_last_fwd_f16 runs one kernel (kernels/cuda/channel_mlp_last_f16.cu) where
-// channel_mlp_last_f16_fused(s) and every operand is 16-byte aligned, else the two cuBLASLt
-// products (allow_fused = false: always the products, for benchmarks). hidden: scratch of
-// B * N * H halves, or null (then made when the products run).
-bool channel_mlp_last_f16_fused(const MlpShape& s);
-// The one kernel alone: false (nothing run) where it does not take these operands. _gathered:
-// after a spatial mix's convolutions (spatial_mix_last_fwd_f16 without kGatherStage), with
-// x + filtered[b * cells + idx] as the channel mix's input, rounded to fp16 as the gather rounds
-// it: channel_mlp(spatial_mix(x)) bit for bit, the spatial mix's output never in memory.
-bool channel_mlp_last_f16_fused_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
-                                    void* y, const MlpShape& s, Stream st);
-bool channel_mlp_last_f16_gathered_fwd(const void* x, const void* filtered, const int32_t* idx, int64_t cells,
-                                       const void* w1, const void* b1, const void* w2, const void* b2, void* y,
-                                       const MlpShape& s, Stream st);
 void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
-                              void* y, void* hidden, const MlpShape& s, Stream st, bool allow_fused = true);
+                              void* y, void* hidden, const MlpShape& s, Stream st);
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,
                               const float* w2, const float* b2, void* y, void* grid, void* filtered, float* part,

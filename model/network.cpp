@@ -288,14 +288,6 @@ SpatialMix::SpatialMix(int64_t f, Projection proj, double drop, bool layer_norm,
   drop_.p = drop;
 }
 
-Tensor SpatialMix::forward_with(const ChannelMix& next, const Tensor& tokens, const ops::ScatterPlan& plan,
-                                const Tensor& cell_weight, ops::TokenLayout layout) const {
-  WAFFLE_CHECK(fused() && next.fused(), "spatial mix: forward_with needs both mixes folded, in eval");
-  const auto [w1, b1, w2, b2] = next.mlp(tokens.dtype() == DType::F16);
-  return ops::spatial_channel_mix(tokens, plan, cell_weight, norm_scale_, norm_shift_, dw1_->weight, dw1_->bias,
-                                  dw2_->weight, dw2_->bias, proj_.grid_h, proj_.grid_w, w1, b1, w2, b2, layout);
-}
-
 Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, const Tensor& cell_weight,
                            Generator& rng, ops::TokenLayout layout) {
   const int64_t B = tokens.size(0), F = tokens.size(1);
@@ -379,10 +371,6 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
   if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2).contiguous();
   if (f16) tokens = tokens.to(DType::F16);
   for (size_t d = 0; d < spatial_.size(); ++d) {
-    if (f16 && !times) {  // both mixes in one op: the spatial mix's gather feeds the channel mix's kernel
-      tokens = spatial_[d]->forward_with(*channel_[d], tokens, p.plans[d % P], p.cell_weight[d % P], layout);
-      continue;
-    }
     // The plan and weights by value: a recomputing backward runs after this forward returned.
     tokens = run_block("spatial_mix", [s = spatial_[d], plan = p.plans[d % P], w = p.cell_weight[d % P], layout](
                                           const Tensor& x, Generator& g) { return s->forward(x, plan, w, g, layout); },

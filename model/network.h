@@ -97,9 +97,6 @@ class SpatialMix : public Module {
   void fold();
   // Whether forward is one ops::spatial_mix (folded, BatchNorm, eval).
   bool fused() const { return folded_ && norm_scale_.defined() && !training(); }
-  // This mix and the channel mix after it as one ops::spatial_channel_mix (both fused()).
-  Tensor forward_with(const ChannelMix& next, const Tensor& tokens, const ops::ScatterPlan& plan,
-                      const Tensor& cell_weight, ops::TokenLayout layout) const;
 
  protected:
   void on_to(Device d) override;

@@ -23,7 +23,6 @@
 #include "engine/ops.h"
 #include "engine/random.h"
 #include "kernels/fused.h"
-#include "kernels/fused_last.h"
 #include "tests/op_registry.h"
 #include "tests/test_util.h"
 
@@ -36,18 +35,8 @@ constexpr auto kLast = ops::TokenLayout::ChannelsLast;
 // t rounded to f16 and back (a CPU f32 tensor whose values f16 holds exactly).
 Tensor f16_rounded(const Tensor& t) { return t.to(DType::F16).to(DType::F32); }
 
-// t on CUDA in f16 as a view one half past a 16-byte boundary.
-Tensor half_at_odd_offset(const Tensor& t) {
-  std::vector<float> v = t.contiguous().to_vector<float>();
-  v.insert(v.begin(), 0.f);
-  Tensor flat = Tensor::from_vector(v, {static_cast<int64_t>(v.size())}).to(Device::CUDA).to(DType::F16);
-  return flat.narrow(0, 1, t.numel()).reshape(t.shape());
-}
-
-// odd_offset: the tokens 2-byte aligned, which the one-kernel form refuses (the products run).
-void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed, bool odd_offset = false) {
-  SCOPED_TRACE(::testing::Message() << "B " << B << " F " << F << " H " << H << " N " << N
-                                    << (odd_offset ? " tokens at an odd offset" : ""));
+void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed) {
+  SCOPED_TRACE(::testing::Message() << "B " << B << " F " << F << " H " << H << " N " << N);
   NoGradGuard ng;
   Generator g(seed);
   Tensor x = f16_rounded(randn({B, N, F}, g)), w1 = f16_rounded(ops::scale(randn({H, F}, g), 1 / std::sqrt(double(F)))),
@@ -55,11 +44,7 @@ void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed
          w2 = f16_rounded(ops::scale(randn({F, H}, g), 1 / std::sqrt(double(H)))),
          b2 = f16_rounded(ops::scale(randn({F}, g), 0.1));
   auto half = [](const Tensor& t) { return t.to(Device::CUDA).to(DType::F16); };
-  const Tensor xc = odd_offset ? half_at_odd_offset(x) : half(x);
-  if (odd_offset) {
-    ASSERT_NE(reinterpret_cast<uintptr_t>(xc.data_ptr()) % 16, 0u);
-  }
-  Tensor got = ops::channel_mlp(xc, half(w1), half(b1), half(w2), half(b2), kLast)
+  Tensor got = ops::channel_mlp(half(x), half(w1), half(b1), half(w2), half(b2), kLast)
                    .to(DType::F32).to(Device::CPU).to(DType::F64);
   Tensor x64 = x.to(DType::F64), w164 = w1.to(DType::F64), b164 = b1.to(DType::F64), w264 = w2.to(DType::F64),
          b264 = b2.to(DType::F64);
@@ -89,15 +74,8 @@ void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed
 
 TEST(Fp16Trunk, ChannelMlpWithinTheFp16Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  check_channel_mlp(2, 48, 48, 333, 1);  // C not a multiple of the kernels' tiles, B > 1: the products
-#ifdef WAFFLE_WITH_CUDA
-  kernels::MlpShape s;
-  s.F = s.H = 256;
-  ASSERT_TRUE(kernels::cuda::channel_mlp_last_f16_fused(s)) << "the one-kernel form should take F = H = 256";
-#endif
-  check_channel_mlp(1, 256, 256, 58568, 2);  // the model's shape: one kernel
-  check_channel_mlp(2, 256, 256, 333, 3);    // 666 points, not a whole number of 128-point blocks
-  check_channel_mlp(1, 256, 256, 1000, 4, true);  // misaligned tokens: the products, their own hidden scratch
+  check_channel_mlp(2, 48, 48, 333, 1);  // C not a multiple of the kernels' tiles, B > 1
+  check_channel_mlp(1, 256, 256, 58568, 2);  // the model's shape
 }
 
 void check_spatial_mix(int64_t B, int64_t C, int64_t N, int64_t H, int64_t W, uint64_t seed) {

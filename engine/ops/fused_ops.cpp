@@ -146,13 +146,9 @@ struct SpatialMixBackward : Node {
 
 }  // namespace
 
-namespace {
-
-// spatial_mix's body. With filtered_out (f16 tokens) it stops before the gather and hands back
-// the filtered grids [B, H * W * C] instead of y (spatial_channel_mix gathers them).
-Tensor spatial_mix_impl(const Tensor& x_in, const ScatterPlan& plan, const Tensor& weight_in, const Tensor& scale_in,
-                        const Tensor& shift_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
-                        const Tensor& b2_in, int64_t H, int64_t W, TokenLayout layout, Tensor* filtered_out) {
+Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& weight_in, const Tensor& scale_in,
+                   const Tensor& shift_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
+                   const Tensor& b2_in, int64_t H, int64_t W, TokenLayout layout) {
   const char* op = "spatial_mix";
   const bool last = is_last(layout), half = check_tokens(op, x_in, layout);
   WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), last ? ", expected [B, N, C]" : ", expected [B, C, N]");
@@ -179,7 +175,7 @@ Tensor spatial_mix_impl(const Tensor& x_in, const ScatterPlan& plan, const Tenso
   Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), scale = scale_in.contiguous(),
          shift = shift_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
          b2 = b2_in.contiguous();
-  Tensor y = filtered_out ? Tensor() : empty_like(x);  // no gather, no y
+  Tensor y = empty_like(x);
   kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), s.B, s.N, plan.cells};
   WAFFLE_DISPATCH(op, x, T,
                   {
@@ -194,14 +190,10 @@ Tensor spatial_mix_impl(const Tensor& x_in, const ScatterPlan& plan, const Tenso
                                        : Tensor();
                     // The plan checked idx when it was built: no bad-index word, no sync.
                     if (half) {
-                      const unsigned stages = filtered_out ? kernels::cuda::kScatterStage | kernels::cuda::kPairStage
-                                                           : kernels::cuda::kAllSpatialStages;
                       kernels::cuda::spatial_mix_last_fwd_f16(
                           x.data_ptr(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
                           shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
-                          filtered_out ? nullptr : y.data_ptr(), grid.data_ptr(), filtered.data_ptr(),
-                          part.data<float>(), s, stream, stages);
-                      if (filtered_out) *filtered_out = filtered;
+                          y.data_ptr(), grid.data_ptr(), filtered.data_ptr(), part.data<float>(), s, stream);
                     } else {
                       if (last)
                         kernels::cuda::spatial_mix_last_fwd(
@@ -216,8 +208,7 @@ Tensor spatial_mix_impl(const Tensor& x_in, const ScatterPlan& plan, const Tenso
                             b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(), s, stream);
                     }
                   });
-  if (half) return y;  // not differentiable: an inference storage mode (undefined with filtered_out)
-  WAFFLE_CHECK(!filtered_out, op, ": the filtered grids are handed back for f16 tokens only");
+  if (half) return y;  // not differentiable: an inference storage mode
   if (auto n = make_node<SpatialMixBackward>({&x_in, &weight_in, &scale_in, &shift_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
     n->x = x.detach();
     n->weight = weight.detach();
@@ -234,14 +225,6 @@ Tensor spatial_mix_impl(const Tensor& x_in, const ScatterPlan& plan, const Tenso
     attach(y, n);
   }
   return y;
-}
-
-}  // namespace
-
-Tensor spatial_mix(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,
-                   const Tensor& shift, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
-                   int64_t H, int64_t W, TokenLayout layout) {
-  return spatial_mix_impl(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W, layout, nullptr);
 }
 
 Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_in, const Tensor& b1_in,
@@ -318,13 +301,10 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
   return y;
 }
 
-namespace {
-
-// channel_mlp's checks of its operands; its shape.
-kernels::MlpShape check_mlp(const char* op, const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
-                            const Tensor& w2_in, const Tensor& b2_in, TokenLayout layout) {
-  const bool last = is_last(layout);
-  check_tokens(op, x_in, layout);
+Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
+                   const Tensor& b2_in, TokenLayout layout) {
+  const char* op = "channel_mlp";
+  const bool last = is_last(layout), half = check_tokens(op, x_in, layout);
   WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), last ? ", expected [B, N, F]" : ", expected [B, F, N]");
   check_defined(op, "w1", w1_in);
   kernels::MlpShape s;
@@ -339,16 +319,6 @@ kernels::MlpShape check_mlp(const char* op, const Tensor& x_in, const Tensor& w1
   check_vector(op, "b2", b2_in, s.F);
   for (auto [t, name] : {std::pair{&w1_in, "w1"}, {&b1_in, "b1"}, {&w2_in, "w2"}, {&b2_in, "b2"}})
     check_param(op, x_in, *t, name, x_in.dtype());  // f16 tokens: f16 weights and biases (cuBLASLt's rule)
-  return s;
-}
-
-}  // namespace
-
-Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
-                   const Tensor& b2_in, TokenLayout layout) {
-  const char* op = "channel_mlp";
-  const kernels::MlpShape s = check_mlp(op, x_in, w1_in, b1_in, w2_in, b2_in, layout);
-  const bool last = is_last(layout), half = x_in.dtype() == DType::F16;
   Tensor x = x_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
          b2 = b2_in.contiguous();
   Tensor y = empty_like(x);
@@ -358,16 +328,13 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
                     fwd(x.data<T>(), w1.data<T>(), b1.data<T>(), w2.data<T>(), b2.data<T>(), y.data<T>(), s);
                   },
                   {
-                    // The fused kernels (channels-first TF32, channels-last fp16) keep the hidden
-                    // layer in shared memory.
-                    const bool keeps_hidden = half ? kernels::cuda::channel_mlp_last_f16_fused(s)
-                                                   : !last && kernels::cuda::channel_mlp_fused(s);
+                    // The fused channels-first TF32 kernel keeps the hidden layer in shared memory.
+                    const bool keeps_hidden = !last && kernels::cuda::channel_mlp_fused(s);
                     Tensor hidden = keeps_hidden ? Tensor() : Tensor::empty({s.B * s.N * s.H}, x.dtype(), x.device());
                     if (half) {  // channels-last (check_tokens)
                       kernels::cuda::channel_mlp_last_fwd_f16(x.data_ptr(), w1.data_ptr(), b1.data_ptr(),
                                                               w2.data_ptr(), b2.data_ptr(), y.data_ptr(),
-                                                              keeps_hidden ? nullptr : hidden.data_ptr(), s,
-                                                              stream);
+                                                              hidden.data_ptr(), s, stream);
                     } else {
                       auto* fwd = last ? kernels::cuda::channel_mlp_last_fwd : kernels::cuda::channel_mlp_fwd;
                       fwd(x.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
@@ -385,46 +352,6 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
     attach(y, n);
   }
   return y;
-}
-
-bool spatial_channel_mix_folds(const Tensor& x, const Tensor& w1, const Tensor& b1, const Tensor& w2,
-                               const Tensor& b2, TokenLayout layout) {
-#ifdef WAFFLE_WITH_CUDA
-  // The one-kernel fp16 channel mix, on operands it takes as they are.
-  bool ok = x.defined() && x.dtype() == DType::F16 && x.is_cuda() && is_last(layout) && x.ndim() == 3 &&
-            x.is_contiguous();
-  for (const Tensor* t : {&w1, &b1, &w2, &b2}) ok = ok && t->defined() && t->is_contiguous();
-  for (const Tensor* t : {&x, &w1, &b1, &w2, &b2}) ok = ok && aligned16(*t);
-  if (!ok) return false;
-  kernels::MlpShape s;
-  s.B = x.size(0), s.N = x.size(1), s.F = x.size(2), s.H = w1.size(0);
-  return kernels::cuda::channel_mlp_last_f16_fused(s);
-#else
-  (void)x, (void)w1, (void)b1, (void)w2, (void)b2, (void)layout;
-  return false;
-#endif
-}
-
-Tensor spatial_channel_mix(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,
-                           const Tensor& shift, const Tensor& dw1, const Tensor& db1, const Tensor& dw2,
-                           const Tensor& db2, int64_t H, int64_t W, const Tensor& w1, const Tensor& b1,
-                           const Tensor& w2, const Tensor& b2, TokenLayout layout) {
-#ifdef WAFFLE_WITH_CUDA
-  if (spatial_channel_mix_folds(x, w1, b1, w2, b2, layout)) {
-    const kernels::MlpShape s = check_mlp("spatial_channel_mix", x, w1, b1, w2, b2, layout);
-    Tensor filtered;  // the spatial mix up to its gather (its checks run there)
-    spatial_mix_impl(x, plan, weight, scale, shift, dw1, db1, dw2, db2, H, W, layout, &filtered);
-    Tensor y = empty_like(x);
-    op_profile::Scope profile("", "channel_mlp", x.device());
-    const bool ran = kernels::cuda::channel_mlp_last_f16_gathered_fwd(
-        x.data_ptr(), filtered.data_ptr(), plan.idx.data<int32_t>(), H * W, w1.data_ptr(), b1.data_ptr(),
-        w2.data_ptr(), b2.data_ptr(), y.data_ptr(), s, detail::stream());
-    WAFFLE_CHECK(ran, "spatial_channel_mix: the fp16 channel-mix kernel refused operands checked for it");
-    return y;
-  }
-#endif
-  return channel_mlp(spatial_mix(x, plan, weight, scale, shift, dw1, db1, dw2, db2, H, W, layout), w1, b1, w2, b2,
-                     layout);
 }
 
 }  // namespace waffle::ops

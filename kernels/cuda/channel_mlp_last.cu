@@ -230,17 +230,8 @@ void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, cons
 }
 
 void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
-                              void* y, void* hidden, const MlpShape& s, Stream st, bool allow_fused) {
-  if (allow_fused && channel_mlp_last_f16_fused_fwd(x, w1, b1, w2, b2, y, s, st)) return;
-  const size_t own_bytes = hidden ? 0 : sizeof(uint16_t) * static_cast<size_t>(s.B * s.N * s.H);
-  void* own = own_bytes ? malloc_async(own_bytes, st) : nullptr;
-  try {
-    channel_mlp_last(x, w1, b1, w2, b2, y, hidden ? hidden : own, s, CUDA_R_16F, st);
-  } catch (...) {
-    if (own) free_async(own, st);
-    throw;
-  }
-  if (own) free_async(own, st);
+                              void* y, void* hidden, const MlpShape& s, Stream st) {
+  channel_mlp_last(x, w1, b1, w2, b2, y, hidden, s, CUDA_R_16F, st);
 }
 
 }  // namespace waffle::kernels::cuda

@@ -76,7 +76,8 @@ __device__ __forceinline__ void store(T* p, const float (&v)[V]) {
 // A cell that lies inside the chunk is stored; a cell cut by a chunk boundary leaves its part
 // in the chunk's slot 0 (the chunk's first cell) or 1 (its last), and scatter_fixup_last_k sums
 // those parts in chunk order. Fixed orders: deterministic.
-constexpr int kChunk = 16;  // the op's; 32 and 64 are benchmark variants (kScatterChunk32 / 64)
+// 32 positions: 16 took 10-15 % longer on every plane, 64 longer still (H100, session 9).
+constexpr int kChunk = 32;
 constexpr int kPointsAhead = 4;  // 8 took 128-140 registers (ptxas), too few warps
 
 // The batch of plan position k (no 64-bit division for the usual single scan).
@@ -201,145 +202,17 @@ __global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView
 
 // Sparsity: the grid is zero at empty cells, and the gather reads the result only at occupied
 // ones. So the scatter writes occupied cells only, this kernel reads an input cell only if it is
-// occupied (else 0, from the plan's offsets, without touching memory), skips runs without an
+// occupied (else 0, from the plan's offsets, without touching memory), skips tiles without an
 // occupied cell and stores occupied cells only: both grids are touched in proportion to the
 // occupied cells, and their other cells stay unwritten.
 // Both depth-wise convolutions and the ReLU in one pass, out = dw(relu(dw(in, w1, b1)), w2, b2),
-// as a sliding window (the benchmark variant; the op runs dw3x3_pair_tile_k below): a thread
-// takes V channels of a run of cells along a row (pair_run) and slides a window along it,
-// holding in registers the 5 input rows x 3 columns and the 3 hidden rows x 3 columns around
-// the current column, so each step loads one new input column (5 cells) and computes one
-// hidden column (3 cells, the hidden layer never stored) and one output cell. Zero padding:
-// inputs outside the plane read 0; hidden cells outside it are 0 (the second convolution's
-// padding), not relu(b1). Taps are summed by rows as the CPU kernels sum them.
-// A thread holds one channel so that the window stays in registers without spills at 3 blocks
-// of 256 threads an SM (ptxas: 76 registers; 2 channels took 206, 2 halves spilled); the block
-// first marks which cells of its 5 rows x (run + 4) columns are occupied, in shared memory, so
-// no load waits on the offsets.
-constexpr int kPairMaxThreads = 256;
-constexpr int kPairMaxRun = 16;
-// Cells per thread along a row: 16 (each step loads 5 cells, the run's start 10 more), or 4 where
-// 16 would leave too few blocks to fill the GPU (the 250 x 12 planes: 250 blocks).
-int pair_run(int64_t B, int64_t H, int64_t W) { return B * H * ((W + 15) / 16) >= 2048 ? kPairMaxRun : 4; }
-
-template <class T, int V>
-__global__ void __launch_bounds__(kPairMaxThreads, 3) dw3x3_pair_last_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
-                                                                  const float* __restrict__ w1,
-                                                                  const float* __restrict__ b1,
-                                                                  const float* __restrict__ w2,
-                                                                  const float* __restrict__ b2, T* __restrict__ out,
-                                                                  int H, int W, int C, int run_len) {
-  const int runs = (W + run_len - 1) / run_len, run = blockIdx.x % runs, h = (blockIdx.x / runs) % H;
-  const int64_t b = blockIdx.x / (runs * H);
-  const int v0 = run * run_len, v1 = min(v0 + run_len, W), cols = v1 - v0 + 4;
-  const T* plane = in + b * H * W * C;
-  T* oplane = out + b * H * W * C;
-  // occ_s[r][j]: cell (h - 2 + r, v0 - 2 + j) holds points (0 outside the plane).
-  __shared__ bool occ_s[5][kPairMaxRun + 4];
-  __shared__ int any_s;
-  if (threadIdx.x == 0) any_s = 0;
-  __syncthreads();
-  const int32_t* occ = offsets + b * H * W;  // cell i holds points iff occ[i + 1] > occ[i]
-  for (int t = threadIdx.x; t < 5 * cols; t += blockDim.x) {
-    const int r = t / cols, j = t - r * cols, hh = h - 2 + r, col = v0 - 2 + j;
-    const bool o = hh >= 0 && hh < H && col >= 0 && col < W && occ[hh * W + col + 1] > occ[hh * W + col];
-    occ_s[r][j] = o;
-    if (o && r == 2 && j >= 2 && j < cols - 2) any_s = 1;
-  }
-  __syncthreads();
-  if (!any_s) return;  // the gather reads only occupied cells: a run without one is not needed
-#pragma unroll 1
-  for (int c = threadIdx.x * V; c < C; c += blockDim.x * V) {
-    float k1[9][V], k2[9][V], c1[V], c2[V];
-#pragma unroll
-    for (int i = 0; i < V; ++i) {
-      c1[i] = b1[c + i], c2[i] = b2[c + i];
-#pragma unroll
-      for (int t = 0; t < 9; ++t) k1[t][i] = w1[(c + i) * 9 + t], k2[t][i] = w2[(c + i) * 9 + t];
-    }
-    float x[5][3][V];        // input rows h-2..h+2 at columns q-1, q, q+1 (q: the hidden column)
-    float next[5][V];         // column q+2, loaded a step ahead so its latency overlaps a step's math
-    float hid[3][3][V] = {};  // hidden rows h-1..h+1 at columns q-2, q-1, q
-    auto load_column = [&](int col, float (&dst)[5][V]) {
-#pragma unroll
-      for (int r = 0; r < 5; ++r) {
-        if (occ_s[r][col - (v0 - 2)]) {
-          load<T, V>(plane + (int64_t(h - 2 + r) * W + col) * C + c, dst[r]);
-        } else {
-#pragma unroll
-          for (int i = 0; i < V; ++i) dst[r][i] = 0.f;
-        }
-      }
-    };
-    load_column(v0 - 2, next);
-#pragma unroll
-    for (int r = 0; r < 5; ++r)
-#pragma unroll
-      for (int i = 0; i < V; ++i) x[r][0][i] = next[r][i];
-    load_column(v0 - 1, next);
-#pragma unroll
-    for (int r = 0; r < 5; ++r)
-#pragma unroll
-      for (int i = 0; i < V; ++i) x[r][1][i] = next[r][i];
-    load_column(v0, next);
-#pragma unroll 1
-    for (int q = v0 - 1; q <= v1; ++q) {
-#pragma unroll
-      for (int r = 0; r < 5; ++r)
-#pragma unroll
-        for (int i = 0; i < V; ++i) x[r][2][i] = next[r][i];
-      if (q < v1) load_column(q + 2, next);  // the last step (q = v1) needs no column q + 2
-#pragma unroll
-      for (int r = 0; r < 3; ++r) {
-        const int hr = h - 1 + r;
-        const bool inside = hr >= 0 && hr < H && q >= 0 && q < W;
-#pragma unroll
-        for (int i = 0; i < V; ++i) {
-          hid[r][0][i] = hid[r][1][i];
-          hid[r][1][i] = hid[r][2][i];
-          float acc = c1[i];
-#pragma unroll
-          for (int dr = 0; dr < 3; ++dr) {
-            float row = 0.f;
-#pragma unroll
-            for (int dc = 0; dc < 3; ++dc) row += k1[dr * 3 + dc][i] * x[r + dr][dc][i];
-            acc += row;
-          }
-          hid[r][2][i] = inside ? fmaxf(acc, 0.f) : 0.f;
-        }
-      }
-      if (q - 1 >= v0 && occ_s[2][q - 1 - (v0 - 2)]) {  // the output cell (h, q - 1): hidden columns q-2, q-1, q
-        float o[V];
-#pragma unroll
-        for (int i = 0; i < V; ++i) {
-          float acc = c2[i];
-#pragma unroll
-          for (int dr = 0; dr < 3; ++dr) {
-            float row = 0.f;
-#pragma unroll
-            for (int dc = 0; dc < 3; ++dc) row += k2[dr * 3 + dc][i] * hid[dr][dc][i];
-            acc += row;
-          }
-          o[i] = acc;
-        }
-        store<T, V>(oplane + (int64_t(h) * W + (q - 1)) * C + c, o);
-      }
-#pragma unroll
-      for (int r = 0; r < 5; ++r)
-#pragma unroll
-        for (int i = 0; i < V; ++i) x[r][0][i] = x[r][1][i], x[r][1][i] = x[r][2][i];
-    }
-  }
-}
-
-// The same pair of convolutions on 2-D tiles (the op's pass; the sliding window above stays as
-// a benchmark variant, kPairSlidingStage): a block takes kTile x kTile output cells and
-// kTileChannels channels (a lane a channel, a warp a cell: 128-byte rows), loads the
-// (kTile + 4)^2 input cells around them into shared memory (empty cells as 0, without a load),
-// computes the (kTile + 2)^2 hidden cells once each into shared memory, then the occupied output
-// cells. The sliding window recomputed each hidden row for three rows' runs and walked its run
-// one column at a time (71-77 us on the big planes, session 7); here every step is parallel over
-// the block's cells. Tiles with no occupied output cell return at once. The taps sum as above.
+// on 2-D tiles: a block takes kTile x kTile output cells and kTileChannels channels (a lane a
+// channel, a warp a cell: 128-byte rows), loads the (kTile + 4)^2 input cells around them into
+// shared memory (empty cells as 0, without a load), computes the (kTile + 2)^2 hidden cells once
+// each into shared memory, then the occupied output cells. Zero padding: inputs outside the plane
+// read 0; hidden cells outside it are 0 (the second convolution's padding), not relu(b1). Taps
+// are summed by rows as the CPU kernels sum them. (A sliding window along rows, which recomputed each hidden row for three rows' runs, took
+// 72 / 71 / 20 us against the tiles' 60 / 74 / 16 on the z / range / y planes: H100, session 9.)
 constexpr int kTile = 8, kTileIn = kTile + 4, kTileHid = kTile + 2, kTileChannels = 32, kTileThreads = 256;
 
 // bias + the 3 x 3 taps around tile cell (r + 1, q + 1) of a [LD * LD][kTileChannels] tile, by rows.
@@ -450,8 +323,7 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
   const int64_t cells = s.H * s.W, total = s.B * s.N * (s.C / V);
   if (stages & kScatterStage) {
     constexpr int P = V >= 8 ? 1 : 8 / V;  // 32 floats or halves of channels a lane at once
-    // (larger chunks than the op's need fewer parts: the op's part buffer holds them)
-    const int chunk_len = stages & kScatterChunk64 ? 64 : stages & kScatterChunk32 ? 32 : kChunk;
+    const int chunk_len = kChunk;
     const int64_t chunks = (s.B * s.N + chunk_len - 1) / chunk_len;
     scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
         x, idx, plan, weight, scale, shift, grid, part, s.C, chunk_len);
@@ -470,16 +342,6 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
     dw3x3_pair_tile_k<T><<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(
         grid, plan.offsets, w1, b1, w2, b2, filtered, static_cast<int>(s.H), static_cast<int>(s.W), static_cast<int>(s.C));
     WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_tile");
-  }
-  if (stages & kPairSlidingStage) {  // the sliding-window variant (benchmarks)
-    const int threads = static_cast<int>(std::min<int64_t>(kPairMaxThreads, (s.C + 31) / 32 * 32));
-    const int run_len = pair_run(s.B, s.H, s.W);
-    const int64_t pair_blocks = s.B * s.H * ((s.W + run_len - 1) / run_len);
-    WAFFLE_CHECK(pair_blocks < (int64_t(1) << 31) && s.C < (int64_t(1) << 31) && s.W < (int64_t(1) << 30),
-                 "spatial_mix (CUDA, channels-last): a ", s.B, " x ", s.H, " x ", s.W, " x ", s.C, " grid exceeds the kernels' index range");
-    dw3x3_pair_last_k<T, 1><<<static_cast<unsigned>(pair_blocks), threads, 0, st>>>(
-        grid, plan.offsets, w1, b1, w2, b2, filtered, static_cast<int>(s.H), static_cast<int>(s.W), static_cast<int>(s.C), run_len);
-    WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_last");
   }
   if (stages & kGatherStage) {
     const unsigned blocks = grid_for(total, kThreads, kMaxBlocks);
