@@ -27,7 +27,14 @@ struct KnnParams {
   bool self_first = false;
   // Output [cols, n_queries] instead of [n_queries, cols].
   bool neighbour_major = false;
+  // CUDA: the points' exact bounding box on the host (lo x, y, z, hi x, y, z; points_bounds
+  // makes it), when the caller has it: the kernel then reads none back, and a readback waits
+  // for all the stream's earlier work (a pipeline's other searches). Null: computed on the GPU.
+  const float* bounds = nullptr;
 };
+
+// The exact bounding box of n points [n, 3] (lo x, y, z, hi x, y, z), for KnnParams::bounds.
+void points_bounds(const float* xyz, int64_t n, float out[6]);
 
 constexpr int knn_columns(const KnnParams& p) { return p.k + (p.self_first ? 1 : 0); }
 

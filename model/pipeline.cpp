@@ -11,6 +11,7 @@
 #include "io/safetensors.h"
 #include "io/torch_checkpoint.h"
 #include "kernels/device.h"
+#include "kernels/knn.h"
 #include "model/network.h"
 #include "model/preprocess.h"
 
@@ -113,8 +114,13 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
       NoGradGuard ng;
       const auto tk = Clock::now();
       const Tensor xyz = Tensor::from_vector(kept.xyz, {kept.size(), 3}, device_);
-      neighbors = model::knn_graph_tensor(xyz, int(cfg_.neighbors)).reshape({1, cfg_.neighbors + 1, kept.size()});
-      nearest = std::make_unique<model::AsyncNearest>(xyz, points, n);
+      // Nothing here may wait for the GPU: the box comes from the host's copy (a search would
+      // read one back), and the search starts first (its upload of the scan syncs the stream,
+      // which would wait for the graph).
+      float box[6];
+      kernels::points_bounds(kept.xyz.data(), kept.size(), box);
+      nearest = std::make_unique<model::AsyncNearest>(xyz, points, n, box);
+      neighbors = model::knn_graph_tensor(xyz, int(cfg_.neighbors), box).reshape({1, cfg_.neighbors + 1, kept.size()});
       queue_ms = ms_since(tk);
     };
   model::PreparedScan scan = model::preprocess_scan(points, n, *prep_, po);

@@ -186,15 +186,18 @@ struct BatchTensors {
 };
 BatchTensors batch_to_tensors(const Batch& b, Device device = Device::CPU);
 // kNN graph of xyz (f32 [N, 3], CPU or CUDA) on its device -> i32 [K + 1, N] on that device.
-Tensor knn_graph_tensor(const Tensor& xyz, int k);
+// bounds: xyz's bounding box on the host (kernels::points_bounds), or null (see KnnParams::bounds).
+Tensor knn_graph_tensor(const Tensor& xyz, int k, const float* bounds = nullptr);
 
 // The up-sampling map (PreparedScan::upsample: the nearest kept point of every original point)
 // searched on the GPU on a stream of its own, so that it runs beside the network on the
 // thread's stream: the constructor starts it and returns; wait() gives the map.
-// kept_xyz: CUDA f32 [N, 3]; points: the original scan on the host, [n, 4] (x, y, z, intensity).
+// kept_xyz: CUDA f32 [N, 3]; points: the original scan on the host, [n, 4] (x, y, z, intensity);
+// kept_bounds: kept_xyz's bounding box on the host, or null (then the constructor waits for the
+// thread's stream: see KnnParams::bounds).
 class AsyncNearest {
  public:
-  AsyncNearest(const Tensor& kept_xyz, const float* points, int64_t n);
+  AsyncNearest(const Tensor& kept_xyz, const float* points, int64_t n, const float* kept_bounds = nullptr);
   ~AsyncNearest();
   AsyncNearest(const AsyncNearest&) = delete;
   AsyncNearest& operator=(const AsyncNearest&) = delete;

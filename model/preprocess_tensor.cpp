@@ -36,7 +36,7 @@ std::vector<int64_t> voxelize_on(const float* xyz, int64_t n, int64_t stride, do
 #endif
 }
 
-Tensor knn_graph_tensor(const Tensor& xyz, int k) {
+Tensor knn_graph_tensor(const Tensor& xyz, int k, const float* bounds) {
   WAFFLE_CHECK(xyz.defined() && xyz.dtype() == DType::F32 && xyz.ndim() == 2 && xyz.size(1) == 3,
                "knn_graph_tensor: xyz must be f32 [N, 3], got ",
                xyz.defined() ? xyz.describe() : std::string("an undefined tensor"));
@@ -50,7 +50,8 @@ Tensor knn_graph_tensor(const Tensor& xyz, int k) {
   }
 #ifdef WAFFLE_WITH_CUDA
   Tensor out = Tensor::empty({int64_t(k) + 1, n}, DType::I32, Device::CUDA);
-  const kernels::KnnParams p = kernels::knn_graph_params(n, k);
+  kernels::KnnParams p = kernels::knn_graph_params(n, k);
+  p.bounds = bounds;
   const float* d = x.data<float>();
   kernels::cuda::knn(d, d, p, out.data<int32_t>(), nullptr, kernels::cuda::current_stream());
   return out;
@@ -59,7 +60,8 @@ Tensor knn_graph_tensor(const Tensor& xyz, int k) {
 #endif
 }
 
-AsyncNearest::AsyncNearest(const Tensor& kept_xyz, const float* points, int64_t n) : kept_(kept_xyz) {
+AsyncNearest::AsyncNearest(const Tensor& kept_xyz, const float* points, int64_t n, const float* kept_bounds)
+    : kept_(kept_xyz) {
   WAFFLE_CHECK(kept_xyz.is_cuda() && kept_xyz.dtype() == DType::F32 && kept_xyz.ndim() == 2 && kept_xyz.size(1) == 3 &&
                    kept_xyz.size(0) >= 1 && kept_xyz.is_contiguous(),
                "AsyncNearest: kept points must be contiguous CUDA f32 [N, 3], got ", kept_xyz.describe());
@@ -71,9 +73,14 @@ AsyncNearest::AsyncNearest(const Tensor& kept_xyz, const float* points, int64_t 
   // The search's stream does not wait on the thread's by itself (non-blocking): its inputs, and
   // the pool's reuse of these buffers, are ordered on the thread's stream up to here.
   kernels::cuda::stream_wait(stream_, kernels::cuda::current_stream());
-  if (n > 0)
-    kernels::cuda::nearest(kept_.data<float>(), kept_.size(0), queries_.data<float>(), n, idx_.data<int32_t>(),
-                           nullptr, stream_);
+  if (n > 0) {
+    kernels::KnnParams p;
+    p.n_points = kept_.size(0);
+    p.n_queries = n;
+    p.k = 1;
+    p.bounds = kept_bounds;
+    kernels::cuda::knn(kept_.data<float>(), queries_.data<float>(), p, idx_.data<int32_t>(), nullptr, stream_);
+  }
 #else
   throw Error("AsyncNearest: a build without CUDA");
 #endif

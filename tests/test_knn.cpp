@@ -203,6 +203,14 @@ const KnnFn kCuda = [](const float* a, const float* b, const KnnParams& p, int32
   kc::memcpy_d2h(d, dd, size_t(cols * p.n_queries) * 4, s);
   for (void* x : {da, db, di, dd}) kc::free_async(x, s);
 };
+// The same with the points' box given from the host (no readback; the pipeline's form).
+const KnnFn kCudaBounded = [](const float* a, const float* b, const KnnParams& p, int32_t* i, float* d) {
+  float box[6];
+  waffle::kernels::points_bounds(a, p.n_points, box);
+  KnnParams q = p;
+  q.bounds = box;
+  kCuda(a, b, q, i, d);
+};
 #endif
 
 TEST(Knn, CpuKdTreeMatchesBruteForceOnRealScans) {
@@ -227,6 +235,8 @@ TEST(Knn, CudaMatchesBruteForceOnRealScans) {
   for (const Scan& s : scans()) {
     check_graph(s, 16, kCuda, "cuda");
     check_nearest(s, kCuda, "cuda nearest");
+    check_graph(s, 16, kCudaBounded, "cuda, host box");
+    check_nearest(s, kCudaBounded, "cuda nearest, host box");
   }
   // Other k (template sizes) and the query-major layout on one scan.
   const Scan& s = scans()[0];

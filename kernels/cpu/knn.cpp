@@ -42,6 +42,16 @@ void knn_check(const KnnParams& p, const char* op) {
                p.exclude_self ? ", self excluded" : "", "); use k in [1, ", avail, "]");
 }
 
+void points_bounds(const float* xyz, int64_t n, float out[6]) {
+  WAFFLE_CHECK(n >= 1, "points_bounds: no points");
+  for (int a = 0; a < 3; ++a) out[a] = out[3 + a] = xyz[a];
+  for (int64_t i = 1; i < n; ++i)
+    for (int a = 0; a < 3; ++a) {
+      out[a] = std::min(out[a], xyz[3 * i + a]);
+      out[3 + a] = std::max(out[3 + a], xyz[3 * i + a]);
+    }
+}
+
 namespace {
 
 // Writes one query's row of results (with the self column first when asked).
@@ -207,14 +217,9 @@ void knn_grid(const float* points, const float* queries, const KnnParams& p, int
   WAFFLE_CHECK(idx != nullptr, "knn_grid (cpu): idx output is null");
   if (p.n_queries == 0) return;
   const int64_t n = p.n_points;
-  float lo[3], hi[3];
-  for (int a = 0; a < 3; ++a) lo[a] = hi[a] = points[a];
-  for (int64_t i = 1; i < n; ++i)
-    for (int a = 0; a < 3; ++a) {
-      lo[a] = std::min(lo[a], points[3 * i + a]);
-      hi[a] = std::max(hi[a], points[3 * i + a]);
-    }
-  const knn_grid::GridShape g = knn_grid::make_grid_shape(lo, hi, n);
+  float box[6];
+  points_bounds(points, n, box);
+  const knn_grid::GridShape g = knn_grid::make_grid_shape(box, box + 3, n);
   // Same order as the GPU's stable radix sort of (cell id, original index).
   std::vector<uint32_t> key(static_cast<size_t>(n));
   for (int64_t i = 0; i < n; ++i)

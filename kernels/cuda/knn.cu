@@ -164,11 +164,15 @@ void run(const float* points, const float* queries, const KnnParams& p, int32_t*
   const int64_t n = p.n_points;
   Buffers buf(s);
 
-  float* box = buf.get<float>(6);
-  bbox_kernel<<<1, 1024, 0, st>>>(points, n, box);
-  WAFFLE_CUDA_LAUNCH_CHECK("knn bbox_kernel");
   float hbox[6];
-  memcpy_d2h(hbox, box, sizeof(hbox), s);
+  if (p.bounds) {
+    std::copy(p.bounds, p.bounds + 6, hbox);
+  } else {
+    float* box = buf.get<float>(6);
+    bbox_kernel<<<1, 1024, 0, st>>>(points, n, box);
+    WAFFLE_CUDA_LAUNCH_CHECK("knn bbox_kernel");
+    memcpy_d2h(hbox, box, sizeof(hbox), s);
+  }
   for (float v : hbox)
     WAFFLE_CHECK(std::isfinite(v), op, ": points hold NaN or Inf coordinates; clean the cloud");
   const knn_grid::GridShape g = knn_grid::make_grid_shape(hbox, hbox + 3, n);
