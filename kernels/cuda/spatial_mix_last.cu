@@ -266,13 +266,23 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   __syncthreads();
   if (!any_s) return;  // the gather reads only occupied cells
   const T* plane = in + b * H * W * C;
-  for (int i = warp; i < kTileIn * kTileIn; i += warps) {
-    float v = 0.f;
-    if (live && occ_s[i]) {
+  // A warp's share of the input tile, every load issued before the first store: a loop that
+  // stored each cell as it came waited out one load's latency per cell (18 a warp).
+  constexpr int kLoadsPerWarp = (kTileIn * kTileIn + kTileThreads / 32 - 1) / (kTileThreads / 32);
+  float v[kLoadsPerWarp];
+#pragma unroll
+  for (int t = 0; t < kLoadsPerWarp; ++t) {
+    const int i = warp + t * warps;
+    v[t] = 0.f;
+    if (i < kTileIn * kTileIn && live && occ_s[i]) {
       const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
-      v = static_cast<float>(plane[(int64_t(hh) * W + ww) * C + c]);
+      v[t] = static_cast<float>(plane[(int64_t(hh) * W + ww) * C + c]);
     }
-    in_s[i][lane] = v;
+  }
+#pragma unroll
+  for (int t = 0; t < kLoadsPerWarp; ++t) {
+    const int i = warp + t * warps;
+    if (i < kTileIn * kTileIn) in_s[i][lane] = v[t];
   }
   float k[9], bias = 0.f;
 #pragma unroll
