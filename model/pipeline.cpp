@@ -113,14 +113,15 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
     po.on_kept = [&](const model::PreparedScan& kept) {
       NoGradGuard ng;
       const auto tk = Clock::now();
+      // Nothing here waits for the GPU: both uploads come first (an upload syncs the stream),
+      // and the box comes from the host's copy (a search would read one back). The graph runs
+      // first, beside the host's cells; the up-sampling search after it, beside the network.
       const Tensor xyz = Tensor::from_vector(kept.xyz, {kept.size(), 3}, device_);
-      // Nothing here may wait for the GPU: the box comes from the host's copy (a search would
-      // read one back), and the search starts first (its upload of the scan syncs the stream,
-      // which would wait for the graph).
+      const Tensor queries = Tensor::from_vector(model::scan_xyz(points, n), {n, 3}, device_);
       float box[6];
       kernels::points_bounds(kept.xyz.data(), kept.size(), box);
-      nearest = std::make_unique<model::AsyncNearest>(xyz, points, n, box);
       neighbors = model::knn_graph_tensor(xyz, int(cfg_.neighbors), box).reshape({1, cfg_.neighbors + 1, kept.size()});
+      nearest = std::make_unique<model::AsyncNearest>(xyz, queries, box);
       queue_ms = ms_since(tk);
     };
   model::PreparedScan scan = model::preprocess_scan(points, n, *prep_, po);

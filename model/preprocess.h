@@ -191,13 +191,15 @@ Tensor knn_graph_tensor(const Tensor& xyz, int k, const float* bounds = nullptr)
 
 // The up-sampling map (PreparedScan::upsample: the nearest kept point of every original point)
 // searched on the GPU on a stream of its own, so that it runs beside the network on the
-// thread's stream: the constructor starts it and returns; wait() gives the map.
-// kept_xyz: CUDA f32 [N, 3]; points: the original scan on the host, [n, 4] (x, y, z, intensity);
-// kept_bounds: kept_xyz's bounding box on the host, or null (then the constructor waits for the
-// thread's stream: see KnnParams::bounds).
+// thread's stream: the constructor queues it after the thread's stream's work so far and returns
+// without waiting for the GPU; wait() gives the map.
+// kept_xyz: CUDA f32 [N, 3]; queries: the original points' x, y, z, CUDA f32 [n, 3] (uploaded
+// before the thread's stream is given long work: an upload syncs the stream); kept_bounds:
+// kept_xyz's bounding box on the host, or null (then the constructor waits for the thread's
+// stream: see KnnParams::bounds).
 class AsyncNearest {
  public:
-  AsyncNearest(const Tensor& kept_xyz, const float* points, int64_t n, const float* kept_bounds = nullptr);
+  AsyncNearest(const Tensor& kept_xyz, const Tensor& queries, const float* kept_bounds = nullptr);
   ~AsyncNearest();
   AsyncNearest(const AsyncNearest&) = delete;
   AsyncNearest& operator=(const AsyncNearest&) = delete;

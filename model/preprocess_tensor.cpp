@@ -60,14 +60,18 @@ Tensor knn_graph_tensor(const Tensor& xyz, int k, const float* bounds) {
 #endif
 }
 
-AsyncNearest::AsyncNearest(const Tensor& kept_xyz, const float* points, int64_t n, const float* kept_bounds)
-    : kept_(kept_xyz) {
-  WAFFLE_CHECK(kept_xyz.is_cuda() && kept_xyz.dtype() == DType::F32 && kept_xyz.ndim() == 2 && kept_xyz.size(1) == 3 &&
-                   kept_xyz.size(0) >= 1 && kept_xyz.is_contiguous(),
-               "AsyncNearest: kept points must be contiguous CUDA f32 [N, 3], got ", kept_xyz.describe());
-  WAFFLE_CHECK(n >= 0 && (points || n == 0), "AsyncNearest: no points");
+AsyncNearest::AsyncNearest(const Tensor& kept_xyz, const Tensor& queries, const float* kept_bounds)
+    : kept_(kept_xyz), queries_(queries) {
+  auto good = [](const Tensor& t) {
+    return t.defined() && t.is_cuda() && t.dtype() == DType::F32 && t.ndim() == 2 && t.size(1) == 3 &&
+           t.is_contiguous();
+  };
+  WAFFLE_CHECK(good(kept_xyz) && kept_xyz.size(0) >= 1, "AsyncNearest: kept points must be contiguous CUDA f32 [N, 3], got ",
+               kept_xyz.defined() ? kept_xyz.describe() : std::string("an undefined tensor"));
+  WAFFLE_CHECK(good(queries), "AsyncNearest: the original points must be contiguous CUDA f32 [n, 3], got ",
+               queries.defined() ? queries.describe() : std::string("an undefined tensor"));
 #ifdef WAFFLE_WITH_CUDA
-  queries_ = Tensor::from_vector(scan_xyz(points, n), {n, 3}, Device::CUDA);
+  const int64_t n = queries.size(0);
   idx_ = Tensor::empty({n}, DType::I32, Device::CUDA);
   stream_ = kernels::cuda::create_stream();
   // The search's stream does not wait on the thread's by itself (non-blocking): its inputs, and

@@ -135,7 +135,8 @@ TEST(CudaUpsample, AsyncNearestMatchesTheHostOnEveryRealScan) {
     const model::PreparedScan scan = model::preprocess_scan(c.data.data(), c.size(), cfg, po);
     const std::vector<float> orig = model::scan_xyz(c.data.data(), c.size());
     const std::vector<int32_t> want = model::nearest_index(scan.xyz.data(), scan.size(), orig.data(), c.size(), Device::CPU);
-    model::AsyncNearest search(Tensor::from_vector(scan.xyz, {scan.size(), 3}, Device::CUDA), c.data.data(), c.size());
+    model::AsyncNearest search(Tensor::from_vector(scan.xyz, {scan.size(), 3}, Device::CUDA),
+                               Tensor::from_vector(orig, {c.size(), 3}, Device::CUDA));
     const std::vector<int32_t> got = search.wait();
     ASSERT_EQ(got.size(), want.size()) << rel;
     int64_t farther = 0, same = 0;
@@ -156,10 +157,8 @@ TEST(CudaUpsample, AsyncNearestMatchesTheHostOnEveryRealScan) {
 
 // Without a GPU too: the search takes its kept points on the device, and says so otherwise.
 TEST(CudaUpsample, AsyncNearestRefusesKeptPointsOnTheHost) {
-  const std::vector<float> pts = {0, 0, 0, 1, 1, 1, 1, 1};
-  const std::string msg = test::error_of([&] {
-    model::AsyncNearest search(Tensor::from_vector(std::vector<float>{0, 0, 0}, {1, 3}), pts.data(), 2);
-  });
+  const Tensor host = Tensor::from_vector(std::vector<float>{0, 0, 0}, {1, 3});
+  const std::string msg = test::error_of([&] { model::AsyncNearest search(host, host); });
   EXPECT_NE(msg.find("AsyncNearest: kept points must be contiguous CUDA f32 [N, 3]"), std::string::npos) << msg;
 }
 
