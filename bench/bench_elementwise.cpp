@@ -84,5 +84,35 @@ void BM_channel_scale_bwd_cuda(benchmark::State& state) {
 }
 BENCHMARK(BM_channel_scale_bwd_cuda)->UseManualTime()->Unit(benchmark::kMicrosecond);
 
+// A block's end in training (batch 4 of 20,000 points, DropPath 0.2), forward and backward:
+// scaled_residual (fused:1, one pass each way plus dw's reduction) against add(x,
+// drop_path(channel_scale(h, w))) (fused:0). Bytes: the fused op's least (forward reads x, h and
+// writes y; backward reads g, h and writes dh).
+void run_block_end(benchmark::State& state, Device dev) {
+  if (dev == Device::CUDA && skip_without_cuda(state)) return;
+  const bool fused = state.range(0) != 0;
+  Tensor x = random_tensor({4, kF, 20000}, dev, 1).set_requires_grad();
+  Tensor h = random_tensor({4, kF, 20000}, dev, 2).set_requires_grad();
+  Tensor w = random_tensor({kF, 1, 1}, dev, 3).set_requires_grad(), g = random_tensor({4, kF, 20000}, dev, 4);
+  Generator rng(5);
+  auto step = [&] {
+    Tensor y = fused ? ops::scaled_residual(x, h, w, ops::drop_path_factors(4, 0.2, true, rng))
+                     : ops::add(x, ops::drop_path(ops::channel_scale(h, w), 0.2, true, rng));
+    y.backward(g);
+  };
+  for (auto _ : state) {
+    if (dev == Device::CUDA)
+      cuda_time(state, step);
+    else
+      step();
+    for (Tensor* t : {&x, &h, &w}) t->zero_grad();
+  }
+  report(state, 6.0 * 4 * kF * 20000 * 4);
+}
+void BM_scaled_residual_fwd_bwd_cpu(benchmark::State& s) { run_block_end(s, Device::CPU); }
+void BM_scaled_residual_fwd_bwd_cuda(benchmark::State& s) { run_block_end(s, Device::CUDA); }
+BENCHMARK(BM_scaled_residual_fwd_bwd_cpu)->ArgName("fused")->Arg(0)->Arg(1)->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_scaled_residual_fwd_bwd_cuda)->ArgName("fused")->Arg(0)->Arg(1)->UseManualTime()->Unit(benchmark::kMicrosecond);
+
 }  // namespace
 }  // namespace waffle::bench

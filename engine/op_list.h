@@ -7,15 +7,15 @@
 
 namespace waffle {
 
-inline constexpr std::array<std::string_view, 33> kOpNames = {
+inline constexpr std::array<std::string_view, 34> kOpNames = {
     "conv1x1",   "relu",        "gelu",          "add",           "sub",
     "mul",       "scale",       "channel_scale", "drop_path",     "concat",
     "contiguous", "to_device",  "cast",          "reshape",       "transpose",
     "narrow",    "sum",         "mean",          "conv_dw3x3",    "batch_norm",
     "layer_norm", "gather",     "scatter_add",   "max_k",         "softmax",
     "log_softmax", "cross_entropy", "lovasz_softmax", "adamw",
-    "edge_conv_max", "channel_mlp", "spatial_mix", "argmax_channels",
+    "edge_conv_max", "channel_mlp", "spatial_mix", "argmax_channels", "scaled_residual",
 };
-static_assert(kOpNames.size() == 33, "adding an op: add its test case and benchmark too");
+static_assert(kOpNames.size() == 34, "adding an op: add its test case and benchmark too");
 
 }  // namespace waffle

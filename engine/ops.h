@@ -31,6 +31,13 @@ Tensor channel_scale(const Tensor& x, const Tensor& w);
 // Stochastic depth: in training each sample b is kept with probability 1 - p and scaled by
 // 1 / (1 - p), else zeroed; identity when !training or p == 0.
 Tensor drop_path(const Tensor& x, double p, bool training, Generator& rng);
+// drop_path's per-sample factors for a batch of B (1 / (1 - p) or 0, drawn from rng as drop_path
+// draws them); empty when !training or p == 0 (every factor 1).
+std::vector<double> drop_path_factors(int64_t B, double p, bool training, Generator& rng);
+// A residual block's end in one pass: y[b, c, ...] = x + keep[b] * (w[c] * h), the sum of
+// add(x, drop_path(channel_scale(h, w))) with drop_path's factors keep (empty: all 1), with the
+// same roundings. x, h [B, C, ...]; w [C] (or [C, 1, 1]).
+Tensor scaled_residual(const Tensor& x, const Tensor& h, const Tensor& w, const std::vector<double>& keep);
 
 // --- copies and views (kernels/copy) ---
 Tensor concat(const std::vector<Tensor>& xs, int dim = 1);

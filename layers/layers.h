@@ -75,6 +75,10 @@ struct DropPath {
   Tensor forward(const Tensor& x, bool training, Generator& rng) const {
     return ops::drop_path(x, p, training, rng);
   }
+  // The per-sample factors forward would draw (empty: all 1), for ops::scaled_residual.
+  std::vector<double> factors(int64_t batch, bool training, Generator& rng) const {
+    return ops::drop_path_factors(batch, p, training, rng);
+  }
 };
 
 }  // namespace waffle

@@ -240,8 +240,8 @@ Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng, ops::TokenLayou
                "channel mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");
   Tensor h = norm_folded_ ? tokens : norm_->forward(tokens);
   h = fc2_->forward(ops::relu(fc1_->forward(h)));
-  if (!folded_) h = scale_->forward(h);
-  return ops::add(tokens, drop_.forward(h, training(), rng));
+  if (folded_) return ops::add(tokens, drop_.forward(h, training(), rng));
+  return ops::scaled_residual(tokens, h, scale_->weight, drop_.factors(tokens.size(0), training(), rng));
 }
 
 void ChannelMix::fold() {
@@ -300,8 +300,11 @@ Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, c
   Tensor grid = ops::scatter_add(norm_->forward(tokens), plan, cell_weight);
   grid = grid.reshape({B, F, proj_.grid_h, proj_.grid_w});
   grid = dw2_->forward(ops::relu(dw1_->forward(grid))).reshape({B, F, proj_.cells()});
-  if (!folded_) grid = scale_->forward(grid);  // per channel, so it commutes with the gather
-  return ops::add(tokens, drop_.forward(ops::gather(grid, plan), training(), rng));
+  const Tensor h = ops::gather(grid, plan);
+  if (folded_) return ops::add(tokens, drop_.forward(h, training(), rng));
+  // The scale after the gather (per channel, it commutes: the same products), on the points
+  // rather than the larger grid, in the residual's pass.
+  return ops::scaled_residual(tokens, h, scale_->weight, drop_.factors(B, training(), rng));
 }
 
 void SpatialMix::fold() {

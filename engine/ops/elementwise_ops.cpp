@@ -1,5 +1,5 @@
 // Engine ops over kernels/elementwise: relu, gelu, add, sub, mul, scale, channel_scale,
-// drop_path. Each validates its inputs, runs the kernel and records its backward.
+// drop_path, scaled_residual. Each validates its inputs, runs the kernel and records its backward.
 #include "engine/ops/op_util.h"
 #include "kernels/elementwise.h"
 
@@ -121,6 +121,43 @@ Tensor sample_scale(const Tensor& x_in, const Tensor& s) {
 }
 std::vector<Tensor> SampleScaleBackward::backward(const Tensor& g) { return {sample_scale(g, s)}; }
 
+Tensor scaled_residual_impl(const Tensor& x, const Tensor& h, const Tensor& w, const Tensor& keep) {
+  Tensor y = empty_like(h);
+  const auto sh = channel_shape(h);
+  const bool with_x = x.defined(), with_keep = keep.defined();
+  WAFFLE_DISPATCH("scaled_residual", h, T,
+                  kc::scaled_residual_fwd<T>(with_x ? x.data<T>() : nullptr, h.data<T>(), w.data<T>(),
+                                             with_keep ? keep.data<T>() : nullptr, y.data<T>(), sh),
+                  kg::scaled_residual_fwd(with_x ? x.data<float>() : nullptr, h.data<float>(), w.data<float>(),
+                                          with_keep ? keep.data<float>() : nullptr, y.data<float>(), sh, stream));
+  return y;
+}
+
+// dx = g; dh = keep[b] w[c] g; dw[c] = sum over b of keep[b] sum over positions of h g.
+struct ScaledResidualBackward : Node {
+  Tensor h, w, keep;  // keep undefined: all 1
+  Shape w_shape;
+  ScaledResidualBackward() : Node("scaled_residual") {}
+  std::vector<Tensor> backward(const Tensor& g_in) override {
+    Tensor g = g_in.contiguous();
+    Tensor dh = needs_grad(1) ? scaled_residual_impl(Tensor(), g, w, keep) : Tensor();
+    Tensor dw;
+    if (needs_grad(2)) {
+      dw = Tensor::empty({w.numel()}, g.dtype(), g.device());
+      const auto sh = channel_shape(g);
+      const bool with_keep = keep.defined();
+      WAFFLE_DISPATCH("scaled_residual", g, T,
+                      kc::channel_scale_bwd_weight<T>(h.data<T>(), g.data<T>(), dw.data<T>(), sh,
+                                                      with_keep ? keep.data<T>() : nullptr),
+                      kg::channel_scale_bwd_weight(h.data<float>(), g.data<float>(), dw.data<float>(), sh, stream,
+                                                   with_keep ? keep.data<float>() : nullptr));
+      dw = dw.reshape(w_shape);
+    }
+    return {needs_grad(0) ? g_in : Tensor(), dh, dw};
+  }
+  void release() override { h = w = keep = Tensor(); }
+};
+
 }  // namespace
 
 Tensor add(const Tensor& a, const Tensor& b) {
@@ -197,16 +234,49 @@ Tensor channel_scale(const Tensor& x_in, const Tensor& w) {
   return y;
 }
 
+std::vector<double> drop_path_factors(int64_t B, double p, bool training, Generator& rng) {
+  WAFFLE_CHECK(p >= 0.0 && p < 1.0, "drop_path: probability ", p, " must be in [0, 1)");
+  std::vector<double> keep;
+  if (!training || p == 0.0) return keep;
+  keep.resize(size_t(B));
+  for (double& k : keep) k = rng.uniform() >= p ? 1.0 / (1.0 - p) : 0.0;
+  return keep;
+}
+
 Tensor drop_path(const Tensor& x, double p, bool training, Generator& rng) {
   check_float("drop_path", "x", x);
-  WAFFLE_CHECK(p >= 0.0 && p < 1.0, "drop_path: probability ", p, " must be in [0, 1)");
-  if (!training || p == 0.0) return x;
-  std::vector<double> keep(x.size(0));
-  for (double& k : keep) k = rng.uniform() >= p ? 1.0 / (1.0 - p) : 0.0;
+  const std::vector<double> keep = drop_path_factors(x.size(0), p, training, rng);
+  if (keep.empty()) return x;
   Tensor s = Tensor::from_vector(keep, {x.size(0)}).to(x.dtype()).to(x.device());
   Tensor y = sample_scale(x, s);
   if (auto n = make_node<SampleScaleBackward>({&x})) {
     n->s = s;
+    attach(y, n);
+  }
+  return y;
+}
+
+Tensor scaled_residual(const Tensor& x_in, const Tensor& h_in, const Tensor& w_in, const std::vector<double>& keep) {
+  const char* op = "scaled_residual";
+  check_float(op, "x", x_in);
+  check_float(op, "h", h_in);
+  check_float(op, "w", w_in);
+  check_same(op, x_in, "x", h_in, "h");
+  check_same(op, x_in, "x", w_in, "w");
+  WAFFLE_CHECK(x_in.shape() == h_in.shape() && x_in.ndim() >= 2, op, ": x ", x_in.describe(), " and h ",
+               h_in.describe(), " must be one shape [B, C, ...]");
+  WAFFLE_CHECK(w_in.numel() == x_in.size(1), op, ": w ", w_in.describe(), " needs ", x_in.size(1),
+               " elements, one a channel of x ", x_in.describe());
+  WAFFLE_CHECK(keep.empty() || int64_t(keep.size()) == x_in.size(0), op, ": ", keep.size(),
+               " sample factors for a batch of ", x_in.size(0));
+  Tensor x = x_in.contiguous(), h = h_in.contiguous(), w = w_in.contiguous();
+  Tensor k = keep.empty() ? Tensor() : Tensor::from_vector(keep, {x.size(0)}).to(x.dtype()).to(x.device());
+  Tensor y = scaled_residual_impl(x, h, w, k);
+  if (auto n = make_node<ScaledResidualBackward>({&x_in, &h_in, &w_in})) {
+    if (n->needs_grad(2)) n->h = h.detach();
+    n->w = w.detach();
+    n->keep = k;
+    n->w_shape = w_in.shape();
     attach(y, n);
   }
   return y;

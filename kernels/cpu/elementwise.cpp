@@ -50,14 +50,16 @@ template <class T> void channel_scale_fwd(const T* x, const T* w, T* y, ChannelS
       for (int64_t s = 0; s < sh.S; ++s) y[base + s] = w[c] * x[base + s];
     }
 }
-template <class T> void channel_scale_bwd_weight(const T* x, const T* dy, T* dw, ChannelShape sh) {
+template <class T> void channel_scale_bwd_weight(const T* x, const T* dy, T* dw, ChannelShape sh, const T* keep) {
 #pragma omp parallel for if (sh.B * sh.C * sh.S > 32768)
   for (int64_t c = 0; c < sh.C; ++c) {
     double acc = 0;
     for (int64_t b = 0; b < sh.B; ++b) {
+      if (keep && keep[b] == T(0)) continue;  // a dropped sample adds nothing
       const T* xr = x + (b * sh.C + c) * sh.S;
       const T* g = dy + (b * sh.C + c) * sh.S;
-      acc += lane_sum(sh.S, [&](int64_t s) { return double(xr[s]) * double(g[s]); });
+      const double part = lane_sum(sh.S, [&](int64_t s) { return double(xr[s]) * double(g[s]); });
+      acc += keep ? double(keep[b]) * part : part;
     }
     dw[c] = static_cast<T>(acc);
   }
@@ -66,6 +68,20 @@ template <class T> void sample_scale_fwd(const T* x, const T* s, T* y, int64_t B
 #pragma omp parallel for collapse(2) if (B * S > 32768)
   for (int64_t b = 0; b < B; ++b)
     for (int64_t i = 0; i < S; ++i) y[b * S + i] = s[b] * x[b * S + i];
+}
+template <class T>
+void scaled_residual_fwd(const T* x, const T* h, const T* w, const T* keep, T* y, ChannelShape sh) {
+#pragma omp parallel for collapse(2) if (sh.B * sh.C * sh.S > 32768)
+  for (int64_t b = 0; b < sh.B; ++b)
+    for (int64_t c = 0; c < sh.C; ++c) {
+      const T f = keep ? keep[b] : T(1), wc = w[c];
+      const int64_t base = (b * sh.C + c) * sh.S;
+      // The unfused ops' roundings: w h, then the sample's factor, then the sum.
+      if (x)
+        for (int64_t s = 0; s < sh.S; ++s) y[base + s] = x[base + s] + f * (wc * h[base + s]);
+      else
+        for (int64_t s = 0; s < sh.S; ++s) y[base + s] = f * (wc * h[base + s]);
+    }
 }
 
 #define WAFFLE_INSTANTIATE(T)                                                  \
@@ -76,8 +92,9 @@ template <class T> void sample_scale_fwd(const T* x, const T* s, T* y, int64_t B
   template void binary_fwd<T>(BinaryOp, const T*, const T*, T*, int64_t);      \
   template void scale_fwd<T>(const T*, double, T*, int64_t);                   \
   template void channel_scale_fwd<T>(const T*, const T*, T*, ChannelShape);    \
-  template void channel_scale_bwd_weight<T>(const T*, const T*, T*, ChannelShape); \
-  template void sample_scale_fwd<T>(const T*, const T*, T*, int64_t, int64_t);
+  template void channel_scale_bwd_weight<T>(const T*, const T*, T*, ChannelShape, const T*); \
+  template void sample_scale_fwd<T>(const T*, const T*, T*, int64_t, int64_t); \
+  template void scaled_residual_fwd<T>(const T*, const T*, const T*, const T*, T*, ChannelShape);
 WAFFLE_INSTANTIATE(float)
 WAFFLE_INSTANTIATE(double)
 

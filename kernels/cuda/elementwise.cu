@@ -45,14 +45,18 @@ __global__ void channel_scale_k(const float* x, const float* w, float* y, Channe
 // thread per channel adds its partials in order. (One block per channel, as before session 6,
 // left 256 blocks for 80,000 products each: 0.41 ms of the training step's backward per layer.)
 constexpr int64_t kScaleChunk = 4096;
+// keep (or null): the samples' factors, applied to each (batch, chunk) part in double.
 __global__ void channel_scale_partial_k(const float* __restrict__ x, const float* __restrict__ dy,
-                                        double* __restrict__ partial, ChannelShape sh, int64_t chunks) {
+                                        const float* __restrict__ keep, double* __restrict__ partial,
+                                        ChannelShape sh, int64_t chunks) {
   const int64_t c = blockIdx.y, part = blockIdx.x, b = part / chunks, s0 = (part % chunks) * kScaleChunk;
   const int64_t base = (b * sh.C + c) * sh.S, s1 = min(s0 + kScaleChunk, sh.S);
+  const float f = keep ? keep[b] : 1.f;
   double acc = 0;
-  for (int64_t s = s0 + threadIdx.x; s < s1; s += blockDim.x) acc += double(x[base + s]) * double(dy[base + s]);
+  if (f != 0.f)  // a dropped sample adds nothing: its loads are skipped (uniform over the block)
+    for (int64_t s = s0 + threadIdx.x; s < s1; s += blockDim.x) acc += double(x[base + s]) * double(dy[base + s]);
   acc = block_sum(acc);
-  if (threadIdx.x == 0) partial[c * gridDim.x + part] = acc;
+  if (threadIdx.x == 0) partial[c * gridDim.x + part] = keep ? double(f) * acc : acc;
 }
 __global__ void channel_scale_finalize_k(const double* __restrict__ partial, int64_t parts, int64_t C,
                                          float* __restrict__ dw) {
@@ -64,6 +68,21 @@ __global__ void channel_scale_finalize_k(const double* __restrict__ partial, int
 }
 __global__ void sample_scale_k(const float* x, const float* s, float* y, int64_t B, int64_t S) {
   GRID_STRIDE(i, B * S) y[i] = s[i / S] * x[i];
+}
+// A row (b, c) of S positions per blockIdx.y step: the factor and the weight are read once a row,
+// no division per element. __fmul_rn / __fadd_rn: the unfused ops' roundings (no contraction
+// into an FMA), so the result is theirs bit for bit.
+__global__ void scaled_residual_k(const float* __restrict__ x, const float* __restrict__ h,
+                                  const float* __restrict__ w, const float* __restrict__ keep,
+                                  float* __restrict__ y, int64_t C, int64_t S, int64_t rows) {
+  for (int64_t r = blockIdx.y; r < rows; r += gridDim.y) {
+    const float f = keep ? keep[r / C] : 1.f, wc = w[r % C];
+    const int64_t base = r * S;
+    for (int64_t s = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; s < S; s += (int64_t)gridDim.x * blockDim.x) {
+      const float v = __fmul_rn(f, __fmul_rn(wc, h[base + s]));
+      y[base + s] = x ? __fadd_rn(x[base + s], v) : v;
+    }
+  }
 }
 
 }  // namespace
@@ -92,7 +111,8 @@ void scale_fwd(const float* x, double s, float* y, int64_t n, Stream st) {
 void channel_scale_fwd(const float* x, const float* w, float* y, ChannelShape sh, Stream st) {
   LAUNCH(channel_scale_k, sh.B * sh.C * sh.S, x, w, y, sh);
 }
-void channel_scale_bwd_weight(const float* x, const float* dy, float* dw, ChannelShape sh, Stream st) {
+void channel_scale_bwd_weight(const float* x, const float* dy, float* dw, ChannelShape sh, Stream st,
+                              const float* keep) {
   if (sh.C == 0) return;
   const int64_t chunks = std::max<int64_t>(1, (sh.S + kScaleChunk - 1) / kScaleChunk), parts = sh.B * chunks;
   if (parts == 0) {  // no positions: the sums are empty
@@ -103,7 +123,7 @@ void channel_scale_bwd_weight(const float* x, const float* dy, float* dw, Channe
                ", S = ", sh.S, " exceed the CUDA grid");
   double* partial = static_cast<double*>(malloc_async(sizeof(double) * sh.C * parts, st));
   channel_scale_partial_k<<<dim3(static_cast<unsigned>(parts), static_cast<unsigned>(sh.C)), kThreads, 0,
-                            as_cuda(st)>>>(x, dy, partial, sh, chunks);
+                            as_cuda(st)>>>(x, dy, keep, partial, sh, chunks);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_scale_bwd_weight (partials)");
   channel_scale_finalize_k<<<grid_for(sh.C, kThreads), kThreads, 0, as_cuda(st)>>>(partial, parts, sh.C, dw);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_scale_bwd_weight (finalize)");
@@ -111,6 +131,15 @@ void channel_scale_bwd_weight(const float* x, const float* dy, float* dw, Channe
 }
 void sample_scale_fwd(const float* x, const float* s, float* y, int64_t B, int64_t S, Stream st) {
   LAUNCH(sample_scale_k, B * S, x, s, y, B, S);
+}
+void scaled_residual_fwd(const float* x, const float* h, const float* w, const float* keep, float* y,
+                         ChannelShape sh, Stream st) {
+  const int64_t rows = sh.B * sh.C;
+  if (rows == 0 || sh.S == 0) return;
+  const unsigned across = static_cast<unsigned>(std::min<int64_t>((sh.S + kThreads - 1) / kThreads, 64));
+  const unsigned down = static_cast<unsigned>(std::min<int64_t>(rows, 65535));
+  scaled_residual_k<<<dim3(across, down), kThreads, 0, as_cuda(st)>>>(x, h, w, keep, y, sh.C, sh.S, rows);
+  WAFFLE_CUDA_LAUNCH_CHECK("scaled_residual");
 }
 
 }  // namespace waffle::kernels::cuda

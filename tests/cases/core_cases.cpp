@@ -46,6 +46,14 @@ RegisterCases core_cases({
     {"drop_path", "drop_path_eval_identity", {normal({2, 3, 4})}, [](V& in) {
        return V{ops::drop_path(in[0], 0.5, false, dp_rng())};
      }},
+    // Fixed factors: a dropped sample, an odd scale, and 1.
+    {"scaled_residual", "scaled_residual_odd", {normal({3, 5, 7}), normal({3, 5, 7}), normal({5, 1, 1})},
+     [](V& in) { return V{ops::scaled_residual(in[0], in[1], in[2], {0.0, 2.0, 1.25})}; }},
+    {"scaled_residual", "scaled_residual_grid", {normal({2, 3, 4, 5}), normal({2, 3, 4, 5}), normal({3})},
+     [](V& in) { return V{ops::scaled_residual(in[0], in[1], in[2], {})}; }},
+    {"scaled_residual", "scaled_residual_model", {normal({4, kF, 2000}), normal({4, kF, 2000}), normal({kF, 1, 1})},
+     [](V& in) { return V{ops::scaled_residual(in[0], in[1], in[2], {1.25, 0.0, 1.25, 1.25})}; }, true, 1e-6,
+     1e-6, 3},
     {"concat", "concat_channels", {normal({2, 3, 5}), normal({2, 4, 5})},
      [](V& in) { return V{ops::concat({in[0], in[1]}, 1)}; }},
     {"concat", "concat_last", {normal({2, 3, 2}), normal({2, 3, 5}), normal({2, 3, 1})},
