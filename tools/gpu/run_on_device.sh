@@ -76,6 +76,10 @@ if [ "${WAFFLE_TRAIN_STEPS:-0}" = 1 ]; then
         --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size $b \
         --max-steps 12 --out /tmp/train-$m-$b --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
     done
+    echo "-- WaffleAndRange L$m F256, batch 4, --tf32"
+    build-gpu/dist/waffle train --config configs/WaffleAndRange-$m-256__kitti.yaml --data .devdata/semantickitti \
+      --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size 4 --tf32 \
+      --max-steps 12 --out /tmp/train-$m-t --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
     for p in "" --tf32; do
       echo "-- WaffleAndRange L$m F256, batch 4, --recompute $p"
       build-gpu/dist/waffle train --config configs/WaffleAndRange-$m-256__kitti.yaml --data .devdata/semantickitti \
