@@ -211,8 +211,9 @@ __global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView
 // shared memory (empty cells as 0, without a load), computes the (kTile + 2)^2 hidden cells once
 // each into shared memory, then the occupied output cells. Zero padding: inputs outside the plane
 // read 0; hidden cells outside it are 0 (the second convolution's padding), not relu(b1). Taps
-// are summed by rows as the CPU kernels sum them. (A sliding window along rows, which recomputed each hidden row for three rows' runs, took
-// 72 / 71 / 20 us against the tiles' 60 / 74 / 16 on the z / range / y planes: H100, session 9.)
+// are summed by rows as the CPU kernels sum them. (A sliding window along rows, which recomputed
+// each hidden row for three rows' runs, took 72 / 71 / 20 us against the tiles' 60 / 74 / 16 on
+// the z / range / y planes: H100, session 9.)
 constexpr int kTile = 8, kTileIn = kTile + 4, kTileHid = kTile + 2, kTileChannels = 32, kTileThreads = 256;
 
 // bias + the 3 x 3 taps around tile cell (r + 1, q + 1) of a [LD * LD][kTileChannels] tile, by rows.
