@@ -72,8 +72,9 @@ void knn_grid(const float* points, const float* queries, const KnnParams& p, int
 namespace cuda {
 void knn(const float* points, const float* queries, const KnnParams& p, int32_t* idx,
          float* dist2, Stream s);
+// bounds: the points' box on the host, or null (KnnParams::bounds).
 void nearest(const float* points, int64_t n_points, const float* queries, int64_t n_queries,
-             int32_t* idx, float* dist2, Stream s);
+             int32_t* idx, float* dist2, Stream s, const float* bounds = nullptr);
 }  // namespace cuda
 
 }  // namespace waffle::kernels

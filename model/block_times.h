@@ -33,7 +33,8 @@ namespace model {
 struct PreprocessTimes {
   double voxels = 0;     // the NaN check, the voxel choice, the kept points' rows and features
   double crop_cells = 0; // the field-of-view (and training) crop and every projection's cells
-  double knn = 0;        // the neighbour graph (CUDA pipeline: queuing it and the up-sampling search, which run beside the cells)
+  double knn = 0;        // the neighbour graph (CUDA pipeline: queuing it, to run beside the cells,
+                         // and the up-sampling search, to run beside the network)
   double upsample = 0;   // the nearest kept point of every original point (CUDA: the wait for it after the network, beside which it runs)
   PreprocessTimes& operator+=(const PreprocessTimes& o) {
     voxels += o.voxels, crop_cells += o.crop_cells, knn += o.knn, upsample += o.upsample;

@@ -77,14 +77,9 @@ AsyncNearest::AsyncNearest(const Tensor& kept_xyz, const Tensor& queries, const 
   // The search's stream does not wait on the thread's by itself (non-blocking): its inputs, and
   // the pool's reuse of these buffers, are ordered on the thread's stream up to here.
   kernels::cuda::stream_wait(stream_, kernels::cuda::current_stream());
-  if (n > 0) {
-    kernels::KnnParams p;
-    p.n_points = kept_.size(0);
-    p.n_queries = n;
-    p.k = 1;
-    p.bounds = kept_bounds;
-    kernels::cuda::knn(kept_.data<float>(), queries_.data<float>(), p, idx_.data<int32_t>(), nullptr, stream_);
-  }
+  if (n > 0)
+    kernels::cuda::nearest(kept_.data<float>(), kept_.size(0), queries_.data<float>(), n, idx_.data<int32_t>(),
+                           nullptr, stream_, kept_bounds);
 #else
   throw Error("AsyncNearest: a build without CUDA");
 #endif

@@ -236,11 +236,12 @@ void knn(const float* points, const float* queries, const KnnParams& p, int32_t*
 }
 
 void nearest(const float* points, int64_t n_points, const float* queries, int64_t n_queries,
-             int32_t* idx, float* dist2, Stream s) {
+             int32_t* idx, float* dist2, Stream s, const float* bounds) {
   KnnParams p;
   p.n_points = n_points;
   p.n_queries = n_queries;
   p.k = 1;
+  p.bounds = bounds;
   run(points, queries, p, idx, dist2, s, "nearest (cuda)");
 }
 
