@@ -96,13 +96,13 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
                                                                      const float* __restrict__ scale,
                                                                      const float* __restrict__ shift,
                                                                      T* __restrict__ grid, float* __restrict__ part,
-                                                                     int64_t C, int chunk_len) {
+                                                                     int64_t C) {
   constexpr int U = kPointsAhead;
   const int lane = threadIdx.x & 31;
-  const int64_t total = plan.B * plan.N, chunks = (total + chunk_len - 1) / chunk_len;
+  const int64_t total = plan.B * plan.N, chunks = (total + kChunk - 1) / kChunk;
   const int64_t warps = (int64_t)gridDim.x * (kThreads / 32);
   for (int64_t chunk = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; chunk < chunks; chunk += warps) {
-    const int64_t k0 = chunk * chunk_len, k1 = min(k0 + chunk_len, total), first = key_at(plan, idx, k0);
+    const int64_t k0 = chunk * kChunk, k1 = min(k0 + kChunk, total), first = key_at(plan, idx, k0);
     for (int64_t c0 = lane * V; c0 < C; c0 += 32 * V * P) {
       bool live[P];
       float sc[P][V], sh[P][V], acc[P][V] = {};
@@ -171,23 +171,23 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
 }
 
 // A cell cut by chunk boundaries: the sum of its parts, chunk by chunk. A warp per boundary
-// j (positions j L - 1 and j L), which takes the cell across it if j is the first boundary that
+// j (positions j kChunk - 1 and j kChunk), which takes the cell across it if j is the first boundary that
 // the cell crosses: chunks - 1 warps, not one per cell of the planes.
 template <class T, int V>
 __global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView plan, const int32_t* __restrict__ idx,
                                                                  const float* __restrict__ part, T* __restrict__ grid,
-                                                                 int64_t C, int chunk_len) {
+                                                                 int64_t C) {
   const int lane = threadIdx.x & 31;
-  const int64_t total = plan.B * plan.N, boundaries = (total - 1) / chunk_len;
+  const int64_t total = plan.B * plan.N, boundaries = (total - 1) / kChunk;
   const int64_t warps = (int64_t)gridDim.x * (kThreads / 32);
   for (int64_t j = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32 + 1; j <= boundaries; j += warps) {
-    const int64_t key = key_at(plan, idx, j * chunk_len);
-    if (key_at(plan, idx, j * chunk_len - 1) != key) continue;  // no cell across this boundary
+    const int64_t key = key_at(plan, idx, j * kChunk);
+    if (key_at(plan, idx, j * kChunk - 1) != key) continue;  // no cell across this boundary
     const int64_t beg = plan.offsets[key], end = plan.offsets[key + 1];
-    const int64_t c_first = beg / chunk_len, c_last = (end - 1) / chunk_len;
+    const int64_t c_first = beg / kChunk, c_last = (end - 1) / kChunk;
     if (c_first + 1 != j) continue;  // taken at the cell's first boundary
     // In its first chunk the cell is slot 0 if it opens the chunk, else slot 1; after it, slot 0.
-    const int first_slot = key_at(plan, idx, c_first * chunk_len) == key ? 0 : 1;
+    const int first_slot = key_at(plan, idx, c_first * kChunk) == key ? 0 : 1;
     for (int64_t c = lane * V; c < C; c += 32 * V) {
       float acc[V] = {};
       for (int64_t ch = c_first; ch <= c_last; ++ch) {
@@ -334,14 +334,13 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
   const int64_t cells = s.H * s.W, total = s.B * s.N * (s.C / V);
   if (stages & kScatterStage) {
     constexpr int P = V >= 8 ? 1 : 8 / V;  // 32 floats or halves of channels a lane at once
-    const int chunk_len = kChunk;
-    const int64_t chunks = (s.B * s.N + chunk_len - 1) / chunk_len;
+    const int64_t chunks = (s.B * s.N + kChunk - 1) / kChunk;
     scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-        x, idx, plan, weight, scale, shift, grid, part, s.C, chunk_len);
+        x, idx, plan, weight, scale, shift, grid, part, s.C);
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
     if (chunks > 1) {
       scatter_fixup_last_k<T, V><<<grid_for((chunks - 1) * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-          plan, idx, part, grid, s.C, chunk_len);
+          plan, idx, part, grid, s.C);
       WAFFLE_CUDA_LAUNCH_CHECK("scatter_fixup_last");
     }
   }
