@@ -7,9 +7,10 @@
 #   "none" skips), WAFFLE_BENCH_MIN_TIME (0.05 s), WAFFLE_SKIP_SEGMENT=1, WAFFLE_SKIP_TORCH=1,
 #   WAFFLE_TORCH_ARGS, WAFFLE_LARGE=1 (the L48 F256 whole-scan parity check against PyTorch made
 #   here), WAFFLE_TRAIN_STEPS=1 (training step time and peak memory, ours and PyTorch's),
-#   WAFFLE_LEARNING=1 (learning_compare.sh, EPOCHS=...), WAFFLE_TRAJECTORY=1 (trajectory_parity.sh),
+#   WAFFLE_TRAIN_MODELS ("48 12"), WAFFLE_TRAIN_BATCHES ("1 4"), WAFFLE_TRAIN_RECOMPUTE (1: also
+#   --recompute, strict and TF32), WAFFLE_LEARNING=1 (learning_compare.sh, EPOCHS=...), WAFFLE_TRAJECTORY=1 (trajectory_parity.sh),
 #   WAFFLE_PROFILE_OPS=1 (--profile-ops tables: L48 inference and training, issue 6; inference in
-#   WAFFLE_PROFILE_PREC, default fp16), WAFFLE_PRECISIONS (segment's, default "strict tf32 fp16"),
+#   WAFFLE_PROFILE_PREC, default fp16; training with WAFFLE_PROFILE_TRAIN_ARGS, e.g. --tf32), WAFFLE_PRECISIONS (segment's, default "strict tf32 fp16"),
 #   WAFFLE_THREADS="1 2 4 8 16" (CPU thread scaling of L12 and L48 on this machine's cores, PyTorch
 #   CPU beside it; the carried build's CPU kernels are x86-64-v3).
 set -uo pipefail
@@ -69,8 +70,8 @@ if [ "${WAFFLE_SKIP_TORCH:-0}" != 1 ] && [ -f tools/reference/bench_ref.py ]; th
 fi
 if [ "${WAFFLE_TRAIN_STEPS:-0}" = 1 ]; then
   echo "== training step, 20,000-point crops (ours: median of the steps after the first 3)"
-  for m in 48 12; do
-    for b in 1 4; do
+  for m in ${WAFFLE_TRAIN_MODELS:-48 12}; do
+    for b in ${WAFFLE_TRAIN_BATCHES:-1 4}; do
       echo "-- WaffleAndRange L$m F256, batch $b"
       build-gpu/dist/waffle train --config configs/WaffleAndRange-$m-256__kitti.yaml --data .devdata/semantickitti \
         --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size $b \
@@ -80,7 +81,8 @@ if [ "${WAFFLE_TRAIN_STEPS:-0}" = 1 ]; then
     build-gpu/dist/waffle train --config configs/WaffleAndRange-$m-256__kitti.yaml --data .devdata/semantickitti \
       --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size 4 --tf32 \
       --max-steps 12 --out /tmp/train-$m-t --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
-    for p in "" --tf32; do
+    recompute_flags=("" --tf32); [ "${WAFFLE_TRAIN_RECOMPUTE:-1}" = 1 ] || recompute_flags=()
+    for p in "${recompute_flags[@]}"; do
       echo "-- WaffleAndRange L$m F256, batch 4, --recompute $p"
       build-gpu/dist/waffle train --config configs/WaffleAndRange-$m-256__kitti.yaml --data .devdata/semantickitti \
         --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size 4 --recompute $p \
@@ -88,7 +90,7 @@ if [ "${WAFFLE_TRAIN_STEPS:-0}" = 1 ]; then
     done
   done 2>&1 | tee "$OUT/train_steps.log"
   PYTHONUNBUFFERED=1 timeout 300 python3 tools/reference/bench_ref.py \
-    --scan .devdata/semantickitti/sequences/00/velodyne/000000.bin --models war48,war12 --train --no-forward \
+    --scan .devdata/semantickitti/sequences/00/velodyne/000000.bin --models "$(echo ${WAFFLE_TRAIN_MODELS:-48 12} | sed 's/\([0-9]*\)/war\1/g; s/ /,/g')" --train --no-forward \
     --runs 10 --warmup 3 --label-yaml .devdata/semantic-kitti.yaml --json "$OUT/torch_train.json" > "$OUT/torch_train.log" 2>&1
   echo "torch train exit $?"; tail -12 "$OUT/torch_train.log"
 fi
@@ -115,7 +117,7 @@ if [ "${WAFFLE_PROFILE_OPS:-0}" = 1 ]; then  # issue 6: where the GPU time goes,
       sed -n '/time per op/,/timed total/p'
     build-gpu/dist/waffle train --config configs/WaffleAndRange-48-256__kitti.yaml --data .devdata/semantickitti \
       --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size 4 --max-steps 6 \
-      --out /tmp/train-prof --device cuda --no-progress --profile-ops 2>&1 | sed -n '/time per op/,/timed total/p'
+      --out /tmp/train-prof --device cuda --no-progress --profile-ops ${WAFFLE_PROFILE_TRAIN_ARGS:-} 2>&1 | sed -n '/time per op/,/timed total/p'
   } 2>&1 | tee "$OUT/profile_ops.log"
 fi
 if [ -n "${WAFFLE_THREADS:-}" ]; then  # issue 7: forward time against threads, ours and PyTorch's
