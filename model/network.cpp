@@ -23,10 +23,45 @@ void check_input(bool ok, const std::string& what) {
   WAFFLE_CHECK(ok, "network input: ", what);
 }
 
-// The CUDA path of prepare_input: the same cells, weights and neighbour table, built on the
-// device without a host round trip. Index ranges are checked by the plan (cells) and by the
-// ops that read the neighbour table.
-void prepare_on_device(const NetworkInput& in, const ModelConfig& cfg, PreparedInput& p) {
+// Shapes and devices of the point inputs (feats, neighbors): sets p.B, p.N, p.K.
+void check_points(const Tensor& feats, const Tensor& neighbors, const ModelConfig& cfg, PreparedInput& p) {
+  check_input(feats.defined() && feats.ndim() == 3 && feats.size(1) == cfg.size_input && feats.dtype() == DType::F32,
+              str("feats must be f32 [B, ", cfg.size_input, ", N], got ", feats.describe()));
+  p.B = feats.size(0);
+  p.N = feats.size(2);
+  p.K = cfg.neighbors;
+  check_input(p.N > cfg.neighbors, str("a cloud needs more than ", cfg.neighbors, " points, got ", p.N));
+  check_input(neighbors.defined() && neighbors.dtype() == DType::I32 && neighbors.shape() == Shape{p.B, p.K + 1, p.N},
+              str("neighbors must be i32 [", p.B, ", ", p.K + 1, ", ", p.N, "], got ", neighbors.describe()));
+  check_input(neighbors.device() == feats.device(),
+              str("feats and neighbors must be on one device; feats is on ", device_name(feats.device()),
+                  ", neighbors on ", device_name(neighbors.device()), " (move them with .to(device))"));
+}
+
+// [B, K+1, N] (row 0 is the point itself) -> p.nbr_idx [B, N*K], neighbour k of point n at
+// n*K + k. On CUDA without a host round trip (the ops that read the table check its range).
+void neighbor_table(const Tensor& neighbors, PreparedInput& p) {
+  if (neighbors.is_cuda()) {
+    NoGradGuard ng;
+    p.nbr_idx = neighbors.narrow(1, 1, p.K).transpose(1, 2).contiguous().reshape({p.B, p.N * p.K});
+    return;
+  }
+  const auto nbr = neighbors.to_vector<int32_t>();
+  std::vector<int32_t> ni(p.B * p.N * p.K);
+  for (int64_t b = 0; b < p.B; ++b)
+    for (int64_t n = 0; n < p.N; ++n)
+      for (int64_t k = 0; k < p.K; ++k) {
+        int32_t m = nbr[(b * (p.K + 1) + 1 + k) * p.N + n];
+        if (m < 0 || m >= p.N)
+          check_input(false, str("neighbour index ", m, " of point ", n, " is outside [0, ", p.N, ")"));
+        ni[(b * p.N + n) * p.K + k] = m;
+      }
+  p.nbr_idx = Tensor::from_vector(ni, {p.B, p.N * p.K}, neighbors.device());
+}
+
+// The CUDA path of cell_tables: the same cells and weights, built on the device without a
+// host round trip. Index ranges are checked by the plan.
+void cell_tables_on_device(const NetworkInput& in, const ModelConfig& cfg, PreparedInput& p) {
 #ifdef WAFFLE_WITH_CUDA
   NoGradGuard ng;
   const int64_t P = static_cast<int64_t>(cfg.projections.size());
@@ -47,46 +82,31 @@ void prepare_on_device(const NetworkInput& in, const ModelConfig& cfg, PreparedI
     p.cell_idx.push_back(idx);
     p.cell_weight.push_back(weight);
   }
-  // [B, K+1, N] (row 0 is the point itself) -> [B, N*K], neighbour k of point n at n*K + k.
-  p.nbr_idx = in.neighbors.narrow(1, 1, p.K).transpose(1, 2).contiguous().reshape({p.B, p.N * p.K});
 #else
   (void)in, (void)cfg, (void)p;
   throw Error("prepare_input: a CUDA tensor in a build without CUDA");
 #endif
 }
 
-}  // namespace
-
-PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg) {
+// Per projection the cell index, the per-point weights and the scatter plan (p.B, p.N set).
+void cell_tables(const NetworkInput& in, const ModelConfig& cfg, PreparedInput& p) {
   const int64_t P = static_cast<int64_t>(cfg.projections.size());
-  check_input(in.feats.defined() && in.feats.ndim() == 3 && in.feats.size(1) == cfg.size_input &&
-                  in.feats.dtype() == DType::F32,
-              str("feats must be f32 [B, ", cfg.size_input, ", N], got ", in.feats.describe()));
-  PreparedInput p;
-  p.B = in.feats.size(0);
-  p.N = in.feats.size(2);
-  p.K = cfg.neighbors;
   const Device dev = in.feats.device();
-  check_input(p.N > cfg.neighbors, str("a cloud needs more than ", cfg.neighbors, " points, got ", p.N));
   check_input(in.cells.defined() && in.cells.dtype() == DType::I32 && in.cells.shape() == Shape{p.B, P, p.N},
               str("cells must be i32 [", p.B, ", ", P, ", ", p.N, "] (one row per projection of the config), got ",
                   in.cells.describe()));
   check_input(in.occupied.defined() && in.occupied.dtype() == DType::F32 && in.occupied.shape() == Shape{p.B, p.N},
               str("occupied must be f32 [", p.B, ", ", p.N, "], got ", in.occupied.describe()));
-  check_input(in.neighbors.defined() && in.neighbors.dtype() == DType::I32 &&
-                  in.neighbors.shape() == Shape{p.B, p.K + 1, p.N},
-              str("neighbors must be i32 [", p.B, ", ", p.K + 1, ", ", p.N, "], got ", in.neighbors.describe()));
-  check_input(in.cells.device() == dev && in.occupied.device() == dev && in.neighbors.device() == dev,
+  check_input(in.cells.device() == dev && in.occupied.device() == dev,
               str("feats, cells, occupied and neighbors must be on one device; feats is on ", device_name(dev),
                   ", cells on ", device_name(in.cells.device()), ", occupied on ", device_name(in.occupied.device()),
                   ", neighbors on ", device_name(in.neighbors.device()), " (move them with .to(device))"));
   if (dev == Device::CUDA) {
-    prepare_on_device(in, cfg, p);
-    return p;
+    cell_tables_on_device(in, cfg, p);
+    return;
   }
   auto cells = in.cells.to_vector<int32_t>();
   auto occ = in.occupied.to_vector<float>();
-  auto nbr = in.neighbors.to_vector<int32_t>();
   for (int64_t j = 0; j < P; ++j) {
     const int64_t ncell = cfg.projections[j].cells();
     std::vector<float> count(p.B * ncell, 0.f), weight(p.B * p.N);
@@ -108,16 +128,15 @@ PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg) {
     p.cell_weight.push_back(Tensor::from_vector(weight, {p.B, p.N}, dev));
     p.plans.push_back(ops::scatter_plan(p.cell_idx.back(), ncell));
   }
-  std::vector<int32_t> ni(p.B * p.N * p.K);
-  for (int64_t b = 0; b < p.B; ++b)
-    for (int64_t n = 0; n < p.N; ++n)
-      for (int64_t k = 0; k < p.K; ++k) {
-        int32_t m = nbr[(b * (p.K + 1) + 1 + k) * p.N + n];
-        if (m < 0 || m >= p.N)
-          check_input(false, str("neighbour index ", m, " of point ", n, " is outside [0, ", p.N, ")"));
-        ni[(b * p.N + n) * p.K + k] = m;
-      }
-  p.nbr_idx = Tensor::from_vector(ni, {p.B, p.N * p.K}, dev);
+}
+
+}  // namespace
+
+PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg, bool neighbors) {
+  PreparedInput p;
+  check_points(in.feats, in.neighbors, cfg, p);
+  cell_tables(in, cfg, p);
+  if (neighbors) neighbor_table(in.neighbors, p);
   return p;
 }
 
@@ -360,19 +379,38 @@ double block_ms(std::chrono::steady_clock::time_point& since, Device d) {
 }
 }  // namespace
 
-Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
+Embedded Segmenter::embed(const Tensor& feats, const Tensor& neighbors) {
+  PreparedInput p;
+  check_points(feats, neighbors, cfg_, p);
+  neighbor_table(neighbors, p);
+  return embed(feats, p);
+}
+
+Embedded Segmenter::embed(const Tensor& feats, const PreparedInput& p) {
+  const Device dev = feats.device();
+  auto [tokens, local] = embed_->forward(feats, p, recompute_, trunk_f16(dev));
+  if (trunk_last(dev)) tokens = tokens.transpose(1, 2).contiguous();
+  if (trunk_f16(dev)) tokens = tokens.to(DType::F16);
+  return {tokens, local};
+}
+
+bool Segmenter::trunk_f16(Device d) const { return trunk_f16_ && d == Device::CUDA && trunk_last(d); }
+
+Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times, const Embedded* embedded) {
   auto t = std::chrono::steady_clock::now();
   const Device dev = in.feats.defined() ? in.feats.device() : Device::CPU;
   const size_t P = cfg_.projections.size();
   if (times) *times = BlockTimes(P);
-  PreparedInput p = prepare_input(in, cfg_);
+  PreparedInput p = prepare_input(in, cfg_, /*neighbors=*/embedded == nullptr);
   if (times) times->prepare = block_ms(t, dev);
   const ops::TokenLayout layout = trunk_last(dev) ? ops::TokenLayout::ChannelsLast : ops::TokenLayout::ChannelsFirst;
-  const bool f16 = layout == ops::TokenLayout::ChannelsLast && trunk_f16_ && dev == Device::CUDA;
-  auto [tokens, local] = embed_->forward(in.feats, p, recompute_, f16);
+  const bool f16 = trunk_f16(dev);
+  auto [tokens, local] = embedded ? *embedded : embed(in.feats, p);
+  if (embedded)
+    check_input(tokens.defined() && tokens.numel() == p.B * p.N * cfg_.channels && local.defined() &&
+                    local.shape() == Shape{p.B, cfg_.channels, p.N},
+                str("the embedded input does not fit these feats (", in.feats.describe(), "); embed them again"));
   if (times) times->embedding = block_ms(t, dev);
-  if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2).contiguous();
-  if (f16) tokens = tokens.to(DType::F16);
   for (size_t d = 0; d < spatial_.size(); ++d) {
     // The plan and weights by value: a recomputing backward runs after this forward returned.
     tokens = run_block("spatial_mix", [s = spatial_[d], plan = p.plans[d % P], w = p.cell_weight[d % P], layout](

@@ -31,7 +31,15 @@ struct PreparedInput {
   int64_t B = 0, N = 0, K = 0;
 };
 // Validates shapes, dtypes and index ranges against the config (clear errors), on any device.
-PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg);
+// neighbors = false leaves nbr_idx empty (the embedding, its only reader, already ran).
+PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg, bool neighbors = true);
+
+// The embedding's output: tokens in the trunk's layout and storage, and the local features
+// for the head's skip ([B, F, N] f32). Segmenter::embed computes it before the cells exist,
+// so a GPU runs it while the host computes them (model/pipeline.cpp).
+struct Embedded {
+  Tensor tokens, local;
+};
 
 // A module that only names its children ("conv2.1", "mlp.0", "spatial_mix.7").
 class Group : public Module {
@@ -115,7 +123,10 @@ class Segmenter : public Module {
  public:
   explicit Segmenter(const ModelConfig& cfg, uint64_t seed = 0);
   // times: when given, filled with the time of each block (the device is synchronized between blocks).
-  Tensor forward(const NetworkInput& in, BlockTimes* times = nullptr);
+  // embedded: embed(in.feats, in.neighbors), computed earlier; the forward then starts at the trunk.
+  Tensor forward(const NetworkInput& in, BlockTimes* times = nullptr, const Embedded* embedded = nullptr);
+  // The embedding alone, from feats [B, 5, N] and neighbors [B, K+1, N] (checked as in forward).
+  Embedded embed(const Tensor& feats, const Tensor& neighbors);
   // Inference folding ("compress"): BatchNorms feeding linear layers and every LayerScale are
   // folded into the convolutions (in double, rounded once). Eval only; not reversible.
   void fold();
@@ -146,8 +157,10 @@ class Segmenter : public Module {
   Conv1x1* classif_;
   bool folded_ = false, recompute_ = false, trunk_f16_ = false;
   TrunkLayout trunk_layout_ = TrunkLayout::Auto;
-  // Whether this forward runs the mixes channels-last (see set_trunk_layout).
+  // Whether this forward runs the mixes channels-last (see set_trunk_layout), in fp16 storage.
   bool trunk_last(Device d) const;
+  bool trunk_f16(Device d) const;
+  Embedded embed(const Tensor& feats, const PreparedInput& p);
   // block(x, rng), through checkpoint() when recomputing in training (random draws replayed).
   Tensor run_block(const char* name, std::function<Tensor(const Tensor&, Generator&)> block, const Tensor& x);
 };

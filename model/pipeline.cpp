@@ -106,21 +106,27 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   // up-sampling search are queued as soon as the kept points are known, so they run while the
   // host computes the projection cells (the graph) and the network (the search).
   po.neighbors = device_ != Device::CUDA;
-  Tensor neighbors;  // the GPU's graph of the kept points, without a round trip through the host
+  const MatmulPrecision matmul = precision_ == Precision::Strict ? MatmulPrecision::Strict : MatmulPrecision::TF32;
+  Tensor neighbors, feats;  // the GPU's graph of the kept points, without a round trip through the host
+  std::unique_ptr<Embedded> embedded;  // the GPU's embedding, queued before the host computes the cells
   std::unique_ptr<model::AsyncNearest> nearest;  // the up-sampling map, searched beside the network
   double queue_ms = 0;
   if (device_ == Device::CUDA)
     po.on_kept = [&](const model::PreparedScan& kept) {
       NoGradGuard ng;
+      MatmulPrecisionGuard mp(matmul);
       const auto tk = Clock::now();
-      // Nothing here waits for the GPU: both uploads come first (an upload syncs the stream),
-      // and the box comes from the host's copy (a search would read one back). The graph runs
-      // first, beside the host's cells; the up-sampling search after it, beside the network.
+      // Nothing here waits for the GPU: the uploads come first (an upload syncs the stream), and
+      // the box comes from the host's copy (a search would read one back). The graph and the
+      // embedding (which needs no cells) run beside the host's cells; the up-sampling search
+      // after them, beside the trunk. Profiling times the embedding as a block of its own.
       const Tensor xyz = Tensor::from_vector(kept.xyz, {kept.size(), 3}, device_);
       const Tensor queries = Tensor::from_vector(model::scan_xyz(points, n), {n, 3}, device_);
+      feats = Tensor::from_vector(kept.features, {1, cfg_.size_input, kept.size()}, device_);
       float box[6];
       kernels::points_bounds(kept.xyz.data(), kept.size(), box);
       neighbors = model::knn_graph_tensor(xyz, int(cfg_.neighbors), box).reshape({1, cfg_.neighbors + 1, kept.size()});
+      if (!opt.profile) embedded = std::make_unique<Embedded>(net_->embed(feats, neighbors));
       nearest = std::make_unique<model::AsyncNearest>(xyz, queries, box);
       queue_ms = ms_since(tk);
     };
@@ -132,8 +138,10 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   r.times.preprocess_stages = scan.times;
   if (device_ == Device::CUDA) {
     r.times.preprocess_stages.knn = queue_ms;  // queued: it ran beside the cells
-    // What the cells did not hide of the graph is pre-processing's time, not the network's.
-    WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));
+    // Profiling: what the cells did not hide of the graph is pre-processing's time, not the
+    // network's. Otherwise the GPU goes on with the embedding, and the network's time is what
+    // the cells did not hide of it.
+    if (opt.profile) WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));
   }
   r.times.preprocess = ms_since(t0);
 
@@ -143,14 +151,14 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   std::vector<int32_t> pred;  // [N]
   {
     NoGradGuard ng;
-    MatmulPrecisionGuard mp(precision_ == Precision::Strict ? MatmulPrecision::Strict : MatmulPrecision::TF32);
+    MatmulPrecisionGuard mp(matmul);
     NetworkInput in;
-    in.feats = Tensor::from_vector(scan.features, {1, cfg_.size_input, N}, device_);
+    in.feats = feats.defined() ? feats : Tensor::from_vector(scan.features, {1, cfg_.size_input, N}, device_);
     in.cells = Tensor::from_vector(scan.cells, {1, static_cast<int64_t>(cfg_.projections.size()), N}, device_);
     in.occupied = Tensor::full({1, N}, 1.0, DType::F32, device_);
     in.neighbors = neighbors.defined() ? neighbors
                                        : Tensor::from_vector(scan.neighbors, {1, cfg_.neighbors + 1, N}, device_);
-    const Tensor out = net_->forward(in, opt.profile ? &r.blocks : nullptr);  // [1, C, N]
+    const Tensor out = net_->forward(in, opt.profile ? &r.blocks : nullptr, embedded.get());  // [1, C, N]
     // The labels on the logits' device: a GPU sends back N labels, not C x N logits.
     pred = ops::argmax_channels(out).to_vector<int32_t>();
     if (opt.probabilities) logits = out.to_vector<float>();

@@ -26,7 +26,11 @@ namespace model {
 struct PreprocessConfig;
 }
 
-struct StageTimes {  // milliseconds
+// Milliseconds. On CUDA the kNN graph and the embedding are queued during pre-processing and
+// run beside the host's cells: preprocess is the host's time, network what the cells did not
+// hide of the GPU's work (with SegmentOptions::profile the device is synchronized between them,
+// and the embedding is timed in the network).
+struct StageTimes {
   double preprocess = 0, network = 0, upsample = 0, total = 0;
   model::PreprocessTimes preprocess_stages;  // what preprocess is made of
 };
