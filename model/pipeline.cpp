@@ -7,6 +7,7 @@
 #include <memory>
 
 #include "engine/autograd.h"
+#include "engine/deferred_checks.h"
 #include "engine/precision.h"
 #include "io/safetensors.h"
 #include "io/torch_checkpoint.h"
@@ -107,6 +108,9 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   // host computes the projection cells (the graph) and the network (the search).
   po.neighbors = device_ != Device::CUDA;
   const MatmulPrecision matmul = precision_ == Precision::Strict ? MatmulPrecision::Strict : MatmulPrecision::TF32;
+  // The embedding's neighbour check would wait for the GPU inside the hook, before the host's
+  // cells: it is read with the labels instead.
+  DeferIndexChecks deferred;
   Tensor neighbors, feats;  // the GPU's graph of the kept points, without a round trip through the host
   std::unique_ptr<Embedded> embedded;  // the GPU's embedding, queued before the host computes the cells
   std::unique_ptr<model::AsyncNearest> nearest;  // the up-sampling map, searched beside the network
@@ -161,6 +165,7 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
     const Tensor out = net_->forward(in, opt.profile ? &r.blocks : nullptr, embedded.get());  // [1, C, N]
     // The labels on the logits' device: a GPU sends back N labels, not C x N logits.
     pred = ops::argmax_channels(out).to_vector<int32_t>();
+    deferred.check();
     if (opt.probabilities) logits = out.to_vector<float>();
   }
   r.times.network = ms_since(t1);

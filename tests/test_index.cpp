@@ -8,6 +8,7 @@
 #include <limits>
 
 #include "engine/autograd.h"
+#include "engine/deferred_checks.h"
 #include "engine/ops.h"
 #include "engine/random.h"
 #include "tests/op_registry.h"
@@ -216,6 +217,39 @@ TEST(Index, OutOfRangeIndicesThrowCpu) { check_bad_indices(Device::CPU); }
 TEST(Index, OutOfRangeIndicesThrowCuda) {
   if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
   check_bad_indices(Device::CUDA);
+}
+
+// Inside a DeferIndexChecks scope: on CUDA a gather's bad index is reported by check(), with
+// the same message, and its valid neighbours' values are unaffected; a scatter plan's still
+// throws at once (later kernels would read its cells). On the CPU every check is immediate.
+void check_deferred_bad_indices(Device d) {
+  Generator g(10);
+  Tensor x = randn({2, 3, 6}, g, DType::F32, d);
+  Tensor bad = Tensor::from_vector(std::vector<int32_t>{0, 1, 2, 3, 6, 5, 4, 3}, {2, 4}).to(d);  // [1, 0] = 6
+  Tensor neg = Tensor::from_vector(std::vector<int32_t>{0, 1, -1, 3, 5, 5}, {2, 3}).to(d);     // [0, 2] = -1
+  Tensor good = Tensor::from_vector(std::vector<int32_t>{0, 1, 2, 3, 1, 5, 4, 3}, {2, 4}).to(d);
+  {
+    DeferIndexChecks deferred;
+    if (d == Device::CUDA) {
+      Tensor y = ops::gather(x, bad), ok = ops::gather(x, good);
+      const std::vector<float> yv = y.to_vector<float>(), okv = ok.to_vector<float>();
+      for (size_t i = 0; i < yv.size(); ++i) {
+        if (i % 4 != 0 || i < 12) EXPECT_EQ(yv[i], okv[i]) << "element " << i;  // batch 1, point 0: the bad one
+      }
+      expect_error_mentions([&] { deferred.check(); }, {"gather", "idx[1, 0] = 6", "[0, 6)"});
+      EXPECT_NO_THROW(deferred.check()) << "a check runs once";
+    } else {
+      expect_error_mentions([&] { ops::gather(x, bad); }, {"gather", "idx[1, 0] = 6"});
+    }
+    expect_error_mentions([&] { ops::scatter_plan(neg, 6); }, {"scatter_plan", "idx[0, 2] = -1"});
+    if (d == Device::CUDA) ops::gather(x, bad);  // left unchecked: the scope's end drops it without throwing
+  }
+  expect_error_mentions([&] { ops::gather(x, bad); }, {"gather", "idx[1, 0] = 6"});  // the scope is closed
+}
+TEST(Index, DeferredChecksCpu) { check_deferred_bad_indices(Device::CPU); }
+TEST(Index, DeferredChecksCuda) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  check_deferred_bad_indices(Device::CUDA);
 }
 
 TEST(Index, WrongShapesThrow) {

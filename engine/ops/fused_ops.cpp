@@ -274,7 +274,7 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
                       kernels::cuda::edge_conv_max_f16_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(),
                                                            b1.data<float>(), w2.data_ptr(), y.data<float>(), s,
                                                            bad.ptr(), stream);
-                      bad.check(op, nbr, s.N, "the points of x");
+                      bad.check(op, nbr, s.N, "the points of x", /*deferrable=*/true);
                       return y;  // not differentiable: an inference precision mode
                     }
                     // cuBLAS's products in chunks of points, TF32 or strict: 2.2 / 4.6 ms against the
@@ -287,7 +287,7 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
                                                           b1.data<float>(), w2.data<float>(), y.data<float>(),
                                                           scratch.data<float>(), chunk, use_tf32(), s, bad.ptr(),
                                                           stream);
-                    bad.check(op, nbr, s.N, "the points of x");
+                    bad.check(op, nbr, s.N, "the points of x", /*deferrable=*/true);
                   });
   if (auto n = make_node<EdgeConvMaxBackward>({&x_in, &nbr_in, &w1_in, &b1_in, &w2_in})) {
     n->x = x.detach();

@@ -21,14 +21,21 @@ namespace waffle::detail {
                   limit, ") (", what, "); idx is ", idx.describe(), ", fix the index or the ", what));
 }
 
-// The CUDA bad-index word: all ones until a kernel records a position.
+// Queues a check in the thread's DeferIndexChecks scope; false when none is open.
+bool defer_index_check(const Tensor& word, const char* op, const Tensor& idx, int64_t limit, const char* what);
+
+// The CUDA bad-index word: all ones until a kernel records a position. check() may be
+// deferred (engine/deferred_checks.h) only where the op's output is plain values computed with
+// a safe index in the bad one's place: never for an index that later kernels read themselves
+// (a scatter plan's cells), which must be refused before they run.
 struct BadIndexWord {
   Tensor word;
   BadIndexWord() : word(Tensor::empty({1}, DType::I64, Device::CUDA)) {
     kernels::cuda::memset_async(word.data_ptr(), 0xff, sizeof(uint64_t), stream());
   }
   uint64_t* ptr() const { return static_cast<uint64_t*>(word.data_ptr()); }
-  void check(const char* op, const Tensor& idx, int64_t limit, const char* what) const {
+  void check(const char* op, const Tensor& idx, int64_t limit, const char* what, bool deferrable = false) const {
+    if (deferrable && defer_index_check(word, op, idx, limit, what)) return;
     uint64_t pos = kernels::kNoBadIndex;
     kernels::cuda::memcpy_d2h(&pos, word.data_ptr(), sizeof pos, stream());
     if (pos != kernels::kNoBadIndex) throw_bad_index(op, idx, static_cast<int64_t>(pos), limit, what);

@@ -81,7 +81,7 @@ Tensor gather_impl(const char* op, const Tensor& x, const Tensor& idx, const Ten
                       BadIndexWord bad;
                       kg::gather_fwd(x.data<float>(), ip, w.defined() ? w.data<float>() : nullptr,
                                      y.data<float>(), sh, bad.ptr(), stream);
-                      bad.check(op, idx, sh.M, "x's last dim");
+                      bad.check(op, idx, sh.M, "x's last dim", /*deferrable=*/true);
                     } else {
                       kg::gather_fwd(x.data<float>(), ip, w.defined() ? w.data<float>() : nullptr,
                                      y.data<float>(), sh, nullptr, stream);
