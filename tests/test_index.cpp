@@ -234,7 +234,8 @@ void check_deferred_bad_indices(Device d) {
       Tensor y = ops::gather(x, bad), ok = ops::gather(x, good);
       const std::vector<float> yv = y.to_vector<float>(), okv = ok.to_vector<float>();
       for (size_t i = 0; i < yv.size(); ++i) {
-        if (i % 4 != 0 || i < 12) EXPECT_EQ(yv[i], okv[i]) << "element " << i;  // batch 1, point 0: the bad one
+        const bool the_bad_one = i >= 12 && i % 4 == 0;  // batch 1, point 0
+        EXPECT_TRUE(the_bad_one || yv[i] == okv[i]) << "element " << i;
       }
       expect_error_mentions([&] { deferred.check(); }, {"gather", "idx[1, 0] = 6", "[0, 6)"});
       EXPECT_NO_THROW(deferred.check()) << "a check runs once";
