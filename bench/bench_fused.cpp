@@ -212,21 +212,16 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   int64_t occupied = 0;
   for (int32_t c : cells) occupied += !seen[c]++;
   const double e = f16 ? 2.0 : 4.0, row = e * kF;
-  const bool scatter = (stage & kernels::cuda::kScatterStage) != 0;
-  const bool pair = (stage & kernels::cuda::kPairStage) != 0;
+  const bool scatter = stage == kernels::cuda::kScatterStage;
   const double bytes = scatter ? row * (kN + occupied) + 12.0 * kN
-                       : pair ? row * 2 * occupied : row * (2 * kN + occupied) + 4.0 * kN;
+                       : stage == kernels::cuda::kGatherStage ? row * (2 * kN + occupied) + 4.0 * kN
+                                                             : row * 2 * occupied;
   report(state, bytes);
-  state.SetLabel(scatter ? (stage & kernels::cuda::kScatterNoPrefetchVariant ? "scatter, order loaded per point" : "scatter")
-                 : pair  ? (stage & kernels::cuda::kPairTilesVariant ? "convolution pair, taps from shared memory"
-                                                                     : "convolution pair")
-                         : "gather");
+  state.SetLabel(scatter ? "scatter" : stage == kernels::cuda::kPairStage ? "convolution pair" : "gather");
 }
-// stages 17 and 10: the scatter's and the convolution pair's previous kernels
-// (kScatterNoPrefetchVariant, kPairTilesVariant), beside stages 1 and 2.
 BENCHMARK(BM_spatial_mix_last_stage_cuda)
     ->ArgNames({"proj", "stage", "f16"})
-    ->ArgsProduct({{0, 3, 1}, {1, 17, 2, 10, 4}, {0, 1}})
+    ->ArgsProduct({{0, 3, 1}, {1, 2, 4}, {0, 1}})
     ->UseManualTime()->Unit(benchmark::kMicrosecond);
 #endif
 

@@ -37,13 +37,7 @@ void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView&
 
 namespace cuda {
 // The spatial mix's passes, for benchmarks that time one alone (the op runs all three).
-// The previous kernels, kept only until a GPU run compares them with the new ones (session 10):
-// kPairTilesVariant (with kPairStage) the convolution pair with all taps from shared memory,
-// kScatterNoPrefetchVariant (with kScatterStage) the scatter that loads each point's order first.
-enum SpatialMixStage : unsigned {
-  kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7,
-  kPairTilesVariant = 8, kScatterNoPrefetchVariant = 16
-};
+enum SpatialMixStage : unsigned { kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7 };
 // hidden: scratch of B * N * H floats.
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                           float* y, float* hidden, const MlpShape& s, Stream st);

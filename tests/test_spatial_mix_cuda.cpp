@@ -1,15 +1,11 @@
 // The CUDA channels-last spatial mix (kernels/cuda/spatial_mix_last.cu) on real cells.
 #include <gtest/gtest.h>
 
-#include <algorithm>
-
 #include "engine/autograd.h"
 #include "engine/ops.h"
 #include "engine/random.h"
 #include "io/point_cloud.h"
 #include "kernels/device.h"
-#include "kernels/fused_last.h"
-#include "kernels/index.h"
 #include "model/preprocess.h"
 #include "tests/op_registry.h"
 #include "tests/test_util.h"
@@ -58,66 +54,6 @@ TEST(SpatialMixCuda, MatchesTheCpuOnRealCells) {
     EXPECT_TRUE(test::bitwise_equal(gpu, mix(idx, H, W, Device::CUDA))) << "two CUDA runs differ";
   }
 }
-
-#ifdef WAFFLE_WITH_CUDA
-// The new passes against the previous kernels on every projection's real grid, fp32 and fp16
-// storage: the scatter with its positions prefetched (the same sums in the same order) and the
-// convolution pair with its taps in registers (the same taps in the same order), so bit for
-// bit. (Until the slower of each pair is removed.)
-TEST(SpatialMixCuda, NewPassesAreThePreviousKernelsBitForBit) {
-  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
-  namespace kc = kernels::cuda;
-  NoGradGuard ng;
-  const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
-  const model::PreparedScan scan = kitti00(cfg);
-  const int64_t N = scan.size(), C = 256;
-  const Device dev = Device::CUDA;
-  Generator g(22);
-  for (bool f16 : {false, true})
-    for (size_t p = 0; p < cfg.projections.size(); ++p) {
-      SCOPED_TRACE(testing::Message() << "projection " << p << (f16 ? ", fp16" : ", fp32"));
-      const int64_t H = cfg.projections[p].grid0, W = cfg.projections[p].grid1;
-      std::vector<int32_t> cells(scan.cells.begin() + int64_t(p) * N, scan.cells.begin() + int64_t(p + 1) * N);
-      const Tensor idx = Tensor::from_vector(cells, {1, N}, dev);
-      const ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
-      const DType dt = f16 ? DType::F16 : DType::F32;
-      const Tensor x = randn({1, N, C}, g).to(dt).to(dev), weight = rand_uniform({1, N}, 0.0, 1.0, g).to(dev);
-      const Tensor scale = randn({C}, g).to(dev), shift = randn({C}, g).to(dev);
-      const Tensor w1 = ops::scale(randn({C * 9}, g), 1.0 / 3).to(dev), b1 = randn({C}, g).to(dev);
-      const Tensor w2 = ops::scale(randn({C * 9}, g), 1.0 / 3).to(dev), b2 = randn({C}, g).to(dev);
-      const kernels::SpatialMixShape sh{1, C, N, H, W};
-      Tensor y = Tensor::empty({1, N, C}, dt, dev);
-      Tensor part = Tensor::empty({kc::spatial_mix_last_part_floats(sh)}, DType::F32, dev);
-      const kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), 1, N, H * W};
-      // The grid and the filtered grid after `stages`, both zero where no pass wrote.
-      auto run = [&](unsigned stages) {
-        Tensor grid = Tensor::zeros({H * W * C}, dt, dev), filtered = Tensor::zeros({H * W * C}, dt, dev);
-        const auto st = kc::current_stream();
-        if (f16)
-          kc::spatial_mix_last_fwd_f16(x.data_ptr(), idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
-                                       shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
-                                       b2.data<float>(), y.data_ptr(), grid.data_ptr(), filtered.data_ptr(),
-                                       part.data<float>(), sh, st, stages);
-        else
-          kc::spatial_mix_last_fwd(x.data<float>(), idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
-                                   shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
-                                   b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(),
-                                   part.data<float>(), sh, st, stages);
-        return std::make_pair(grid.to(DType::F32).to(Device::CPU), filtered.to(DType::F32).to(Device::CPU));
-      };
-      auto nonzero = [](const Tensor& t) {
-        const std::vector<float> e = t.to_vector<float>();
-        return std::any_of(e.begin(), e.end(), [](float z) { return z != 0.f; });
-      };
-      const auto fresh = run(kc::kScatterStage | kc::kPairStage);
-      const auto old_scatter = run(kc::kScatterStage | kc::kScatterNoPrefetchVariant);
-      const auto old_pair = run(kc::kScatterStage | kc::kPairStage | kc::kPairTilesVariant);
-      EXPECT_TRUE(test::bitwise_equal(fresh.first, old_scatter.first)) << "the scatters differ";
-      EXPECT_TRUE(test::bitwise_equal(fresh.second, old_pair.second)) << "the convolution pairs differ";
-      EXPECT_TRUE(nonzero(fresh.first) && nonzero(fresh.second)) << "a pass wrote nothing";
-    }
-}
-#endif
 
 }  // namespace
 }  // namespace waffle

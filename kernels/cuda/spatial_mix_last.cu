@@ -95,10 +95,11 @@ __device__ __forceinline__ int64_t key_at(const ScatterPlanView& plan, const int
   return b * plan.cells + idx[b * plan.N + plan.order[k]];
 }
 
-// Prefetch: lane i first loads position k0 + i's point, cell key and weight (one coalesced
-// load each; the others broadcast them with shuffles), so a point's row load waits on nothing
-// but itself; without it each group of points waits for its order, then for its index and row.
-template <class T, int V, int P, bool Prefetch>
+// Lane i first loads position k0 + i's point, cell key and weight (one coalesced load each;
+// shuffles broadcast them), so a point's row load waits on nothing but itself, not on its order
+// and then its index (f16: 23 / 26 / 22 us against 25 / 27 / 23 on the z / range / y planes,
+// fp32 the same 36 / 41 / 33; H200, session 10).
+template <class T, int V, int P>
 __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __restrict__ x,
                                                                      const int32_t* __restrict__ idx,
                                                                      ScatterPlanView plan, const float* __restrict__ w,
@@ -106,8 +107,8 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
                                                                      const float* __restrict__ shift,
                                                                      T* __restrict__ grid, float* __restrict__ part,
                                                                      int64_t C) {
-  constexpr int U = Prefetch && sizeof(T) == 2 && V == 8 ? 8 : kPointsAhead;  // f16 rows: half the registers
-  static_assert(!Prefetch || kChunk == 32, "a lane per position of the chunk");
+  constexpr int U = sizeof(T) == 2 && V == 8 ? 8 : kPointsAhead;  // f16 rows: half the registers
+  static_assert(kChunk == 32, "a lane per position of the chunk");
   const int lane = threadIdx.x & 31;
   const int64_t total = plan.B * plan.N, chunks = (total + kChunk - 1) / kChunk;
   const int64_t warps = (int64_t)gridDim.x * (kThreads / 32);
@@ -115,14 +116,16 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
     const int64_t k0 = chunk * kChunk, k1 = min(k0 + kChunk, total);
     int64_t my_row = 0, my_key = 0;  // position k0 + lane's row of x (b N + n) and cell key
     float my_w = 0.f;
-    if (Prefetch && k0 + lane < k1) {
+    if (k0 + lane < k1) {
       const int64_t b = batch_at(plan, k0 + lane);
       my_row = b * plan.N + plan.order[k0 + lane];
       my_key = b * plan.cells + idx[my_row];
       my_w = w[my_row];
     }
-    const int64_t first = Prefetch ? __shfl_sync(0xffffffffu, my_key, 0) : key_at(plan, idx, k0);
-    for (int64_t c0 = lane * V; c0 < C; c0 += 32 * V * P) {
+    const int64_t first = __shfl_sync(0xffffffffu, my_key, 0);
+    // Every lane walks every pass (its channels may lie past C): the shuffles need the whole warp.
+    for (int64_t pass = 0; pass < C; pass += 32 * V * P) {
+      const int64_t c0 = pass + lane * V;
       bool live[P];
       float sc[P][V], sh[P][V], acc[P][V] = {};
 #pragma unroll
@@ -161,21 +164,12 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
         Packed<T, V> v[U][P];
 #pragma unroll
         for (int u = 0; u < U; ++u) {
-          key[u] = 0, wt[u] = 0.f;
-          int64_t row = 0;
-          if constexpr (Prefetch) {  // m is the warp's: every lane takes part in the shuffles
-            const int from = static_cast<int>(k - k0) + (u < m ? u : 0);
-            row = __shfl_sync(0xffffffffu, my_row, from);
-            key[u] = __shfl_sync(0xffffffffu, my_key, from);
-            wt[u] = __shfl_sync(0xffffffffu, my_w, from);
-          }
+          // m is the warp's: every lane takes part in the shuffles
+          const int from = static_cast<int>(k - k0) + (u < m ? u : 0);
+          const int64_t row = __shfl_sync(0xffffffffu, my_row, from);
+          key[u] = __shfl_sync(0xffffffffu, my_key, from);
+          wt[u] = __shfl_sync(0xffffffffu, my_w, from);
           if (u < m) {
-            if constexpr (!Prefetch) {
-              const int64_t b = batch_at(plan, k + u);
-              row = b * plan.N + plan.order[k + u];
-              key[u] = b * plan.cells + idx[row];
-              wt[u] = w[row];
-            }
             const T* src = x + row * C + c0;
 #pragma unroll
             for (int p = 0; p < P; ++p)
@@ -244,7 +238,10 @@ __global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView
 // read 0; hidden cells outside it are 0 (the second convolution's padding), not relu(b1). Taps
 // are summed by rows as the CPU kernels sum them. (A sliding window along rows, which recomputed
 // each hidden row for three rows' runs, took 72 / 71 / 20 us against the tiles' 60 / 74 / 16 on
-// the z / range / y planes: H100, session 9.)
+// the z / range / y planes: H100, session 9. Taps kept in registers, a warp walking down a
+// column with 3 shared-memory loads a cell instead of 9, took the same time, 59 / 67 / 16
+// against 58 / 69 / 16 us: H200, session 10, where Nsight Compute puts this kernel at 63 % of
+// the SMs' issue rate and 36 % of L1's.)
 constexpr int kTile = 8, kTileIn = kTile + 4, kTileHid = kTile + 2, kTileChannels = 32, kTileThreads = 256;
 
 // bias + the 3 x 3 taps around tile cell (r + 1, q + 1) of a [LD * LD][kTileChannels] tile, by rows.
@@ -340,119 +337,6 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   }
 }
 
-// The same pair with the taps in registers: a warp takes a column of the tile (a lane a
-// channel) and walks down it, keeping the three rows of three cells that the next output cell
-// reads and loading one new row of three from shared memory per cell (3 loads, not 9). The
-// tile kernel above was bound by shared-memory loads (fp32 and fp16 took the same time).
-// The same taps in the same order as tile_taps: the same results bit for bit.
-constexpr int kWinWarps = kTileHid, kWinThreads = 32 * kWinWarps;  // a warp per hidden column
-
-// The hidden or output column `q` of a tile: rows 0..rows-1 of dw(src) at columns q..q+2 of
-// src (rows + 2 rows of LD cells), each passed to emit(row, value).
-template <int LD, class Emit>
-__device__ __forceinline__ void window_column(const float (&k)[9], float bias, const float (*src)[kTileChannels],
-                                              int rows, int q, int lane, Emit emit) {
-  float a[3][3];
-#pragma unroll
-  for (int dr = 0; dr < 2; ++dr)
-#pragma unroll
-    for (int dc = 0; dc < 3; ++dc) a[dr][dc] = src[dr * LD + q + dc][lane];
-  for (int r = 0; r < rows; ++r) {
-#pragma unroll
-    for (int dc = 0; dc < 3; ++dc) a[2][dc] = src[(r + 2) * LD + q + dc][lane];
-    float acc = bias;
-#pragma unroll
-    for (int dr = 0; dr < 3; ++dr) {
-      float row = 0.f;
-#pragma unroll
-      for (int dc = 0; dc < 3; ++dc) row += k[dr * 3 + dc] * a[dr][dc];
-      acc += row;
-    }
-    emit(r, acc);
-#pragma unroll
-    for (int dc = 0; dc < 3; ++dc) a[0][dc] = a[1][dc], a[1][dc] = a[2][dc];
-  }
-}
-
-template <class T>
-__global__ void __launch_bounds__(kWinThreads) dw3x3_pair_window_k(const T* __restrict__ in,
-                                                                   const int32_t* __restrict__ offsets,
-                                                                   const float* __restrict__ w1,
-                                                                   const float* __restrict__ b1,
-                                                                   const float* __restrict__ w2,
-                                                                   const float* __restrict__ b2,
-                                                                   T* __restrict__ out, int H, int W, int C) {
-  __shared__ bool occ_s[kTileIn * kTileIn];
-  __shared__ float in_s[kTileIn * kTileIn][kTileChannels];
-  __shared__ float hid_s[kTileHid * kTileHid][kTileChannels];
-  __shared__ int any_s;
-  const int tiles_w = (W + kTile - 1) / kTile, tiles_h = (H + kTile - 1) / kTile;
-  const int chunks = (C + kTileChannels - 1) / kTileChannels;
-  int64_t id = blockIdx.x;
-  const int chunk = static_cast<int>(id % chunks);
-  id /= chunks;
-  const int w0 = static_cast<int>(id % tiles_w) * kTile;
-  id /= tiles_w;
-  const int h0 = static_cast<int>(id % tiles_h) * kTile;
-  const int64_t b = id / tiles_h;
-  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
-  const int c = chunk * kTileChannels + lane;
-  const bool live = c < C;
-  const int32_t* occ = offsets + b * H * W;
-  if (threadIdx.x == 0) any_s = 0;
-  __syncthreads();
-  for (int i = threadIdx.x; i < kTileIn * kTileIn; i += kWinThreads) {
-    const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
-    const bool o = hh >= 0 && hh < H && ww >= 0 && ww < W && occ[hh * W + ww + 1] > occ[hh * W + ww];
-    occ_s[i] = o;
-    const int r = i / kTileIn - 2, q = i % kTileIn - 2;
-    if (o && r >= 0 && r < kTile && q >= 0 && q < kTile) any_s = 1;
-  }
-  __syncthreads();
-  if (!any_s) return;
-  const T* plane = in + b * H * W * C;
-  constexpr int kLoadsPerWarp = (kTileIn * kTileIn + kWinWarps - 1) / kWinWarps;
-  float v[kLoadsPerWarp];
-#pragma unroll
-  for (int t = 0; t < kLoadsPerWarp; ++t) {
-    const int i = warp + t * kWinWarps;
-    v[t] = 0.f;
-    if (i < kTileIn * kTileIn && live && occ_s[i]) {
-      const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
-      v[t] = static_cast<float>(plane[(int64_t(hh) * W + ww) * C + c]);
-    }
-  }
-#pragma unroll
-  for (int t = 0; t < kLoadsPerWarp; ++t) {
-    const int i = warp + t * kWinWarps;
-    if (i < kTileIn * kTileIn) in_s[i][lane] = v[t];
-  }
-  float k[9];
-#pragma unroll
-  for (int t = 0; t < 9; ++t) k[t] = live ? w1[c * 9 + t] : 0.f;
-  float bias = live ? b1[c] : 0.f;
-  __syncthreads();
-  {
-    const int q = warp, ww = w0 - 1 + q;  // hidden column q: plane column w0 - 1 + q
-    window_column<kTileIn>(k, bias, in_s, kTileHid, q, lane, [&](int r, float acc) {
-      const int hh = h0 - 1 + r;
-      // outside the plane the hidden layer is the second convolution's zero padding
-      hid_s[r * kTileHid + q][lane] = hh >= 0 && hh < H && ww >= 0 && ww < W ? fmaxf(acc, 0.f) : 0.f;
-    });
-  }
-#pragma unroll
-  for (int t = 0; t < 9; ++t) k[t] = live ? w2[c * 9 + t] : 0.f;
-  bias = live ? b2[c] : 0.f;
-  __syncthreads();
-  if (warp >= kTile || !live) return;
-  T* oplane = out + b * H * W * C;
-  const int q = warp;
-  window_column<kTileHid>(k, bias, hid_s, kTile, q, lane, [&](int r, float acc) {
-    if (occ_s[(r + 2) * kTileIn + q + 2])  // empty or outside: never read
-      oplane[(int64_t(h0 + r) * W + w0 + q) * C + c] = static_cast<T>(acc);
-  });
-}
-
 // I: the index type of the flat loop (32-bit when B * N * C / V fits: cheaper divisions).
 template <class T, int V, class I>
 __global__ void __launch_bounds__(kThreads) gather_add_last_k(const T* __restrict__ filtered,
@@ -479,12 +363,8 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
   if (stages & kScatterStage) {
     constexpr int P = V >= 8 ? 1 : 8 / V;  // 32 floats or halves of channels a lane at once
     const int64_t chunks = (s.B * s.N + kChunk - 1) / kChunk;
-    if (stages & kScatterNoPrefetchVariant)
-      scatter_chunks_last_k<T, V, P, false><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-          x, idx, plan, weight, scale, shift, grid, part, s.C);
-    else
-      scatter_chunks_last_k<T, V, P, true><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-          x, idx, plan, weight, scale, shift, grid, part, s.C);
+    scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
+        x, idx, plan, weight, scale, shift, grid, part, s.C);
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
     if (chunks > 1) {
       scatter_fixup_last_k<T, V><<<grid_for((chunks - 1) * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
@@ -497,15 +377,9 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
                           ((s.C + kTileChannels - 1) / kTileChannels);
     WAFFLE_CHECK(tiles < (int64_t(1) << 31) && s.H * s.W < (int64_t(1) << 31),
                  "spatial_mix (CUDA, channels-last): a ", s.B, " x ", s.H, " x ", s.W, " x ", s.C, " grid exceeds the kernels' index range");
-    if (stages & kPairTilesVariant) {
-      dw3x3_pair_tile_k<T><<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(
-          grid, plan.offsets, w1, b1, w2, b2, filtered, static_cast<int>(s.H), static_cast<int>(s.W), static_cast<int>(s.C));
-      WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_tile");
-    } else {
-      dw3x3_pair_window_k<T><<<static_cast<unsigned>(tiles), kWinThreads, 0, st>>>(
-          grid, plan.offsets, w1, b1, w2, b2, filtered, static_cast<int>(s.H), static_cast<int>(s.W), static_cast<int>(s.C));
-      WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_window");
-    }
+    dw3x3_pair_tile_k<T><<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(
+        grid, plan.offsets, w1, b1, w2, b2, filtered, static_cast<int>(s.H), static_cast<int>(s.W), static_cast<int>(s.C));
+    WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_tile");
   }
   if (stages & kGatherStage) {
     const unsigned blocks = grid_for(total, kThreads, kMaxBlocks);
