@@ -16,9 +16,9 @@ dw3x3_pair_window_k|BM_spatial_mix_last_stage_cuda/proj:0/stage:2/f16:1
 scatter_chunks_last_k|BM_spatial_mix_last_stage_cuda/proj:0/stage:1/f16:1"}
 while IFS='|' read -r kernel bench; do
   echo "== $kernel ($bench)"
-  timeout 120 "$NCU" --kernel-name "regex:$kernel" --launch-skip 2 --launch-count 1 \
+  timeout 120 "$NCU" --kernel-name "regex:$kernel" --launch-skip 1 --launch-count 1 \
     --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
     --section MemoryWorkloadAnalysis build-gpu/dist/waffle_bench --benchmark_filter="$bench" \
-    --benchmark_min_time=0.001 2>&1 | tee -a "$OUT/ncu.txt" |
+    --benchmark_min_time=0.01 2>&1 | tee -a "$OUT/ncu.txt" |
     grep -E "==ERROR==|Section:|[A-Za-z].* {2,}[A-Za-z%/]+ +[0-9.,]+$|[A-Za-z].* {2,}[0-9.,]+$" | head -60
 done <<< "$KERNELS"
