@@ -244,56 +244,89 @@ std::vector<int64_t> crop_to_box(const float* xyz, int64_t n, int64_t stride,
   return out;
 }
 
-void projection_cells(const float* xyz, int64_t n, int64_t stride, const Projection& proj,
-                      const std::array<double, 3>& lo, const std::array<double, 3>& hi,
-                      int32_t* out) {
-  if (proj.kind == ProjectionKind::Plane) {
-    static const int kAxes[3][2] = {{1, 2}, {0, 2}, {0, 1}};  // along x, along y, along z
-    WAFFLE_CHECK(proj.axis >= 0 && proj.axis <= 2, "projection_cells: axis ", proj.axis);
-    const int a0 = kAxes[proj.axis][0], a1 = kAxes[proj.axis][1];
-    const int64_t g[2] = {proj.grid0, proj.grid1};
-    const double r0 = (hi[size_t(a0)] - lo[size_t(a0)]) / double(g[0]);
-    const double r1 = (hi[size_t(a1)] - lo[size_t(a1)]) / double(g[1]);
-#pragma omp parallel for schedule(static) if (n >= kParallelPoints)
-    for (int64_t i = 0; i < n; ++i) {
-      const float* p = xyz + stride * i;
-      int64_t q0 = int64_t(std::trunc((double(p[a0]) - lo[size_t(a0)]) / r0));
-      int64_t q1 = int64_t(std::trunc((double(p[a1]) - lo[size_t(a1)]) / r1));
-      q0 = std::clamp<int64_t>(q0, 0, g[0] - 1);
-      q1 = std::clamp<int64_t>(q1, 0, g[1] - 1);
-      out[i] = int32_t(q0 * g[1] + q1);
+namespace {
+
+// One projection's cell of a point (SPEC 2.4), its constants computed once.
+class CellRule {
+ public:
+  CellRule(const Projection& proj, const std::array<double, 3>& lo, const std::array<double, 3>& hi)
+      : plane_(proj.kind == ProjectionKind::Plane), width_(proj.width), height_(proj.height) {
+    if (plane_) {
+      static const int kAxes[3][2] = {{1, 2}, {0, 2}, {0, 1}};  // along x, along y, along z
+      WAFFLE_CHECK(proj.axis >= 0 && proj.axis <= 2, "projection_cells: axis ", proj.axis);
+      a0_ = kAxes[proj.axis][0], a1_ = kAxes[proj.axis][1];
+      g0_ = proj.grid0, g1_ = proj.grid1;
+      lo0_ = lo[size_t(a0_)], lo1_ = lo[size_t(a1_)];
+      r0_ = (hi[size_t(a0_)] - lo0_) / double(g0_);
+      r1_ = (hi[size_t(a1_)] - lo1_) / double(g1_);
+    } else {
+      const float up = float(proj.fov_up_deg * M_PI / 180.0), down = float(proj.fov_down_deg * M_PI / 180.0);
+      fov_ = std::fabs(up) + std::fabs(down);
+      adown_ = std::fabs(down);
     }
-    return;
   }
-  const float pi_f = float(M_PI);
-  const float up = float(proj.fov_up_deg * M_PI / 180.0);
-  const float down = float(proj.fov_down_deg * M_PI / 180.0);
-  const float fov = std::fabs(up) + std::fabs(down);
-  const float adown = std::fabs(down);
-  const float W = float(proj.width), H = float(proj.height);
-#pragma omp parallel for schedule(static) if (n >= kParallelPoints)
-  for (int64_t i = 0; i < n; ++i) {
-    const float* p = xyz + stride * i;
+  bool is_plane() const { return plane_; }
+  int32_t plane(const float* p) const {
+    int64_t q0 = int64_t(std::trunc((double(p[a0_]) - lo0_) / r0_));
+    int64_t q1 = int64_t(std::trunc((double(p[a1_]) - lo1_) / r1_));
+    q0 = std::clamp<int64_t>(q0, 0, g0_ - 1);
+    q1 = std::clamp<int64_t>(q1, 0, g1_ - 1);
+    return int32_t(q0 * g1_ + q1);
+  }
+  int32_t range(const float* p) const {
+    const float pi_f = float(M_PI), W = float(width_), H = float(height_);
     const float x = p[0], y = p[1], z = p[2];
     const float depth = std::sqrt((x * x + y * y) + z * z);
     const float yaw = -std::atan2(y, x);
     const float pitch = depth > 0 ? std::asin(z / depth) : 0.0f;
     const float uf = std::floor((0.5f * (yaw / pi_f + 1.0f)) * W);
-    const float vf = std::floor((1.0f - (pitch + adown) / fov) * H);
+    const float vf = std::floor((1.0f - (pitch + adown_) / fov_) * H);
     int u = std::isfinite(uf) ? int(std::clamp(uf, -1.0f, W)) : 0;
     int v = std::isfinite(vf) ? int(std::clamp(vf, -1.0f, H)) : 0;
-    u = std::clamp(u, 0, proj.width - 1);
-    v = std::clamp(v, 0, proj.height - 1);
-    out[i] = int32_t(v * proj.width + u);
+    u = std::clamp(u, 0, width_ - 1);
+    v = std::clamp(v, 0, height_ - 1);
+    return int32_t(v * width_ + u);
+  }
+
+ private:
+  bool plane_;
+  int a0_ = 0, a1_ = 0;
+  int64_t g0_ = 1, g1_ = 1;
+  double lo0_ = 0, lo1_ = 0, r0_ = 1, r1_ = 1;
+  int width_, height_;
+  float fov_ = 1, adown_ = 0;
+};
+
+// A rule's cells of n points, the iterations shared by the threads of the enclosing region.
+void rule_cells(const CellRule& rule, const float* xyz, int64_t n, int64_t stride, int32_t* out) {
+  if (rule.is_plane()) {
+#pragma omp for schedule(static) nowait
+    for (int64_t i = 0; i < n; ++i) out[i] = rule.plane(xyz + stride * i);
+  } else {
+#pragma omp for schedule(static) nowait
+    for (int64_t i = 0; i < n; ++i) out[i] = rule.range(xyz + stride * i);
   }
 }
 
+}  // namespace
+
+void projection_cells(const float* xyz, int64_t n, int64_t stride, const Projection& proj,
+                      const std::array<double, 3>& lo, const std::array<double, 3>& hi,
+                      int32_t* out) {
+  const CellRule rule(proj, lo, hi);
+#pragma omp parallel if (n >= kParallelPoints)
+  rule_cells(rule, xyz, n, stride, out);
+}
+
+// Every projection in one parallel region, not one each: waking the thread pool costs more
+// than a plane's arithmetic (the range image's is most of it).
 std::vector<int32_t> all_projection_cells(const float* xyz, int64_t n, int64_t stride,
                                           const PreprocessConfig& cfg) {
-  std::vector<int32_t> cells(cfg.projections.size() * size_t(n));
-  for (size_t p = 0; p < cfg.projections.size(); ++p)
-    projection_cells(xyz, n, stride, cfg.projections[p], cfg.box_lo, cfg.box_hi,
-                     cells.data() + p * size_t(n));
+  std::vector<CellRule> rules;
+  for (const Projection& p : cfg.projections) rules.emplace_back(p, cfg.box_lo, cfg.box_hi);
+  std::vector<int32_t> cells(rules.size() * size_t(n));
+#pragma omp parallel if (n >= kParallelPoints)
+  for (size_t p = 0; p < rules.size(); ++p) rule_cells(rules[p], xyz, n, stride, cells.data() + p * size_t(n));
   return cells;
 }
 
