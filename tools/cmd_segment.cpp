@@ -129,7 +129,8 @@ int cmd_segment(const Args& args) {
       first_total = r.times.total;
       op_profile::reset();
     } else {
-      if (sopt.profile) block_sum += r.blocks, prep_sum += r.times.preprocess_stages;
+      prep_sum += r.times.preprocess_stages;
+      if (sopt.profile) block_sum += r.blocks;
       t_pre.push_back(r.times.preprocess);
       t_net.push_back(r.times.network);
       t_up.push_back(r.times.upsample);
@@ -151,16 +152,21 @@ int cmd_segment(const Args& args) {
       std::fprintf(stderr, "  %-24s %8.1f %8.1f %8.1f\n", name, percentile(*v, 0.5), percentile(*v, 0.95),
                    percentile(*v, 1.0));
     std::fprintf(stderr, "a 10 Hz sensor needs p95 total under 100 ms\n");
+    // The host's stages (timed on the host, profiled or not): where pre-processing's time goes.
+    const double k = 1.0 / static_cast<double>(t_total.size());
+    std::fprintf(stderr, "pre-processing per stage (ms, mean over %zu scan(s))\n", t_total.size());
+    const char* knn_name = dev != Device::CUDA ? "kNN graph"
+                           : sopt.profile      ? "kNN graph + search, queued"
+                                               : "kNN graph + embedding + search, queued";
+    for (auto [name, ms] : {std::pair{"NaN check, voxels, features", prep_sum.voxels},
+                            {"crop, projection cells", prep_sum.crop_cells}, {knn_name, prep_sum.knn},
+                            {dev == Device::CUDA ? "up-sampling search, its wait" : "up-sampling search",
+                             prep_sum.upsample}})
+      std::fprintf(stderr, "  %-38s %8.1f\n", name, ms * k);
   }
   if (a.has("profile-ops")) std::fprintf(stderr, "%s", op_profile::report().c_str());
   if (sopt.profile) {
     const double k = 1.0 / static_cast<double>(t_total.size());
-    std::fprintf(stderr, "pre-processing per stage (ms, mean over %zu scan(s))\n", t_total.size());
-    const char* knn_name = dev == Device::CUDA ? "kNN graph + search, queued" : "kNN graph";
-    for (auto [name, ms] : {std::pair{"NaN check, voxels, features", prep_sum.voxels},
-                            {"crop, projection cells", prep_sum.crop_cells}, {knn_name, prep_sum.knn},
-                            {"up-sampling search", prep_sum.upsample}})
-      std::fprintf(stderr, "  %-34s %8.1f\n", name, ms * k);
     std::fprintf(stderr, "network per block (ms, mean over %zu scan(s))\n", t_total.size());
     std::fprintf(stderr, "  %-34s %8.1f\n", "prepare (cells, plans, neighbours)", block_sum.prepare * k);
     std::fprintf(stderr, "  %-34s %8.1f\n", "embedding", block_sum.embedding * k);

@@ -53,7 +53,7 @@ if [ "${WAFFLE_SKIP_SEGMENT:-0}" != 1 ] && [ -x build-gpu/dist/waffle ]; then
     for prec in ${WAFFLE_PRECISIONS:-strict tf32 fp16}; do
       echo "-- WaffleAndRange L$m F256, cuda, $prec"
       build-gpu/dist/waffle segment --weights $w --input $seg --output /tmp/pred$m --device cuda \
-        --precision $prec --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -vE '^\[' | tail -7
+        --precision $prec --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -vE '^\[' | tail -12
     done
     echo "-- WaffleAndRange L$m F256, cuda, strict, time per block (synchronized, so a little slower)"
     build-gpu/dist/waffle segment --weights $w --input $seg --output /tmp/pred$m --device cuda \
