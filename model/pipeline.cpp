@@ -130,7 +130,7 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
       float box[6];
       kernels::points_bounds(kept.xyz.data(), kept.size(), box);
       neighbors = model::knn_graph_tensor(xyz, int(cfg_.neighbors), box).reshape({1, cfg_.neighbors + 1, kept.size()});
-      if (!opt.profile) embedded = std::make_unique<Embedded>(net_->embed(feats, neighbors));
+      if (opt.embed_ahead && !opt.profile) embedded = std::make_unique<Embedded>(net_->embed(feats, neighbors));
       nearest = std::make_unique<model::AsyncNearest>(xyz, queries, box);
       queue_ms = ms_since(tk);
     };
@@ -142,10 +142,10 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   r.times.preprocess_stages = scan.times;
   if (device_ == Device::CUDA) {
     r.times.preprocess_stages.knn = queue_ms;  // queued: it ran beside the cells
-    // Profiling: what the cells did not hide of the graph is pre-processing's time, not the
-    // network's. Otherwise the GPU goes on with the embedding, and the network's time is what
-    // the cells did not hide of it.
-    if (opt.profile) WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));
+    // Without the embedding queued: what the cells did not hide of the graph is pre-processing's
+    // time, not the network's. With it the GPU goes on, and the network's time is what the cells
+    // did not hide of it.
+    if (!embedded) WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));
   }
   r.times.preprocess = ms_since(t0);
 

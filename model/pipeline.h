@@ -38,6 +38,9 @@ struct StageTimes {
 struct SegmentOptions {
   bool probabilities = false;  // also return per-class probabilities for every point
   bool profile = false;        // fill SegmentResult::blocks (synchronizes the GPU between blocks)
+  // CUDA: queue the embedding during pre-processing, to run beside the host's cells (false:
+  // after them, as before session 10; for timing the two orders in one run). Off when profiling.
+  bool embed_ahead = true;
 };
 
 struct SegmentResult {

@@ -189,6 +189,22 @@ TEST(CudaPipeline, StrictLabelsMatchTheCpuPipeline) {
   }
 }
 
+// The embedding queued beside the host's cells or run after them: the same ops on the same
+// stream, so the same probabilities bit for bit, in every precision.
+TEST(CudaPipeline, EmbeddingAheadGivesTheSameResultBitForBit) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  const io::PointCloud c = io::read_point_cloud(kData + "semantickitti/sequences/00/velodyne/000000.bin");
+  for (auto [p, name] : {std::pair{Precision::Strict, "strict"}, {Precision::TF32, "tf32"}, {Precision::FP16, "fp16"}}) {
+    const Pipeline gpu = Pipeline::load(kTrained, "", Device::CUDA, p);
+    SegmentOptions ahead, after;
+    ahead.probabilities = after.probabilities = true;
+    after.embed_ahead = false;
+    const SegmentResult a = gpu.segment(c.data.data(), c.size(), ahead), b = gpu.segment(c.data.data(), c.size(), after);
+    EXPECT_EQ(a.labels, b.labels) << name;
+    EXPECT_TRUE(a.probabilities == b.probabilities) << name;
+  }
+}
+
 // The accuracy bar for the fast modes, with the trained L12 weights (the labels of an
 // untrained network sit on near ties that say nothing about a real model).
 void check_fast_mode(Precision mode, const char* name) {
