@@ -3,7 +3,8 @@
 # speed-of-light, occupancy and warp-stall sections for the hot inference kernels, one launch
 # each at the model's shapes (scan 00/000000), if the machine has ncu. The full report goes to
 # $OUT/ncu.txt, the metric lines to stdout.
-#   NCU_KERNELS: "kernel-regex|benchmark-filter" pairs, one per line (default below).
+#   NCU_KERNELS: "kernel-regex|benchmark-filter" pairs, one per line (default below; "gemm"
+#   catches cuBLASLt's first product of the fp16 channel mix).
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${OUT:-/tmp/waffle-out}; mkdir -p "$OUT"
@@ -11,14 +12,18 @@ export LD_LIBRARY_PATH=$PWD/build-gpu/dist/lib:${LD_LIBRARY_PATH:-} WAFFLE_SOURC
 NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
 if [ -z "$NCU" ]; then echo "no ncu on this machine"; exit 0; fi
 "$NCU" --version | tail -1
+# Where this ncu has it, the sections' bodies too (the warp-stall reasons, the pipes' utilization).
+DETAILS=(); "$NCU" --help 2>&1 | grep -q -- "--print-details" && DETAILS=(--print-details all)
 KERNELS=${NCU_KERNELS:-"edge_conv_f16_k|BM_edge_conv_max_fwd_f16_cuda
-dw3x3_pair_window_k|BM_spatial_mix_last_stage_cuda/proj:0/stage:2/f16:1
-scatter_chunks_last_k|BM_spatial_mix_last_stage_cuda/proj:0/stage:1/f16:1"}
+dw3x3_pair_tile_k|BM_spatial_mix_last_stage_cuda/proj:0/stage:2/f16:1
+scatter_chunks_last_k|BM_spatial_mix_last_stage_cuda/proj:0/stage:1/f16:1
+gemm|BM_channel_mlp_last_fwd_f16_cuda"}
 while IFS='|' read -r kernel bench; do
   echo "== $kernel ($bench)"
   timeout 120 "$NCU" --kernel-name "regex:$kernel" --launch-skip 1 --launch-count 1 \
     --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
-    --section MemoryWorkloadAnalysis build-gpu/dist/waffle_bench --benchmark_filter="$bench" \
+    --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis --section InstructionStats \
+    --section SchedulerStats "${DETAILS[@]}" build-gpu/dist/waffle_bench --benchmark_filter="$bench" \
     --benchmark_min_time=0.01 2>&1 | tee -a "$OUT/ncu.txt" |
-    grep -E "==ERROR==|Section:|[A-Za-z].* {2,}[A-Za-z%/]+ +[0-9.,]+$|[A-Za-z].* {2,}[0-9.,]+$" | head -60
+    grep -E "==ERROR==|Section:|[A-Za-z].* {2,}[A-Za-z%/]+ +[0-9.,]+$|[A-Za-z].* {2,}[0-9.,]+$" | head -90
 done <<< "$KERNELS"
