@@ -212,16 +212,19 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   int64_t occupied = 0;
   for (int32_t c : cells) occupied += !seen[c]++;
   const double e = f16 ? 2.0 : 4.0, row = e * kF;
-  const bool scatter = stage == kernels::cuda::kScatterStage;
+  const bool scatter = (stage & kernels::cuda::kScatterStage) != 0;
   const double bytes = scatter ? row * (kN + occupied) + 12.0 * kN
                        : stage == kernels::cuda::kGatherStage ? row * (2 * kN + occupied) + 4.0 * kN
                                                              : row * 2 * occupied;
   report(state, bytes);
-  state.SetLabel(scatter ? "scatter" : stage == kernels::cuda::kPairStage ? "convolution pair" : "gather");
+  state.SetLabel(scatter ? (stage & kernels::cuda::kScatterGroupsVariant ? "scatter, two warps a chunk" : "scatter")
+                 : stage == kernels::cuda::kPairStage ? "convolution pair"
+                                                      : "gather");
 }
+// stage 9: the scatter with two warps a chunk (kScatterGroupsVariant), beside stage 1's one.
 BENCHMARK(BM_spatial_mix_last_stage_cuda)
     ->ArgNames({"proj", "stage", "f16"})
-    ->ArgsProduct({{0, 3, 1}, {1, 2, 4}, {0, 1}})
+    ->ArgsProduct({{0, 3, 1}, {1, 9, 2, 4}, {0, 1}})
     ->UseManualTime()->Unit(benchmark::kMicrosecond);
 #endif
 

@@ -99,20 +99,29 @@ __device__ __forceinline__ int64_t key_at(const ScatterPlanView& plan, const int
 // shuffles broadcast them), so a point's row load waits on nothing but itself, not on its order
 // and then its index (f16: 23 / 26 / 22 us against 25 / 27 / 23 on the z / range / y planes,
 // fp32 the same 36 / 41 / 33; H200, session 10).
-template <class T, int V, int P>
-__global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __restrict__ x,
+// G > 1: G warps share a chunk, each with its 1 / G of the channels (rounded up to whole
+// passes), and 3 blocks fit an SM, not 2: 1.5 times the warps in flight (one a chunk ran at 19 %
+// occupancy, Nsight Compute), the same sums in the same order. Only behind kScatterGroupsVariant
+// until a GPU run times it.
+template <class T, int V, int P, int G = 1>
+__global__ void __launch_bounds__(kThreads, G == 1 ? 2 : 3) scatter_chunks_last_k(const T* __restrict__ x,
                                                                      const int32_t* __restrict__ idx,
                                                                      ScatterPlanView plan, const float* __restrict__ w,
                                                                      const float* __restrict__ scale,
                                                                      const float* __restrict__ shift,
                                                                      T* __restrict__ grid, float* __restrict__ part,
                                                                      int64_t C) {
-  constexpr int U = sizeof(T) == 2 && V == 8 ? 8 : kPointsAhead;  // f16 rows: half the registers
+  // points ahead: 8 for f16 rows (half the registers); the groups keep 4, to fit 3 blocks an SM
+  constexpr int U = G == 1 && sizeof(T) == 2 && V == 8 ? 8 : kPointsAhead;
   static_assert(kChunk == 32, "a lane per position of the chunk");
   const int lane = threadIdx.x & 31;
   const int64_t total = plan.B * plan.N, chunks = (total + kChunk - 1) / kChunk;
   const int64_t warps = (int64_t)gridDim.x * (kThreads / 32);
-  for (int64_t chunk = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; chunk < chunks; chunk += warps) {
+  constexpr int64_t kPass = 32 * V * P;
+  const int64_t group_channels = G == 1 ? C : ((C + G - 1) / G + kPass - 1) / kPass * kPass;
+  for (int64_t item = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; item < chunks * G; item += warps) {
+    const int64_t chunk = G == 1 ? item : item / G, c_begin = G == 1 ? 0 : (item % G) * group_channels;
+    const int64_t c_end = G == 1 ? C : min(C, c_begin + group_channels);
     const int64_t k0 = chunk * kChunk, k1 = min(k0 + kChunk, total);
     int64_t my_row = 0, my_key = 0;  // position k0 + lane's row of x (b N + n) and cell key
     float my_w = 0.f;
@@ -123,14 +132,15 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
       my_w = w[my_row];
     }
     const int64_t first = __shfl_sync(0xffffffffu, my_key, 0);
-    // Every lane walks every pass (its channels may lie past C): the shuffles need the whole warp.
-    for (int64_t pass = 0; pass < C; pass += 32 * V * P) {
+    // Every lane walks every pass (its channels may lie past the group's): the shuffles need the
+    // whole warp.
+    for (int64_t pass = c_begin; pass < c_end; pass += kPass) {
       const int64_t c0 = pass + lane * V;
       bool live[P];
       float sc[P][V], sh[P][V], acc[P][V] = {};
 #pragma unroll
       for (int p = 0; p < P; ++p) {
-        live[p] = c0 + p * 32 * V < C;
+        live[p] = c0 + p * 32 * V < c_end;
 #pragma unroll
         for (int i = 0; i < V; ++i) {
           sc[p][i] = live[p] ? scale[c0 + p * 32 * V + i] : 0.f;
@@ -363,8 +373,18 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
   if (stages & kScatterStage) {
     constexpr int P = V >= 8 ? 1 : 8 / V;  // 32 floats or halves of channels a lane at once
     const int64_t chunks = (s.B * s.N + kChunk - 1) / kChunk;
-    scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-        x, idx, plan, weight, scale, shift, grid, part, s.C);
+    if constexpr (V > 1) {
+      if (stages & kScatterGroupsVariant) {  // 128 channels a warp, two warps a chunk (C = 256)
+        scatter_chunks_last_k<T, 4, 1, 2><<<grid_for(chunks * 2 * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
+            x, idx, plan, weight, scale, shift, grid, part, s.C);
+      } else {
+        scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
+            x, idx, plan, weight, scale, shift, grid, part, s.C);
+      }
+    } else {
+      scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
+          x, idx, plan, weight, scale, shift, grid, part, s.C);
+    }
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
     if (chunks > 1) {
       scatter_fixup_last_k<T, V><<<grid_for((chunks - 1) * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
