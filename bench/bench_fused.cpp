@@ -86,6 +86,28 @@ BENCHMARK(BM_edge_conv_variant_cuda)
     ->Args({0, 65536})->Args({0, 262144})
     ->Args({1, 16384})->Args({1, 65536})->Args({1, 262144})
     ->UseManualTime()->Unit(benchmark::kMillisecond);
+
+// The fp16 kernel's two ways of building its hidden layer (column:1, w1 in registers), at the
+// model's shape: kept only until a GPU run decides between them.
+void BM_edge_conv_f16_variant_cuda(benchmark::State& state) {
+  if (skip_without_cuda(state)) return;
+  const Device dev = Device::CUDA;
+  const bool column = state.range(0) != 0;
+  Tensor x = random_tensor({1, kC, kN}, dev, 1), nbr = random_neighbours(dev);
+  Tensor w1 = random_tensor({kF, kC}, dev, 2), b1 = random_tensor({kF}, dev, 3);
+  Tensor w2 = random_tensor({kF, kF}, dev, 4).to(DType::F16), y = Tensor::empty({1, kF, kN}, DType::F32, dev);
+  kernels::EdgeConvShape s;
+  s.C = kC, s.N = kN, s.K = kK, s.F = kF, s.G = kF;
+  const kernels::Stream st = kernels::cuda::current_stream();
+  auto run = [&] {
+    kernels::cuda::edge_conv_max_f16_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(), b1.data<float>(),
+                                         w2.data_ptr(), y.data<float>(), s, nullptr, st, column);
+  };
+  warm_up(dev, run);
+  for (auto _ : state) cuda_time(state, run);
+  report(state, 4.0 * (kC * kN + kN * kK + kF * kN) + 2.0 * kF * kF, edge_flops());
+}
+BENCHMARK(BM_edge_conv_f16_variant_cuda)->ArgName("column")->Arg(0)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 #endif
 
 constexpr auto kFirst = ops::TokenLayout::ChannelsFirst, kLast = ops::TokenLayout::ChannelsLast;

@@ -42,12 +42,15 @@ constexpr int kPad = 8;       // halves after each shared row: 16-byte aligned r
 static_assert(kG == kGroupWarps * kRowFrags * 16, "a group's warps cover w2's rows");
 
 constexpr int64_t w2_halves(int F) { return int64_t(kG) * (F + kPad); }
-// A group's region: its hidden layer, and after the products its warps' max scratch (which
-// can need more than the hidden layer when F is small).
+constexpr int64_t max64(int64_t a, int64_t b) { return a > b ? a : b; }
+// A group's region: its hidden layer (F rows of the tile's columns, or with ColumnHidden the
+// columns' rows of F), and after the products its warps' max scratch (which can need more than
+// the hidden layer when F is small); then, for ColumnHidden, the columns' differences.
+constexpr int64_t kRelBytes = int64_t(kCols) * kMaxC * sizeof(float);
 constexpr int64_t group_bytes(int F) {
-  const int64_t hidden = int64_t(F) * (kCols + kPad) * sizeof(__half);
+  const int64_t hidden = max64(int64_t(F) * (kCols + kPad), int64_t(kCols) * (F + kPad)) * sizeof(__half);
   const int64_t scratch = int64_t(kGroupWarps) * 16 * kEpiLd * sizeof(float);
-  return hidden > scratch ? hidden : scratch;
+  return max64(hidden, scratch) + kRelBytes;
 }
 constexpr int64_t smem_bytes(int F) { return w2_halves(F) * int64_t(sizeof(__half)) + kGroups * group_bytes(F); }
 
@@ -56,6 +59,11 @@ __device__ __forceinline__ void group_sync(int group) {
   asm volatile("bar.sync %0, %1;" ::"r"(group + 1), "r"(kGroupThreads) : "memory");
 }
 
+// ColumnHidden: the hidden layer stored column by column ([kCols][F], the products' B operand
+// column-major), each thread one row f of it with that row's w1 and b1 in registers, the
+// columns' differences read from shared memory (broadcast); without it each thread reads w1 and
+// b1 from L1 for each of its 64 values. The same sums in the same order either way.
+template <bool ColumnHidden>
 __global__ void __launch_bounds__(kThreads, 1)
     edge_conv_f16_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, const float* __restrict__ w1,
                     const float* __restrict__ b1, const __half* __restrict__ w2, float* __restrict__ y,
@@ -66,9 +74,11 @@ __global__ void __launch_bounds__(kThreads, 1)
   const int group = threadIdx.x / kGroupThreads, gt = threadIdx.x % kGroupThreads;
   const int warp = gt / 32, lane = gt % 32;
   unsigned char* region = smem + w2_halves(F) * sizeof(__half) + group * group_bytes(F);
-  __half* hs = reinterpret_cast<__half*>(region);  // [F][kCols + kPad]
+  __half* hs = reinterpret_cast<__half*>(region);  // [F][kCols + kPad], ColumnHidden [kCols][F + kPad]
   // The max scratch reuses the group's region once its products are done.
   float* es = reinterpret_cast<float*>(region) + warp * 16 * kEpiLd;
+  float* rel_s = reinterpret_cast<float*>(region + group_bytes(F) - kRelBytes);  // [kCols][kMaxC]
+  const int ldf = F + kPad;
 
   for (int i = threadIdx.x; i < kG * F / 8; i += kThreads) {  // w2 in 16-byte pieces
     const int g = i / (F / 8), f = (i % (F / 8)) * 8;
@@ -80,6 +90,44 @@ __global__ void __launch_bounds__(kThreads, 1)
   for (int64_t t = int64_t(blockIdx.x) * kGroups + group; t < tiles; t += int64_t(gridDim.x) * kGroups) {
     const int64_t b = t / per_batch, n0 = (t % per_batch) * kTilePoints;
     const float* xb = x + b * s.C * N;
+    if constexpr (ColumnHidden) {
+      // The columns' differences: thread j < kCols -> rel_s[j]; then thread -> row f of every column.
+      if (gt < kCols) {
+        const int j = gt;
+        const int64_t n = n0 + j / kK;
+        float rel[kMaxC] = {};
+        if (n < N) {
+          const int64_t pos = (b * N + n) * kK + j % kK;
+          int64_t m = nbr[pos];
+          if (m < 0 || m >= N) {  // recorded; read as the point itself (the op throws afterwards)
+            if (bad) atomicMin(reinterpret_cast<unsigned long long*>(bad), (unsigned long long)pos);
+            m = n;
+          }
+#pragma unroll
+          for (int c = 0; c < kMaxC; ++c) rel[c] = c < C ? xb[c * N + m] - xb[c * N + n] : 0.f;
+        }
+        float4* dst = reinterpret_cast<float4*>(rel_s + j * kMaxC);
+        dst[0] = make_float4(rel[0], rel[1], rel[2], rel[3]);
+        dst[1] = make_float4(rel[4], rel[5], rel[6], rel[7]);
+      }
+      group_sync(group);
+      for (int f = gt; f < F; f += kGroupThreads) {
+        float wr[kMaxC];
+#pragma unroll
+        for (int c = 0; c < kMaxC; ++c) wr[c] = c < C ? __ldg(w1 + f * C + c) : 0.f;
+        const float bias = __ldg(b1 + f);
+        for (int j = 0; j < kCols; ++j) {
+          const float4* src = reinterpret_cast<const float4*>(rel_s + j * kMaxC);
+          const float4 r0 = src[0], r1 = src[1];
+          const float rel[kMaxC] = {r0.x, r0.y, r0.z, r0.w, r1.x, r1.y, r1.z, r1.w};
+          float z = 0.f;  // in channel order, as the CPU kernel
+#pragma unroll
+          for (int c = 0; c < kMaxC; ++c)
+            if (c < C) z += wr[c] * rel[c];
+          hs[j * ldf + f] = __float2half_rn(n0 + j / kK < N ? fmaxf(z + bias, 0.f) : 0.f);
+        }
+      }
+    } else {
     // Hidden layer: thread -> column j, rows r, r + 4, ... (a warp writes 32 consecutive halves of a row).
     {
       const int j = gt % kCols, rphase = gt / kCols;
@@ -104,6 +152,7 @@ __global__ void __launch_bounds__(kThreads, 1)
         hs[f * ldh + j] = __float2half_rn(n < N ? fmaxf(z + __ldg(b1 + f), 0.f) : 0.f);
       }
     }
+    }
     group_sync(group);
     // Products: warp -> kRowFrags fragments of 16 rows x the tile's 4 points.
     const int g0 = warp * kRowFrags * 16;
@@ -118,10 +167,17 @@ __global__ void __launch_bounds__(kThreads, 1)
       for (int i = 0; i < kRowFrags; ++i) wmma::load_matrix_sync(a[i], w2s + (g0 + 16 * i) * ldw + k, ldw);
 #pragma unroll
       for (int p = 0; p < kTilePoints; ++p) {
-        wmma::fragment<wmma::matrix_b, 16, 16, 16, __half, wmma::row_major> bf;
-        wmma::load_matrix_sync(bf, hs + k * ldh + p * kK, ldh);
+        if constexpr (ColumnHidden) {
+          wmma::fragment<wmma::matrix_b, 16, 16, 16, __half, wmma::col_major> bf;
+          wmma::load_matrix_sync(bf, hs + (p * kK) * ldf + k, ldf);
 #pragma unroll
-        for (int i = 0; i < kRowFrags; ++i) wmma::mma_sync(acc[i][p], a[i], bf, acc[i][p]);
+          for (int i = 0; i < kRowFrags; ++i) wmma::mma_sync(acc[i][p], a[i], bf, acc[i][p]);
+        } else {
+          wmma::fragment<wmma::matrix_b, 16, 16, 16, __half, wmma::row_major> bf;
+          wmma::load_matrix_sync(bf, hs + k * ldh + p * kK, ldh);
+#pragma unroll
+          for (int i = 0; i < kRowFrags; ++i) wmma::mma_sync(acc[i][p], a[i], bf, acc[i][p]);
+        }
       }
     }
     group_sync(group);  // every warp of the group is done reading hs: its region becomes the max scratch
@@ -159,21 +215,27 @@ bool edge_conv_f16_supported(const EdgeConvShape& s) {
 }
 
 void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
-                           float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
+                           float* y, const EdgeConvShape& s, uint64_t* bad, Stream st, bool column_hidden) {
   if (s.B * s.G * s.N == 0) return;
   WAFFLE_CHECK(edge_conv_f16_supported(s), "edge_conv_max (CUDA, fp16): needs ", kShapes, "; got K = ", s.K,
                ", G = ", s.G, ", F = ", s.F, ", C = ", s.C);
-  static const bool opted_in = [] {  // the kernel's shared memory above 48 KB, asked once
-    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(edge_conv_f16_k, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                           static_cast<int>(std::min<int64_t>(smem_bytes(kMaxF), smem_optin()))));
+  static const bool opted_in = [] {  // the kernels' shared memory above 48 KB, asked once
+    const int bytes = static_cast<int>(std::min<int64_t>(smem_bytes(kMaxF), smem_optin()));
+    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(edge_conv_f16_k<false>, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes));
+    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(edge_conv_f16_k<true>, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes));
     return true;
   }();
   (void)opted_in;
   const int64_t tiles = s.B * ((s.N + kTilePoints - 1) / kTilePoints);
   const int64_t blocks = std::max<int64_t>(
       1, std::min<int64_t>(device_attribute<cudaDevAttrMultiProcessorCount>(), (tiles + kGroups - 1) / kGroups));
-  edge_conv_f16_k<<<static_cast<unsigned>(blocks), kThreads, static_cast<size_t>(smem_bytes(static_cast<int>(s.F))),
-                    as_cuda(st)>>>(x, nbr, w1, b1, static_cast<const __half*>(w2), y, s, bad);
+  const size_t smem = static_cast<size_t>(smem_bytes(static_cast<int>(s.F)));
+  if (column_hidden)
+    edge_conv_f16_k<true><<<static_cast<unsigned>(blocks), kThreads, smem, as_cuda(st)>>>(
+        x, nbr, w1, b1, static_cast<const __half*>(w2), y, s, bad);
+  else
+    edge_conv_f16_k<false><<<static_cast<unsigned>(blocks), kThreads, smem, as_cuda(st)>>>(
+        x, nbr, w1, b1, static_cast<const __half*>(w2), y, s, bad);
   WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max (fp16)");
 }
 
