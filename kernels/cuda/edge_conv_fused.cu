@@ -54,6 +54,26 @@ constexpr int64_t group_bytes(int F) {
 }
 constexpr int64_t smem_bytes(int F) { return w2_halves(F) * int64_t(sizeof(__half)) + kGroups * group_bytes(F); }
 
+// Tile column j's differences x[nbr] - x[n] over the channels (0 past C, and for a column past
+// the last point). A bad neighbour is recorded in *bad and read as the point itself (the op
+// throws afterwards).
+__device__ __forceinline__ void column_differences(const float* __restrict__ xb, const int32_t* __restrict__ nbr,
+                                                   int64_t b, int64_t N, int64_t n0, int j, int C, uint64_t* bad,
+                                                   float (&rel)[kMaxC]) {
+  const int64_t n = n0 + j / kK;
+#pragma unroll
+  for (int c = 0; c < kMaxC; ++c) rel[c] = 0.f;
+  if (n >= N) return;
+  const int64_t pos = (b * N + n) * kK + j % kK;
+  int64_t m = nbr[pos];
+  if (m < 0 || m >= N) {
+    if (bad) atomicMin(reinterpret_cast<unsigned long long*>(bad), (unsigned long long)pos);
+    m = n;
+  }
+#pragma unroll
+  for (int c = 0; c < kMaxC; ++c) rel[c] = c < C ? xb[c * N + m] - xb[c * N + n] : 0.f;
+}
+
 // The group's barrier (ids 1 and 2; 0 is __syncthreads).
 __device__ __forceinline__ void group_sync(int group) {
   asm volatile("bar.sync %0, %1;" ::"r"(group + 1), "r"(kGroupThreads) : "memory");
@@ -94,18 +114,8 @@ __global__ void __launch_bounds__(kThreads, 1)
       // The columns' differences: thread j < kCols -> rel_s[j]; then thread -> row f of every column.
       if (gt < kCols) {
         const int j = gt;
-        const int64_t n = n0 + j / kK;
-        float rel[kMaxC] = {};
-        if (n < N) {
-          const int64_t pos = (b * N + n) * kK + j % kK;
-          int64_t m = nbr[pos];
-          if (m < 0 || m >= N) {  // recorded; read as the point itself (the op throws afterwards)
-            if (bad) atomicMin(reinterpret_cast<unsigned long long*>(bad), (unsigned long long)pos);
-            m = n;
-          }
-#pragma unroll
-          for (int c = 0; c < kMaxC; ++c) rel[c] = c < C ? xb[c * N + m] - xb[c * N + n] : 0.f;
-        }
+        float rel[kMaxC];
+        column_differences(xb, nbr, b, N, n0, j, C, bad, rel);
         float4* dst = reinterpret_cast<float4*>(rel_s + j * kMaxC);
         dst[0] = make_float4(rel[0], rel[1], rel[2], rel[3]);
         dst[1] = make_float4(rel[4], rel[5], rel[6], rel[7]);
@@ -128,21 +138,11 @@ __global__ void __launch_bounds__(kThreads, 1)
         }
       }
     } else {
-    // Hidden layer: thread -> column j, rows r, r + 4, ... (a warp writes 32 consecutive halves of a row).
-    {
+      // Hidden layer: thread -> column j, rows r, r + 4, ... (a warp writes 32 consecutive halves of a row).
       const int j = gt % kCols, rphase = gt / kCols;
       const int64_t n = n0 + j / kK;
-      float rel[kMaxC] = {};
-      if (n < N) {
-        const int64_t pos = (b * N + n) * kK + j % kK;
-        int64_t m = nbr[pos];
-        if (m < 0 || m >= N) {  // recorded; read as the point itself (the op throws afterwards)
-          if (bad) atomicMin(reinterpret_cast<unsigned long long*>(bad), (unsigned long long)pos);
-          m = n;
-        }
-#pragma unroll
-        for (int c = 0; c < kMaxC; ++c) rel[c] = c < C ? xb[c * N + m] - xb[c * N + n] : 0.f;
-      }
+      float rel[kMaxC];
+      column_differences(xb, nbr, b, N, n0, j, C, bad, rel);
       for (int f = rphase; f < F; f += kGroupThreads / kCols) {
         float z = 0.f;  // in channel order, as the CPU kernel
 #pragma unroll
@@ -151,7 +151,6 @@ __global__ void __launch_bounds__(kThreads, 1)
         // a column past the last point: zeros (its products are computed, never stored)
         hs[f * ldh + j] = __float2half_rn(n < N ? fmaxf(z + __ldg(b1 + f), 0.f) : 0.f);
       }
-    }
     }
     group_sync(group);
     // Products: warp -> kRowFrags fragments of 16 rows x the tile's 4 points.
