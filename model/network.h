@@ -78,16 +78,16 @@ class ChannelMix : public Module {
   void fold();
   // Whether forward is one ops::channel_mlp (folded, BatchNorm, eval).
   bool fused() const { return norm_folded_ && folded_ && !training(); }
-  // The fused op's w1, b1, w2, b2 (the f16 copies for f16 tokens).
-  std::array<Tensor, 4> mlp(bool half) const {
-    return half ? std::array<Tensor, 4>{half_w1_, half_b1_, half_w2_, half_b2_}
-                : std::array<Tensor, 4>{fc1_->weight, fc1_->bias, fc2_->weight, fc2_->bias};
-  }
 
  protected:
   void on_to(Device d) override;
 
  private:
+  // The fused op's w1, b1, w2, b2 (the f16 copies for f16 tokens).
+  std::array<Tensor, 4> mlp(bool half) const {
+    return half ? std::array<Tensor, 4>{half_w1_, half_b1_, half_w2_, half_b2_}
+                : std::array<Tensor, 4>{fc1_->weight, fc1_->bias, fc2_->weight, fc2_->bias};
+  }
   NormLayer* norm_;
   Conv1x1 *fc1_, *fc2_;  // mlp.0, mlp.2
   LayerScale* scale_;

@@ -84,7 +84,9 @@ struct alignas(sizeof(T) * V) Packed {
 // those parts in chunk order. Fixed orders: deterministic.
 // 32 positions: 16 took 10-15 % longer on every plane, 64 longer still (H100, session 9).
 constexpr int kChunk = 32;
-constexpr int kPointsAhead = 4;  // 8 took 128-140 registers (ptxas), too few warps
+// fp32 rows: 8 points ahead took 128-140 registers (ptxas), too few warps; f16 rows, kept
+// packed, take 8 (scatter_chunks_last_k's U).
+constexpr int kPointsAhead = 4;
 
 // The batch of plan position k (no 64-bit division for the usual single scan).
 __device__ __forceinline__ int64_t batch_at(const ScatterPlanView& plan, int64_t k) {
