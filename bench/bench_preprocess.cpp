@@ -11,6 +11,7 @@
 #include "bench/bench_scan.h"
 #include "bench/bench_util.h"
 #include "io/point_cloud.h"
+#include "kernels/device.h"
 #include "model/preprocess.h"
 
 namespace {
@@ -115,3 +116,33 @@ void BM_preprocess_scan_cuda(benchmark::State& state) {
 BENCHMARK(BM_preprocess_scan_cuda)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 }  // namespace
+
+// What the CUDA pipeline needs before its network (kept points, features and cells on the GPU,
+// the original points' x, y, z for the up-sampling search; the graph not included), made on the
+// host and uploaded (host:1, the way before session 11: voxel sort on the GPU, the rest here)
+// or made on the GPU (host:0, model::preprocess_scan_cuda). Synchronized at the end.
+void BM_prepare_for_network_cuda(benchmark::State& state) {
+  if (waffle::bench::skip_without_cuda(state)) return;
+  const auto& c = scan();
+  const auto cfg = PreprocessConfig::semantickitti(true);
+  using waffle::Device, waffle::Tensor;
+  waffle::model::PreprocessOptions o;
+  o.knn_device = Device::CUDA;
+  o.upsample = o.neighbors = false;
+  for (auto _ : state) {
+    if (state.range(0)) {
+      const auto s = waffle::model::preprocess_scan(c.data.data(), c.size(), cfg, o);
+      const Tensor xyz = Tensor::from_vector(s.xyz, {s.size(), 3}, Device::CUDA);
+      const Tensor q = Tensor::from_vector(waffle::model::scan_xyz(c.data.data(), c.size()), {c.size(), 3}, Device::CUDA);
+      const Tensor f = Tensor::from_vector(s.features, {1, 5, s.size()}, Device::CUDA);
+      const Tensor cells = Tensor::from_vector(s.cells, {1, int64_t(cfg.projections.size()), s.size()}, Device::CUDA);
+      benchmark::DoNotOptimize(cells.data_ptr());
+    } else {
+      const auto d = waffle::model::preprocess_scan_cuda(c.data.data(), c.size(), cfg);
+      benchmark::DoNotOptimize(d.cells.data_ptr());
+    }
+    waffle::kernels::cuda::synchronize(waffle::kernels::cuda::current_stream());
+  }
+  state.SetItemsProcessed(state.iterations() * c.size());
+}
+BENCHMARK(BM_prepare_for_network_cuda)->ArgName("host")->Arg(0)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();

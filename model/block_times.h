@@ -3,7 +3,9 @@
 // Segmenter::forward and Pipeline::segment when asked (SegmentOptions::profile). Also the
 // pre-processing stages of a scan (PreprocessTimes, filled by preprocess_scan).
 #pragma once
+#include <chrono>
 #include <cstddef>
+#include <utility>
 #include <vector>
 
 namespace waffle {
@@ -28,6 +30,15 @@ struct BlockTimes {
 };
 
 namespace model {
+// Milliseconds since the last lap (or since construction).
+struct LapClock {
+  std::chrono::steady_clock::time_point t = std::chrono::steady_clock::now();
+  double lap() {
+    const auto now = std::chrono::steady_clock::now();
+    return std::chrono::duration<double, std::milli>(now - std::exchange(t, now)).count();
+  }
+};
+
 // Where a scan's pre-processing time goes (milliseconds, wall clock on the host; the GPU
 // stages include their transfers).
 struct PreprocessTimes {

@@ -96,8 +96,44 @@ Pipeline Pipeline::load(const std::string& weights_path, const std::string& conf
   return Pipeline(std::move(cfg), w, weights_path, device, precision);
 }
 
+namespace {
+// The labels of every original point, and their probabilities when asked, from the network's
+// labels and logits ([C, N], host) on the kept points and the up-sampling map.
+void labels_to_points(const std::vector<int32_t>& pred, const std::vector<float>& logits, int64_t C, int64_t N,
+                      const std::vector<int32_t>& upsample, SegmentResult& r) {
+  r.labels.resize(upsample.size());
+  for (size_t i = 0; i < upsample.size(); ++i) r.labels[i] = pred[size_t(upsample[i])];
+  if (logits.empty()) return;
+  r.probabilities.resize(upsample.size() * C);
+  for (size_t j = 0; j < upsample.size(); ++j) {
+    const int64_t i = upsample[j];
+    double mx = -INFINITY, z = 0;
+    for (int64_t c = 0; c < C; ++c) mx = std::max<double>(mx, logits[c * N + i]);
+    for (int64_t c = 0; c < C; ++c) z += std::exp(logits[c * N + i] - mx);
+    for (int64_t c = 0; c < C; ++c)
+      r.probabilities[j * C + c] = static_cast<float>(std::exp(logits[c * N + i] - mx) / z);
+  }
+}
+
+void check_enough_kept(int64_t kept, int64_t neighbors) {
+  WAFFLE_CHECK(kept > neighbors, "segment: only ", kept, " points remain after voxels and the field-of-view crop (",
+               neighbors + 1, " needed); is the scan in metres, in the sensor frame?");
+}
+}  // namespace
+
+Pipeline::Labels Pipeline::run_network(NetworkInput& in, const SegmentOptions& opt, const Embedded* embedded,
+                                       SegmentResult& r) const {
+  Labels out;
+  const Tensor logits = net_->forward(in, opt.profile ? &r.blocks : nullptr, embedded);  // [1, C, N]
+  // The labels on the logits' device: a GPU sends back N labels, not C x N logits.
+  out.pred = ops::argmax_channels(logits).to_vector<int32_t>();
+  if (opt.probabilities) out.logits = logits.to_vector<float>();
+  return out;
+}
+
 SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOptions& opt) const {
   WAFFLE_CHECK(n > 0 && points, "segment: the scan has no points");  // NaN / Inf: preprocess_scan names it
+  if (device_ == Device::CUDA && !opt.host_preprocess) return segment_prepared_on_gpu(points, n, opt);
   const auto t0 = Clock::now();
   SegmentResult r;
   model::PreprocessOptions po;
@@ -135,9 +171,7 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
       queue_ms = ms_since(tk);
     };
   model::PreparedScan scan = model::preprocess_scan(points, n, *prep_, po);
-  WAFFLE_CHECK(scan.size() > cfg_.neighbors, "segment: only ", scan.size(), " points remain after "
-               "voxels and the field-of-view crop (", cfg_.neighbors + 1, " needed); is the scan in "
-               "metres, in the sensor frame?");
+  check_enough_kept(scan.size(), cfg_.neighbors);
   r.kept_points = scan.size();
   r.times.preprocess_stages = scan.times;
   if (device_ == Device::CUDA) {
@@ -150,9 +184,8 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   r.times.preprocess = ms_since(t0);
 
   const auto t1 = Clock::now();
-  const int64_t N = scan.size(), C = cfg_.classes;
-  std::vector<float> logits;  // [C, N] on the host, only for probabilities
-  std::vector<int32_t> pred;  // [N]
+  const int64_t N = scan.size();
+  Labels labels;
   {
     NoGradGuard ng;
     MatmulPrecisionGuard mp(matmul);
@@ -162,11 +195,8 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
     in.occupied = Tensor::full({1, N}, 1.0, DType::F32, device_);
     in.neighbors = neighbors.defined() ? neighbors
                                        : Tensor::from_vector(scan.neighbors, {1, cfg_.neighbors + 1, N}, device_);
-    const Tensor out = net_->forward(in, opt.profile ? &r.blocks : nullptr, embedded.get());  // [1, C, N]
-    // The labels on the logits' device: a GPU sends back N labels, not C x N logits.
-    pred = ops::argmax_channels(out).to_vector<int32_t>();
+    labels = run_network(in, opt, embedded.get(), r);
     deferred.check();
-    if (opt.probabilities) logits = out.to_vector<float>();
   }
   r.times.network = ms_since(t1);
 
@@ -175,18 +205,47 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
     scan.upsample = nearest->wait();
     r.times.preprocess_stages.upsample = ms_since(t2);
   }
-  r.labels = model::upsample_predictions(pred, scan);
-  if (opt.probabilities) {
-    r.probabilities.resize(scan.upsample.size() * C);
-    for (size_t j = 0; j < scan.upsample.size(); ++j) {
-      const int64_t i = scan.upsample[j];
-      double mx = -INFINITY, z = 0;
-      for (int64_t c = 0; c < C; ++c) mx = std::max<double>(mx, logits[c * N + i]);
-      for (int64_t c = 0; c < C; ++c) z += std::exp(logits[c * N + i] - mx);
-      for (int64_t c = 0; c < C; ++c)
-        r.probabilities[j * C + c] = static_cast<float>(std::exp(logits[c * N + i] - mx) / z);
-    }
-  }
+  labels_to_points(labels.pred, labels.logits, cfg_.classes, N, scan.upsample, r);
+  r.times.upsample = ms_since(t2);
+  r.times.total = ms_since(t0);
+  return r;
+}
+
+// The CUDA pipeline with the scan pre-processed on the GPU: the points go up once, everything
+// after them is queued on the GPU (the neighbour graph, the up-sampling search on a stream of
+// its own beside the network), and only the labels and the map come back.
+SegmentResult Pipeline::segment_prepared_on_gpu(const float* points, int64_t n, const SegmentOptions& opt) const {
+  const auto t0 = Clock::now();
+  SegmentResult r;
+  const MatmulPrecision matmul = precision_ == Precision::Strict ? MatmulPrecision::Strict : MatmulPrecision::TF32;
+  NoGradGuard ng;
+  MatmulPrecisionGuard mp(matmul);
+  DeferIndexChecks deferred;  // the embedding's neighbour check is read with the labels
+  model::DeviceScan scan = model::preprocess_scan_cuda(points, n, *prep_);
+  const int64_t N = scan.size();
+  check_enough_kept(N, cfg_.neighbors);
+  r.kept_points = N;
+  r.times.preprocess_stages = scan.times;
+  const auto tk = Clock::now();
+  NetworkInput in;
+  in.feats = scan.features;
+  in.cells = scan.cells;
+  in.occupied = Tensor::full({1, N}, 1.0, DType::F32, device_);
+  in.neighbors = model::knn_graph_tensor(scan.xyz, int(cfg_.neighbors), scan.box).reshape({1, cfg_.neighbors + 1, N});
+  model::AsyncNearest nearest(scan.xyz, scan.queries, scan.box);
+  r.times.preprocess_stages.knn = ms_since(tk);
+  if (opt.profile) WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));
+  r.times.preprocess = ms_since(t0);
+
+  const auto t1 = Clock::now();
+  const Labels labels = run_network(in, opt, nullptr, r);
+  deferred.check();
+  r.times.network = ms_since(t1);
+
+  const auto t2 = Clock::now();
+  const std::vector<int32_t> upsample = nearest.wait();  // what the network did not hide of the search
+  r.times.preprocess_stages.upsample = ms_since(t2);
+  labels_to_points(labels.pred, labels.logits, cfg_.classes, N, upsample, r);
   r.times.upsample = ms_since(t2);
   r.times.total = ms_since(t0);
   return r;

@@ -22,6 +22,8 @@
 namespace waffle {
 
 class Segmenter;
+struct NetworkInput;
+struct Embedded;
 namespace model {
 struct PreprocessConfig;
 }
@@ -41,6 +43,9 @@ struct SegmentOptions {
   // CUDA: queue the embedding during pre-processing, to run beside the host's cells (false:
   // after them, as before session 10; for timing the two orders in one run). Off when profiling.
   bool embed_ahead = true;
+  // CUDA: pre-process the scan on the host and upload its arrays (as before session 11), not on
+  // the GPU (model::preprocess_scan_cuda); for timing the two in one run.
+  bool host_preprocess = false;
 };
 
 struct SegmentResult {
@@ -78,6 +83,13 @@ class Pipeline {
   Precision precision_;
   std::unique_ptr<Segmenter> net_;
   std::unique_ptr<model::PreprocessConfig> prep_;
+
+  struct Labels {
+    std::vector<int32_t> pred;   // [N]
+    std::vector<float> logits;   // [C, N] on the host, only for probabilities
+  };
+  Labels run_network(NetworkInput& in, const SegmentOptions& opt, const Embedded* embedded, SegmentResult& r) const;
+  SegmentResult segment_prepared_on_gpu(const float* points, int64_t n, const SegmentOptions& opt) const;
 };
 
 // Weights from either format (see Pipeline::load); `config_yaml` receives the config text

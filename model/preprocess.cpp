@@ -220,21 +220,26 @@ std::vector<int64_t> voxelize_random(const float* xyz, int64_t n, int64_t stride
   return voxelize_random(xyz, n, stride, voxel_size, gen.next_u64());
 }
 
+kernels::CropBox crop_box(const std::array<double, 3>& lo, const std::array<double, 3>& hi) {
+  const double eps = 1e-4;
+  kernels::CropBox b;
+  for (int a = 0; a < 3; ++a) {
+    b.lo[a] = lo[a] + eps;
+    b.hi[a] = hi[a] - eps;
+  }
+  return b;
+}
+
 std::vector<int64_t> crop_to_box(const float* xyz, int64_t n, int64_t stride,
                                  const std::array<double, 3>& lo,
                                  const std::array<double, 3>& hi) {
-  const double eps = 1e-4;
-  double l[3], h[3];
-  for (int a = 0; a < 3; ++a) {
-    l[a] = lo[a] + eps;
-    h[a] = hi[a] - eps;
-  }
+  const kernels::CropBox box = crop_box(lo, hi);
   std::vector<uint8_t> in(static_cast<size_t>(n));  // the tests in parallel, the list in order
 #pragma omp parallel for schedule(static) if (n >= kParallelPoints)
   for (int64_t i = 0; i < n; ++i) {
     const float* p = xyz + stride * i;
     bool inside = true;
-    for (int a = 0; a < 3; ++a) inside = inside && double(p[a]) > l[a] && double(p[a]) < h[a];
+    for (int a = 0; a < 3; ++a) inside = inside && double(p[a]) > box.lo[a] && double(p[a]) < box.hi[a];
     in[size_t(i)] = inside;
   }
   std::vector<int64_t> out;
@@ -244,57 +249,59 @@ std::vector<int64_t> crop_to_box(const float* xyz, int64_t n, int64_t stride,
   return out;
 }
 
+kernels::ProjectionRule projection_rule(const Projection& proj, const std::array<double, 3>& lo,
+                                        const std::array<double, 3>& hi) {
+  kernels::ProjectionRule r;
+  r.plane = proj.kind == ProjectionKind::Plane;
+  if (r.plane) {
+    static const int kAxes[3][2] = {{1, 2}, {0, 2}, {0, 1}};  // along x, along y, along z
+    WAFFLE_CHECK(proj.axis >= 0 && proj.axis <= 2, "projection_cells: axis ", proj.axis);
+    r.a0 = kAxes[proj.axis][0], r.a1 = kAxes[proj.axis][1];
+    r.g0 = proj.grid0, r.g1 = proj.grid1;
+    r.lo0 = lo[size_t(r.a0)], r.lo1 = lo[size_t(r.a1)];
+    r.r0 = (hi[size_t(r.a0)] - r.lo0) / double(r.g0);
+    r.r1 = (hi[size_t(r.a1)] - r.lo1) / double(r.g1);
+  } else {
+    r.width = proj.width, r.height = proj.height;
+    const float up = float(proj.fov_up_deg * M_PI / 180.0), down = float(proj.fov_down_deg * M_PI / 180.0);
+    r.fov = std::fabs(up) + std::fabs(down);
+    r.adown = std::fabs(down);
+  }
+  return r;
+}
+
 namespace {
 
-// One projection's cell of a point (SPEC 2.4), its constants computed once.
+// One projection's cell of a point (SPEC 2.4), its constants computed once (projection_rule).
 class CellRule {
  public:
   CellRule(const Projection& proj, const std::array<double, 3>& lo, const std::array<double, 3>& hi)
-      : plane_(proj.kind == ProjectionKind::Plane), width_(proj.width), height_(proj.height) {
-    if (plane_) {
-      static const int kAxes[3][2] = {{1, 2}, {0, 2}, {0, 1}};  // along x, along y, along z
-      WAFFLE_CHECK(proj.axis >= 0 && proj.axis <= 2, "projection_cells: axis ", proj.axis);
-      a0_ = kAxes[proj.axis][0], a1_ = kAxes[proj.axis][1];
-      g0_ = proj.grid0, g1_ = proj.grid1;
-      lo0_ = lo[size_t(a0_)], lo1_ = lo[size_t(a1_)];
-      r0_ = (hi[size_t(a0_)] - lo0_) / double(g0_);
-      r1_ = (hi[size_t(a1_)] - lo1_) / double(g1_);
-    } else {
-      const float up = float(proj.fov_up_deg * M_PI / 180.0), down = float(proj.fov_down_deg * M_PI / 180.0);
-      fov_ = std::fabs(up) + std::fabs(down);
-      adown_ = std::fabs(down);
-    }
-  }
-  bool is_plane() const { return plane_; }
+      : r_(projection_rule(proj, lo, hi)) {}
+  bool is_plane() const { return r_.plane; }
   int32_t plane(const float* p) const {
-    int64_t q0 = int64_t(std::trunc((double(p[a0_]) - lo0_) / r0_));
-    int64_t q1 = int64_t(std::trunc((double(p[a1_]) - lo1_) / r1_));
-    q0 = std::clamp<int64_t>(q0, 0, g0_ - 1);
-    q1 = std::clamp<int64_t>(q1, 0, g1_ - 1);
-    return int32_t(q0 * g1_ + q1);
+    int64_t q0 = int64_t(std::trunc((double(p[r_.a0]) - r_.lo0) / r_.r0));
+    int64_t q1 = int64_t(std::trunc((double(p[r_.a1]) - r_.lo1) / r_.r1));
+    q0 = std::clamp<int64_t>(q0, 0, r_.g0 - 1);
+    q1 = std::clamp<int64_t>(q1, 0, r_.g1 - 1);
+    return int32_t(q0 * r_.g1 + q1);
   }
   int32_t range(const float* p) const {
-    const float pi_f = float(M_PI), W = float(width_), H = float(height_);
+    const float pi_f = float(M_PI), W = float(r_.width), H = float(r_.height);
     const float x = p[0], y = p[1], z = p[2];
     const float depth = std::sqrt((x * x + y * y) + z * z);
     const float yaw = -std::atan2(y, x);
     const float pitch = depth > 0 ? std::asin(z / depth) : 0.0f;
     const float uf = std::floor((0.5f * (yaw / pi_f + 1.0f)) * W);
-    const float vf = std::floor((1.0f - (pitch + adown_) / fov_) * H);
+    const float vf = std::floor((1.0f - (pitch + r_.adown) / r_.fov) * H);
     int u = std::isfinite(uf) ? int(std::clamp(uf, -1.0f, W)) : 0;
     int v = std::isfinite(vf) ? int(std::clamp(vf, -1.0f, H)) : 0;
-    u = std::clamp(u, 0, width_ - 1);
-    v = std::clamp(v, 0, height_ - 1);
-    return int32_t(v * width_ + u);
+    u = std::clamp(u, 0, r_.width - 1);
+    v = std::clamp(v, 0, r_.height - 1);
+    return int32_t(v * r_.width + u);
   }
 
  private:
-  bool plane_;
-  int a0_ = 0, a1_ = 0;
-  int64_t g0_ = 1, g1_ = 1;
-  double lo0_ = 0, lo1_ = 0, r0_ = 1, r1_ = 1;
-  int width_, height_;
-  float fov_ = 1, adown_ = 0;
+  kernels::ProjectionRule r_;
 };
 
 // A rule's cells of n points, the iterations shared by the threads of the enclosing region.

@@ -15,6 +15,7 @@
 #include "engine/dtype.h"
 #include "engine/tensor.h"
 #include "kernels/common.h"
+#include "kernels/scan_prep.h"
 #include "model/block_times.h"
 
 namespace waffle {
@@ -82,6 +83,13 @@ std::vector<int64_t> voxelize_random(const float* xyz, int64_t n, int64_t stride
 // Positions (0..n-1) of the points strictly inside (lo + 1e-4, hi - 1e-4) on every axis.
 std::vector<int64_t> crop_to_box(const float* xyz, int64_t n, int64_t stride,
                                  const std::array<double, 3>& lo, const std::array<double, 3>& hi);
+
+// The crop box's bounds with the 1e-4 margin applied (crop_to_box's test, and the GPU's).
+kernels::CropBox crop_box(const std::array<double, 3>& lo, const std::array<double, 3>& hi);
+
+// A projection's cell rule with its constants (plane cell sizes, the range image's field of view).
+kernels::ProjectionRule projection_rule(const Projection& proj, const std::array<double, 3>& lo,
+                                        const std::array<double, 3>& hi);
 
 // Cell index of every point for one projection -> out [n].
 void projection_cells(const float* xyz, int64_t n, int64_t stride, const Projection& proj,
@@ -188,6 +196,29 @@ BatchTensors batch_to_tensors(const Batch& b, Device device = Device::CPU);
 // kNN graph of xyz (f32 [N, 3], CPU or CUDA) on its device -> i32 [K + 1, N] on that device.
 // bounds: xyz's bounding box on the host (kernels::points_bounds), or null (see KnnParams::bounds).
 Tensor knn_graph_tensor(const Tensor& xyz, int k, const float* bounds = nullptr);
+
+// A scan pre-processed on the GPU (inference): the points go up once, as read; the non-finite
+// check, voxel choice, crop, rows, features and cells are computed there, and only the counts
+// and the kept points' box come back. The same scan as preprocess_scan's (kernels/scan_prep.h
+// says where a range cell may differ), without the neighbours and the up-sampling map, which
+// the caller queues on the GPU (knn_graph_tensor, AsyncNearest).
+struct DeviceScan {
+  int64_t n_original = 0, n_voxels = 0;
+  Tensor points;    // f32 [n, 4] as read
+  Tensor kept;      // i32 [N]: the original index of each kept point
+  Tensor xyz;       // f32 [N, 3]
+  Tensor queries;   // f32 [n, 3]: every point's x, y, z (the up-sampling search's queries)
+  Tensor features;  // f32 [1, 5, N]
+  Tensor cells;     // i32 [1, P, N]
+  float box[6];     // xyz's bounds, on the host (KnnParams::bounds)
+  PreprocessTimes times;  // voxels: upload, check, voxel choice; crop_cells: crop, rows and cells
+  int64_t size() const { return xyz.defined() ? xyz.size(0) : 0; }
+};
+DeviceScan preprocess_scan_cuda(const float* points, int64_t n, const PreprocessConfig& cfg);
+
+// The errors both pre-processings give: a non-finite point (bad < n), no point in the crop box.
+void check_finite_points(int64_t bad, int64_t n);
+void check_some_kept(int64_t kept, const PreprocessConfig& cfg);
 
 // The up-sampling map (PreparedScan::upsample: the nearest kept point of every original point)
 // searched on the GPU on a stream of its own, so that it runs beside the network on the

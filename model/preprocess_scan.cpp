@@ -15,15 +15,6 @@
 namespace waffle::model {
 namespace {
 
-// Milliseconds since the last lap (or since construction).
-struct LapClock {
-  std::chrono::steady_clock::time_point t = std::chrono::steady_clock::now();
-  double lap() {
-    const auto now = std::chrono::steady_clock::now();
-    return std::chrono::duration<double, std::milli>(now - std::exchange(t, now)).count();
-  }
-};
-
 // Runs a knn call on CUDA from host arrays: copies in, runs, copies the results back.
 void knn_on_cuda(const float* points, int64_t n, const float* queries, int64_t m,
                  const kernels::KnnParams& p, int32_t* idx, const char* op) {
@@ -146,6 +137,17 @@ double nearest_distance_sum(const float* xyz, const float* queries, int64_t m,
   return s;
 }
 
+void check_finite_points(int64_t bad, int64_t n) {
+  WAFFLE_CHECK(bad >= n, "preprocess: point ", bad, " has a NaN or Inf value; drop invalid returns first (the "
+               "point readers do with drop_invalid)");
+}
+
+void check_some_kept(int64_t kept, const PreprocessConfig& cfg) {
+  WAFFLE_CHECK(kept > 0, "preprocess: no point of the scan lies inside the crop box (", cfg.box_lo[0], ", ",
+               cfg.box_lo[1], ", ", cfg.box_lo[2], ") - (", cfg.box_hi[0], ", ", cfg.box_hi[1], ", ",
+               cfg.box_hi[2], "); check the scan's units and frame, or the config's fov_xyz");
+}
+
 PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> features,
                                std::vector<int64_t> original_index, const PreprocessConfig& cfg,
                                Device knn_device, bool neighbors, const KeptHook& on_kept) {
@@ -156,10 +158,7 @@ PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> featur
                "prepare_voxelized: ", nv, " points but xyz has ", xyz.size(),
                " values (want 3 per point) and features ", features.size(), " (want 5)");
   const std::vector<int64_t> in = crop_to_box(xyz.data(), nv, 3, cfg.box_lo, cfg.box_hi);
-  WAFFLE_CHECK(!in.empty(), "preprocess: no point of the scan lies inside the crop box (",
-               cfg.box_lo[0], ", ", cfg.box_lo[1], ", ", cfg.box_lo[2], ") - (", cfg.box_hi[0],
-               ", ", cfg.box_hi[1], ", ", cfg.box_hi[2],
-               "); check the scan's units and frame, or the config's fov_xyz");
+  check_some_kept(int64_t(in.size()), cfg);
   PreparedScan s;
   s.k = cfg.k;
   s.projections = int(cfg.projections.size());
@@ -192,8 +191,7 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
   for (int64_t i = 0; i < n; ++i)
     for (int a = 0; a < 4; ++a)
       if (!std::isfinite(points[4 * i + a])) bad = std::min(bad, i);
-  WAFFLE_CHECK(bad == n, "preprocess: point ", bad, " has a NaN or Inf value; drop invalid returns first (the "
-               "point readers do with drop_invalid)");
+  check_finite_points(bad, n);
   std::vector<int64_t> vox =
       opt.random_voxel ? voxelize_random(points, n, 4, cfg.voxel_size, opt.seed)
                        : voxelize_on(points, n, 4, cfg.voxel_size, opt.knn_device);

@@ -22,21 +22,7 @@ const std::string kData = std::string(WAFFLE_SHARED_DATA) + "/";
 const std::string kTrained =
     std::string(WAFFLE_SOURCE_DIR) + "/configs/weights/WaffleAndRange-12-256__kitti-seq00.safetensors";
 
-// Every whole scan of the shared data that read_point_cloud reads (the *_tiny folders hold
-// excerpts of 40-50 points; squeezeseg_kitti_raw's .npy is a range image, not a point list).
-std::vector<std::string> real_scans() {
-  std::vector<std::string> v;
-  for (const char* f : {"000000", "000001", "000002", "000003", "000004", "000005"})
-    v.push_back(std::string("semantickitti/sequences/00/velodyne/") + f + ".bin");
-  v.push_back("semantickitti/sequences/07/velodyne/000964.bin");
-  for (int i = 0; i < 10; ++i) v.push_back("nuscenes_lidarseg/data/data" + std::to_string(i) + "/points.bin");
-  v.push_back("nuscenes_mmdet3d_demo/samples/LIDAR_TOP/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin");
-  for (const char* f : {"velodyne/000000.bin", "velodyne/000001.bin", "velodyne/000002.bin", "velodyne_reduced/000008.bin"})
-    v.push_back(std::string("kitti_object/training/") + f);
-  v.push_back("rellis3d/example/000104.bin");
-  v.push_back("semantickitti_open3d_npy/kitti_01_points_000000.npy");
-  return v;
-}
+using test::real_scans;
 
 bool have_cuda() { return kernels::cuda::device_count() > 0; }
 
@@ -189,8 +175,8 @@ TEST(CudaPipeline, StrictLabelsMatchTheCpuPipeline) {
   }
 }
 
-// The embedding queued beside the host's cells or run after them: the same ops on the same
-// stream, so the same probabilities bit for bit, in every precision.
+// With the host's pre-processing, the embedding queued beside the host's cells or run after
+// them: the same ops on the same stream, so the same probabilities bit for bit, in every precision.
 TEST(CudaPipeline, EmbeddingAheadGivesTheSameResultBitForBit) {
   if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
   const io::PointCloud c = io::read_point_cloud(kData + "semantickitti/sequences/00/velodyne/000000.bin");
@@ -198,10 +184,40 @@ TEST(CudaPipeline, EmbeddingAheadGivesTheSameResultBitForBit) {
     const Pipeline gpu = Pipeline::load(kTrained, "", Device::CUDA, p);
     SegmentOptions ahead, after;
     ahead.probabilities = after.probabilities = true;
+    ahead.host_preprocess = after.host_preprocess = true;
     after.embed_ahead = false;
     const SegmentResult a = gpu.segment(c.data.data(), c.size(), ahead), b = gpu.segment(c.data.data(), c.size(), after);
     EXPECT_EQ(a.labels, b.labels) << name;
     EXPECT_TRUE(a.probabilities == b.probabilities) << name;
+  }
+}
+
+// The scan pre-processed on the GPU or on the host: the same network inputs (bit for bit where
+// no range cell moved across an edge, tests/test_cuda_preprocess.cpp), so the same probabilities
+// bit for bit on a scan where none moved, and labels within the near-ties of the logits otherwise.
+TEST(CudaPipeline, GpuPreprocessingGivesTheHostPathsResult) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  for (auto [p, name] : {std::pair{Precision::Strict, "strict"}, {Precision::FP16, "fp16"}}) {
+    const Pipeline gpu = Pipeline::load(kTrained, "", Device::CUDA, p);
+    for (const char* rel : {"semantickitti/sequences/00/velodyne/000000.bin", "nuscenes_lidarseg/data/data0/points.bin"}) {
+      const io::PointCloud c = io::read_point_cloud(kData + rel);
+      SegmentOptions on_gpu, on_host;
+      on_gpu.probabilities = on_host.probabilities = true;
+      on_host.host_preprocess = true;
+      const SegmentResult a = gpu.segment(c.data.data(), c.size(), on_gpu),
+                          b = gpu.segment(c.data.data(), c.size(), on_host);
+      EXPECT_EQ(a.kept_points, b.kept_points) << rel << ", " << name;
+      const model::PreparedScan h = model::preprocess_scan(c.data.data(), c.size(), preprocess_config(gpu.config()));
+      const model::DeviceScan d = model::preprocess_scan_cuda(c.data.data(), c.size(), preprocess_config(gpu.config()));
+      if (d.cells.to_vector<int32_t>() == h.cells) {
+        EXPECT_EQ(a.labels, b.labels) << rel << ", " << name;
+        EXPECT_TRUE(a.probabilities == b.probabilities) << rel << ", " << name;
+      } else {
+        int64_t same = 0;
+        for (size_t i = 0; i < a.labels.size(); ++i) same += a.labels[i] == b.labels[i];
+        EXPECT_GE(double(same) / double(a.labels.size()), 0.9999) << rel << ", " << name;
+      }
+    }
   }
 }
 

@@ -54,4 +54,20 @@ inline Tensor random_index(const Shape& s, int64_t range, uint64_t seed) {
   return Tensor::from_vector(v, s);
 }
 
+// Every whole scan of the shared data that read_point_cloud reads (the *_tiny folders hold
+// excerpts of 40-50 points; squeezeseg_kitti_raw's .npy is a range image, not a point list).
+inline std::vector<std::string> real_scans() {
+  std::vector<std::string> v;
+  for (const char* f : {"000000", "000001", "000002", "000003", "000004", "000005"})
+    v.push_back(std::string("semantickitti/sequences/00/velodyne/") + f + ".bin");
+  v.push_back("semantickitti/sequences/07/velodyne/000964.bin");
+  for (int i = 0; i < 10; ++i) v.push_back("nuscenes_lidarseg/data/data" + std::to_string(i) + "/points.bin");
+  v.push_back("nuscenes_mmdet3d_demo/samples/LIDAR_TOP/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin");
+  for (const char* f : {"velodyne/000000.bin", "velodyne/000001.bin", "velodyne/000002.bin", "velodyne_reduced/000008.bin"})
+    v.push_back(std::string("kitti_object/training/") + f);
+  v.push_back("rellis3d/example/000104.bin");
+  v.push_back("semantickitti_open3d_npy/kitti_01_points_000000.npy");
+  return v;
+}
+
 }  // namespace waffle::test
