@@ -236,17 +236,19 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   const double e = f16 ? 2.0 : 4.0, row = e * kF;
   const bool scatter = (stage & kernels::cuda::kScatterStage) != 0;
   const double bytes = scatter ? row * (kN + occupied) + 12.0 * kN
-                       : stage == kernels::cuda::kGatherStage ? row * (2 * kN + occupied) + 4.0 * kN
+                       : stage & kernels::cuda::kGatherStage ? row * (2 * kN + occupied) + 4.0 * kN
                                                              : row * 2 * occupied;
   report(state, bytes);
   state.SetLabel(scatter ? (stage & kernels::cuda::kScatterGroupsVariant ? "scatter, two warps a chunk" : "scatter")
-                 : stage == kernels::cuda::kPairStage ? "convolution pair"
-                                                      : "gather");
+                 : stage & kernels::cuda::kPairStage
+                     ? (stage & kernels::cuda::kPairNeededVariant ? "convolution pair, needed hidden cells" : "convolution pair")
+                     : "gather");
 }
-// stage 9: the scatter with two warps a chunk (kScatterGroupsVariant), beside stage 1's one.
+// stage 9: the scatter with two warps a chunk (kScatterGroupsVariant), beside stage 1's one;
+// stage 18: the pair with only the needed hidden cells (kPairNeededVariant), beside stage 2's.
 BENCHMARK(BM_spatial_mix_last_stage_cuda)
     ->ArgNames({"proj", "stage", "f16"})
-    ->ArgsProduct({{0, 3, 1}, {1, 9, 2, 4}, {0, 1}})
+    ->ArgsProduct({{0, 3, 1}, {1, 9, 2, 18, 4}, {0, 1}})
     ->UseManualTime()->Unit(benchmark::kMicrosecond);
 #endif
 

@@ -38,9 +38,11 @@ void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView&
 namespace cuda {
 // The spatial mix's passes, for benchmarks that time one alone (the op runs all three).
 // kScatterGroupsVariant (with kScatterStage): two warps a chunk of the scatter, each with half
-// the channels, kept only until a GPU run times it against one warp a chunk (session 11).
+// the channels; kPairNeededVariant (with kPairStage): the pair's hidden layer only where an
+// occupied output reads it. Each kept only until a GPU run times it against the default.
 enum SpatialMixStage : unsigned {
-  kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7, kScatterGroupsVariant = 8
+  kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7, kScatterGroupsVariant = 8,
+  kPairNeededVariant = 16
 };
 // hidden: scratch of B * N * H floats.
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,

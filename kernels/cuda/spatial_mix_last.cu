@@ -271,7 +271,9 @@ __device__ __forceinline__ float tile_taps(const float (&k)[9], float bias, cons
   return acc;
 }
 
-template <class T>
+// kNeeded: the hidden layer only at the cells an occupied output cell of the tile reads (listed
+// in shared memory), not at all (kTile + 2)^2; the same values where it is computed.
+template <class T, bool kNeeded>
 __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
                                                                   const float* __restrict__ w1,
                                                                   const float* __restrict__ b1,
@@ -282,6 +284,8 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   __shared__ float in_s[kTileIn * kTileIn][kTileChannels];    // the input tile, 0 where empty
   __shared__ float hid_s[kTileHid * kTileHid][kTileChannels];  // hidden cells (h0 - 1 + r, w0 - 1 + c)
   __shared__ int any_s;
+  __shared__ int16_t need_s[kTileHid * kTileHid];  // kNeeded: the hidden cells to compute
+  __shared__ int needed_s;
   const int tiles_w = (W + kTile - 1) / kTile, tiles_h = (H + kTile - 1) / kTile;
   const int chunks = (C + kTileChannels - 1) / kTileChannels;
   int64_t id = blockIdx.x;
@@ -295,7 +299,7 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   const int c = chunk * kTileChannels + lane;
   const bool live = c < C;
   const int32_t* occ = offsets + b * H * W;  // cell i holds points iff occ[i + 1] > occ[i]
-  if (threadIdx.x == 0) any_s = 0;
+  if (threadIdx.x == 0) any_s = 0, needed_s = 0;
   __syncthreads();
   for (int i = threadIdx.x; i < kTileIn * kTileIn; i += kTileThreads) {
     const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
@@ -306,6 +310,16 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   }
   __syncthreads();
   if (!any_s) return;  // the gather reads only occupied cells
+  if constexpr (kNeeded) {
+    // Hidden cell (r, q) is read by the outputs (r - 2..r, q - 2..q) of the tile.
+    for (int j = threadIdx.x; j < kTileHid * kTileHid; j += kTileThreads) {
+      const int r = j / kTileHid, q = j % kTileHid;
+      bool need = false;
+      for (int ro = max(r - 2, 0); ro <= min(r, kTile - 1); ++ro)
+        for (int qo = max(q - 2, 0); qo <= min(q, kTile - 1); ++qo) need = need || occ_s[(ro + 2) * kTileIn + qo + 2];
+      if (need) need_s[atomicAdd(&needed_s, 1)] = static_cast<int16_t>(j);
+    }
+  }
   const T* plane = in + b * H * W * C;
   // A warp's share of the input tile, every load issued before the first store: a loop that
   // stored each cell as it came waited out one load's latency per cell (18 a warp).
@@ -330,7 +344,9 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   for (int t = 0; t < 9; ++t) k[t] = live ? w1[c * 9 + t] : 0.f;
   if (live) bias = b1[c];
   __syncthreads();
-  for (int j = warp; j < kTileHid * kTileHid; j += warps) {
+  const int hidden = kNeeded ? needed_s : kTileHid * kTileHid;
+  for (int t = warp; t < hidden; t += warps) {
+    const int j = kNeeded ? need_s[t] : t;
     const int r = j / kTileHid, q = j % kTileHid, hh = h0 - 1 + r, ww = w0 - 1 + q;
     const float acc = tile_taps<kTileIn>(k, bias, in_s, r, q, lane);
     // outside the plane the hidden layer is the second convolution's zero padding
@@ -399,8 +415,10 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
                           ((s.C + kTileChannels - 1) / kTileChannels);
     WAFFLE_CHECK(tiles < (int64_t(1) << 31) && s.H * s.W < (int64_t(1) << 31),
                  "spatial_mix (CUDA, channels-last): a ", s.B, " x ", s.H, " x ", s.W, " x ", s.C, " grid exceeds the kernels' index range");
-    dw3x3_pair_tile_k<T><<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(
-        grid, plan.offsets, w1, b1, w2, b2, filtered, static_cast<int>(s.H), static_cast<int>(s.W), static_cast<int>(s.C));
+    auto* pair = stages & kPairNeededVariant ? dw3x3_pair_tile_k<T, true> : dw3x3_pair_tile_k<T, false>;
+    pair<<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(grid, plan.offsets, w1, b1, w2, b2, filtered,
+                                                                static_cast<int>(s.H), static_cast<int>(s.W),
+                                                                static_cast<int>(s.C));
     WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_tile");
   }
   if (stages & kGatherStage) {
