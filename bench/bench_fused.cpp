@@ -138,6 +138,19 @@ void BM_channel_mlp_last_fwd_cpu(benchmark::State& s) { run_mlp(s, Device::CPU, 
 void BM_channel_mlp_last_fwd_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false, kLast); }
 void BM_channel_mlp_last_fwd_tf32_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, true, kLast); }
 void BM_channel_mlp_last_fwd_f16_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false, kLast, true); }
+#ifdef WAFFLE_WITH_CUDA
+// The channels-last products over all rows at once (chunked:0) or a chunk of rows at a time,
+// the hidden layer kept in L2 (chunked:1, the default), in TF32 and fp16 (f16:0/1).
+void BM_channel_mlp_last_chunks_cuda(benchmark::State& s) {
+  kernels::cuda::set_channel_mlp_chunk_rows(s.range(0) ? -1 : 0);
+  run_mlp(s, Device::CUDA, true, kLast, s.range(1) != 0);
+  kernels::cuda::set_channel_mlp_chunk_rows(-1);
+}
+BENCHMARK(BM_channel_mlp_last_chunks_cuda)
+    ->ArgNames({"chunked", "f16"})
+    ->ArgsProduct({{0, 1}, {0, 1}})
+    ->UseManualTime()->Unit(benchmark::kMillisecond);
+#endif
 
 // One spatial mix on the real cell index of scan 00/000000 for projection `proj` (0 along z
 // 250 x 250, 1 along y 250 x 12, 3 the range image 64 x 1024): the channels-last kernels skip

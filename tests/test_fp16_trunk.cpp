@@ -25,6 +25,7 @@
 #include "engine/random.h"
 #include "kernels/device.h"
 #include "kernels/fused.h"
+#include "kernels/fused_last.h"
 #include "tests/op_registry.h"
 #include "tests/test_util.h"
 
@@ -77,7 +78,12 @@ void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed
 TEST(Fp16Trunk, ChannelMlpWithinTheFp16Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   check_channel_mlp(2, 48, 48, 333, 1);  // C not a multiple of the kernels' tiles, B > 1
-  check_channel_mlp(1, 256, 256, 58568, 2);  // the model's shape
+  check_channel_mlp(1, 256, 256, 58568, 2);  // the model's shape, in chunks of rows (the default)
+#ifdef WAFFLE_WITH_CUDA
+  kernels::cuda::set_channel_mlp_chunk_rows(0);
+  check_channel_mlp(1, 256, 256, 58568, 3);  // ... all rows at once
+  kernels::cuda::set_channel_mlp_chunk_rows(-1);
+#endif
 }
 
 void check_spatial_mix(int64_t B, int64_t C, int64_t N, int64_t H, int64_t W, uint64_t seed) {

@@ -13,6 +13,8 @@
 // their benchmark.)
 #include <cublasLt.h>
 
+#include <algorithm>
+#include <utility>
 #include <vector>
 
 #include "kernels/cuda/check.cuh"
@@ -77,8 +79,9 @@ struct Product {
   uint32_t align[4] = {};  // A, B, C, D
   cublasLtMatmulDesc_t desc = nullptr;
   cublasLtMatmulAlgo_t algo{};
-  int64_t checked_n = -1;  // the last n algo was checked for
-  bool algo_fits = false;  // ... and whether it supports that n
+  // The last few n that algo was checked for, and whether it supports each (a chunked channel
+  // mix runs at two: its chunk and the remainder).
+  std::vector<std::pair<int64_t, bool>> checked;
 
   bool same(const Product& o) const {
     return m == o.m && nb == o.nb && k == o.k && tf32 == o.tf32 && type == o.type && epilogue == o.epilogue &&
@@ -136,15 +139,19 @@ struct Product {
   }
   // Runs at n columns: the bucket's algorithm where it supports n (checked once per new n),
   // else the heuristic's first choice for n itself.
+  bool fits(cublasLtHandle_t lt, int64_t n) {
+    for (const auto& [cn, ok] : checked)
+      if (cn == n) return ok;
+    Layout a(type, k, m), b(type, k, n), d(type, m, n);
+    cublasLtMatmulHeuristicResult_t check{};
+    const bool ok = cublasLtMatmulAlgoCheck(lt, desc, a.l, b.l, d.l, d.l, &algo, &check) == CUBLAS_STATUS_SUCCESS &&
+                    check.workspaceSize <= kWorkspaceBytes;
+    if (checked.size() == 4) checked.erase(checked.begin());
+    checked.emplace_back(n, ok);
+    return ok;
+  }
   void run(cublasLtHandle_t lt, const Operands& o, int64_t n, cudaStream_t s) {
-    if (n != checked_n) {
-      Layout a(type, k, m), b(type, k, n), d(type, m, n);
-      cublasLtMatmulHeuristicResult_t check{};
-      algo_fits = cublasLtMatmulAlgoCheck(lt, desc, a.l, b.l, d.l, d.l, &algo, &check) == CUBLAS_STATUS_SUCCESS &&
-                  check.workspaceSize <= kWorkspaceBytes;
-      checked_n = n;
-    }
-    if (algo_fits) {
+    if (fits(lt, n)) {
       launch(lt, algo, o, n, s);
     } else {
       cublasLtMatmulHeuristicResult_t own{};
@@ -200,7 +207,23 @@ void run(cublasLtHandle_t lt, Product want, const Operands& o, int64_t n, Stream
   product(lt, want, o, n, as_cuda(st)).run(lt, o, n, as_cuda(st));
 }
 
-// Both products: hidden = relu(w1 x + b1), y = w2 hidden + b2 + x, in `type`.
+int64_t g_chunk_rows = -1;
+
+// Rows per pair of products: few enough that the second product finds the first's hidden rows
+// (8 MB of them) and the chunk's tokens in L2 (50 MB on H100 and H200), at least 8,192 so that
+// each product still fills the GPU; all rows at once when that leaves at most 1.5 chunks.
+// The chunks are of equal size (in 256s), so that both fall in one shape bucket. Strict fp32
+// runs all rows at once: its products are bound by their arithmetic, not by memory.
+int64_t chunk_rows(int64_t M, int64_t H, size_t elem, bool fast) {
+  if (g_chunk_rows >= 0) return g_chunk_rows == 0 ? M : g_chunk_rows;
+  const int64_t rows = std::max<int64_t>(8192, (int64_t(8) << 20) / (H * int64_t(elem)));
+  if (!fast || 2 * M <= 3 * rows) return M;
+  const int64_t chunks = (M + rows - 1) / rows;
+  return ((M + chunks - 1) / chunks + 255) / 256 * 256;
+}
+
+// Both products: hidden = relu(w1 x + b1), y = w2 hidden + b2 + x, in `type`, a chunk of rows
+// at a time (the hidden scratch's first chunk reused, so it stays in L2).
 void channel_mlp_last(const void* x, const void* w1, const void* b1, const void* w2, const void* b2, void* y,
                       void* hidden, const MlpShape& s, cudaDataType_t type, Stream st) {
   const int64_t M = s.B * s.N;
@@ -212,9 +235,17 @@ void channel_mlp_last(const void* x, const void* w1, const void* b1, const void*
   p1.m = s.H, p1.k = s.F, p1.tf32 = s.tf32, p1.type = type, p1.epilogue = CUBLASLT_EPILOGUE_RELU_BIAS;
   Product p2 = p1;
   p2.m = s.F, p2.k = s.H, p2.epilogue = CUBLASLT_EPILOGUE_BIAS;
+  const size_t elem = type == CUDA_R_16F ? 2 : 4;
+  const int64_t chunk = chunk_rows(M, s.H, elem, p1.fast_mode());
   try {
-    run(lt.h, p1, Operands{w1, x, nullptr, b1, hidden, workspace}, M, st);
-    run(lt.h, p2, Operands{w2, hidden, x, b2, y, workspace}, M, st);
+    for (int64_t r0 = 0; r0 < M; r0 += chunk) {
+      const int64_t n = std::min(chunk, M - r0);
+      const size_t at = size_t(r0 * s.F) * elem;
+      const void* xr = static_cast<const char*>(x) + at;
+      void* yr = static_cast<char*>(y) + at;
+      run(lt.h, p1, Operands{w1, xr, nullptr, b1, hidden, workspace}, n, st);
+      run(lt.h, p2, Operands{w2, hidden, xr, b2, yr, workspace}, n, st);
+    }
   } catch (...) {
     free_async(workspace, st);
     throw;
@@ -223,6 +254,8 @@ void channel_mlp_last(const void* x, const void* w1, const void* b1, const void*
 }
 
 }  // namespace
+
+void set_channel_mlp_chunk_rows(int64_t rows) { g_chunk_rows = rows; }
 
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                           float* y, float* hidden, const MlpShape& s, Stream st) {
