@@ -87,27 +87,6 @@ BENCHMARK(BM_edge_conv_variant_cuda)
     ->Args({1, 16384})->Args({1, 65536})->Args({1, 262144})
     ->UseManualTime()->Unit(benchmark::kMillisecond);
 
-// The fp16 kernel's two ways of building its hidden layer (column:1, w1 in registers), at the
-// model's shape: kept only until a GPU run decides between them.
-void BM_edge_conv_f16_variant_cuda(benchmark::State& state) {
-  if (skip_without_cuda(state)) return;
-  const Device dev = Device::CUDA;
-  const bool column = state.range(0) != 0;
-  Tensor x = random_tensor({1, kC, kN}, dev, 1), nbr = random_neighbours(dev);
-  Tensor w1 = random_tensor({kF, kC}, dev, 2), b1 = random_tensor({kF}, dev, 3);
-  Tensor w2 = random_tensor({kF, kF}, dev, 4).to(DType::F16), y = Tensor::empty({1, kF, kN}, DType::F32, dev);
-  kernels::EdgeConvShape s;
-  s.C = kC, s.N = kN, s.K = kK, s.F = kF, s.G = kF;
-  const kernels::Stream st = kernels::cuda::current_stream();
-  auto run = [&] {
-    kernels::cuda::edge_conv_max_f16_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(), b1.data<float>(),
-                                         w2.data_ptr(), y.data<float>(), s, nullptr, st, column);
-  };
-  warm_up(dev, run);
-  for (auto _ : state) cuda_time(state, run);
-  report(state, 4.0 * (kC * kN + kN * kK + kF * kN) + 2.0 * kF * kF, edge_flops());
-}
-BENCHMARK(BM_edge_conv_f16_variant_cuda)->ArgName("column")->Arg(0)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 #endif
 
 constexpr auto kFirst = ops::TokenLayout::ChannelsFirst, kLast = ops::TokenLayout::ChannelsLast;
@@ -138,19 +117,6 @@ void BM_channel_mlp_last_fwd_cpu(benchmark::State& s) { run_mlp(s, Device::CPU, 
 void BM_channel_mlp_last_fwd_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false, kLast); }
 void BM_channel_mlp_last_fwd_tf32_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, true, kLast); }
 void BM_channel_mlp_last_fwd_f16_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false, kLast, true); }
-#ifdef WAFFLE_WITH_CUDA
-// The channels-last products over all rows at once (chunked:0) or a chunk of rows at a time,
-// the hidden layer kept in L2 (chunked:1, the default), in TF32 and fp16 (f16:0/1).
-void BM_channel_mlp_last_chunks_cuda(benchmark::State& s) {
-  kernels::cuda::set_channel_mlp_chunk_rows(s.range(0) ? -1 : 0);
-  run_mlp(s, Device::CUDA, true, kLast, s.range(1) != 0);
-  kernels::cuda::set_channel_mlp_chunk_rows(-1);
-}
-BENCHMARK(BM_channel_mlp_last_chunks_cuda)
-    ->ArgNames({"chunked", "f16"})
-    ->ArgsProduct({{0, 1}, {0, 1}})
-    ->UseManualTime()->Unit(benchmark::kMillisecond);
-#endif
 
 // One spatial mix on the real cell index of scan 00/000000 for projection `proj` (0 along z
 // 250 x 250, 1 along y 250 x 12, 3 the range image 64 x 1024): the channels-last kernels skip
@@ -249,19 +215,14 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   const double e = f16 ? 2.0 : 4.0, row = e * kF;
   const bool scatter = (stage & kernels::cuda::kScatterStage) != 0;
   const double bytes = scatter ? row * (kN + occupied) + 12.0 * kN
-                       : stage & kernels::cuda::kGatherStage ? row * (2 * kN + occupied) + 4.0 * kN
+                       : stage == kernels::cuda::kGatherStage ? row * (2 * kN + occupied) + 4.0 * kN
                                                              : row * 2 * occupied;
   report(state, bytes);
-  state.SetLabel(scatter ? (stage & kernels::cuda::kScatterGroupsVariant ? "scatter, two warps a chunk" : "scatter")
-                 : stage & kernels::cuda::kPairStage
-                     ? (stage & kernels::cuda::kPairNeededVariant ? "convolution pair, needed hidden cells" : "convolution pair")
-                     : "gather");
+  state.SetLabel(scatter ? "scatter" : stage == kernels::cuda::kPairStage ? "convolution pair" : "gather");
 }
-// stage 9: the scatter with two warps a chunk (kScatterGroupsVariant), beside stage 1's one;
-// stage 18: the pair with only the needed hidden cells (kPairNeededVariant), beside stage 2's.
 BENCHMARK(BM_spatial_mix_last_stage_cuda)
     ->ArgNames({"proj", "stage", "f16"})
-    ->ArgsProduct({{0, 3, 1}, {1, 9, 2, 18, 4}, {0, 1}})
+    ->ArgsProduct({{0, 3, 1}, {1, 2, 4}, {0, 1}})
     ->UseManualTime()->Unit(benchmark::kMicrosecond);
 #endif
 

@@ -79,11 +79,9 @@ void edge_conv_max_gemm_fwd(const float* x, const int32_t* nbr, const float* w1,
 // header); x, w1, b1, y fp32; the hidden layer rounded once to fp16; fp32 sums. For K = 16,
 // G = 256, F a multiple of 16 up to 256, C <= 8 (the model's shapes; edge_conv_f16_supported
 // says whether this device takes them).
-// column_hidden: the hidden layer built a row of F per thread with w1 in registers (the same
-// results bit for bit), kept only until a GPU run times it against the default (session 11).
 bool edge_conv_f16_supported(const EdgeConvShape& s);
 void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
-                           float* y, const EdgeConvShape& s, uint64_t* bad, Stream st, bool column_hidden = false);
+                           float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
 // grid, filtered: scratch of B * C * H * W floats each; idx must be in range (a plan's is).
 void spatial_mix_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                      const float* scale, const float* shift, const float* w1, const float* b1, const float* w2,

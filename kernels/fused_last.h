@@ -37,17 +37,7 @@ void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView&
 
 namespace cuda {
 // The spatial mix's passes, for benchmarks that time one alone (the op runs all three).
-// kScatterGroupsVariant (with kScatterStage): two warps a chunk of the scatter, each with half
-// the channels; kPairNeededVariant (with kPairStage): the pair's hidden layer only where an
-// occupied output reads it. Each kept only until a GPU run times it against the default.
-enum SpatialMixStage : unsigned {
-  kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7, kScatterGroupsVariant = 8,
-  kPairNeededVariant = 16
-};
-// The channel mix's rows per pair of products: 0 runs both products over all rows at once,
-// -1 (the default) in chunks whose hidden layer stays in L2 between them. A process-wide switch,
-// kept only until a GPU run times the two (session 11).
-void set_channel_mlp_chunk_rows(int64_t rows);
+enum SpatialMixStage : unsigned { kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7 };
 // hidden: scratch of B * N * H floats.
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                           float* y, float* hidden, const MlpShape& s, Stream st);

@@ -132,11 +132,11 @@ void cell_tables(const NetworkInput& in, const ModelConfig& cfg, PreparedInput& 
 
 }  // namespace
 
-PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg, bool neighbors) {
+PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg) {
   PreparedInput p;
   check_points(in.feats, in.neighbors, cfg, p);
   cell_tables(in, cfg, p);
-  if (neighbors) neighbor_table(in.neighbors, p);
+  neighbor_table(in.neighbors, p);
   return p;
 }
 
@@ -379,13 +379,6 @@ double block_ms(std::chrono::steady_clock::time_point& since, Device d) {
 }
 }  // namespace
 
-Embedded Segmenter::embed(const Tensor& feats, const Tensor& neighbors) {
-  PreparedInput p;
-  check_points(feats, neighbors, cfg_, p);
-  neighbor_table(neighbors, p);
-  return embed(feats, p);
-}
-
 Embedded Segmenter::embed(const Tensor& feats, const PreparedInput& p) {
   const Device dev = feats.device();
   auto [tokens, local] = embed_->forward(feats, p, recompute_, trunk_f16(dev));
@@ -396,20 +389,16 @@ Embedded Segmenter::embed(const Tensor& feats, const PreparedInput& p) {
 
 bool Segmenter::trunk_f16(Device d) const { return trunk_f16_ && d == Device::CUDA && trunk_last(d); }
 
-Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times, const Embedded* embedded) {
+Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
   auto t = std::chrono::steady_clock::now();
   const Device dev = in.feats.defined() ? in.feats.device() : Device::CPU;
   const size_t P = cfg_.projections.size();
   if (times) *times = BlockTimes(P);
-  PreparedInput p = prepare_input(in, cfg_, /*neighbors=*/embedded == nullptr);
+  PreparedInput p = prepare_input(in, cfg_);
   if (times) times->prepare = block_ms(t, dev);
   const ops::TokenLayout layout = trunk_last(dev) ? ops::TokenLayout::ChannelsLast : ops::TokenLayout::ChannelsFirst;
   const bool f16 = trunk_f16(dev);
-  auto [tokens, local] = embedded ? *embedded : embed(in.feats, p);
-  if (embedded)
-    check_input(tokens.defined() && tokens.numel() == p.B * p.N * cfg_.channels && local.defined() &&
-                    local.shape() == Shape{p.B, cfg_.channels, p.N},
-                str("the embedded input does not fit these feats (", in.feats.describe(), "); embed them again"));
+  auto [tokens, local] = embed(in.feats, p);
   if (times) times->embedding = block_ms(t, dev);
   for (size_t d = 0; d < spatial_.size(); ++d) {
     // The plan and weights by value: a recomputing backward runs after this forward returned.

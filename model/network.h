@@ -31,12 +31,10 @@ struct PreparedInput {
   int64_t B = 0, N = 0, K = 0;
 };
 // Validates shapes, dtypes and index ranges against the config (clear errors), on any device.
-// neighbors = false leaves nbr_idx empty (the embedding, its only reader, already ran).
-PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg, bool neighbors = true);
+PreparedInput prepare_input(const NetworkInput& in, const ModelConfig& cfg);
 
 // The embedding's output: tokens in the trunk's layout and storage, and the local features
-// for the head's skip ([B, F, N] f32). Segmenter::embed computes it before the cells exist,
-// so a GPU runs it while the host computes them (model/pipeline.cpp).
+// for the head's skip ([B, F, N] f32).
 struct Embedded {
   Tensor tokens, local;
 };
@@ -123,10 +121,7 @@ class Segmenter : public Module {
  public:
   explicit Segmenter(const ModelConfig& cfg, uint64_t seed = 0);
   // times: when given, filled with the time of each block (the device is synchronized between blocks).
-  // embedded: embed(in.feats, in.neighbors), computed earlier; the forward then starts at the trunk.
-  Tensor forward(const NetworkInput& in, BlockTimes* times = nullptr, const Embedded* embedded = nullptr);
-  // The embedding alone, from feats [B, 5, N] and neighbors [B, K+1, N] (checked as in forward).
-  Embedded embed(const Tensor& feats, const Tensor& neighbors);
+  Tensor forward(const NetworkInput& in, BlockTimes* times = nullptr);
   // Inference folding ("compress"): BatchNorms feeding linear layers and every LayerScale are
   // folded into the convolutions (in double, rounded once). Eval only; not reversible.
   void fold();

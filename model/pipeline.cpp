@@ -4,7 +4,6 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
-#include <memory>
 
 #include "engine/autograd.h"
 #include "engine/deferred_checks.h"
@@ -12,7 +11,6 @@
 #include "io/safetensors.h"
 #include "io/torch_checkpoint.h"
 #include "kernels/device.h"
-#include "kernels/knn.h"
 #include "model/network.h"
 #include "model/preprocess.h"
 
@@ -121,10 +119,9 @@ void check_enough_kept(int64_t kept, int64_t neighbors) {
 }
 }  // namespace
 
-Pipeline::Labels Pipeline::run_network(NetworkInput& in, const SegmentOptions& opt, const Embedded* embedded,
-                                       SegmentResult& r) const {
+Pipeline::Labels Pipeline::run_network(const NetworkInput& in, const SegmentOptions& opt, SegmentResult& r) const {
   Labels out;
-  const Tensor logits = net_->forward(in, opt.profile ? &r.blocks : nullptr, embedded);  // [1, C, N]
+  const Tensor logits = net_->forward(in, opt.profile ? &r.blocks : nullptr);  // [1, C, N]
   // The labels on the logits' device: a GPU sends back N labels, not C x N logits.
   out.pred = ops::argmax_channels(logits).to_vector<int32_t>();
   if (opt.probabilities) out.logits = logits.to_vector<float>();
@@ -133,54 +130,13 @@ Pipeline::Labels Pipeline::run_network(NetworkInput& in, const SegmentOptions& o
 
 SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOptions& opt) const {
   WAFFLE_CHECK(n > 0 && points, "segment: the scan has no points");  // NaN / Inf: preprocess_scan names it
-  if (device_ == Device::CUDA && !opt.host_preprocess) return segment_prepared_on_gpu(points, n, opt);
+  if (device_ == Device::CUDA) return segment_prepared_on_gpu(points, n, opt);
   const auto t0 = Clock::now();
   SegmentResult r;
-  model::PreprocessOptions po;
-  po.upsample = device_ != Device::CUDA;  // the GPU searches the map beside the network (below)
-  po.knn_device = device_;
-  // On the GPU the neighbour graph is built from the kept points and stays there; it and the
-  // up-sampling search are queued as soon as the kept points are known, so they run while the
-  // host computes the projection cells (the graph) and the network (the search).
-  po.neighbors = device_ != Device::CUDA;
-  const MatmulPrecision matmul = precision_ == Precision::Strict ? MatmulPrecision::Strict : MatmulPrecision::TF32;
-  // The embedding's neighbour check would wait for the GPU inside the hook, before the host's
-  // cells: it is read with the labels instead.
-  DeferIndexChecks deferred;
-  Tensor neighbors, feats;  // the GPU's graph of the kept points, without a round trip through the host
-  std::unique_ptr<Embedded> embedded;  // the GPU's embedding, queued before the host computes the cells
-  std::unique_ptr<model::AsyncNearest> nearest;  // the up-sampling map, searched beside the network
-  double queue_ms = 0;
-  if (device_ == Device::CUDA)
-    po.on_kept = [&](const model::PreparedScan& kept) {
-      NoGradGuard ng;
-      MatmulPrecisionGuard mp(matmul);
-      const auto tk = Clock::now();
-      // Nothing here waits for the GPU: the uploads come first (an upload syncs the stream), and
-      // the box comes from the host's copy (a search would read one back). The graph and the
-      // embedding (which needs no cells) run beside the host's cells; the up-sampling search
-      // after them, beside the trunk. Profiling times the embedding as a block of its own.
-      const Tensor xyz = Tensor::from_vector(kept.xyz, {kept.size(), 3}, device_);
-      const Tensor queries = Tensor::from_vector(model::scan_xyz(points, n), {n, 3}, device_);
-      feats = Tensor::from_vector(kept.features, {1, cfg_.size_input, kept.size()}, device_);
-      float box[6];
-      kernels::points_bounds(kept.xyz.data(), kept.size(), box);
-      neighbors = model::knn_graph_tensor(xyz, int(cfg_.neighbors), box).reshape({1, cfg_.neighbors + 1, kept.size()});
-      if (opt.embed_ahead && !opt.profile) embedded = std::make_unique<Embedded>(net_->embed(feats, neighbors));
-      nearest = std::make_unique<model::AsyncNearest>(xyz, queries, box);
-      queue_ms = ms_since(tk);
-    };
-  model::PreparedScan scan = model::preprocess_scan(points, n, *prep_, po);
+  model::PreparedScan scan = model::preprocess_scan(points, n, *prep_);
   check_enough_kept(scan.size(), cfg_.neighbors);
   r.kept_points = scan.size();
   r.times.preprocess_stages = scan.times;
-  if (device_ == Device::CUDA) {
-    r.times.preprocess_stages.knn = queue_ms;  // queued: it ran beside the cells
-    // Without the embedding queued: what the cells did not hide of the graph is pre-processing's
-    // time, not the network's. With it the GPU goes on, and the network's time is what the cells
-    // did not hide of it.
-    if (!embedded) WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));
-  }
   r.times.preprocess = ms_since(t0);
 
   const auto t1 = Clock::now();
@@ -188,23 +144,17 @@ SegmentResult Pipeline::segment(const float* points, int64_t n, const SegmentOpt
   Labels labels;
   {
     NoGradGuard ng;
-    MatmulPrecisionGuard mp(matmul);
+    MatmulPrecisionGuard mp(precision_ == Precision::Strict ? MatmulPrecision::Strict : MatmulPrecision::TF32);
     NetworkInput in;
-    in.feats = feats.defined() ? feats : Tensor::from_vector(scan.features, {1, cfg_.size_input, N}, device_);
+    in.feats = Tensor::from_vector(scan.features, {1, cfg_.size_input, N}, device_);
     in.cells = Tensor::from_vector(scan.cells, {1, static_cast<int64_t>(cfg_.projections.size()), N}, device_);
     in.occupied = Tensor::full({1, N}, 1.0, DType::F32, device_);
-    in.neighbors = neighbors.defined() ? neighbors
-                                       : Tensor::from_vector(scan.neighbors, {1, cfg_.neighbors + 1, N}, device_);
-    labels = run_network(in, opt, embedded.get(), r);
-    deferred.check();
+    in.neighbors = Tensor::from_vector(scan.neighbors, {1, cfg_.neighbors + 1, N}, device_);
+    labels = run_network(in, opt, r);
   }
   r.times.network = ms_since(t1);
 
   const auto t2 = Clock::now();
-  if (nearest) {  // what the network's time did not hide of the search
-    scan.upsample = nearest->wait();
-    r.times.preprocess_stages.upsample = ms_since(t2);
-  }
   labels_to_points(labels.pred, labels.logits, cfg_.classes, N, scan.upsample, r);
   r.times.upsample = ms_since(t2);
   r.times.total = ms_since(t0);
@@ -238,7 +188,7 @@ SegmentResult Pipeline::segment_prepared_on_gpu(const float* points, int64_t n, 
   r.times.preprocess = ms_since(t0);
 
   const auto t1 = Clock::now();
-  const Labels labels = run_network(in, opt, nullptr, r);
+  const Labels labels = run_network(in, opt, r);
   deferred.check();
   r.times.network = ms_since(t1);
 

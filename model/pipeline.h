@@ -23,15 +23,14 @@ namespace waffle {
 
 class Segmenter;
 struct NetworkInput;
-struct Embedded;
 namespace model {
 struct PreprocessConfig;
 }
 
-// Milliseconds. On CUDA the kNN graph and the embedding are queued during pre-processing and
-// run beside the host's cells: preprocess is the host's time, network what the cells did not
-// hide of the GPU's work (with SegmentOptions::profile the device is synchronized between them,
-// and the embedding is timed in the network).
+// Milliseconds. On CUDA the scan is pre-processed on the GPU and the kNN graph queued there:
+// preprocess is the host's time up to the network (the GPU's pre-processing, which reads back
+// its counts, and the queuing of the graph), network the rest of the GPU's work up to the labels
+// (with SegmentOptions::profile the device is synchronized first, so the graph is not in it).
 struct StageTimes {
   double preprocess = 0, network = 0, upsample = 0, total = 0;
   model::PreprocessTimes preprocess_stages;  // what preprocess is made of
@@ -40,12 +39,6 @@ struct StageTimes {
 struct SegmentOptions {
   bool probabilities = false;  // also return per-class probabilities for every point
   bool profile = false;        // fill SegmentResult::blocks (synchronizes the GPU between blocks)
-  // CUDA: queue the embedding during pre-processing, to run beside the host's cells (false:
-  // after them, as before session 10; for timing the two orders in one run). Off when profiling.
-  bool embed_ahead = true;
-  // CUDA: pre-process the scan on the host and upload its arrays (as before session 11), not on
-  // the GPU (model::preprocess_scan_cuda); for timing the two in one run.
-  bool host_preprocess = false;
 };
 
 struct SegmentResult {
@@ -88,7 +81,7 @@ class Pipeline {
     std::vector<int32_t> pred;   // [N]
     std::vector<float> logits;   // [C, N] on the host, only for probabilities
   };
-  Labels run_network(NetworkInput& in, const SegmentOptions& opt, const Embedded* embedded, SegmentResult& r) const;
+  Labels run_network(const NetworkInput& in, const SegmentOptions& opt, SegmentResult& r) const;
   SegmentResult segment_prepared_on_gpu(const float* points, int64_t n, const SegmentOptions& opt) const;
 };
 

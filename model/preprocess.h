@@ -8,7 +8,6 @@
 #pragma once
 #include <array>
 #include <cstdint>
-#include <functional>
 #include <string>
 #include <vector>
 
@@ -137,11 +136,6 @@ struct PreparedScan {
   int64_t size() const { return int64_t(kept.size()); }
 };
 
-// Called with the scan once its kept points (kept, xyz, features) are known, before their
-// projection cells are computed: a caller can start device work on them (the CUDA pipeline's kNN
-// graph and up-sampling search) that runs beside the host's cells.
-using KeptHook = std::function<void(const PreparedScan&)>;
-
 struct PreprocessOptions {
   bool upsample = true;         // compute PreparedScan::upsample (evaluation, inference)
   bool random_voxel = false;    // training: permute before voxelization, with `seed`
@@ -150,7 +144,6 @@ struct PreprocessOptions {
   Device knn_device = Device::CPU;  // where the kNN, the up-sampling search and the voxel sort run
   bool neighbors = true;        // false: leave PreparedScan::neighbors empty (the caller builds the
                                 // graph itself, e.g. on the GPU with knn_graph_tensor)
-  KeptHook on_kept;             // optional (see KeptHook)
 };
 
 // points [n, 4] -> features, voxelization, crop, (training crop), cells, kNN, up-sampling map.
@@ -161,8 +154,7 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
 // cells, kNN (no up-sampling map; n_original is left 0).
 PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> features,
                                std::vector<int64_t> original_index, const PreprocessConfig& cfg,
-                               Device knn_device = Device::CPU, bool neighbors = true,
-                               const KeptHook& on_kept = {});
+                               Device knn_device = Device::CPU, bool neighbors = true);
 
 // Every original point takes the prediction of its nearest kept point: pred [N] -> [n_original].
 template <class T>

@@ -150,7 +150,7 @@ void check_some_kept(int64_t kept, const PreprocessConfig& cfg) {
 
 PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> features,
                                std::vector<int64_t> original_index, const PreprocessConfig& cfg,
-                               Device knn_device, bool neighbors, const KeptHook& on_kept) {
+                               Device knn_device, bool neighbors) {
   cfg.validate();
   LapClock clock;
   const int64_t nv = int64_t(original_index.size());
@@ -167,13 +167,8 @@ PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> featur
   s.xyz = gather_rows(xyz, 3, in);
   s.features = gather_columns(features, 5, nv, in);
   const int64_t n = s.size();
-  double t_crop = clock.lap();
-  if (on_kept) {
-    on_kept(s);
-    clock.lap();  // the hook's time is the caller's to report
-  }
   s.cells = all_projection_cells(s.xyz.data(), n, 3, cfg);
-  s.times.crop_cells = t_crop + clock.lap();
+  s.times.crop_cells = clock.lap();
   if (neighbors) {
     s.neighbors = knn_graph(s.xyz.data(), n, cfg.k, knn_device);
     s.times.knn = clock.lap();
@@ -223,7 +218,7 @@ PreparedScan preprocess_scan(const float* points, int64_t n, const PreprocessCon
     t_crop = clock.lap();
   }
   PreparedScan s = prepare_voxelized(std::move(xyz), std::move(feat), std::move(vox), cfg,
-                                     opt.knn_device, opt.neighbors, opt.on_kept);
+                                     opt.knn_device, opt.neighbors);
   clock.lap();
   s.times.voxels = t_voxels;
   s.times.crop_cells += t_crop;

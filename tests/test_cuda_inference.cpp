@@ -148,10 +148,11 @@ TEST(CudaUpsample, AsyncNearestRefusesKeptPointsOnTheHost) {
   EXPECT_NE(msg.find("AsyncNearest: kept points must be contiguous CUDA f32 [N, 3]"), std::string::npos) << msg;
 }
 
-// The CUDA pipeline (voxels sorted there, the kNN graph and the up-sampling search queued from
-// the pre-processing's hook beside the host's cells) against the CPU pipeline, both strict fp32:
-// the same kept points, and labels that differ only at near-ties of the logits (the networks'
-// logits each lie within 1e-5 relative L2 of PyTorch's, tests/test_model_reference.cpp).
+// The CUDA pipeline (the scan pre-processed on the GPU, the kNN graph and the up-sampling search
+// queued there) against the CPU pipeline, both strict fp32: the same kept points, and labels
+// that differ only at near-ties of the logits (the networks' logits each lie within 1e-5
+// relative L2 of PyTorch's, tests/test_model_reference.cpp; the GPU's inputs are the host's,
+// tests/test_cuda_preprocess.cpp).
 TEST(CudaPipeline, StrictLabelsMatchTheCpuPipeline) {
   if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
   const Pipeline gpu = Pipeline::load(kTrained, "", Device::CUDA, Precision::Strict);
@@ -172,52 +173,6 @@ TEST(CudaPipeline, StrictLabelsMatchTheCpuPipeline) {
                 a.labels.size(), worst);
     EXPECT_GE(agree, 0.9999) << rel;
     EXPECT_LE(worst, 1e-3) << rel;
-  }
-}
-
-// With the host's pre-processing, the embedding queued beside the host's cells or run after
-// them: the same ops on the same stream, so the same probabilities bit for bit, in every precision.
-TEST(CudaPipeline, EmbeddingAheadGivesTheSameResultBitForBit) {
-  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
-  const io::PointCloud c = io::read_point_cloud(kData + "semantickitti/sequences/00/velodyne/000000.bin");
-  for (auto [p, name] : {std::pair{Precision::Strict, "strict"}, {Precision::TF32, "tf32"}, {Precision::FP16, "fp16"}}) {
-    const Pipeline gpu = Pipeline::load(kTrained, "", Device::CUDA, p);
-    SegmentOptions ahead, after;
-    ahead.probabilities = after.probabilities = true;
-    ahead.host_preprocess = after.host_preprocess = true;
-    after.embed_ahead = false;
-    const SegmentResult a = gpu.segment(c.data.data(), c.size(), ahead), b = gpu.segment(c.data.data(), c.size(), after);
-    EXPECT_EQ(a.labels, b.labels) << name;
-    EXPECT_TRUE(a.probabilities == b.probabilities) << name;
-  }
-}
-
-// The scan pre-processed on the GPU or on the host: the same network inputs (bit for bit where
-// no range cell moved across an edge, tests/test_cuda_preprocess.cpp), so the same probabilities
-// bit for bit on a scan where none moved, and labels within the near-ties of the logits otherwise.
-TEST(CudaPipeline, GpuPreprocessingGivesTheHostPathsResult) {
-  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
-  for (auto [p, name] : {std::pair{Precision::Strict, "strict"}, {Precision::FP16, "fp16"}}) {
-    const Pipeline gpu = Pipeline::load(kTrained, "", Device::CUDA, p);
-    for (const char* rel : {"semantickitti/sequences/00/velodyne/000000.bin", "nuscenes_lidarseg/data/data0/points.bin"}) {
-      const io::PointCloud c = io::read_point_cloud(kData + rel);
-      SegmentOptions on_gpu, on_host;
-      on_gpu.probabilities = on_host.probabilities = true;
-      on_host.host_preprocess = true;
-      const SegmentResult a = gpu.segment(c.data.data(), c.size(), on_gpu),
-                          b = gpu.segment(c.data.data(), c.size(), on_host);
-      EXPECT_EQ(a.kept_points, b.kept_points) << rel << ", " << name;
-      const model::PreparedScan h = model::preprocess_scan(c.data.data(), c.size(), preprocess_config(gpu.config()));
-      const model::DeviceScan d = model::preprocess_scan_cuda(c.data.data(), c.size(), preprocess_config(gpu.config()));
-      if (d.cells.to_vector<int32_t>() == h.cells) {
-        EXPECT_EQ(a.labels, b.labels) << rel << ", " << name;
-        EXPECT_TRUE(a.probabilities == b.probabilities) << rel << ", " << name;
-      } else {
-        int64_t same = 0;
-        for (size_t i = 0; i < a.labels.size(); ++i) same += a.labels[i] == b.labels[i];
-        EXPECT_GE(double(same) / double(a.labels.size()), 0.9999) << rel << ", " << name;
-      }
-    }
   }
 }
 

@@ -25,7 +25,6 @@
 #include "engine/random.h"
 #include "kernels/device.h"
 #include "kernels/fused.h"
-#include "kernels/fused_last.h"
 #include "tests/op_registry.h"
 #include "tests/test_util.h"
 
@@ -78,12 +77,7 @@ void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed
 TEST(Fp16Trunk, ChannelMlpWithinTheFp16Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   check_channel_mlp(2, 48, 48, 333, 1);  // C not a multiple of the kernels' tiles, B > 1
-  check_channel_mlp(1, 256, 256, 58568, 2);  // the model's shape, in chunks of rows (the default)
-#ifdef WAFFLE_WITH_CUDA
-  kernels::cuda::set_channel_mlp_chunk_rows(0);
-  check_channel_mlp(1, 256, 256, 58568, 3);  // ... all rows at once
-  kernels::cuda::set_channel_mlp_chunk_rows(-1);
-#endif
+  check_channel_mlp(1, 256, 256, 58568, 2);  // the model's shape
 }
 
 void check_spatial_mix(int64_t B, int64_t C, int64_t N, int64_t H, int64_t W, uint64_t seed) {
@@ -236,43 +230,6 @@ TEST(Fp16Trunk, EdgeConvF16ReportsABadNeighbour) {
     EXPECT_NE(std::string(e.what()).find("idx[0, 37] = 64 is outside [0, 64)"), std::string::npos) << e.what();
   }
 }
-
-#ifdef WAFFLE_WITH_CUDA
-// The fp16 edge kernel with its hidden layer built column by column (w1 in registers) against the
-// default: the same sums in the same order, so bit for bit, at the model's shape and the bound
-// test's others, and the same bad neighbour recorded. (Until a GPU run keeps one of the two.)
-TEST(Fp16Trunk, EdgeConvColumnHiddenIsTheDefaultBitForBit) {
-  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  NoGradGuard ng;
-  Generator g(12);
-  const int64_t K = 16, G = 256;
-  for (auto [B, C, F, N] : {std::array<int64_t, 4>{1, 5, 256, 58568}, {2, 8, 64, 999}, {1, 3, 80, 3000}}) {
-    SCOPED_TRACE(testing::Message() << "B " << B << " C " << C << " F " << F << " N " << N);
-    ASSERT_TRUE(edge_f16_kernel(B, C, N, K, F, G));
-    const Tensor x = randn({B, C, N}, g).to(Device::CUDA), w1 = randn({F, C}, g).to(Device::CUDA),
-                 b1 = randn({F}, g).to(Device::CUDA), w2 = randn({G, F}, g).to(DType::F16).to(Device::CUDA);
-    std::vector<int32_t> nbr(B * N * K);
-    for (auto& m : nbr) m = static_cast<int32_t>(g.next_u64() % N);
-    nbr[nbr.size() / 2] = static_cast<int32_t>(N);  // out of range: recorded, read as the point itself
-    const Tensor idx = Tensor::from_vector(nbr, {B, N * K}, Device::CUDA);
-    kernels::EdgeConvShape s;
-    s.B = B, s.C = C, s.N = N, s.K = K, s.F = F, s.G = G;
-    auto run = [&](bool column) {
-      Tensor y = Tensor::empty({B, G, N}, DType::F32, Device::CUDA);
-      Tensor word = Tensor::full({1}, -1.0, DType::I64, Device::CUDA);
-      kernels::cuda::edge_conv_max_f16_fwd(x.data<float>(), idx.data<int32_t>(), w1.data<float>(), b1.data<float>(),
-                                           w2.data_ptr(), y.data<float>(), s, static_cast<uint64_t*>(word.data_ptr()),
-                                           kernels::cuda::current_stream(), column);
-      return std::make_pair(y.to(Device::CPU), word.to_vector<int64_t>()[0]);
-    };
-    const auto [rows, bad_rows] = run(false);
-    const auto [cols, bad_cols] = run(true);
-    EXPECT_TRUE(test::bitwise_equal(cols, rows));
-    EXPECT_EQ(bad_cols, bad_rows);
-    EXPECT_EQ(bad_rows, int64_t(nbr.size() / 2)) << "the bad neighbour's position";
-  }
-}
-#endif
 
 TEST(Fp16Trunk, F16TokensElsewhereAreRefused) {
   NoGradGuard ng;

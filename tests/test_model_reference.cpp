@@ -46,9 +46,7 @@ NetworkInput to_device(const NetworkInput& in, Device d) {
   return {in.feats.to(d), in.cells.to(d), in.occupied.to(d), in.neighbors.to(d)};
 }
 
-// embed_ahead: the embedding through Segmenter::embed first, as the CUDA pipeline runs it.
-Tensor run(const Fixture& f, Device d, bool fold, Segmenter::TrunkLayout trunk = Segmenter::TrunkLayout::Auto,
-           bool embed_ahead = false) {
+Tensor run(const Fixture& f, Device d, bool fold, Segmenter::TrunkLayout trunk = Segmenter::TrunkLayout::Auto) {
   NoGradGuard ng;
   Segmenter net(f.cfg);
   net.load_state_dict(f.weights, "fixture");
@@ -56,47 +54,10 @@ Tensor run(const Fixture& f, Device d, bool fold, Segmenter::TrunkLayout trunk =
   if (fold) net.fold();
   net.to(d);
   net.set_trunk_layout(trunk);
-  const NetworkInput in = to_device(f.in, d);
-  if (!embed_ahead) return net.forward(in).to(Device::CPU);
-  const Embedded e = net.embed(in.feats, in.neighbors);
-  return net.forward(in, nullptr, &e).to(Device::CPU);
+  return net.forward(to_device(f.in, d)).to(Device::CPU);
 }
 
 class ModelReference : public ::testing::TestWithParam<std::pair<std::string, std::string>> {};
-
-// The embedding run ahead of the forward is the same forward, bit for bit (the same ops).
-void check_embed_ahead(const Fixture& f, Device d, const std::string& io_case) {
-  for (bool fold : {false, true})
-    EXPECT_TRUE(test::bitwise_equal(run(f, d, fold, Segmenter::TrunkLayout::Auto, true), run(f, d, fold)))
-        << io_case << (fold ? " folded" : " unfolded");
-}
-
-TEST_P(ModelReference, EmbeddingAheadIsTheSameForward) {
-  auto [io_case, w_case] = GetParam();
-  check_embed_ahead(load_fixture(io_case, w_case), Device::CPU, io_case);
-}
-
-TEST_P(ModelReference, CudaEmbeddingAheadIsTheSameForward) {
-  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  auto [io_case, w_case] = GetParam();
-  check_embed_ahead(load_fixture(io_case, w_case), Device::CUDA, io_case);
-}
-
-TEST(ModelEmbedding, AnotherScansEmbeddingIsRefused) {
-  Fixture f = load_fixture("war_l8_f64", "war_l8_f64");
-  Segmenter net(f.cfg);
-  net.load_state_dict(f.weights, "fixture");
-  net.train(false);
-  NoGradGuard ng;
-  const int64_t half = f.in.feats.size(2) / 2;
-  const Tensor feats = f.in.feats.narrow(2, 0, half).contiguous();
-  // neighbours of the first half that stay inside it: each point its own neighbour
-  std::vector<int32_t> self(size_t((f.cfg.neighbors + 1) * half));
-  for (size_t i = 0; i < self.size(); ++i) self[i] = int32_t(i % size_t(half));
-  const Embedded other = net.embed(feats, Tensor::from_vector(self, {1, f.cfg.neighbors + 1, half}));
-  const std::string m = test::error_of([&] { net.forward(f.in, nullptr, &other); });
-  EXPECT_NE(m.find("embed them again"), std::string::npos) << m;
-}
 
 TEST_P(ModelReference, CpuLogitsMatchPyTorch) {
   auto [io_case, w_case] = GetParam();

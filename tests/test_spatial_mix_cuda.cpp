@@ -1,15 +1,12 @@
 // The CUDA channels-last spatial mix (kernels/cuda/spatial_mix_last.cu) on real cells.
 #include <gtest/gtest.h>
 
-#include <algorithm>
 
 #include "engine/autograd.h"
 #include "engine/ops.h"
 #include "engine/random.h"
 #include "io/point_cloud.h"
 #include "kernels/device.h"
-#include "kernels/fused_last.h"
-#include "kernels/index.h"
 #include "model/preprocess.h"
 #include "tests/op_registry.h"
 #include "tests/test_util.h"
@@ -58,103 +55,6 @@ TEST(SpatialMixCuda, MatchesTheCpuOnRealCells) {
     EXPECT_TRUE(test::bitwise_equal(gpu, mix(idx, H, W, Device::CUDA))) << "two CUDA runs differ";
   }
 }
-
-#ifdef WAFFLE_WITH_CUDA
-// The scatter with two warps a chunk (kScatterGroupsVariant) against one warp a chunk, on every
-// projection's real cells, fp32 and fp16 storage, at the model's width and at narrower ones
-// (C = 12: the second group has no channels): the same sums in the same order, bit for bit.
-// (Until a GPU run keeps one of the two.)
-// The pair with its hidden layer only where an occupied output reads it: the same outputs
-// bit for bit (every computed hidden cell is the same sum), on real cells, at the model's width
-// and at small and odd ones.
-TEST(SpatialMixCuda, PairNeededHiddenIsTheDefaultBitForBit) {
-  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
-  namespace kc = kernels::cuda;
-  NoGradGuard ng;
-  const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti(true);
-  const model::PreparedScan scan = kitti00(cfg);
-  const int64_t N = scan.size();
-  const Device dev = Device::CUDA;
-  Generator g(29);
-  for (auto [C, f16] : {std::pair<int64_t, bool>{256, false}, {256, true}, {40, true}, {12, false}})
-    for (size_t p = 0; p < cfg.projections.size(); ++p) {
-      SCOPED_TRACE(testing::Message() << "projection " << p << ", C " << C << (f16 ? ", fp16" : ", fp32"));
-      const int64_t H = cfg.projections[p].grid0, W = cfg.projections[p].grid1;
-      std::vector<int32_t> cells(scan.cells.begin() + int64_t(p) * N, scan.cells.begin() + int64_t(p + 1) * N);
-      const Tensor idx = Tensor::from_vector(cells, {1, N}, dev);
-      const ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
-      const DType dt = f16 ? DType::F16 : DType::F32;
-      const Tensor x = randn({1, N, C}, g).to(dt).to(dev), weight = rand_uniform({1, N}, 0.0, 1.0, g).to(dev);
-      const Tensor scale = randn({C}, g).to(dev), shift = randn({C}, g).to(dev);
-      const Tensor w1 = randn({C * 9}, g).to(dev), b1 = randn({C}, g).to(dev), w2 = randn({C * 9}, g).to(dev),
-                   b2 = randn({C}, g).to(dev);
-      const kernels::SpatialMixShape sh{1, C, N, H, W};
-      Tensor part = Tensor::empty({kc::spatial_mix_last_part_floats(sh)}, DType::F32, dev);
-      const kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), 1, N, H * W};
-      auto run = [&](unsigned variant) {
-        Tensor y = Tensor::empty({1, N, C}, dt, dev), grid = Tensor::empty({H * W * C}, dt, dev),
-               filtered = Tensor::empty({H * W * C}, dt, dev);
-        const unsigned stages = kc::kAllSpatialStages | variant;
-        if (f16)
-          kc::spatial_mix_last_fwd_f16(x.data_ptr(), idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
-                                       shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
-                                       b2.data<float>(), y.data_ptr(), grid.data_ptr(), filtered.data_ptr(),
-                                       part.data<float>(), sh, kc::current_stream(), stages);
-        else
-          kc::spatial_mix_last_fwd(x.data<float>(), idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
-                                   shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
-                                   b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(),
-                                   part.data<float>(), sh, kc::current_stream(), stages);
-        return y.to(DType::F32).to(Device::CPU);
-      };
-      const Tensor all = run(0), needed = run(kc::kPairNeededVariant);
-      EXPECT_TRUE(test::bitwise_equal(needed, all));
-      EXPECT_FALSE(test::bitwise_equal(all, x.to(DType::F32).to(Device::CPU))) << "the mix added nothing";
-    }
-}
-
-TEST(SpatialMixCuda, ScatterGroupsAreOneWarpAChunkBitForBit) {
-  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
-  namespace kc = kernels::cuda;
-  NoGradGuard ng;
-  const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
-  const model::PreparedScan scan = kitti00(cfg);
-  const int64_t N = scan.size();
-  const Device dev = Device::CUDA;
-  Generator g(23);
-  for (auto [C, f16] : {std::pair<int64_t, bool>{256, false}, {256, true}, {64, true}, {12, false}})
-    for (size_t p = 0; p < cfg.projections.size(); ++p) {
-      SCOPED_TRACE(testing::Message() << "projection " << p << ", C " << C << (f16 ? ", fp16" : ", fp32"));
-      const int64_t H = cfg.projections[p].grid0, W = cfg.projections[p].grid1;
-      std::vector<int32_t> cells(scan.cells.begin() + int64_t(p) * N, scan.cells.begin() + int64_t(p + 1) * N);
-      const Tensor idx = Tensor::from_vector(cells, {1, N}, dev);
-      const ops::ScatterPlan plan = ops::scatter_plan(idx, H * W);
-      const DType dt = f16 ? DType::F16 : DType::F32;
-      const Tensor x = randn({1, N, C}, g).to(dt).to(dev), weight = rand_uniform({1, N}, 0.0, 1.0, g).to(dev);
-      const Tensor scale = randn({C}, g).to(dev), shift = randn({C}, g).to(dev), none = Tensor::zeros({C * 9}).to(dev);
-      const kernels::SpatialMixShape sh{1, C, N, H, W};
-      Tensor part = Tensor::empty({kc::spatial_mix_last_part_floats(sh)}, DType::F32, dev);
-      const kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), 1, N, H * W};
-      auto scatter = [&](unsigned stages) {  // the grid, zero where no cell was written
-        Tensor grid = Tensor::zeros({H * W * C}, dt, dev), unused = Tensor::empty({1, N, C}, dt, dev);
-        const float* z = none.data<float>();
-        if (f16)
-          kc::spatial_mix_last_fwd_f16(x.data_ptr(), idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
-                                       shift.data<float>(), z, z, z, z, unused.data_ptr(), grid.data_ptr(),
-                                       unused.data_ptr(), part.data<float>(), sh, kc::current_stream(), stages);
-        else
-          kc::spatial_mix_last_fwd(x.data<float>(), idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
-                                   shift.data<float>(), z, z, z, z, unused.data<float>(), grid.data<float>(),
-                                   unused.data<float>(), part.data<float>(), sh, kc::current_stream(), stages);
-        return grid.to(DType::F32).to(Device::CPU);
-      };
-      const Tensor one = scatter(kc::kScatterStage), two = scatter(kc::kScatterStage | kc::kScatterGroupsVariant);
-      EXPECT_TRUE(test::bitwise_equal(two, one));
-      const std::vector<float> e = one.to_vector<float>();
-      EXPECT_TRUE(std::any_of(e.begin(), e.end(), [](float a) { return a != 0.f; })) << "the scatter wrote nothing";
-    }
-}
-#endif
 
 }  // namespace
 }  // namespace waffle

@@ -38,10 +38,7 @@ const char* kUsage =
     "                     block (means over the scans; the GPU is synchronized between blocks)\n"
     "  --profile-ops      also print the time of each op (of many scans, the first left out; the\n"
     "                     GPU is synchronized around each op)\n"
-    "  --host-preprocess  CUDA: pre-process each scan on the host and upload its arrays, not on\n"
-    "                     the GPU (the older way, for timing the two in one run)\n"
-    "  --embed-after-cells  with --host-preprocess: run the embedding after the host's projection\n"
-    "                     cells instead of beside them\n"
+
     "Writes one uint32 per input point in SemanticKITTI raw ids (learning_map_inv); nuScenes\n"
     "models write uint8 challenge ids 1..16.\n";
 
@@ -61,8 +58,7 @@ double percentile(std::vector<double> v, double q) {
 int cmd_segment(const Args& args) {
   auto a = parse_args(args, {{"weights", true}, {"config", true}, {"input", true}, {"output", true},
                              {"device", true}, {"png", true}, {"label-map", true}, {"format", true},
-                             {"precision", true}, {"profile", false}, {"profile-ops", false},
-                             {"embed-after-cells", false}, {"host-preprocess", false}, {"help", false}},
+                             {"precision", true}, {"profile", false}, {"profile-ops", false}, {"help", false}},
                       "segment");
   if (a.has("help")) {
     std::fputs(kUsage, stdout);
@@ -117,8 +113,6 @@ int cmd_segment(const Args& args) {
   double first_total = 0;
   SegmentOptions sopt;
   sopt.profile = a.has("profile");
-  sopt.embed_ahead = !a.has("embed-after-cells");
-  sopt.host_preprocess = a.has("host-preprocess");
   BlockTimes block_sum(cfg.projections.size());
   model::PreprocessTimes prep_sum;
   op_profile::enable(a.has("profile-ops"));
@@ -161,10 +155,8 @@ int cmd_segment(const Args& args) {
     // The host's stages (timed on the host, profiled or not): where pre-processing's time goes.
     const double k = 1.0 / static_cast<double>(t_total.size());
     std::fprintf(stderr, "pre-processing per stage (ms, mean over %zu scan(s))\n", t_total.size());
-    const bool on_gpu = dev == Device::CUDA && !sopt.host_preprocess;
-    const char* knn_name = dev != Device::CUDA                                 ? "kNN graph"
-                           : on_gpu || sopt.profile || !sopt.embed_ahead ? "kNN graph + search, queued"
-                                                                          : "kNN graph + embedding + search, queued";
+    const bool on_gpu = dev == Device::CUDA;
+    const char* knn_name = on_gpu ? "kNN graph + search, queued" : "kNN graph";
     for (auto [name, ms] : {std::pair{on_gpu ? "upload, NaN check, voxels (GPU)" : "NaN check, voxels, features",
                                       prep_sum.voxels},
                             {on_gpu ? "crop, rows, features, cells (GPU)" : "crop, projection cells", prep_sum.crop_cells},

@@ -3,7 +3,7 @@
 //   hidden [H, M] = relu(w1 . x + b1)       A = w1 (row-major [H, F] = column-major [F, H], op T)
 //   y      [F, M] = w2 . hidden + b2 + x    A = w2 (op T), C = x with beta = 1
 // and both biases run along D's rows, which is where the BIAS epilogues add them. The hidden
-// layer goes through memory once each way (2 x 60 MB at the model's shape): cheaper than the
+// layer goes through memory once each way (2 x 30 MB in fp16 at the model's shape): cheaper than the
 // fused tile kernel of kernels/cuda/channel_mlp.cu, which re-streams the weights per 64 points.
 // A product's descriptor and its algorithm (in the fast modes the fastest of the heuristic's
 // candidates, timed once) are made once per shape bucket, precision and operand alignment (per
@@ -13,7 +13,6 @@
 // their benchmark.)
 #include <cublasLt.h>
 
-#include <algorithm>
 #include <utility>
 #include <vector>
 
@@ -79,8 +78,8 @@ struct Product {
   uint32_t align[4] = {};  // A, B, C, D
   cublasLtMatmulDesc_t desc = nullptr;
   cublasLtMatmulAlgo_t algo{};
-  // The last few n that algo was checked for, and whether it supports each (a chunked channel
-  // mix runs at two: its chunk and the remainder).
+  // The last few n that algo was checked for, and whether it supports each (scans of a few
+  // sizes, taking turns, check each once).
   std::vector<std::pair<int64_t, bool>> checked;
 
   bool same(const Product& o) const {
@@ -207,23 +206,9 @@ void run(cublasLtHandle_t lt, Product want, const Operands& o, int64_t n, Stream
   product(lt, want, o, n, as_cuda(st)).run(lt, o, n, as_cuda(st));
 }
 
-int64_t g_chunk_rows = -1;
-
-// Rows per pair of products: few enough that the second product finds the first's hidden rows
-// (8 MB of them) and the chunk's tokens in L2 (50 MB on H100 and H200), at least 8,192 so that
-// each product still fills the GPU; all rows at once when that leaves at most 1.5 chunks.
-// The chunks are of equal size (in 256s), so that both fall in one shape bucket. Strict fp32
-// runs all rows at once: its products are bound by their arithmetic, not by memory.
-int64_t chunk_rows(int64_t M, int64_t H, size_t elem, bool fast) {
-  if (g_chunk_rows >= 0) return g_chunk_rows == 0 ? M : g_chunk_rows;
-  const int64_t rows = std::max<int64_t>(8192, (int64_t(8) << 20) / (H * int64_t(elem)));
-  if (!fast || 2 * M <= 3 * rows) return M;
-  const int64_t chunks = (M + rows - 1) / rows;
-  return ((M + chunks - 1) / chunks + 255) / 256 * 256;
-}
-
-// Both products: hidden = relu(w1 x + b1), y = w2 hidden + b2 + x, in `type`, a chunk of rows
-// at a time (the hidden scratch's first chunk reused, so it stays in L2).
+// Both products: hidden = relu(w1 x + b1), y = w2 hidden + b2 + x, in `type`, over all rows at
+// once. (A chunk of rows at a time, its hidden rows kept in L2 for the second product, was
+// slower: fp16 0.093 ms against 0.074, TF32 0.205 against 0.136; H100, session 11.)
 void channel_mlp_last(const void* x, const void* w1, const void* b1, const void* w2, const void* b2, void* y,
                       void* hidden, const MlpShape& s, cudaDataType_t type, Stream st) {
   const int64_t M = s.B * s.N;
@@ -235,17 +220,9 @@ void channel_mlp_last(const void* x, const void* w1, const void* b1, const void*
   p1.m = s.H, p1.k = s.F, p1.tf32 = s.tf32, p1.type = type, p1.epilogue = CUBLASLT_EPILOGUE_RELU_BIAS;
   Product p2 = p1;
   p2.m = s.F, p2.k = s.H, p2.epilogue = CUBLASLT_EPILOGUE_BIAS;
-  const size_t elem = type == CUDA_R_16F ? 2 : 4;
-  const int64_t chunk = chunk_rows(M, s.H, elem, p1.fast_mode());
   try {
-    for (int64_t r0 = 0; r0 < M; r0 += chunk) {
-      const int64_t n = std::min(chunk, M - r0);
-      const size_t at = size_t(r0 * s.F) * elem;
-      const void* xr = static_cast<const char*>(x) + at;
-      void* yr = static_cast<char*>(y) + at;
-      run(lt.h, p1, Operands{w1, xr, nullptr, b1, hidden, workspace}, n, st);
-      run(lt.h, p2, Operands{w2, hidden, xr, b2, yr, workspace}, n, st);
-    }
+    run(lt.h, p1, Operands{w1, x, nullptr, b1, hidden, workspace}, M, st);
+    run(lt.h, p2, Operands{w2, hidden, x, b2, y, workspace}, M, st);
   } catch (...) {
     free_async(workspace, st);
     throw;
@@ -254,8 +231,6 @@ void channel_mlp_last(const void* x, const void* w1, const void* b1, const void*
 }
 
 }  // namespace
-
-void set_channel_mlp_chunk_rows(int64_t rows) { g_chunk_rows = rows; }
 
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                           float* y, float* hidden, const MlpShape& s, Stream st) {

@@ -9,8 +9,8 @@
 // touches memory.
 // All 256 rows of w2 (128 KB) sit in a block; two groups of 8 warps work on different tiles with
 // their own hidden buffers and named barriers, so one group's hidden layer and max overlap the
-// other's products. 1.39 ms at the model's shape against 2.2 ms for cuBLAS's TF32 chunks (H200,
-// session 7). A TF32 form (fp32 w2 is 256 KB: 128 rows a block, one group) took 6.4 ms, slower
+// other's products. 1.01 ms at the model's shape against 2.39 ms for cuBLAS's TF32 chunks (H100,
+// sessions 9 and 11). A TF32 form (fp32 w2 is 256 KB: 128 rows a block, one group) took 6.4 ms, slower
 // than cuBLAS's TF32 chunks, and was removed (git history: 9ef4784).
 // Fixed order everywhere (hidden sums in channel order, wmma's fixed accumulation, the max in
 // column order by max_k's rule): deterministic.
@@ -43,12 +43,12 @@ static_assert(kG == kGroupWarps * kRowFrags * 16, "a group's warps cover w2's ro
 
 constexpr int64_t w2_halves(int F) { return int64_t(kG) * (F + kPad); }
 constexpr int64_t max64(int64_t a, int64_t b) { return a > b ? a : b; }
-// A group's region: its hidden layer (F rows of the tile's columns, or with ColumnHidden the
-// columns' rows of F), and after the products its warps' max scratch (which can need more than
-// the hidden layer when F is small); then, for ColumnHidden, the columns' differences.
+// A group's region: its hidden layer (the tile's columns, a row of F each), and after the
+// products its warps' max scratch (which can need more than the hidden layer when F is small);
+// then the columns' differences.
 constexpr int64_t kRelBytes = int64_t(kCols) * kMaxC * sizeof(float);
 constexpr int64_t group_bytes(int F) {
-  const int64_t hidden = max64(int64_t(F) * (kCols + kPad), int64_t(kCols) * (F + kPad)) * sizeof(__half);
+  const int64_t hidden = int64_t(kCols) * (F + kPad) * sizeof(__half);
   const int64_t scratch = int64_t(kGroupWarps) * 16 * kEpiLd * sizeof(float);
   return max64(hidden, scratch) + kRelBytes;
 }
@@ -79,22 +79,21 @@ __device__ __forceinline__ void group_sync(int group) {
   asm volatile("bar.sync %0, %1;" ::"r"(group + 1), "r"(kGroupThreads) : "memory");
 }
 
-// ColumnHidden: the hidden layer stored column by column ([kCols][F], the products' B operand
+// The hidden layer is stored column by column ([kCols][F], the products' B operand
 // column-major), each thread one row f of it with that row's w1 and b1 in registers, the
-// columns' differences read from shared memory (broadcast); without it each thread reads w1 and
-// b1 from L1 for each of its 64 values. The same sums in the same order either way.
-template <bool ColumnHidden>
+// columns' differences read from shared memory (broadcast). (A thread a column, reading w1 and b1
+// from L1 for each of its 64 values, took 1.37 ms against 1.01; H100, session 11.)
 __global__ void __launch_bounds__(kThreads, 1)
     edge_conv_f16_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, const float* __restrict__ w1,
                     const float* __restrict__ b1, const __half* __restrict__ w2, float* __restrict__ y,
                     EdgeConvShape s, uint64_t* bad) {
   extern __shared__ __align__(128) unsigned char smem[];
-  const int F = static_cast<int>(s.F), C = static_cast<int>(s.C), ldw = F + kPad, ldh = kCols + kPad;
+  const int F = static_cast<int>(s.F), C = static_cast<int>(s.C), ldw = F + kPad;
   __half* w2s = reinterpret_cast<__half*>(smem);  // [kG][F + kPad]
   const int group = threadIdx.x / kGroupThreads, gt = threadIdx.x % kGroupThreads;
   const int warp = gt / 32, lane = gt % 32;
   unsigned char* region = smem + w2_halves(F) * sizeof(__half) + group * group_bytes(F);
-  __half* hs = reinterpret_cast<__half*>(region);  // [F][kCols + kPad], ColumnHidden [kCols][F + kPad]
+  __half* hs = reinterpret_cast<__half*>(region);  // [kCols][F + kPad]
   // The max scratch reuses the group's region once its products are done.
   float* es = reinterpret_cast<float*>(region) + warp * 16 * kEpiLd;
   float* rel_s = reinterpret_cast<float*>(region + group_bytes(F) - kRelBytes);  // [kCols][kMaxC]
@@ -110,46 +109,30 @@ __global__ void __launch_bounds__(kThreads, 1)
   for (int64_t t = int64_t(blockIdx.x) * kGroups + group; t < tiles; t += int64_t(gridDim.x) * kGroups) {
     const int64_t b = t / per_batch, n0 = (t % per_batch) * kTilePoints;
     const float* xb = x + b * s.C * N;
-    if constexpr (ColumnHidden) {
-      // The columns' differences: thread j < kCols -> rel_s[j]; then thread -> row f of every column.
-      if (gt < kCols) {
-        const int j = gt;
-        float rel[kMaxC];
-        column_differences(xb, nbr, b, N, n0, j, C, bad, rel);
-        float4* dst = reinterpret_cast<float4*>(rel_s + j * kMaxC);
-        dst[0] = make_float4(rel[0], rel[1], rel[2], rel[3]);
-        dst[1] = make_float4(rel[4], rel[5], rel[6], rel[7]);
-      }
-      group_sync(group);
-      for (int f = gt; f < F; f += kGroupThreads) {
-        float wr[kMaxC];
-#pragma unroll
-        for (int c = 0; c < kMaxC; ++c) wr[c] = c < C ? __ldg(w1 + f * C + c) : 0.f;
-        const float bias = __ldg(b1 + f);
-        for (int j = 0; j < kCols; ++j) {
-          const float4* src = reinterpret_cast<const float4*>(rel_s + j * kMaxC);
-          const float4 r0 = src[0], r1 = src[1];
-          const float rel[kMaxC] = {r0.x, r0.y, r0.z, r0.w, r1.x, r1.y, r1.z, r1.w};
-          float z = 0.f;  // in channel order, as the CPU kernel
-#pragma unroll
-          for (int c = 0; c < kMaxC; ++c)
-            if (c < C) z += wr[c] * rel[c];
-          hs[j * ldf + f] = __float2half_rn(n0 + j / kK < N ? fmaxf(z + bias, 0.f) : 0.f);
-        }
-      }
-    } else {
-      // Hidden layer: thread -> column j, rows r, r + 4, ... (a warp writes 32 consecutive halves of a row).
-      const int j = gt % kCols, rphase = gt / kCols;
-      const int64_t n = n0 + j / kK;
+    // The columns' differences: thread j < kCols -> rel_s[j]; then thread -> row f of every column.
+    if (gt < kCols) {
+      const int j = gt;
       float rel[kMaxC];
       column_differences(xb, nbr, b, N, n0, j, C, bad, rel);
-      for (int f = rphase; f < F; f += kGroupThreads / kCols) {
+      float4* dst = reinterpret_cast<float4*>(rel_s + j * kMaxC);
+      dst[0] = make_float4(rel[0], rel[1], rel[2], rel[3]);
+      dst[1] = make_float4(rel[4], rel[5], rel[6], rel[7]);
+    }
+    group_sync(group);
+    for (int f = gt; f < F; f += kGroupThreads) {
+      float wr[kMaxC];
+#pragma unroll
+      for (int c = 0; c < kMaxC; ++c) wr[c] = c < C ? __ldg(w1 + f * C + c) : 0.f;
+      const float bias = __ldg(b1 + f);
+      for (int j = 0; j < kCols; ++j) {
+        const float4* src = reinterpret_cast<const float4*>(rel_s + j * kMaxC);
+        const float4 r0 = src[0], r1 = src[1];
+        const float rel[kMaxC] = {r0.x, r0.y, r0.z, r0.w, r1.x, r1.y, r1.z, r1.w};
         float z = 0.f;  // in channel order, as the CPU kernel
 #pragma unroll
         for (int c = 0; c < kMaxC; ++c)
-          if (c < C) z += __ldg(w1 + f * C + c) * rel[c];
-        // a column past the last point: zeros (its products are computed, never stored)
-        hs[f * ldh + j] = __float2half_rn(n < N ? fmaxf(z + __ldg(b1 + f), 0.f) : 0.f);
+          if (c < C) z += wr[c] * rel[c];
+        hs[j * ldf + f] = __float2half_rn(n0 + j / kK < N ? fmaxf(z + bias, 0.f) : 0.f);
       }
     }
     group_sync(group);
@@ -166,17 +149,10 @@ __global__ void __launch_bounds__(kThreads, 1)
       for (int i = 0; i < kRowFrags; ++i) wmma::load_matrix_sync(a[i], w2s + (g0 + 16 * i) * ldw + k, ldw);
 #pragma unroll
       for (int p = 0; p < kTilePoints; ++p) {
-        if constexpr (ColumnHidden) {
-          wmma::fragment<wmma::matrix_b, 16, 16, 16, __half, wmma::col_major> bf;
-          wmma::load_matrix_sync(bf, hs + (p * kK) * ldf + k, ldf);
+        wmma::fragment<wmma::matrix_b, 16, 16, 16, __half, wmma::col_major> bf;
+        wmma::load_matrix_sync(bf, hs + (p * kK) * ldf + k, ldf);
 #pragma unroll
-          for (int i = 0; i < kRowFrags; ++i) wmma::mma_sync(acc[i][p], a[i], bf, acc[i][p]);
-        } else {
-          wmma::fragment<wmma::matrix_b, 16, 16, 16, __half, wmma::row_major> bf;
-          wmma::load_matrix_sync(bf, hs + k * ldh + p * kK, ldh);
-#pragma unroll
-          for (int i = 0; i < kRowFrags; ++i) wmma::mma_sync(acc[i][p], a[i], bf, acc[i][p]);
-        }
+        for (int i = 0; i < kRowFrags; ++i) wmma::mma_sync(acc[i][p], a[i], bf, acc[i][p]);
       }
     }
     group_sync(group);  // every warp of the group is done reading hs: its region becomes the max scratch
@@ -214,14 +190,13 @@ bool edge_conv_f16_supported(const EdgeConvShape& s) {
 }
 
 void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
-                           float* y, const EdgeConvShape& s, uint64_t* bad, Stream st, bool column_hidden) {
+                           float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
   if (s.B * s.G * s.N == 0) return;
   WAFFLE_CHECK(edge_conv_f16_supported(s), "edge_conv_max (CUDA, fp16): needs ", kShapes, "; got K = ", s.K,
                ", G = ", s.G, ", F = ", s.F, ", C = ", s.C);
   static const bool opted_in = [] {  // the kernels' shared memory above 48 KB, asked once
     const int bytes = static_cast<int>(std::min<int64_t>(smem_bytes(kMaxF), smem_optin()));
-    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(edge_conv_f16_k<false>, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes));
-    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(edge_conv_f16_k<true>, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes));
+    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(edge_conv_f16_k, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes));
     return true;
   }();
   (void)opted_in;
@@ -229,12 +204,8 @@ void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, 
   const int64_t blocks = std::max<int64_t>(
       1, std::min<int64_t>(device_attribute<cudaDevAttrMultiProcessorCount>(), (tiles + kGroups - 1) / kGroups));
   const size_t smem = static_cast<size_t>(smem_bytes(static_cast<int>(s.F)));
-  if (column_hidden)
-    edge_conv_f16_k<true><<<static_cast<unsigned>(blocks), kThreads, smem, as_cuda(st)>>>(
-        x, nbr, w1, b1, static_cast<const __half*>(w2), y, s, bad);
-  else
-    edge_conv_f16_k<false><<<static_cast<unsigned>(blocks), kThreads, smem, as_cuda(st)>>>(
-        x, nbr, w1, b1, static_cast<const __half*>(w2), y, s, bad);
+  edge_conv_f16_k<<<static_cast<unsigned>(blocks), kThreads, smem, as_cuda(st)>>>(
+      x, nbr, w1, b1, static_cast<const __half*>(w2), y, s, bad);
   WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max (fp16)");
 }
 

@@ -101,29 +101,23 @@ __device__ __forceinline__ int64_t key_at(const ScatterPlanView& plan, const int
 // shuffles broadcast them), so a point's row load waits on nothing but itself, not on its order
 // and then its index (f16: 23 / 26 / 22 us against 25 / 27 / 23 on the z / range / y planes,
 // fp32 the same 36 / 41 / 33; H200, session 10).
-// G > 1: G warps share a chunk, each with its 1 / G of the channels (rounded up to whole
-// passes), and 3 blocks fit an SM, not 2: 1.5 times the warps in flight (one a chunk ran at 19 %
-// occupancy, Nsight Compute), the same sums in the same order. Only behind kScatterGroupsVariant
-// until a GPU run times it.
-template <class T, int V, int P, int G = 1>
-__global__ void __launch_bounds__(kThreads, G == 1 ? 2 : 3) scatter_chunks_last_k(const T* __restrict__ x,
+// (Two warps a chunk, each with half the channels, so that 3 blocks fit an SM for 1.5 times the
+// warps in flight, was slower: f16 36 / 43 / 32 us against 26 / 30 / 22; H100, session 11.)
+template <class T, int V, int P>
+__global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __restrict__ x,
                                                                      const int32_t* __restrict__ idx,
                                                                      ScatterPlanView plan, const float* __restrict__ w,
                                                                      const float* __restrict__ scale,
                                                                      const float* __restrict__ shift,
                                                                      T* __restrict__ grid, float* __restrict__ part,
                                                                      int64_t C) {
-  // points ahead: 8 for f16 rows (half the registers); the groups keep 4, to fit 3 blocks an SM
-  constexpr int U = G == 1 && sizeof(T) == 2 && V == 8 ? 8 : kPointsAhead;
+  constexpr int U = sizeof(T) == 2 && V == 8 ? 8 : kPointsAhead;  // points ahead: 8 for f16 rows
   static_assert(kChunk == 32, "a lane per position of the chunk");
   const int lane = threadIdx.x & 31;
   const int64_t total = plan.B * plan.N, chunks = (total + kChunk - 1) / kChunk;
   const int64_t warps = (int64_t)gridDim.x * (kThreads / 32);
   constexpr int64_t kPass = 32 * V * P;
-  const int64_t group_channels = G == 1 ? C : ((C + G - 1) / G + kPass - 1) / kPass * kPass;
-  for (int64_t item = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; item < chunks * G; item += warps) {
-    const int64_t chunk = G == 1 ? item : item / G, c_begin = G == 1 ? 0 : (item % G) * group_channels;
-    const int64_t c_end = G == 1 ? C : min(C, c_begin + group_channels);
+  for (int64_t chunk = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; chunk < chunks; chunk += warps) {
     const int64_t k0 = chunk * kChunk, k1 = min(k0 + kChunk, total);
     int64_t my_row = 0, my_key = 0;  // position k0 + lane's row of x (b N + n) and cell key
     float my_w = 0.f;
@@ -134,15 +128,14 @@ __global__ void __launch_bounds__(kThreads, G == 1 ? 2 : 3) scatter_chunks_last_
       my_w = w[my_row];
     }
     const int64_t first = __shfl_sync(0xffffffffu, my_key, 0);
-    // Every lane walks every pass (its channels may lie past the group's): the shuffles need the
-    // whole warp.
-    for (int64_t pass = c_begin; pass < c_end; pass += kPass) {
+    // Every lane walks every pass (its channels may lie past C): the shuffles need the whole warp.
+    for (int64_t pass = 0; pass < C; pass += kPass) {
       const int64_t c0 = pass + lane * V;
       bool live[P];
       float sc[P][V], sh[P][V], acc[P][V] = {};
 #pragma unroll
       for (int p = 0; p < P; ++p) {
-        live[p] = c0 + p * 32 * V < c_end;
+        live[p] = c0 + p * 32 * V < C;
 #pragma unroll
         for (int i = 0; i < V; ++i) {
           sc[p][i] = live[p] ? scale[c0 + p * 32 * V + i] : 0.f;
@@ -245,8 +238,9 @@ __global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView
 // Both depth-wise convolutions and the ReLU in one pass, out = dw(relu(dw(in, w1, b1)), w2, b2),
 // on 2-D tiles: a block takes kTile x kTile output cells and kTileChannels channels (a lane a
 // channel, a warp a cell: 128-byte rows), loads the (kTile + 4)^2 input cells around them into
-// shared memory (empty cells as 0, without a load), computes the (kTile + 2)^2 hidden cells once
-// each into shared memory, then the occupied output cells. Zero padding: inputs outside the plane
+// shared memory (empty cells as 0, without a load), computes once each into shared memory those
+// of the (kTile + 2)^2 hidden cells that an occupied output reads (all of them: 55.6 / 67.4 /
+// 15.2 us against 51.1 / 65.2 / 14.8, fp32, H100, session 11), then the occupied output cells. Zero padding: inputs outside the plane
 // read 0; hidden cells outside it are 0 (the second convolution's padding), not relu(b1). Taps
 // are summed by rows as the CPU kernels sum them. (A sliding window along rows, which recomputed
 // each hidden row for three rows' runs, took 72 / 71 / 20 us against the tiles' 60 / 74 / 16 on
@@ -271,9 +265,7 @@ __device__ __forceinline__ float tile_taps(const float (&k)[9], float bias, cons
   return acc;
 }
 
-// kNeeded: the hidden layer only at the cells an occupied output cell of the tile reads (listed
-// in shared memory), not at all (kTile + 2)^2; the same values where it is computed.
-template <class T, bool kNeeded>
+template <class T>
 __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
                                                                   const float* __restrict__ w1,
                                                                   const float* __restrict__ b1,
@@ -284,7 +276,7 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   __shared__ float in_s[kTileIn * kTileIn][kTileChannels];    // the input tile, 0 where empty
   __shared__ float hid_s[kTileHid * kTileHid][kTileChannels];  // hidden cells (h0 - 1 + r, w0 - 1 + c)
   __shared__ int any_s;
-  __shared__ int16_t need_s[kTileHid * kTileHid];  // kNeeded: the hidden cells to compute
+  __shared__ int16_t need_s[kTileHid * kTileHid];  // the hidden cells an occupied output reads
   __shared__ int needed_s;
   const int tiles_w = (W + kTile - 1) / kTile, tiles_h = (H + kTile - 1) / kTile;
   const int chunks = (C + kTileChannels - 1) / kTileChannels;
@@ -310,15 +302,14 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   }
   __syncthreads();
   if (!any_s) return;  // the gather reads only occupied cells
-  if constexpr (kNeeded) {
-    // Hidden cell (r, q) is read by the outputs (r - 2..r, q - 2..q) of the tile.
-    for (int j = threadIdx.x; j < kTileHid * kTileHid; j += kTileThreads) {
-      const int r = j / kTileHid, q = j % kTileHid;
-      bool need = false;
-      for (int ro = max(r - 2, 0); ro <= min(r, kTile - 1); ++ro)
-        for (int qo = max(q - 2, 0); qo <= min(q, kTile - 1); ++qo) need = need || occ_s[(ro + 2) * kTileIn + qo + 2];
-      if (need) need_s[atomicAdd(&needed_s, 1)] = static_cast<int16_t>(j);
-    }
+  // Hidden cell (r, q) is read by the outputs (r - 2..r, q - 2..q) of the tile: only those
+  // read by an occupied one are computed (their order in the list does not change a value).
+  for (int j = threadIdx.x; j < kTileHid * kTileHid; j += kTileThreads) {
+    const int r = j / kTileHid, q = j % kTileHid;
+    bool need = false;
+    for (int ro = max(r - 2, 0); ro <= min(r, kTile - 1); ++ro)
+      for (int qo = max(q - 2, 0); qo <= min(q, kTile - 1); ++qo) need = need || occ_s[(ro + 2) * kTileIn + qo + 2];
+    if (need) need_s[atomicAdd(&needed_s, 1)] = static_cast<int16_t>(j);
   }
   const T* plane = in + b * H * W * C;
   // A warp's share of the input tile, every load issued before the first store: a loop that
@@ -344,9 +335,8 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   for (int t = 0; t < 9; ++t) k[t] = live ? w1[c * 9 + t] : 0.f;
   if (live) bias = b1[c];
   __syncthreads();
-  const int hidden = kNeeded ? needed_s : kTileHid * kTileHid;
-  for (int t = warp; t < hidden; t += warps) {
-    const int j = kNeeded ? need_s[t] : t;
+  for (int t = warp; t < needed_s; t += warps) {
+    const int j = need_s[t];
     const int r = j / kTileHid, q = j % kTileHid, hh = h0 - 1 + r, ww = w0 - 1 + q;
     const float acc = tile_taps<kTileIn>(k, bias, in_s, r, q, lane);
     // outside the plane the hidden layer is the second convolution's zero padding
@@ -391,18 +381,8 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
   if (stages & kScatterStage) {
     constexpr int P = V >= 8 ? 1 : 8 / V;  // 32 floats or halves of channels a lane at once
     const int64_t chunks = (s.B * s.N + kChunk - 1) / kChunk;
-    if constexpr (V > 1) {
-      if (stages & kScatterGroupsVariant) {  // 128 channels a warp, two warps a chunk (C = 256)
-        scatter_chunks_last_k<T, 4, 1, 2><<<grid_for(chunks * 2 * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-            x, idx, plan, weight, scale, shift, grid, part, s.C);
-      } else {
-        scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-            x, idx, plan, weight, scale, shift, grid, part, s.C);
-      }
-    } else {
-      scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-          x, idx, plan, weight, scale, shift, grid, part, s.C);
-    }
+    scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
+        x, idx, plan, weight, scale, shift, grid, part, s.C);
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
     if (chunks > 1) {
       scatter_fixup_last_k<T, V><<<grid_for((chunks - 1) * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
@@ -415,8 +395,7 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
                           ((s.C + kTileChannels - 1) / kTileChannels);
     WAFFLE_CHECK(tiles < (int64_t(1) << 31) && s.H * s.W < (int64_t(1) << 31),
                  "spatial_mix (CUDA, channels-last): a ", s.B, " x ", s.H, " x ", s.W, " x ", s.C, " grid exceeds the kernels' index range");
-    auto* pair = stages & kPairNeededVariant ? dw3x3_pair_tile_k<T, true> : dw3x3_pair_tile_k<T, false>;
-    pair<<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(grid, plan.offsets, w1, b1, w2, b2, filtered,
+    dw3x3_pair_tile_k<T><<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(grid, plan.offsets, w1, b1, w2, b2, filtered,
                                                                 static_cast<int>(s.H), static_cast<int>(s.W),
                                                                 static_cast<int>(s.C));
     WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_tile");

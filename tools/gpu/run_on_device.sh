@@ -55,11 +55,6 @@ if [ "${WAFFLE_SKIP_SEGMENT:-0}" != 1 ] && [ -x build-gpu/dist/waffle ]; then
       build-gpu/dist/waffle segment --weights $w --input $seg --output /tmp/pred$m --device cuda \
         --precision $prec --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -vE '^\[' | tail -12
     done
-    for hp in "" "--embed-after-cells"; do
-      echo "-- WaffleAndRange L$m F256, cuda, fp16, pre-processed on the host (before session 11) $hp"
-      build-gpu/dist/waffle segment --weights $w --input $seg --output /tmp/pred$m --device cuda --precision fp16 \
-        --host-preprocess $hp --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -vE '^\[' | tail -12
-    done
     echo "-- WaffleAndRange L$m F256, cuda, strict, time per block (synchronized, so a little slower)"
     build-gpu/dist/waffle segment --weights $w --input $seg --output /tmp/pred$m --device cuda \
       --label-map .devdata/semantic-kitti.yaml --profile 2>&1 | sed -n "/per stage/,/head/p"
