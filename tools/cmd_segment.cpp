@@ -38,7 +38,7 @@ const char* kUsage =
     "                     block (means over the scans; the GPU is synchronized between blocks)\n"
     "  --profile-ops      also print the time of each op (of many scans, the first left out; the\n"
     "                     GPU is synchronized around each op)\n"
-
+    "On cuda the whole scan is pre-processed on the GPU (voxels, crop, features, cells, kNN).\n"
     "Writes one uint32 per input point in SemanticKITTI raw ids (learning_map_inv); nuScenes\n"
     "models write uint8 challenge ids 1..16.\n";
 
