@@ -108,6 +108,11 @@ Tensor channel_mlp(const Tensor& x, const Tensor& w1, const Tensor& b1, const Te
                    TokenLayout layout = TokenLayout::ChannelsFirst);
 // The spatial mix (its BatchNorm as a per-channel affine): x [B, C, N], plan over H x W cells,
 // weight [B, N] (not differentiated), scale / shift [C], w1 / w2 [C, 1, 3, 3], b1 / b2 [C] ->
+// gather(conv_dw3x3(relu(conv_dw3x3(scatter_add(x, plan, weight), w1, b1)), w2, b2), plan) for
+// x [B, C, N], computed on the occupied cells and their neighbours only (kernels/grid_filter.h):
+// the spatial mix's grid branch when training. weight takes no gradient.
+Tensor grid_filter(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& w1, const Tensor& b1,
+                   const Tensor& w2, const Tensor& b2, int64_t H, int64_t W);
 // x + gather(conv_dw3x3(relu(conv_dw3x3(scatter_add(x * scale + shift, plan, weight), w1, b1)), w2, b2), plan);
 // x and the result [B, N, C] with TokenLayout::ChannelsLast.
 Tensor spatial_mix(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,

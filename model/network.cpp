@@ -316,10 +316,17 @@ Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, c
   WAFFLE_CHECK(layout == ops::TokenLayout::ChannelsFirst,
                "spatial mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");
   // The norm is not folded into a conv: it feeds a per-cell mean, where empty cells stay 0.
-  Tensor grid = ops::scatter_add(norm_->forward(tokens), plan, cell_weight);
-  grid = grid.reshape({B, F, proj_.grid_h, proj_.grid_w});
-  grid = dw2_->forward(ops::relu(dw1_->forward(grid))).reshape({B, F, proj_.cells()});
-  const Tensor h = ops::gather(grid, plan);
+  const Tensor r = norm_->forward(tokens);
+  const bool sparse = grid_branch_ == GridBranch::Sparse || (grid_branch_ == GridBranch::Auto && !r.is_cuda());
+  Tensor h;
+  if (sparse) {
+    h = ops::grid_filter(r, plan, cell_weight, dw1_->weight, dw1_->bias, dw2_->weight, dw2_->bias, proj_.grid_h,
+                         proj_.grid_w);
+  } else {
+    Tensor grid = ops::scatter_add(r, plan, cell_weight).reshape({B, F, proj_.grid_h, proj_.grid_w});
+    grid = dw2_->forward(ops::relu(dw1_->forward(grid))).reshape({B, F, proj_.cells()});
+    h = ops::gather(grid, plan);
+  }
   if (folded_) return ops::add(tokens, drop_.forward(h, training(), rng));
   // The scale after the gather (per channel, it commutes: the same products), on the points
   // rather than the larger grid, in the residual's pass.

@@ -103,6 +103,12 @@ class SpatialMix : public Module {
   void fold();
   // Whether forward is one ops::spatial_mix (folded, BatchNorm, eval).
   bool fused() const { return folded_ && norm_scale_.defined() && !training(); }
+  // Unfused, the grid branch runs as ops::grid_filter (its touched cells only) or through the
+  // dense ops over whole grids (scatter_add, conv_dw3x3, relu, conv_dw3x3, gather): the same
+  // values (tests/test_grid_filter.cpp). Auto: grid_filter on the CPU, the dense ops on CUDA
+  // until a GPU run has verified and timed grid_filter's CUDA kernels (session 12).
+  enum class GridBranch { Auto, Sparse, Dense };
+  void set_grid_branch(GridBranch g) { grid_branch_ = g; }
 
  protected:
   void on_to(Device d) override;
@@ -114,6 +120,7 @@ class SpatialMix : public Module {
   Projection proj_;
   DropPath drop_;
   bool folded_ = false;
+  GridBranch grid_branch_ = GridBranch::Auto;
   Tensor norm_scale_, norm_shift_;  // folded BatchNorm as x * scale + shift (BatchNorm models)
 };
 
@@ -137,6 +144,10 @@ class Segmenter : public Module {
   // The others force a layout on either device (tests compare them).
   enum class TrunkLayout { Auto, ChannelsFirst, ChannelsLast };
   void set_trunk_layout(TrunkLayout l) { trunk_layout_ = l; }
+  // Every spatial mix's grid branch (SpatialMix::GridBranch).
+  void set_grid_branch(SpatialMix::GridBranch g) {
+    for (SpatialMix* s : spatial_) s->set_grid_branch(g);
+  }
   // fp16 storage for the channels-last trunk on CUDA (Precision::FP16): the tokens, grids and
   // hidden layers in f16, the arithmetic in fp32. No effect elsewhere.
   void set_cuda_trunk_f16(bool on) { trunk_f16_ = on; }

@@ -109,6 +109,11 @@ Trainer::Trainer(const ModelConfig& cfg, TrainOptions opt, const Dataset& train,
   net_->set_requires_grad(true);
   net_->train(true);
   net_->set_recompute(opt_.recompute);
+  WAFFLE_CHECK(opt_.grid == "auto" || opt_.grid == "sparse" || opt_.grid == "dense", "train: grid branch '",
+               opt_.grid, "'; use auto, sparse or dense");
+  net_->set_grid_branch(opt_.grid == "sparse"  ? SpatialMix::GridBranch::Sparse
+                        : opt_.grid == "dense" ? SpatialMix::GridBranch::Dense
+                                               : SpatialMix::GridBranch::Auto);
   params_ = net_->named_parameters();
   for (auto& [name, p] : params_) {
     m_.push_back(Tensor::zeros(p->shape(), p->dtype(), opt_.device));

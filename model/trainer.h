@@ -73,6 +73,9 @@ struct TrainOptions {
   bool shuffle = true;     // false: scans in dataset order every epoch
   bool tf32 = false;       // TF32 tensor cores for matrix products on the GPU
   bool recompute = false;  // activation recomputation (Segmenter::set_recompute)
+  // The spatial mixes' grid branch: "auto", "sparse" (ops::grid_filter) or "dense" (see
+  // SpatialMix::GridBranch).
+  std::string grid = "auto";
   bool progress = true;    // progress line on stderr
   bool quiet = false;      // no per-epoch lines on stdout either
   // Called before each step with the 0-based step number (tests; `waffle train --profile-ops`).

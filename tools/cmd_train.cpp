@@ -41,6 +41,8 @@ const char* kUsage =
     "  --tf32                    TF32 tensor cores for matrix products on the GPU\n"
     "  --recompute               keep only each block's input and run the block again in backward:\n"
     "                            the same updates in a fraction of the memory, about a third slower\n"
+    "  --grid auto|sparse|dense  the spatial mixes' grid branch on the touched cells only (sparse)\n"
+    "                            or over whole grids (dense); auto: sparse on the CPU, dense on CUDA\n"
     "  --profile-ops             print the time of each op and backward node over the steps after\n"
     "                            the first 3 (the device is synchronized around each: a little slower)\n"
     "  --no-progress             no progress line\n";
@@ -71,7 +73,7 @@ int cmd_train(const Args& args) {
                        {"device", true}, {"epochs", true}, {"max-steps", true}, {"resume", false}, {"seed", true},
                        {"val-every", true}, {"init", true}, {"batch-size", true}, {"workers", true},
                        {"no-augment", false}, {"mix", true}, {"deterministic-order", false}, {"tf32", false},
-                       {"recompute", false}, {"profile-ops", false}, {"no-progress", false}, {"help", false}},
+                       {"recompute", false}, {"grid", true}, {"profile-ops", false}, {"no-progress", false}, {"help", false}},
                       "train");
   if (a.has("help")) {
     std::fputs(kUsage, stdout);
@@ -104,6 +106,7 @@ int cmd_train(const Args& args) {
   opt.shuffle = !a.has("deterministic-order");
   opt.tf32 = a.has("tf32");
   opt.recompute = a.has("recompute");
+  opt.grid = a.get("grid", "auto");
   opt.progress = !a.has("no-progress");
   WAFFLE_CHECK(opt.epochs >= 0 && opt.max_steps >= 0 && opt.val_every >= 0, "train: --epochs, --max-steps and "
                "--val-every must not be negative");

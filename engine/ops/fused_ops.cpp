@@ -176,7 +176,7 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
          shift = shift_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
          b2 = b2_in.contiguous();
   Tensor y = empty_like(x);
-  kernels::ScatterPlanView v{plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), s.B, s.N, plan.cells};
+  const kernels::ScatterPlanView v = view_of(plan);
   WAFFLE_DISPATCH(op, x, T,
                   {
                     auto* fwd = last ? kernels::cpu::spatial_mix_last_fwd<T> : kernels::cpu::spatial_mix_fwd<T>;

@@ -51,16 +51,6 @@ ScatterPlan build_plan(const char* op, const Tensor& idx, int64_t cells, const c
   return plan;
 }
 
-kernels::ScatterPlanView view_of(const ScatterPlan& plan) {
-  kernels::ScatterPlanView v;
-  v.order = plan.order.data<int32_t>();
-  v.offsets = plan.offsets.data<int32_t>();
-  v.B = plan.idx.size(0);
-  v.N = plan.idx.size(1);
-  v.cells = plan.cells;
-  return v;
-}
-
 // y [B, C, idx dims...] = w * x[b, c, idx]; x, idx, w contiguous. `validate`: check the range
 // (false when a plan or an earlier op already did).
 Tensor gather_impl(const char* op, const Tensor& x, const Tensor& idx, const Tensor& w, bool validate) {

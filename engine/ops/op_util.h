@@ -10,6 +10,7 @@
 #include "engine/precision.h"
 #include "engine/tensor.h"
 #include "kernels/device.h"
+#include "kernels/index.h"
 
 namespace waffle::detail {
 
@@ -46,6 +47,11 @@ inline void check_shape(const char* op, const char* name, const Tensor& t, const
 inline Tensor empty_like(const Tensor& t) { return Tensor::empty(t.shape(), t.dtype(), t.device()); }
 
 inline kernels::Stream stream() { return kernels::cuda::current_stream(); }
+
+// A plan as the kernels take it.
+inline kernels::ScatterPlanView view_of(const ops::ScatterPlan& plan) {
+  return {plan.order.data<int32_t>(), plan.offsets.data<int32_t>(), plan.idx.size(0), plan.idx.size(1), plan.cells};
+}
 inline bool use_tf32() { return matmul_precision() == MatmulPrecision::TF32; }
 
 }  // namespace waffle::detail

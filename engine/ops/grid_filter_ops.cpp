@@ -1,0 +1,140 @@
+// grid_filter over kernels/grid_filter: the spatial mix's grid branch on the cells it touches
+// (training and the unfolded model), its backward on the same lists.
+#include "engine/ops/op_util.h"
+#include "kernels/grid_filter.h"
+
+namespace waffle::ops {
+namespace kc = kernels::cpu;
+namespace kg = kernels::cuda;
+using namespace waffle::detail;
+
+namespace {
+
+template <class T> T* mut_ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
+
+// The plan's occupied and needed cells, as tensors on the plan's device (kept by the backward).
+struct CellLists {
+  Tensor occ, need, at_occ, at_need;
+  kernels::GridCells view;
+};
+
+CellLists cell_lists(const ScatterPlan& plan, int64_t B, int64_t H, int64_t W) {
+  CellLists l;
+  const Device d = plan.idx.device();
+  if (d == Device::CUDA) {
+    WAFFLE_CUDA_ONLY({
+      const int64_t keys = B * H * W;
+      l.occ = Tensor::empty({keys}, DType::I32, d);
+      l.need = Tensor::empty({keys}, DType::I32, d);
+      l.at_occ = Tensor::empty({keys}, DType::I32, d);
+      l.at_need = Tensor::empty({keys}, DType::I32, d);
+      l.view = kg::grid_cells(plan.offsets.data<int32_t>(), B, H, W, l.occ.data<int32_t>(), l.need.data<int32_t>(),
+                              l.at_occ.data<int32_t>(), l.at_need.data<int32_t>(), stream());
+    });
+    return l;
+  }
+  std::vector<int32_t> occ, need, at_occ, at_need;
+  kc::grid_cells(plan.offsets.data<int32_t>(), B, H, W, occ, need, at_occ, at_need);
+  l.occ = Tensor::from_vector(occ, {int64_t(occ.size())});
+  l.need = Tensor::from_vector(need, {int64_t(need.size())});
+  l.at_occ = Tensor::from_vector(at_occ, {int64_t(at_occ.size())});
+  l.at_need = Tensor::from_vector(at_need, {int64_t(at_need.size())});
+  l.view = {l.occ.data<int32_t>(), l.need.data<int32_t>(), l.at_occ.data<int32_t>(), l.at_need.data<int32_t>(),
+            int64_t(occ.size()), int64_t(need.size())};
+  return l;
+}
+
+struct GridFilterBackward : Node {
+  ScatterPlan plan;
+  Tensor weight, w1, w2, grid, hidden;
+  CellLists cells;
+  kernels::GridFilterShape s;
+  GridFilterBackward() : Node("grid_filter") {}
+  std::vector<Tensor> backward(const Tensor& g_in) override {
+    const Tensor g = g_in.contiguous();
+    auto want = [&](int i, const Shape& shape) {
+      return needs_grad(i) ? Tensor::empty(shape, g.dtype(), g.device()) : Tensor();
+    };
+    Tensor gx = want(0, {s.B, s.C, s.N}), gw1 = want(2, {s.C, 1, 3, 3}), gb1 = want(3, {s.C}),
+           gw2 = want(4, {s.C, 1, 3, 3}), gb2 = want(5, {s.C});
+    const kernels::ScatterPlanView v = view_of(plan);
+    const int32_t* idx = plan.idx.data<int32_t>();
+    WAFFLE_DISPATCH("grid_filter", g, T,
+                    kc::grid_filter_bwd<T>(g.data<T>(), idx, v, weight.data<T>(), w1.data<T>(), w2.data<T>(),
+                                           cells.view, s, grid.data<T>(), hidden.data<T>(), mut_ptr<T>(gx),
+                                           mut_ptr<T>(gw1), mut_ptr<T>(gb1), mut_ptr<T>(gw2), mut_ptr<T>(gb2)),
+                    [&] {
+                      Tensor scratch = Tensor::empty({kg::grid_filter_scratch_floats(s, cells.view)}, DType::F32,
+                                                     g.device());
+                      kg::grid_filter_bwd(g.data<float>(), idx, v, weight.data<float>(), w1.data<float>(),
+                                          w2.data<float>(), cells.view, s, grid.data<float>(), hidden.data<float>(),
+                                          mut_ptr<float>(gx), mut_ptr<float>(gw1), mut_ptr<float>(gb1),
+                                          mut_ptr<float>(gw2), mut_ptr<float>(gb2), scratch.data<float>(), stream);
+                    }());
+    return {gx, Tensor(), gw1, gb1, gw2, gb2};
+  }
+  void release() override {
+    plan = ScatterPlan();
+    weight = w1 = w2 = grid = hidden = Tensor();
+    cells = CellLists();
+  }
+};
+
+}  // namespace
+
+Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& weight_in, const Tensor& w1_in,
+                   const Tensor& b1_in, const Tensor& w2_in, const Tensor& b2_in, int64_t H, int64_t W) {
+  const char* op = "grid_filter";
+  check_float(op, "x", x_in);
+  WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), ", expected [B, C, N]");
+  const kernels::GridFilterShape s{x_in.size(0), x_in.size(1), x_in.size(2), H, W};
+  const bool plan_ok = plan.defined() && plan.cells == H * W && plan.idx.shape() == Shape{s.B, s.N} &&
+                       plan.idx.device() == x_in.device();
+  WAFFLE_CHECK(plan_ok, op, ": the plan must index x's ", s.B, " x ", s.N, " points into ", H, " x ", W,
+               " cells on ", device_name(x_in.device()), ", got ", plan.defined() ? plan.idx.describe() : "no plan",
+               " with ", plan.cells, " cells");
+  for (auto [t, name] : {std::pair{&weight_in, "weight"}, {&w1_in, "w1"}, {&b1_in, "b1"}, {&w2_in, "w2"},
+                         {&b2_in, "b2"}}) {
+    check_float(op, name, *t);
+    check_same(op, x_in, "x", *t, name);
+  }
+  check_shape(op, "weight", weight_in, {s.B, s.N});
+  check_shape(op, "w1", w1_in, {s.C, 1, 3, 3});
+  check_shape(op, "w2", w2_in, {s.C, 1, 3, 3});
+  check_shape(op, "b1", b1_in, {s.C});
+  check_shape(op, "b2", b2_in, {s.C});
+  const Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), w1 = w1_in.contiguous(),
+               b1 = b1_in.contiguous(), w2 = w2_in.contiguous(), b2 = b2_in.contiguous();
+  CellLists cells = cell_lists(plan, s.B, H, W);
+  Tensor grid = Tensor::empty({s.C, cells.view.n_occ}, x.dtype(), x.device());
+  Tensor hidden = Tensor::empty({s.C, cells.view.n_need}, x.dtype(), x.device());
+  Tensor y = Tensor::empty({s.B, s.C, s.N}, x.dtype(), x.device());
+  const kernels::ScatterPlanView v = view_of(plan);
+  const int32_t* idx = plan.idx.data<int32_t>();
+  WAFFLE_DISPATCH(op, x, T,
+                  kc::grid_filter_fwd<T>(x.data<T>(), idx, v, weight.data<T>(), w1.data<T>(), b1.data<T>(),
+                                         w2.data<T>(), b2.data<T>(), cells.view, s, grid.data<T>(),
+                                         hidden.data<T>(), y.data<T>()),
+                  [&] {
+                    Tensor scratch =
+                        Tensor::empty({kg::grid_filter_scratch_floats(s, cells.view)}, DType::F32, x.device());
+                    kg::grid_filter_fwd(x.data<float>(), idx, v, weight.data<float>(), w1.data<float>(),
+                                        b1.data<float>(), w2.data<float>(), b2.data<float>(), cells.view, s,
+                                        grid.data<float>(), hidden.data<float>(), y.data<float>(),
+                                        scratch.data<float>(), stream);
+                  }());
+  if (auto n = make_node<GridFilterBackward>({&x_in, &weight_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
+    n->plan = plan;
+    n->weight = weight.detach();
+    n->w1 = w1.detach();
+    n->w2 = w2.detach();
+    n->grid = grid;
+    n->hidden = hidden;
+    n->cells = std::move(cells);
+    n->s = s;
+    attach(y, n);
+  }
+  return y;
+}
+
+}  // namespace waffle::ops

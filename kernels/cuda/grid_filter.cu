@@ -1,0 +1,249 @@
+// CUDA grid filter on the touched cells (see kernels/grid_filter.h). A thread per (channel,
+// list entry), the entries fastest, for the scatter, both convolutions and their input
+// gradients; a thread per token for the gather and its backward; one block per channel for
+// the weight sums (double partials, a fixed tree: deterministic, no atomics). The cell lists
+// come from the plan's offsets by cub::DeviceSelect over flags.
+#include <cub/device/device_select.cuh>
+#include <thrust/iterator/counting_iterator.h>
+
+#include "kernels/cuda/check.cuh"
+#include "kernels/device.h"
+#include "kernels/grid_filter.h"
+
+namespace waffle::kernels::cuda {
+namespace {
+
+constexpr int kThreads = 256;
+
+__device__ __forceinline__ bool occupied(const int32_t* offsets, int64_t key) { return offsets[key + 1] > offsets[key]; }
+
+__global__ void cell_flags_k(const int32_t* __restrict__ offsets, int64_t keys, int H, int W, uint8_t* occ,
+                             uint8_t* need) {
+  const int64_t hw = int64_t(H) * W;
+  for (int64_t key = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; key < keys; key += (int64_t)gridDim.x * blockDim.x) {
+    const int64_t base = key / hw * hw;
+    const int h = static_cast<int>(key % hw / W), v = static_cast<int>(key % W);
+    bool near = false;
+    for (int r = h - 1; r <= h + 1; ++r)
+      for (int q = v - 1; q <= v + 1; ++q)
+        near = near || (r >= 0 && r < H && q >= 0 && q < W && occupied(offsets, base + int64_t(r) * W + q));
+    occ[key] = occupied(offsets, key);
+    need[key] = near;
+  }
+}
+
+__global__ void positions_k(const int32_t* __restrict__ list, int64_t n, int32_t* __restrict__ at) {
+  for (int64_t p = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; p < n; p += (int64_t)gridDim.x * blockDim.x)
+    at[list[p]] = static_cast<int32_t>(p);
+}
+
+// A list's values of one channel at the in-plane neighbours of a key (0 off the list).
+struct ListValue {
+  const float* row;
+  const int32_t* at;
+  int64_t base;
+  int W;
+  __device__ float operator()(int r, int q) const {
+    const int32_t p = at[base + int64_t(r) * W + q];
+    return p >= 0 ? row[p] : 0.f;
+  }
+};
+
+// bias + the row-major 3x3 kernel k at (h, v), by rows, the plane's edge columns left out (the
+// CPU kernels' terms).
+__device__ float taps(const float* k, float bias, int h, int v, int H, int W, const ListValue& value) {
+  float acc = bias;
+  for (int i = 0; i < 3; ++i) {
+    const int r = h + i - 1;
+    if (r < 0 || r >= H) continue;
+    const float k0 = k[3 * i], k1 = k[3 * i + 1], k2 = k[3 * i + 2];
+    if (W == 1)
+      acc += k1 * value(r, v);
+    else if (v == 0)
+      acc += k1 * value(r, 0) + k2 * value(r, 1);
+    else if (v == W - 1)
+      acc += k0 * value(r, W - 2) + k1 * value(r, W - 1);
+    else
+      acc += k0 * value(r, v - 1) + k1 * value(r, v) + k2 * value(r, v + 1);
+  }
+  return acc;
+}
+
+struct Geometry {
+  int64_t hw;
+  int H, W;
+  __device__ int row(int64_t key) const { return static_cast<int>(key % hw / W); }
+  __device__ int col(int64_t key) const { return static_cast<int>(key % W); }
+  __device__ int64_t base(int64_t key) const { return key / hw * hw; }
+};
+
+// Per (c, o): the sum over the cell's points, in plan order, of x (times weight when given).
+__global__ void cell_sums_k(const float* __restrict__ x, const float* __restrict__ weight, ScatterPlanView plan,
+                            const int32_t* __restrict__ occ, int64_t n_occ, int64_t C, int64_t N, int64_t hw,
+                            float* __restrict__ out) {
+  for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < C * n_occ; e += (int64_t)gridDim.x * blockDim.x) {
+    const int64_t c = e / n_occ, o = e % n_occ, key = occ[o], b = key / hw;
+    const float* xr = x + (b * C + c) * N;
+    double acc = 0;
+    for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) {
+      const int32_t n = plan.order[j];
+      acc += weight ? double(weight[b * N + n]) * double(xr[n]) : double(xr[n]);
+    }
+    out[e] = static_cast<float>(acc);
+  }
+}
+
+// Per (c, p) of a list: out = taps of kernel w (flipped when `flip`) over the values `in` (a
+// list at_in indexes), plus bias; relu (forward) or masked by mask > 0 (backward) when given.
+__global__ void list_taps_k(const int32_t* __restrict__ keys, int64_t n, const float* __restrict__ w,
+                            const float* __restrict__ bias, bool flip, const float* __restrict__ in,
+                            const int32_t* __restrict__ at_in, int64_t n_in, Geometry geo, int64_t C, bool relu,
+                            const float* __restrict__ mask, float* __restrict__ out) {
+  for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < C * n; e += (int64_t)gridDim.x * blockDim.x) {
+    const int64_t c = e / n, p = e % n, key = keys[p];
+    float k[9];
+    for (int t = 0; t < 9; ++t) k[t] = w[c * 9 + (flip ? 8 - t : t)];
+    float v = taps(k, bias ? bias[c] : 0.f, geo.row(key), geo.col(key), geo.H, geo.W,
+                   ListValue{in + c * n_in, at_in, geo.base(key), geo.W});
+    if (relu) v = v > 0.f ? v : 0.f;
+    if (mask) v = mask[e] > 0.f ? v : 0.f;
+    out[e] = v;
+  }
+}
+
+// Per token: y = scale[token] * cells[c, at[key of its cell]] (scale null: 1).
+__global__ void to_points_k(const float* __restrict__ cells, const int32_t* __restrict__ at,
+                            const int32_t* __restrict__ idx, const float* __restrict__ scale, int64_t B, int64_t C,
+                            int64_t N, int64_t hw, int64_t n_occ, float* __restrict__ y) {
+  for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < B * C * N; e += (int64_t)gridDim.x * blockDim.x) {
+    const int64_t n = e % N, c = e / N % C, b = e / (C * N);
+    const float v = cells[c * n_occ + at[b * hw + idx[b * N + n]]];
+    y[e] = scale ? scale[b * N + n] * v : v;
+  }
+}
+
+// One block per channel: dw[c, 3i + j] = sum_p dout[c, p] in(key_p + (i - 1, j - 1)), db[c] = sum_p dout.
+__global__ void __launch_bounds__(kThreads) weight_sums_k(const float* __restrict__ dout, const int32_t* __restrict__ keys,
+                                                          int64_t n, const float* __restrict__ in,
+                                                          const int32_t* __restrict__ at_in, int64_t n_in, Geometry geo,
+                                                          float* __restrict__ dw, float* __restrict__ db) {
+  __shared__ double red[10][kThreads];
+  const int64_t c = blockIdx.x;
+  double acc[10] = {};
+  const ListValue value{in + c * n_in, at_in, 0, geo.W};
+  for (int64_t p = threadIdx.x; p < n; p += kThreads) {
+    const int64_t key = keys[p];
+    const int h = geo.row(key), v = geo.col(key);
+    const double d = dout[c * n + p];
+    ListValue at = value;
+    at.base = geo.base(key);
+    acc[9] += d;
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) {
+        const int r = h + i - 1, q = v + j - 1;
+        if (r >= 0 && r < geo.H && q >= 0 && q < geo.W) acc[3 * i + j] += d * double(at(r, q));
+      }
+  }
+  for (int t = 0; t < 10; ++t) red[t][threadIdx.x] = acc[t];
+  __syncthreads();
+  for (int s = kThreads / 2; s > 0; s /= 2) {
+    if (threadIdx.x < s)
+      for (int t = 0; t < 10; ++t) red[t][threadIdx.x] += red[t][threadIdx.x + s];
+    __syncthreads();
+  }
+  if (threadIdx.x < 9 && dw) dw[c * 9 + threadIdx.x] = static_cast<float>(red[threadIdx.x][0]);
+  if (threadIdx.x == 9 && db) db[c] = static_cast<float>(red[9][0]);
+}
+
+size_t align_up(size_t b) { return (b + 255) & ~size_t(255); }
+
+unsigned blocks(int64_t n) { return grid_for(n, kThreads); }
+
+}  // namespace
+
+GridCells grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, int32_t* occ, int32_t* need,
+                     int32_t* at_occ, int32_t* at_need, Stream st) {
+  const int64_t keys = B * H * W;
+  WAFFLE_CHECK(keys < (int64_t(1) << 31), "grid_filter (CUDA): ", B, " x ", H, " x ", W, " cells exceed int32 keys");
+  cudaStream_t s = as_cuda(st);
+  const int n32 = static_cast<int>(keys);
+  size_t select_bytes = 0;
+  thrust::counting_iterator<int32_t> counting(0);
+  WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(nullptr, select_bytes, counting, (const uint8_t*)nullptr,
+                                               (int32_t*)nullptr, (int64_t*)nullptr, n32, s));
+  const size_t fb = align_up(size_t(keys)), cb = align_up(2 * sizeof(int64_t));
+  char* base = static_cast<char*>(malloc_async(2 * fb + cb + select_bytes, st));
+  uint8_t *occ_flag = reinterpret_cast<uint8_t*>(base), *need_flag = occ_flag + fb;
+  int64_t* counts = reinterpret_cast<int64_t*>(base + 2 * fb);
+  void* temp = base + 2 * fb + cb;
+  int64_t host[2] = {0, 0};
+  try {
+    cell_flags_k<<<blocks(keys), kThreads, 0, s>>>(offsets, keys, int(H), int(W), occ_flag, need_flag);
+    WAFFLE_CUDA_LAUNCH_CHECK("grid_cells_flags");
+    WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(temp, select_bytes, counting, occ_flag, occ, counts, n32, s));
+    WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(temp, select_bytes, counting, need_flag, need, counts + 1, n32, s));
+    memcpy_d2h(host, counts, sizeof host, st);
+    memset_async(at_occ, 0xff, size_t(keys) * sizeof(int32_t), st);  // -1
+    memset_async(at_need, 0xff, size_t(keys) * sizeof(int32_t), st);
+    if (host[0] > 0) positions_k<<<blocks(host[0]), kThreads, 0, s>>>(occ, host[0], at_occ);
+    if (host[1] > 0) positions_k<<<blocks(host[1]), kThreads, 0, s>>>(need, host[1], at_need);
+    WAFFLE_CUDA_LAUNCH_CHECK("grid_cells_positions");
+  } catch (...) {
+    free_async(base, st);
+    throw;
+  }
+  free_async(base, st);
+  return {occ, need, at_occ, at_need, host[0], host[1]};
+}
+
+int64_t grid_filter_scratch_floats(const GridFilterShape& s, const GridCells& cells) {
+  return s.C * (cells.n_occ + cells.n_need);
+}
+
+void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
+                     const float* w1, const float* b1, const float* w2, const float* b2, const GridCells& gc,
+                     const GridFilterShape& s, float* grid, float* hidden, float* y, float* scratch, Stream st) {
+  if (s.B * s.C * s.N == 0 || gc.n_occ == 0) return;
+  cudaStream_t cs = as_cuda(st);
+  const Geometry geo{s.H * s.W, int(s.H), int(s.W)};
+  float* out = scratch;  // [C, n_occ]
+  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(x, weight, plan, gc.occ, gc.n_occ, s.C, s.N, geo.hw, grid);
+  list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(gc.need, gc.n_need, w1, b1, false, grid, gc.at_occ,
+                                                            gc.n_occ, geo, s.C, true, nullptr, hidden);
+  list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(gc.occ, gc.n_occ, w2, b2, false, hidden, gc.at_need,
+                                                           gc.n_need, geo, s.C, false, nullptr, out);
+  to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(out, gc.at_occ, idx, nullptr, s.B, s.C, s.N, geo.hw,
+                                                            gc.n_occ, y);
+  WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_fwd");
+}
+
+void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
+                     const float* w1, const float* w2, const GridCells& gc, const GridFilterShape& s,
+                     const float* grid, const float* hidden, float* gx, float* gw1, float* gb1, float* gw2,
+                     float* gb2, float* scratch, Stream st) {
+  if (s.B * s.C * s.N == 0 || gc.n_occ == 0) return;
+  cudaStream_t cs = as_cuda(st);
+  const Geometry geo{s.H * s.W, int(s.H), int(s.W)};
+  float* gout = scratch;                     // [C, n_occ], then dw1's input gradient
+  float* ghid = scratch + s.C * gc.n_occ;    // [C, n_need]
+  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(g, nullptr, plan, gc.occ, gc.n_occ, s.C, s.N, geo.hw, gout);
+  if (gw2 || gb2)
+    weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, gc.occ, gc.n_occ, hidden, gc.at_need, gc.n_need, geo,
+                                                       gw2, gb2);
+  if (gx || gw1 || gb1) {
+    list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(gc.need, gc.n_need, w2, nullptr, true, gout, gc.at_occ,
+                                                              gc.n_occ, geo, s.C, false, hidden, ghid);
+    if (gw1 || gb1)
+      weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(ghid, gc.need, gc.n_need, grid, gc.at_occ, gc.n_occ, geo,
+                                                         gw1, gb1);
+    if (gx) {
+      list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(gc.occ, gc.n_occ, w1, nullptr, true, ghid, gc.at_need,
+                                                               gc.n_need, geo, s.C, false, nullptr, gout);
+      to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(gout, gc.at_occ, idx, weight, s.B, s.C, s.N, geo.hw,
+                                                                gc.n_occ, gx);
+    }
+  }
+  WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd");
+}
+
+}  // namespace waffle::kernels::cuda

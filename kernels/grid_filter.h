@@ -1,0 +1,65 @@
+// The spatial mix's grid branch for training, on the cells it touches only:
+//   y = gather(dw2(relu(dw1(scatter_add(x, plan, weight)))), plan)
+// with dw the depth-wise 3x3 convolution (zero padding 1, bias). The BatchNorm before it is on
+// the points, so nothing needs the grid's empty cells: the scattered grid is non-zero only at
+// occupied cells, the gather reads dw2 only there, and dw2 reads the hidden layer only at the
+// in-plane cells next to an occupied one ("needed" cells). Forward and backward run over those
+// two lists, not over the B x C x H x W grids (13 % of the XY plane is occupied on scan
+// 00/000000, less in a training crop), and keep the grid and the hidden layer compact.
+// The sums are the dense ops' (kernels/cpu/conv_dw.cpp, index.cpp) in the same order, absent
+// cells adding nothing: scatter and weight sums in double, the taps by rows.
+//   x, y, g [B, C, N]; weight [B, N] (no gradient); w1, w2 [C, 3, 3]; b1, b2 [C];
+//   grid [C, n_occ], hidden [C, n_need]; keys b * H * W + cell, ascending.
+#pragma once
+#include <cstdint>
+#include <vector>
+
+#include "kernels/common.h"
+#include "kernels/index.h"
+
+namespace waffle::kernels {
+
+struct GridFilterShape {
+  int64_t B = 1, C = 1, N = 1, H = 1, W = 1;
+};
+
+// The lists (device pointers for CUDA): occ / need the keys of the occupied / needed cells,
+// at_occ / at_need [B * H * W] a key's position in them, or -1.
+struct GridCells {
+  const int32_t *occ = nullptr, *need = nullptr, *at_occ = nullptr, *at_need = nullptr;
+  int64_t n_occ = 0, n_need = 0;
+};
+
+namespace cpu {
+// From a plan's offsets [B * H * W + 1]; at_occ and at_need are sized B * H * W.
+void grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, std::vector<int32_t>& occ,
+                std::vector<int32_t>& need, std::vector<int32_t>& at_occ, std::vector<int32_t>& at_need);
+// idx [B, N]: each point's cell (the plan's). grid and hidden are kept for the backward.
+template <class T>
+void grid_filter_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* w1,
+                     const T* b1, const T* w2, const T* b2, const GridCells& cells, const GridFilterShape& s,
+                     T* grid, T* hidden, T* y);
+// Any of gx, gw1, gb1, gw2, gb2 may be null (not wanted).
+template <class T>
+void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* w1,
+                     const T* w2, const GridCells& cells, const GridFilterShape& s, const T* grid, const T* hidden,
+                     T* gx, T* gw1, T* gb1, T* gw2, T* gb2);
+}  // namespace cpu
+
+namespace cuda {
+// Device lists into at_occ / at_need [B * H * W] and occ / need [B * H * W] (the first n_occ /
+// n_need entries used); returns the counts. Synchronizes (one small readback).
+GridCells grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, int32_t* occ, int32_t* need,
+                     int32_t* at_occ, int32_t* at_need, Stream st);
+// scratch: grid_filter_scratch_floats(s, cells) floats.
+int64_t grid_filter_scratch_floats(const GridFilterShape& s, const GridCells& cells);
+void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
+                     const float* w1, const float* b1, const float* w2, const float* b2, const GridCells& cells,
+                     const GridFilterShape& s, float* grid, float* hidden, float* y, float* scratch, Stream st);
+void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
+                     const float* w1, const float* w2, const GridCells& cells, const GridFilterShape& s,
+                     const float* grid, const float* hidden, float* gx, float* gw1, float* gb1, float* gw2,
+                     float* gb2, float* scratch, Stream st);
+}  // namespace cuda
+
+}  // namespace waffle::kernels
