@@ -317,7 +317,8 @@ Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, c
                "spatial mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");
   // The norm is not folded into a conv: it feeds a per-cell mean, where empty cells stay 0.
   const Tensor r = norm_->forward(tokens);
-  const bool sparse = grid_branch_ == GridBranch::Sparse || (grid_branch_ == GridBranch::Auto && !r.is_cuda());
+  const bool sparse = grid_branch_ == GridBranch::Sparse ||
+                      (grid_branch_ == GridBranch::Auto && !r.is_cuda() && proj_.cells() >= 16384);
   Tensor h;
   if (sparse) {
     h = ops::grid_filter(r, plan, cell_weight, dw1_->weight, dw1_->bias, dw2_->weight, dw2_->bias, proj_.grid_h,

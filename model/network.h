@@ -105,8 +105,10 @@ class SpatialMix : public Module {
   bool fused() const { return folded_ && norm_scale_.defined() && !training(); }
   // Unfused, the grid branch runs as ops::grid_filter (its touched cells only) or through the
   // dense ops over whole grids (scatter_add, conv_dw3x3, relu, conv_dw3x3, gather): the same
-  // values (tests/test_grid_filter.cpp). Auto: grid_filter on the CPU, the dense ops on CUDA
-  // until a GPU run has verified and timed grid_filter's CUDA kernels (session 12).
+  // values (tests/test_grid_filter.cpp). Auto: on the CPU grid_filter for planes of 16,384 cells
+  // or more (forward + backward, F = 32: 13.3 against 16.9 ms on the XY plane, 5.05 against 4.25
+  // on the crowded 250 x 12 XZ plane); on CUDA the dense ops, until a GPU run has verified and
+  // timed grid_filter's CUDA kernels (session 12).
   enum class GridBranch { Auto, Sparse, Dense };
   void set_grid_branch(GridBranch g) { grid_branch_ = g; }
 

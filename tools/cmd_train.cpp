@@ -42,7 +42,7 @@ const char* kUsage =
     "  --recompute               keep only each block's input and run the block again in backward:\n"
     "                            the same updates in a fraction of the memory, about a third slower\n"
     "  --grid auto|sparse|dense  the spatial mixes' grid branch on the touched cells only (sparse)\n"
-    "                            or over whole grids (dense); auto: sparse on the CPU, dense on CUDA\n"
+    "                            or over whole grids (dense); auto: sparse for the CPU's large planes\n"
     "  --profile-ops             print the time of each op and backward node over the steps after\n"
     "                            the first 3 (the device is synchronized around each: a little slower)\n"
     "  --no-progress             no progress line\n";

@@ -1,7 +1,8 @@
 // CPU grid filter on the touched cells (see kernels/grid_filter.h): the reference, OpenMP over
-// channels. The taps are summed as kernels/cpu/conv_dw.cpp's correlate_plane sums them (bias,
-// then each in-plane row's terms, the plane's edge columns left out), with 0 for cells off the
-// lists, so the forward is the dense ops' values; weight sums are in double, over the lists.
+// channels. Each call tabulates every list entry's 9 neighbours' positions in the other list
+// once (shared by the channels); the taps are summed by rows as kernels/cpu/conv_dw.cpp's
+// correlate_plane sums them, an absent neighbour adding an exact 0, so the forward has the
+// dense ops' values; weight sums are in double, over the lists.
 #include "kernels/grid_filter.h"
 
 #include <cstddef>
@@ -10,24 +11,29 @@ namespace waffle::kernels::cpu {
 using std::size_t;
 namespace {
 
-// bias + the row-major 3x3 kernel k correlated at (h, v), value(r, q) the input at an in-plane
-// cell (r, q): conv_dw.cpp's order, term for term.
-template <class T, class Value>
-T taps(const T* k, T bias, int64_t h, int64_t v, int64_t H, int64_t W, Value value) {
-  T acc = bias;
-  for (int i = 0; i < 3; ++i) {
-    const int64_t r = h + i - 1;
-    if (r < 0 || r >= H) continue;
-    const T k0 = k[3 * i], k1 = k[3 * i + 1], k2 = k[3 * i + 2];
-    if (W == 1)
-      acc += k1 * value(r, v);
-    else if (v == 0)
-      acc += k1 * value(r, 0) + k2 * value(r, 1);
-    else if (v == W - 1)
-      acc += k0 * value(r, W - 2) + k1 * value(r, W - 1);
-    else
-      acc += k0 * value(r, v - 1) + k1 * value(r, v) + k2 * value(r, v + 1);
+// For each key of `keys`, the positions in the other list (at_other) of its 9 neighbours, taps
+// in row-major order, `zero` where the neighbour is off the list or off the plane: [n][9].
+std::vector<int32_t> neighbour_table(const int32_t* keys, int64_t n, const int32_t* at_other, int32_t zero, int64_t H,
+                                     int64_t W) {
+  const int64_t hw = H * W;
+  std::vector<int32_t> t(size_t(n * 9));
+  for (int64_t p = 0; p < n; ++p) {
+    const int64_t key = keys[p], base = key / hw * hw, h = key % hw / W, v = key % W;
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) {
+        const int64_t r = h + i - 1, q = v + j - 1;
+        const int32_t at = r >= 0 && r < H && q >= 0 && q < W ? at_other[base + r * W + q] : -1;
+        t[size_t(p * 9 + 3 * i + j)] = at >= 0 ? at : zero;
+      }
   }
+  return t;
+}
+
+// bias + the row-major 3x3 kernel k over the 9 values row[nb[t]] (row[zero] = 0), by rows as
+// kernels/cpu/conv_dw.cpp sums them (an absent neighbour adds an exact 0).
+template <class T> inline T taps(const T* k, T bias, const int32_t* nb, const T* row) {
+  T acc = bias;
+  for (int i = 0; i < 3; ++i) acc += k[3 * i] * row[nb[3 * i]] + k[3 * i + 1] * row[nb[3 * i + 1]] + k[3 * i + 2] * row[nb[3 * i + 2]];
   return acc;
 }
 
@@ -36,16 +42,12 @@ template <class T> void flipped(const T* w, T (&f)[9]) {
   for (int t = 0; t < 9; ++t) f[t] = w[8 - t];
 }
 
-// A list's values of one channel at key's in-plane neighbour (r, q), 0 off the list.
-template <class T> struct ListValue {
-  const T* row;         // the list's values of the channel
-  const int32_t* at;    // key -> position, or -1
-  int64_t base, W;      // the key of the plane's cell (0, 0)
-  T operator()(int64_t r, int64_t q) const {
-    const int32_t p = at[base + r * W + q];
-    return p >= 0 ? row[p] : T(0);
-  }
-};
+// A channel's row of a list with a 0 after it (the tables' `zero` slot).
+template <class T> std::vector<T> padded(const T* row, int64_t n) {
+  std::vector<T> v(row, row + n);
+  v.push_back(T(0));
+  return v;
+}
 
 }  // namespace
 
@@ -79,8 +81,9 @@ template <class T>
 void grid_filter_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* w1,
                      const T* b1, const T* w2, const T* b2, const GridCells& gc, const GridFilterShape& s,
                      T* grid, T* hidden, T* y) {
-  const int64_t C = s.C, N = s.N, H = s.H, W = s.W, hw = H * W;
-  std::vector<T> out(size_t(C * gc.n_occ));
+  const int64_t C = s.C, N = s.N, hw = s.H * s.W;
+  const std::vector<int32_t> need_nb = neighbour_table(gc.need, gc.n_need, gc.at_occ, int32_t(gc.n_occ), s.H, s.W);
+  const std::vector<int32_t> occ_nb = neighbour_table(gc.occ, gc.n_occ, gc.at_need, int32_t(gc.n_need), s.H, s.W);
 #pragma omp parallel for if (C * (gc.n_occ + gc.n_need) > 4096)
   for (int64_t c = 0; c < C; ++c) {
     T* gr = grid + c * gc.n_occ;
@@ -95,19 +98,17 @@ void grid_filter_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan
       }
       gr[o] = static_cast<T>(acc);
     }
+    const std::vector<T> gp = padded(gr, gc.n_occ);
     T* hr = hidden + c * gc.n_need;
     for (int64_t j = 0; j < gc.n_need; ++j) {
-      const int64_t key = gc.need[j], base = key / hw * hw;
-      const T v = taps(w1 + c * 9, b1[c], key % hw / W, key % W, H, W, ListValue<T>{gr, gc.at_occ, base, W});
+      const T v = taps(w1 + c * 9, b1[c], need_nb.data() + j * 9, gp.data());
       hr[j] = v > T(0) ? v : T(0);
     }
-    T* orow = out.data() + c * gc.n_occ;
-    for (int64_t o = 0; o < gc.n_occ; ++o) {
-      const int64_t key = gc.occ[o], base = key / hw * hw;
-      orow[o] = taps(w2 + c * 9, b2[c], key % hw / W, key % W, H, W, ListValue<T>{hr, gc.at_need, base, W});
-    }
+    const std::vector<T> hp = padded(hr, gc.n_need);
+    std::vector<T> out(size_t(gc.n_occ));
+    for (int64_t o = 0; o < gc.n_occ; ++o) out[size_t(o)] = taps(w2 + c * 9, b2[c], occ_nb.data() + o * 9, hp.data());
     for (int64_t b = 0; b < s.B; ++b)
-      for (int64_t n = 0; n < N; ++n) y[(b * C + c) * N + n] = orow[gc.at_occ[b * hw + idx[b * N + n]]];
+      for (int64_t n = 0; n < N; ++n) y[(b * C + c) * N + n] = out[size_t(gc.at_occ[b * hw + idx[b * N + n]])];
   }
 }
 
@@ -115,12 +116,28 @@ template <class T>
 void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* w1,
                      const T* w2, const GridCells& gc, const GridFilterShape& s, const T* grid, const T* hidden,
                      T* gx, T* gw1, T* gb1, T* gw2, T* gb2) {
-  const int64_t C = s.C, N = s.N, H = s.H, W = s.W, hw = H * W;
+  const int64_t C = s.C, N = s.N, hw = s.H * s.W;
   const bool below = gx || gw1 || gb1;  // anything under dw2 wanted
+  const std::vector<int32_t> need_nb = neighbour_table(gc.need, gc.n_need, gc.at_occ, int32_t(gc.n_occ), s.H, s.W);
+  const std::vector<int32_t> occ_nb = neighbour_table(gc.occ, gc.n_occ, gc.at_need, int32_t(gc.n_need), s.H, s.W);
+  // A convolution's weight sums over its output list: dout its gradient, in its padded input
+  // row, nb the outputs' neighbour table (taps read input (h + i - 1, v + j - 1)).
+  auto weight_sums = [](const T* dout, int64_t n, const T* in, const std::vector<int32_t>& nb, int64_t c, T* dw,
+                        T* db) {
+    double acc[9] = {}, accb = 0;
+    for (int64_t p = 0; p < n; ++p) {
+      const double d = double(dout[p]);
+      accb += d;
+      for (int t = 0; t < 9; ++t) acc[t] += d * double(in[nb[size_t(p * 9 + t)]]);
+    }
+    if (dw)
+      for (int t = 0; t < 9; ++t) dw[c * 9 + t] = static_cast<T>(acc[t]);
+    if (db) db[c] = static_cast<T>(accb);
+  };
 #pragma omp parallel for if (C * (gc.n_occ + gc.n_need) > 4096)
   for (int64_t c = 0; c < C; ++c) {
-    std::vector<T> gout(size_t(gc.n_occ)), ghid(size_t(below ? gc.n_need : 0));
-    for (int64_t o = 0; o < gc.n_occ; ++o) {  // the gather's backward: each cell's points, in plan order
+    std::vector<T> gout(size_t(gc.n_occ + 1));  // padded: the tables' zero slot
+    for (int64_t o = 0; o < gc.n_occ; ++o) {    // the gather's backward: each cell's points, in plan order
       const int64_t key = gc.occ[o], b = key / hw;
       const T* gr = g + (b * C + c) * N;
       double acc = 0;
@@ -128,49 +145,21 @@ void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan
       gout[size_t(o)] = static_cast<T>(acc);
     }
     const T* hr = hidden + c * gc.n_need;
-    const T* gridr = grid + c * gc.n_occ;
-    // The weight sums of a convolution over its output list: out[] the output gradient, in(r, q)
-    // its input; taps (i, j) read input (h + i - 1, v + j - 1).
-    auto weight_sums = [&](const T* dout, const int32_t* keys, int64_t n, auto in, T* dw, T* db) {
-      double acc[9] = {}, accb = 0;
-      for (int64_t p = 0; p < n; ++p) {
-        const int64_t key = keys[p], h = key % hw / W, v = key % W;
-        const double d = double(dout[p]);
-        accb += d;
-        for (int i = 0; i < 3; ++i)
-          for (int j = 0; j < 3; ++j) {
-            const int64_t r = h + i - 1, q = v + j - 1;
-            if (r >= 0 && r < H && q >= 0 && q < W) acc[3 * i + j] += d * double(in(key / hw * hw, r, q));
-          }
-      }
-      if (dw)
-        for (int t = 0; t < 9; ++t) dw[c * 9 + t] = static_cast<T>(acc[t]);
-      if (db) db[c] = static_cast<T>(accb);
-    };
-    if (gw2 || gb2)
-      weight_sums(gout.data(), gc.occ, gc.n_occ,
-                  [&](int64_t base, int64_t r, int64_t q) { return ListValue<T>{hr, gc.at_need, base, W}(r, q); },
-                  gw2, gb2);
+    if (gw2 || gb2) weight_sums(gout.data(), gc.n_occ, padded(hr, gc.n_need).data(), occ_nb, c, gw2, gb2);
     if (!below) continue;
     T f2[9];
     flipped(w2 + c * 9, f2);
+    std::vector<T> ghid(size_t(gc.n_need + 1));
     for (int64_t j = 0; j < gc.n_need; ++j) {  // dw2's input gradient, through the ReLU
-      const int64_t key = gc.need[j], base = key / hw * hw;
-      const T d = taps(f2, T(0), key % hw / W, key % W, H, W, ListValue<T>{gout.data(), gc.at_occ, base, W});
+      const T d = taps(f2, T(0), need_nb.data() + j * 9, gout.data());
       ghid[size_t(j)] = hr[j] > T(0) ? d : T(0);
     }
-    if (gw1 || gb1)
-      weight_sums(ghid.data(), gc.need, gc.n_need,
-                  [&](int64_t base, int64_t r, int64_t q) { return ListValue<T>{gridr, gc.at_occ, base, W}(r, q); },
-                  gw1, gb1);
+    if (gw1 || gb1) weight_sums(ghid.data(), gc.n_need, padded(grid + c * gc.n_occ, gc.n_occ).data(), need_nb, c, gw1, gb1);
     if (!gx) continue;
     T f1[9];
     flipped(w1 + c * 9, f1);
     std::vector<T> ggrid(size_t(gc.n_occ));
-    for (int64_t o = 0; o < gc.n_occ; ++o) {  // dw1's input gradient at the occupied cells
-      const int64_t key = gc.occ[o], base = key / hw * hw;
-      ggrid[size_t(o)] = taps(f1, T(0), key % hw / W, key % W, H, W, ListValue<T>{ghid.data(), gc.at_need, base, W});
-    }
+    for (int64_t o = 0; o < gc.n_occ; ++o) ggrid[size_t(o)] = taps(f1, T(0), occ_nb.data() + o * 9, ghid.data());
     for (int64_t b = 0; b < s.B; ++b)  // the scatter's backward: weight times the cell's gradient
       for (int64_t n = 0; n < N; ++n)
         gx[(b * C + c) * N + n] = weight[b * N + n] * ggrid[size_t(gc.at_occ[b * hw + idx[b * N + n]])];

@@ -7,7 +7,8 @@
 #   "none" skips), WAFFLE_BENCH_MIN_TIME (0.05 s), WAFFLE_SKIP_SEGMENT=1, WAFFLE_SKIP_TORCH=1,
 #   WAFFLE_TORCH_ARGS, WAFFLE_LARGE=1 (the L48 F256 whole-scan parity check against PyTorch made
 #   here), WAFFLE_TRAIN_STEPS=1 (training step time and peak memory, ours and PyTorch's),
-#   WAFFLE_TRAIN_MODELS ("48 12"), WAFFLE_TRAIN_BATCHES ("1 4"), WAFFLE_TRAIN_RECOMPUTE (1: also
+#   WAFFLE_TRAIN_MODELS ("48 12"), WAFFLE_TRAIN_BATCHES ("1 4"), WAFFLE_TRAIN_GRID ("auto"; e.g.
+#   "dense sparse": the B4 --tf32 step with each --grid), WAFFLE_TRAIN_RECOMPUTE (1: also
 #   --recompute, strict and TF32), WAFFLE_LEARNING=1 (learning_compare.sh, EPOCHS=...), WAFFLE_TRAJECTORY=1 (trajectory_parity.sh),
 #   WAFFLE_PROFILE_OPS=1 (--profile-ops tables: L48 inference and training, issue 6; inference in
 #   WAFFLE_PROFILE_PREC, default fp16; training with WAFFLE_PROFILE_TRAIN_ARGS, e.g. --tf32), WAFFLE_PRECISIONS (segment's, default "strict tf32 fp16"),
@@ -77,10 +78,12 @@ if [ "${WAFFLE_TRAIN_STEPS:-0}" = 1 ]; then
         --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size $b \
         --max-steps 12 --out /tmp/train-$m-$b --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
     done
-    echo "-- WaffleAndRange L$m F256, batch 4, --tf32"
-    build-gpu/dist/waffle train --config configs/WaffleAndRange-$m-256__kitti.yaml --data .devdata/semantickitti \
-      --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size 4 --tf32 \
-      --max-steps 12 --out /tmp/train-$m-t --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
+    for grid in ${WAFFLE_TRAIN_GRID:-auto}; do
+      echo "-- WaffleAndRange L$m F256, batch 4, --tf32 --grid $grid"
+      build-gpu/dist/waffle train --config configs/WaffleAndRange-$m-256__kitti.yaml --data .devdata/semantickitti \
+        --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size 4 --tf32 \
+        --grid $grid --max-steps 12 --out /tmp/train-$m-t --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
+    done
     recompute_flags=("" --tf32); [ "${WAFFLE_TRAIN_RECOMPUTE:-1}" = 1 ] || recompute_flags=()
     for p in "${recompute_flags[@]}"; do
       echo "-- WaffleAndRange L$m F256, batch 4, --recompute $p"
