@@ -1,8 +1,10 @@
-// CUDA grid filter on the touched cells (see kernels/grid_filter.h). A thread per (channel,
-// list entry), the entries fastest, for the scatter, both convolutions and their input
-// gradients; a thread per token for the gather and its backward; one block per channel for
-// the weight sums (double partials, a fixed tree: deterministic, no atomics). The cell lists
-// come from the plan's offsets by cub::DeviceSelect over flags.
+// CUDA grid filter on the touched cells (see kernels/grid_filter.h). Each call tabulates every
+// list entry's 9 neighbours' positions in the other list and every token's cell position once
+// (shared by the channels); then a thread per (channel, list entry), the entries fastest, for
+// the scatter, both convolutions and their input gradients; a thread per token element for the
+// gather and its backward; one block per channel for the weight sums (double partials, a fixed
+// tree: deterministic, no atomics). The cell lists come from the plan's offsets by
+// cub::DeviceSelect over flags.
 #include <cub/device/device_select.cuh>
 #include <thrust/iterator/counting_iterator.h>
 
@@ -37,45 +39,39 @@ __global__ void positions_k(const int32_t* __restrict__ list, int64_t n, int32_t
     at[list[p]] = static_cast<int32_t>(p);
 }
 
-// A list's values of one channel at the in-plane neighbours of a key (0 off the list).
-struct ListValue {
-  const float* row;
-  const int32_t* at;
-  int64_t base;
-  int W;
-  __device__ float operator()(int r, int q) const {
-    const int32_t p = at[base + int64_t(r) * W + q];
-    return p >= 0 ? row[p] : 0.f;
+// For each key of a list, the positions in the other list (at_other) of its 9 neighbours, taps
+// in row-major order, -1 off that list or off the plane: nb [n][9].
+__global__ void neighbour_table_k(const int32_t* __restrict__ keys, int64_t n, const int32_t* __restrict__ at_other,
+                                  int H, int W, int32_t* __restrict__ nb) {
+  const int64_t hw = int64_t(H) * W;
+  for (int64_t p = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; p < n; p += (int64_t)gridDim.x * blockDim.x) {
+    const int64_t key = keys[p], base = key / hw * hw;
+    const int h = static_cast<int>(key % hw / W), v = static_cast<int>(key % W);
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) {
+        const int r = h + i - 1, q = v + j - 1;
+        nb[p * 9 + 3 * i + j] = r >= 0 && r < H && q >= 0 && q < W ? at_other[base + int64_t(r) * W + q] : -1;
+      }
   }
-};
-
-// bias + the row-major 3x3 kernel k at (h, v), by rows, the plane's edge columns left out (the
-// CPU kernels' terms).
-__device__ float taps(const float* k, float bias, int h, int v, int H, int W, const ListValue& value) {
-  float acc = bias;
-  for (int i = 0; i < 3; ++i) {
-    const int r = h + i - 1;
-    if (r < 0 || r >= H) continue;
-    const float k0 = k[3 * i], k1 = k[3 * i + 1], k2 = k[3 * i + 2];
-    if (W == 1)
-      acc += k1 * value(r, v);
-    else if (v == 0)
-      acc += k1 * value(r, 0) + k2 * value(r, 1);
-    else if (v == W - 1)
-      acc += k0 * value(r, W - 2) + k1 * value(r, W - 1);
-    else
-      acc += k0 * value(r, v - 1) + k1 * value(r, v) + k2 * value(r, v + 1);
-  }
-  return acc;
 }
 
-struct Geometry {
-  int64_t hw;
-  int H, W;
-  __device__ int row(int64_t key) const { return static_cast<int>(key % hw / W); }
-  __device__ int col(int64_t key) const { return static_cast<int>(key % W); }
-  __device__ int64_t base(int64_t key) const { return key / hw * hw; }
-};
+// Each token's cell's position in the occupied list.
+__global__ void point_cells_k(const int32_t* __restrict__ idx, const int32_t* __restrict__ at_occ, int64_t B,
+                              int64_t N, int64_t hw, int32_t* __restrict__ pos) {
+  for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < B * N; e += (int64_t)gridDim.x * blockDim.x)
+    pos[e] = at_occ[e / N * hw + idx[e]];
+}
+
+__device__ __forceinline__ float at(const float* row, int32_t p) { return p >= 0 ? row[p] : 0.f; }
+
+// bias + the row-major 3x3 kernel k over the 9 neighbours nb of a row of values, by rows (the
+// CPU kernels' order; an absent neighbour adds 0).
+__device__ float taps(const float* k, float bias, const int32_t* nb, const float* row) {
+  float acc = bias;
+  for (int i = 0; i < 3; ++i)
+    acc += k[3 * i] * at(row, nb[3 * i]) + k[3 * i + 1] * at(row, nb[3 * i + 1]) + k[3 * i + 2] * at(row, nb[3 * i + 2]);
+  return acc;
+}
 
 // Per (c, o): the sum over the cell's points, in plan order, of x (times weight when given).
 __global__ void cell_sums_k(const float* __restrict__ x, const float* __restrict__ weight, ScatterPlanView plan,
@@ -93,56 +89,46 @@ __global__ void cell_sums_k(const float* __restrict__ x, const float* __restrict
   }
 }
 
-// Per (c, p) of a list: out = taps of kernel w (flipped when `flip`) over the values `in` (a
-// list at_in indexes), plus bias; relu (forward) or masked by mask > 0 (backward) when given.
-__global__ void list_taps_k(const int32_t* __restrict__ keys, int64_t n, const float* __restrict__ w,
-                            const float* __restrict__ bias, bool flip, const float* __restrict__ in,
-                            const int32_t* __restrict__ at_in, int64_t n_in, Geometry geo, int64_t C, bool relu,
-                            const float* __restrict__ mask, float* __restrict__ out) {
+// Per (c, p) of a list: out = taps of kernel w (flipped when `flip`) over the values `in`
+// [C, n_in] through the list's neighbour table nb, plus bias; relu (forward) or masked by
+// mask > 0 (backward) when given.
+__global__ void list_taps_k(const int32_t* __restrict__ nb, int64_t n, const float* __restrict__ w,
+                            const float* __restrict__ bias, bool flip, const float* __restrict__ in, int64_t n_in,
+                            int64_t C, bool relu, const float* __restrict__ mask, float* __restrict__ out) {
   for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < C * n; e += (int64_t)gridDim.x * blockDim.x) {
-    const int64_t c = e / n, p = e % n, key = keys[p];
+    const int64_t c = e / n, p = e % n;
     float k[9];
     for (int t = 0; t < 9; ++t) k[t] = w[c * 9 + (flip ? 8 - t : t)];
-    float v = taps(k, bias ? bias[c] : 0.f, geo.row(key), geo.col(key), geo.H, geo.W,
-                   ListValue{in + c * n_in, at_in, geo.base(key), geo.W});
+    float v = taps(k, bias ? bias[c] : 0.f, nb + p * 9, in + c * n_in);
     if (relu) v = v > 0.f ? v : 0.f;
     if (mask) v = mask[e] > 0.f ? v : 0.f;
     out[e] = v;
   }
 }
 
-// Per token: y = scale[token] * cells[c, at[key of its cell]] (scale null: 1).
-__global__ void to_points_k(const float* __restrict__ cells, const int32_t* __restrict__ at,
-                            const int32_t* __restrict__ idx, const float* __restrict__ scale, int64_t B, int64_t C,
-                            int64_t N, int64_t hw, int64_t n_occ, float* __restrict__ y) {
+// Per token: y = scale[token] * cells[c, pos[token]] (scale null: 1).
+__global__ void to_points_k(const float* __restrict__ cells, const int32_t* __restrict__ pos,
+                            const float* __restrict__ scale, int64_t B, int64_t C, int64_t N, int64_t n_occ,
+                            float* __restrict__ y) {
   for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < B * C * N; e += (int64_t)gridDim.x * blockDim.x) {
-    const int64_t n = e % N, c = e / N % C, b = e / (C * N);
-    const float v = cells[c * n_occ + at[b * hw + idx[b * N + n]]];
-    y[e] = scale ? scale[b * N + n] * v : v;
+    const int64_t n = e % N, c = e / N % C, b = e / (C * N), t = b * N + n;
+    const float v = cells[c * n_occ + pos[t]];
+    y[e] = scale ? scale[t] * v : v;
   }
 }
 
-// One block per channel: dw[c, 3i + j] = sum_p dout[c, p] in(key_p + (i - 1, j - 1)), db[c] = sum_p dout.
-__global__ void __launch_bounds__(kThreads) weight_sums_k(const float* __restrict__ dout, const int32_t* __restrict__ keys,
-                                                          int64_t n, const float* __restrict__ in,
-                                                          const int32_t* __restrict__ at_in, int64_t n_in, Geometry geo,
-                                                          float* __restrict__ dw, float* __restrict__ db) {
+// One block per channel: dw[c, t] = sum_p dout[c, p] in[c, nb[p][t]], db[c] = sum_p dout[c, p].
+__global__ void __launch_bounds__(kThreads) weight_sums_k(const float* __restrict__ dout, int64_t n,
+                                                          const int32_t* __restrict__ nb, const float* __restrict__ in,
+                                                          int64_t n_in, float* __restrict__ dw, float* __restrict__ db) {
   __shared__ double red[10][kThreads];
   const int64_t c = blockIdx.x;
+  const float* row = in + c * n_in;
   double acc[10] = {};
-  const ListValue value{in + c * n_in, at_in, 0, geo.W};
   for (int64_t p = threadIdx.x; p < n; p += kThreads) {
-    const int64_t key = keys[p];
-    const int h = geo.row(key), v = geo.col(key);
     const double d = dout[c * n + p];
-    ListValue at = value;
-    at.base = geo.base(key);
     acc[9] += d;
-    for (int i = 0; i < 3; ++i)
-      for (int j = 0; j < 3; ++j) {
-        const int r = h + i - 1, q = v + j - 1;
-        if (r >= 0 && r < geo.H && q >= 0 && q < geo.W) acc[3 * i + j] += d * double(at(r, q));
-      }
+    for (int t = 0; t < 9; ++t) acc[t] += d * double(at(row, nb[p * 9 + t]));
   }
   for (int t = 0; t < 10; ++t) red[t][threadIdx.x] = acc[t];
   __syncthreads();
@@ -153,6 +139,26 @@ __global__ void __launch_bounds__(kThreads) weight_sums_k(const float* __restric
   }
   if (threadIdx.x < 9 && dw) dw[c * 9 + threadIdx.x] = static_cast<float>(red[threadIdx.x][0]);
   if (threadIdx.x == 9 && db) db[c] = static_cast<float>(red[9][0]);
+}
+
+// The scratch's tables: the needed and occupied lists' neighbours, each token's cell.
+struct Tables {
+  int32_t *need_nb, *occ_nb, *pos;
+};
+
+Tables tables(const GridCells& gc, const GridFilterShape& s, const int32_t* idx, float* scratch_tail,
+              cudaStream_t cs) {
+  Tables t;
+  t.need_nb = reinterpret_cast<int32_t*>(scratch_tail);
+  t.occ_nb = t.need_nb + gc.n_need * 9;
+  t.pos = t.occ_nb + gc.n_occ * 9;
+  const int H = int(s.H), W = int(s.W);
+  if (gc.n_need > 0)
+    neighbour_table_k<<<grid_for(gc.n_need, kThreads), kThreads, 0, cs>>>(gc.need, gc.n_need, gc.at_occ, H, W, t.need_nb);
+  neighbour_table_k<<<grid_for(gc.n_occ, kThreads), kThreads, 0, cs>>>(gc.occ, gc.n_occ, gc.at_need, H, W, t.occ_nb);
+  point_cells_k<<<grid_for(s.B * s.N, kThreads), kThreads, 0, cs>>>(idx, gc.at_occ, s.B, s.N, s.H * s.W, t.pos);
+  WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_tables");
+  return t;
 }
 
 size_t align_up(size_t b) { return (b + 255) & ~size_t(255); }
@@ -196,8 +202,9 @@ GridCells grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, in
   return {occ, need, at_occ, at_need, host[0], host[1]};
 }
 
+// The values ([C, n_occ] and, for the backward, [C, n_need]) and then the int32 tables.
 int64_t grid_filter_scratch_floats(const GridFilterShape& s, const GridCells& cells) {
-  return s.C * (cells.n_occ + cells.n_need);
+  return s.C * (cells.n_occ + cells.n_need) + 9 * (cells.n_occ + cells.n_need) + s.B * s.N;
 }
 
 void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
@@ -205,15 +212,16 @@ void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& 
                      const GridFilterShape& s, float* grid, float* hidden, float* y, float* scratch, Stream st) {
   if (s.B * s.C * s.N == 0 || gc.n_occ == 0) return;
   cudaStream_t cs = as_cuda(st);
-  const Geometry geo{s.H * s.W, int(s.H), int(s.W)};
   float* out = scratch;  // [C, n_occ]
-  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(x, weight, plan, gc.occ, gc.n_occ, s.C, s.N, geo.hw, grid);
-  list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(gc.need, gc.n_need, w1, b1, false, grid, gc.at_occ,
-                                                            gc.n_occ, geo, s.C, true, nullptr, hidden);
-  list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(gc.occ, gc.n_occ, w2, b2, false, hidden, gc.at_need,
-                                                           gc.n_need, geo, s.C, false, nullptr, out);
-  to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(out, gc.at_occ, idx, nullptr, s.B, s.C, s.N, geo.hw,
-                                                            gc.n_occ, y);
+  const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
+  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(x, weight, plan, gc.occ, gc.n_occ, s.C, s.N, s.H * s.W,
+                                                           grid);
+  if (gc.n_need > 0)
+    list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
+                                                              s.C, true, nullptr, hidden);
+  list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, b2, false, hidden, gc.n_need, s.C,
+                                                           false, nullptr, out);
+  to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(out, t.pos, nullptr, s.B, s.C, s.N, gc.n_occ, y);
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_fwd");
 }
 
@@ -223,24 +231,22 @@ void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& 
                      float* gb2, float* scratch, Stream st) {
   if (s.B * s.C * s.N == 0 || gc.n_occ == 0) return;
   cudaStream_t cs = as_cuda(st);
-  const Geometry geo{s.H * s.W, int(s.H), int(s.W)};
-  float* gout = scratch;                     // [C, n_occ], then dw1's input gradient
-  float* ghid = scratch + s.C * gc.n_occ;    // [C, n_need]
-  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(g, nullptr, plan, gc.occ, gc.n_occ, s.C, s.N, geo.hw, gout);
+  float* gout = scratch;                   // [C, n_occ], then dw1's input gradient
+  float* ghid = scratch + s.C * gc.n_occ;  // [C, n_need]
+  const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
+  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(g, nullptr, plan, gc.occ, gc.n_occ, s.C, s.N, s.H * s.W,
+                                                           gout);
   if (gw2 || gb2)
-    weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, gc.occ, gc.n_occ, hidden, gc.at_need, gc.n_need, geo,
-                                                       gw2, gb2);
-  if (gx || gw1 || gb1) {
-    list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(gc.need, gc.n_need, w2, nullptr, true, gout, gc.at_occ,
-                                                              gc.n_occ, geo, s.C, false, hidden, ghid);
+    weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, gc.n_occ, t.occ_nb, hidden, gc.n_need, gw2, gb2);
+  if ((gx || gw1 || gb1) && gc.n_need > 0) {
+    list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w2, nullptr, true, gout, gc.n_occ,
+                                                              s.C, false, hidden, ghid);
     if (gw1 || gb1)
-      weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(ghid, gc.need, gc.n_need, grid, gc.at_occ, gc.n_occ, geo,
-                                                         gw1, gb1);
+      weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(ghid, gc.n_need, t.need_nb, grid, gc.n_occ, gw1, gb1);
     if (gx) {
-      list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(gc.occ, gc.n_occ, w1, nullptr, true, ghid, gc.at_need,
-                                                               gc.n_need, geo, s.C, false, nullptr, gout);
-      to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(gout, gc.at_occ, idx, weight, s.B, s.C, s.N, geo.hw,
-                                                                gc.n_occ, gx);
+      list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w1, nullptr, true, ghid, gc.n_need,
+                                                               s.C, false, nullptr, gout);
+      to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(gout, t.pos, weight, s.B, s.C, s.N, gc.n_occ, gx);
     }
   }
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd");
