@@ -1,5 +1,7 @@
 // grid_filter over kernels/grid_filter: the spatial mix's grid branch on the cells it touches
 // (training and the unfolded model), its backward on the same lists.
+#include <algorithm>
+
 #include "engine/ops/op_util.h"
 #include "kernels/grid_filter.h"
 
@@ -46,7 +48,7 @@ CellLists cell_lists(const ScatterPlan& plan, int64_t B, int64_t H, int64_t W) {
 
 struct GridFilterBackward : Node {
   ScatterPlan plan;
-  Tensor weight, w1, w2, grid, hidden;
+  Tensor weight, w1, w2, grid, hidden;  // grid, hidden: [C, n_occ] and [C, n_need] at their start
   CellLists cells;
   kernels::GridFilterShape s;
   GridFilterBackward() : Node("grid_filter") {}
@@ -106,8 +108,13 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   const Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), w1 = w1_in.contiguous(),
                b1 = b1_in.contiguous(), w2 = w2_in.contiguous(), b2 = b2_in.contiguous();
   CellLists cells = cell_lists(plan, s.B, H, W);
-  Tensor grid = Tensor::empty({s.C, cells.view.n_occ}, x.dtype(), x.device());
-  Tensor hidden = Tensor::empty({s.C, cells.view.n_need}, x.dtype(), x.device());
+  // [C, n] each, in blocks of a size that varies little from scan to scan (n rounded up to a
+  // 16th of the grid), so later scans reuse them (engine/storage.cpp's host cache).
+  auto compact = [&](int64_t n) {
+    const int64_t step = std::max<int64_t>(1024, s.B * H * W / 16), cap = (n + step - 1) / step * step;
+    return Tensor::empty({s.C * cap}, x.dtype(), x.device());
+  };
+  Tensor grid = compact(cells.view.n_occ), hidden = compact(cells.view.n_need);
   Tensor y = Tensor::empty({s.B, s.C, s.N}, x.dtype(), x.device());
   const kernels::ScatterPlanView v = view_of(plan);
   const int32_t* idx = plan.idx.data<int32_t>();
