@@ -6,6 +6,7 @@
 // [B, C, N, K]; "channels" is always dim 1.
 #pragma once
 #include <cstdint>
+#include <memory>
 #include <vector>
 
 #include "engine/random.h"
@@ -77,11 +78,19 @@ Tensor scatter_add(const Tensor& x, const Tensor& idx, const Tensor& weight, int
 // The sorted form of a cell index (kernels/index.h ScatterPlanView). The ops above build one
 // per call (gather in its backward); a caller that reuses an index across layers (one per scan
 // and projection) builds it once here and passes it instead, which also skips re-validating.
+struct GridCellLists;  // grid_filter's occupied and needed cells (engine/ops/grid_filter_ops.cpp)
+struct GridCellCache {
+  std::shared_ptr<const GridCellLists> lists;  // for a W-wide grid
+  int64_t W = 0;
+};
 struct ScatterPlan {
   Tensor idx;      // i32 [B, N], what it was built from
   Tensor order;    // i32 [B*N]: points of each batch sorted by cell, stable
   Tensor offsets;  // i32 [B*cells + 1]: CSR segment starts
   int64_t cells = 0;
+  // Filled by the first grid_filter through the plan and shared by its copies: the layers of a
+  // projection filter the same cells, so they find them once.
+  std::shared_ptr<GridCellCache> grid_cache = std::make_shared<GridCellCache>();
   bool defined() const { return idx.defined(); }
 };
 ScatterPlan scatter_plan(const Tensor& idx, int64_t cells);  // checks idx in [0, cells)

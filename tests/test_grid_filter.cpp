@@ -66,6 +66,25 @@ TEST(GridFilter, IsTheDenseOpsOnRealCells) {
     }
 }
 
+// The layers of a projection share its plan: the first grid_filter finds the cells, the others
+// (and copies of the plan) reuse them, with the same results.
+TEST(GridFilter, ThePlanKeepsItsCellsForTheNextLayer) {
+  Generator gen(7);
+  std::vector<int32_t> cells(40);
+  for (auto& c : cells) c = int32_t(gen.next_u64() % 30);
+  const ops::ScatterPlan plan = ops::scatter_plan(Tensor::from_vector(cells, {1, 40}), 30);
+  const Tensor x = randn({1, 3, 40}, gen), w = rand_uniform({1, 40}, 0.0, 1.0, gen), k = randn({3, 1, 3, 3}, gen),
+               b = randn({3}, gen);
+  NoGradGuard ng;
+  const Tensor first = ops::grid_filter(x, plan, w, k, b, k, b, 5, 6);
+  const auto lists = plan.grid_cache->lists;
+  ASSERT_TRUE(lists != nullptr);
+  const ops::ScatterPlan copy = plan;
+  const Tensor again = ops::grid_filter(x, copy, w, k, b, k, b, 5, 6);
+  EXPECT_EQ(copy.grid_cache->lists, lists) << "the copy made the lists again";
+  EXPECT_TRUE(test::bitwise_equal(again, first));
+}
+
 TEST(GridFilter, RefusesAPlanOfAnotherGrid) {
   const ops::ScatterPlan plan = ops::scatter_plan(Tensor::from_vector(std::vector<int32_t>{0, 1, 2}, {1, 3}), 6);
   const Tensor x = Tensor::zeros({1, 2, 3}), w = Tensor::zeros({1, 3}), k = Tensor::zeros({2, 1, 3, 3}),

@@ -10,18 +10,18 @@ namespace kc = kernels::cpu;
 namespace kg = kernels::cuda;
 using namespace waffle::detail;
 
-namespace {
-
-template <class T> T* mut_ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
-
 // The plan's occupied and needed cells, as tensors on the plan's device (kept by the backward).
-struct CellLists {
+struct GridCellLists {
   Tensor occ, need, at_occ, at_need;
   kernels::GridCells view;
 };
 
-CellLists cell_lists(const ScatterPlan& plan, int64_t B, int64_t H, int64_t W) {
-  CellLists l;
+namespace {
+
+template <class T> T* mut_ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
+
+GridCellLists make_cell_lists(const ScatterPlan& plan, int64_t B, int64_t H, int64_t W) {
+  GridCellLists l;
   const Device d = plan.idx.device();
   if (d == Device::CUDA) {
     WAFFLE_CUDA_ONLY({
@@ -46,10 +46,21 @@ CellLists cell_lists(const ScatterPlan& plan, int64_t B, int64_t H, int64_t W) {
   return l;
 }
 
+// The plan's lists, made once and kept in its cache (a plan's cells belong to one grid; W
+// tells two grids of the same size apart).
+std::shared_ptr<const GridCellLists> cell_lists(const ScatterPlan& plan, int64_t B, int64_t H, int64_t W) {
+  GridCellCache& cache = *plan.grid_cache;
+  if (!cache.lists || cache.W != W) {
+    cache.lists = std::make_shared<const GridCellLists>(make_cell_lists(plan, B, H, W));
+    cache.W = W;
+  }
+  return cache.lists;
+}
+
 struct GridFilterBackward : Node {
   ScatterPlan plan;
   Tensor weight, w1, w2, grid, hidden;  // grid, hidden: [C, n_occ] and [C, n_need] at their start
-  CellLists cells;
+  std::shared_ptr<const GridCellLists> cells;
   kernels::GridFilterShape s;
   GridFilterBackward() : Node("grid_filter") {}
   std::vector<Tensor> backward(const Tensor& g_in) override {
@@ -63,13 +74,13 @@ struct GridFilterBackward : Node {
     const int32_t* idx = plan.idx.data<int32_t>();
     WAFFLE_DISPATCH("grid_filter", g, T,
                     kc::grid_filter_bwd<T>(g.data<T>(), idx, v, weight.data<T>(), w1.data<T>(), w2.data<T>(),
-                                           cells.view, s, grid.data<T>(), hidden.data<T>(), mut_ptr<T>(gx),
+                                           cells->view, s, grid.data<T>(), hidden.data<T>(), mut_ptr<T>(gx),
                                            mut_ptr<T>(gw1), mut_ptr<T>(gb1), mut_ptr<T>(gw2), mut_ptr<T>(gb2)),
                     [&] {
-                      Tensor scratch = Tensor::empty({kg::grid_filter_scratch_floats(s, cells.view)}, DType::F32,
+                      Tensor scratch = Tensor::empty({kg::grid_filter_scratch_floats(s, cells->view)}, DType::F32,
                                                      g.device());
                       kg::grid_filter_bwd(g.data<float>(), idx, v, weight.data<float>(), w1.data<float>(),
-                                          w2.data<float>(), cells.view, s, grid.data<float>(), hidden.data<float>(),
+                                          w2.data<float>(), cells->view, s, grid.data<float>(), hidden.data<float>(),
                                           mut_ptr<float>(gx), mut_ptr<float>(gw1), mut_ptr<float>(gb1),
                                           mut_ptr<float>(gw2), mut_ptr<float>(gb2), scratch.data<float>(), stream);
                     }());
@@ -78,7 +89,7 @@ struct GridFilterBackward : Node {
   void release() override {
     plan = ScatterPlan();
     weight = w1 = w2 = grid = hidden = Tensor();
-    cells = CellLists();
+    cells.reset();
   }
 };
 
@@ -107,26 +118,27 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   check_shape(op, "b2", b2_in, {s.C});
   const Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), w1 = w1_in.contiguous(),
                b1 = b1_in.contiguous(), w2 = w2_in.contiguous(), b2 = b2_in.contiguous();
-  CellLists cells = cell_lists(plan, s.B, H, W);
+  const std::shared_ptr<const GridCellLists> cells = cell_lists(plan, s.B, H, W);
+  const kernels::GridCells& view = cells->view;
   // [C, n] each, in blocks of a size that varies little from scan to scan (n rounded up to a
   // 16th of the grid), so later scans reuse them (engine/storage.cpp's host cache).
   auto compact = [&](int64_t n) {
     const int64_t step = std::max<int64_t>(1024, s.B * H * W / 16), cap = (n + step - 1) / step * step;
     return Tensor::empty({s.C * cap}, x.dtype(), x.device());
   };
-  Tensor grid = compact(cells.view.n_occ), hidden = compact(cells.view.n_need);
+  Tensor grid = compact(view.n_occ), hidden = compact(view.n_need);
   Tensor y = Tensor::empty({s.B, s.C, s.N}, x.dtype(), x.device());
   const kernels::ScatterPlanView v = view_of(plan);
   const int32_t* idx = plan.idx.data<int32_t>();
   WAFFLE_DISPATCH(op, x, T,
                   kc::grid_filter_fwd<T>(x.data<T>(), idx, v, weight.data<T>(), w1.data<T>(), b1.data<T>(),
-                                         w2.data<T>(), b2.data<T>(), cells.view, s, grid.data<T>(),
+                                         w2.data<T>(), b2.data<T>(), view, s, grid.data<T>(),
                                          hidden.data<T>(), y.data<T>()),
                   [&] {
                     Tensor scratch =
-                        Tensor::empty({kg::grid_filter_scratch_floats(s, cells.view)}, DType::F32, x.device());
+                        Tensor::empty({kg::grid_filter_scratch_floats(s, view)}, DType::F32, x.device());
                     kg::grid_filter_fwd(x.data<float>(), idx, v, weight.data<float>(), w1.data<float>(),
-                                        b1.data<float>(), w2.data<float>(), b2.data<float>(), cells.view, s,
+                                        b1.data<float>(), w2.data<float>(), b2.data<float>(), view, s,
                                         grid.data<float>(), hidden.data<float>(), y.data<float>(),
                                         scratch.data<float>(), stream);
                   }());
@@ -137,7 +149,7 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
     n->w2 = w2.detach();
     n->grid = grid;
     n->hidden = hidden;
-    n->cells = std::move(cells);
+    n->cells = cells;
     n->s = s;
     attach(y, n);
   }
