@@ -14,7 +14,7 @@
 
 namespace waffle::kernels {
 
-// One projection's cell rule (SPEC 2.4) with its constants computed once (model::CellRule
+// One projection's cell rule (SPEC 2.4) with its constants computed once (model::projection_rule
 // fills it; the host and the GPU evaluate it).
 struct ProjectionRule {
   bool plane = true;

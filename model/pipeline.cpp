@@ -99,8 +99,7 @@ namespace {
 // labels and logits ([C, N], host) on the kept points and the up-sampling map.
 void labels_to_points(const std::vector<int32_t>& pred, const std::vector<float>& logits, int64_t C, int64_t N,
                       const std::vector<int32_t>& upsample, SegmentResult& r) {
-  r.labels.resize(upsample.size());
-  for (size_t i = 0; i < upsample.size(); ++i) r.labels[i] = pred[size_t(upsample[i])];
+  r.labels = model::upsample_predictions(pred, upsample);
   if (logits.empty()) return;
   r.probabilities.resize(upsample.size() * C);
   for (size_t j = 0; j < upsample.size(); ++j) {

@@ -156,12 +156,17 @@ PreparedScan prepare_voxelized(std::vector<float> xyz, std::vector<float> featur
                                std::vector<int64_t> original_index, const PreprocessConfig& cfg,
                                Device knn_device = Device::CPU, bool neighbors = true);
 
-// Every original point takes the prediction of its nearest kept point: pred [N] -> [n_original].
+// Every original point takes the prediction of its nearest kept point: pred [N] -> [n_original],
+// through the up-sampling map (PreparedScan::upsample, or AsyncNearest's on the GPU).
+template <class T>
+std::vector<T> upsample_predictions(const std::vector<T>& pred, const std::vector<int32_t>& upsample) {
+  std::vector<T> out(upsample.size());
+  for (size_t i = 0; i < out.size(); ++i) out[i] = pred[size_t(upsample[i])];
+  return out;
+}
 template <class T>
 std::vector<T> upsample_predictions(const std::vector<T>& pred, const PreparedScan& scan) {
-  std::vector<T> out(scan.upsample.size());
-  for (size_t i = 0; i < out.size(); ++i) out[i] = pred[size_t(scan.upsample[i])];
-  return out;
+  return upsample_predictions(pred, scan.upsample);
 }
 
 // --- batching (SPEC 2.7) ---
@@ -196,7 +201,6 @@ Tensor knn_graph_tensor(const Tensor& xyz, int k, const float* bounds = nullptr)
 // the caller queues on the GPU (knn_graph_tensor, AsyncNearest).
 struct DeviceScan {
   int64_t n_original = 0, n_voxels = 0;
-  Tensor points;    // f32 [n, 4] as read
   Tensor kept;      // i32 [N]: the original index of each kept point
   Tensor xyz;       // f32 [N, 3]
   Tensor queries;   // f32 [n, 3]: every point's x, y, z (the up-sampling search's queries)

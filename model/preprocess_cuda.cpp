@@ -23,8 +23,9 @@ DeviceScan preprocess_scan_cuda(const float* points, int64_t n, const Preprocess
   LapClock clock;
   DeviceScan s;
   s.n_original = n;
-  s.points = Tensor::from_host(points, {n, 4}, DType::F32, Device::CUDA);
-  const float* pts = s.points.data<float>();
+  // The points as read; the pool frees them in stream order, after the kernels below that read them.
+  const Tensor raw = Tensor::from_host(points, {n, 4}, DType::F32, Device::CUDA);
+  const float* pts = raw.data<float>();
   check_finite_points(kc::first_nonfinite(pts, n, 4, st), n);
   // The voxel heads, as model::voxelize chooses them (every point when voxel_size is 0; the
   // host's general sort for a scan too wide for the GPU's packed keys).

@@ -240,8 +240,9 @@ __global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView
 // channel, a warp a cell: 128-byte rows), loads the (kTile + 4)^2 input cells around them into
 // shared memory (empty cells as 0, without a load), computes once each into shared memory those
 // of the (kTile + 2)^2 hidden cells that an occupied output reads (all of them: 55.6 / 67.4 /
-// 15.2 us against 51.1 / 65.2 / 14.8, fp32, H100, session 11), then the occupied output cells. Zero padding: inputs outside the plane
-// read 0; hidden cells outside it are 0 (the second convolution's padding), not relu(b1). Taps
+// 15.2 us against 51.1 / 65.2 / 14.8, fp32, H100, session 11), then the occupied output cells.
+// Zero padding: inputs outside the plane read 0; hidden cells outside it are 0 (the second
+// convolution's padding), not relu(b1). Taps
 // are summed by rows as the CPU kernels sum them. (A sliding window along rows, which recomputed
 // each hidden row for three rows' runs, took 72 / 71 / 20 us against the tiles' 60 / 74 / 16 on
 // the z / range / y planes: H100, session 9. Taps kept in registers, a warp walking down a
