@@ -156,13 +156,11 @@ int cmd_segment(const Args& args) {
     const double k = 1.0 / static_cast<double>(t_total.size());
     std::fprintf(stderr, "pre-processing per stage (ms, mean over %zu scan(s))\n", t_total.size());
     const bool on_gpu = dev == Device::CUDA;
-    const char* knn_name = on_gpu ? "kNN graph + search, queued" : "kNN graph";
     for (auto [name, ms] : {std::pair{on_gpu ? "upload, NaN check, voxels (GPU)" : "NaN check, voxels, features",
                                       prep_sum.voxels},
                             {on_gpu ? "crop, rows, features, cells (GPU)" : "crop, projection cells", prep_sum.crop_cells},
-                            {knn_name, prep_sum.knn},
-                            {dev == Device::CUDA ? "up-sampling search, its wait" : "up-sampling search",
-                             prep_sum.upsample}})
+                            {on_gpu ? "kNN graph + search, queued" : "kNN graph", prep_sum.knn},
+                            {on_gpu ? "up-sampling search, its wait" : "up-sampling search", prep_sum.upsample}})
       std::fprintf(stderr, "  %-38s %8.1f\n", name, ms * k);
   }
   if (a.has("profile-ops")) std::fprintf(stderr, "%s", op_profile::report().c_str());
