@@ -218,14 +218,11 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
                        : stage == kernels::cuda::kGatherStage ? row * (2 * kN + occupied) + 4.0 * kN
                                                              : row * 2 * occupied;
   report(state, bytes);
-  const char* label = stage == 1 ? "scatter" : stage == 2 ? "convolution pair" : stage == 4 ? "gather"
-                     : stage == 7 ? "all three passes" : stage == 10 ? "pair, gather folded in" : "all, gather folded in";
-  state.SetLabel(label);
+  state.SetLabel(scatter ? "scatter" : stage == kernels::cuda::kPairStage ? "convolution pair" : "gather");
 }
-// Stages 10 and 15: the gather folded into the pair (kPairGatherVariant), beside 2 + 4 and 7.
 BENCHMARK(BM_spatial_mix_last_stage_cuda)
     ->ArgNames({"proj", "stage", "f16"})
-    ->ArgsProduct({{0, 3, 1}, {1, 2, 4, 7, 10, 15}, {0, 1}})
+    ->ArgsProduct({{0, 3, 1}, {1, 2, 4}, {0, 1}})
     ->UseManualTime()->Unit(benchmark::kMicrosecond);
 #endif
 

@@ -63,6 +63,19 @@ Tensor batch_norm(const Tensor& x, const Tensor& weight, const Tensor& bias,
 // x [B, C, N]: normalizes over C for each (b, n); weight and bias [C].
 Tensor layer_norm(const Tensor& x, const Tensor& weight, const Tensor& bias, double eps = 1e-5);
 
+// --- the training channel mix (kernels/channel_mix_train) ---
+// A BatchNorm's tensors for an op that normalizes with the batch's statistics: running_mean /
+// running_var (undefined: not kept) are updated in place as batch_norm updates them.
+struct BatchNormArgs {
+  Tensor weight, bias, running_mean, running_var;
+  double momentum = 0.1, eps = 1e-5;
+};
+// x [B, F, N]: y = x + keep[b] scale (w2 relu(w1 batch_norm(x) + b1) + b2) with w1 [H, F, 1...],
+// b1 [H], w2 [F, H, 1...], b2 / scale [F] and keep drop_path's factors (empty: all 1). The same
+// values as those ops in sequence; backward keeps only x and the hidden layer.
+Tensor channel_mix_train(const Tensor& x, const BatchNormArgs& bn, const Tensor& w1, const Tensor& b1,
+                         const Tensor& w2, const Tensor& b2, const Tensor& scale, const std::vector<double>& keep);
+
 // --- indexing (kernels/index) ---
 // x [B, C, M], idx [B, P] int32 in [0, M) -> [B, C, P]: out[b, c, p] = x[b, c, idx[b, p]].
 // (idx may have more trailing dims, e.g. neighbours [B, N, K] -> [B, C, N, K].)

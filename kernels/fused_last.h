@@ -37,12 +37,7 @@ void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView&
 
 namespace cuda {
 // The spatial mix's passes, for benchmarks that time one alone (the op runs all three).
-// kPairGatherVariant (with kPairStage): the gather folded into the pair, which writes y for the
-// points of its tiles (filtered is then not written, and the gather stage not run); kept only
-// until a GPU run times it against the two passes (session 12).
-enum SpatialMixStage : unsigned {
-  kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7, kPairGatherVariant = 8
-};
+enum SpatialMixStage : unsigned { kScatterStage = 1, kPairStage = 2, kGatherStage = 4, kAllSpatialStages = 7 };
 // hidden: scratch of B * N * H floats.
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                           float* y, float* hidden, const MlpShape& s, Stream st);

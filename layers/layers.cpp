@@ -30,6 +30,15 @@ Tensor BatchNorm::forward(const Tensor& x) {
   return ops::batch_norm(x, weight, bias, running_mean, running_var, training(), momentum_, eps_);
 }
 
+ops::BatchNormArgs BatchNorm::batch_args() {
+  ops::BatchNormArgs a{weight, bias, running_mean, running_var, momentum_, eps_};
+  if (recomputing())
+    a.running_mean = a.running_var = Tensor();
+  else
+    ++num_batches_tracked;
+  return a;
+}
+
 void BatchNorm::eval_affine(std::vector<double>& scale, std::vector<double>& shift) const {
   auto w = weight.to(DType::F64).to_vector<double>(), b = bias.to(DType::F64).to_vector<double>();
   auto m = running_mean.to(DType::F64).to_vector<double>();

@@ -24,6 +24,9 @@ class BatchNorm : public NormLayer {
   Tensor forward(const Tensor& x) override;
   // Eval-mode y = scale * x + shift per channel, in double (for folding).
   void eval_affine(std::vector<double>& scale, std::vector<double>& shift) const;
+  // The tensors of an op that normalizes with the batch's statistics (ops::channel_mix_train),
+  // the batch counted as training forward counts it (not while recomputing: the first run did).
+  ops::BatchNormArgs batch_args();
   Tensor &weight, &bias, &running_mean, &running_var;
   int64_t num_batches_tracked = 0;
 

@@ -257,6 +257,10 @@ Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng, ops::TokenLayou
   }
   WAFFLE_CHECK(layout == ops::TokenLayout::ChannelsFirst,
                "channel mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");
+  auto* bn = dynamic_cast<BatchNorm*>(norm_);
+  if (training() && fused_training_ && bn && !norm_folded_ && !folded_)
+    return ops::channel_mix_train(tokens, bn->batch_args(), fc1_->weight, fc1_->bias, fc2_->weight, fc2_->bias,
+                                  scale_->weight, drop_.factors(tokens.size(0), training(), rng));
   Tensor h = norm_folded_ ? tokens : norm_->forward(tokens);
   h = fc2_->forward(ops::relu(fc1_->forward(h)));
   if (folded_) return ops::add(tokens, drop_.forward(h, training(), rng));
@@ -318,7 +322,7 @@ Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, c
   // The norm is not folded into a conv: it feeds a per-cell mean, where empty cells stay 0.
   const Tensor r = norm_->forward(tokens);
   const bool sparse = grid_branch_ == GridBranch::Sparse ||
-                      (grid_branch_ == GridBranch::Auto && !r.is_cuda() && proj_.cells() >= 16384);
+                      (grid_branch_ == GridBranch::Auto && proj_.cells() >= 16384);
   Tensor h;
   if (sparse) {
     h = ops::grid_filter(r, plan, cell_weight, dw1_->weight, dw1_->bias, dw2_->weight, dw2_->bias, proj_.grid_h,

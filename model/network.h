@@ -76,6 +76,9 @@ class ChannelMix : public Module {
   void fold();
   // Whether forward is one ops::channel_mlp (folded, BatchNorm, eval).
   bool fused() const { return norm_folded_ && folded_ && !training(); }
+  // In training with BatchNorm, the mix is one ops::channel_mix_train (the same values as the
+  // unfused ops, which keep four more [B, F, N] tensors for backward) unless this is off.
+  void set_fused_training(bool on) { fused_training_ = on; }
 
  protected:
   void on_to(Device d) override;
@@ -90,7 +93,7 @@ class ChannelMix : public Module {
   Conv1x1 *fc1_, *fc2_;  // mlp.0, mlp.2
   LayerScale* scale_;
   DropPath drop_;
-  bool folded_ = false, norm_folded_ = false;
+  bool folded_ = false, norm_folded_ = false, fused_training_ = true;
   Tensor half_w1_, half_b1_, half_w2_, half_b2_;  // f16 copies of the folded products, for f16 tokens
 };
 
@@ -105,10 +108,10 @@ class SpatialMix : public Module {
   bool fused() const { return folded_ && norm_scale_.defined() && !training(); }
   // Unfused, the grid branch runs as ops::grid_filter (its touched cells only) or through the
   // dense ops over whole grids (scatter_add, conv_dw3x3, relu, conv_dw3x3, gather): the same
-  // values (tests/test_grid_filter.cpp). Auto: on the CPU grid_filter for planes of 16,384 cells
-  // or more (forward + backward, F = 32: 13.3 against 16.9 ms on the XY plane, 5.05 against 4.25
-  // on the crowded 250 x 12 XZ plane); on CUDA the dense ops, until a GPU run has verified and
-  // timed grid_filter's CUDA kernels (session 12).
+  // values (tests/test_grid_filter.cpp). Auto: grid_filter for planes of 16,384 cells or more,
+  // the dense ops for smaller ones (forward + backward of the XY plane and of the crowded 250 x 12
+  // XZ plane: CPU F = 32 13.3 against 16.9 ms and 5.05 against 4.25; H100 F = 256 0.83 against
+  // 1.30 ms and 0.66 against 0.47; the L48 B4 TF32 training step 211 against 261 ms).
   enum class GridBranch { Auto, Sparse, Dense };
   void set_grid_branch(GridBranch g) { grid_branch_ = g; }
 
@@ -146,6 +149,10 @@ class Segmenter : public Module {
   // The others force a layout on either device (tests compare them).
   enum class TrunkLayout { Auto, ChannelsFirst, ChannelsLast };
   void set_trunk_layout(TrunkLayout l) { trunk_layout_ = l; }
+  // Every channel mix's training form (ChannelMix::set_fused_training).
+  void set_fused_channel_mix_training(bool on) {
+    for (ChannelMix* c : channel_) c->set_fused_training(on);
+  }
   // Every spatial mix's grid branch (SpatialMix::GridBranch).
   void set_grid_branch(SpatialMix::GridBranch g) {
     for (SpatialMix* s : spatial_) s->set_grid_branch(g);

@@ -46,7 +46,8 @@ struct OpCase {
   double cuda_tol = 1e-5;    // relative L2 error allowed between CUDA f32 and CPU f32
   double fd_tol = 1e-6;      // finite differences vs backward, relative (float64)
   int fd_samples = 24;       // elements perturbed per input (all if fewer)
-  double fd_eps = 1e-6;      // step; larger only for ops that round (casts to f16/bf16)
+  double fd_eps = 1e-6;      // step; larger only for ops that round (casts to f16/bf16) or
+                             // outputs so many that their roundings blur a smaller step
   bool cuda = true;          // false only for ops that have no CUDA path (none today)
 };
 

@@ -42,7 +42,9 @@ const char* kUsage =
     "  --recompute               keep only each block's input and run the block again in backward:\n"
     "                            the same updates in a fraction of the memory, about a third slower\n"
     "  --grid auto|sparse|dense  the spatial mixes' grid branch on the touched cells only (sparse)\n"
-    "                            or over whole grids (dense); auto: sparse for the CPU's large planes\n"
+    "                            or over whole grids (dense); auto: sparse for the large planes\n"
+    "  --unfused-channel-mix     the channel mixes as separate ops: the same values in more memory\n"
+    "                            and time (for comparisons)\n"
     "  --profile-ops             print the time of each op and backward node over the steps after\n"
     "                            the first 3 (the device is synchronized around each: a little slower)\n"
     "  --no-progress             no progress line\n";
@@ -73,7 +75,7 @@ int cmd_train(const Args& args) {
                        {"device", true}, {"epochs", true}, {"max-steps", true}, {"resume", false}, {"seed", true},
                        {"val-every", true}, {"init", true}, {"batch-size", true}, {"workers", true},
                        {"no-augment", false}, {"mix", true}, {"deterministic-order", false}, {"tf32", false},
-                       {"recompute", false}, {"grid", true}, {"profile-ops", false}, {"no-progress", false}, {"help", false}},
+                       {"recompute", false}, {"grid", true}, {"unfused-channel-mix", false}, {"profile-ops", false}, {"no-progress", false}, {"help", false}},
                       "train");
   if (a.has("help")) {
     std::fputs(kUsage, stdout);
@@ -107,6 +109,7 @@ int cmd_train(const Args& args) {
   opt.tf32 = a.has("tf32");
   opt.recompute = a.has("recompute");
   opt.grid = a.get("grid", "auto");
+  opt.fused_channel_mix = !a.has("unfused-channel-mix");
   opt.progress = !a.has("no-progress");
   WAFFLE_CHECK(opt.epochs >= 0 && opt.max_steps >= 0 && opt.val_every >= 0, "train: --epochs, --max-steps and "
                "--val-every must not be negative");

@@ -1,28 +1,14 @@
 // CUDA 1x1 convolution (see kernels/gemm.h) on cuBLAS. Our tensors are row-major; cuBLAS is
 // column-major, so each product is issued transposed: Y^T = X^T W^T, etc.
-// The handle is per thread (cuBLAS handles must not be shared across concurrent threads).
 #include <cublas_v2.h>
 
 #include "kernels/cuda/check.cuh"
-#include "kernels/cuda/cublas_check.cuh"
+#include "kernels/cuda/cublas_handle.cuh"
 #include "kernels/cuda/reduce_util.cuh"
 #include "kernels/gemm.h"
 
 namespace waffle::kernels::cuda {
 namespace {
-
-struct Handle {
-  cublasHandle_t h = nullptr;
-  Handle() { WAFFLE_CUBLAS_CHECK(cublasCreate(&h)); }
-  ~Handle() { if (h) cublasDestroy(h); }
-};
-
-cublasHandle_t handle(Stream s, bool tf32) {
-  thread_local Handle th;
-  WAFFLE_CUBLAS_CHECK(cublasSetStream(th.h, as_cuda(s)));
-  WAFFLE_CUBLAS_CHECK(cublasSetMathMode(th.h, tf32 ? CUBLAS_TF32_TENSOR_OP_MATH : CUBLAS_DEFAULT_MATH));
-  return th.h;
-}
 
 __global__ void bias_broadcast_k(const float* bias, float* y, int64_t Co, int64_t S, int64_t n) {
   for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < n; i += (int64_t)gridDim.x * blockDim.x)
@@ -50,7 +36,7 @@ void conv1x1_fwd(const float* x, const float* w, const float* bias, float* y, co
     beta = 1.f;
   }
   const float alpha = 1.f;
-  cublasHandle_t h = handle(s, g.tf32);
+  cublasHandle_t h = cublas_handle(s, g.tf32);
   for (int gr = 0; gr < g.groups; ++gr)
     WAFFLE_CUBLAS_CHECK(cublasSgemmStridedBatched(
         h, CUBLAS_OP_N, CUBLAS_OP_N, (int)g.S, (int)cog, (int)cig, &alpha,
@@ -63,7 +49,7 @@ void conv1x1_bwd_input(const float* dy, const float* w, float* dx, const GemmSha
   const int64_t cig = g.Ci / g.groups, cog = g.Co / g.groups;
   if (g.B * g.Ci * g.S == 0) return;
   const float alpha = 1.f, beta = 0.f;
-  cublasHandle_t h = handle(s, g.tf32);
+  cublasHandle_t h = cublas_handle(s, g.tf32);
   for (int gr = 0; gr < g.groups; ++gr)
     WAFFLE_CUBLAS_CHECK(cublasSgemmStridedBatched(
         h, CUBLAS_OP_N, CUBLAS_OP_T, (int)g.S, (int)cig, (int)cog, &alpha,
@@ -76,7 +62,7 @@ void conv1x1_bwd_weight(const float* x, const float* dy, float* dw, float* dbias
                         Stream s) {
   const int64_t cig = g.Ci / g.groups, cog = g.Co / g.groups;
   const float alpha = 1.f;
-  cublasHandle_t h = handle(s, g.tf32);
+  cublasHandle_t h = cublas_handle(s, g.tf32);
   for (int64_t b = 0; b < g.B; ++b) {
     const float beta = b == 0 ? 0.f : 1.f;  // accumulate over the batch in order
     for (int gr = 0; gr < g.groups; ++gr)

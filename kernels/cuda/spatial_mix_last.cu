@@ -248,7 +248,9 @@ __global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView
 // the z / range / y planes: H100, session 9. Taps kept in registers, a warp walking down a
 // column with 3 shared-memory loads a cell instead of 9, took the same time, 59 / 67 / 16
 // against 58 / 69 / 16 us: H200, session 10, where Nsight Compute puts this kernel at 63 % of
-// the SMs' issue rate and 36 % of L1's.)
+// the SMs' issue rate and 36 % of L1's. The gather folded into the pair, which wrote y for its
+// tiles' points from the outputs kept in shared memory, took 158 / 175 / 183 us against the two
+// passes' 102 / 120 / 63, fp32, and 156 / 181 / 177 against 81 / 97 / 43 in fp16: H100, session 12.)
 constexpr int kTile = 8, kTileIn = kTile + 4, kTileHid = kTile + 2, kTileChannels = 32, kTileThreads = 256;
 
 // bias + the 3 x 3 taps around tile cell (r + 1, q + 1) of a [LD * LD][kTileChannels] tile, by rows.
@@ -266,27 +268,13 @@ __device__ __forceinline__ float tile_taps(const float (&k)[9], float bias, cons
   return acc;
 }
 
-// The gather folded into the pair (kPairGatherVariant): y = x + filtered[cell] written by the
-// pair for the points of its tile's occupied cells, and filtered not stored.
 template <class T>
-struct PairGather {
-  const T* x = nullptr;          // [B, N, C]
-  T* y = nullptr;                // [B, N, C]
-  const int32_t* idx = nullptr;  // [B, N]: each point's cell
-  const int32_t* order = nullptr;  // the plan's points, cell by cell
-  int N = 0;
-};
-
-// kGather: the gather folded in (see PairGather): the occupied outputs' values go to shared
-// memory, rounded to T as filtered would be, and the block's warps then take the points of the
-// tile's rows of cells in turn (a crowded cell's points shared by all 8), y = x + that value.
-template <class T, bool kGather>
-__global__ void __launch_bounds__(kTileThreads, kGather ? 6 : 0) dw3x3_pair_tile_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
+__global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
                                                                   const float* __restrict__ w1,
                                                                   const float* __restrict__ b1,
                                                                   const float* __restrict__ w2,
                                                                   const float* __restrict__ b2, T* __restrict__ out,
-                                                                  int H, int W, int C, PairGather<T> g) {
+                                                                  int H, int W, int C) {
   __shared__ bool occ_s[kTileIn * kTileIn];                   // (h0 - 2 + r, w0 - 2 + c) holds points
   __shared__ float in_s[kTileIn * kTileIn][kTileChannels];    // the input tile, 0 where empty
   __shared__ float hid_s[kTileHid * kTileHid][kTileChannels];  // hidden cells (h0 - 1 + r, w0 - 1 + c)
@@ -366,46 +354,7 @@ __global__ void __launch_bounds__(kTileThreads, kGather ? 6 : 0) dw3x3_pair_tile
     const int r = o / kTile, q = o % kTile;
     if (!live || !occ_s[(r + 2) * kTileIn + q + 2]) continue;  // empty or outside: never read
     const float acc = tile_taps<kTileHid>(k, bias, hid_s, r, q, lane);
-    if constexpr (kGather)
-      in_s[o][lane] = static_cast<float>(static_cast<T>(acc));  // the input tile is done with
-    else
-      oplane[(int64_t(h0 + r) * W + w0 + q) * C + c] = static_cast<T>(acc);
-  }
-  if constexpr (kGather) {
-    __syncthreads();  // every lane walks the loops below (their shuffles need the whole warp)
-    const int64_t base = b * int64_t(H) * W;
-    for (int r = 0; r < kTile && h0 + r < H; ++r) {
-      // the row's cells (h0 + r, w0 .. w0 + 7) are consecutive keys: their points one range of the order
-      const int64_t key0 = base + int64_t(h0 + r) * W + w0, key1 = key0 + min(kTile, W - w0);
-      const int32_t beg = offsets[key0], end = offsets[key1];
-      const int cell0 = (h0 + r) * W + w0;
-      // A warp takes 32 positions at once: lane i loads position t0 + i's row and cell (one
-      // coalesced load each), shuffles hand them round, and 4 rows' loads are issued together (40
-      // registers, as without the gather: the pair's occupancy kept).
-      for (int32_t t0 = beg + warp * 32; t0 < end; t0 += warps * 32) {
-        const int m = min(32, end - t0);
-        int32_t my_row = 0;  // b N + n (checked below 2^31 at launch)
-        int my_o = 0;
-        if (lane < m) {
-          my_row = static_cast<int32_t>(b * g.N + g.order[t0 + lane]);
-          my_o = r * kTile + (g.idx[my_row] - cell0);
-        }
-        for (int u0 = 0; u0 < m; u0 += 4) {
-          int32_t row[4];
-          float xv[4];
-#pragma unroll
-          for (int u = 0; u < 4; ++u) {
-            row[u] = __shfl_sync(0xffffffffu, my_row, u0 + u < m ? u0 + u : 0);
-            xv[u] = live && u0 + u < m ? static_cast<float>(g.x[int64_t(row[u]) * C + c]) : 0.f;
-          }
-#pragma unroll
-          for (int u = 0; u < 4; ++u) {
-            const int o = __shfl_sync(0xffffffffu, my_o, u0 + u < m ? u0 + u : 0);
-            if (live && u0 + u < m) g.y[int64_t(row[u]) * C + c] = static_cast<T>(xv[u] + in_s[o][lane]);
-          }
-        }
-      }
-    }
+    oplane[(int64_t(h0 + r) * W + w0 + q) * C + c] = static_cast<T>(acc);
   }
 }
 
@@ -449,17 +398,12 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
                           ((s.C + kTileChannels - 1) / kTileChannels);
     WAFFLE_CHECK(tiles < (int64_t(1) << 31) && s.H * s.W < (int64_t(1) << 31),
                  "spatial_mix (CUDA, channels-last): a ", s.B, " x ", s.H, " x ", s.W, " x ", s.C, " grid exceeds the kernels' index range");
-    const bool gather = (stages & kPairGatherVariant) != 0;
-    WAFFLE_CHECK(!gather || s.B * s.N < (int64_t(1) << 31),
-                 "spatial_mix (CUDA, channels-last): ", s.N, " points exceed the folded gather's index range");
-    const PairGather<T> g{x, y, idx, plan.order, static_cast<int>(s.N)};
-    auto* pair = gather ? dw3x3_pair_tile_k<T, true> : dw3x3_pair_tile_k<T, false>;
-    pair<<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(grid, plan.offsets, w1, b1, w2, b2, filtered,
+    dw3x3_pair_tile_k<T><<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(grid, plan.offsets, w1, b1, w2, b2, filtered,
                                                                 static_cast<int>(s.H), static_cast<int>(s.W),
-                                                                static_cast<int>(s.C), g);
+                                                                static_cast<int>(s.C));
     WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_tile");
   }
-  if ((stages & kGatherStage) && !((stages & kPairStage) && (stages & kPairGatherVariant))) {
+  if (stages & kGatherStage) {
     const unsigned blocks = grid_for(total, kThreads, kMaxBlocks);
     if (total < (int64_t(1) << 31) && s.B * cells < (int64_t(1) << 31))
       gather_add_last_k<T, V, uint32_t><<<blocks, kThreads, 0, st>>>(filtered, idx, x, y, s.N, cells, s.C, total);

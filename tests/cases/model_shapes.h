@@ -10,4 +10,5 @@ constexpr int64_t kK = 16;        // neighbours
 constexpr int64_t kClasses = 19;  // SemanticKITTI
 constexpr int64_t kGridXY = 250;  // the XY plane grid is 250 x 250
 constexpr int64_t kRangeH = 64, kRangeW = 1024;
+constexpr int64_t kTrainBatch = 4, kTrainPoints = 20000;  // SPEC section 5: crops of 20,000 points
 }  // namespace waffle::test
