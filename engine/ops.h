@@ -159,8 +159,15 @@ struct AdamWParams {
   int64_t step = 1;  // 1-based step count, for the bias corrections
 };
 // PyTorch's AdamW: p -= lr*wd*p; m, v moments; p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps).
-// param, m, v contiguous, same shape/device/dtype as grad. For a whole model in one launch see
-// kernels/adamw.h (a flat parameter buffer, or a table of spans).
+// param, m, v contiguous, same shape/device/dtype as grad.
 void adamw_update(Tensor& param, const Tensor& grad, Tensor& m, Tensor& v, const AdamWParams& hp);
+// Every slot of a model with one hyper-parameter set in one launch (kernels/adamw.h's table of
+// spans): the values of adamw_update on each. All slots on one device, in one dtype.
+struct AdamWSlot {
+  Tensor* param;
+  Tensor grad;
+  Tensor *m, *v;
+};
+void adamw_update(const std::vector<AdamWSlot>& slots, const AdamWParams& hp);
 
 }  // namespace waffle::ops

@@ -224,11 +224,13 @@ StepResult Trainer::train_step(const ReadyBatch& rb) {
   hp.step = state_.step + 1;
   {
     NoGradGuard ng;
+    std::vector<ops::AdamWSlot> slots;  // the whole model in one launch
     for (size_t i = 0; i < params_.size(); ++i) {
       Tensor g = params_[i].second->grad();
       if (!g.defined()) continue;  // as torch.optim: a parameter without gradient is not updated
-      ops::adamw_update(*params_[i].second, g, m_[i], v_[i], hp);
+      slots.push_back({params_[i].second, g, &m_[i], &v_[i]});
     }
+    ops::adamw_update(slots, hp);
   }
   for (auto& [name, p] : params_) p->zero_grad();
   ++state_.step;

@@ -124,5 +124,29 @@ TEST(AdamW, Errors) {
   EXPECT_THROW(ops::adamw_update(strided, g2, m2, v2, hp), Error);
 }
 
+// The op over a model's slots (one launch through the span table) against the op on each,
+// bit for bit, on each device; a slot on another device is refused.
+TEST(AdamW, OneCallOverSlotsMatchesTheOpOnEach) {
+  for (Device dev : {Device::CPU, Device::CUDA}) {
+    if (dev == Device::CUDA && !have_cuda()) continue;
+    ThreeTensors a(dev), b(dev);
+    ops::AdamWParams hp;
+    hp.lr = 1e-2, hp.weight_decay = 5e-2, hp.step = 3;
+    std::vector<ops::AdamWSlot> slots;
+    for (size_t i = 0; i < a.p.size(); ++i) slots.push_back({&a.p[i], a.g[i], &a.m[i], &a.v[i]});
+    ops::adamw_update(slots, hp);
+    for (size_t i = 0; i < b.p.size(); ++i) ops::adamw_update(b.p[i], b.g[i], b.m[i], b.v[i], hp);
+    for (size_t i = 0; i < a.p.size(); ++i) {
+      EXPECT_TRUE(bitwise_equal(a.p[i], b.p[i])) << device_name(dev) << " param " << i;
+      EXPECT_TRUE(bitwise_equal(a.m[i], b.m[i])) << device_name(dev) << " m " << i;
+      EXPECT_TRUE(bitwise_equal(a.v[i], b.v[i])) << device_name(dev) << " v " << i;
+    }
+  }
+  ThreeTensors c(Device::CPU);
+  Tensor g64 = c.g[1].to(DType::F64);
+  std::vector<ops::AdamWSlot> mixed{{&c.p[0], c.g[0], &c.m[0], &c.v[0]}, {&c.p[1], g64, &c.m[1], &c.v[1]}};
+  EXPECT_THROW(ops::adamw_update(mixed, ops::AdamWParams{}), Error);
+}
+
 }  // namespace
 }  // namespace waffle::test
