@@ -132,9 +132,16 @@ Tensor channel_mlp(const Tensor& x, const Tensor& w1, const Tensor& b1, const Te
 // weight [B, N] (not differentiated), scale / shift [C], w1 / w2 [C, 1, 3, 3], b1 / b2 [C] ->
 // gather(conv_dw3x3(relu(conv_dw3x3(scatter_add(x, plan, weight), w1, b1)), w2, b2), plan) for
 // x [B, C, N], computed on the occupied cells and their neighbours only (kernels/grid_filter.h):
-// the spatial mix's grid branch when training. weight takes no gradient.
+// the spatial mix's grid branch when training. weight takes no gradient. With a residual, the
+// result is scaled_residual(residual.x, that, residual.scale, residual.keep) (the same values)
+// and nothing of [B, C, N] is kept for backward.
+struct GridFilterResidual {
+  Tensor x, scale;            // [B, C, N], [C] (LayerScale's weight)
+  std::vector<double> keep;   // drop_path's factors (empty: all 1)
+};
 Tensor grid_filter(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& w1, const Tensor& b1,
-                   const Tensor& w2, const Tensor& b2, int64_t H, int64_t W);
+                   const Tensor& w2, const Tensor& b2, int64_t H, int64_t W,
+                   const GridFilterResidual* residual = nullptr);
 // x + gather(conv_dw3x3(relu(conv_dw3x3(scatter_add(x * scale + shift, plan, weight), w1, b1)), w2, b2), plan);
 // x and the result [B, N, C] with TokenLayout::ChannelsLast.
 Tensor spatial_mix(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,

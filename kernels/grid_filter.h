@@ -10,6 +10,11 @@
 // cells adding nothing: scatter and weight sums in double, the taps by rows.
 //   x, y, g [B, C, N]; weight [B, N] (no gradient); w1, w2 [C, 3, 3]; b1, b2 [C];
 //   grid [C, n_occ], hidden [C, n_need]; keys b * H * W + cell, ascending.
+// GridFilterResidual (optional): the block's LayerScale, DropPath and residual add folded into
+// the gather, y = res + keep[b] (scale[c] filtered) with scaled_residual's roundings (res null:
+// no residual; keep null: all 1). Backward then takes the gather's gradient keep[b] scale[c] g
+// and writes dscale = scaled_residual's weight gradient (filtered again from hidden and b2), so
+// nothing of [B, C, N] is kept between the passes.
 #pragma once
 #include <cstdint>
 #include <vector>
@@ -30,6 +35,14 @@ struct GridCells {
   int64_t n_occ = 0, n_need = 0;
 };
 
+template <class T>
+struct GridFilterResidual {
+  const T *res = nullptr, *scale = nullptr, *keep = nullptr;  // keep: device memory on CUDA
+  const T* b2 = nullptr;  // backward: dw2's bias, to form filtered again
+  T* dscale = nullptr;    // backward: scale's gradient, [C]
+  bool on() const { return scale != nullptr; }
+};
+
 namespace cpu {
 // From a plan's offsets [B * H * W + 1]; at_occ and at_need are sized B * H * W.
 void grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, std::vector<int32_t>& occ,
@@ -38,12 +51,12 @@ void grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, std::ve
 template <class T>
 void grid_filter_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* w1,
                      const T* b1, const T* w2, const T* b2, const GridCells& cells, const GridFilterShape& s,
-                     T* grid, T* hidden, T* y);
+                     T* grid, T* hidden, T* y, const GridFilterResidual<T>& out = {});
 // Any of gx, gw1, gb1, gw2, gb2 may be null (not wanted).
 template <class T>
 void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* w1,
                      const T* w2, const GridCells& cells, const GridFilterShape& s, const T* grid, const T* hidden,
-                     T* gx, T* gw1, T* gb1, T* gw2, T* gb2);
+                     T* gx, T* gw1, T* gb1, T* gw2, T* gb2, const GridFilterResidual<T>& out = {});
 }  // namespace cpu
 
 namespace cuda {
@@ -55,11 +68,12 @@ GridCells grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, in
 int64_t grid_filter_scratch_floats(const GridFilterShape& s, const GridCells& cells);
 void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                      const float* w1, const float* b1, const float* w2, const float* b2, const GridCells& cells,
-                     const GridFilterShape& s, float* grid, float* hidden, float* y, float* scratch, Stream st);
+                     const GridFilterShape& s, float* grid, float* hidden, float* y, float* scratch, Stream st,
+                     const GridFilterResidual<float>& out = {});
 void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                      const float* w1, const float* w2, const GridCells& cells, const GridFilterShape& s,
                      const float* grid, const float* hidden, float* gx, float* gw1, float* gb1, float* gw2,
-                     float* gb2, float* scratch, Stream st);
+                     float* gb2, float* scratch, Stream st, const GridFilterResidual<float>& out = {});
 }  // namespace cuda
 
 }  // namespace waffle::kernels

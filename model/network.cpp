@@ -324,6 +324,11 @@ Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, c
   const bool sparse = grid_branch_ == GridBranch::Sparse ||
                       (grid_branch_ == GridBranch::Auto && proj_.cells() >= 16384);
   Tensor h;
+  if (sparse && !folded_) {  // LayerScale, DropPath and the residual in the gather: nothing of [B, F, N] kept
+    const ops::GridFilterResidual res{tokens, scale_->weight, drop_.factors(B, training(), rng)};
+    return ops::grid_filter(r, plan, cell_weight, dw1_->weight, dw1_->bias, dw2_->weight, dw2_->bias, proj_.grid_h,
+                            proj_.grid_w, &res);
+  }
   if (sparse) {
     h = ops::grid_filter(r, plan, cell_weight, dw1_->weight, dw1_->bias, dw2_->weight, dw2_->bias, proj_.grid_h,
                          proj_.grid_w);

@@ -66,6 +66,51 @@ TEST(GridFilter, IsTheDenseOpsOnRealCells) {
     }
 }
 
+// The residual folded in (LayerScale, DropPath, the add) against scaled_residual after the plain
+// op: the same roundings, so the output and every gradient bit for bit, on the XY plane's real
+// cells for a batch of two (the second sample dropped), f32 and f64.
+TEST(GridFilter, TheFoldedResidualIsScaledResidualBitForBit) {
+  const io::PointCloud c =
+      io::read_kitti_bin(std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/00/velodyne/000000.bin");
+  const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti(true);
+  const model::PreparedScan scan = model::preprocess_scan(c.data.data(), c.size(), cfg);
+  const int64_t N = scan.size(), C = 3, B = 2, H = cfg.projections[0].grid0, W = cfg.projections[0].grid1;
+  std::vector<int32_t> cells(scan.cells.begin(), scan.cells.begin() + N);
+  cells.insert(cells.end(), scan.cells.begin(), scan.cells.begin() + N);
+  const ops::ScatterPlan plan = ops::scatter_plan(Tensor::from_vector(cells, {B, N}), H * W);
+  Generator gen(41);
+  for (DType dt : {DType::F32, DType::F64})
+    for (auto keep : {std::vector<double>{}, std::vector<double>{1.25, 0.0}}) {
+      SCOPED_TRACE(testing::Message() << (dt == DType::F64 ? "f64" : "f32") << (keep.empty() ? "" : ", keep"));
+      std::vector<Tensor> in;  // x, w1, b1, w2, b2, res, scale
+      for (Shape s : {Shape{B, C, N}, Shape{C, 1, 3, 3}, Shape{C}, Shape{C, 1, 3, 3}, Shape{C}, Shape{B, C, N}, Shape{C, 1, 1}})
+        in.push_back(randn(s, gen).to(dt));
+      const Tensor weight = rand_uniform({B, N}, 0.0, 1.0, gen).to(dt), g = randn({B, C, N}, gen).to(dt);
+      auto run_one = [&](bool folded) {
+        std::vector<Tensor> p;
+        for (const Tensor& t : in) p.push_back(t.detach().set_requires_grad());
+        Tensor y;
+        if (folded) {
+          const ops::GridFilterResidual r{p[5], p[6], keep};
+          y = ops::grid_filter(p[0], plan, weight, p[1], p[2], p[3], p[4], H, W, &r);
+        } else {
+          y = ops::scaled_residual(p[5], ops::grid_filter(p[0], plan, weight, p[1], p[2], p[3], p[4], H, W), p[6], keep);
+        }
+        y.backward(g);
+        std::vector<Tensor> out{y.detach()};
+        for (Tensor& t : p) out.push_back(t.grad());
+        return out;
+      };
+      const auto a = run_one(true), b = run_one(false);
+      const char* names[] = {"y", "x", "w1", "b1", "w2", "b2", "residual", "scale"};
+      for (size_t i = 0; i < a.size(); ++i) {
+        ASSERT_TRUE(a[i].defined() && b[i].defined()) << names[i];
+        EXPECT_EQ(a[i].shape(), b[i].shape()) << names[i];
+        EXPECT_TRUE(test::bitwise_equal(a[i], b[i])) << names[i] << ", relative L2 " << test::rel_l2(a[i], b[i]);
+      }
+    }
+}
+
 // The layers of a projection share its plan: the first grid_filter finds the cells, the others
 // (and copies of the plan) reuse them, with the same results.
 TEST(GridFilter, ThePlanKeepsItsCellsForTheNextLayer) {

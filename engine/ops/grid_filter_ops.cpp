@@ -1,6 +1,7 @@
 // grid_filter over kernels/grid_filter: the spatial mix's grid branch on the cells it touches
 // (training and the unfolded model), its backward on the same lists.
 #include <algorithm>
+#include <type_traits>
 
 #include "engine/ops/op_util.h"
 #include "kernels/grid_filter.h"
@@ -60,6 +61,7 @@ std::shared_ptr<const GridCellLists> cell_lists(const ScatterPlan& plan, int64_t
 struct GridFilterBackward : Node {
   ScatterPlan plan;
   Tensor weight, w1, w2, grid, hidden;  // grid, hidden: [C, n_occ] and [C, n_need] at their start
+  Tensor b2, scale, keep;               // with the residual folded in (scale defined)
   std::shared_ptr<const GridCellLists> cells;
   kernels::GridFilterShape s;
   GridFilterBackward() : Node("grid_filter") {}
@@ -70,25 +72,34 @@ struct GridFilterBackward : Node {
     };
     Tensor gx = want(0, {s.B, s.C, s.N}), gw1 = want(2, {s.C, 1, 3, 3}), gb1 = want(3, {s.C}),
            gw2 = want(4, {s.C, 1, 3, 3}), gb2 = want(5, {s.C});
+    Tensor gscale = scale.defined() ? want(7, {s.C}) : Tensor();  // shaped as the input's below
     const kernels::ScatterPlanView v = view_of(plan);
     const int32_t* idx = plan.idx.data<int32_t>();
     WAFFLE_DISPATCH("grid_filter", g, T,
                     kc::grid_filter_bwd<T>(g.data<T>(), idx, v, weight.data<T>(), w1.data<T>(), w2.data<T>(),
                                            cells->view, s, grid.data<T>(), hidden.data<T>(), mut_ptr<T>(gx),
-                                           mut_ptr<T>(gw1), mut_ptr<T>(gb1), mut_ptr<T>(gw2), mut_ptr<T>(gb2)),
+                                           mut_ptr<T>(gw1), mut_ptr<T>(gb1), mut_ptr<T>(gw2), mut_ptr<T>(gb2),
+                                           residual<T>(gscale)),
                     [&] {
                       Tensor scratch = Tensor::empty({kg::grid_filter_scratch_floats(s, cells->view)}, DType::F32,
                                                      g.device());
                       kg::grid_filter_bwd(g.data<float>(), idx, v, weight.data<float>(), w1.data<float>(),
                                           w2.data<float>(), cells->view, s, grid.data<float>(), hidden.data<float>(),
                                           mut_ptr<float>(gx), mut_ptr<float>(gw1), mut_ptr<float>(gb1),
-                                          mut_ptr<float>(gw2), mut_ptr<float>(gb2), scratch.data<float>(), stream);
+                                          mut_ptr<float>(gw2), mut_ptr<float>(gb2), scratch.data<float>(), stream,
+                                          residual<float>(gscale));
                     }());
-    return {gx, Tensor(), gw1, gb1, gw2, gb2};
+    if (!scale.defined()) return {gx, Tensor(), gw1, gb1, gw2, gb2, Tensor(), Tensor()};
+    return {gx, Tensor(), gw1, gb1, gw2, gb2, needs_grad(6) ? g_in : Tensor(),
+            gscale.defined() ? gscale.reshape(input_shapes[7]) : Tensor()};
+  }
+  template <class T> kernels::GridFilterResidual<T> residual(const Tensor& gscale) const {
+    if (!scale.defined()) return {};
+    return {nullptr, scale.data<T>(), keep.defined() ? keep.data<T>() : nullptr, b2.data<T>(), mut_ptr<T>(gscale)};
   }
   void release() override {
     plan = ScatterPlan();
-    weight = w1 = w2 = grid = hidden = Tensor();
+    weight = w1 = w2 = grid = hidden = b2 = scale = keep = Tensor();
     cells.reset();
   }
 };
@@ -96,7 +107,8 @@ struct GridFilterBackward : Node {
 }  // namespace
 
 Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& weight_in, const Tensor& w1_in,
-                   const Tensor& b1_in, const Tensor& w2_in, const Tensor& b2_in, int64_t H, int64_t W) {
+                   const Tensor& b1_in, const Tensor& w2_in, const Tensor& b2_in, int64_t H, int64_t W,
+                   const GridFilterResidual* residual) {
   const char* op = "grid_filter";
   check_float(op, "x", x_in);
   WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), ", expected [B, C, N]");
@@ -116,8 +128,29 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   check_shape(op, "w2", w2_in, {s.C, 1, 3, 3});
   check_shape(op, "b1", b1_in, {s.C});
   check_shape(op, "b2", b2_in, {s.C});
+  Tensor res, res_scale, keep;  // the residual folded in
+  if (residual) {
+    check_float(op, "residual", residual->x);
+    check_same(op, x_in, "x", residual->x, "residual");
+    check_shape(op, "residual", residual->x, {s.B, s.C, s.N});
+    check_float(op, "scale", residual->scale);
+    check_same(op, x_in, "x", residual->scale, "scale");
+    WAFFLE_CHECK(residual->scale.numel() == s.C, op, ": scale ", residual->scale.describe(), " needs ", s.C,
+                 " elements, one a channel");
+    WAFFLE_CHECK(residual->keep.empty() || int64_t(residual->keep.size()) == s.B, op, ": ", residual->keep.size(),
+                 " sample factors for a batch of ", s.B);
+    res = residual->x.contiguous();
+    res_scale = residual->scale.contiguous().reshape({s.C});
+    if (!residual->keep.empty())
+      keep = Tensor::from_vector(residual->keep, {s.B}).to(x_in.dtype()).to(x_in.device());
+  }
   const Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), w1 = w1_in.contiguous(),
                b1 = b1_in.contiguous(), w2 = w2_in.contiguous(), b2 = b2_in.contiguous();
+  auto folded = [&](auto* tag) {
+    using T = std::remove_pointer_t<decltype(tag)>;
+    if (!residual) return kernels::GridFilterResidual<T>{};
+    return kernels::GridFilterResidual<T>{res.data<T>(), res_scale.data<T>(), keep.defined() ? keep.data<T>() : nullptr};
+  };
   const std::shared_ptr<const GridCellLists> cells = cell_lists(plan, s.B, H, W);
   const kernels::GridCells& view = cells->view;
   // [C, n] each, in blocks of a size that varies little from scan to scan (n rounded up to a
@@ -133,16 +166,18 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   WAFFLE_DISPATCH(op, x, T,
                   kc::grid_filter_fwd<T>(x.data<T>(), idx, v, weight.data<T>(), w1.data<T>(), b1.data<T>(),
                                          w2.data<T>(), b2.data<T>(), view, s, grid.data<T>(),
-                                         hidden.data<T>(), y.data<T>()),
+                                         hidden.data<T>(), y.data<T>(), folded(static_cast<T*>(nullptr))),
                   [&] {
                     Tensor scratch =
                         Tensor::empty({kg::grid_filter_scratch_floats(s, view)}, DType::F32, x.device());
                     kg::grid_filter_fwd(x.data<float>(), idx, v, weight.data<float>(), w1.data<float>(),
                                         b1.data<float>(), w2.data<float>(), b2.data<float>(), view, s,
                                         grid.data<float>(), hidden.data<float>(), y.data<float>(),
-                                        scratch.data<float>(), stream);
+                                        scratch.data<float>(), stream, folded(static_cast<float*>(nullptr)));
                   }());
-  if (auto n = make_node<GridFilterBackward>({&x_in, &weight_in, &w1_in, &b1_in, &w2_in, &b2_in})) {
+  const Tensor none;
+  if (auto n = make_node<GridFilterBackward>({&x_in, &weight_in, &w1_in, &b1_in, &w2_in, &b2_in,
+                                              residual ? &residual->x : &none, residual ? &residual->scale : &none})) {
     n->plan = plan;
     n->weight = weight.detach();
     n->w1 = w1.detach();
@@ -151,6 +186,11 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
     n->hidden = hidden;
     n->cells = cells;
     n->s = s;
+    if (residual) {
+      n->b2 = b2.detach();
+      n->scale = res_scale.detach();
+      n->keep = keep;
+    }
     attach(y, n);
   }
   return y;

@@ -4,6 +4,7 @@
 // correlate_plane sums them, an absent neighbour adding an exact 0, so the forward has the
 // dense ops' values; weight sums are in double, over the lists.
 #include "kernels/grid_filter.h"
+#include "kernels/elementwise.h"
 
 #include <cstddef>
 
@@ -80,7 +81,7 @@ void grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, std::ve
 template <class T>
 void grid_filter_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* w1,
                      const T* b1, const T* w2, const T* b2, const GridCells& gc, const GridFilterShape& s,
-                     T* grid, T* hidden, T* y) {
+                     T* grid, T* hidden, T* y, const GridFilterResidual<T>& res) {
   const int64_t C = s.C, N = s.N, hw = s.H * s.W;
   const std::vector<int32_t> need_nb = neighbour_table(gc.need, gc.n_need, gc.at_occ, int32_t(gc.n_occ), s.H, s.W);
   const std::vector<int32_t> occ_nb = neighbour_table(gc.occ, gc.n_occ, gc.at_need, int32_t(gc.n_need), s.H, s.W);
@@ -107,15 +108,25 @@ void grid_filter_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan
     const std::vector<T> hp = padded(hr, gc.n_need);
     std::vector<T> out(size_t(gc.n_occ));
     for (int64_t o = 0; o < gc.n_occ; ++o) out[size_t(o)] = taps(w2 + c * 9, b2[c], occ_nb.data() + o * 9, hp.data());
-    for (int64_t b = 0; b < s.B; ++b)
-      for (int64_t n = 0; n < N; ++n) y[(b * C + c) * N + n] = out[size_t(gc.at_occ[b * hw + idx[b * N + n]])];
+    for (int64_t b = 0; b < s.B; ++b) {
+      const int64_t row = (b * C + c) * N;
+      if (!res.on()) {
+        for (int64_t n = 0; n < N; ++n) y[row + n] = out[size_t(gc.at_occ[b * hw + idx[b * N + n]])];
+        continue;
+      }
+      const T f = res.keep ? res.keep[b] : T(1), sc = res.scale[c];  // scaled_residual's roundings
+      for (int64_t n = 0; n < N; ++n) {
+        const T v = f * (sc * out[size_t(gc.at_occ[b * hw + idx[b * N + n]])]);
+        y[row + n] = res.res ? res.res[row + n] + v : v;
+      }
+    }
   }
 }
 
 template <class T>
 void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* w1,
                      const T* w2, const GridCells& gc, const GridFilterShape& s, const T* grid, const T* hidden,
-                     T* gx, T* gw1, T* gb1, T* gw2, T* gb2) {
+                     T* gx, T* gw1, T* gb1, T* gw2, T* gb2, const GridFilterResidual<T>& res) {
   const int64_t C = s.C, N = s.N, hw = s.H * s.W;
   const bool below = gx || gw1 || gb1;  // anything under dw2 wanted
   const std::vector<int32_t> need_nb = neighbour_table(gc.need, gc.n_need, gc.at_occ, int32_t(gc.n_occ), s.H, s.W);
@@ -134,6 +145,8 @@ void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan
       for (int t = 0; t < 9; ++t) dw[c * 9 + t] = static_cast<T>(acc[t]);
     if (db) db[c] = static_cast<T>(accb);
   };
+  // With the residual folded in: the gathered branch again, for scale's gradient.
+  std::vector<T> branch(res.on() && res.dscale ? size_t(s.B * C * N) : 0);
 #pragma omp parallel for if (C * (gc.n_occ + gc.n_need) > 4096)
   for (int64_t c = 0; c < C; ++c) {
     std::vector<T> gout(size_t(gc.n_occ + 1));  // padded: the tables' zero slot
@@ -141,10 +154,22 @@ void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan
       const int64_t key = gc.occ[o], b = key / hw;
       const T* gr = g + (b * C + c) * N;
       double acc = 0;
-      for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) acc += double(gr[plan.order[j]]);
+      if (res.on()) {  // the gradient scaled_residual hands the branch, rounded as it rounds it
+        const T f = res.keep ? res.keep[b] : T(1), sc = res.scale[c];
+        for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) acc += double(T(f * (sc * gr[plan.order[j]])));
+      } else {
+        for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) acc += double(gr[plan.order[j]]);
+      }
       gout[size_t(o)] = static_cast<T>(acc);
     }
     const T* hr = hidden + c * gc.n_need;
+    if (!branch.empty()) {
+      const std::vector<T> hp = padded(hr, gc.n_need);
+      std::vector<T> out(size_t(gc.n_occ));
+      for (int64_t o = 0; o < gc.n_occ; ++o) out[size_t(o)] = taps(w2 + c * 9, res.b2[c], occ_nb.data() + o * 9, hp.data());
+      for (int64_t b = 0; b < s.B; ++b)
+        for (int64_t n = 0; n < N; ++n) branch[size_t((b * C + c) * N + n)] = out[size_t(gc.at_occ[b * hw + idx[b * N + n]])];
+    }
     if (gw2 || gb2) weight_sums(gout.data(), gc.n_occ, padded(hr, gc.n_need).data(), occ_nb, c, gw2, gb2);
     if (!below) continue;
     T f2[9];
@@ -164,15 +189,16 @@ void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan
       for (int64_t n = 0; n < N; ++n)
         gx[(b * C + c) * N + n] = weight[b * N + n] * ggrid[size_t(gc.at_occ[b * hw + idx[b * N + n]])];
   }
+  if (!branch.empty()) channel_scale_bwd_weight<T>(branch.data(), g, res.dscale, ChannelShape{s.B, C, N}, res.keep);
 }
 
 #define WAFFLE_INSTANTIATE(T)                                                                                    \
   template void grid_filter_fwd<T>(const T*, const int32_t*, const ScatterPlanView&, const T*, const T*,         \
                                    const T*, const T*, const T*, const GridCells&, const GridFilterShape&, T*,   \
-                                   T*, T*);                                                                      \
+                                   T*, T*, const GridFilterResidual<T>&);                                        \
   template void grid_filter_bwd<T>(const T*, const int32_t*, const ScatterPlanView&, const T*, const T*,         \
                                    const T*, const GridCells&, const GridFilterShape&, const T*, const T*, T*,   \
-                                   T*, T*, T*, T*);
+                                   T*, T*, T*, T*, const GridFilterResidual<T>&);
 WAFFLE_INSTANTIATE(float)
 WAFFLE_INSTANTIATE(double)
 

@@ -10,6 +10,7 @@
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/device.h"
+#include "kernels/elementwise.h"
 #include "kernels/grid_filter.h"
 
 namespace waffle::kernels::cuda {
@@ -73,17 +74,24 @@ __device__ float taps(const float* k, float bias, const int32_t* nb, const float
   return acc;
 }
 
-// Per (c, o): the sum over the cell's points, in plan order, of x (times weight when given).
+// The residual's factors (GridFilterResidual): keep[b] (null: 1) and scale[c].
+struct BranchScale {
+  const float *scale = nullptr, *keep = nullptr;
+  __device__ float apply(int64_t b, int64_t c, float v) const { return (keep ? keep[b] : 1.f) * (scale[c] * v); }
+};
+
+// Per (c, o): the sum over the cell's points, in plan order, of x (times weight when given; or
+// as `by` scales it, rounded there, when it is on).
 __global__ void cell_sums_k(const float* __restrict__ x, const float* __restrict__ weight, ScatterPlanView plan,
                             const int32_t* __restrict__ occ, int64_t n_occ, int64_t C, int64_t N, int64_t hw,
-                            float* __restrict__ out) {
+                            float* __restrict__ out, BranchScale by) {
   for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < C * n_occ; e += (int64_t)gridDim.x * blockDim.x) {
     const int64_t c = e / n_occ, o = e % n_occ, key = occ[o], b = key / hw;
     const float* xr = x + (b * C + c) * N;
     double acc = 0;
     for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) {
       const int32_t n = plan.order[j];
-      acc += weight ? double(weight[b * N + n]) * double(xr[n]) : double(xr[n]);
+      acc += weight ? double(weight[b * N + n]) * double(xr[n]) : by.scale ? double(by.apply(b, c, xr[n])) : double(xr[n]);
     }
     out[e] = static_cast<float>(acc);
   }
@@ -106,14 +114,20 @@ __global__ void list_taps_k(const int32_t* __restrict__ nb, int64_t n, const flo
   }
 }
 
-// Per token: y = scale[token] * cells[c, pos[token]] (scale null: 1).
+// Per token: y = scale[token] * cells[c, pos[token]] (scale null: 1); with `by` on,
+// y = res + by(cells[c, pos[token]]) (res null: no residual).
 __global__ void to_points_k(const float* __restrict__ cells, const int32_t* __restrict__ pos,
                             const float* __restrict__ scale, int64_t B, int64_t C, int64_t N, int64_t n_occ,
-                            float* __restrict__ y) {
+                            float* __restrict__ y, BranchScale by = {}, const float* __restrict__ res = nullptr) {
   for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < B * C * N; e += (int64_t)gridDim.x * blockDim.x) {
     const int64_t n = e % N, c = e / N % C, b = e / (C * N), t = b * N + n;
     const float v = cells[c * n_occ + pos[t]];
-    y[e] = scale ? scale[t] * v : v;
+    if (by.scale) {
+      const float u = by.apply(b, c, v);
+      y[e] = res ? res[e] + u : u;
+    } else {
+      y[e] = scale ? scale[t] * v : v;
+    }
   }
 }
 
@@ -209,33 +223,47 @@ int64_t grid_filter_scratch_floats(const GridFilterShape& s, const GridCells& ce
 
 void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                      const float* w1, const float* b1, const float* w2, const float* b2, const GridCells& gc,
-                     const GridFilterShape& s, float* grid, float* hidden, float* y, float* scratch, Stream st) {
+                     const GridFilterShape& s, float* grid, float* hidden, float* y, float* scratch, Stream st,
+                     const GridFilterResidual<float>& res) {
   if (s.B * s.C * s.N == 0 || gc.n_occ == 0) return;
   cudaStream_t cs = as_cuda(st);
   float* out = scratch;  // [C, n_occ]
   const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
   cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(x, weight, plan, gc.occ, gc.n_occ, s.C, s.N, s.H * s.W,
-                                                           grid);
+                                                           grid, BranchScale{});
   if (gc.n_need > 0)
     list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
                                                               s.C, true, nullptr, hidden);
   list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, b2, false, hidden, gc.n_need, s.C,
                                                            false, nullptr, out);
-  to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(out, t.pos, nullptr, s.B, s.C, s.N, gc.n_occ, y);
+  to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(out, t.pos, nullptr, s.B, s.C, s.N, gc.n_occ, y,
+                                                             BranchScale{res.scale, res.keep}, res.res);
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_fwd");
 }
 
 void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                      const float* w1, const float* w2, const GridCells& gc, const GridFilterShape& s,
                      const float* grid, const float* hidden, float* gx, float* gw1, float* gb1, float* gw2,
-                     float* gb2, float* scratch, Stream st) {
+                     float* gb2, float* scratch, Stream st, const GridFilterResidual<float>& res) {
   if (s.B * s.C * s.N == 0 || gc.n_occ == 0) return;
   cudaStream_t cs = as_cuda(st);
   float* gout = scratch;                   // [C, n_occ], then dw1's input gradient
   float* ghid = scratch + s.C * gc.n_occ;  // [C, n_need]
   const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
+  const BranchScale by{res.scale, res.keep};
+  if (res.on() && res.dscale) {  // scale's gradient, from the gathered branch formed again
+    float* out = static_cast<float*>(malloc_async(sizeof(float) * s.C * gc.n_occ, st));
+    float* branch = static_cast<float*>(malloc_async(sizeof(float) * s.B * s.C * s.N, st));
+    list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, res.b2, false, hidden, gc.n_need,
+                                                             s.C, false, nullptr, out);
+    to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(out, t.pos, nullptr, s.B, s.C, s.N, gc.n_occ, branch);
+    WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd (branch)");
+    channel_scale_bwd_weight(branch, g, res.dscale, ChannelShape{s.B, s.C, s.N}, st, res.keep);
+    free_async(branch, st);
+    free_async(out, st);
+  }
   cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(g, nullptr, plan, gc.occ, gc.n_occ, s.C, s.N, s.H * s.W,
-                                                           gout);
+                                                           gout, by);
   if (gw2 || gb2)
     weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, gc.n_occ, t.occ_nb, hidden, gc.n_need, gw2, gb2);
   if ((gx || gw1 || gb1) && gc.n_need > 0) {
