@@ -45,12 +45,15 @@ struct ChannelMixTrainGrads {
 };
 
 namespace cpu {
+// scratch: channel_mix_train_scratch(s, backward) elements (the caller's: its allocator keeps
+// large blocks warm, where fresh pages cost the CPU a third of the layer's time).
+int64_t channel_mix_train_scratch(const ChannelMixTrainShape& s, bool backward);
 template <class T>
 void channel_mix_train_fwd(const T* x, const ChannelMixTrainWeights<T>& w, T* y, T* h, T* save_mean, T* save_invstd,
-                           const ChannelMixTrainShape& s);
+                           T* scratch, const ChannelMixTrainShape& s);
 template <class T>
 void channel_mix_train_bwd(const T* x, const T* h, const T* dy, const T* save_mean, const T* save_invstd,
-                           const ChannelMixTrainWeights<T>& w, const ChannelMixTrainGrads<T>& g,
+                           const ChannelMixTrainWeights<T>& w, const ChannelMixTrainGrads<T>& g, T* scratch,
                            const ChannelMixTrainShape& s);
 }  // namespace cpu
 

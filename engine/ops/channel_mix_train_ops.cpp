@@ -38,13 +38,17 @@ struct ChannelMixTrainBackward : Node {
     for (const Shape& shape : input_shapes) grads.push_back(Tensor::empty(shape, dy.dtype(), dy.device()));
     WAFFLE_DISPATCH("channel_mix_train", dy, T,
                     kc::channel_mix_train_bwd<T>(x.data<T>(), h.data<T>(), dy.data<T>(), mean.data<T>(),
-                                                 invstd.data<T>(), p.weights<T>(Tensor(), Tensor()), pointers<T>(grads), s),
+                                                 invstd.data<T>(), p.weights<T>(Tensor(), Tensor()), pointers<T>(grads),
+                                                 scratch(dy, true).data<T>(), s),
                     kg::channel_mix_train_bwd(x.data<float>(), h.data<float>(), dy.data<float>(), mean.data<float>(),
                                               invstd.data<float>(), p.weights<float>(Tensor(), Tensor()),
                                               pointers<float>(grads), s, stream));
     for (size_t i = 0; i < grads.size(); ++i)
       if (!needs_grad(int(i))) grads[i] = Tensor();
     return grads;
+  }
+  Tensor scratch(const Tensor& like, bool backward) const {
+    return Tensor::empty({kc::channel_mix_train_scratch(s, backward)}, like.dtype());
   }
   template <class T> static kernels::ChannelMixTrainGrads<T> pointers(const std::vector<Tensor>& g) {
     return {g[0].data<T>(), g[1].data<T>(), g[2].data<T>(), g[3].data<T>(),
@@ -104,7 +108,9 @@ Tensor channel_mix_train(const Tensor& x_in, const BatchNormArgs& bn, const Tens
   Tensor mean = Tensor::empty({F}, x.dtype(), x.device()), invstd = Tensor::empty({F}, x.dtype(), x.device());
   WAFFLE_DISPATCH(op, x, T,
                   kc::channel_mix_train_fwd<T>(x.data<T>(), p.weights<T>(bn.running_mean, bn.running_var), y.data<T>(),
-                                               h.data<T>(), mean.data<T>(), invstd.data<T>(), s),
+                                               h.data<T>(), mean.data<T>(), invstd.data<T>(),
+                                               Tensor::empty({kc::channel_mix_train_scratch(s, false)}, x.dtype()).data<T>(),
+                                               s),
                   kg::channel_mix_train_fwd(x.data<float>(), p.weights<float>(bn.running_mean, bn.running_var),
                                             y.data<float>(), h.data<float>(), mean.data<float>(), invstd.data<float>(),
                                             s, stream));
