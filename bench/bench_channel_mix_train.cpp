@@ -35,13 +35,7 @@ void run_channel_mix(benchmark::State& state, Device dev, int64_t B, int64_t N) 
     y.backward(up);
     for (Tensor* t : {&x, &bn_w, &bn_b, &w1, &b1, &w2, &b2, &scale}) t->zero_grad();
   };
-  warm_up(dev, step);
-  for (auto _ : state) {
-    if (dev == Device::CUDA)
-      cuda_time(state, step);
-    else
-      step();
-  }
+  time_steps(state, dev, step);
   report(state, 4.0 * B * N * F * 7, 12.0 * B * N * F * F);
   state.SetLabel(fused ? "channel_mix_train" : "unfused ops");
 }

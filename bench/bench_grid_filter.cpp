@@ -37,13 +37,7 @@ void run_grid_branch(benchmark::State& state, Device dev, int64_t C) {
     }
     y.backward(up);
   };
-  warm_up(dev, step);
-  for (auto _ : state) {
-    if (dev == Device::CUDA)
-      cuda_time(state, step);
-    else
-      step();
-  }
+  time_steps(state, dev, step);
   state.SetLabel(sparse ? "touched cells (grid_filter)" : "whole grids (dense ops)");
 }
 

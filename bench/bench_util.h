@@ -45,6 +45,18 @@ inline void cuda_time(benchmark::State& state, const std::function<void()>& fn) 
   kernels::cuda::event_destroy(stop);
 }
 
+// A benchmark's loop over step on either device, after one warm-up: CUDA events on CUDA, the
+// wall clock on the CPU.
+inline void time_steps(benchmark::State& state, Device d, const std::function<void()>& step) {
+  warm_up(d, step);
+  for (auto _ : state) {
+    if (d == Device::CUDA)
+      cuda_time(state, step);
+    else
+      step();
+  }
+}
+
 // Counters: bytes moved and floating-point operations per iteration.
 inline void report(benchmark::State& state, double bytes, double flops = 0) {
   state.counters["bytes_per_second"] = benchmark::Counter(bytes, benchmark::Counter::kIsIterationInvariantRate);

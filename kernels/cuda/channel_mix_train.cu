@@ -137,37 +137,32 @@ bool uniform_keep(const double* keep, int64_t B) {
 }
 float alpha_of(const double* keep, int64_t b) { return keep ? float(keep[b]) : 1.f; }
 
-// Y_b [Co, N] = alpha_b W [Co, Ci] X_b [Ci, N] + beta Y_b, every sample.
-void product_fwd(cublasHandle_t h, const float* w, const float* x, float* y, int64_t Ci, int64_t Co,
-                 const ChannelMixTrainShape& s, const double* keep, float beta) {
+// OUT_b [m, N] = alpha_b op(W) IN_b [k, N] + beta OUT_b for every sample b, with W row-major
+// [rows, w_cols]: op N (W is [m, k], forward) or T (W is [k, m], the input's gradient).
+void per_sample_product(cublasHandle_t h, cublasOperation_t op, const float* w, int64_t w_cols, const float* in,
+                        float* out, int64_t m, int64_t k, const ChannelMixTrainShape& s, const double* keep, float beta) {
   const int n = int(s.N);
   if (uniform_keep(keep, s.B)) {
     const float a = alpha_of(keep, 0);
-    WAFFLE_CUBLAS_CHECK(cublasSgemmStridedBatched(h, CUBLAS_OP_N, CUBLAS_OP_N, n, int(Co), int(Ci), &a, x, n,
-                                                  Ci * s.N, w, int(Ci), 0, &beta, y, n, Co * s.N, int(s.B)));
+    WAFFLE_CUBLAS_CHECK(cublasSgemmStridedBatched(h, CUBLAS_OP_N, op, n, int(m), int(k), &a, in, n, k * s.N, w,
+                                                  int(w_cols), 0, &beta, out, n, m * s.N, int(s.B)));
     return;
   }
   for (int64_t b = 0; b < s.B; ++b) {
     const float a = alpha_of(keep, b);
-    WAFFLE_CUBLAS_CHECK(cublasSgemm(h, CUBLAS_OP_N, CUBLAS_OP_N, n, int(Co), int(Ci), &a, x + b * Ci * s.N, n, w,
-                                    int(Ci), &beta, y + b * Co * s.N, n));
+    WAFFLE_CUBLAS_CHECK(cublasSgemm(h, CUBLAS_OP_N, op, n, int(m), int(k), &a, in + b * k * s.N, n, w, int(w_cols),
+                                    &beta, out + b * m * s.N, n));
   }
+}
+// Y_b [Co, N] = alpha_b W [Co, Ci] X_b + beta Y_b.
+void product_fwd(cublasHandle_t h, const float* w, const float* x, float* y, int64_t Ci, int64_t Co,
+                 const ChannelMixTrainShape& s, const double* keep, float beta) {
+  per_sample_product(h, CUBLAS_OP_N, w, Ci, x, y, Co, Ci, s, keep, beta);
 }
 // DX_b [Ci, N] = alpha_b W^T DY_b + beta DX_b (W [Co, Ci]).
 void product_bwd_input(cublasHandle_t h, const float* w, const float* dy, float* dx, int64_t Ci, int64_t Co,
                        const ChannelMixTrainShape& s, const double* keep, float beta) {
-  const int n = int(s.N);
-  if (uniform_keep(keep, s.B)) {
-    const float a = alpha_of(keep, 0);
-    WAFFLE_CUBLAS_CHECK(cublasSgemmStridedBatched(h, CUBLAS_OP_N, CUBLAS_OP_T, n, int(Ci), int(Co), &a, dy, n,
-                                                  Co * s.N, w, int(Ci), 0, &beta, dx, n, Ci * s.N, int(s.B)));
-    return;
-  }
-  for (int64_t b = 0; b < s.B; ++b) {
-    const float a = alpha_of(keep, b);
-    WAFFLE_CUBLAS_CHECK(cublasSgemm(h, CUBLAS_OP_N, CUBLAS_OP_T, n, int(Ci), int(Co), &a, dy + b * Co * s.N, n, w,
-                                    int(Ci), &beta, dx + b * Ci * s.N, n));
-  }
+  per_sample_product(h, CUBLAS_OP_T, w, Ci, dy, dx, Ci, Co, s, keep, beta);
 }
 // DW [Co, Ci] = sum_b alpha_b DY_b X_b^T, the samples added in order.
 void product_bwd_weight(cublasHandle_t h, const float* x, const float* dy, float* dw, int64_t Ci, int64_t Co,
