@@ -68,6 +68,16 @@ class Embedding : public Module {
   Tensor final_point_w_, final_local_w_, final_b_;  // the final conv with conv1 folded in
 };
 
+// How a training block runs: Fused, each mix as one op that keeps only its input and hidden
+// layer for backward (ops::channel_mix_train; the spatial mix's LayerScale, DropPath and
+// residual inside ops::grid_filter); Unfused, as separate ops (the same values, more memory).
+// Auto is Unfused for now: on the CPU the fused channel mix forms its branch and xhat again in
+// backward (L12 B1 step 3.52-3.75 s against 3.28-3.60 s, 1787 against 2332 MiB); its CUDA form
+// (no second products) was built in session 12, when no GPU was left to run it
+// (tools/gpu/GPU_MACHINE.md). Fused is the memory-saving choice (`waffle train --fusion on`).
+enum class TrainingFusion { Auto, Fused, Unfused };
+inline bool fuses(TrainingFusion f, const Tensor&) { return f == TrainingFusion::Fused; }
+
 class ChannelMix : public Module {
  public:
   ChannelMix(int64_t channels, double drop, bool layer_norm, Generator& init);
@@ -76,9 +86,9 @@ class ChannelMix : public Module {
   void fold();
   // Whether forward is one ops::channel_mlp (folded, BatchNorm, eval).
   bool fused() const { return norm_folded_ && folded_ && !training(); }
-  // In training with BatchNorm, the mix is one ops::channel_mix_train (the same values as the
-  // unfused ops, which keep four more [B, F, N] tensors for backward) unless this is off.
-  void set_fused_training(bool on) { fused_training_ = on; }
+  // In training with BatchNorm, fused: one ops::channel_mix_train (the same values as the
+  // unfused ops, which keep three more [B, F, N] tensors for backward).
+  void set_training_fusion(TrainingFusion f) { fusion_ = f; }
 
  protected:
   void on_to(Device d) override;
@@ -93,7 +103,8 @@ class ChannelMix : public Module {
   Conv1x1 *fc1_, *fc2_;  // mlp.0, mlp.2
   LayerScale* scale_;
   DropPath drop_;
-  bool folded_ = false, norm_folded_ = false, fused_training_ = true;
+  bool folded_ = false, norm_folded_ = false;
+  TrainingFusion fusion_ = TrainingFusion::Auto;
   Tensor half_w1_, half_b1_, half_w2_, half_b2_;  // f16 copies of the folded products, for f16 tokens
 };
 
@@ -114,6 +125,8 @@ class SpatialMix : public Module {
   // 1.30 ms and 0.66 against 0.47; the L48 B4 TF32 training step 211 against 261 ms).
   enum class GridBranch { Auto, Sparse, Dense };
   void set_grid_branch(GridBranch g) { grid_branch_ = g; }
+  // Fused (on the sparse branch): LayerScale, DropPath and the residual inside grid_filter.
+  void set_training_fusion(TrainingFusion f) { fusion_ = f; }
 
  protected:
   void on_to(Device d) override;
@@ -126,6 +139,7 @@ class SpatialMix : public Module {
   DropPath drop_;
   bool folded_ = false;
   GridBranch grid_branch_ = GridBranch::Auto;
+  TrainingFusion fusion_ = TrainingFusion::Auto;
   Tensor norm_scale_, norm_shift_;  // folded BatchNorm as x * scale + shift (BatchNorm models)
 };
 
@@ -149,9 +163,10 @@ class Segmenter : public Module {
   // The others force a layout on either device (tests compare them).
   enum class TrunkLayout { Auto, ChannelsFirst, ChannelsLast };
   void set_trunk_layout(TrunkLayout l) { trunk_layout_ = l; }
-  // Every channel mix's training form (ChannelMix::set_fused_training).
-  void set_fused_channel_mix_training(bool on) {
-    for (ChannelMix* c : channel_) c->set_fused_training(on);
+  // Every mix's training form (TrainingFusion).
+  void set_training_fusion(TrainingFusion f) {
+    for (ChannelMix* c : channel_) c->set_training_fusion(f);
+    for (SpatialMix* s : spatial_) s->set_training_fusion(f);
   }
   // Every spatial mix's grid branch (SpatialMix::GridBranch).
   void set_grid_branch(SpatialMix::GridBranch g) {

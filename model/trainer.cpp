@@ -114,7 +114,11 @@ Trainer::Trainer(const ModelConfig& cfg, TrainOptions opt, const Dataset& train,
   net_->set_grid_branch(opt_.grid == "sparse"  ? SpatialMix::GridBranch::Sparse
                         : opt_.grid == "dense" ? SpatialMix::GridBranch::Dense
                                                : SpatialMix::GridBranch::Auto);
-  net_->set_fused_channel_mix_training(opt_.fused_channel_mix);
+  WAFFLE_CHECK(opt_.fusion == "auto" || opt_.fusion == "on" || opt_.fusion == "off", "train: fusion '", opt_.fusion,
+               "'; use auto, on or off");
+  net_->set_training_fusion(opt_.fusion == "on"    ? TrainingFusion::Fused
+                            : opt_.fusion == "off" ? TrainingFusion::Unfused
+                                                   : TrainingFusion::Auto);
   params_ = net_->named_parameters();
   for (auto& [name, p] : params_) {
     m_.push_back(Tensor::zeros(p->shape(), p->dtype(), opt_.device));

@@ -76,9 +76,8 @@ struct TrainOptions {
   // The spatial mixes' grid branch: "auto", "sparse" (ops::grid_filter) or "dense" (see
   // SpatialMix::GridBranch).
   std::string grid = "auto";
-  // The channel mixes as one ops::channel_mix_train each (false: the unfused ops; the same
-  // values, more memory: for A/B runs).
-  bool fused_channel_mix = true;
+  // The blocks' training form: "auto", "on" or "off" (TrainingFusion: Auto, Fused, Unfused).
+  std::string fusion = "auto";
   bool progress = true;    // progress line on stderr
   bool quiet = false;      // no per-epoch lines on stdout either
   // Called before each step with the 0-based step number (tests; `waffle train --profile-ops`).

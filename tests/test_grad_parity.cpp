@@ -74,7 +74,9 @@ double rel_max_diff(const Tensor& a, const Tensor& b) {
   return den > 0 ? num / den : num;
 }
 
-void check_case(const std::string& name, Device dev, bool recompute = false) {
+void check_case(const std::string& name, Device dev, bool recompute = false,
+                TrainingFusion fusion = TrainingFusion::Auto,
+                SpatialMix::GridBranch grid = SpatialMix::GridBranch::Auto) {
   GradFixture g = load(name);
   ASSERT_EQ(g.cfg.drop, 0.0) << name << ": parity needs drop 0";
   Segmenter net(g.cfg);
@@ -83,6 +85,8 @@ void check_case(const std::string& name, Device dev, bool recompute = false) {
   net.set_requires_grad(true);
   net.train(true);
   net.set_recompute(recompute);
+  net.set_training_fusion(fusion);
+  net.set_grid_branch(grid);
   NetworkInput in{g.in.feats.to(dev), g.in.cells.to(dev), g.in.occupied.to(dev), g.in.neighbors.to(dev)};
   Tensor logits = net.forward(in);
   model::LossParts L = model::segmentation_loss(logits, g.labels.to(dev), g.cfg.train.lovasz);
@@ -134,6 +138,19 @@ TEST(GradParity, WaffleAndRangeCpu) { check_case("war_l4_f32", Device::CPU); }
 TEST(GradParity, WaffleIronCpu) { check_case("wi_l4_f32", Device::CPU); }
 // The same gradients when each block is recomputed in backward (engine/checkpoint.h).
 TEST(GradParity, WaffleAndRangeCpuRecompute) { check_case("war_l4_f32", Device::CPU, true); }
+
+// Each training form against PyTorch, the spatial mixes on grid_filter: the fused ops
+// (channel_mix_train, the residual inside grid_filter) and the separate ones.
+TEST(GradParity, WaffleAndRangeCpuFusedBlocks) {
+  check_case("war_l4_f32", Device::CPU, false, TrainingFusion::Fused, SpatialMix::GridBranch::Sparse);
+}
+TEST(GradParity, WaffleAndRangeCpuSeparateOps) {
+  check_case("war_l4_f32", Device::CPU, false, TrainingFusion::Unfused, SpatialMix::GridBranch::Sparse);
+}
+TEST(GradParity, WaffleAndRangeCudaFusedBlocks) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  check_case("war_l4_f32", Device::CUDA, false, TrainingFusion::Fused, SpatialMix::GridBranch::Sparse);
+}
 
 TEST(GradParity, WaffleAndRangeCuda) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";

@@ -496,6 +496,33 @@ TEST(Trainer, RecomputeGivesTheSameRunBitForBit) {
   fs::remove_all(b);
 }
 
+// The fused training blocks (--fusion on) are the separate ops' values on the CPU: the same run
+// bit for bit, with DropPath drawing factors, the spatial mixes on grid_filter, and with the
+// blocks recomputed in backward too (the BatchNorm statistics counted once).
+TEST(Trainer, FusedBlocksGiveTheSameRunBitForBit) {
+  Dataset train = seq00();
+  ModelConfig cfg = parse_model_config(tiny_yaml(0.3, 5e-3, 3, 1), "tiny");
+  const std::string a = fresh_dir("fusion_a"), b = fresh_dir("fusion_b"), c = fresh_dir("fusion_c");
+  TrainOptions oa = quiet_options(a), ob = quiet_options(b), oc = quiet_options(c);
+  for (TrainOptions* o : {&oa, &ob, &oc}) {
+    o->max_steps = 4;
+    o->val_every = 0;
+    o->grid = "sparse";
+  }
+  oa.fusion = "off";
+  ob.fusion = oc.fusion = "on";
+  oc.recompute = true;
+  Trainer ta(cfg, oa, train, nullptr), tb(cfg, ob, train, nullptr), tc(cfg, oc, train, nullptr);
+  ta.run();
+  tb.run();
+  tc.run();
+  expect_same_state(ta, tb);
+  expect_same_state(ta, tc);
+  EXPECT_EQ(metric_losses(a), metric_losses(b));
+  EXPECT_EQ(metric_losses(a), metric_losses(c));
+  for (const std::string& d : {a, b, c}) fs::remove_all(d);
+}
+
 TEST(Trainer, NanLossStopsAndKeepsTheLastCheckpoint) {
   Dataset train = seq00();
   ModelConfig cfg = parse_model_config(tiny_yaml(0.0, 1e-3, 3, 1), "tiny");

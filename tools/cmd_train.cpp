@@ -43,8 +43,9 @@ const char* kUsage =
     "                            the same updates in a fraction of the memory, about a third slower\n"
     "  --grid auto|sparse|dense  the spatial mixes' grid branch on the touched cells only (sparse)\n"
     "                            or over whole grids (dense); auto: sparse for the large planes\n"
-    "  --unfused-channel-mix     the channel mixes as separate ops: the same values in more memory\n"
-    "                            and time (for comparisons)\n"
+    "  --fusion auto|on|off      each mix as one op keeping only its input and hidden layer (on:\n"
+    "                            a quarter less memory) or as separate ops (off): the same values;\n"
+    "                            auto: off (on the CPU on is ~5 % slower; CUDA's form is unmeasured)\n"
     "  --profile-ops             print the time of each op and backward node over the steps after\n"
     "                            the first 3 (the device is synchronized around each: a little slower)\n"
     "  --no-progress             no progress line\n";
@@ -75,7 +76,7 @@ int cmd_train(const Args& args) {
                        {"device", true}, {"epochs", true}, {"max-steps", true}, {"resume", false}, {"seed", true},
                        {"val-every", true}, {"init", true}, {"batch-size", true}, {"workers", true},
                        {"no-augment", false}, {"mix", true}, {"deterministic-order", false}, {"tf32", false},
-                       {"recompute", false}, {"grid", true}, {"unfused-channel-mix", false}, {"profile-ops", false}, {"no-progress", false}, {"help", false}},
+                       {"recompute", false}, {"grid", true}, {"fusion", true}, {"profile-ops", false}, {"no-progress", false}, {"help", false}},
                       "train");
   if (a.has("help")) {
     std::fputs(kUsage, stdout);
@@ -109,7 +110,7 @@ int cmd_train(const Args& args) {
   opt.tf32 = a.has("tf32");
   opt.recompute = a.has("recompute");
   opt.grid = a.get("grid", "auto");
-  opt.fused_channel_mix = !a.has("unfused-channel-mix");
+  opt.fusion = a.get("fusion", "auto");
   opt.progress = !a.has("no-progress");
   WAFFLE_CHECK(opt.epochs >= 0 && opt.max_steps >= 0 && opt.val_every >= 0, "train: --epochs, --max-steps and "
                "--val-every must not be negative");

@@ -8,8 +8,8 @@
 #   WAFFLE_TORCH_ARGS, WAFFLE_LARGE=1 (the L48 F256 whole-scan parity check against PyTorch made
 #   here), WAFFLE_TRAIN_STEPS=1 (training step time and peak memory, ours and PyTorch's),
 #   WAFFLE_TRAIN_MODELS ("48 12"), WAFFLE_TRAIN_BATCHES ("1 4"), WAFFLE_TRAIN_GRID ("auto"; e.g.
-#   "dense sparse": the B4 --tf32 step with each --grid), WAFFLE_TRAIN_UNFUSED=1 (each of those
-#   also with --unfused-channel-mix), WAFFLE_TRAIN_RECOMPUTE (1: also
+#   "dense sparse": the B4 --tf32 step with each --grid), WAFFLE_TRAIN_FUSION ("auto"; e.g.
+#   "on off": each of those with each --fusion), WAFFLE_TRAIN_RECOMPUTE (1: also
 #   --recompute, strict and TF32), WAFFLE_LEARNING=1 (learning_compare.sh, EPOCHS=...), WAFFLE_TRAJECTORY=1 (trajectory_parity.sh),
 #   WAFFLE_PROFILE_OPS=1 (--profile-ops tables: L48 inference and training, issue 6; inference in
 #   WAFFLE_PROFILE_PREC, default fp16; training with WAFFLE_PROFILE_TRAIN_ARGS, e.g. --tf32), WAFFLE_PRECISIONS (segment's, default "strict tf32 fp16"),
@@ -79,14 +79,13 @@ if [ "${WAFFLE_TRAIN_STEPS:-0}" = 1 ]; then
         --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size $b \
         --max-steps 12 --out /tmp/train-$m-$b-$RANDOM --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
     done
-    mixes=(""); [ "${WAFFLE_TRAIN_UNFUSED:-0}" = 1 ] && mixes=("" --unfused-channel-mix)
     for grid in ${WAFFLE_TRAIN_GRID:-auto}; do
-      for mix in "${mixes[@]}"; do
-        echo "-- WaffleAndRange L$m F256, batch 4, --tf32 --grid $grid $mix"
+      for fusion in ${WAFFLE_TRAIN_FUSION:-auto}; do
+        echo "-- WaffleAndRange L$m F256, batch 4, --tf32 --grid $grid --fusion $fusion"
         rm -rf /tmp/train-$m-t
         build-gpu/dist/waffle train --config configs/WaffleAndRange-$m-256__kitti.yaml --data .devdata/semantickitti \
           --train-seqs 00,07 --val-seqs none --label-map .devdata/semantic-kitti.yaml --batch-size 4 --tf32 \
-          --grid $grid $mix --max-steps 12 --out /tmp/train-$m-t --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
+          --grid $grid --fusion $fusion --max-steps 12 --out /tmp/train-$m-t --device cuda --no-progress 2>&1 | grep -E "^run:|rror"
       done
     done
     recompute_flags=("" --tf32); [ "${WAFFLE_TRAIN_RECOMPUTE:-1}" = 1 ] || recompute_flags=()
