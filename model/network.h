@@ -76,7 +76,7 @@ class Embedding : public Module {
 // (no second products) was built in session 12, when no GPU was left to run it
 // (tools/gpu/GPU_MACHINE.md). Fused is the memory-saving choice (`waffle train --fusion on`).
 enum class TrainingFusion { Auto, Fused, Unfused };
-inline bool fuses(TrainingFusion f, const Tensor&) { return f == TrainingFusion::Fused; }
+inline bool fuses(TrainingFusion f) { return f == TrainingFusion::Fused; }
 
 class ChannelMix : public Module {
  public:
