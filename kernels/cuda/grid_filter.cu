@@ -245,7 +245,13 @@ void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& 
                      const float* w1, const float* w2, const GridCells& gc, const GridFilterShape& s,
                      const float* grid, const float* hidden, float* gx, float* gw1, float* gb1, float* gw2,
                      float* gb2, float* scratch, Stream st, const GridFilterResidual<float>& res) {
-  if (s.B * s.C * s.N == 0 || gc.n_occ == 0) return;
+  if (s.B * s.C * s.N == 0 || gc.n_occ == 0) {  // no points: the weight gradients are sums over none
+    for (float* d : {gw1, gw2})
+      if (d) memset_async(d, 0, sizeof(float) * 9 * s.C, st);
+    for (float* d : {gb1, gb2, res.dscale})
+      if (d) memset_async(d, 0, sizeof(float) * s.C, st);
+    return;
+  }
   cudaStream_t cs = as_cuda(st);
   float* gout = scratch;                   // [C, n_occ], then dw1's input gradient
   float* ghid = scratch + s.C * gc.n_occ;  // [C, n_need]
