@@ -10,7 +10,8 @@ foreach(lib waffle_io waffle_model)
   endif()
 endforeach()
 # Real scans for the benchmarks (override at run time with the WAFFLE_DATA environment variable).
-target_compile_definitions(waffle_bench PRIVATE WAFFLE_SHARED_DATA="${PROJECT_SOURCE_DIR}/../shared/data")
+target_compile_definitions(waffle_bench PRIVATE WAFFLE_SHARED_DATA="${PROJECT_SOURCE_DIR}/../shared/data"
+                                               WAFFLE_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 
 # Optional: cuDNN's depth-wise conv against ours (bench/cudnn/). Its own program, so that
 # waffle_bench never needs libcudnn at run time; built only when cuDNN is installed.
