@@ -7,6 +7,7 @@
 
 #include "engine/autograd.h"
 #include "engine/ops.h"
+#include "engine/precision.h"
 #include "engine/random.h"
 #include "kernels/device.h"
 #include "tests/op_registry.h"
@@ -86,6 +87,26 @@ TEST(ChannelMixTrain, CudaMatchesTheUnfusedCudaOpsAtTheTrainingShape) {
     for (size_t i = 0; i < a.grads.size(); ++i)
       EXPECT_LE(test::rel_l2(a.grads[i], b.grads[i]), 1e-5) << kNames[i] << (keep.empty() ? "" : ", keep");
   }
+}
+
+// In TF32 (the products' inputs rounded to 10 mantissa bits, 2^-11 relative; four products
+// chained in backward) against the strict separate ops: agreement to a few 1e-3.
+TEST(ChannelMixTrain, CudaTf32StaysNearStrictFp32) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  const Inputs in = make_inputs(4, 256, 256, 20000, Device::CUDA, true);
+  const Result strict = run(false, in, {});
+  Result fast;
+  {
+    MatmulPrecisionGuard tf32(MatmulPrecision::TF32);
+    fast = run(true, in, {});
+  }
+  EXPECT_LE(test::rel_l2(fast.y, strict.y), 5e-3);
+  for (size_t i = 0; i < fast.grads.size(); ++i)
+    EXPECT_LE(test::rel_l2(fast.grads[i], strict.grads[i]), 5e-3) << kNames[i];
+  // The fused op in strict fp32 differs from the separate ops by fp32 rounding only (~1e-7):
+  // TF32 must move it by far more, else the products did not use it.
+  const Result strict_fused = run(true, in, {});
+  EXPECT_GT(test::rel_l2(fast.grads[3], strict_fused.grads[3]), 1e-5) << "TF32 was not used";
 }
 
 TEST(ChannelMixTrain, NamesAMismatchedWeight) {
