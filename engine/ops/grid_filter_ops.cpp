@@ -1,7 +1,6 @@
 // grid_filter over kernels/grid_filter: the spatial mix's grid branch on the cells it touches
 // (training and the unfolded model), its backward on the same lists.
 #include <algorithm>
-#include <type_traits>
 
 #include "engine/ops/op_util.h"
 #include "kernels/grid_filter.h"
@@ -20,6 +19,13 @@ struct GridCellLists {
 namespace {
 
 template <class T> T* mut_ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
+
+// The forward's folded residual (none when res is undefined).
+template <class T>
+kernels::GridFilterResidual<T> forward_residual(const Tensor& res, const Tensor& scale, const Tensor& keep) {
+  if (!res.defined()) return {};
+  return {res.data<T>(), scale.data<T>(), keep.defined() ? keep.data<T>() : nullptr};
+}
 
 GridCellLists make_cell_lists(const ScatterPlan& plan, int64_t B, int64_t H, int64_t W) {
   GridCellLists l;
@@ -146,11 +152,6 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   }
   const Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), w1 = w1_in.contiguous(),
                b1 = b1_in.contiguous(), w2 = w2_in.contiguous(), b2 = b2_in.contiguous();
-  auto folded = [&](auto* tag) {
-    using T = std::remove_pointer_t<decltype(tag)>;
-    if (!residual) return kernels::GridFilterResidual<T>{};
-    return kernels::GridFilterResidual<T>{res.data<T>(), res_scale.data<T>(), keep.defined() ? keep.data<T>() : nullptr};
-  };
   const std::shared_ptr<const GridCellLists> cells = cell_lists(plan, s.B, H, W);
   const kernels::GridCells& view = cells->view;
   // [C, n] each, in blocks of a size that varies little from scan to scan (n rounded up to a
@@ -166,14 +167,14 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   WAFFLE_DISPATCH(op, x, T,
                   kc::grid_filter_fwd<T>(x.data<T>(), idx, v, weight.data<T>(), w1.data<T>(), b1.data<T>(),
                                          w2.data<T>(), b2.data<T>(), view, s, grid.data<T>(),
-                                         hidden.data<T>(), y.data<T>(), folded(static_cast<T*>(nullptr))),
+                                         hidden.data<T>(), y.data<T>(), forward_residual<T>(res, res_scale, keep)),
                   [&] {
                     Tensor scratch =
                         Tensor::empty({kg::grid_filter_scratch_floats(s, view)}, DType::F32, x.device());
                     kg::grid_filter_fwd(x.data<float>(), idx, v, weight.data<float>(), w1.data<float>(),
                                         b1.data<float>(), w2.data<float>(), b2.data<float>(), view, s,
                                         grid.data<float>(), hidden.data<float>(), y.data<float>(),
-                                        scratch.data<float>(), stream, folded(static_cast<float*>(nullptr)));
+                                        scratch.data<float>(), stream, forward_residual<float>(res, res_scale, keep));
                   }());
   const Tensor none;
   if (auto n = make_node<GridFilterBackward>({&x_in, &weight_in, &w1_in, &b1_in, &w2_in, &b2_in,
