@@ -11,6 +11,7 @@
 #include "engine/random.h"
 #include "io/point_cloud.h"
 #include "model/preprocess.h"
+#include "tests/kitti00_cells.h"
 #include "tests/op_registry.h"
 #include "tests/test_util.h"
 
@@ -39,10 +40,8 @@ Grads run(bool sparse, const Tensor& x0, const ops::ScatterPlan& plan, const Ten
 }
 
 TEST(GridFilter, IsTheDenseOpsOnRealCells) {
-  const io::PointCloud c =
-      io::read_kitti_bin(std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/00/velodyne/000000.bin");
   const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti(true);
-  const model::PreparedScan scan = model::preprocess_scan(c.data.data(), c.size(), cfg);
+  const model::PreparedScan scan = test::kitti00_cells(cfg);
   const int64_t N = scan.size(), C = 4;
   Generator gen(31);
   for (DType dt : {DType::F32, DType::F64})
@@ -70,10 +69,8 @@ TEST(GridFilter, IsTheDenseOpsOnRealCells) {
 // op: the same roundings, so the output and every gradient bit for bit, on the XY plane's real
 // cells for a batch of two (the second sample dropped), f32 and f64.
 TEST(GridFilter, TheFoldedResidualIsScaledResidualBitForBit) {
-  const io::PointCloud c =
-      io::read_kitti_bin(std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/00/velodyne/000000.bin");
   const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti(true);
-  const model::PreparedScan scan = model::preprocess_scan(c.data.data(), c.size(), cfg);
+  const model::PreparedScan scan = test::kitti00_cells(cfg);
   const int64_t N = scan.size(), C = 3, B = 2, H = cfg.projections[0].grid0, W = cfg.projections[0].grid1;
   std::vector<int32_t> cells(scan.cells.begin(), scan.cells.begin() + N);
   cells.insert(cells.end(), scan.cells.begin(), scan.cells.begin() + N);

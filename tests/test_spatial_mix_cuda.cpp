@@ -8,21 +8,12 @@
 #include "io/point_cloud.h"
 #include "kernels/device.h"
 #include "model/preprocess.h"
+#include "tests/kitti00_cells.h"
 #include "tests/op_registry.h"
 #include "tests/test_util.h"
 
 namespace waffle {
 namespace {
-
-// Scan 00/000000 pre-processed with cfg (its cells; no kNN graph or up-sampling map).
-model::PreparedScan kitti00(const model::PreprocessConfig& cfg) {
-  const io::PointCloud c =
-      io::read_kitti_bin(std::string(WAFFLE_SHARED_DATA) + "/semantickitti/sequences/00/velodyne/000000.bin");
-  model::PreprocessOptions po;
-  po.upsample = false;
-  po.neighbors = false;
-  return model::preprocess_scan(c.data.data(), c.size(), cfg, po);
-}
 
 // The channels-last spatial mix on the real cells of every projection of scan 00/000000
 // (crowded cells of up to 693 points cut by many scatter chunks, tiles at the planes' edges)
@@ -32,7 +23,7 @@ TEST(SpatialMixCuda, MatchesTheCpuOnRealCells) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
   NoGradGuard ng;
   const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
-  const model::PreparedScan scan = kitti00(cfg);
+  const model::PreparedScan scan = test::kitti00_cells(cfg);
   const int64_t N = scan.size(), C = 256;
   const auto last = ops::TokenLayout::ChannelsLast;
   Generator g(21);
