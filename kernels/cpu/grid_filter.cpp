@@ -50,6 +50,15 @@ template <class T> std::vector<T> padded(const T* row, int64_t n) {
   return v;
 }
 
+// dw2's output at the occupied cells: its taps over a channel's padded hidden row hp.
+template <class T>
+std::vector<T> filtered_cells(const T* k, T bias, const std::vector<int32_t>& occ_nb, const std::vector<T>& hp,
+                              int64_t n_occ) {
+  std::vector<T> out(static_cast<size_t>(n_occ));
+  for (int64_t o = 0; o < n_occ; ++o) out[size_t(o)] = taps(k, bias, occ_nb.data() + o * 9, hp.data());
+  return out;
+}
+
 }  // namespace
 
 void grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, std::vector<int32_t>& occ,
@@ -105,9 +114,7 @@ void grid_filter_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan
       const T v = taps(w1 + c * 9, b1[c], need_nb.data() + j * 9, gp.data());
       hr[j] = v > T(0) ? v : T(0);
     }
-    const std::vector<T> hp = padded(hr, gc.n_need);
-    std::vector<T> out(size_t(gc.n_occ));
-    for (int64_t o = 0; o < gc.n_occ; ++o) out[size_t(o)] = taps(w2 + c * 9, b2[c], occ_nb.data() + o * 9, hp.data());
+    const std::vector<T> out = filtered_cells(w2 + c * 9, b2[c], occ_nb, padded(hr, gc.n_need), gc.n_occ);
     for (int64_t b = 0; b < s.B; ++b) {
       const int64_t row = (b * C + c) * N;
       if (!res.on()) {
@@ -163,14 +170,13 @@ void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan
       gout[size_t(o)] = static_cast<T>(acc);
     }
     const T* hr = hidden + c * gc.n_need;
+    const std::vector<T> hp = padded(hr, gc.n_need);
     if (!branch.empty()) {
-      const std::vector<T> hp = padded(hr, gc.n_need);
-      std::vector<T> out(size_t(gc.n_occ));
-      for (int64_t o = 0; o < gc.n_occ; ++o) out[size_t(o)] = taps(w2 + c * 9, res.b2[c], occ_nb.data() + o * 9, hp.data());
+      const std::vector<T> out = filtered_cells(w2 + c * 9, res.b2[c], occ_nb, hp, gc.n_occ);
       for (int64_t b = 0; b < s.B; ++b)
         for (int64_t n = 0; n < N; ++n) branch[size_t((b * C + c) * N + n)] = out[size_t(gc.at_occ[b * hw + idx[b * N + n]])];
     }
-    if (gw2 || gb2) weight_sums(gout.data(), gc.n_occ, padded(hr, gc.n_need).data(), occ_nb, c, gw2, gb2);
+    if (gw2 || gb2) weight_sums(gout.data(), gc.n_occ, hp.data(), occ_nb, c, gw2, gb2);
     if (!below) continue;
     T f2[9];
     flipped(w2 + c * 9, f2);
