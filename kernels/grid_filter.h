@@ -14,7 +14,9 @@
 // the gather, y = res + keep[b] (scale[c] filtered) with scaled_residual's roundings (res null:
 // no residual; keep null: all 1). Backward then takes the gather's gradient keep[b] scale[c] g
 // and writes dscale = scaled_residual's weight gradient (filtered again from hidden and b2), so
-// nothing of [B, C, N] is kept between the passes.
+// nothing of [B, C, N] is kept between the passes. The CPU forms both as scaled_residual does,
+// bit for bit; CUDA sums keep[b] g over each cell's points once and takes dscale over the cells
+// (sum_o filtered sum keep g: the same sum regrouped, no pass over [B, C, N]).
 #pragma once
 #include <cstdint>
 #include <vector>

@@ -258,7 +258,7 @@ Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng, ops::TokenLayou
   WAFFLE_CHECK(layout == ops::TokenLayout::ChannelsFirst,
                "channel mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");
   auto* bn = dynamic_cast<BatchNorm*>(norm_);
-  if (training() && fuses(fusion_) && bn && !norm_folded_ && !folded_)
+  if (training() && fuses(fusion_, tokens.device()) && bn && !norm_folded_ && !folded_)
     return ops::channel_mix_train(tokens, bn->batch_args(), fc1_->weight, fc1_->bias, fc2_->weight, fc2_->bias,
                                   scale_->weight, drop_.factors(tokens.size(0), training(), rng));
   Tensor h = norm_folded_ ? tokens : norm_->forward(tokens);
@@ -324,7 +324,7 @@ Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, c
   const bool sparse = grid_branch_ == GridBranch::Sparse ||
                       (grid_branch_ == GridBranch::Auto && proj_.cells() >= 16384);
   Tensor h;
-  if (sparse && !folded_ && fuses(fusion_)) {  // LayerScale, DropPath, residual in the gather: nothing of [B, F, N] kept
+  if (sparse && !folded_ && fuses(fusion_, tokens.device())) {  // LayerScale, DropPath, residual in the gather: nothing of [B, F, N] kept
     const ops::GridFilterResidual res{tokens, scale_->weight, drop_.factors(B, training(), rng)};
     return ops::grid_filter(r, plan, cell_weight, dw1_->weight, dw1_->bias, dw2_->weight, dw2_->bias, proj_.grid_h,
                             proj_.grid_w, &res);

@@ -71,12 +71,13 @@ class Embedding : public Module {
 // How a training block runs: Fused, each mix as one op that keeps only its input and hidden
 // layer for backward (ops::channel_mix_train; the spatial mix's LayerScale, DropPath and
 // residual inside ops::grid_filter); Unfused, as separate ops (the same values, more memory).
-// Auto is Unfused for now: on the CPU the fused channel mix forms its branch and xhat again in
-// backward (L12 B1 step 3.52-3.75 s against 3.28-3.60 s, 1787 against 2332 MiB); its CUDA form
-// (no second products) was built in session 12, when no GPU was left to run it
-// (tools/gpu/GPU_MACHINE.md). Fused is the memory-saving choice (`waffle train --fusion on`).
+// Auto is Fused on CUDA (H100, L48 B4 --tf32: 197.3 against 233.4 ms a step, 16.2 against 27.5
+// GB) and Unfused on the CPU, where the fused channel mix forms its branch and xhat again in
+// backward (L12 B1 step 3.52-3.75 s against 3.28-3.60 s, 1787 against 2332 MiB; bench/RESULTS.md).
 enum class TrainingFusion { Auto, Fused, Unfused };
-inline bool fuses(TrainingFusion f) { return f == TrainingFusion::Fused; }
+inline bool fuses(TrainingFusion f, Device d) {
+  return f == TrainingFusion::Fused || (f == TrainingFusion::Auto && d == Device::CUDA);
+}
 
 class ChannelMix : public Module {
  public:

@@ -151,6 +151,11 @@ TEST(GradParity, WaffleAndRangeCudaFusedBlocks) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
   check_case("war_l4_f32", Device::CUDA, false, TrainingFusion::Fused, SpatialMix::GridBranch::Sparse);
 }
+// CUDA's default form is the fused one: the separate ops stay checked there too.
+TEST(GradParity, WaffleAndRangeCudaSeparateOps) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  check_case("war_l4_f32", Device::CUDA, false, TrainingFusion::Unfused, SpatialMix::GridBranch::Sparse);
+}
 
 TEST(GradParity, WaffleAndRangeCuda) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";

@@ -45,7 +45,8 @@ const char* kUsage =
     "                            or over whole grids (dense); auto: sparse for the large planes\n"
     "  --fusion auto|on|off      each mix as one op keeping only its input and hidden layer (on:\n"
     "                            a quarter less memory) or as separate ops (off): the same values;\n"
-    "                            auto: off (on the CPU on is ~5 % slower; CUDA's form is unmeasured)\n"
+    "                            auto: on with CUDA (faster there), off on the CPU (on is ~5 %\n"
+    "                            slower there)\n"
     "  --profile-ops             print the time of each op and backward node over the steps after\n"
     "                            the first 3 (the device is synchronized around each: a little slower)\n"
     "  --no-progress             no progress line\n";

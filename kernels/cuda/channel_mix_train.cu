@@ -52,13 +52,6 @@ __global__ void relu_mask_rowsum_k(const float* h, float* dh, double* rowsum, in
   acc = block_sum(acc);
   if (threadIdx.x == 0) rowsum[row] = acc;
 }
-__global__ void rowsum_k(const float* x, double* rowsum, int64_t N) {
-  const int64_t row = blockIdx.x;
-  double acc = 0;
-  for (int64_t n = threadIdx.x; n < N; n += blockDim.x) acc += x[row * N + n];
-  acc = block_sum(acc);
-  if (threadIdx.x == 0) rowsum[row] = acc;
-}
 // xn = (x - mean[c]) invstd[c]
 __global__ void normalize_k(const float* x, const float* mean, const float* invstd, float* xn, int64_t C, int64_t N) {
   const int64_t row = blockIdx.x, c = row % C;
@@ -66,10 +59,19 @@ __global__ void normalize_k(const float* x, const float* mean, const float* invs
   for (int64_t n = threadIdx.x; n < N; n += blockDim.x) xn[row * N + n] = (x[row * N + n] - m) * is;
 }
 // dx = dy - k[c] (m1[c] + xn m2[c]); xn may be dx itself (read before written, same element).
-__global__ void bn_dx_partial_k(const float* dy, const float* xn, const float* coef, float* dx, int64_t C, int64_t N) {
+// And each row's sum of dy.
+__global__ void bn_dx_partial_k(const float* dy, const float* xn, const float* coef, float* dx, double* rowsum,
+                                int64_t C, int64_t N) {
   const int64_t row = blockIdx.x, c = row % C;
   const float k = coef[c], m1 = coef[C + c], m2 = coef[2 * C + c];
-  for (int64_t n = threadIdx.x; n < N; n += blockDim.x) dx[row * N + n] = dy[row * N + n] - k * (m1 + xn[row * N + n] * m2);
+  double acc = 0;
+  for (int64_t n = threadIdx.x; n < N; n += blockDim.x) {
+    const float d = dy[row * N + n];
+    acc += d;
+    dx[row * N + n] = d - k * (m1 + xn[row * N + n] * m2);
+  }
+  acc = block_sum(acc);
+  if (threadIdx.x == 0) rowsum[row] = acc;
 }
 // w2s = diag(scale) w2 [F, H], sb2 = scale b2.
 __global__ void scale_rows_k(const float* w2, const float* b2, const float* scale, float* w2s, float* sb2, int64_t F,
@@ -79,49 +81,70 @@ __global__ void scale_rows_k(const float* w2, const float* b2, const float* scal
     if (i % H == 0) sb2[i / H] = scale[i / H] * b2[i / H];
   }
 }
-// The first layer's and BatchNorm's gradients from Q [H, F] and the hidden rows' sums, one
-// thread per input channel j (loops over i in order): db1, dbn_weight, dbn_bias, dw1, the
-// coefficients of dx (k, m1, m2) and w1k = w1 diag(k) for dx's product.
-__global__ void first_layer_grads_k(const double* rs1, const float* q, const float* w1, const float* bn_weight,
-                                    const float* bn_bias, const float* invstd, int64_t B, int64_t F, int64_t H,
-                                    double M, float* db1, float* dbn_weight, float* dbn_bias, float* dw1,
-                                    float* coef, float* w1k) {
-  const int64_t j = blockIdx.x * int64_t(blockDim.x) + threadIdx.x;
-  if (j >= F) return;
+// The first layer's and BatchNorm's gradients from Q [H, F] and the hidden rows' sums, one block
+// per input channel j, its threads over the hidden channels i (block sums: a fixed tree):
+// db1, dbn_weight, dbn_bias, dw1, the coefficients of dx (k, m1, m2) and w1k = w1 diag(k) for
+// dx's product.
+__global__ void __launch_bounds__(kThreads) first_layer_grads_k(const double* rs1, const float* q, const float* w1,
+                                                               const float* bn_weight, const float* bn_bias,
+                                                               const float* invstd, int64_t B, int64_t F, int64_t H,
+                                                               double M, float* db1, float* dbn_weight,
+                                                               float* dbn_bias, float* dw1, float* coef, float* w1k) {
+  const int64_t j = blockIdx.x;
+  const float gamma = bn_weight[j], beta = bn_bias[j], k = gamma * invstd[j];
   double sum_dxhat = 0, sum_dxhat_xn = 0;
-  for (int64_t i = 0; i < H; ++i) {
-    double d = 0;  // db1[i], in the same order by every thread
+  for (int64_t i = threadIdx.x; i < H; i += blockDim.x) {
+    double d = 0;  // db1[i]: the samples' row sums in order
     for (int64_t b = 0; b < B; ++b) d += rs1[b * H + i];
     if (j == 0) db1[i] = float(d);
     const double w = w1[i * F + j], qij = q[i * F + j];
     sum_dxhat += w * d;
     sum_dxhat_xn += w * qij;
-    dw1[i * F + j] = float(qij * bn_weight[j] + d * bn_bias[j]);
+    dw1[i * F + j] = float(qij * gamma + d * beta);
+    w1k[i * F + j] = w1[i * F + j] * k;
   }
+  sum_dxhat = block_sum(sum_dxhat);
+  sum_dxhat_xn = block_sum(sum_dxhat_xn);
+  if (threadIdx.x != 0) return;
   dbn_weight[j] = float(sum_dxhat_xn);
   dbn_bias[j] = float(sum_dxhat);
-  const float k = bn_weight[j] * invstd[j];
   coef[j] = k;
   coef[F + j] = float(sum_dxhat / M);
   coef[2 * F + j] = float(sum_dxhat_xn / M);
-  for (int64_t i = 0; i < H; ++i) w1k[i * F + j] = w1[i * F + j] * k;
 }
 // The second layer's and LayerScale's gradients from dW = sum keep dy h^T [F, H] and the token
-// rows' sums, one thread per output channel i.
-__global__ void second_layer_grads_k(const double* rs2, const float* dw, const float* w2, const float* b2,
-                                     const float* scale, const float* keep, int64_t B, int64_t F, int64_t H,
-                                     float* dw2, float* db2, float* dscale) {
-  const int64_t i = blockIdx.x * int64_t(blockDim.x) + threadIdx.x;
-  if (i >= F) return;
-  double d = 0, ds = 0;
-  for (int64_t b = 0; b < B; ++b) d += (keep ? keep[b] : 1.f) * rs2[b * F + i];
+// rows' sums, one block per output channel i, its threads over the hidden channels j.
+__global__ void __launch_bounds__(kThreads) second_layer_grads_k(const double* rs2, const float* dw, const float* w2,
+                                                                const float* b2, const float* scale,
+                                                                const float* keep, int64_t B, int64_t F, int64_t H,
+                                                                float* dw2,
+                                                                float* db2, float* dscale) {
+  const int64_t i = blockIdx.x;
   const float s = scale[i];
-  for (int64_t j = 0; j < H; ++j) {
+  double ds = 0;
+  for (int64_t j = threadIdx.x; j < H; j += blockDim.x) {
     ds += double(w2[i * H + j]) * dw[i * H + j];
     dw2[i * H + j] = s * dw[i * H + j];
   }
+  ds = block_sum(ds);
+  if (threadIdx.x != 0) return;
+  double d = 0;
+  for (int64_t b = 0; b < B; ++b) d += (keep ? keep[b] : 1.f) * rs2[b * F + i];
   dscale[i] = float(ds + double(b2[i]) * d);
   db2[i] = float(s * d);
+}
+// dw [Co * Ci] = sum over b of keep[b] (null: 1) times the sum of sample b's P partial products.
+__global__ void sum_partials_k(const float* __restrict__ part, int64_t B, int64_t P, int64_t n,
+                               const float* __restrict__ keep, float* __restrict__ dw) {
+  for (int64_t e = blockIdx.x * int64_t(blockDim.x) + threadIdx.x; e < n; e += int64_t(gridDim.x) * blockDim.x) {
+    double acc = 0;
+    for (int64_t b = 0; b < B; ++b) {
+      double sample = 0;
+      for (int64_t p = 0; p < P; ++p) sample += part[(b * P + p) * n + e];
+      acc += (keep ? double(keep[b]) : 1.0) * sample;
+    }
+    dw[e] = float(acc);
+  }
 }
 
 unsigned blocks_for(int64_t n) { return grid_for(n, kThreads); }
@@ -164,14 +187,39 @@ void product_bwd_input(cublasHandle_t h, const float* w, const float* dy, float*
                        const ChannelMixTrainShape& s, const double* keep, float beta) {
   per_sample_product(h, CUBLAS_OP_T, w, Ci, dy, dx, Ci, Co, s, keep, beta);
 }
-// DW [Co, Ci] = sum_b alpha_b DY_b X_b^T, the samples added in order.
+int g_weight_chunks = 16;
+
+// DW [Co, Ci] = sum_b keep_b DY_b X_b^T. One 256 x 256 product over a sample's 20,000 positions
+// gives cuBLAS a handful of output tiles; so each sample's positions go in chunks of L, a strided
+// batch of products writes the B * P partial products [Co, Ci] (the last chunk of a sample, if
+// short, a product of its own), and one pass sums them in order in double with the factors.
+// g_weight_chunks 0: a product a sample, accumulating (the A/B's other side).
 void product_bwd_weight(cublasHandle_t h, const float* x, const float* dy, float* dw, int64_t Ci, int64_t Co,
-                        const ChannelMixTrainShape& s, const double* keep) {
-  for (int64_t b = 0; b < s.B; ++b) {
-    const float a = alpha_of(keep, b), beta = b == 0 ? 0.f : 1.f;
-    WAFFLE_CUBLAS_CHECK(cublasSgemm(h, CUBLAS_OP_T, CUBLAS_OP_N, int(Ci), int(Co), int(s.N), &a, x + b * Ci * s.N,
-                                    int(s.N), dy + b * Co * s.N, int(s.N), &beta, dw, int(Ci)));
+                        const ChannelMixTrainShape& s, const double* keep_host, const float* keep, Stream st) {
+  if (g_weight_chunks <= 0) {
+    for (int64_t b = 0; b < s.B; ++b) {
+      const float a = alpha_of(keep_host, b), beta = b == 0 ? 0.f : 1.f;
+      WAFFLE_CUBLAS_CHECK(cublasSgemm(h, CUBLAS_OP_T, CUBLAS_OP_N, int(Ci), int(Co), int(s.N), &a, x + b * Ci * s.N,
+                                      int(s.N), dy + b * Co * s.N, int(s.N), &beta, dw, int(Ci)));
+    }
+    return;
   }
+  const int64_t L = std::max<int64_t>(1, (s.N + g_weight_chunks - 1) / g_weight_chunks), full = s.N / L,
+                rest = s.N - full * L, P = full + (rest > 0), n = Ci * Co;
+  Scratch part(size_t(s.B * P * n) * sizeof(float), st);
+  const float one = 1.f, zero = 0.f;
+  for (int64_t b = 0; b < s.B; ++b) {
+    const float *xb = x + b * Ci * s.N, *dyb = dy + b * Co * s.N;
+    float* pb = part.as<float>() + b * P * n;
+    if (full > 0)
+      WAFFLE_CUBLAS_CHECK(cublasSgemmStridedBatched(h, CUBLAS_OP_T, CUBLAS_OP_N, int(Ci), int(Co), int(L), &one, xb,
+                                                    int(s.N), L, dyb, int(s.N), L, &zero, pb, int(Ci), n, int(full)));
+    if (rest > 0)
+      WAFFLE_CUBLAS_CHECK(cublasSgemm(h, CUBLAS_OP_T, CUBLAS_OP_N, int(Ci), int(Co), int(rest), &one, xb + full * L,
+                                      int(s.N), dyb + full * L, int(s.N), &zero, pb + full * n, int(Ci)));
+  }
+  sum_partials_k<<<blocks_for(n), kThreads, 0, as_cuda(st)>>>(part.as<float>(), s.B, P, n, keep, dw);
+  WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train sum_partials");
 }
 
 BatchNormParams bn_params(const ChannelMixTrainShape& s) {
@@ -181,6 +229,8 @@ BatchNormParams bn_params(const ChannelMixTrainShape& s) {
 }
 
 }  // namespace
+
+void set_channel_mix_train_weight_chunks(int chunks) { g_weight_chunks = chunks; }
 
 void channel_mix_train_fwd(const float* x, const ChannelMixTrainWeights<float>& w, float* y, float* h,
                            float* save_mean, float* save_invstd, const ChannelMixTrainShape& s, Stream st) {
@@ -221,27 +271,26 @@ void channel_mix_train_bwd(const float* x, const float* h, const float* dy, cons
   float *w2s = small.as<float>(), *sb2 = w2s + s.F * s.H, *dw = sb2 + s.F, *q = dw + s.F * s.H, *w1k = q + s.F * s.H;
   Scratch coef_buf(3 * s.F * sizeof(float), st);
   float* coef = coef_buf.as<float>();
-  rowsum_k<<<unsigned(s.B * s.F), kThreads, 0, cs>>>(dy, rs2, s.N);
-  WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train rowsum");
   scale_rows_k<<<blocks_for(s.F * s.H), kThreads, 0, cs>>>(w.w2, w.b2, w.scale, w2s, sb2, s.F, s.H);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train scale_rows");
-  product_bwd_weight(hb, h, dy, dw, s.H, s.F, s, w.keep_host);
+  product_bwd_weight(hb, h, dy, dw, s.H, s.F, s, w.keep_host, w.keep, st);
   product_bwd_input(hb, w2s, dy, dh, s.H, s.F, s, w.keep_host, 0.f);
   relu_mask_rowsum_k<<<unsigned(s.B * s.H), kThreads, 0, cs>>>(h, dh, rs1, s.N);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train relu_mask_rowsum");
   // xnorm in dx's buffer: Q's product and dx's first pass read it there.
   normalize_k<<<unsigned(s.B * s.F), kThreads, 0, cs>>>(x, save_mean, save_invstd, g.dx, s.F, s.N);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train normalize");
-  product_bwd_weight(hb, g.dx, dh, q, s.F, s.H, s, nullptr);
-  first_layer_grads_k<<<blocks_for(s.F), kThreads, 0, cs>>>(rs1, q, w.w1, w.bn_weight, w.bn_bias, save_invstd, s.B,
-                                                            s.F, s.H, double(s.B * s.N), g.db1, g.dbn_weight,
-                                                            g.dbn_bias, g.dw1, coef, w1k);
+  product_bwd_weight(hb, g.dx, dh, q, s.F, s.H, s, nullptr, nullptr, st);
+  first_layer_grads_k<<<unsigned(s.F), kThreads, 0, cs>>>(rs1, q, w.w1, w.bn_weight, w.bn_bias, save_invstd, s.B, s.F,
+                                                          s.H, double(s.B * s.N), g.db1, g.dbn_weight, g.dbn_bias,
+                                                          g.dw1, coef, w1k);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train first_layer_grads");
-  second_layer_grads_k<<<blocks_for(s.F), kThreads, 0, cs>>>(rs2, dw, w.w2, w.b2, w.scale, w.keep, s.B, s.F, s.H,
-                                                             g.dw2, g.db2, g.dscale);
-  WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train second_layer_grads");
-  bn_dx_partial_k<<<unsigned(s.B * s.F), kThreads, 0, cs>>>(dy, g.dx, coef, g.dx, s.F, s.N);
+  // dx's first pass also sums dy's rows (the second layer's bias and LayerScale need them).
+  bn_dx_partial_k<<<unsigned(s.B * s.F), kThreads, 0, cs>>>(dy, g.dx, coef, g.dx, rs2, s.F, s.N);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train bn_dx_partial");
+  second_layer_grads_k<<<unsigned(s.F), kThreads, 0, cs>>>(rs2, dw, w.w2, w.b2, w.scale, w.keep, s.B, s.F, s.H,
+                                                           g.dw2, g.db2, g.dscale);
+  WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train second_layer_grads");
   product_bwd_input(hb, w1k, dh, g.dx, s.F, s.H, s, nullptr, 1.f);
 }
 

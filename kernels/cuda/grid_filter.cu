@@ -9,8 +9,8 @@
 #include <thrust/iterator/counting_iterator.h>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/reduce_util.cuh"
 #include "kernels/device.h"
-#include "kernels/elementwise.h"
 #include "kernels/grid_filter.h"
 
 namespace waffle::kernels::cuda {
@@ -80,21 +80,40 @@ struct BranchScale {
   __device__ float apply(int64_t b, int64_t c, float v) const { return (keep ? keep[b] : 1.f) * (scale[c] * v); }
 };
 
-// Per (c, o): the sum over the cell's points, in plan order, of x (times weight when given; or
-// as `by` scales it, rounded there, when it is on).
-__global__ void cell_sums_k(const float* __restrict__ x, const float* __restrict__ weight, ScatterPlanView plan,
-                            const int32_t* __restrict__ occ, int64_t n_occ, int64_t C, int64_t N, int64_t hw,
-                            float* __restrict__ out, BranchScale by) {
+// Per (c, o): the sum over the cell's points, in plan order, of x times weight[b, n] (forward)
+// or keep[b] (the backward's residual; either null: 1).
+__global__ void cell_sums_k(const float* __restrict__ x, const float* __restrict__ weight, const float* __restrict__ keep,
+                            ScatterPlanView plan, const int32_t* __restrict__ occ, int64_t n_occ, int64_t C, int64_t N,
+                            int64_t hw, float* __restrict__ out) {
   for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < C * n_occ; e += (int64_t)gridDim.x * blockDim.x) {
     const int64_t c = e / n_occ, o = e % n_occ, key = occ[o], b = key / hw;
     const float* xr = x + (b * C + c) * N;
     double acc = 0;
     for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) {
       const int32_t n = plan.order[j];
-      acc += weight ? double(weight[b * N + n]) * double(xr[n]) : by.scale ? double(by.apply(b, c, xr[n])) : double(xr[n]);
+      acc += weight ? double(weight[b * N + n]) * double(xr[n]) : double(xr[n]);
     }
-    out[e] = static_cast<float>(acc);
+    out[e] = static_cast<float>(keep ? double(keep[b]) * acc : acc);
   }
+}
+
+// One block per channel, with the residual folded in: from gk = the cells' sums of keep g and
+// the branch at the cells, scale's gradient dscale[c] = sum_o branch gk (null: not wanted), and
+// gk scaled in place into the gradient of dw2's output, scale[c] gk.
+__global__ void __launch_bounds__(kThreads) residual_cells_bwd_k(float* __restrict__ gk, const float* __restrict__ branch,
+                                                                 int64_t n_occ, const float* __restrict__ scale,
+                                                                 float* __restrict__ dscale) {
+  const int64_t c = blockIdx.x;
+  float* row = gk + c * n_occ;
+  const float s = scale[c];
+  double acc = 0;
+  for (int64_t o = threadIdx.x; o < n_occ; o += kThreads) {
+    if (dscale) acc += double(branch[c * n_occ + o]) * double(row[o]);
+    row[o] *= s;
+  }
+  if (!dscale) return;
+  acc = block_sum(acc);
+  if (threadIdx.x == 0) dscale[c] = static_cast<float>(acc);
 }
 
 // Per (c, p) of a list: out = taps of kernel w (flipped when `flip`) over the values `in`
@@ -229,8 +248,8 @@ void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& 
   cudaStream_t cs = as_cuda(st);
   float* out = scratch;  // [C, n_occ]
   const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
-  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(x, weight, plan, gc.occ, gc.n_occ, s.C, s.N, s.H * s.W,
-                                                           grid, BranchScale{});
+  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(x, weight, nullptr, plan, gc.occ, gc.n_occ, s.C, s.N,
+                                                           s.H * s.W, grid);
   if (gc.n_need > 0)
     list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
                                                               s.C, true, nullptr, hidden);
@@ -256,20 +275,20 @@ void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& 
   float* gout = scratch;                   // [C, n_occ], then dw1's input gradient
   float* ghid = scratch + s.C * gc.n_occ;  // [C, n_need]
   const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
-  const BranchScale by{res.scale, res.keep};
-  if (res.on() && res.dscale) {  // scale's gradient, from the gathered branch formed again
-    float* out = static_cast<float*>(malloc_async(sizeof(float) * s.C * gc.n_occ, st));
-    float* branch = static_cast<float*>(malloc_async(sizeof(float) * s.B * s.C * s.N, st));
-    list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, res.b2, false, hidden, gc.n_need,
-                                                             s.C, false, nullptr, out);
-    to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(out, t.pos, nullptr, s.B, s.C, s.N, gc.n_occ, branch);
-    WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd (branch)");
-    channel_scale_bwd_weight(branch, g, res.dscale, ChannelShape{s.B, s.C, s.N}, st, res.keep);
-    free_async(branch, st);
-    free_async(out, st);
+  // With the residual folded in, the branch's gradient is keep[b] scale[c] g: the cells sum
+  // keep g, then scale's gradient comes from those sums and the branch at the cells (no
+  // [B, C, N] pass), and the sums are scaled.
+  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(g, nullptr, res.on() ? res.keep : nullptr, plan, gc.occ,
+                                                           gc.n_occ, s.C, s.N, s.H * s.W, gout);
+  if (res.on()) {
+    float* branch = res.dscale ? static_cast<float*>(malloc_async(sizeof(float) * s.C * gc.n_occ, st)) : nullptr;
+    if (branch)
+      list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, res.b2, false, hidden,
+                                                               gc.n_need, s.C, false, nullptr, branch);
+    residual_cells_bwd_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, branch, gc.n_occ, res.scale, res.dscale);
+    WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd (residual)");
+    if (branch) free_async(branch, st);
   }
-  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(g, nullptr, plan, gc.occ, gc.n_occ, s.C, s.N, s.H * s.W,
-                                                           gout, by);
   if (gw2 || gb2)
     weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, gc.n_occ, t.occ_nb, hidden, gc.n_need, gw2, gb2);
   if ((gx || gw1 || gb1) && gc.n_need > 0) {
