@@ -142,6 +142,13 @@ struct GridFilterResidual {
 Tensor grid_filter(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& w1, const Tensor& b1,
                    const Tensor& w2, const Tensor& b2, int64_t H, int64_t W,
                    const GridFilterResidual* residual = nullptr);
+// x [B, C, N]: a training layer's spatial mix, y = x + keep[b] scale (grid_filter(batch_norm(x),
+// plan, weight, w1, b1, w2, b2)) with BatchNorm's batch statistics (running ones updated), scale
+// [C] (any shape of C elements) and keep drop_path's factors (empty: all 1). The same values as
+// those ops in sequence (bit for bit on the CPU); backward keeps x and the grid_filter's cells.
+Tensor spatial_mix_train(const Tensor& x, const BatchNormArgs& bn, const ScatterPlan& plan, const Tensor& weight,
+                         const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2, int64_t H, int64_t W,
+                         const Tensor& scale, const std::vector<double>& keep);
 // x + gather(conv_dw3x3(relu(conv_dw3x3(scatter_add(x * scale + shift, plan, weight), w1, b1)), w2, b2), plan);
 // x and the result [B, N, C] with TokenLayout::ChannelsLast.
 Tensor spatial_mix(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,

@@ -59,6 +59,7 @@ namespace cuda {
 // `workspace`: device memory of *_workspace_doubles(p) doubles (chunk partials and
 // per-channel coefficients).
 int64_t batch_norm_workspace_doubles(const BatchNormParams& p);
+// y may be null: the statistics (save_*, running_*) only.
 void batch_norm_fwd(const float* x, const float* weight, const float* bias, float* running_mean,
                     float* running_var, float* y, float* save_mean, float* save_invstd,
                     const BatchNormParams& p, double* workspace, Stream s);

@@ -319,12 +319,18 @@ Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, c
                             dw2_->weight, dw2_->bias, proj_.grid_h, proj_.grid_w, layout);
   WAFFLE_CHECK(layout == ops::TokenLayout::ChannelsFirst,
                "spatial mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");
-  // The norm is not folded into a conv: it feeds a per-cell mean, where empty cells stay 0.
-  const Tensor r = norm_->forward(tokens);
   const bool sparse = grid_branch_ == GridBranch::Sparse ||
                       (grid_branch_ == GridBranch::Auto && proj_.cells() >= 16384);
+  const bool fuse = sparse && !folded_ && fuses(fusion_, tokens.device());
+  auto* bn = dynamic_cast<BatchNorm*>(norm_);
+  if (fuse && bn && training())  // the whole mix, BatchNorm's batch statistics included, as one op
+    return ops::spatial_mix_train(tokens, bn->batch_args(), plan, cell_weight, dw1_->weight, dw1_->bias, dw2_->weight,
+                                  dw2_->bias, proj_.grid_h, proj_.grid_w, scale_->weight,
+                                  drop_.factors(B, training(), rng));
+  // The norm is not folded into a conv: it feeds a per-cell mean, where empty cells stay 0.
+  const Tensor r = norm_->forward(tokens);
   Tensor h;
-  if (sparse && !folded_ && fuses(fusion_, tokens.device())) {  // LayerScale, DropPath, residual in the gather: nothing of [B, F, N] kept
+  if (fuse) {  // LayerScale, DropPath, residual in the gather: nothing of [B, F, N] kept
     const ops::GridFilterResidual res{tokens, scale_->weight, drop_.factors(B, training(), rng)};
     return ops::grid_filter(r, plan, cell_weight, dw1_->weight, dw1_->bias, dw2_->weight, dw2_->bias, proj_.grid_h,
                             proj_.grid_w, &res);

@@ -2,19 +2,13 @@
 // (training and the unfolded model), its backward on the same lists.
 #include <algorithm>
 
+#include "engine/ops/grid_cells.h"
 #include "engine/ops/op_util.h"
-#include "kernels/grid_filter.h"
 
 namespace waffle::ops {
 namespace kc = kernels::cpu;
 namespace kg = kernels::cuda;
 using namespace waffle::detail;
-
-// The plan's occupied and needed cells, as tensors on the plan's device (kept by the backward).
-struct GridCellLists {
-  Tensor occ, need, at_occ, at_need;
-  kernels::GridCells view;
-};
 
 namespace {
 
@@ -51,17 +45,6 @@ GridCellLists make_cell_lists(const ScatterPlan& plan, int64_t B, int64_t H, int
   l.view = {l.occ.data<int32_t>(), l.need.data<int32_t>(), l.at_occ.data<int32_t>(), l.at_need.data<int32_t>(),
             int64_t(occ.size()), int64_t(need.size())};
   return l;
-}
-
-// The plan's lists, made once and kept in its cache (a plan's cells belong to one grid; W
-// tells two grids of the same size apart).
-std::shared_ptr<const GridCellLists> cell_lists(const ScatterPlan& plan, int64_t B, int64_t H, int64_t W) {
-  GridCellCache& cache = *plan.grid_cache;
-  if (!cache.lists || cache.W != W) {
-    cache.lists = std::make_shared<const GridCellLists>(make_cell_lists(plan, B, H, W));
-    cache.W = W;
-  }
-  return cache.lists;
 }
 
 struct GridFilterBackward : Node {
@@ -116,24 +99,7 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
                    const Tensor& b1_in, const Tensor& w2_in, const Tensor& b2_in, int64_t H, int64_t W,
                    const GridFilterResidual* residual) {
   const char* op = "grid_filter";
-  check_float(op, "x", x_in);
-  WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), ", expected [B, C, N]");
-  const kernels::GridFilterShape s{x_in.size(0), x_in.size(1), x_in.size(2), H, W};
-  const bool plan_ok = plan.defined() && plan.cells == H * W && plan.idx.shape() == Shape{s.B, s.N} &&
-                       plan.idx.device() == x_in.device();
-  WAFFLE_CHECK(plan_ok, op, ": the plan must index x's ", s.B, " x ", s.N, " points into ", H, " x ", W,
-               " cells on ", device_name(x_in.device()), ", got ", plan.defined() ? plan.idx.describe() : "no plan",
-               " with ", plan.cells, " cells");
-  for (auto [t, name] : {std::pair{&weight_in, "weight"}, {&w1_in, "w1"}, {&b1_in, "b1"}, {&w2_in, "w2"},
-                         {&b2_in, "b2"}}) {
-    check_float(op, name, *t);
-    check_same(op, x_in, "x", *t, name);
-  }
-  check_shape(op, "weight", weight_in, {s.B, s.N});
-  check_shape(op, "w1", w1_in, {s.C, 1, 3, 3});
-  check_shape(op, "w2", w2_in, {s.C, 1, 3, 3});
-  check_shape(op, "b1", b1_in, {s.C});
-  check_shape(op, "b2", b2_in, {s.C});
+  const kernels::GridFilterShape s = detail::check_filter_args(op, x_in, plan, weight_in, w1_in, b1_in, w2_in, b2_in, H, W);
   Tensor res, res_scale, keep;  // the residual folded in
   if (residual) {
     check_float(op, "residual", residual->x);
@@ -152,15 +118,9 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   }
   const Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), w1 = w1_in.contiguous(),
                b1 = b1_in.contiguous(), w2 = w2_in.contiguous(), b2 = b2_in.contiguous();
-  const std::shared_ptr<const GridCellLists> cells = cell_lists(plan, s.B, H, W);
+  const std::shared_ptr<const GridCellLists> cells = detail::cell_lists(plan, s.B, H, W);
   const kernels::GridCells& view = cells->view;
-  // [C, n] each, in blocks of a size that varies little from scan to scan (n rounded up to a
-  // 16th of the grid), so later scans reuse them (engine/storage.cpp's host cache).
-  auto compact = [&](int64_t n) {
-    const int64_t step = std::max<int64_t>(1024, s.B * H * W / 16), cap = (n + step - 1) / step * step;
-    return Tensor::empty({s.C * cap}, x.dtype(), x.device());
-  };
-  Tensor grid = compact(view.n_occ), hidden = compact(view.n_need);
+  Tensor grid = detail::compact_cells(x, s, view.n_occ), hidden = detail::compact_cells(x, s, view.n_need);
   Tensor y = Tensor::empty({s.B, s.C, s.N}, x.dtype(), x.device());
   const kernels::ScatterPlanView v = view_of(plan);
   const int32_t* idx = plan.idx.data<int32_t>();
@@ -196,5 +156,47 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   }
   return y;
 }
+
+namespace detail {
+
+std::shared_ptr<const GridCellLists> cell_lists(const ScatterPlan& plan, int64_t B, int64_t H, int64_t W) {
+  GridCellCache& cache = *plan.grid_cache;
+  if (!cache.lists || cache.W != W) {
+    cache.lists = std::make_shared<const GridCellLists>(make_cell_lists(plan, B, H, W));
+    cache.W = W;
+  }
+  return cache.lists;
+}
+
+kernels::GridFilterShape check_filter_args(const char* op, const Tensor& x_in, const ScatterPlan& plan,
+                                           const Tensor& weight_in, const Tensor& w1_in, const Tensor& b1_in,
+                                           const Tensor& w2_in, const Tensor& b2_in, int64_t H, int64_t W) {
+  check_float(op, "x", x_in);
+  WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), ", expected [B, C, N]");
+  const kernels::GridFilterShape s{x_in.size(0), x_in.size(1), x_in.size(2), H, W};
+  const bool plan_ok = plan.defined() && plan.cells == H * W && plan.idx.shape() == Shape{s.B, s.N} &&
+                       plan.idx.device() == x_in.device();
+  WAFFLE_CHECK(plan_ok, op, ": the plan must index x's ", s.B, " x ", s.N, " points into ", H, " x ", W,
+               " cells on ", device_name(x_in.device()), ", got ", plan.defined() ? plan.idx.describe() : "no plan",
+               " with ", plan.cells, " cells");
+  for (auto [t, name] : {std::pair{&weight_in, "weight"}, {&w1_in, "w1"}, {&b1_in, "b1"}, {&w2_in, "w2"},
+                         {&b2_in, "b2"}}) {
+    check_float(op, name, *t);
+    check_same(op, x_in, "x", *t, name);
+  }
+  check_shape(op, "weight", weight_in, {s.B, s.N});
+  check_shape(op, "w1", w1_in, {s.C, 1, 3, 3});
+  check_shape(op, "w2", w2_in, {s.C, 1, 3, 3});
+  check_shape(op, "b1", b1_in, {s.C});
+  check_shape(op, "b2", b2_in, {s.C});
+  return s;
+}
+
+Tensor compact_cells(const Tensor& like, const kernels::GridFilterShape& s, int64_t n) {
+  const int64_t step = std::max<int64_t>(1024, s.B * s.H * s.W / 16), cap = (n + step - 1) / step * step;
+  return Tensor::empty({s.C * cap}, like.dtype(), like.device());
+}
+
+}  // namespace detail
 
 }  // namespace waffle::ops

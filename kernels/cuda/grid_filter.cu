@@ -12,6 +12,8 @@
 #include "kernels/cuda/reduce_util.cuh"
 #include "kernels/device.h"
 #include "kernels/grid_filter.h"
+#include "kernels/norm.h"
+#include "kernels/spatial_mix_train.h"
 
 namespace waffle::kernels::cuda {
 namespace {
@@ -80,20 +82,75 @@ struct BranchScale {
   __device__ float apply(int64_t b, int64_t c, float v) const { return (keep ? keep[b] : 1.f) * (scale[c] * v); }
 };
 
-// Per (c, o): the sum over the cell's points, in plan order, of x times weight[b, n] (forward)
-// or keep[b] (the backward's residual; either null: 1).
+// BatchNorm on the points as the cell sums read them (spatial_mix_train): r = (x - mean) k + beta
+// with k = gamma invstd, as kernels/cuda/norm.cu applies it; off when mean is null.
+struct PointNorm {
+  const float *mean = nullptr, *invstd = nullptr, *gamma = nullptr, *beta = nullptr;
+  __device__ float apply(int64_t c, float x) const { return mean ? fmaf(x - mean[c], gamma[c] * invstd[c], beta[c]) : x; }
+};
+
+// Per (c, o): the sum over the cell's points, in plan order, of x (normalized by `norm` when on)
+// times weight[b, n] (forward) or keep[b] (the backward's residual; either null: 1).
 __global__ void cell_sums_k(const float* __restrict__ x, const float* __restrict__ weight, const float* __restrict__ keep,
                             ScatterPlanView plan, const int32_t* __restrict__ occ, int64_t n_occ, int64_t C, int64_t N,
-                            int64_t hw, float* __restrict__ out) {
+                            int64_t hw, float* __restrict__ out, PointNorm norm = {}) {
   for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < C * n_occ; e += (int64_t)gridDim.x * blockDim.x) {
     const int64_t c = e / n_occ, o = e % n_occ, key = occ[o], b = key / hw;
     const float* xr = x + (b * C + c) * N;
     double acc = 0;
     for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) {
       const int32_t n = plan.order[j];
-      acc += weight ? double(weight[b * N + n]) * double(xr[n]) : double(xr[n]);
+      const double v = norm.apply(c, xr[n]);
+      acc += weight ? double(weight[b * N + n]) * v : v;
     }
     out[e] = static_cast<float>(keep ? double(keep[b]) * acc : acc);
+  }
+}
+
+// spatial_mix_train's backward through BatchNorm, dr = weight gcell[c, pos] formed on the fly.
+// One block per row (b, c): the row's sums of dr and dr (x - mean), in double.
+__global__ void __launch_bounds__(kThreads) norm_row_sums_k(const float* __restrict__ gcell, const int32_t* __restrict__ pos,
+                                                            const float* __restrict__ weight, const float* __restrict__ x,
+                                                            const float* __restrict__ mean, int64_t C, int64_t N,
+                                                            int64_t n_occ, double* __restrict__ sums) {
+  const int64_t row = blockIdx.x, b = row / C, c = row % C;
+  const float m = mean[c];
+  const float* cells = gcell + c * n_occ;
+  double s0 = 0, s1 = 0;
+  for (int64_t n = threadIdx.x; n < N; n += kThreads) {
+    const float dr = weight[b * N + n] * cells[pos[b * N + n]];
+    s0 += dr;
+    s1 += double(dr) * (double(x[row * N + n]) - m);
+  }
+  s0 = block_sum(s0);
+  s1 = block_sum(s1);
+  if (threadIdx.x == 0) sums[2 * row] = s0, sums[2 * row + 1] = s1;
+}
+// One thread per channel, the rows' sums in sample order (kernels/cuda/norm.cu's finalize):
+// dgamma, dbeta and coef = (k, a, q) for dx = g + k (dr - a - (x - mean) q).
+__global__ void norm_coef_k(const double* __restrict__ sums, int64_t B, int64_t C, double M,
+                            const float* __restrict__ gamma, const float* __restrict__ invstd, float* dgamma,
+                            float* dbeta, float* __restrict__ coef) {
+  const int64_t c = blockIdx.x * int64_t(blockDim.x) + threadIdx.x;
+  if (c >= C) return;
+  double sdy = 0, sdy_xc = 0;
+  for (int64_t b = 0; b < B; ++b) sdy += sums[2 * (b * C + c)], sdy_xc += sums[2 * (b * C + c) + 1];
+  const double is = invstd[c], sdy_xhat = sdy_xc * is;
+  if (dgamma) dgamma[c] = float(sdy_xhat);
+  if (dbeta) dbeta[c] = float(sdy);
+  coef[c] = float(double(gamma[c]) * is);
+  coef[C + c] = float(sdy / M);
+  coef[2 * C + c] = float(sdy_xhat / M * is);
+}
+__global__ void norm_dx_k(const float* __restrict__ g, const float* __restrict__ gcell, const int32_t* __restrict__ pos,
+                          const float* __restrict__ weight, const float* __restrict__ x, const float* __restrict__ mean,
+                          const float* __restrict__ coef, int64_t C, int64_t N, int64_t n_occ, float* __restrict__ dx) {
+  const int64_t row = blockIdx.x, b = row / C, c = row % C;
+  const float m = mean[c], k = coef[c], a = coef[C + c], q = coef[2 * C + c];
+  const float* cells = gcell + c * n_occ;
+  for (int64_t n = threadIdx.x; n < N; n += blockDim.x) {
+    const float dr = weight[b * N + n] * cells[pos[b * N + n]];
+    dx[row * N + n] = g[row * N + n] + k * (dr - a - (x[row * N + n] - m) * q);
   }
 }
 
@@ -240,16 +297,18 @@ int64_t grid_filter_scratch_floats(const GridFilterShape& s, const GridCells& ce
   return s.C * (cells.n_occ + cells.n_need) + 9 * (cells.n_occ + cells.n_need) + s.B * s.N;
 }
 
-void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
-                     const float* w1, const float* b1, const float* w2, const float* b2, const GridCells& gc,
-                     const GridFilterShape& s, float* grid, float* hidden, float* y, float* scratch, Stream st,
-                     const GridFilterResidual<float>& res) {
+namespace {
+
+void filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* w1,
+                const float* b1, const float* w2, const float* b2, const GridCells& gc, const GridFilterShape& s,
+                float* grid, float* hidden, float* y, float* scratch, Stream st, const GridFilterResidual<float>& res,
+                PointNorm norm) {
   if (s.B * s.C * s.N == 0 || gc.n_occ == 0) return;
   cudaStream_t cs = as_cuda(st);
   float* out = scratch;  // [C, n_occ]
   const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
   cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(x, weight, nullptr, plan, gc.occ, gc.n_occ, s.C, s.N,
-                                                           s.H * s.W, grid);
+                                                           s.H * s.W, grid, norm);
   if (gc.n_need > 0)
     list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
                                                               s.C, true, nullptr, hidden);
@@ -260,14 +319,37 @@ void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& 
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_fwd");
 }
 
-void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
-                     const float* w1, const float* w2, const GridCells& gc, const GridFilterShape& s,
-                     const float* grid, const float* hidden, float* gx, float* gw1, float* gb1, float* gw2,
-                     float* gb2, float* scratch, Stream st, const GridFilterResidual<float>& res) {
+// spatial_mix_train's BatchNorm in backward: with it, the filter's input gradient at the cells
+// goes through the norm into dx = g + bn's dx (the residual's path and the norm's).
+struct NormBackward {
+  const float *g, *x, *mean, *invstd, *gamma;
+  float *dgamma, *dbeta;
+};
+
+void norm_bwd(const NormBackward& nb, const float* gcell, const int32_t* pos, const float* weight,
+              const GridFilterShape& s, int64_t n_occ, float* dx, Stream st) {
+  WAFFLE_CHECK(s.B * s.C < (int64_t(1) << 31), "spatial_mix_train (CUDA): ", s.B * s.C, " rows exceed one grid");
+  cudaStream_t cs = as_cuda(st);
+  auto* sums = static_cast<double*>(malloc_async(sizeof(double) * 2 * s.B * s.C, st));
+  auto* coef = static_cast<float*>(malloc_async(sizeof(float) * 3 * s.C, st));
+  const unsigned rows = unsigned(s.B * s.C);
+  norm_row_sums_k<<<rows, kThreads, 0, cs>>>(gcell, pos, weight, nb.x, nb.mean, s.C, s.N, n_occ, sums);
+  norm_coef_k<<<blocks(s.C), kThreads, 0, cs>>>(sums, s.B, s.C, double(s.B * s.N), nb.gamma, nb.invstd, nb.dgamma,
+                                                nb.dbeta, coef);
+  if (dx) norm_dx_k<<<rows, kThreads, 0, cs>>>(nb.g, gcell, pos, weight, nb.x, nb.mean, coef, s.C, s.N, n_occ, dx);
+  WAFFLE_CUDA_LAUNCH_CHECK("spatial_mix_train_bwd (norm)");
+  free_async(coef, st);
+  free_async(sums, st);
+}
+
+void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* w1,
+                const float* w2, const GridCells& gc, const GridFilterShape& s, const float* grid, const float* hidden,
+                float* gx, float* gw1, float* gb1, float* gw2, float* gb2, float* scratch, Stream st,
+                const GridFilterResidual<float>& res, const NormBackward* nb) {
   if (s.B * s.C * s.N == 0 || gc.n_occ == 0) {  // no points: the weight gradients are sums over none
     for (float* d : {gw1, gw2})
       if (d) memset_async(d, 0, sizeof(float) * 9 * s.C, st);
-    for (float* d : {gb1, gb2, res.dscale})
+    for (float* d : {gb1, gb2, res.dscale, nb ? nb->dgamma : nullptr, nb ? nb->dbeta : nullptr})
       if (d) memset_async(d, 0, sizeof(float) * s.C, st);
     return;
   }
@@ -291,18 +373,70 @@ void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& 
   }
   if (gw2 || gb2)
     weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, gc.n_occ, t.occ_nb, hidden, gc.n_need, gw2, gb2);
-  if ((gx || gw1 || gb1) && gc.n_need > 0) {
+  const bool to_input = gx || nb;  // the filter's input gradient wanted (the norm's sums need it)
+  if ((to_input || gw1 || gb1) && gc.n_need > 0) {
     list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w2, nullptr, true, gout, gc.n_occ,
                                                               s.C, false, hidden, ghid);
     if (gw1 || gb1)
       weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(ghid, gc.n_need, t.need_nb, grid, gc.n_occ, gw1, gb1);
-    if (gx) {
+    if (to_input) {
       list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w1, nullptr, true, ghid, gc.n_need,
                                                                s.C, false, nullptr, gout);
-      to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(gout, t.pos, weight, s.B, s.C, s.N, gc.n_occ, gx);
+      if (nb)
+        norm_bwd(*nb, gout, t.pos, weight, s, gc.n_occ, gx, st);
+      else
+        to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(gout, t.pos, weight, s.B, s.C, s.N, gc.n_occ, gx);
     }
   }
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd");
+}
+
+BatchNormParams bn_params(const GridFilterShape& s, double momentum, double eps) {
+  BatchNormParams p;
+  p.B = s.B, p.C = s.C, p.S = s.N, p.training = true, p.momentum = momentum, p.eps = eps;
+  return p;
+}
+
+}  // namespace
+
+void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
+                     const float* w1, const float* b1, const float* w2, const float* b2, const GridCells& gc,
+                     const GridFilterShape& s, float* grid, float* hidden, float* y, float* scratch, Stream st,
+                     const GridFilterResidual<float>& res) {
+  filter_fwd(x, idx, plan, weight, w1, b1, w2, b2, gc, s, grid, hidden, y, scratch, st, res, PointNorm{});
+}
+
+void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
+                     const float* w1, const float* w2, const GridCells& gc, const GridFilterShape& s,
+                     const float* grid, const float* hidden, float* gx, float* gw1, float* gb1, float* gw2,
+                     float* gb2, float* scratch, Stream st, const GridFilterResidual<float>& res) {
+  filter_bwd(g, idx, plan, weight, w1, w2, gc, s, grid, hidden, gx, gw1, gb1, gw2, gb2, scratch, st, res, nullptr);
+}
+
+void spatial_mix_train_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
+                           const SpatialMixTrainParams<float>& p, const GridCells& gc, const GridFilterShape& s,
+                           float* grid, float* hidden, float* y, float* save_mean, float* save_invstd, float* scratch,
+                           Stream st) {
+  const BatchNormParams bp = bn_params(s, p.momentum, p.eps);
+  auto* ws = static_cast<double*>(malloc_async(sizeof(double) * batch_norm_workspace_doubles(bp), st));
+  try {  // the statistics only: the cell sums normalize as they read
+    batch_norm_fwd(x, p.bn_weight, p.bn_bias, p.running_mean, p.running_var, nullptr, save_mean, save_invstd, bp, ws, st);
+  } catch (...) {
+    free_async(ws, st);
+    throw;
+  }
+  free_async(ws, st);
+  filter_fwd(x, idx, plan, weight, p.w1, p.b1, p.w2, p.b2, gc, s, grid, hidden, y, scratch, st,
+             GridFilterResidual<float>{x, p.scale, p.keep}, PointNorm{save_mean, save_invstd, p.bn_weight, p.bn_bias});
+}
+
+void spatial_mix_train_bwd(const float* g, const float* x, const int32_t* idx, const ScatterPlanView& plan,
+                           const float* weight, const SpatialMixTrainParams<float>& p, const GridCells& gc,
+                           const GridFilterShape& s, const float* grid, const float* hidden, const float* save_mean,
+                           const float* save_invstd, const SpatialMixTrainGrads<float>& d, float* scratch, Stream st) {
+  const NormBackward nb{g, x, save_mean, save_invstd, p.bn_weight, d.dbn_weight, d.dbn_bias};
+  filter_bwd(g, idx, plan, weight, p.w1, p.w2, gc, s, grid, hidden, d.dx, d.dw1, d.db1, d.dw2, d.db2, scratch, st,
+             GridFilterResidual<float>{nullptr, p.scale, p.keep, p.b2, d.dscale}, &nb);
 }
 
 }  // namespace waffle::kernels::cuda

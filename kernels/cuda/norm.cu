@@ -317,7 +317,7 @@ void batch_norm_fwd(const float* x, const float* weight, const float* bias, floa
   bn_fwd_finalize_k<<<channel_blocks(p.C), kThreads, 0, as_cuda(st)>>>(
       partial, parts, x, weight, bias, running_mean, running_var, save_mean, save_invstd, coef, p);
   WAFFLE_CUDA_LAUNCH_CHECK("batch_norm_fwd_finalize");
-  if (M == 0) return;
+  if (M == 0 || !y) return;
   bn_fwd_apply_k<<<rows_grid(p.S, p.B * p.C), kThreads, 0, as_cuda(st)>>>(x, coef, y, p.C, p.S, p.B * p.C);
   WAFFLE_CUDA_LAUNCH_CHECK("batch_norm_fwd_apply");
 }
