@@ -3,38 +3,19 @@
 // the training shape on CUDA (B 4 x 20,000 points, F = H = 256; strict and TF32) and at one
 // crop of 4,000 points on the CPU (the training shape takes seconds there). Bytes: the least
 // traffic of the pair (x, y and h forward; dy, x, h and dx backward); FLOPs: the six products.
-// CUDA's `chunks`: how many chunks of positions the fused op's weight-gradient products take a
-// sample (0: one product a sample; kernels/channel_mix_train.h), the A/B that set the default.
 #include <benchmark/benchmark.h>
 
 #include "bench/bench_util.h"
 #include "engine/autograd.h"
 #include "engine/ops.h"
 #include "engine/precision.h"
-#include "kernels/channel_mix_train.h"
 
 namespace waffle::bench {
 namespace {
 
-// The fused CUDA op's chunks for one run, the default again after (CUDA builds only).
-struct WeightChunks {
-  explicit WeightChunks(int c) { set(c); }
-  ~WeightChunks() { set(16); }
-  WeightChunks(const WeightChunks&) = delete;
-  WeightChunks& operator=(const WeightChunks&) = delete;
-  static void set([[maybe_unused]] int c) {
-#ifdef WAFFLE_WITH_CUDA
-    kernels::cuda::set_channel_mix_train_weight_chunks(c);
-#endif
-  }
-};
-
 void run_channel_mix(benchmark::State& state, Device dev, int64_t B, int64_t N) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   const bool fused = state.range(0) != 0, tf32 = state.range(1) != 0;
-  const int chunks = dev == Device::CUDA ? int(state.range(2)) : 16;
-  if (dev == Device::CUDA && !fused && chunks != 16) return state.SkipWithError("the unfused ops have no chunks (chunks:16 only)");
-  const WeightChunks chunks_for_this_run(chunks);
   MatmulPrecisionGuard pg(tf32 ? MatmulPrecision::TF32 : MatmulPrecision::Strict);
   constexpr int64_t F = 256;
   Tensor x = random_tensor({B, F, N}, dev, 1).set_requires_grad();
@@ -63,9 +44,7 @@ void BM_channel_mix_train_fwd_bwd_cpu(benchmark::State& s) { run_channel_mix(s, 
 void BM_channel_mix_train_fwd_bwd_cuda(benchmark::State& s) { run_channel_mix(s, Device::CUDA, 4, 20000); }
 BENCHMARK(BM_channel_mix_train_fwd_bwd_cpu)->ArgNames({"fused", "tf32"})->ArgsProduct({{0, 1}, {0}})
     ->UseRealTime()->Unit(benchmark::kMillisecond);
-BENCHMARK(BM_channel_mix_train_fwd_bwd_cuda)->ArgNames({"fused", "tf32", "chunks"})
-    ->ArgsProduct({{0, 1}, {0, 1}, {16}})
-    ->Args({1, 1, 0})->Args({1, 1, 4})->Args({1, 1, 8})->Args({1, 1, 32})->Args({1, 0, 0})
+BENCHMARK(BM_channel_mix_train_fwd_bwd_cuda)->ArgNames({"fused", "tf32"})->ArgsProduct({{0, 1}, {0, 1}})
     ->UseManualTime()->Unit(benchmark::kMillisecond);
 
 }  // namespace

@@ -58,9 +58,6 @@ void channel_mix_train_bwd(const T* x, const T* h, const T* dy, const T* save_me
 }  // namespace cpu
 
 namespace cuda {
-// The weight gradients' products split each sample's positions into this many chunks (default
-// 16; 0: one product a sample). For the benchmark's A/B only.
-void set_channel_mix_train_weight_chunks(int chunks);
 void channel_mix_train_fwd(const float* x, const ChannelMixTrainWeights<float>& w, float* y, float* h,
                            float* save_mean, float* save_invstd, const ChannelMixTrainShape& s, Stream st);
 void channel_mix_train_bwd(const float* x, const float* h, const float* dy, const float* save_mean,

@@ -319,9 +319,12 @@ Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, c
                             dw2_->weight, dw2_->bias, proj_.grid_h, proj_.grid_w, layout);
   WAFFLE_CHECK(layout == ops::TokenLayout::ChannelsFirst,
                "spatial mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");
+  // Auto: grid_filter for the large planes, and for all of them in the fused training blocks
+  // (H100, L48 B4 --tf32: 163.7 against 180.6 ms a step with the small planes' dense ops).
+  const bool fusing = !folded_ && fuses(fusion_, tokens.device());
   const bool sparse = grid_branch_ == GridBranch::Sparse ||
-                      (grid_branch_ == GridBranch::Auto && proj_.cells() >= 16384);
-  const bool fuse = sparse && !folded_ && fuses(fusion_, tokens.device());
+                      (grid_branch_ == GridBranch::Auto && (proj_.cells() >= 16384 || (fusing && training())));
+  const bool fuse = sparse && fusing;
   auto* bn = dynamic_cast<BatchNorm*>(norm_);
   if (fuse && bn && training())  // the whole mix, BatchNorm's batch statistics included, as one op
     return ops::spatial_mix_train(tokens, bn->batch_args(), plan, cell_weight, dw1_->weight, dw1_->bias, dw2_->weight,

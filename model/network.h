@@ -123,7 +123,9 @@ class SpatialMix : public Module {
   // values (tests/test_grid_filter.cpp). Auto: grid_filter for planes of 16,384 cells or more,
   // the dense ops for smaller ones (forward + backward of the XY plane and of the crowded 250 x 12
   // XZ plane: CPU F = 32 13.3 against 16.9 ms and 5.05 against 4.25; H100 F = 256 0.83 against
-  // 1.30 ms and 0.66 against 0.47; the L48 B4 TF32 training step 211 against 261 ms).
+  // 1.30 ms and 0.66 against 0.47; the L48 B4 TF32 training step 211 against 261 ms). In the
+  // fused training blocks (ops::spatial_mix_train) Auto takes grid_filter for every plane: it
+  // folds BatchNorm and the residual in too (H100 XZ plane at B 4 x 20,000: 0.78 against 1.46 ms).
   enum class GridBranch { Auto, Sparse, Dense };
   void set_grid_branch(GridBranch g) { grid_branch_ = g; }
   // Fused (on the sparse branch): LayerScale, DropPath and the residual inside grid_filter.

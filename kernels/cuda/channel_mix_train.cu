@@ -133,20 +133,6 @@ __global__ void __launch_bounds__(kThreads) second_layer_grads_k(const double* r
   dscale[i] = float(ds + double(b2[i]) * d);
   db2[i] = float(s * d);
 }
-// dw [Co * Ci] = sum over b of keep[b] (null: 1) times the sum of sample b's P partial products.
-__global__ void sum_partials_k(const float* __restrict__ part, int64_t B, int64_t P, int64_t n,
-                               const float* __restrict__ keep, float* __restrict__ dw) {
-  for (int64_t e = blockIdx.x * int64_t(blockDim.x) + threadIdx.x; e < n; e += int64_t(gridDim.x) * blockDim.x) {
-    double acc = 0;
-    for (int64_t b = 0; b < B; ++b) {
-      double sample = 0;
-      for (int64_t p = 0; p < P; ++p) sample += part[(b * P + p) * n + e];
-      acc += (keep ? double(keep[b]) : 1.0) * sample;
-    }
-    dw[e] = float(acc);
-  }
-}
-
 unsigned blocks_for(int64_t n) { return grid_for(n, kThreads); }
 void check_rows(int64_t rows) {
   WAFFLE_CHECK(rows < (int64_t(1) << 31), "channel_mix_train (CUDA): ", rows, " rows exceed one grid");
@@ -187,39 +173,16 @@ void product_bwd_input(cublasHandle_t h, const float* w, const float* dy, float*
                        const ChannelMixTrainShape& s, const double* keep, float beta) {
   per_sample_product(h, CUBLAS_OP_T, w, Ci, dy, dx, Ci, Co, s, keep, beta);
 }
-int g_weight_chunks = 16;
-
-// DW [Co, Ci] = sum_b keep_b DY_b X_b^T. One 256 x 256 product over a sample's 20,000 positions
-// gives cuBLAS a handful of output tiles; so each sample's positions go in chunks of L, a strided
-// batch of products writes the B * P partial products [Co, Ci] (the last chunk of a sample, if
-// short, a product of its own), and one pass sums them in order in double with the factors.
-// g_weight_chunks 0: a product a sample, accumulating (the A/B's other side).
+// DW [Co, Ci] = sum_b keep_b DY_b X_b^T, the samples added in order. (Chunks of positions in a
+// strided batch, summed after, were no faster: H100, fused fwd + bwd TF32 1.263 ms a product a
+// sample, 1.229 / 1.271 / 1.463 / 1.342 ms in 4 / 8 / 16 / 32 chunks.)
 void product_bwd_weight(cublasHandle_t h, const float* x, const float* dy, float* dw, int64_t Ci, int64_t Co,
-                        const ChannelMixTrainShape& s, const double* keep_host, const float* keep, Stream st) {
-  if (g_weight_chunks <= 0) {
-    for (int64_t b = 0; b < s.B; ++b) {
-      const float a = alpha_of(keep_host, b), beta = b == 0 ? 0.f : 1.f;
-      WAFFLE_CUBLAS_CHECK(cublasSgemm(h, CUBLAS_OP_T, CUBLAS_OP_N, int(Ci), int(Co), int(s.N), &a, x + b * Ci * s.N,
-                                      int(s.N), dy + b * Co * s.N, int(s.N), &beta, dw, int(Ci)));
-    }
-    return;
-  }
-  const int64_t L = std::max<int64_t>(1, (s.N + g_weight_chunks - 1) / g_weight_chunks), full = s.N / L,
-                rest = s.N - full * L, P = full + (rest > 0), n = Ci * Co;
-  Scratch part(size_t(s.B * P * n) * sizeof(float), st);
-  const float one = 1.f, zero = 0.f;
+                        const ChannelMixTrainShape& s, const double* keep) {
   for (int64_t b = 0; b < s.B; ++b) {
-    const float *xb = x + b * Ci * s.N, *dyb = dy + b * Co * s.N;
-    float* pb = part.as<float>() + b * P * n;
-    if (full > 0)
-      WAFFLE_CUBLAS_CHECK(cublasSgemmStridedBatched(h, CUBLAS_OP_T, CUBLAS_OP_N, int(Ci), int(Co), int(L), &one, xb,
-                                                    int(s.N), L, dyb, int(s.N), L, &zero, pb, int(Ci), n, int(full)));
-    if (rest > 0)
-      WAFFLE_CUBLAS_CHECK(cublasSgemm(h, CUBLAS_OP_T, CUBLAS_OP_N, int(Ci), int(Co), int(rest), &one, xb + full * L,
-                                      int(s.N), dyb + full * L, int(s.N), &zero, pb + full * n, int(Ci)));
+    const float a = alpha_of(keep, b), beta = b == 0 ? 0.f : 1.f;
+    WAFFLE_CUBLAS_CHECK(cublasSgemm(h, CUBLAS_OP_T, CUBLAS_OP_N, int(Ci), int(Co), int(s.N), &a, x + b * Ci * s.N,
+                                    int(s.N), dy + b * Co * s.N, int(s.N), &beta, dw, int(Ci)));
   }
-  sum_partials_k<<<blocks_for(n), kThreads, 0, as_cuda(st)>>>(part.as<float>(), s.B, P, n, keep, dw);
-  WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train sum_partials");
 }
 
 BatchNormParams bn_params(const ChannelMixTrainShape& s) {
@@ -229,8 +192,6 @@ BatchNormParams bn_params(const ChannelMixTrainShape& s) {
 }
 
 }  // namespace
-
-void set_channel_mix_train_weight_chunks(int chunks) { g_weight_chunks = chunks; }
 
 void channel_mix_train_fwd(const float* x, const ChannelMixTrainWeights<float>& w, float* y, float* h,
                            float* save_mean, float* save_invstd, const ChannelMixTrainShape& s, Stream st) {
@@ -273,14 +234,14 @@ void channel_mix_train_bwd(const float* x, const float* h, const float* dy, cons
   float* coef = coef_buf.as<float>();
   scale_rows_k<<<blocks_for(s.F * s.H), kThreads, 0, cs>>>(w.w2, w.b2, w.scale, w2s, sb2, s.F, s.H);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train scale_rows");
-  product_bwd_weight(hb, h, dy, dw, s.H, s.F, s, w.keep_host, w.keep, st);
+  product_bwd_weight(hb, h, dy, dw, s.H, s.F, s, w.keep_host);
   product_bwd_input(hb, w2s, dy, dh, s.H, s.F, s, w.keep_host, 0.f);
   relu_mask_rowsum_k<<<unsigned(s.B * s.H), kThreads, 0, cs>>>(h, dh, rs1, s.N);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train relu_mask_rowsum");
   // xnorm in dx's buffer: Q's product and dx's first pass read it there.
   normalize_k<<<unsigned(s.B * s.F), kThreads, 0, cs>>>(x, save_mean, save_invstd, g.dx, s.F, s.N);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mix_train normalize");
-  product_bwd_weight(hb, g.dx, dh, q, s.F, s.H, s, nullptr, nullptr, st);
+  product_bwd_weight(hb, g.dx, dh, q, s.F, s.H, s, nullptr);
   first_layer_grads_k<<<unsigned(s.F), kThreads, 0, cs>>>(rs1, q, w.w1, w.bn_weight, w.bn_bias, save_invstd, s.B, s.F,
                                                           s.H, double(s.B * s.N), g.db1, g.dbn_weight, g.dbn_bias,
                                                           g.dw1, coef, w1k);
