@@ -1,6 +1,6 @@
 // spatial_mix_train over kernels/spatial_mix_train: a training layer's spatial mix (BatchNorm
 // with the batch's statistics, grid_filter, LayerScale, DropPath and the residual add) as one
-// op; backward keeps x, the grid and the hidden layer at their cells.
+// op; backward keeps x and the grid at its cells (the hidden layer is made again).
 #include "engine/ops/grid_cells.h"
 #include "engine/ops/op_util.h"
 #include "kernels/spatial_mix_train.h"
@@ -31,7 +31,7 @@ struct Params {  // the op's tensors, contiguous
 // Inputs: x, bn weight, bn bias, w1, b1, w2, b2, scale (the cell weights take no gradient).
 struct SpatialMixTrainBackward : Node {
   ScatterPlan plan;
-  Tensor x, weight, grid, hidden, mean, invstd;
+  Tensor x, weight, grid, mean, invstd;
   Params p;
   std::shared_ptr<const GridCellLists> cells;
   kernels::GridFilterShape s;
@@ -44,17 +44,17 @@ struct SpatialMixTrainBackward : Node {
     const kernels::ScatterPlanView v = view_of(plan);
     const int32_t* idx = plan.idx.data<int32_t>();
     WAFFLE_DISPATCH("spatial_mix_train", g, T,
-                    kc::spatial_mix_train_bwd<T>(g.data<T>(), x.data<T>(), idx, v, weight.data<T>(),
-                                                 p.view<T>(Tensor(), Tensor()), cells->view, s, grid.data<T>(),
-                                                 hidden.data<T>(), mean.data<T>(), invstd.data<T>(), grads<T>(d),
-                                                 empty_like(x).data<T>()),
+                    kc::spatial_mix_train_bwd<T>(
+                        g.data<T>(), x.data<T>(), idx, v, weight.data<T>(), p.view<T>(Tensor(), Tensor()), cells->view,
+                        s, grid.data<T>(), mean.data<T>(), invstd.data<T>(), grads<T>(d),
+                        Tensor::empty({kc::spatial_mix_train_scratch(s, cells->view)}, x.dtype()).data<T>()),
                     [&] {
                       Tensor scratch = Tensor::empty({kg::grid_filter_scratch_floats(s, cells->view)}, DType::F32,
                                                      g.device());
                       kg::spatial_mix_train_bwd(g.data<float>(), x.data<float>(), idx, v, weight.data<float>(),
                                                 p.view<float>(Tensor(), Tensor()), cells->view, s, grid.data<float>(),
-                                                hidden.data<float>(), mean.data<float>(), invstd.data<float>(),
-                                                grads<float>(d), scratch.data<float>(), stream);
+                                                mean.data<float>(), invstd.data<float>(), grads<float>(d),
+                                                scratch.data<float>(), stream);
                     }());
     return d;
   }
@@ -64,7 +64,7 @@ struct SpatialMixTrainBackward : Node {
   }
   void release() override {
     plan = ScatterPlan();
-    x = weight = grid = hidden = mean = invstd = Tensor();
+    x = weight = grid = mean = invstd = Tensor();
     p = Params();
     cells.reset();
   }
@@ -106,7 +106,8 @@ Tensor spatial_mix_train(const Tensor& x_in, const BatchNormArgs& bn, const Scat
   if (!keep.empty()) p.keep = Tensor::from_vector(keep, {s.B}).to(x.dtype()).to(x.device());
   const std::shared_ptr<const GridCellLists> cells = detail::cell_lists(plan, s.B, H, W);
   const kernels::GridCells& view = cells->view;
-  Tensor grid = detail::compact_cells(x, s, view.n_occ), hidden = detail::compact_cells(x, s, view.n_need);
+  Tensor grid = detail::compact_cells(x, s, view.n_occ);
+  Tensor hidden = Tensor::empty({s.C * view.n_need}, x.dtype(), x.device());  // the forward's only
   Tensor y = empty_like(x), mean = Tensor::empty({s.C}, x.dtype(), x.device()), invstd = empty_like(mean);
   const kernels::ScatterPlanView v = view_of(plan);
   const int32_t* idx = plan.idx.data<int32_t>();
@@ -127,7 +128,6 @@ Tensor spatial_mix_train(const Tensor& x_in, const BatchNormArgs& bn, const Scat
     n->x = x.detach();
     n->weight = weight.detach();
     n->grid = grid;
-    n->hidden = hidden;
     n->mean = mean;
     n->invstd = invstd;
     n->p = p;

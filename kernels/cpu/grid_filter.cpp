@@ -59,6 +59,16 @@ std::vector<T> filtered_cells(const T* k, T bias, const std::vector<int32_t>& oc
   return out;
 }
 
+// dw1's output through the ReLU at the needed cells of one channel, from its padded grid row gp.
+template <class T>
+void hidden_row(const T* k, T bias, const std::vector<int32_t>& need_nb, const std::vector<T>& gp, int64_t n_need,
+                T* hr) {
+  for (int64_t j = 0; j < n_need; ++j) {
+    const T v = taps(k, bias, need_nb.data() + j * 9, gp.data());
+    hr[j] = v > T(0) ? v : T(0);
+  }
+}
+
 }  // namespace
 
 void grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, std::vector<int32_t>& occ,
@@ -108,12 +118,8 @@ void grid_filter_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan
       }
       gr[o] = static_cast<T>(acc);
     }
-    const std::vector<T> gp = padded(gr, gc.n_occ);
     T* hr = hidden + c * gc.n_need;
-    for (int64_t j = 0; j < gc.n_need; ++j) {
-      const T v = taps(w1 + c * 9, b1[c], need_nb.data() + j * 9, gp.data());
-      hr[j] = v > T(0) ? v : T(0);
-    }
+    hidden_row(w1 + c * 9, b1[c], need_nb, padded(gr, gc.n_occ), gc.n_need, hr);
     const std::vector<T> out = filtered_cells(w2 + c * 9, b2[c], occ_nb, padded(hr, gc.n_need), gc.n_occ);
     for (int64_t b = 0; b < s.B; ++b) {
       const int64_t row = (b * C + c) * N;
@@ -128,6 +134,15 @@ void grid_filter_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan
       }
     }
   }
+}
+
+template <class T>
+void grid_filter_hidden(const T* grid, const T* w1, const T* b1, const GridCells& gc, const GridFilterShape& s,
+                        T* hidden) {
+  const std::vector<int32_t> need_nb = neighbour_table(gc.need, gc.n_need, gc.at_occ, int32_t(gc.n_occ), s.H, s.W);
+#pragma omp parallel for if (s.C * gc.n_need > 4096)
+  for (int64_t c = 0; c < s.C; ++c)
+    hidden_row(w1 + c * 9, b1[c], need_nb, padded(grid + c * gc.n_occ, gc.n_occ), gc.n_need, hidden + c * gc.n_need);
 }
 
 template <class T>
@@ -204,7 +219,8 @@ void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan
                                    T*, T*, const GridFilterResidual<T>&);                                        \
   template void grid_filter_bwd<T>(const T*, const int32_t*, const ScatterPlanView&, const T*, const T*,         \
                                    const T*, const GridCells&, const GridFilterShape&, const T*, const T*, T*,   \
-                                   T*, T*, T*, T*, const GridFilterResidual<T>&);
+                                   T*, T*, T*, T*, const GridFilterResidual<T>&);                                \
+  template void grid_filter_hidden<T>(const T*, const T*, const T*, const GridCells&, const GridFilterShape&, T*);
 WAFFLE_INSTANTIATE(float)
 WAFFLE_INSTANTIATE(double)
 

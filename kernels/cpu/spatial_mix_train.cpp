@@ -16,6 +16,10 @@ BatchNormParams bn_params(const GridFilterShape& s, double momentum, double eps)
 
 }  // namespace
 
+int64_t spatial_mix_train_scratch(const GridFilterShape& s, const GridCells& cells) {
+  return s.B * s.C * s.N + s.C * cells.n_need;
+}
+
 template <class T>
 void spatial_mix_train_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight,
                            const SpatialMixTrainParams<T>& p, const GridCells& cells, const GridFilterShape& s,
@@ -30,9 +34,10 @@ void spatial_mix_train_fwd(const T* x, const int32_t* idx, const ScatterPlanView
 template <class T>
 void spatial_mix_train_bwd(const T* g, const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight,
                            const SpatialMixTrainParams<T>& p, const GridCells& cells, const GridFilterShape& s,
-                           const T* grid, const T* hidden, const T* save_mean, const T* save_invstd,
-                           const SpatialMixTrainGrads<T>& d, T* scratch) {
-  T* dr = scratch;  // the gradient of the normalized tokens
+                           const T* grid, const T* save_mean, const T* save_invstd, const SpatialMixTrainGrads<T>& d,
+                           T* scratch) {
+  T *dr = scratch, *hidden = scratch + s.B * s.C * s.N;  // the normalized tokens' gradient; the hidden layer
+  grid_filter_hidden<T>(grid, p.w1, p.b1, cells, s, hidden);
   GridFilterResidual<T> res{nullptr, p.scale, p.keep, p.b2, d.dscale};
   grid_filter_bwd<T>(g, idx, plan, weight, p.w1, p.w2, cells, s, grid, hidden, dr, d.dw1, d.db1, d.dw2, d.db2, res);
   batch_norm_bwd<T>(x, dr, p.bn_weight, save_mean, save_invstd, d.dx, d.dbn_weight, d.dbn_bias,
@@ -49,8 +54,7 @@ void spatial_mix_train_bwd(const T* g, const T* x, const int32_t* idx, const Sca
                                          T*, T*, T*, T*, T*, T*);                                                  \
   template void spatial_mix_train_bwd<T>(const T*, const T*, const int32_t*, const ScatterPlanView&, const T*,     \
                                          const SpatialMixTrainParams<T>&, const GridCells&, const GridFilterShape&, \
-                                         const T*, const T*, const T*, const T*, const SpatialMixTrainGrads<T>&,   \
-                                         T*);
+                                         const T*, const T*, const T*, const SpatialMixTrainGrads<T>&, T*);
 WAFFLE_INSTANTIATE(float)
 WAFFLE_INSTANTIATE(double)
 

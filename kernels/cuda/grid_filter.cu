@@ -342,9 +342,10 @@ void norm_bwd(const NormBackward& nb, const float* gcell, const int32_t* pos, co
   free_async(sums, st);
 }
 
+// hidden null: made again from grid (b1 needed), as the forward made it, for the pass.
 void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* w1,
-                const float* w2, const GridCells& gc, const GridFilterShape& s, const float* grid, const float* hidden,
-                float* gx, float* gw1, float* gb1, float* gw2, float* gb2, float* scratch, Stream st,
+                const float* b1, const float* w2, const GridCells& gc, const GridFilterShape& s, const float* grid,
+                const float* hidden, float* gx, float* gw1, float* gb1, float* gw2, float* gb2, float* scratch, Stream st,
                 const GridFilterResidual<float>& res, const NormBackward* nb) {
   if (s.B * s.C * s.N == 0 || gc.n_occ == 0) {  // no points: the weight gradients are sums over none
     for (float* d : {gw1, gw2})
@@ -357,6 +358,13 @@ void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan,
   float* gout = scratch;                   // [C, n_occ], then dw1's input gradient
   float* ghid = scratch + s.C * gc.n_occ;  // [C, n_need]
   const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
+  float* made = nullptr;  // the hidden layer made again
+  if (!hidden) {
+    made = static_cast<float*>(malloc_async(sizeof(float) * s.C * gc.n_need, st));
+    list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
+                                                              s.C, true, nullptr, made);
+    hidden = made;
+  }
   // With the residual folded in, the branch's gradient is keep[b] scale[c] g: the cells sum
   // keep g, then scale's gradient comes from those sums and the branch at the cells (no
   // [B, C, N] pass), and the sums are scaled.
@@ -389,6 +397,7 @@ void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan,
     }
   }
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd");
+  if (made) free_async(made, st);
 }
 
 BatchNormParams bn_params(const GridFilterShape& s, double momentum, double eps) {
@@ -410,7 +419,8 @@ void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& 
                      const float* w1, const float* w2, const GridCells& gc, const GridFilterShape& s,
                      const float* grid, const float* hidden, float* gx, float* gw1, float* gb1, float* gw2,
                      float* gb2, float* scratch, Stream st, const GridFilterResidual<float>& res) {
-  filter_bwd(g, idx, plan, weight, w1, w2, gc, s, grid, hidden, gx, gw1, gb1, gw2, gb2, scratch, st, res, nullptr);
+  filter_bwd(g, idx, plan, weight, w1, nullptr, w2, gc, s, grid, hidden, gx, gw1, gb1, gw2, gb2, scratch, st, res,
+             nullptr);
 }
 
 void spatial_mix_train_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
@@ -432,11 +442,11 @@ void spatial_mix_train_fwd(const float* x, const int32_t* idx, const ScatterPlan
 
 void spatial_mix_train_bwd(const float* g, const float* x, const int32_t* idx, const ScatterPlanView& plan,
                            const float* weight, const SpatialMixTrainParams<float>& p, const GridCells& gc,
-                           const GridFilterShape& s, const float* grid, const float* hidden, const float* save_mean,
+                           const GridFilterShape& s, const float* grid, const float* save_mean,
                            const float* save_invstd, const SpatialMixTrainGrads<float>& d, float* scratch, Stream st) {
   const NormBackward nb{g, x, save_mean, save_invstd, p.bn_weight, d.dbn_weight, d.dbn_bias};
-  filter_bwd(g, idx, plan, weight, p.w1, p.w2, gc, s, grid, hidden, d.dx, d.dw1, d.db1, d.dw2, d.db2, scratch, st,
-             GridFilterResidual<float>{nullptr, p.scale, p.keep, p.b2, d.dscale}, &nb);
+  filter_bwd(g, idx, plan, weight, p.w1, p.b1, p.w2, gc, s, grid, nullptr, d.dx, d.dw1, d.db1, d.dw2, d.db2, scratch,
+             st, GridFilterResidual<float>{nullptr, p.scale, p.keep, p.b2, d.dscale}, &nb);
 }
 
 }  // namespace waffle::kernels::cuda
