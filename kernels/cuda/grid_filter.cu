@@ -5,6 +5,8 @@
 // gather and its backward; one block per channel for the weight sums (double partials, a fixed
 // tree: deterministic, no atomics). The cell lists come from the plan's offsets by
 // cub::DeviceSelect over flags.
+#include <algorithm>
+
 #include <cub/device/device_select.cuh>
 #include <thrust/iterator/counting_iterator.h>
 
@@ -93,18 +95,19 @@ struct PointNorm {
 // times weight[b, n] (forward) or keep[b] (the backward's residual; either null: 1).
 __global__ void cell_sums_k(const float* __restrict__ x, const float* __restrict__ weight, const float* __restrict__ keep,
                             ScatterPlanView plan, const int32_t* __restrict__ occ, int64_t n_occ, int64_t C, int64_t N,
-                            int64_t hw, float* __restrict__ out, PointNorm norm = {}) {
-  for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < C * n_occ; e += (int64_t)gridDim.x * blockDim.x) {
-    const int64_t c = e / n_occ, o = e % n_occ, key = occ[o], b = key / hw;
-    const float* xr = x + (b * C + c) * N;
-    double acc = 0;
-    for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) {
-      const int32_t n = plan.order[j];
-      const double v = norm.apply(c, xr[n]);
-      acc += weight ? double(weight[b * N + n]) * v : v;
+                            int hw, float* __restrict__ out, PointNorm norm = {}) {
+  for (int64_t c = blockIdx.y; c < C; c += gridDim.y)
+    for (int64_t o = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; o < n_occ; o += (int64_t)gridDim.x * blockDim.x) {
+      const int key = occ[o], b = key / hw;
+      const float* xr = x + (b * C + c) * N;
+      double acc = 0;
+      for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) {
+        const int32_t n = plan.order[j];
+        const double v = norm.apply(c, xr[n]);
+        acc += weight ? double(weight[b * N + n]) * v : v;
+      }
+      out[c * n_occ + o] = static_cast<float>(keep ? double(keep[b]) * acc : acc);
     }
-    out[e] = static_cast<float>(keep ? double(keep[b]) * acc : acc);
-  }
 }
 
 // spatial_mix_train's backward through BatchNorm, dr = weight gcell[c, pos] formed on the fly.
@@ -179,14 +182,17 @@ __global__ void __launch_bounds__(kThreads) residual_cells_bwd_k(float* __restri
 __global__ void list_taps_k(const int32_t* __restrict__ nb, int64_t n, const float* __restrict__ w,
                             const float* __restrict__ bias, bool flip, const float* __restrict__ in, int64_t n_in,
                             int64_t C, bool relu, const float* __restrict__ mask, float* __restrict__ out) {
-  for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < C * n; e += (int64_t)gridDim.x * blockDim.x) {
-    const int64_t c = e / n, p = e % n;
+  for (int64_t c = blockIdx.y; c < C; c += gridDim.y) {
     float k[9];
     for (int t = 0; t < 9; ++t) k[t] = w[c * 9 + (flip ? 8 - t : t)];
-    float v = taps(k, bias ? bias[c] : 0.f, nb + p * 9, in + c * n_in);
-    if (relu) v = v > 0.f ? v : 0.f;
-    if (mask) v = mask[e] > 0.f ? v : 0.f;
-    out[e] = v;
+    const float b = bias ? bias[c] : 0.f;
+    for (int64_t p = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; p < n; p += (int64_t)gridDim.x * blockDim.x) {
+      const int64_t e = c * n + p;
+      float v = taps(k, b, nb + p * 9, in + c * n_in);
+      if (relu) v = v > 0.f ? v : 0.f;
+      if (mask) v = mask[e] > 0.f ? v : 0.f;
+      out[e] = v;
+    }
   }
 }
 
@@ -195,27 +201,34 @@ __global__ void list_taps_k(const int32_t* __restrict__ nb, int64_t n, const flo
 __global__ void to_points_k(const float* __restrict__ cells, const int32_t* __restrict__ pos,
                             const float* __restrict__ scale, int64_t B, int64_t C, int64_t N, int64_t n_occ,
                             float* __restrict__ y, BranchScale by = {}, const float* __restrict__ res = nullptr) {
-  for (int64_t e = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; e < B * C * N; e += (int64_t)gridDim.x * blockDim.x) {
-    const int64_t n = e % N, c = e / N % C, b = e / (C * N), t = b * N + n;
-    const float v = cells[c * n_occ + pos[t]];
-    if (by.scale) {
-      const float u = by.apply(b, c, v);
-      y[e] = res ? res[e] + u : u;
-    } else {
-      y[e] = scale ? scale[t] * v : v;
+  for (int64_t row = blockIdx.y; row < B * C; row += gridDim.y) {
+    const int64_t b = row / C, c = row % C;
+    const float* cr = cells + c * n_occ;
+    for (int64_t n = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; n < N; n += (int64_t)gridDim.x * blockDim.x) {
+      const int64_t e = row * N + n, t = b * N + n;
+      const float v = cr[pos[t]];
+      if (by.scale) {
+        const float u = by.apply(b, c, v);
+        y[e] = res ? res[e] + u : u;
+      } else {
+        y[e] = scale ? scale[t] * v : v;
+      }
     }
   }
 }
 
-// One block per channel: dw[c, t] = sum_p dout[c, p] in[c, nb[p][t]], db[c] = sum_p dout[c, p].
+// dw[c, t] = sum_p dout[c, p] in[c, nb[p][t]], db[c] = sum_p dout[c, p]: a block per (part of the
+// list, channel) sums its part in double by a fixed tree into partial[c][part][10]; then one
+// thread per (c, t) adds the parts in order (deterministic, no atomics).
 __global__ void __launch_bounds__(kThreads) weight_sums_k(const float* __restrict__ dout, int64_t n,
                                                           const int32_t* __restrict__ nb, const float* __restrict__ in,
-                                                          int64_t n_in, float* __restrict__ dw, float* __restrict__ db) {
+                                                          int64_t n_in, double* __restrict__ partial) {
   __shared__ double red[10][kThreads];
-  const int64_t c = blockIdx.x;
+  const int64_t part = blockIdx.x, parts = gridDim.x, c = blockIdx.y;
+  const int64_t chunk = (n + parts - 1) / parts, start = part * chunk, end = min(n, start + chunk);
   const float* row = in + c * n_in;
   double acc[10] = {};
-  for (int64_t p = threadIdx.x; p < n; p += kThreads) {
+  for (int64_t p = start + threadIdx.x; p < end; p += kThreads) {
     const double d = dout[c * n + p];
     acc[9] += d;
     for (int t = 0; t < 9; ++t) acc[t] += d * double(at(row, nb[p * 9 + t]));
@@ -227,8 +240,16 @@ __global__ void __launch_bounds__(kThreads) weight_sums_k(const float* __restric
       for (int t = 0; t < 10; ++t) red[t][threadIdx.x] += red[t][threadIdx.x + s];
     __syncthreads();
   }
-  if (threadIdx.x < 9 && dw) dw[c * 9 + threadIdx.x] = static_cast<float>(red[threadIdx.x][0]);
-  if (threadIdx.x == 9 && db) db[c] = static_cast<float>(red[9][0]);
+  if (threadIdx.x < 10) partial[(c * parts + part) * 10 + threadIdx.x] = red[threadIdx.x][0];
+}
+__global__ void weight_sums_finalize_k(const double* __restrict__ partial, int64_t parts, int64_t C,
+                                       float* __restrict__ dw, float* __restrict__ db) {
+  const int64_t e = blockIdx.x * int64_t(blockDim.x) + threadIdx.x, c = e / 10, t = e % 10;
+  if (c >= C) return;
+  double acc = 0;
+  for (int64_t part = 0; part < parts; ++part) acc += partial[(c * parts + part) * 10 + t];
+  if (t < 9 && dw) dw[c * 9 + t] = static_cast<float>(acc);
+  if (t == 9 && db) db[c] = static_cast<float>(acc);
 }
 
 // The scratch's tables: the needed and occupied lists' neighbours, each token's cell.
@@ -254,6 +275,23 @@ Tables tables(const GridCells& gc, const GridFilterShape& s, const int32_t* idx,
 size_t align_up(size_t b) { return (b + 255) & ~size_t(255); }
 
 unsigned blocks(int64_t n) { return grid_for(n, kThreads); }
+// n positions along x, `rows` (channels, or samples x channels) along y: no division an element.
+dim3 plane(int64_t n, int64_t rows) {
+  return dim3(std::max(1u, std::min(blocks(n), 65535u)), unsigned(std::clamp<int64_t>(rows, 1, 65535)));
+}
+
+// A convolution's weight sums over its output list of n (weight_sums_k, in parts of ~4096).
+void weight_sums(const float* dout, int64_t n, const int32_t* nb, const float* in, int64_t n_in, int64_t C, float* dw,
+                 float* db, Stream st) {
+  WAFFLE_CHECK(C <= 65535, "grid_filter (CUDA): ", C, " channels exceed the weight sums' grid (65535)");
+  const int64_t parts = std::clamp<int64_t>(n / 4096, 1, 64);
+  auto* partial = static_cast<double*>(malloc_async(sizeof(double) * C * parts * 10, st));
+  const dim3 parts_by_channel(unsigned(parts), unsigned(C), 1);
+  weight_sums_k<<<parts_by_channel, kThreads, 0, as_cuda(st)>>>(dout, n, nb, in, n_in, partial);
+  weight_sums_finalize_k<<<blocks(C * 10), kThreads, 0, as_cuda(st)>>>(partial, parts, C, dw, db);
+  WAFFLE_CUDA_LAUNCH_CHECK("grid_filter weight_sums");
+  free_async(partial, st);
+}
 
 }  // namespace
 
@@ -307,14 +345,14 @@ void filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan,
   cudaStream_t cs = as_cuda(st);
   float* out = scratch;  // [C, n_occ]
   const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
-  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(x, weight, nullptr, plan, gc.occ, gc.n_occ, s.C, s.N,
-                                                           s.H * s.W, grid, norm);
+  cell_sums_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(x, weight, nullptr, plan, gc.occ, gc.n_occ, s.C, s.N,
+                                                           int(s.H * s.W), grid, norm);
   if (gc.n_need > 0)
-    list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
+    list_taps_k<<<plane(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
                                                               s.C, true, nullptr, hidden);
-  list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, b2, false, hidden, gc.n_need, s.C,
+  list_taps_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, b2, false, hidden, gc.n_need, s.C,
                                                            false, nullptr, out);
-  to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(out, t.pos, nullptr, s.B, s.C, s.N, gc.n_occ, y,
+  to_points_k<<<plane(s.N, s.B * s.C), kThreads, 0, cs>>>(out, t.pos, nullptr, s.B, s.C, s.N, gc.n_occ, y,
                                                              BranchScale{res.scale, res.keep}, res.res);
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_fwd");
 }
@@ -361,39 +399,39 @@ void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan,
   float* made = nullptr;  // the hidden layer made again
   if (!hidden) {
     made = static_cast<float*>(malloc_async(sizeof(float) * s.C * gc.n_need, st));
-    list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
+    list_taps_k<<<plane(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
                                                               s.C, true, nullptr, made);
     hidden = made;
   }
   // With the residual folded in, the branch's gradient is keep[b] scale[c] g: the cells sum
   // keep g, then scale's gradient comes from those sums and the branch at the cells (no
   // [B, C, N] pass), and the sums are scaled.
-  cell_sums_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(g, nullptr, res.on() ? res.keep : nullptr, plan, gc.occ,
-                                                           gc.n_occ, s.C, s.N, s.H * s.W, gout);
+  cell_sums_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(g, nullptr, res.on() ? res.keep : nullptr, plan, gc.occ,
+                                                           gc.n_occ, s.C, s.N, int(s.H * s.W), gout);
   if (res.on()) {
     float* branch = res.dscale ? static_cast<float*>(malloc_async(sizeof(float) * s.C * gc.n_occ, st)) : nullptr;
     if (branch)
-      list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, res.b2, false, hidden,
+      list_taps_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, res.b2, false, hidden,
                                                                gc.n_need, s.C, false, nullptr, branch);
     residual_cells_bwd_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, branch, gc.n_occ, res.scale, res.dscale);
     WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd (residual)");
     if (branch) free_async(branch, st);
   }
   if (gw2 || gb2)
-    weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, gc.n_occ, t.occ_nb, hidden, gc.n_need, gw2, gb2);
+    weight_sums(gout, gc.n_occ, t.occ_nb, hidden, gc.n_need, s.C, gw2, gb2, st);
   const bool to_input = gx || nb;  // the filter's input gradient wanted (the norm's sums need it)
   if ((to_input || gw1 || gb1) && gc.n_need > 0) {
-    list_taps_k<<<blocks(s.C * gc.n_need), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w2, nullptr, true, gout, gc.n_occ,
+    list_taps_k<<<plane(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w2, nullptr, true, gout, gc.n_occ,
                                                               s.C, false, hidden, ghid);
     if (gw1 || gb1)
-      weight_sums_k<<<unsigned(s.C), kThreads, 0, cs>>>(ghid, gc.n_need, t.need_nb, grid, gc.n_occ, gw1, gb1);
+      weight_sums(ghid, gc.n_need, t.need_nb, grid, gc.n_occ, s.C, gw1, gb1, st);
     if (to_input) {
-      list_taps_k<<<blocks(s.C * gc.n_occ), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w1, nullptr, true, ghid, gc.n_need,
+      list_taps_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w1, nullptr, true, ghid, gc.n_need,
                                                                s.C, false, nullptr, gout);
       if (nb)
         norm_bwd(*nb, gout, t.pos, weight, s, gc.n_occ, gx, st);
       else
-        to_points_k<<<blocks(s.B * s.C * s.N), kThreads, 0, cs>>>(gout, t.pos, weight, s.B, s.C, s.N, gc.n_occ, gx);
+        to_points_k<<<plane(s.N, s.B * s.C), kThreads, 0, cs>>>(gout, t.pos, weight, s.B, s.C, s.N, gc.n_occ, gx);
     }
   }
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd");
