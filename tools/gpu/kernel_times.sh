@@ -22,9 +22,11 @@ if not rows: print("  (no kernels profiled)"); sys.exit()
 head = rows[0]; name_i = head.index("Kernel Name"); val_i = head.index("Metric Value"); unit_i = head.index("Metric Unit")
 t = collections.defaultdict(list)
 for r in rows[1:]:
-    v = float(r[val_i].replace(",", "")); u = r[unit_i]
-    us = v / 1000 if u == "nsecond" else v * 1000 if u == "msecond" else v
-    t[r[name_i].split("(")[0].split("<")[0].replace("void ", "")[-60:]].append(us)
+    v = float(r[val_i].replace(",", "")); u = r[unit_i].lower()
+    us = v / 1000 if u.startswith("n") else v * 1000 if u.startswith("m") else v / 1e3 if u in ("", "cycle") else v
+    # "void ns::(anonymous namespace)::name_k<T>(args)": the name without namespaces, templates or arguments
+    name = r[name_i].replace("(anonymous namespace)::", "").replace("void ", "")
+    t[name.split("(")[0].split("<")[0].split("::")[-1][-60:]].append(us)
 print(f"  {'kernel':60s} {'calls':>5s} {'mean us':>9s} {'total us':>10s}")
 for k, v in sorted(t.items(), key=lambda kv: -sum(kv[1]))[:25]:
     print(f"  {k:60s} {len(v):5d} {sum(v)/len(v):9.1f} {sum(v):10.1f}")
