@@ -11,8 +11,6 @@ using namespace waffle::detail;
 
 namespace {
 
-template <class T> T* mut_ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
-
 struct Params {  // the op's tensors, contiguous, in the order of its inputs after x
   Tensor bn_weight, bn_bias, w1, b1, w2, b2, scale, keep;
   std::vector<double> keep_host;

@@ -11,7 +11,6 @@ using namespace waffle::detail;
 namespace {
 
 template <class T> const T* ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
-template <class T> T* mut_ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
 
 struct ConvDw3x3Backward : Node {
   Tensor x, w;

@@ -12,8 +12,6 @@ using namespace waffle::detail;
 
 namespace {
 
-template <class T> T* mut_ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
-
 // The forward's folded residual (none when res is undefined).
 template <class T>
 kernels::GridFilterResidual<T> forward_residual(const Tensor& res, const Tensor& scale, const Tensor& keep) {

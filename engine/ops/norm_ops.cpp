@@ -22,7 +22,6 @@ void check_channel_param(const char* op, const char* name, const Tensor& t, cons
 }
 
 template <class T> const T* ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
-template <class T> T* mut_ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
 
 Tensor grad_buffer(bool needed, const Shape& shape, const Tensor& like) {
   return needed ? Tensor::empty(shape, like.dtype(), like.device()) : Tensor();

@@ -45,6 +45,8 @@ inline void check_shape(const char* op, const char* name, const Tensor& t, const
 }
 
 inline Tensor empty_like(const Tensor& t) { return Tensor::empty(t.shape(), t.dtype(), t.device()); }
+// An optional output's pointer: null when the tensor is undefined (not wanted).
+template <class T> T* mut_ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
 
 inline kernels::Stream stream() { return kernels::cuda::current_stream(); }
 

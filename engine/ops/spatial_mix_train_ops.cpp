@@ -12,8 +12,6 @@ using namespace waffle::detail;
 
 namespace {
 
-template <class T> T* mut_ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }
-
 struct Params {  // the op's tensors, contiguous
   Tensor bn_weight, bn_bias, w1, b1, w2, b2, scale, keep;
   double momentum = 0.1, eps = 1e-5;

@@ -5,11 +5,7 @@
 # warm-up and first iterations, so a kernel's mean is its time at that shape.
 #   KERNEL_TIMES: benchmark filters, one per line; KERNEL_LAUNCHES: launches profiled (300).
 set -uo pipefail
-cd "$(dirname "$0")/../.."
-OUT=${OUT:-/tmp/waffle-out}; mkdir -p "$OUT"
-export LD_LIBRARY_PATH=$PWD/build-gpu/dist/lib:${LD_LIBRARY_PATH:-} WAFFLE_SOURCE=$PWD WAFFLE_DATA=$PWD/.devdata
-NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
-if [ -z "$NCU" ]; then echo "no ncu on this machine"; exit 0; fi
+source "$(dirname "$0")/ncu_env.sh"
 while read -r bench; do
   [ -z "$bench" ] && continue
   echo "== $bench"

@@ -6,11 +6,7 @@
 #   NCU_KERNELS: "kernel-regex|benchmark-filter" pairs, one per line (default below; "gemm"
 #   catches cuBLASLt's first product of the fp16 channel mix).
 set -uo pipefail
-cd "$(dirname "$0")/../.."
-OUT=${OUT:-/tmp/waffle-out}; mkdir -p "$OUT"
-export LD_LIBRARY_PATH=$PWD/build-gpu/dist/lib:${LD_LIBRARY_PATH:-} WAFFLE_SOURCE=$PWD WAFFLE_DATA=$PWD/.devdata
-NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
-if [ -z "$NCU" ]; then echo "no ncu on this machine"; exit 0; fi
+source "$(dirname "$0")/ncu_env.sh"
 "$NCU" --version | tail -1
 # Where this ncu has it, the sections' bodies too (the warp-stall reasons, the pipes' utilization).
 DETAILS=(); "$NCU" --help 2>&1 | grep -q -- "--print-details" && DETAILS=(--print-details all)
