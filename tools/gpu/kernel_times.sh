@@ -20,8 +20,9 @@ t = collections.defaultdict(list)
 for r in rows[1:]:
     v = float(r[val_i].replace(",", "")); u = r[unit_i].lower()
     us = v / 1000 if u.startswith("n") else v * 1000 if u.startswith("m") else v / 1e3 if u in ("", "cycle") else v
-    # "void ns::(anonymous namespace)::name_k<T>(args)": the name without namespaces, templates or arguments
-    name = r[name_i].replace("(anonymous namespace)::", "").replace("void ", "")
+    # "void ns::(anonymous namespace)::name_k<T>(args)" (ncu writes "<unnamed>" for the anonymous
+    # namespace): the name without namespaces, templates or arguments
+    name = r[name_i].replace("(anonymous namespace)::", "").replace("<unnamed>::", "").replace("void ", "")
     t[name.split("(")[0].split("<")[0].split("::")[-1][-60:]].append(us)
 print(f"  {'kernel':60s} {'calls':>5s} {'mean us':>9s} {'total us':>10s}")
 for k, v in sorted(t.items(), key=lambda kv: -sum(kv[1]))[:25]:
