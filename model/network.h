@@ -73,7 +73,7 @@ class Embedding : public Module {
 // residual inside ops::grid_filter); Unfused, as separate ops (the same values, more memory).
 // Auto is Fused on CUDA (H100, L48 B4 --tf32: 197.3 against 233.4 ms a step, 16.2 against 27.5
 // GB) and Unfused on the CPU, where the fused channel mix forms its branch and xhat again in
-// backward (L12 B1 step 3.52-3.75 s against 3.28-3.60 s, 1787 against 2332 MiB; bench/RESULTS.md).
+// backward (L12 B1 step 4.29-4.42 s against 3.82-4.12 s, 1581 against 2332 MiB; bench/RESULTS.md).
 enum class TrainingFusion { Auto, Fused, Unfused };
 inline bool fuses(TrainingFusion f, Device d) {
   return f == TrainingFusion::Fused || (f == TrainingFusion::Auto && d == Device::CUDA);
