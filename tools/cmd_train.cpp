@@ -46,7 +46,7 @@ const char* kUsage =
     "                            and for all of them in the fused blocks\n"
     "  --fusion auto|on|off      each mix as one op keeping only its input and hidden layer (on:\n"
     "                            a quarter less memory) or as separate ops (off): the same values;\n"
-    "                            auto: on with CUDA (faster there), off on the CPU (on is ~5 %\n"
+    "                            auto: on with CUDA (faster there), off on the CPU (on is ~8 %\n"
     "                            slower there)\n"
     "  --profile-ops             print the time of each op and backward node over the steps after\n"
     "                            the first 3 (the device is synchronized around each: a little slower)\n"
