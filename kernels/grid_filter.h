@@ -54,16 +54,13 @@ template <class T>
 void grid_filter_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* w1,
                      const T* b1, const T* w2, const T* b2, const GridCells& cells, const GridFilterShape& s,
                      T* grid, T* hidden, T* y, const GridFilterResidual<T>& out = {});
-// The hidden layer [C, n_need] from the grid, as the forward made it (bit for bit): for a
-// backward that did not keep it.
-template <class T>
-void grid_filter_hidden(const T* grid, const T* w1, const T* b1, const GridCells& cells, const GridFilterShape& s,
-                        T* hidden);
-// Any of gx, gw1, gb1, gw2, gb2 may be null (not wanted).
+// Any of gx, gw1, gb1, gw2, gb2 may be null (not wanted). hidden null: each channel's hidden row
+// is made again from grid with w1 and b1, bit for bit the forward's (a backward that kept none).
 template <class T>
 void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* w1,
                      const T* w2, const GridCells& cells, const GridFilterShape& s, const T* grid, const T* hidden,
-                     T* gx, T* gw1, T* gb1, T* gw2, T* gb2, const GridFilterResidual<T>& out = {});
+                     T* gx, T* gw1, T* gb1, T* gw2, T* gb2, const GridFilterResidual<T>& out = {},
+                     const T* b1 = nullptr);
 }  // namespace cpu
 
 namespace cuda {

@@ -28,6 +28,13 @@ struct BatchNormParams {
   double momentum = 0.1, eps = 1e-5;
 };
 
+// Training with the batch's statistics over x [B, C, S] (the fused training mixes' BatchNorm).
+inline BatchNormParams batch_norm_training(int64_t B, int64_t C, int64_t S, double momentum, double eps) {
+  BatchNormParams p;
+  p.B = B, p.C = C, p.S = S, p.training = true, p.momentum = momentum, p.eps = eps;
+  return p;
+}
+
 struct LayerNormParams {
   int64_t B = 1, C = 1, N = 1;
   double eps = 1e-5;

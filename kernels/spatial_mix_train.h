@@ -8,7 +8,8 @@
 // Backward writes dx through both paths (the residual's and the norm's) and every gradient
 // that is non-null.
 // cpu: batch_norm, grid_filter with the folded residual and their backwards in sequence (bit for
-//   bit the separate ops), with scratch of spatial_mix_train_scratch(s, cells) elements.
+//   bit the separate ops), with scratch of B*C*N elements for the normalized tokens and their
+//   gradient.
 // cuda: the cell sums normalize the tokens as they read them (r never formed); backward forms
 //   the norm's input gradient dr = weight gcell[pos] on the fly in two passes over the points,
 //   one for BatchNorm's sums and one for dx = g + k (dr - a - (x - mean) q), so neither dr,
@@ -36,7 +37,6 @@ struct SpatialMixTrainGrads {
 };
 
 namespace cpu {
-int64_t spatial_mix_train_scratch(const GridFilterShape& s, const GridCells& cells);
 template <class T>
 void spatial_mix_train_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight,
                            const SpatialMixTrainParams<T>& p, const GridCells& cells, const GridFilterShape& s,

@@ -68,9 +68,10 @@ class Embedding : public Module {
   Tensor final_point_w_, final_local_w_, final_b_;  // the final conv with conv1 folded in
 };
 
-// How a training block runs: Fused, each mix as one op that keeps only its input and hidden
-// layer for backward (ops::channel_mix_train; the spatial mix's LayerScale, DropPath and
-// residual inside ops::grid_filter); Unfused, as separate ops (the same values, more memory).
+// How a training block runs: Fused, each mix as one op that keeps only its input and its hidden
+// layer or grid cells for backward (ops::channel_mix_train; ops::spatial_mix_train with
+// BatchNorm, or ops::grid_filter with the residual folded in under LayerNorm); Unfused, as
+// separate ops (the same values, more memory).
 // Auto is Fused on CUDA (H100, L48 B4 --tf32: 197.3 against 233.4 ms a step, 16.2 against 27.5
 // GB) and Unfused on the CPU, where the fused channel mix forms its branch and xhat again in
 // backward (L12 B1 step 4.29-4.42 s against 3.82-4.12 s, 1581 against 2332 MiB; bench/RESULTS.md).

@@ -55,11 +55,6 @@ struct ChannelMixTrainBackward : Node {
   void release() override { x = h = mean = invstd = Tensor(); p = Params(); }
 };
 
-void check_vector(const char* op, const char* name, const Tensor& t, const Tensor& x, int64_t n) {
-  check_float(op, name, t);
-  check_same(op, x, "x", t, name);
-  WAFFLE_CHECK(t.numel() == n, op, ": ", name, " ", t.describe(), " needs ", n, " elements");
-}
 void check_matrix(const char* op, const char* name, const Tensor& t, const Tensor& x, int64_t rows, int64_t cols) {
   check_float(op, name, t);
   check_same(op, x, "x", t, name);
@@ -78,23 +73,13 @@ Tensor channel_mix_train(const Tensor& x_in, const BatchNormArgs& bn, const Tens
   const int64_t B = x_in.size(0), F = x_in.size(1), N = x_in.size(2);
   WAFFLE_CHECK(w1_in.defined() && w1_in.ndim() >= 2, op, ": w1 needs [H, F, 1...]");
   const int64_t H = w1_in.size(0);
-  check_vector(op, "bn weight", bn.weight, x_in, F);
-  check_vector(op, "bn bias", bn.bias, x_in, F);
+  check_training_batch_norm(op, bn, x_in);
   check_matrix(op, "w1", w1_in, x_in, H, F);
   check_vector(op, "b1", b1_in, x_in, H);
   check_matrix(op, "w2", w2_in, x_in, F, H);
   check_vector(op, "b2", b2_in, x_in, F);
   check_vector(op, "scale", scale_in, x_in, F);
-  for (const Tensor* t : {&bn.running_mean, &bn.running_var})
-    if (t->defined()) {
-      check_vector(op, "running statistics", *t, x_in, F);
-      WAFFLE_CHECK(t->is_contiguous(), op, ": running statistics ", t->describe(), " are updated in place and must be contiguous");
-    }
-  WAFFLE_CHECK(B * N > 1, op, ": training needs more than one value per channel, but x ", shape_str(x_in.shape()),
-               " has ", B * N);
-  WAFFLE_CHECK(bn.eps > 0 && bn.momentum >= 0 && bn.momentum <= 1, op, ": eps ", bn.eps, " must be positive and momentum ",
-               bn.momentum, " in [0, 1]");
-  WAFFLE_CHECK(keep.empty() || int64_t(keep.size()) == B, op, ": ", keep.size(), " sample factors for a batch of ", B);
+  check_sample_factors(op, keep, B);
 
   Tensor x = x_in.contiguous();
   Params p{bn.weight.contiguous(), bn.bias.contiguous(), w1_in.contiguous(), b1_in.contiguous(), w2_in.contiguous(),

@@ -267,8 +267,7 @@ Tensor scaled_residual(const Tensor& x_in, const Tensor& h_in, const Tensor& w_i
                h_in.describe(), " must be one shape [B, C, ...]");
   WAFFLE_CHECK(w_in.numel() == x_in.size(1), op, ": w ", w_in.describe(), " needs ", x_in.size(1),
                " elements, one a channel of x ", x_in.describe());
-  WAFFLE_CHECK(keep.empty() || int64_t(keep.size()) == x_in.size(0), op, ": ", keep.size(),
-               " sample factors for a batch of ", x_in.size(0));
+  check_sample_factors(op, keep, x_in.size(0));
   Tensor x = x_in.contiguous(), h = h_in.contiguous(), w = w_in.contiguous();
   Tensor k = keep.empty() ? Tensor() : Tensor::from_vector(keep, {x.size(0)}).to(x.dtype()).to(x.device());
   Tensor y = scaled_residual_impl(x, h, w, k);

@@ -107,8 +107,7 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
     check_same(op, x_in, "x", residual->scale, "scale");
     WAFFLE_CHECK(residual->scale.numel() == s.C, op, ": scale ", residual->scale.describe(), " needs ", s.C,
                  " elements, one a channel");
-    WAFFLE_CHECK(residual->keep.empty() || int64_t(residual->keep.size()) == s.B, op, ": ", residual->keep.size(),
-                 " sample factors for a batch of ", s.B);
+    check_sample_factors(op, residual->keep, s.B);
     res = residual->x.contiguous();
     res_scale = residual->scale.contiguous().reshape({s.C});
     if (!residual->keep.empty())

@@ -44,6 +44,36 @@ inline void check_shape(const char* op, const char* name, const Tensor& t, const
                ", expected ", shape_str(expect));
 }
 
+// t has n elements (any shape of them) on x's device and dtype: a per-channel vector.
+inline void check_vector(const char* op, const char* name, const Tensor& t, const Tensor& x, int64_t n) {
+  check_float(op, name, t);
+  check_same(op, x, "x", t, name);
+  WAFFLE_CHECK(t.numel() == n, op, ": ", name, " ", t.describe(), " needs ", n, " elements");
+}
+
+// A fused training op's BatchNorm over x [B, C, N] with the batch's statistics: its vectors, the
+// running statistics it updates in place, more than one value a channel, eps and momentum.
+inline void check_training_batch_norm(const char* op, const ops::BatchNormArgs& bn, const Tensor& x) {
+  const int64_t C = x.size(1), values = x.size(0) * x.size(2);
+  check_vector(op, "bn weight", bn.weight, x, C);
+  check_vector(op, "bn bias", bn.bias, x, C);
+  for (const Tensor* t : {&bn.running_mean, &bn.running_var})
+    if (t->defined()) {
+      check_vector(op, "running statistics", *t, x, C);
+      WAFFLE_CHECK(t->is_contiguous(), op, ": running statistics ", t->describe(),
+                   " are updated in place and must be contiguous");
+    }
+  WAFFLE_CHECK(values > 1, op, ": training needs more than one value per channel, but x ", shape_str(x.shape()),
+               " has ", values);
+  WAFFLE_CHECK(bn.eps > 0 && bn.momentum >= 0 && bn.momentum <= 1, op, ": eps ", bn.eps,
+               " must be positive and momentum ", bn.momentum, " in [0, 1]");
+}
+
+// DropPath's per-sample factors: none (all 1) or one a sample.
+inline void check_sample_factors(const char* op, const std::vector<double>& keep, int64_t B) {
+  WAFFLE_CHECK(keep.empty() || int64_t(keep.size()) == B, op, ": ", keep.size(), " sample factors for a batch of ", B);
+}
+
 inline Tensor empty_like(const Tensor& t) { return Tensor::empty(t.shape(), t.dtype(), t.device()); }
 // An optional output's pointer: null when the tensor is undefined (not wanted).
 template <class T> T* mut_ptr(const Tensor& t) { return t.defined() ? t.data<T>() : nullptr; }

@@ -45,7 +45,7 @@ struct SpatialMixTrainBackward : Node {
                     kc::spatial_mix_train_bwd<T>(
                         g.data<T>(), x.data<T>(), idx, v, weight.data<T>(), p.view<T>(Tensor(), Tensor()), cells->view,
                         s, grid.data<T>(), mean.data<T>(), invstd.data<T>(), grads<T>(d),
-                        Tensor::empty({kc::spatial_mix_train_scratch(s, cells->view)}, x.dtype()).data<T>()),
+                        empty_like(x).data<T>()),
                     [&] {
                       Tensor scratch = Tensor::empty({kg::grid_filter_scratch_floats(s, cells->view)}, DType::F32,
                                                      g.device());
@@ -68,12 +68,6 @@ struct SpatialMixTrainBackward : Node {
   }
 };
 
-void check_channel_vector(const char* op, const char* name, const Tensor& t, const Tensor& x, int64_t C) {
-  check_float(op, name, t);
-  check_same(op, x, "x", t, name);
-  WAFFLE_CHECK(t.numel() == C, op, ": ", name, " ", t.describe(), " needs ", C, " elements, one a channel");
-}
-
 }  // namespace
 
 Tensor spatial_mix_train(const Tensor& x_in, const BatchNormArgs& bn, const ScatterPlan& plan,
@@ -82,21 +76,9 @@ Tensor spatial_mix_train(const Tensor& x_in, const BatchNormArgs& bn, const Scat
                          const std::vector<double>& keep) {
   const char* op = "spatial_mix_train";
   const kernels::GridFilterShape s = detail::check_filter_args(op, x_in, plan, weight_in, w1, b1, w2, b2, H, W);
-  check_channel_vector(op, "bn weight", bn.weight, x_in, s.C);
-  check_channel_vector(op, "bn bias", bn.bias, x_in, s.C);
-  check_channel_vector(op, "scale", scale, x_in, s.C);
-  for (const Tensor* t : {&bn.running_mean, &bn.running_var})
-    if (t->defined()) {
-      check_channel_vector(op, "running statistics", *t, x_in, s.C);
-      WAFFLE_CHECK(t->is_contiguous(), op, ": running statistics ", t->describe(),
-                   " are updated in place and must be contiguous");
-    }
-  WAFFLE_CHECK(s.B * s.N > 1, op, ": training needs more than one value per channel, but x ",
-               shape_str(x_in.shape()), " has ", s.B * s.N);
-  WAFFLE_CHECK(bn.eps > 0 && bn.momentum >= 0 && bn.momentum <= 1, op, ": eps ", bn.eps,
-               " must be positive and momentum ", bn.momentum, " in [0, 1]");
-  WAFFLE_CHECK(keep.empty() || int64_t(keep.size()) == s.B, op, ": ", keep.size(), " sample factors for a batch of ",
-               s.B);
+  check_training_batch_norm(op, bn, x_in);
+  check_vector(op, "scale", scale, x_in, s.C);
+  check_sample_factors(op, keep, s.B);
 
   const Tensor x = x_in.contiguous(), weight = weight_in.contiguous();
   Params p{bn.weight.contiguous(), bn.bias.contiguous(), w1.contiguous(), b1.contiguous(), w2.contiguous(),

@@ -9,11 +9,6 @@
 namespace waffle::kernels::cpu {
 namespace {
 
-BatchNormParams bn_params(const ChannelMixTrainShape& s) {
-  BatchNormParams p;
-  p.B = s.B, p.C = s.F, p.S = s.N, p.training = true, p.momentum = s.momentum, p.eps = s.eps;
-  return p;
-}
 GemmShape product(const ChannelMixTrainShape& s, int64_t in, int64_t out) {
   GemmShape g;
   g.B = s.B, g.Ci = in, g.Co = out, g.S = s.N;
@@ -37,7 +32,7 @@ void channel_mix_train_fwd(const T* x, const ChannelMixTrainWeights<T>& w, T* y,
                            T* scratch, const ChannelMixTrainShape& s) {
   T* xhat = scratch;  // then the second product's output
   batch_norm_fwd<T>(x, w.bn_weight, w.bn_bias, w.running_mean, w.running_var, xhat, save_mean, save_invstd,
-                    bn_params(s));
+                    batch_norm_training(s.B, s.F, s.N, s.momentum, s.eps));
   conv1x1_fwd<T>(xhat, w.w1, w.b1, h, product(s, s.F, s.H));
   relu_fwd<T>(h, h, s.B * s.H * s.N);
   T* z = scratch;
@@ -64,10 +59,10 @@ void channel_mix_train_bwd(const T* x, const T* h, const T* dy, const T* save_me
   conv1x1_bwd_weight<T>(h, dz, g.dw2, g.db2, p2);
   relu_bwd<T>(h, dh, dh, hidden);
   // xhat again, from the batch's statistics (the same values: the same kernel on the same x).
-  batch_norm_fwd<T>(x, w.bn_weight, w.bn_bias, nullptr, nullptr, xhat, mean, invstd, bn_params(s));
+  batch_norm_fwd<T>(x, w.bn_weight, w.bn_bias, nullptr, nullptr, xhat, mean, invstd, batch_norm_training(s.B, s.F, s.N, s.momentum, s.eps));
   conv1x1_bwd_input<T>(dh, w.w1, dxhat, p1);
   conv1x1_bwd_weight<T>(xhat, dh, g.dw1, g.db1, p1);
-  batch_norm_bwd<T>(x, dxhat, w.bn_weight, save_mean, save_invstd, g.dx, g.dbn_weight, g.dbn_bias, bn_params(s));
+  batch_norm_bwd<T>(x, dxhat, w.bn_weight, save_mean, save_invstd, g.dx, g.dbn_weight, g.dbn_bias, batch_norm_training(s.B, s.F, s.N, s.momentum, s.eps));
   binary_fwd<T>(BinaryOp::Add, g.dx, dy, g.dx, tokens);
 }
 

@@ -137,18 +137,9 @@ void grid_filter_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan
 }
 
 template <class T>
-void grid_filter_hidden(const T* grid, const T* w1, const T* b1, const GridCells& gc, const GridFilterShape& s,
-                        T* hidden) {
-  const std::vector<int32_t> need_nb = neighbour_table(gc.need, gc.n_need, gc.at_occ, int32_t(gc.n_occ), s.H, s.W);
-#pragma omp parallel for if (s.C * gc.n_need > 4096)
-  for (int64_t c = 0; c < s.C; ++c)
-    hidden_row(w1 + c * 9, b1[c], need_nb, padded(grid + c * gc.n_occ, gc.n_occ), gc.n_need, hidden + c * gc.n_need);
-}
-
-template <class T>
 void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan, const T* weight, const T* w1,
                      const T* w2, const GridCells& gc, const GridFilterShape& s, const T* grid, const T* hidden,
-                     T* gx, T* gw1, T* gb1, T* gw2, T* gb2, const GridFilterResidual<T>& res) {
+                     T* gx, T* gw1, T* gb1, T* gw2, T* gb2, const GridFilterResidual<T>& res, const T* b1) {
   const int64_t C = s.C, N = s.N, hw = s.H * s.W;
   const bool below = gx || gw1 || gb1;  // anything under dw2 wanted
   const std::vector<int32_t> need_nb = neighbour_table(gc.need, gc.n_need, gc.at_occ, int32_t(gc.n_occ), s.H, s.W);
@@ -184,7 +175,12 @@ void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan
       }
       gout[size_t(o)] = static_cast<T>(acc);
     }
-    const T* hr = hidden + c * gc.n_need;
+    std::vector<T> made;  // the hidden row made again (hidden null), bit for bit the forward's
+    if (!hidden) {
+      made.resize(size_t(gc.n_need));
+      hidden_row(w1 + c * 9, b1[c], need_nb, padded(grid + c * gc.n_occ, gc.n_occ), gc.n_need, made.data());
+    }
+    const T* hr = hidden ? hidden + c * gc.n_need : made.data();
     const std::vector<T> hp = padded(hr, gc.n_need);
     if (!branch.empty()) {
       const std::vector<T> out = filtered_cells(w2 + c * 9, res.b2[c], occ_nb, hp, gc.n_occ);
@@ -219,8 +215,7 @@ void grid_filter_bwd(const T* g, const int32_t* idx, const ScatterPlanView& plan
                                    T*, T*, const GridFilterResidual<T>&);                                        \
   template void grid_filter_bwd<T>(const T*, const int32_t*, const ScatterPlanView&, const T*, const T*,         \
                                    const T*, const GridCells&, const GridFilterShape&, const T*, const T*, T*,   \
-                                   T*, T*, T*, T*, const GridFilterResidual<T>&);                                \
-  template void grid_filter_hidden<T>(const T*, const T*, const T*, const GridCells&, const GridFilterShape&, T*);
+                                   T*, T*, T*, T*, const GridFilterResidual<T>&, const T*);
 WAFFLE_INSTANTIATE(float)
 WAFFLE_INSTANTIATE(double)
 

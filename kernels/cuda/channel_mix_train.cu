@@ -8,6 +8,7 @@
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/cublas_handle.cuh"
 #include "kernels/cuda/reduce_util.cuh"
+#include "kernels/cuda/scratch.cuh"
 #include "kernels/device.h"
 #include "kernels/norm.h"
 
@@ -15,17 +16,6 @@ namespace waffle::kernels::cuda {
 namespace {
 
 constexpr int kThreads = 256;
-
-// Stream-ordered scratch, freed in stream order when the scope ends (also on an exception).
-struct Scratch {
-  void* p = nullptr;
-  Stream st;
-  Scratch(size_t bytes, Stream s) : p(malloc_async(bytes, s)), st(s) {}
-  ~Scratch() { free_async(p, st); }
-  Scratch(const Scratch&) = delete;
-  Scratch& operator=(const Scratch&) = delete;
-  template <class T> T* as() const { return static_cast<T*>(p); }
-};
 
 // h = relu(h + b1[c]) over the rows of h [B, H, N].
 __global__ void bias_relu_k(float* h, const float* b1, int64_t H, int64_t N) {
@@ -117,8 +107,7 @@ __global__ void __launch_bounds__(kThreads) first_layer_grads_k(const double* rs
 __global__ void __launch_bounds__(kThreads) second_layer_grads_k(const double* rs2, const float* dw, const float* w2,
                                                                 const float* b2, const float* scale,
                                                                 const float* keep, int64_t B, int64_t F, int64_t H,
-                                                                float* dw2,
-                                                                float* db2, float* dscale) {
+                                                                float* dw2, float* db2, float* dscale) {
   const int64_t i = blockIdx.x;
   const float s = scale[i];
   double ds = 0;
@@ -185,12 +174,6 @@ void product_bwd_weight(cublasHandle_t h, const float* x, const float* dy, float
   }
 }
 
-BatchNormParams bn_params(const ChannelMixTrainShape& s) {
-  BatchNormParams p;
-  p.B = s.B, p.C = s.F, p.S = s.N, p.training = true, p.momentum = s.momentum, p.eps = s.eps;
-  return p;
-}
-
 }  // namespace
 
 void channel_mix_train_fwd(const float* x, const ChannelMixTrainWeights<float>& w, float* y, float* h,
@@ -198,7 +181,7 @@ void channel_mix_train_fwd(const float* x, const ChannelMixTrainWeights<float>& 
   check_rows(s.B * std::max(s.F, s.H));
   WAFFLE_CHECK(s.N < (int64_t(1) << 31) && s.F * s.N < (int64_t(1) << 40),
                "channel_mix_train (CUDA): ", s.N, " positions exceed cuBLAS's int dimensions");
-  const BatchNormParams p = bn_params(s);
+  const BatchNormParams p = batch_norm_training(s.B, s.F, s.N, s.momentum, s.eps);
   Scratch ws(kernels::cuda::batch_norm_workspace_doubles(p) * sizeof(double), st);
   Scratch small((s.F * s.H + s.F) * sizeof(float), st);
   float *w2s = small.as<float>(), *sb2 = w2s + s.F * s.H;

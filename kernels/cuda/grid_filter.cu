@@ -1,17 +1,20 @@
 // CUDA grid filter on the touched cells (see kernels/grid_filter.h). Each call tabulates every
 // list entry's 9 neighbours' positions in the other list and every token's cell position once
-// (shared by the channels); then a thread per (channel, list entry), the entries fastest, for
-// the scatter, both convolutions and their input gradients; a thread per token element for the
-// gather and its backward; one block per channel for the weight sums (double partials, a fixed
-// tree: deterministic, no atomics). The cell lists come from the plan's offsets by
-// cub::DeviceSelect over flags.
+// (shared by the channels); then a thread per (list entry, channel) on 2-d grids, the entries
+// fastest, for the scatter, both convolutions and their input gradients; a thread per token of a
+// (sample, channel) row for the gather and its backward; a block per (part of a list, channel)
+// for the weight sums, the parts then added in order (double partials, fixed trees:
+// deterministic, no atomics). The cell lists come from the plan's offsets by cub::DeviceSelect
+// over flags.
 #include <algorithm>
+#include <optional>
 
 #include <cub/device/device_select.cuh>
 #include <thrust/iterator/counting_iterator.h>
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/reduce_util.cuh"
+#include "kernels/cuda/scratch.cuh"
 #include "kernels/device.h"
 #include "kernels/grid_filter.h"
 #include "kernels/norm.h"
@@ -285,12 +288,11 @@ void weight_sums(const float* dout, int64_t n, const int32_t* nb, const float* i
                  float* db, Stream st) {
   WAFFLE_CHECK(C <= 65535, "grid_filter (CUDA): ", C, " channels exceed the weight sums' grid (65535)");
   const int64_t parts = std::clamp<int64_t>(n / 4096, 1, 64);
-  auto* partial = static_cast<double*>(malloc_async(sizeof(double) * C * parts * 10, st));
+  const Scratch partial(sizeof(double) * C * parts * 10, st);
   const dim3 parts_by_channel(unsigned(parts), unsigned(C), 1);
-  weight_sums_k<<<parts_by_channel, kThreads, 0, as_cuda(st)>>>(dout, n, nb, in, n_in, partial);
-  weight_sums_finalize_k<<<blocks(C * 10), kThreads, 0, as_cuda(st)>>>(partial, parts, C, dw, db);
+  weight_sums_k<<<parts_by_channel, kThreads, 0, as_cuda(st)>>>(dout, n, nb, in, n_in, partial.as<double>());
+  weight_sums_finalize_k<<<blocks(C * 10), kThreads, 0, as_cuda(st)>>>(partial.as<double>(), parts, C, dw, db);
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter weight_sums");
-  free_async(partial, st);
 }
 
 }  // namespace
@@ -306,27 +308,22 @@ GridCells grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, in
   WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(nullptr, select_bytes, counting, (const uint8_t*)nullptr,
                                                (int32_t*)nullptr, (int64_t*)nullptr, n32, s));
   const size_t fb = align_up(size_t(keys)), cb = align_up(2 * sizeof(int64_t));
-  char* base = static_cast<char*>(malloc_async(2 * fb + cb + select_bytes, st));
+  const Scratch scratch(2 * fb + cb + select_bytes, st);
+  char* base = scratch.as<char>();
   uint8_t *occ_flag = reinterpret_cast<uint8_t*>(base), *need_flag = occ_flag + fb;
   int64_t* counts = reinterpret_cast<int64_t*>(base + 2 * fb);
   void* temp = base + 2 * fb + cb;
   int64_t host[2] = {0, 0};
-  try {
-    cell_flags_k<<<blocks(keys), kThreads, 0, s>>>(offsets, keys, int(H), int(W), occ_flag, need_flag);
-    WAFFLE_CUDA_LAUNCH_CHECK("grid_cells_flags");
-    WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(temp, select_bytes, counting, occ_flag, occ, counts, n32, s));
-    WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(temp, select_bytes, counting, need_flag, need, counts + 1, n32, s));
-    memcpy_d2h(host, counts, sizeof host, st);
-    memset_async(at_occ, 0xff, size_t(keys) * sizeof(int32_t), st);  // -1
-    memset_async(at_need, 0xff, size_t(keys) * sizeof(int32_t), st);
-    if (host[0] > 0) positions_k<<<blocks(host[0]), kThreads, 0, s>>>(occ, host[0], at_occ);
-    if (host[1] > 0) positions_k<<<blocks(host[1]), kThreads, 0, s>>>(need, host[1], at_need);
-    WAFFLE_CUDA_LAUNCH_CHECK("grid_cells_positions");
-  } catch (...) {
-    free_async(base, st);
-    throw;
-  }
-  free_async(base, st);
+  cell_flags_k<<<blocks(keys), kThreads, 0, s>>>(offsets, keys, int(H), int(W), occ_flag, need_flag);
+  WAFFLE_CUDA_LAUNCH_CHECK("grid_cells_flags");
+  WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(temp, select_bytes, counting, occ_flag, occ, counts, n32, s));
+  WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(temp, select_bytes, counting, need_flag, need, counts + 1, n32, s));
+  memcpy_d2h(host, counts, sizeof host, st);
+  memset_async(at_occ, 0xff, size_t(keys) * sizeof(int32_t), st);  // -1
+  memset_async(at_need, 0xff, size_t(keys) * sizeof(int32_t), st);
+  if (host[0] > 0) positions_k<<<blocks(host[0]), kThreads, 0, s>>>(occ, host[0], at_occ);
+  if (host[1] > 0) positions_k<<<blocks(host[1]), kThreads, 0, s>>>(need, host[1], at_need);
+  WAFFLE_CUDA_LAUNCH_CHECK("grid_cells_positions");
   return {occ, need, at_occ, at_need, host[0], host[1]};
 }
 
@@ -368,16 +365,15 @@ void norm_bwd(const NormBackward& nb, const float* gcell, const int32_t* pos, co
               const GridFilterShape& s, int64_t n_occ, float* dx, Stream st) {
   WAFFLE_CHECK(s.B * s.C < (int64_t(1) << 31), "spatial_mix_train (CUDA): ", s.B * s.C, " rows exceed one grid");
   cudaStream_t cs = as_cuda(st);
-  auto* sums = static_cast<double*>(malloc_async(sizeof(double) * 2 * s.B * s.C, st));
-  auto* coef = static_cast<float*>(malloc_async(sizeof(float) * 3 * s.C, st));
+  const Scratch sums_buf(sizeof(double) * 2 * s.B * s.C, st), coef_buf(sizeof(float) * 3 * s.C, st);
+  double* sums = sums_buf.as<double>();
+  float* coef = coef_buf.as<float>();
   const unsigned rows = unsigned(s.B * s.C);
   norm_row_sums_k<<<rows, kThreads, 0, cs>>>(gcell, pos, weight, nb.x, nb.mean, s.C, s.N, n_occ, sums);
   norm_coef_k<<<blocks(s.C), kThreads, 0, cs>>>(sums, s.B, s.C, double(s.B * s.N), nb.gamma, nb.invstd, nb.dgamma,
                                                 nb.dbeta, coef);
   if (dx) norm_dx_k<<<rows, kThreads, 0, cs>>>(nb.g, gcell, pos, weight, nb.x, nb.mean, coef, s.C, s.N, n_occ, dx);
   WAFFLE_CUDA_LAUNCH_CHECK("spatial_mix_train_bwd (norm)");
-  free_async(coef, st);
-  free_async(sums, st);
 }
 
 // hidden null: made again from grid (b1 needed), as the forward made it, for the pass.
@@ -396,12 +392,12 @@ void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan,
   float* gout = scratch;                   // [C, n_occ], then dw1's input gradient
   float* ghid = scratch + s.C * gc.n_occ;  // [C, n_need]
   const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
-  float* made = nullptr;  // the hidden layer made again
+  std::optional<Scratch> made;  // the hidden layer made again
   if (!hidden) {
-    made = static_cast<float*>(malloc_async(sizeof(float) * s.C * gc.n_need, st));
+    made.emplace(sizeof(float) * s.C * gc.n_need, st);
     list_taps_k<<<plane(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
-                                                              s.C, true, nullptr, made);
-    hidden = made;
+                                                              s.C, true, nullptr, made->as<float>());
+    hidden = made->as<float>();
   }
   // With the residual folded in, the branch's gradient is keep[b] scale[c] g: the cells sum
   // keep g, then scale's gradient comes from those sums and the branch at the cells (no
@@ -409,13 +405,15 @@ void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan,
   cell_sums_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(g, nullptr, res.on() ? res.keep : nullptr, plan, gc.occ,
                                                            gc.n_occ, s.C, s.N, int(s.H * s.W), gout);
   if (res.on()) {
-    float* branch = res.dscale ? static_cast<float*>(malloc_async(sizeof(float) * s.C * gc.n_occ, st)) : nullptr;
-    if (branch)
+    std::optional<Scratch> branch;  // dw2's output at the cells, for scale's gradient
+    if (res.dscale) {
+      branch.emplace(sizeof(float) * s.C * gc.n_occ, st);
       list_taps_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, res.b2, false, hidden,
-                                                               gc.n_need, s.C, false, nullptr, branch);
-    residual_cells_bwd_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, branch, gc.n_occ, res.scale, res.dscale);
+                                                               gc.n_need, s.C, false, nullptr, branch->as<float>());
+    }
+    residual_cells_bwd_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, branch ? branch->as<float>() : nullptr, gc.n_occ,
+                                                              res.scale, res.dscale);
     WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd (residual)");
-    if (branch) free_async(branch, st);
   }
   if (gw2 || gb2)
     weight_sums(gout, gc.n_occ, t.occ_nb, hidden, gc.n_need, s.C, gw2, gb2, st);
@@ -435,13 +433,6 @@ void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan,
     }
   }
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd");
-  if (made) free_async(made, st);
-}
-
-BatchNormParams bn_params(const GridFilterShape& s, double momentum, double eps) {
-  BatchNormParams p;
-  p.B = s.B, p.C = s.C, p.S = s.N, p.training = true, p.momentum = momentum, p.eps = eps;
-  return p;
 }
 
 }  // namespace
@@ -465,15 +456,12 @@ void spatial_mix_train_fwd(const float* x, const int32_t* idx, const ScatterPlan
                            const SpatialMixTrainParams<float>& p, const GridCells& gc, const GridFilterShape& s,
                            float* grid, float* hidden, float* y, float* save_mean, float* save_invstd, float* scratch,
                            Stream st) {
-  const BatchNormParams bp = bn_params(s, p.momentum, p.eps);
-  auto* ws = static_cast<double*>(malloc_async(sizeof(double) * batch_norm_workspace_doubles(bp), st));
-  try {  // the statistics only: the cell sums normalize as they read
-    batch_norm_fwd(x, p.bn_weight, p.bn_bias, p.running_mean, p.running_var, nullptr, save_mean, save_invstd, bp, ws, st);
-  } catch (...) {
-    free_async(ws, st);
-    throw;
+  const BatchNormParams bp = batch_norm_training(s.B, s.C, s.N, p.momentum, p.eps);
+  {  // the statistics only: the cell sums normalize as they read
+    const Scratch ws(sizeof(double) * batch_norm_workspace_doubles(bp), st);
+    batch_norm_fwd(x, p.bn_weight, p.bn_bias, p.running_mean, p.running_var, nullptr, save_mean, save_invstd, bp,
+                   ws.as<double>(), st);
   }
-  free_async(ws, st);
   filter_fwd(x, idx, plan, weight, p.w1, p.b1, p.w2, p.b2, gc, s, grid, hidden, y, scratch, st,
              GridFilterResidual<float>{x, p.scale, p.keep}, PointNorm{save_mean, save_invstd, p.bn_weight, p.bn_bias});
 }

@@ -1,0 +1,20 @@
+// Stream-ordered device scratch for a kernel file's host code: allocated on the stream, freed
+// in stream order when the scope ends (also when a launch check throws).
+#pragma once
+#include <cstddef>
+
+#include "kernels/device.h"
+
+namespace waffle::kernels::cuda {
+
+struct Scratch {
+  void* p = nullptr;
+  Stream st;
+  Scratch(size_t bytes, Stream s) : p(malloc_async(bytes, s)), st(s) {}
+  ~Scratch() { free_async(p, st); }
+  Scratch(const Scratch&) = delete;
+  Scratch& operator=(const Scratch&) = delete;
+  template <class T> T* as() const { return static_cast<T*>(p); }
+};
+
+}  // namespace waffle::kernels::cuda
