@@ -1,7 +1,8 @@
 // CUDA channel mix of a training layer (see kernels/channel_mix_train.h). Our tensors are
 // row-major [B, C, N]; cuBLAS is column-major, so each product is issued transposed, as in
 // kernels/cuda/gemm.cu. Elementwise passes take one block per (b, c) row of N positions, and
-// per-row sums are one block's fixed tree (double): every run gives the same bits.
+// per-row sums are one block's fixed tree (double): every run gives the same bits. The row loops
+// are unrolled 4 times: more loads in flight (the passes ran near 60 % of HBM's rate).
 #include <algorithm>
 
 #include "kernels/channel_mix_train.h"
@@ -22,18 +23,21 @@ __global__ void bias_relu_k(float* h, const float* b1, int64_t H, int64_t N) {
   const int64_t row = blockIdx.x;
   const float b = b1[row % H];
   float* r = h + row * N;
+#pragma unroll 4
   for (int64_t n = threadIdx.x; n < N; n += blockDim.x) r[n] = fmaxf(r[n] + b, 0.f);
 }
 // y = x + keep[b] v[c] over [B, C, N].
 __global__ void add_channel_k(const float* x, const float* v, const float* keep, float* y, int64_t C, int64_t N) {
   const int64_t row = blockIdx.x;
   const float a = (keep ? keep[row / C] : 1.f) * v[row % C];
+#pragma unroll 4
   for (int64_t n = threadIdx.x; n < N; n += blockDim.x) y[row * N + n] = x[row * N + n] + a;
 }
 // dh = h > 0 ? dh : 0 in place, and each row's sum of the result.
 __global__ void relu_mask_rowsum_k(const float* h, float* dh, double* rowsum, int64_t N) {
   const int64_t row = blockIdx.x;
   double acc = 0;
+#pragma unroll 4
   for (int64_t n = threadIdx.x; n < N; n += blockDim.x) {
     const float v = h[row * N + n] > 0.f ? dh[row * N + n] : 0.f;
     dh[row * N + n] = v;
@@ -46,6 +50,7 @@ __global__ void relu_mask_rowsum_k(const float* h, float* dh, double* rowsum, in
 __global__ void normalize_k(const float* x, const float* mean, const float* invstd, float* xn, int64_t C, int64_t N) {
   const int64_t row = blockIdx.x, c = row % C;
   const float m = mean[c], is = invstd[c];
+#pragma unroll 4
   for (int64_t n = threadIdx.x; n < N; n += blockDim.x) xn[row * N + n] = (x[row * N + n] - m) * is;
 }
 // dx = dy - k[c] (m1[c] + xn m2[c]); xn may be dx itself (read before written, same element).
@@ -55,6 +60,7 @@ __global__ void bn_dx_partial_k(const float* dy, const float* xn, const float* c
   const int64_t row = blockIdx.x, c = row % C;
   const float k = coef[c], m1 = coef[C + c], m2 = coef[2 * C + c];
   double acc = 0;
+#pragma unroll 4
   for (int64_t n = threadIdx.x; n < N; n += blockDim.x) {
     const float d = dy[row * N + n];
     acc += d;

@@ -87,11 +87,13 @@ __global__ void scaled_residual_k(const float* __restrict__ x, const float* __re
 
 }  // namespace
 
-#define LAUNCH(kernel, n, ...)                                                      \
-  do {                                                                              \
-    if ((n) == 0) return;                                                           \
-    kernel<<<grid_for((n), kThreads), kThreads, 0, as_cuda(st)>>>(__VA_ARGS__);     \
-    WAFFLE_CUDA_LAUNCH_CHECK(#kernel);                                              \
+// At most 8192 blocks (~8 waves of an H100): large tensors loop in the threads instead of
+// launching a block per 256 elements (the embedding's [B, F, N, K] passes ran at ~1 TB/s so).
+#define LAUNCH(kernel, n, ...)                                                         \
+  do {                                                                                 \
+    if ((n) == 0) return;                                                              \
+    kernel<<<grid_for((n), kThreads, 8192), kThreads, 0, as_cuda(st)>>>(__VA_ARGS__);  \
+    WAFFLE_CUDA_LAUNCH_CHECK(#kernel);                                                 \
   } while (0)
 
 void relu_fwd(const float* x, float* y, int64_t n, Stream st) { LAUNCH(relu_fwd_k, n, x, y, n); }

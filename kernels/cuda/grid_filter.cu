@@ -1,11 +1,11 @@
 // CUDA grid filter on the touched cells (see kernels/grid_filter.h). Each call tabulates every
-// list entry's 9 neighbours' positions in the other list and every token's cell position once
-// (shared by the channels); then a thread per (list entry, channel) on 2-d grids, the entries
-// fastest, for the scatter, both convolutions and their input gradients; a thread per token of a
-// (sample, channel) row for the gather and its backward; a block per (part of a list, channel)
-// for the weight sums, the parts then added in order (double partials, fixed trees:
-// deterministic, no atomics). The cell lists come from the plan's offsets by cub::DeviceSelect
-// over flags.
+// list entry's 9 neighbours' positions in the other list, every token's cell position and the
+// plan entries' cells once (shared by the channels). Then: the cell sums a block per (sample,
+// channel) row (grid_filter_cell_sums.cuh); both convolutions and their input gradients a thread
+// per list entry and 8 channels; the gather and its backward a block per row; the weight sums a
+// block per (part of a list, channel), the parts then added in order (double partials, fixed
+// trees: deterministic, no atomics). The cell lists come from the plan's offsets by
+// cub::DeviceSelect over flags.
 #include <algorithm>
 #include <optional>
 
@@ -13,6 +13,7 @@
 #include <thrust/iterator/counting_iterator.h>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/grid_filter_cell_sums.cuh"
 #include "kernels/cuda/reduce_util.cuh"
 #include "kernels/cuda/scratch.cuh"
 #include "kernels/device.h"
@@ -74,7 +75,7 @@ __device__ __forceinline__ float at(const float* row, int32_t p) { return p >= 0
 
 // bias + the row-major 3x3 kernel k over the 9 neighbours nb of a row of values, by rows (the
 // CPU kernels' order; an absent neighbour adds 0).
-__device__ float taps(const float* k, float bias, const int32_t* nb, const float* row) {
+__device__ __forceinline__ float taps(const float* k, float bias, const int32_t* nb, const float* row) {
   float acc = bias;
   for (int i = 0; i < 3; ++i)
     acc += k[3 * i] * at(row, nb[3 * i]) + k[3 * i + 1] * at(row, nb[3 * i + 1]) + k[3 * i + 2] * at(row, nb[3 * i + 2]);
@@ -84,34 +85,7 @@ __device__ float taps(const float* k, float bias, const int32_t* nb, const float
 // The residual's factors (GridFilterResidual): keep[b] (null: 1) and scale[c].
 struct BranchScale {
   const float *scale = nullptr, *keep = nullptr;
-  __device__ float apply(int64_t b, int64_t c, float v) const { return (keep ? keep[b] : 1.f) * (scale[c] * v); }
 };
-
-// BatchNorm on the points as the cell sums read them (spatial_mix_train): r = (x - mean) k + beta
-// with k = gamma invstd, as kernels/cuda/norm.cu applies it; off when mean is null.
-struct PointNorm {
-  const float *mean = nullptr, *invstd = nullptr, *gamma = nullptr, *beta = nullptr;
-  __device__ float apply(int64_t c, float x) const { return mean ? fmaf(x - mean[c], gamma[c] * invstd[c], beta[c]) : x; }
-};
-
-// Per (c, o): the sum over the cell's points, in plan order, of x (normalized by `norm` when on)
-// times weight[b, n] (forward) or keep[b] (the backward's residual; either null: 1).
-__global__ void cell_sums_k(const float* __restrict__ x, const float* __restrict__ weight, const float* __restrict__ keep,
-                            ScatterPlanView plan, const int32_t* __restrict__ occ, int64_t n_occ, int64_t C, int64_t N,
-                            int hw, float* __restrict__ out, PointNorm norm = {}) {
-  for (int64_t c = blockIdx.y; c < C; c += gridDim.y)
-    for (int64_t o = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; o < n_occ; o += (int64_t)gridDim.x * blockDim.x) {
-      const int key = occ[o], b = key / hw;
-      const float* xr = x + (b * C + c) * N;
-      double acc = 0;
-      for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) {
-        const int32_t n = plan.order[j];
-        const double v = norm.apply(c, xr[n]);
-        acc += weight ? double(weight[b * N + n]) * v : v;
-      }
-      out[c * n_occ + o] = static_cast<float>(keep ? double(keep[b]) * acc : acc);
-    }
-}
 
 // spatial_mix_train's backward through BatchNorm, dr = weight gcell[c, pos] formed on the fly.
 // One block per row (b, c): the row's sums of dr and dr (x - mean), in double.
@@ -123,6 +97,7 @@ __global__ void __launch_bounds__(kThreads) norm_row_sums_k(const float* __restr
   const float m = mean[c];
   const float* cells = gcell + c * n_occ;
   double s0 = 0, s1 = 0;
+#pragma unroll 4
   for (int64_t n = threadIdx.x; n < N; n += kThreads) {
     const float dr = weight[b * N + n] * cells[pos[b * N + n]];
     s0 += dr;
@@ -154,6 +129,7 @@ __global__ void norm_dx_k(const float* __restrict__ g, const float* __restrict__
   const int64_t row = blockIdx.x, b = row / C, c = row % C;
   const float m = mean[c], k = coef[c], a = coef[C + c], q = coef[2 * C + c];
   const float* cells = gcell + c * n_occ;
+#pragma unroll 4
   for (int64_t n = threadIdx.x; n < N; n += blockDim.x) {
     const float dr = weight[b * N + n] * cells[pos[b * N + n]];
     dx[row * N + n] = g[row * N + n] + k * (dr - a - (x[row * N + n] - m) * q);
@@ -181,17 +157,27 @@ __global__ void __launch_bounds__(kThreads) residual_cells_bwd_k(float* __restri
 
 // Per (c, p) of a list: out = taps of kernel w (flipped when `flip`) over the values `in`
 // [C, n_in] through the list's neighbour table nb, plus bias; relu (forward) or masked by
-// mask > 0 (backward) when given.
+// mask > 0 (backward) when given. A thread per entry p and kTapChannels channels: the entry's
+// 9 neighbours are loaded once for those channels, their kernels from shared memory.
+constexpr int kTapChannels = 8;
 __global__ void list_taps_k(const int32_t* __restrict__ nb, int64_t n, const float* __restrict__ w,
                             const float* __restrict__ bias, bool flip, const float* __restrict__ in, int64_t n_in,
                             int64_t C, bool relu, const float* __restrict__ mask, float* __restrict__ out) {
-  for (int64_t c = blockIdx.y; c < C; c += gridDim.y) {
-    float k[9];
-    for (int t = 0; t < 9; ++t) k[t] = w[c * 9 + (flip ? 8 - t : t)];
-    const float b = bias ? bias[c] : 0.f;
-    for (int64_t p = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; p < n; p += (int64_t)gridDim.x * blockDim.x) {
-      const int64_t e = c * n + p;
-      float v = taps(k, b, nb + p * 9, in + c * n_in);
+  __shared__ float k[kTapChannels][9], kb[kTapChannels];
+  const int64_t c0 = int64_t(blockIdx.y) * kTapChannels;
+  const int cn = C - c0 < kTapChannels ? int(C - c0) : kTapChannels;
+  if (threadIdx.x < cn * 9) {
+    const int i = threadIdx.x / 9, t = threadIdx.x % 9;
+    k[i][t] = w[(c0 + i) * 9 + (flip ? 8 - t : t)];
+  }
+  if (threadIdx.x < cn) kb[threadIdx.x] = bias ? bias[c0 + threadIdx.x] : 0.f;
+  __syncthreads();
+  for (int64_t p = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; p < n; p += (int64_t)gridDim.x * blockDim.x) {
+    int32_t q[9];
+    for (int t = 0; t < 9; ++t) q[t] = nb[p * 9 + t];
+    for (int i = 0; i < cn; ++i) {
+      const int64_t c = c0 + i, e = c * n + p;
+      float v = taps(k[i], kb[i], q, in + c * n_in);
       if (relu) v = v > 0.f ? v : 0.f;
       if (mask) v = mask[e] > 0.f ? v : 0.f;
       out[e] = v;
@@ -200,22 +186,24 @@ __global__ void list_taps_k(const int32_t* __restrict__ nb, int64_t n, const flo
 }
 
 // Per token: y = scale[token] * cells[c, pos[token]] (scale null: 1); with `by` on,
-// y = res + by(cells[c, pos[token]]) (res null: no residual).
+// y = res + by(cells[c, pos[token]]) (res null: no residual). A block per (b, c) row, its threads
+// over the row's tokens: the row's factors once, and the sample's cells of channel c stay in L1.
 __global__ void to_points_k(const float* __restrict__ cells, const int32_t* __restrict__ pos,
-                            const float* __restrict__ scale, int64_t B, int64_t C, int64_t N, int64_t n_occ,
+                            const float* __restrict__ scale, int64_t C, int64_t N, int64_t n_occ,
                             float* __restrict__ y, BranchScale by = {}, const float* __restrict__ res = nullptr) {
-  for (int64_t row = blockIdx.y; row < B * C; row += gridDim.y) {
-    const int64_t b = row / C, c = row % C;
-    const float* cr = cells + c * n_occ;
-    for (int64_t n = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; n < N; n += (int64_t)gridDim.x * blockDim.x) {
-      const int64_t e = row * N + n, t = b * N + n;
-      const float v = cr[pos[t]];
-      if (by.scale) {
-        const float u = by.apply(b, c, v);
-        y[e] = res ? res[e] + u : u;
-      } else {
-        y[e] = scale ? scale[t] * v : v;
-      }
+  const int64_t row = blockIdx.x, b = row / C, c = row % C;
+  const float* cr = cells + c * n_occ;
+  const int32_t* pr = pos + b * N;
+  const float* sr = scale ? scale + b * N : nullptr;
+  const float kb = by.keep ? by.keep[b] : 1.f, sc = by.scale ? by.scale[c] : 1.f;
+#pragma unroll 4
+  for (int64_t n = threadIdx.x; n < N; n += blockDim.x) {
+    const float v = cr[pr[n]];
+    if (by.scale) {
+      const float u = kb * (sc * v);  // the CPU's order
+      y[row * N + n] = res ? res[row * N + n] + u : u;
+    } else {
+      y[row * N + n] = sr ? sr[n] * v : v;
     }
   }
 }
@@ -255,22 +243,28 @@ __global__ void weight_sums_finalize_k(const double* __restrict__ partial, int64
   if (t == 9 && db) db[c] = static_cast<float>(acc);
 }
 
-// The scratch's tables: the needed and occupied lists' neighbours, each token's cell.
+// The scratch's tables: the needed and occupied lists' neighbours, each token's cell, and the
+// plan entries' cells and weights (ent_w filled only when a weight is given).
 struct Tables {
-  int32_t *need_nb, *occ_nb, *pos;
+  int32_t *need_nb, *occ_nb, *pos, *ent_o;
+  float* ent_w;
 };
 
-Tables tables(const GridCells& gc, const GridFilterShape& s, const int32_t* idx, float* scratch_tail,
-              cudaStream_t cs) {
+Tables tables(const GridCells& gc, const GridFilterShape& s, const int32_t* idx, const ScatterPlanView& plan,
+              const float* weight, float* scratch_tail, cudaStream_t cs) {
   Tables t;
   t.need_nb = reinterpret_cast<int32_t*>(scratch_tail);
   t.occ_nb = t.need_nb + gc.n_need * 9;
   t.pos = t.occ_nb + gc.n_occ * 9;
+  t.ent_o = t.pos + s.B * s.N;
+  t.ent_w = reinterpret_cast<float*>(t.ent_o + s.B * s.N);
   const int H = int(s.H), W = int(s.W);
   if (gc.n_need > 0)
     neighbour_table_k<<<grid_for(gc.n_need, kThreads), kThreads, 0, cs>>>(gc.need, gc.n_need, gc.at_occ, H, W, t.need_nb);
   neighbour_table_k<<<grid_for(gc.n_occ, kThreads), kThreads, 0, cs>>>(gc.occ, gc.n_occ, gc.at_need, H, W, t.occ_nb);
   point_cells_k<<<grid_for(s.B * s.N, kThreads), kThreads, 0, cs>>>(idx, gc.at_occ, s.B, s.N, s.H * s.W, t.pos);
+  plan_entries_k<<<grid_for(gc.n_occ, kThreads), kThreads, 0, cs>>>(plan, gc.occ, gc.n_occ, weight, s.N,
+                                                                   int(s.H * s.W), t.ent_o, t.ent_w);
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_tables");
   return t;
 }
@@ -281,6 +275,34 @@ unsigned blocks(int64_t n) { return grid_for(n, kThreads); }
 // n positions along x, `rows` (channels, or samples x channels) along y: no division an element.
 dim3 plane(int64_t n, int64_t rows) {
   return dim3(std::max(1u, std::min(blocks(n), 65535u)), unsigned(std::clamp<int64_t>(rows, 1, 65535)));
+}
+
+// list_taps_k's grid: the entries along x, kTapChannels channels a block along y.
+dim3 taps_grid(int64_t n, int64_t C) {
+  const int64_t groups = (C + kTapChannels - 1) / kTapChannels;
+  WAFFLE_CHECK(groups <= 65535, "grid_filter (CUDA): ", C, " channels exceed the taps' grid");
+  return dim3(std::max(1u, std::min(blocks(n), 65535u)), unsigned(std::max<int64_t>(groups, 1)));
+}
+
+// A block a (b, c) row.
+unsigned rows(const GridFilterShape& s) {
+  WAFFLE_CHECK(s.B * s.C < (int64_t(1) << 31), "grid_filter (CUDA): ", s.B * s.C, " rows exceed one grid");
+  return unsigned(s.B * s.C);
+}
+
+// out [C, n_occ] = the cell sums of x (grid_filter_cell_sums.cuh): a block a row when the row
+// fits in shared memory (weight null: 1, and tables() had none; keep null: 1).
+void cell_sums(const float* x, const float* weight, const float* keep, const ScatterPlanView& plan,
+               const GridCells& gc, const Tables& t, const GridFilterShape& s, float* out, PointNorm norm,
+               cudaStream_t cs) {
+  const size_t row_bytes = sizeof(float) * size_t(s.N);
+  if (row_bytes <= row_smem_limit())
+    cell_sums_rows_k<<<rows(s), kRowThreads, row_bytes, cs>>>(
+        x, t.ent_o, weight ? t.ent_w : nullptr, keep, plan, s.C, s.N, int(s.H * s.W), gc.n_occ, out, norm);
+  else
+    cell_sums_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(x, weight, keep, plan, gc.occ, gc.n_occ, s.C, s.N,
+                                                             int(s.H * s.W), out, norm);
+  WAFFLE_CUDA_LAUNCH_CHECK("grid_filter cell_sums");
 }
 
 // A convolution's weight sums over its output list of n (weight_sums_k, in parts of ~4096).
@@ -327,9 +349,9 @@ GridCells grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, in
   return {occ, need, at_occ, at_need, host[0], host[1]};
 }
 
-// The values ([C, n_occ] and, for the backward, [C, n_need]) and then the int32 tables.
+// The values ([C, n_occ] and, for the backward, [C, n_need]) and then the tables.
 int64_t grid_filter_scratch_floats(const GridFilterShape& s, const GridCells& cells) {
-  return s.C * (cells.n_occ + cells.n_need) + 9 * (cells.n_occ + cells.n_need) + s.B * s.N;
+  return s.C * (cells.n_occ + cells.n_need) + 9 * (cells.n_occ + cells.n_need) + 3 * s.B * s.N;
 }
 
 namespace {
@@ -341,16 +363,15 @@ void filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan,
   if (s.B * s.C * s.N == 0 || gc.n_occ == 0) return;
   cudaStream_t cs = as_cuda(st);
   float* out = scratch;  // [C, n_occ]
-  const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
-  cell_sums_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(x, weight, nullptr, plan, gc.occ, gc.n_occ, s.C, s.N,
-                                                           int(s.H * s.W), grid, norm);
+  const Tables t = tables(gc, s, idx, plan, weight, scratch + s.C * (gc.n_occ + gc.n_need), cs);
+  cell_sums(x, weight, nullptr, plan, gc, t, s, grid, norm, cs);
   if (gc.n_need > 0)
-    list_taps_k<<<plane(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
+    list_taps_k<<<taps_grid(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
                                                               s.C, true, nullptr, hidden);
-  list_taps_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, b2, false, hidden, gc.n_need, s.C,
+  list_taps_k<<<taps_grid(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, b2, false, hidden, gc.n_need, s.C,
                                                            false, nullptr, out);
-  to_points_k<<<plane(s.N, s.B * s.C), kThreads, 0, cs>>>(out, t.pos, nullptr, s.B, s.C, s.N, gc.n_occ, y,
-                                                             BranchScale{res.scale, res.keep}, res.res);
+  to_points_k<<<rows(s), kThreads, 0, cs>>>(out, t.pos, nullptr, s.C, s.N, gc.n_occ, y,
+                                             BranchScale{res.scale, res.keep}, res.res);
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_fwd");
 }
 
@@ -391,24 +412,23 @@ void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan,
   cudaStream_t cs = as_cuda(st);
   float* gout = scratch;                   // [C, n_occ], then dw1's input gradient
   float* ghid = scratch + s.C * gc.n_occ;  // [C, n_need]
-  const Tables t = tables(gc, s, idx, scratch + s.C * (gc.n_occ + gc.n_need), cs);
+  const Tables t = tables(gc, s, idx, plan, nullptr, scratch + s.C * (gc.n_occ + gc.n_need), cs);
   std::optional<Scratch> made;  // the hidden layer made again
   if (!hidden) {
     made.emplace(sizeof(float) * s.C * gc.n_need, st);
-    list_taps_k<<<plane(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
+    list_taps_k<<<taps_grid(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
                                                               s.C, true, nullptr, made->as<float>());
     hidden = made->as<float>();
   }
   // With the residual folded in, the branch's gradient is keep[b] scale[c] g: the cells sum
   // keep g, then scale's gradient comes from those sums and the branch at the cells (no
   // [B, C, N] pass), and the sums are scaled.
-  cell_sums_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(g, nullptr, res.on() ? res.keep : nullptr, plan, gc.occ,
-                                                           gc.n_occ, s.C, s.N, int(s.H * s.W), gout);
+  cell_sums(g, nullptr, res.on() ? res.keep : nullptr, plan, gc, t, s, gout, PointNorm{}, cs);
   if (res.on()) {
     std::optional<Scratch> branch;  // dw2's output at the cells, for scale's gradient
     if (res.dscale) {
       branch.emplace(sizeof(float) * s.C * gc.n_occ, st);
-      list_taps_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, res.b2, false, hidden,
+      list_taps_k<<<taps_grid(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, res.b2, false, hidden,
                                                                gc.n_need, s.C, false, nullptr, branch->as<float>());
     }
     residual_cells_bwd_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, branch ? branch->as<float>() : nullptr, gc.n_occ,
@@ -419,17 +439,17 @@ void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan,
     weight_sums(gout, gc.n_occ, t.occ_nb, hidden, gc.n_need, s.C, gw2, gb2, st);
   const bool to_input = gx || nb;  // the filter's input gradient wanted (the norm's sums need it)
   if ((to_input || gw1 || gb1) && gc.n_need > 0) {
-    list_taps_k<<<plane(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w2, nullptr, true, gout, gc.n_occ,
+    list_taps_k<<<taps_grid(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w2, nullptr, true, gout, gc.n_occ,
                                                               s.C, false, hidden, ghid);
     if (gw1 || gb1)
       weight_sums(ghid, gc.n_need, t.need_nb, grid, gc.n_occ, s.C, gw1, gb1, st);
     if (to_input) {
-      list_taps_k<<<plane(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w1, nullptr, true, ghid, gc.n_need,
+      list_taps_k<<<taps_grid(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w1, nullptr, true, ghid, gc.n_need,
                                                                s.C, false, nullptr, gout);
       if (nb)
         norm_bwd(*nb, gout, t.pos, weight, s, gc.n_occ, gx, st);
       else
-        to_points_k<<<plane(s.N, s.B * s.C), kThreads, 0, cs>>>(gout, t.pos, weight, s.B, s.C, s.N, gc.n_occ, gx);
+        to_points_k<<<rows(s), kThreads, 0, cs>>>(gout, t.pos, weight, s.C, s.N, gc.n_occ, gx);
     }
   }
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd");

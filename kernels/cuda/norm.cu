@@ -33,6 +33,7 @@ __global__ void channel_partial_k(Term term, int64_t B, int64_t C, int64_t S, in
     for (int64_t b = start / S; b < B && b * S < end; ++b) {
       const int64_t lo = max(start, b * S) - b * S, hi = min(end, (b + 1) * S) - b * S;
       const int64_t base = (b * C + c) * S;
+#pragma unroll 4  // loads in flight: the pass ran at ~45 % of HBM's rate
       for (int64_t s = lo + threadIdx.x; s < hi; s += blockDim.x) term.add(base + s, b * S + s, a0, a1);
     }
   }
@@ -138,6 +139,7 @@ __global__ void bn_fwd_apply_k(const float* x, const double* coef, float* y, int
     const float mean = float(coef[c * kCoef]), scale = float(coef[c * kCoef + 1]), shift = float(coef[c * kCoef + 2]);
     const float* xr = x + r * S;
     float* yr = y + r * S;
+#pragma unroll 4
     for (int64_t s = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; s < S; s += (int64_t)gridDim.x * blockDim.x)
       yr[s] = fmaf(xr[s] - mean, scale, shift);
   }
@@ -170,13 +172,16 @@ __global__ void bn_bwd_apply_k(const float* x, const float* dy, const double* co
     const float mean = float(coef[c * kCoef]), k = float(coef[c * kCoef + 1]);
     const float a = float(coef[c * kCoef + 2]), q = float(coef[c * kCoef + 3]);
     const int64_t off = r * S;
+#pragma unroll 4
     for (int64_t s = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; s < S; s += (int64_t)gridDim.x * blockDim.x)
       dx[off + s] = k * (dy[off + s] - a - (x[off + s] - mean) * q);
   }
 }
 
+// Rows along y, ~8 elements a thread along x: the row's coefficients and the index arithmetic
+// paid once for several elements (one element a thread ran at half the bandwidth).
 dim3 rows_grid(int64_t S, int64_t rows) {
-  const int64_t gx = std::clamp<int64_t>((S + kThreads - 1) / kThreads, 1, 1024);
+  const int64_t gx = std::clamp<int64_t>((S + 8 * kThreads - 1) / (8 * kThreads), 1, 1024);
   const int64_t gy = std::clamp<int64_t>(rows, 1, 65535);
   return dim3(static_cast<unsigned>(gx), static_cast<unsigned>(gy));
 }

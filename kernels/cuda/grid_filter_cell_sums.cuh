@@ -1,0 +1,125 @@
+// The cell sums of kernels/cuda/grid_filter.cu: per (channel c, occupied cell o), the sum over
+// the cell's points, in plan order, of x (normalized by PointNorm when on) times weight[b, n]
+// (null: 1), then times keep[b] (null: 1), in double. Two kernels, the same sums:
+// - cell_sums_rows_k, a block per (b, c) row: the row is read once, coalesced, into shared
+//   memory, and the block's threads walk the sample's sorted plan entries in equal chunks (so
+//   a large cell does not hold up a warp). A cell that spans chunks is finished by the thread
+//   where it begins, adding the later chunks' partial sums in order: deterministic.
+// - cell_sums_k, a thread per (cell, channel) reading x at the cell's scattered points: for
+//   rows too long for shared memory.
+// Included by grid_filter.cu only.
+#pragma once
+#include <cuda_runtime.h>
+
+#include <cstdint>
+
+#include "kernels/index.h"
+
+namespace waffle::kernels::cuda {
+namespace {
+
+constexpr int kRowThreads = 512;
+
+// BatchNorm on the points as the cell sums read them (spatial_mix_train): r = (x - mean) k + beta
+// with k = gamma invstd, as kernels/cuda/norm.cu applies it; off when mean is null.
+struct PointNorm {
+  const float *mean = nullptr, *invstd = nullptr, *gamma = nullptr, *beta = nullptr;
+  __device__ float apply(int64_t c, float x) const { return mean ? fmaf(x - mean[c], gamma[c] * invstd[c], beta[c]) : x; }
+};
+
+// Per sorted plan entry j: the position o of its cell in the occupied list, and (weight given)
+// its point's weight, so that the row kernel reads both in plan order.
+__global__ void plan_entries_k(ScatterPlanView plan, const int32_t* __restrict__ occ, int64_t n_occ,
+                               const float* __restrict__ weight, int64_t N, int hw, int32_t* __restrict__ ent_o,
+                               float* __restrict__ ent_w) {
+  for (int64_t o = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; o < n_occ; o += (int64_t)gridDim.x * blockDim.x) {
+    const int key = occ[o], b = key / hw;
+    for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) {
+      ent_o[j] = static_cast<int32_t>(o);
+      if (weight) ent_w[j] = weight[b * N + plan.order[j]];
+    }
+  }
+}
+
+__global__ void __launch_bounds__(kRowThreads, 2)
+    cell_sums_rows_k(const float* __restrict__ x, const int32_t* __restrict__ ent_o, const float* __restrict__ ent_w,
+                     const float* __restrict__ keep, ScatterPlanView plan, int64_t C, int64_t N, int hw,
+                     int64_t n_occ, float* __restrict__ out, PointNorm norm) {
+  extern __shared__ float s_row[];  // [N]: the row, normalized
+  __shared__ double head_sum[kRowThreads];  // a chunk's first cell's partial sum, when it began earlier
+  __shared__ bool through[kRowThreads];     // the chunk is one cell that began earlier and goes on
+  const int64_t row = blockIdx.x, b = row / C, c = row % C;
+  const int tid = threadIdx.x;
+  for (int64_t n = tid; n < N; n += kRowThreads) s_row[n] = norm.apply(c, x[row * N + n]);
+  const int32_t j0 = plan.offsets[b * hw], j1 = plan.offsets[(b + 1) * hw];
+  const int32_t len = (j1 - j0 + kRowThreads - 1) / kRowThreads;
+  const int32_t a = min(j1, j0 + tid * len), e = min(j1, a + len);
+  const double kb = keep ? double(keep[b]) : 1.0;
+  float* orow = out + c * n_occ;
+  __syncthreads();
+  const bool began_earlier = a < e && a > j0 && ent_o[a - 1] == ent_o[a];
+  const bool goes_on = a < e && e < j1 && ent_o[e] == ent_o[e - 1];
+  bool in_head = began_earlier;
+  double acc = 0, head = 0;
+  int32_t cur = a < e ? ent_o[a] : -1;
+  for (int32_t j = a; j < e; ++j) {
+    const int32_t o = ent_o[j];
+    if (o != cur) {  // cur is complete
+      if (in_head)
+        head = acc, in_head = false;
+      else
+        orow[cur] = static_cast<float>(kb * acc);
+      cur = o, acc = 0;
+    }
+    const double v = s_row[plan.order[j]];
+    acc += ent_w ? double(ent_w[j]) * v : v;
+  }
+  if (in_head) head = acc;  // the whole chunk is the cell that began earlier
+  head_sum[tid] = head;
+  through[tid] = in_head && goes_on;
+  __syncthreads();
+  if (a >= e || in_head) return;  // nothing here, or the chunk's one cell is finished by an earlier thread
+  if (goes_on)  // cur begins here: add the later chunks' parts of it, in order
+    for (int t = tid + 1; t < kRowThreads; ++t) {
+      acc += head_sum[t];
+      if (!through[t]) break;
+    }
+  orow[cur] = static_cast<float>(kb * acc);
+}
+
+__global__ void cell_sums_k(const float* __restrict__ x, const float* __restrict__ weight, const float* __restrict__ keep,
+                            ScatterPlanView plan, const int32_t* __restrict__ occ, int64_t n_occ, int64_t C, int64_t N,
+                            int hw, float* __restrict__ out, PointNorm norm) {
+  for (int64_t c = blockIdx.y; c < C; c += gridDim.y)
+    for (int64_t o = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; o < n_occ; o += (int64_t)gridDim.x * blockDim.x) {
+      const int key = occ[o], b = key / hw;
+      const float* xr = x + (b * C + c) * N;
+      double acc = 0;
+      for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) {
+        const int32_t n = plan.order[j];
+        const double v = norm.apply(c, xr[n]);
+        acc += weight ? double(weight[b * N + n]) * v : v;
+      }
+      out[c * n_occ + o] = static_cast<float>(keep ? double(keep[b]) * acc : acc);
+    }
+}
+
+// The shared memory a row kernel may take on this device (0 before the first call's query).
+inline size_t row_smem_limit() {
+  static const size_t limit = [] {
+    int dev = 0, optin = 0;
+    if (cudaGetDevice(&dev) != cudaSuccess ||
+        cudaDeviceGetAttribute(&optin, cudaDevAttrMaxSharedMemoryPerBlockOptin, dev) != cudaSuccess)
+      return size_t(0);
+    const size_t statics = kRowThreads * (sizeof(double) + sizeof(bool)) + 1024;  // the kernel's own arrays
+    const size_t usable = size_t(optin) > statics ? size_t(optin) - statics : 0;
+    if (usable > 48 * 1024 &&
+        cudaFuncSetAttribute(cell_sums_rows_k, cudaFuncAttributeMaxDynamicSharedMemorySize, int(usable)) != cudaSuccess)
+      return size_t(48 * 1024);
+    return usable;
+  }();
+  return limit;
+}
+
+}  // namespace
+}  // namespace waffle::kernels::cuda
