@@ -40,7 +40,7 @@ struct GridCells {
 template <class T>
 struct GridFilterResidual {
   const T *res = nullptr, *scale = nullptr, *keep = nullptr;  // keep: device memory on CUDA
-  const T* b2 = nullptr;  // backward: dw2's bias, to form filtered again
+  const T* b2 = nullptr;  // backward: dw2's bias (in scale's gradient)
   T* dscale = nullptr;    // backward: scale's gradient, [C]
   bool on() const { return scale != nullptr; }
 };

@@ -136,41 +136,45 @@ __global__ void norm_dx_k(const float* __restrict__ g, const float* __restrict__
   }
 }
 
-// One block per channel, with the residual folded in: from gk = the cells' sums of keep g and
-// the branch at the cells, scale's gradient dscale[c] = sum_o branch gk (null: not wanted), and
-// gk scaled in place into the gradient of dw2's output, scale[c] gk.
-__global__ void __launch_bounds__(kThreads) residual_cells_bwd_k(float* __restrict__ gk, const float* __restrict__ branch,
-                                                                 int64_t n_occ, const float* __restrict__ scale,
-                                                                 float* __restrict__ dscale) {
+// One block per channel, with the residual folded in: scale's gradient from gk = the cells' sums
+// of keep g, without forming the branch (dw2's output) at the cells: sum_o branch gk =
+// sum_p hidden ghid + b2 sum_o gk, ghid = (hidden > 0) (w2's flipped taps of gk) at the needed
+// cells (the taps' adjoint; hidden >= 0, so the mask changes nothing of the sum).
+__global__ void __launch_bounds__(kThreads) residual_scale_grad_k(const float* __restrict__ hidden,
+                                                                  const float* __restrict__ ghid, int64_t n_need,
+                                                                  const float* __restrict__ gk, int64_t n_occ,
+                                                                  const float* __restrict__ b2,
+                                                                  float* __restrict__ dscale) {
   const int64_t c = blockIdx.x;
-  float* row = gk + c * n_occ;
-  const float s = scale[c];
-  double acc = 0;
-  for (int64_t o = threadIdx.x; o < n_occ; o += kThreads) {
-    if (dscale) acc += double(branch[c * n_occ + o]) * double(row[o]);
-    row[o] *= s;
-  }
-  if (!dscale) return;
-  acc = block_sum(acc);
-  if (threadIdx.x == 0) dscale[c] = static_cast<float>(acc);
+  double dot = 0, sum = 0;
+  for (int64_t p = threadIdx.x; p < n_need; p += kThreads) dot += double(hidden[c * n_need + p]) * ghid[c * n_need + p];
+  for (int64_t o = threadIdx.x; o < n_occ; o += kThreads) sum += gk[c * n_occ + o];
+  dot = block_sum(dot);
+  sum = block_sum(sum);
+  if (threadIdx.x == 0) dscale[c] = static_cast<float>(dot + (b2 ? double(b2[c]) * sum : 0.0));
 }
 
 // Per (c, p) of a list: out = taps of kernel w (flipped when `flip`) over the values `in`
 // [C, n_in] through the list's neighbour table nb, plus bias; relu (forward) or masked by
-// mask > 0 (backward) when given. A thread per entry p and kTapChannels channels: the entry's
-// 9 neighbours are loaded once for those channels, their kernels from shared memory.
+// mask > 0 (backward) when given, then times out_scale[c] when given. A thread per entry p and
+// kTapChannels channels: the entry's 9 neighbours are loaded once for those channels, their
+// kernels from shared memory.
 constexpr int kTapChannels = 8;
 __global__ void list_taps_k(const int32_t* __restrict__ nb, int64_t n, const float* __restrict__ w,
                             const float* __restrict__ bias, bool flip, const float* __restrict__ in, int64_t n_in,
-                            int64_t C, bool relu, const float* __restrict__ mask, float* __restrict__ out) {
-  __shared__ float k[kTapChannels][9], kb[kTapChannels];
+                            int64_t C, bool relu, const float* __restrict__ mask, float* __restrict__ out,
+                            const float* __restrict__ out_scale = nullptr) {
+  __shared__ float k[kTapChannels][9], kb[kTapChannels], ks[kTapChannels];
   const int64_t c0 = int64_t(blockIdx.y) * kTapChannels;
   const int cn = C - c0 < kTapChannels ? int(C - c0) : kTapChannels;
   if (threadIdx.x < cn * 9) {
     const int i = threadIdx.x / 9, t = threadIdx.x % 9;
     k[i][t] = w[(c0 + i) * 9 + (flip ? 8 - t : t)];
   }
-  if (threadIdx.x < cn) kb[threadIdx.x] = bias ? bias[c0 + threadIdx.x] : 0.f;
+  if (threadIdx.x < cn) {
+    kb[threadIdx.x] = bias ? bias[c0 + threadIdx.x] : 0.f;
+    ks[threadIdx.x] = out_scale ? out_scale[c0 + threadIdx.x] : 1.f;
+  }
   __syncthreads();
   for (int64_t p = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; p < n; p += (int64_t)gridDim.x * blockDim.x) {
     int32_t q[9];
@@ -180,7 +184,7 @@ __global__ void list_taps_k(const int32_t* __restrict__ nb, int64_t n, const flo
       float v = taps(k[i], kb[i], q, in + c * n_in);
       if (relu) v = v > 0.f ? v : 0.f;
       if (mask) v = mask[e] > 0.f ? v : 0.f;
-      out[e] = v;
+      out[e] = out_scale ? ks[i] * v : v;
     }
   }
 }
@@ -210,7 +214,7 @@ __global__ void to_points_k(const float* __restrict__ cells, const int32_t* __re
 
 // dw[c, t] = sum_p dout[c, p] in[c, nb[p][t]], db[c] = sum_p dout[c, p]: a block per (part of the
 // list, channel) sums its part in double by a fixed tree into partial[c][part][10]; then one
-// thread per (c, t) adds the parts in order (deterministic, no atomics).
+// thread per (c, t) adds the parts in order (deterministic, no atomics), times scale[c] if given.
 __global__ void __launch_bounds__(kThreads) weight_sums_k(const float* __restrict__ dout, int64_t n,
                                                           const int32_t* __restrict__ nb, const float* __restrict__ in,
                                                           int64_t n_in, double* __restrict__ partial) {
@@ -234,11 +238,13 @@ __global__ void __launch_bounds__(kThreads) weight_sums_k(const float* __restric
   if (threadIdx.x < 10) partial[(c * parts + part) * 10 + threadIdx.x] = red[threadIdx.x][0];
 }
 __global__ void weight_sums_finalize_k(const double* __restrict__ partial, int64_t parts, int64_t C,
-                                       float* __restrict__ dw, float* __restrict__ db) {
+                                       const float* __restrict__ scale, float* __restrict__ dw,
+                                       float* __restrict__ db) {
   const int64_t e = blockIdx.x * int64_t(blockDim.x) + threadIdx.x, c = e / 10, t = e % 10;
   if (c >= C) return;
   double acc = 0;
   for (int64_t part = 0; part < parts; ++part) acc += partial[(c * parts + part) * 10 + t];
+  if (scale) acc *= double(scale[c]);
   if (t < 9 && dw) dw[c * 9 + t] = static_cast<float>(acc);
   if (t == 9 && db) db[c] = static_cast<float>(acc);
 }
@@ -305,15 +311,17 @@ void cell_sums(const float* x, const float* weight, const float* keep, const Sca
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter cell_sums");
 }
 
-// A convolution's weight sums over its output list of n (weight_sums_k, in parts of ~4096).
-void weight_sums(const float* dout, int64_t n, const int32_t* nb, const float* in, int64_t n_in, int64_t C, float* dw,
-                 float* db, Stream st) {
+// A convolution's weight sums over its output list of n (weight_sums_k, in parts of ~4096),
+// times scale[c] when given.
+void weight_sums(const float* dout, int64_t n, const int32_t* nb, const float* in, int64_t n_in, int64_t C,
+                 const float* scale, float* dw, float* db, Stream st) {
   WAFFLE_CHECK(C <= 65535, "grid_filter (CUDA): ", C, " channels exceed the weight sums' grid (65535)");
   const int64_t parts = std::clamp<int64_t>(n / 4096, 1, 64);
   const Scratch partial(sizeof(double) * C * parts * 10, st);
   const dim3 parts_by_channel(unsigned(parts), unsigned(C), 1);
   weight_sums_k<<<parts_by_channel, kThreads, 0, as_cuda(st)>>>(dout, n, nb, in, n_in, partial.as<double>());
-  weight_sums_finalize_k<<<blocks(C * 10), kThreads, 0, as_cuda(st)>>>(partial.as<double>(), parts, C, dw, db);
+  weight_sums_finalize_k<<<blocks(C * 10), kThreads, 0, as_cuda(st)>>>(partial.as<double>(), parts, C, scale, dw,
+                                                                       db);
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter weight_sums");
 }
 
@@ -421,36 +429,32 @@ void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan,
     hidden = made->as<float>();
   }
   // With the residual folded in, the branch's gradient is keep[b] scale[c] g: the cells sum
-  // keep g, then scale's gradient comes from those sums and the branch at the cells (no
-  // [B, C, N] pass), and the sums are scaled.
+  // keep g (gk), and scale[c], every gradient below being linear in gk, is applied at the
+  // outputs (the weight sums, the input gradient's taps); scale's own gradient comes from gk and
+  // the hidden layer's gradient (no [B, C, N] pass, no branch formed at the cells).
+  const float* sc = res.on() ? res.scale : nullptr;
   cell_sums(g, nullptr, res.on() ? res.keep : nullptr, plan, gc, t, s, gout, PointNorm{}, cs);
-  if (res.on()) {
-    std::optional<Scratch> branch;  // dw2's output at the cells, for scale's gradient
-    if (res.dscale) {
-      branch.emplace(sizeof(float) * s.C * gc.n_occ, st);
-      list_taps_k<<<taps_grid(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w2, res.b2, false, hidden,
-                                                               gc.n_need, s.C, false, nullptr, branch->as<float>());
-    }
-    residual_cells_bwd_k<<<unsigned(s.C), kThreads, 0, cs>>>(gout, branch ? branch->as<float>() : nullptr, gc.n_occ,
-                                                              res.scale, res.dscale);
-    WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd (residual)");
-  }
   if (gw2 || gb2)
-    weight_sums(gout, gc.n_occ, t.occ_nb, hidden, gc.n_need, s.C, gw2, gb2, st);
+    weight_sums(gout, gc.n_occ, t.occ_nb, hidden, gc.n_need, s.C, sc, gw2, gb2, st);
   const bool to_input = gx || nb;  // the filter's input gradient wanted (the norm's sums need it)
-  if ((to_input || gw1 || gb1) && gc.n_need > 0) {
+  const bool want_dscale = res.on() && res.dscale;
+  if ((to_input || gw1 || gb1 || want_dscale) && gc.n_need > 0)
     list_taps_k<<<taps_grid(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w2, nullptr, true, gout, gc.n_occ,
-                                                              s.C, false, hidden, ghid);
-    if (gw1 || gb1)
-      weight_sums(ghid, gc.n_need, t.need_nb, grid, gc.n_occ, s.C, gw1, gb1, st);
-    if (to_input) {
-      list_taps_k<<<taps_grid(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w1, nullptr, true, ghid, gc.n_need,
-                                                               s.C, false, nullptr, gout);
-      if (nb)
-        norm_bwd(*nb, gout, t.pos, weight, s, gc.n_occ, gx, st);
-      else
-        to_points_k<<<rows(s), kThreads, 0, cs>>>(gout, t.pos, weight, s.C, s.N, gc.n_occ, gx);
-    }
+                                                                 s.C, false, hidden, ghid);
+  if (want_dscale) {
+    residual_scale_grad_k<<<unsigned(s.C), kThreads, 0, cs>>>(hidden, ghid, gc.n_need, gout, gc.n_occ, res.b2,
+                                                               res.dscale);
+    WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd (scale)");
+  }
+  if ((gw1 || gb1) && gc.n_need > 0)
+    weight_sums(ghid, gc.n_need, t.need_nb, grid, gc.n_occ, s.C, sc, gw1, gb1, st);
+  if (to_input && gc.n_need > 0) {
+    list_taps_k<<<taps_grid(gc.n_occ, s.C), kThreads, 0, cs>>>(t.occ_nb, gc.n_occ, w1, nullptr, true, ghid, gc.n_need,
+                                                               s.C, false, nullptr, gout, sc);
+    if (nb)
+      norm_bwd(*nb, gout, t.pos, weight, s, gc.n_occ, gx, st);
+    else
+      to_points_k<<<rows(s), kThreads, 0, cs>>>(gout, t.pos, weight, s.C, s.N, gc.n_occ, gx);
   }
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_bwd");
 }
