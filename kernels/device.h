@@ -14,8 +14,9 @@ std::string device_description();  // e.g. "NVIDIA H100 80GB HBM3 (sm_90, 132 SM
 
 void* malloc_async(size_t bytes, Stream s);  // stream-ordered, pooled (cudaMallocAsync)
 void free_async(void* p, Stream s);
-void memcpy_h2d(void* dst, const void* src, size_t bytes, Stream s);  // synchronous w.r.t. host
-void memcpy_d2h(void* dst, const void* src, size_t bytes, Stream s);
+void memcpy_h2d(void* dst, const void* src, size_t bytes, Stream s);  // src (pageable) reusable on return
+void memcpy_d2h(void* dst, const void* src, size_t bytes, Stream s);  // waits for the stream
+int64_t readbacks();  // memcpy_d2h calls so far (each a wait of the host on the GPU)
 void memcpy_d2d(void* dst, const void* src, size_t bytes, Stream s);  // asynchronous
 void memset_async(void* p, int value, size_t bytes, Stream s);
 void synchronize(Stream s);

@@ -12,6 +12,7 @@
 #include "engine/ops.h"
 #include "engine/precision.h"
 #include "engine/storage.h"
+#include "kernels/device.h"
 #include "model/augment.h"
 #include "model/pipeline.h"
 
@@ -288,6 +289,7 @@ TrainState Trainer::run() {
   Loader loader(train_, prep_, loader_options(true), state_.epoch, state_.batch, end - state_.step);
   const auto t_run = Clock::now();
   auto t_prev = t_run;
+  const int64_t readbacks0 = opt_.device == Device::CUDA ? kernels::cuda::readbacks() : 0;
   const int64_t first_step = state_.step;
   double epoch_loss = 0;
   int64_t epoch_steps = 0, epoch_points = 0;
@@ -352,10 +354,15 @@ TrainState Trainer::run() {
     const size_t skip = std::min<size_t>(3, step_times.size() - 1);
     std::vector<double> st(step_times.begin() + skip, step_times.end());
     std::vector<double> wt(wait_times.begin() + skip, wait_times.end());
+    // Readbacks: the host waiting on the GPU (each drains its queue), checkpoints included.
+    const int64_t readbacks = opt_.device == Device::CUDA ? kernels::cuda::readbacks() - readbacks0 : 0;
     std::printf("run: %zu steps in %.1f s; median step %.1f ms (waiting for data %.1f ms), peak %s memory of "
-                "tensors %.1f MiB\n", step_times.size(),
+                "tensors %.1f MiB%s\n", step_times.size(),
                 std::chrono::duration<double>(Clock::now() - t_run).count(), 1e3 * median(st), 1e3 * median(wt),
-                device_name(opt_.device), memory_stats(opt_.device).peak_bytes / 1048576.0);
+                device_name(opt_.device), memory_stats(opt_.device).peak_bytes / 1048576.0,
+                opt_.device == Device::CUDA
+                    ? str("; ", double(readbacks) / double(step_times.size()), " GPU readbacks a step").c_str()
+                    : "");
   }
   if (last_saved_step_ != state_.step) {  // stopped inside an epoch: keep the resume point
     save_checkpoint((fs::path(opt_.out_dir) / "last.safetensors").string());

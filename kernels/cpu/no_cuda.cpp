@@ -11,6 +11,7 @@ void* malloc_async(size_t, Stream) { throw_no_cuda("cuda malloc"); }
 void free_async(void*, Stream) {}
 void memcpy_h2d(void*, const void*, size_t, Stream) { throw_no_cuda("cuda memcpy"); }
 void memcpy_d2h(void*, const void*, size_t, Stream) { throw_no_cuda("cuda memcpy"); }
+int64_t readbacks() { return 0; }
 void memcpy_d2d(void*, const void*, size_t, Stream) { throw_no_cuda("cuda memcpy"); }
 void memset_async(void*, int, size_t, Stream) { throw_no_cuda("cuda memset"); }
 void synchronize(Stream) {}

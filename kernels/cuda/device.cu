@@ -1,6 +1,7 @@
 // The CUDA runtime behind kernels/device.h. Memory comes from the device's default
 // stream-ordered pool with an unlimited release threshold, so freed blocks stay cached for the
 // next step instead of going back to the driver (our "caching allocator").
+#include <atomic>
 #include <cstdio>
 
 #include "kernels/cuda/check.cuh"
@@ -56,11 +57,17 @@ void* malloc_async(size_t bytes, Stream s) {
 }
 void free_async(void* p, Stream s) { WAFFLE_CUDA_CHECK(cudaFreeAsync(p, as_cuda(s))); }
 
+// No wait: our host buffers are pageable, which the driver copies to its staging memory before
+// the call returns (CUDA's API synchronization rules), so `src` may be reused at once, and the
+// copy is ordered on the stream like a kernel. (A wait here drained the GPU's queue at each
+// small upload: two a layer in a training step.)
 void memcpy_h2d(void* dst, const void* src, size_t bytes, Stream s) {
   WAFFLE_CUDA_CHECK(cudaMemcpyAsync(dst, src, bytes, cudaMemcpyHostToDevice, as_cuda(s)));
-  WAFFLE_CUDA_CHECK(cudaStreamSynchronize(as_cuda(s)));
 }
+std::atomic<int64_t> g_readbacks{0};
+int64_t readbacks() { return g_readbacks.load(std::memory_order_relaxed); }
 void memcpy_d2h(void* dst, const void* src, size_t bytes, Stream s) {
+  g_readbacks.fetch_add(1, std::memory_order_relaxed);
   WAFFLE_CUDA_CHECK(cudaMemcpyAsync(dst, src, bytes, cudaMemcpyDeviceToHost, as_cuda(s)));
   WAFFLE_CUDA_CHECK(cudaStreamSynchronize(as_cuda(s)));
 }
