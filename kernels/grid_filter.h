@@ -35,6 +35,10 @@ struct GridFilterShape {
 struct GridCells {
   const int32_t *occ = nullptr, *need = nullptr, *at_occ = nullptr, *at_need = nullptr;
   int64_t n_occ = 0, n_need = 0;
+  // CUDA, made once a plan by cuda::grid_tables (null: the kernels make them each call): each
+  // needed / occupied cell's 9 neighbours' positions in the other list [n][9], each token's
+  // cell's position in occ [B * N], each sorted plan entry's cell's position in occ [B * N].
+  const int32_t *need_nb = nullptr, *occ_nb = nullptr, *pos = nullptr, *ent_o = nullptr;
 };
 
 template <class T>
@@ -68,6 +72,11 @@ namespace cuda {
 // n_need entries used); returns the counts. Synchronizes (one small readback).
 GridCells grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, int32_t* occ, int32_t* need,
                      int32_t* at_occ, int32_t* at_need, Stream st);
+// Fills cells' tables into `tables` (grid_tables_ints(cells, B, N) int32) from the plan's idx
+// [B, N] (each token's cell) and the plan itself.
+int64_t grid_tables_ints(const GridCells& cells, int64_t B, int64_t N);
+void grid_tables(GridCells& cells, const int32_t* idx, const ScatterPlanView& plan, int64_t B, int64_t N, int64_t H,
+                 int64_t W, int32_t* tables, Stream st);
 // scratch: grid_filter_scratch_floats(s, cells) floats.
 int64_t grid_filter_scratch_floats(const GridFilterShape& s, const GridCells& cells);
 void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,

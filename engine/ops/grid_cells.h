@@ -9,9 +9,10 @@
 
 namespace waffle::ops {
 
-// The plan's occupied and needed cells, as tensors on the plan's device (kept by the backward).
+// The plan's occupied and needed cells, as tensors on the plan's device (kept by the backward);
+// on CUDA also their neighbour tables and the tokens' cell positions (view's table pointers).
 struct GridCellLists {
-  Tensor occ, need, at_occ, at_need;
+  Tensor occ, need, at_occ, at_need, tables;
   kernels::GridCells view;
 };
 

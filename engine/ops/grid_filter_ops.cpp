@@ -31,6 +31,10 @@ GridCellLists make_cell_lists(const ScatterPlan& plan, int64_t B, int64_t H, int
       l.at_need = Tensor::empty({keys}, DType::I32, d);
       l.view = kg::grid_cells(plan.offsets.data<int32_t>(), B, H, W, l.occ.data<int32_t>(), l.need.data<int32_t>(),
                               l.at_occ.data<int32_t>(), l.at_need.data<int32_t>(), stream());
+      // The neighbour tables and cell positions once a plan (its layers share them), not a call.
+      const int64_t N = plan.idx.size(1);
+      l.tables = Tensor::empty({kg::grid_tables_ints(l.view, B, N)}, DType::I32, d);
+      kg::grid_tables(l.view, plan.idx.data<int32_t>(), view_of(plan), B, N, H, W, l.tables.data<int32_t>(), stream());
     });
     return l;
   }

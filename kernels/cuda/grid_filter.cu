@@ -249,29 +249,38 @@ __global__ void weight_sums_finalize_k(const double* __restrict__ partial, int64
   if (t == 9 && db) db[c] = static_cast<float>(acc);
 }
 
-// The scratch's tables: the needed and occupied lists' neighbours, each token's cell, and the
-// plan entries' cells and weights (ent_w filled only when a weight is given).
+// The tables (GridCells' own when the plan made them, else in the scratch's tail) and the
+// plan entries' weights (only when a weight is given), in the scratch.
 struct Tables {
-  int32_t *need_nb, *occ_nb, *pos, *ent_o;
+  const int32_t *need_nb, *occ_nb, *pos, *ent_o;
   float* ent_w;
 };
 
+void fill_tables(const GridCells& gc, const int32_t* idx, const ScatterPlanView& plan, int64_t B, int64_t N, int H,
+                 int W, int32_t* need_nb, int32_t* occ_nb, int32_t* pos, int32_t* ent_o, cudaStream_t cs) {
+  if (gc.n_need > 0)
+    neighbour_table_k<<<grid_for(gc.n_need, kThreads), kThreads, 0, cs>>>(gc.need, gc.n_need, gc.at_occ, H, W, need_nb);
+  neighbour_table_k<<<grid_for(gc.n_occ, kThreads), kThreads, 0, cs>>>(gc.occ, gc.n_occ, gc.at_need, H, W, occ_nb);
+  point_cells_k<<<grid_for(B * N, kThreads), kThreads, 0, cs>>>(idx, gc.at_occ, B, N, int64_t(H) * W, pos);
+  plan_entries_k<<<grid_for(gc.n_occ, kThreads), kThreads, 0, cs>>>(plan, gc.occ, gc.n_occ, ent_o);
+  WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_tables");
+}
+
 Tables tables(const GridCells& gc, const GridFilterShape& s, const int32_t* idx, const ScatterPlanView& plan,
               const float* weight, float* scratch_tail, cudaStream_t cs) {
-  Tables t;
-  t.need_nb = reinterpret_cast<int32_t*>(scratch_tail);
-  t.occ_nb = t.need_nb + gc.n_need * 9;
-  t.pos = t.occ_nb + gc.n_occ * 9;
-  t.ent_o = t.pos + s.B * s.N;
-  t.ent_w = reinterpret_cast<float*>(t.ent_o + s.B * s.N);
-  const int H = int(s.H), W = int(s.W);
-  if (gc.n_need > 0)
-    neighbour_table_k<<<grid_for(gc.n_need, kThreads), kThreads, 0, cs>>>(gc.need, gc.n_need, gc.at_occ, H, W, t.need_nb);
-  neighbour_table_k<<<grid_for(gc.n_occ, kThreads), kThreads, 0, cs>>>(gc.occ, gc.n_occ, gc.at_need, H, W, t.occ_nb);
-  point_cells_k<<<grid_for(s.B * s.N, kThreads), kThreads, 0, cs>>>(idx, gc.at_occ, s.B, s.N, s.H * s.W, t.pos);
-  plan_entries_k<<<grid_for(gc.n_occ, kThreads), kThreads, 0, cs>>>(plan, gc.occ, gc.n_occ, weight, s.N,
-                                                                   int(s.H * s.W), t.ent_o, t.ent_w);
-  WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_tables");
+  int32_t* tail = reinterpret_cast<int32_t*>(scratch_tail);
+  Tables t{gc.need_nb, gc.occ_nb, gc.pos, gc.ent_o, reinterpret_cast<float*>(tail)};
+  if (!gc.need_nb) {
+    int32_t *need_nb = tail + s.B * s.N, *occ_nb = need_nb + gc.n_need * 9, *pos = occ_nb + gc.n_occ * 9,
+            *ent_o = pos + s.B * s.N;
+    fill_tables(gc, idx, plan, s.B, s.N, int(s.H), int(s.W), need_nb, occ_nb, pos, ent_o, cs);
+    t = {need_nb, occ_nb, pos, ent_o, t.ent_w};
+  }
+  if (weight) {
+    entry_weights_k<<<grid_for(s.B * s.N, kThreads), kThreads, 0, cs>>>(t.ent_o, gc.occ, plan.order, weight, s.B * s.N,
+                                                                       s.N, int(s.H * s.W), t.ent_w);
+    WAFFLE_CUDA_LAUNCH_CHECK("grid_filter entry weights");
+  }
   return t;
 }
 
@@ -357,9 +366,21 @@ GridCells grid_cells(const int32_t* offsets, int64_t B, int64_t H, int64_t W, in
   return {occ, need, at_occ, at_need, host[0], host[1]};
 }
 
-// The values ([C, n_occ] and, for the backward, [C, n_need]) and then the tables.
+int64_t grid_tables_ints(const GridCells& cells, int64_t B, int64_t N) {
+  return 9 * (cells.n_occ + cells.n_need) + 2 * B * N;
+}
+
+void grid_tables(GridCells& cells, const int32_t* idx, const ScatterPlanView& plan, int64_t B, int64_t N, int64_t H,
+                 int64_t W, int32_t* out, Stream st) {
+  int32_t *need_nb = out, *occ_nb = need_nb + cells.n_need * 9, *pos = occ_nb + cells.n_occ * 9, *ent_o = pos + B * N;
+  if (cells.n_occ > 0) fill_tables(cells, idx, plan, B, N, int(H), int(W), need_nb, occ_nb, pos, ent_o, as_cuda(st));
+  cells.need_nb = need_nb, cells.occ_nb = occ_nb, cells.pos = pos, cells.ent_o = ent_o;
+}
+
+// The values ([C, n_occ] and, for the backward, [C, n_need]), the plan entries' weights, then
+// the tables when the plan has none.
 int64_t grid_filter_scratch_floats(const GridFilterShape& s, const GridCells& cells) {
-  return s.C * (cells.n_occ + cells.n_need) + 9 * (cells.n_occ + cells.n_need) + 3 * s.B * s.N;
+  return s.C * (cells.n_occ + cells.n_need) + s.B * s.N + (cells.need_nb ? 0 : grid_tables_ints(cells, s.B, s.N));
 }
 
 namespace {

@@ -27,18 +27,19 @@ struct PointNorm {
   __device__ float apply(int64_t c, float x) const { return mean ? fmaf(x - mean[c], gamma[c] * invstd[c], beta[c]) : x; }
 };
 
-// Per sorted plan entry j: the position o of its cell in the occupied list, and (weight given)
-// its point's weight, so that the row kernel reads both in plan order.
+// Per sorted plan entry j: the position o of its cell in the occupied list, so that the row
+// kernel reads the cells in plan order.
 __global__ void plan_entries_k(ScatterPlanView plan, const int32_t* __restrict__ occ, int64_t n_occ,
-                               const float* __restrict__ weight, int64_t N, int hw, int32_t* __restrict__ ent_o,
-                               float* __restrict__ ent_w) {
-  for (int64_t o = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; o < n_occ; o += (int64_t)gridDim.x * blockDim.x) {
-    const int key = occ[o], b = key / hw;
-    for (int32_t j = plan.offsets[key]; j < plan.offsets[key + 1]; ++j) {
-      ent_o[j] = static_cast<int32_t>(o);
-      if (weight) ent_w[j] = weight[b * N + plan.order[j]];
-    }
-  }
+                               int32_t* __restrict__ ent_o) {
+  for (int64_t o = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; o < n_occ; o += (int64_t)gridDim.x * blockDim.x)
+    for (int32_t j = plan.offsets[occ[o]]; j < plan.offsets[occ[o] + 1]; ++j) ent_o[j] = static_cast<int32_t>(o);
+}
+// Per sorted plan entry j: its point's weight, read in plan order by the row kernel.
+__global__ void entry_weights_k(const int32_t* __restrict__ ent_o, const int32_t* __restrict__ occ,
+                                const int32_t* __restrict__ order, const float* __restrict__ weight, int64_t entries,
+                                int64_t N, int hw, float* __restrict__ ent_w) {
+  for (int64_t j = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; j < entries; j += (int64_t)gridDim.x * blockDim.x)
+    ent_w[j] = weight[occ[ent_o[j]] / hw * N + order[j]];
 }
 
 __global__ void __launch_bounds__(kRowThreads, 2)
