@@ -289,13 +289,13 @@ TrainState Trainer::run() {
   Loader loader(train_, prep_, loader_options(true), state_.epoch, state_.batch, end - state_.step);
   const auto t_run = Clock::now();
   auto t_prev = t_run;
-  const int64_t readbacks0 = opt_.device == Device::CUDA ? kernels::cuda::readbacks() : 0;
   const int64_t first_step = state_.step;
   double epoch_loss = 0;
   int64_t epoch_steps = 0, epoch_points = 0;
   double epoch_seconds = 0;
   ReadyBatch rb;
-  std::vector<double> step_times, wait_times;  // for the run summary
+  std::vector<double> step_times, wait_times, step_readbacks;  // for the run summary
+  auto readbacks = [&] { return opt_.device == Device::CUDA ? kernels::cuda::readbacks() : int64_t(0); };
   reset_peak_memory(opt_.device);
   for (;;) {
     const auto t_wait = Clock::now();
@@ -305,7 +305,9 @@ TrainState Trainer::run() {
                  "delivered batch ", rb.index, " of epoch ", rb.epoch, " where ", state_.batch, " of ",
                  state_.epoch, " was due");
     if (opt_.before_step) opt_.before_step(state_.step, *net_);
+    const int64_t readbacks0 = readbacks();
     StepResult r = train_step(rb);
+    step_readbacks.push_back(double(readbacks() - readbacks0));
     const auto now = Clock::now();
     const double dt = std::chrono::duration<double>(now - t_prev).count();
     t_prev = now;
@@ -354,15 +356,13 @@ TrainState Trainer::run() {
     const size_t skip = std::min<size_t>(3, step_times.size() - 1);
     std::vector<double> st(step_times.begin() + skip, step_times.end());
     std::vector<double> wt(wait_times.begin() + skip, wait_times.end());
-    // Readbacks: the host waiting on the GPU (each drains its queue), checkpoints included.
-    const int64_t readbacks = opt_.device == Device::CUDA ? kernels::cuda::readbacks() - readbacks0 : 0;
+    // Readbacks: the host waiting on the GPU within a step (each drains the GPU's queue).
+    std::vector<double> rbs(step_readbacks.begin() + skip, step_readbacks.end());
     std::printf("run: %zu steps in %.1f s; median step %.1f ms (waiting for data %.1f ms), peak %s memory of "
                 "tensors %.1f MiB%s\n", step_times.size(),
                 std::chrono::duration<double>(Clock::now() - t_run).count(), 1e3 * median(st), 1e3 * median(wt),
                 device_name(opt_.device), memory_stats(opt_.device).peak_bytes / 1048576.0,
-                opt_.device == Device::CUDA
-                    ? str("; ", double(readbacks) / double(step_times.size()), " GPU readbacks a step").c_str()
-                    : "");
+                opt_.device == Device::CUDA ? str("; ", median(rbs), " GPU readbacks a step").c_str() : "");
   }
   if (last_saved_step_ != state_.step) {  // stopped inside an epoch: keep the resume point
     save_checkpoint((fs::path(opt_.out_dir) / "last.safetensors").string());
