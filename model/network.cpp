@@ -320,7 +320,7 @@ Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, c
   WAFFLE_CHECK(layout == ops::TokenLayout::ChannelsFirst,
                "spatial mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");
   // Auto: grid_filter for the large planes, and for all of them in the fused training blocks
-  // (H100, L48 B4 --tf32: 163.7 against 180.6 ms a step with the small planes' dense ops).
+  // (H100, session 13, L48 B4 --tf32: 163.7 against 180.6 ms a step with the small planes' dense ops).
   const bool fusing = !folded_ && fuses(fusion_, tokens.device());
   const bool sparse = grid_branch_ == GridBranch::Sparse ||
                       (grid_branch_ == GridBranch::Auto && (proj_.cells() >= 16384 || (fusing && training())));
