@@ -38,6 +38,8 @@ void run_grid_branch(benchmark::State& state, Device dev, int64_t C) {
     y.backward(up);
   };
   time_steps(state, dev, step);
+  // The floor: x and y forward, the incoming gradient and dx backward, once each ([1, C, N]).
+  report(state, 4.0 * double(C * N) * sizeof(float));
   state.SetLabel(sparse ? "touched cells (grid_filter)" : "whole grids (dense ops)");
 }
 

@@ -54,6 +54,9 @@ void run_spatial_mix(benchmark::State& state, Device dev, int64_t C) {
     for (Tensor* t : {&x, &bn_w, &bn_b, &w1, &b1, &w2, &b2, &scale}) t->zero_grad();
   };
   time_steps(state, dev, step);
+  // The floor: the [B, C, N] tensors that must pass once each (x and y forward; the incoming
+  // gradient, x again for BatchNorm's gradient, and dx backward), the cells' values left out.
+  report(state, 5.0 * double(B * C * N) * sizeof(float));
   static const char* labels[] = {"batch_norm + dense grid ops + scaled_residual", "batch_norm + grid_filter (residual)",
                                  "spatial_mix_train"};
   state.SetLabel(labels[form]);
