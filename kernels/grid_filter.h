@@ -35,7 +35,7 @@ struct GridFilterShape {
 struct GridCells {
   const int32_t *occ = nullptr, *need = nullptr, *at_occ = nullptr, *at_need = nullptr;
   int64_t n_occ = 0, n_need = 0;
-  // CUDA, made once a plan by cuda::grid_tables (null: the kernels make them each call): each
+  // CUDA, made once a plan by cuda::grid_tables (the CUDA filter needs them): each
   // needed / occupied cell's 9 neighbours' positions in the other list [n][9], each token's
   // cell's position in occ [B * N], each sorted plan entry's cell's position in occ [B * N].
   const int32_t *need_nb = nullptr, *occ_nb = nullptr, *pos = nullptr, *ent_o = nullptr;

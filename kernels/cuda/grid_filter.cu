@@ -1,7 +1,6 @@
 // CUDA grid filter on the touched cells (see kernels/grid_filter.h). Every list entry's 9
 // neighbours' positions in the other list, every token's cell position and the plan entries'
-// cells are tabulated once a plan (grid_tables; else once a call), shared by the channels and
-// the layers. Then: the cell sums a block per (sample, channel) row (grid_filter_cell_sums.cuh);
+// cells are tabulated once a plan (grid_tables), shared by the channels and the layers. Then: the cell sums a block per (sample, channel) row (grid_filter_cell_sums.cuh);
 // both convolutions and their input gradients a thread per list entry and 8 channels; the gather
 // and its backward a block per row; the weight sums a block per (part of a list, channel), the
 // parts then added in order (double partials, fixed trees: deterministic, no atomics). The cell
@@ -249,8 +248,8 @@ __global__ void weight_sums_finalize_k(const double* __restrict__ partial, int64
   if (t == 9 && db) db[c] = static_cast<float>(acc);
 }
 
-// The tables (GridCells' own when the plan made them, else in the scratch's tail) and the
-// plan entries' weights (only when a weight is given), in the scratch.
+// The plan's tables (grid_tables) and, only when a weight is given, the plan entries' weights
+// (in the scratch's tail).
 struct Tables {
   const int32_t *need_nb, *occ_nb, *pos, *ent_o;
   float* ent_w;
@@ -266,16 +265,11 @@ void fill_tables(const GridCells& gc, const int32_t* idx, const ScatterPlanView&
   WAFFLE_CUDA_LAUNCH_CHECK("grid_filter_tables");
 }
 
-Tables tables(const GridCells& gc, const GridFilterShape& s, const int32_t* idx, const ScatterPlanView& plan,
-              const float* weight, float* scratch_tail, cudaStream_t cs) {
-  int32_t* tail = reinterpret_cast<int32_t*>(scratch_tail);
-  Tables t{gc.need_nb, gc.occ_nb, gc.pos, gc.ent_o, reinterpret_cast<float*>(tail)};
-  if (!gc.need_nb) {
-    int32_t *need_nb = tail + s.B * s.N, *occ_nb = need_nb + gc.n_need * 9, *pos = occ_nb + gc.n_occ * 9,
-            *ent_o = pos + s.B * s.N;
-    fill_tables(gc, idx, plan, s.B, s.N, int(s.H), int(s.W), need_nb, occ_nb, pos, ent_o, cs);
-    t = {need_nb, occ_nb, pos, ent_o, t.ent_w};
-  }
+Tables tables(const GridCells& gc, const GridFilterShape& s, const ScatterPlanView& plan, const float* weight,
+              float* scratch_tail, cudaStream_t cs) {
+  WAFFLE_CHECK(gc.need_nb && gc.occ_nb && gc.pos && gc.ent_o,
+               "grid_filter (CUDA): the cells have no tables; make them once a plan with kernels::cuda::grid_tables");
+  const Tables t{gc.need_nb, gc.occ_nb, gc.pos, gc.ent_o, scratch_tail};
   if (weight) {
     entry_weights_k<<<grid_for(s.B * s.N, kThreads), kThreads, 0, cs>>>(t.ent_o, gc.occ, plan.order, weight, s.B * s.N,
                                                                        s.N, int(s.H * s.W), t.ent_w);
@@ -377,22 +371,21 @@ void grid_tables(GridCells& cells, const int32_t* idx, const ScatterPlanView& pl
   cells.need_nb = need_nb, cells.occ_nb = occ_nb, cells.pos = pos, cells.ent_o = ent_o;
 }
 
-// The values ([C, n_occ] and, for the backward, [C, n_need]), the plan entries' weights, then
-// the tables when the plan has none.
+// The values ([C, n_occ] and, for the backward, [C, n_need]), then the plan entries' weights.
 int64_t grid_filter_scratch_floats(const GridFilterShape& s, const GridCells& cells) {
-  return s.C * (cells.n_occ + cells.n_need) + s.B * s.N + (cells.need_nb ? 0 : grid_tables_ints(cells, s.B, s.N));
+  return s.C * (cells.n_occ + cells.n_need) + s.B * s.N;
 }
 
 namespace {
 
-void filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* w1,
+void filter_fwd(const float* x, const ScatterPlanView& plan, const float* weight, const float* w1,
                 const float* b1, const float* w2, const float* b2, const GridCells& gc, const GridFilterShape& s,
                 float* grid, float* hidden, float* y, float* scratch, Stream st, const GridFilterResidual<float>& res,
                 PointNorm norm) {
   if (s.B * s.C * s.N == 0 || gc.n_occ == 0) return;
   cudaStream_t cs = as_cuda(st);
   float* out = scratch;  // [C, n_occ]
-  const Tables t = tables(gc, s, idx, plan, weight, scratch + s.C * (gc.n_occ + gc.n_need), cs);
+  const Tables t = tables(gc, s, plan, weight, scratch + s.C * (gc.n_occ + gc.n_need), cs);
   cell_sums(x, weight, nullptr, plan, gc, t, s, grid, norm, cs);
   if (gc.n_need > 0)
     list_taps_k<<<taps_grid(gc.n_need, s.C), kThreads, 0, cs>>>(t.need_nb, gc.n_need, w1, b1, false, grid, gc.n_occ,
@@ -427,7 +420,7 @@ void norm_bwd(const NormBackward& nb, const float* gcell, const int32_t* pos, co
 }
 
 // hidden null: made again from grid (b1 needed), as the forward made it, for the pass.
-void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* w1,
+void filter_bwd(const float* g, const ScatterPlanView& plan, const float* weight, const float* w1,
                 const float* b1, const float* w2, const GridCells& gc, const GridFilterShape& s, const float* grid,
                 const float* hidden, float* gx, float* gw1, float* gb1, float* gw2, float* gb2, float* scratch, Stream st,
                 const GridFilterResidual<float>& res, const NormBackward* nb) {
@@ -441,7 +434,7 @@ void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan,
   cudaStream_t cs = as_cuda(st);
   float* gout = scratch;                   // [C, n_occ], then dw1's input gradient
   float* ghid = scratch + s.C * gc.n_occ;  // [C, n_need]
-  const Tables t = tables(gc, s, idx, plan, nullptr, scratch + s.C * (gc.n_occ + gc.n_need), cs);
+  const Tables t = tables(gc, s, plan, nullptr, scratch + s.C * (gc.n_occ + gc.n_need), cs);
   std::optional<Scratch> made;  // the hidden layer made again
   if (!hidden) {
     made.emplace(sizeof(float) * s.C * gc.n_need, st);
@@ -482,42 +475,42 @@ void filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan,
 
 }  // namespace
 
-void grid_filter_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
-                     const float* w1, const float* b1, const float* w2, const float* b2, const GridCells& gc,
-                     const GridFilterShape& s, float* grid, float* hidden, float* y, float* scratch, Stream st,
+void grid_filter_fwd(const float* x, const int32_t* /*idx: in the cells' tables*/, const ScatterPlanView& plan,
+                     const float* weight, const float* w1, const float* b1, const float* w2, const float* b2,
+                     const GridCells& gc, const GridFilterShape& s, float* grid, float* hidden, float* y,
+                     float* scratch, Stream st, const GridFilterResidual<float>& res) {
+  filter_fwd(x, plan, weight, w1, b1, w2, b2, gc, s, grid, hidden, y, scratch, st, res, PointNorm{});
+}
+
+void grid_filter_bwd(const float* g, const int32_t* /*idx: in the cells' tables*/, const ScatterPlanView& plan,
+                     const float* weight, const float* w1, const float* w2, const GridCells& gc,
+                     const GridFilterShape& s, const float* grid, const float* hidden, float* gx, float* gw1,
+                     float* gb1, float* gw2, float* gb2, float* scratch, Stream st,
                      const GridFilterResidual<float>& res) {
-  filter_fwd(x, idx, plan, weight, w1, b1, w2, b2, gc, s, grid, hidden, y, scratch, st, res, PointNorm{});
+  filter_bwd(g, plan, weight, w1, nullptr, w2, gc, s, grid, hidden, gx, gw1, gb1, gw2, gb2, scratch, st, res, nullptr);
 }
 
-void grid_filter_bwd(const float* g, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
-                     const float* w1, const float* w2, const GridCells& gc, const GridFilterShape& s,
-                     const float* grid, const float* hidden, float* gx, float* gw1, float* gb1, float* gw2,
-                     float* gb2, float* scratch, Stream st, const GridFilterResidual<float>& res) {
-  filter_bwd(g, idx, plan, weight, w1, nullptr, w2, gc, s, grid, hidden, gx, gw1, gb1, gw2, gb2, scratch, st, res,
-             nullptr);
-}
-
-void spatial_mix_train_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
-                           const SpatialMixTrainParams<float>& p, const GridCells& gc, const GridFilterShape& s,
-                           float* grid, float* hidden, float* y, float* save_mean, float* save_invstd, float* scratch,
-                           Stream st) {
+void spatial_mix_train_fwd(const float* x, const int32_t* /*idx: in the cells' tables*/, const ScatterPlanView& plan,
+                           const float* weight, const SpatialMixTrainParams<float>& p, const GridCells& gc,
+                           const GridFilterShape& s, float* grid, float* hidden, float* y, float* save_mean,
+                           float* save_invstd, float* scratch, Stream st) {
   const BatchNormParams bp = batch_norm_training(s.B, s.C, s.N, p.momentum, p.eps);
   {  // the statistics only: the cell sums normalize as they read
     const Scratch ws(sizeof(double) * batch_norm_workspace_doubles(bp), st);
     batch_norm_fwd(x, p.bn_weight, p.bn_bias, p.running_mean, p.running_var, nullptr, save_mean, save_invstd, bp,
                    ws.as<double>(), st);
   }
-  filter_fwd(x, idx, plan, weight, p.w1, p.b1, p.w2, p.b2, gc, s, grid, hidden, y, scratch, st,
+  filter_fwd(x, plan, weight, p.w1, p.b1, p.w2, p.b2, gc, s, grid, hidden, y, scratch, st,
              GridFilterResidual<float>{x, p.scale, p.keep}, PointNorm{save_mean, save_invstd, p.bn_weight, p.bn_bias});
 }
 
-void spatial_mix_train_bwd(const float* g, const float* x, const int32_t* idx, const ScatterPlanView& plan,
-                           const float* weight, const SpatialMixTrainParams<float>& p, const GridCells& gc,
-                           const GridFilterShape& s, const float* grid, const float* save_mean,
+void spatial_mix_train_bwd(const float* g, const float* x, const int32_t* /*idx: in the cells' tables*/,
+                           const ScatterPlanView& plan, const float* weight, const SpatialMixTrainParams<float>& p,
+                           const GridCells& gc, const GridFilterShape& s, const float* grid, const float* save_mean,
                            const float* save_invstd, const SpatialMixTrainGrads<float>& d, float* scratch, Stream st) {
   const NormBackward nb{g, x, save_mean, save_invstd, p.bn_weight, d.dbn_weight, d.dbn_bias};
-  filter_bwd(g, idx, plan, weight, p.w1, p.b1, p.w2, gc, s, grid, nullptr, d.dx, d.dw1, d.db1, d.dw2, d.db2, scratch,
-             st, GridFilterResidual<float>{nullptr, p.scale, p.keep, p.b2, d.dscale}, &nb);
+  filter_bwd(g, plan, weight, p.w1, p.b1, p.w2, gc, s, grid, nullptr, d.dx, d.dw1, d.db1, d.dw2, d.db2, scratch, st,
+             GridFilterResidual<float>{nullptr, p.scale, p.keep, p.b2, d.dscale}, &nb);
 }
 
 }  // namespace waffle::kernels::cuda
