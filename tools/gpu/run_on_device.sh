@@ -11,6 +11,7 @@
 #   "dense sparse": the B4 --tf32 step with each --grid), WAFFLE_TRAIN_FUSION ("auto"; e.g.
 #   "on off": each of those with each --fusion), WAFFLE_TRAIN_RECOMPUTE (1: also
 #   --recompute, strict and TF32), WAFFLE_LEARNING=1 (learning_compare.sh, EPOCHS=...), WAFFLE_TRAJECTORY=1 (trajectory_parity.sh),
+#   WAFFLE_TRAIN_KERNELS=1 (ncu: every kernel of two L48 B4 training steps, grouped, issue 6),
 #   WAFFLE_PROFILE_OPS=1 (--profile-ops tables: L48 inference and training, issue 6; inference in
 #   WAFFLE_PROFILE_PREC, default fp16; training with WAFFLE_PROFILE_TRAIN_ARGS, e.g. --tf32), WAFFLE_PRECISIONS (segment's, default "strict tf32 fp16"),
 #   WAFFLE_THREADS="1 2 4 8 16" (CPU thread scaling of L12 and L48 on this machine's cores, PyTorch
@@ -113,6 +114,13 @@ if [ "${WAFFLE_TRAJECTORY:-0}" = 1 ]; then  # issue 5: 100 AdamW steps against P
   OUT=/tmp/waffle-traj bash tools/reference/trajectory_parity.sh 2>&1 | grep -vE "^\[" | tail -8 | tee "$OUT/trajectory.log"
   mkdir -p "$OUT/trajectory" && cp /tmp/waffle-traj/trajectory/ours/metrics.csv "$OUT/trajectory/ours_metrics.csv" &&
     cp /tmp/waffle-traj/trajectory/ref.csv "$OUT/trajectory/ref.csv"
+fi
+if [ "${WAFFLE_TRAIN_KERNELS:-0}" = 1 ]; then  # issue 6: every kernel of two L48 B4 training steps (ncu, ~90 s)
+  echo "== kernel time of two training steps (L48 F256, B 4, ${WAFFLE_PROFILE_TRAIN_ARGS:---tf32}; ncu, clocks locked)"
+  KERNEL_TIMEOUT=200 KERNEL_TOP=40 KERNEL_LAUNCHES=100000 KERNEL_COMMAND="build-gpu/dist/waffle train \
+    --config configs/WaffleAndRange-48-256__kitti.yaml --data .devdata/semantickitti --train-seqs 00,07 --val-seqs none \
+    --label-map .devdata/semantic-kitti.yaml --batch-size 4 --max-steps 2 --device cuda --no-progress \
+    --out /tmp/train-kernels ${WAFFLE_PROFILE_TRAIN_ARGS:---tf32}" bash tools/gpu/kernel_times.sh | tee "$OUT/train_kernels.log"
 fi
 if [ "${WAFFLE_PROFILE_OPS:-0}" = 1 ]; then  # issue 6: where the GPU time goes, per op
   echo "== time per op: L48 F256 inference (${WAFFLE_PROFILE_PREC:-fp16}, scans 000000-000005) and training steps 4-6 (B=4, strict)"
