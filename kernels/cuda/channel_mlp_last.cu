@@ -18,6 +18,7 @@
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/cublas_check.cuh"
+#include "kernels/cuda/scratch.cuh"
 #include "kernels/device.h"
 #include "kernels/fused_last.h"
 
@@ -215,19 +216,14 @@ void channel_mlp_last(const void* x, const void* w1, const void* b1, const void*
   if (M == 0) return;
   if (!hidden) throw Error("channel_mlp (CUDA, channels-last): needs the hidden scratch of B * N * H elements");
   thread_local LtHandle lt;
-  void* workspace = malloc_async(kWorkspaceBytes, st);
+  const Scratch ws(kWorkspaceBytes, st);
+  void* workspace = ws.p;
   Product p1;
   p1.m = s.H, p1.k = s.F, p1.tf32 = s.tf32, p1.type = type, p1.epilogue = CUBLASLT_EPILOGUE_RELU_BIAS;
   Product p2 = p1;
   p2.m = s.F, p2.k = s.H, p2.epilogue = CUBLASLT_EPILOGUE_BIAS;
-  try {
-    run(lt.h, p1, Operands{w1, x, nullptr, b1, hidden, workspace}, M, st);
-    run(lt.h, p2, Operands{w2, hidden, x, b2, y, workspace}, M, st);
-  } catch (...) {
-    free_async(workspace, st);
-    throw;
-  }
-  free_async(workspace, st);
+  run(lt.h, p1, Operands{w1, x, nullptr, b1, hidden, workspace}, M, st);
+  run(lt.h, p2, Operands{w2, hidden, x, b2, y, workspace}, M, st);
 }
 
 }  // namespace

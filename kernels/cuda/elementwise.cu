@@ -3,6 +3,7 @@
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/reduce_util.cuh"
+#include "kernels/cuda/scratch.cuh"
 #include "kernels/device.h"
 #include "kernels/elementwise.h"
 
@@ -123,13 +124,13 @@ void channel_scale_bwd_weight(const float* x, const float* dy, float* dw, Channe
   }
   WAFFLE_CHECK(parts < (int64_t(1) << 31) && sh.C <= 65535, "channel_scale backward: B = ", sh.B, ", C = ", sh.C,
                ", S = ", sh.S, " exceed the CUDA grid");
-  double* partial = static_cast<double*>(malloc_async(sizeof(double) * sh.C * parts, st));
+  const Scratch partials(sizeof(double) * sh.C * parts, st);
+  double* partial = partials.as<double>();
   channel_scale_partial_k<<<dim3(static_cast<unsigned>(parts), static_cast<unsigned>(sh.C)), kThreads, 0,
                             as_cuda(st)>>>(x, dy, keep, partial, sh, chunks);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_scale_bwd_weight (partials)");
   channel_scale_finalize_k<<<grid_for(sh.C, kThreads), kThreads, 0, as_cuda(st)>>>(partial, parts, sh.C, dw);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_scale_bwd_weight (finalize)");
-  free_async(partial, st);
 }
 void sample_scale_fwd(const float* x, const float* s, float* y, int64_t B, int64_t S, Stream st) {
   LAUNCH(sample_scale_k, B * S, x, s, y, B, S);

@@ -6,6 +6,7 @@
 #include <algorithm>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/scratch.cuh"
 #include "kernels/cuda/reduce_util.cuh"
 #include "kernels/device.h"
 #include "kernels/index.h"
@@ -221,7 +222,8 @@ void scatter_plan_build(const int32_t* idx, int64_t B, int64_t N, int64_t cells,
                                                       (uint32_t*)nullptr, (const int32_t*)nullptr,
                                                       (int32_t*)nullptr, static_cast<int>(n), 0, end_bit, s));
     const size_t kb = align_up(n * sizeof(uint32_t));
-    char* scratch = static_cast<char*>(malloc_async(3 * kb + temp_bytes, st));
+    const Scratch block(3 * kb + temp_bytes, st);
+    char* scratch = block.as<char>();
     uint32_t* keys_in = reinterpret_cast<uint32_t*>(scratch);
     uint32_t* keys_out = reinterpret_cast<uint32_t*>(scratch + kb);
     int32_t* vals_in = reinterpret_cast<int32_t*>(scratch + 2 * kb);
@@ -232,7 +234,6 @@ void scatter_plan_build(const int32_t* idx, int64_t B, int64_t N, int64_t cells,
                                                       static_cast<int>(n), 0, end_bit, s));
     plan_offsets_k<<<grid_for(nkeys, 256), 256, 0, s>>>(keys_out, n, nkeys, offsets);
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_plan_offsets");
-    free_async(scratch, st);
   } else {
     WAFFLE_CUDA_CHECK(cudaMemsetAsync(offsets, 0, nkeys * sizeof(int32_t), s));
   }

@@ -8,6 +8,7 @@
 #include <cstring>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/scratch.cuh"
 #include "kernels/device.h"
 #include "kernels/scan_prep.h"
 
@@ -128,18 +129,13 @@ size_t align_up(size_t b) { return (b + 255) & ~size_t(255); }
 int64_t first_nonfinite(const float* pts, int64_t n, int64_t stride, Stream st) {
   if (n == 0) return 0;
   cudaStream_t s = as_cuda(st);
-  auto* first = static_cast<unsigned long long*>(malloc_async(sizeof(unsigned long long), st));
+  const Scratch word(sizeof(unsigned long long), st);
+  auto* first = word.as<unsigned long long>();
   unsigned long long host = n;
-  try {
-    memcpy_h2d(first, &host, sizeof host, st);
-    first_nonfinite_k<<<grid_for(n, kThreads, 1024), kThreads, 0, s>>>(pts, n, stride, first);
-    WAFFLE_CUDA_LAUNCH_CHECK("first_nonfinite");
-    memcpy_d2h(&host, first, sizeof host, st);
-  } catch (...) {
-    free_async(first, st);
-    throw;
-  }
-  free_async(first, st);
+  memcpy_h2d(first, &host, sizeof host, st);
+  first_nonfinite_k<<<grid_for(n, kThreads, 1024), kThreads, 0, s>>>(pts, n, stride, first);
+  WAFFLE_CUDA_LAUNCH_CHECK("first_nonfinite");
+  memcpy_d2h(&host, first, sizeof host, st);
   return int64_t(host);
 }
 
@@ -155,22 +151,17 @@ CropResult crop_heads(const float* pts, int64_t stride, const int32_t* heads, in
                                                (int32_t*)nullptr, (int64_t*)nullptr, n32, s));
   // One scratch block: the count and bounds, the flags, cub's temporary storage.
   const size_t head = align_up(sizeof(CropScratch)), fb = align_up(size_t(nv));
-  char* base = static_cast<char*>(malloc_async(head + fb + select_bytes, st));
+  const Scratch block(head + fb + select_bytes, st);
+  char* base = block.as<char>();
   CropScratch* scratch = reinterpret_cast<CropScratch*>(base);
   uint8_t* flag = reinterpret_cast<uint8_t*>(base + head);
   CropScratch host{0, {INT_MAX, INT_MAX, INT_MAX, INT_MIN, INT_MIN, INT_MIN}};
-  try {
-    memcpy_h2d(scratch, &host, sizeof host, st);
-    crop_flags_k<<<grid_for(nv, kThreads, 1024), kThreads, 0, s>>>(pts, stride, heads, nv, box, flag, scratch);
-    WAFFLE_CUDA_LAUNCH_CHECK("crop_flags");
-    WAFFLE_CUDA_CHECK(
-        cub::DeviceSelect::Flagged(base + head + fb, select_bytes, heads, flag, kept, &scratch->kept, n32, s));
-    memcpy_d2h(&host, scratch, sizeof host, st);
-  } catch (...) {
-    free_async(base, st);
-    throw;
-  }
-  free_async(base, st);
+  memcpy_h2d(scratch, &host, sizeof host, st);
+  crop_flags_k<<<grid_for(nv, kThreads, 1024), kThreads, 0, s>>>(pts, stride, heads, nv, box, flag, scratch);
+  WAFFLE_CUDA_LAUNCH_CHECK("crop_flags");
+  WAFFLE_CUDA_CHECK(
+      cub::DeviceSelect::Flagged(base + head + fb, select_bytes, heads, flag, kept, &scratch->kept, n32, s));
+  memcpy_d2h(&host, scratch, sizeof host, st);
   r.kept = host.kept;
   for (int a = 0; a < 6; ++a) r.box[a] = unordered(host.box[a]);
   return r;

@@ -1,5 +1,6 @@
 // Stream-ordered device scratch for a kernel file's host code: allocated on the stream, freed
-// in stream order when the scope ends (also when a launch check throws).
+// in stream order when the scope ends (also when a launch check throws; a failing free then is
+// dropped, so the first error is the one reported).
 #pragma once
 #include <cstddef>
 
@@ -11,7 +12,12 @@ struct Scratch {
   void* p = nullptr;
   Stream st;
   Scratch(size_t bytes, Stream s) : p(malloc_async(bytes, s)), st(s) {}
-  ~Scratch() { free_async(p, st); }
+  ~Scratch() {
+    try {
+      free_async(p, st);
+    } catch (...) {
+    }
+  }
   Scratch(const Scratch&) = delete;
   Scratch& operator=(const Scratch&) = delete;
   template <class T> T* as() const { return static_cast<T*>(p); }

@@ -5,6 +5,7 @@
 #include <cfloat>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/scratch.cuh"
 #include "kernels/device.h"
 #include "kernels/voxel.h"
 
@@ -77,7 +78,8 @@ int64_t voxelize(const float* pts, int64_t n, int64_t stride, float voxel, int32
   const size_t kb = align_up(n * sizeof(uint64_t)), vb = align_up(n * sizeof(int32_t)), fb = align_up(n);
   const size_t small = align_up(kMinBlocks * 3 * sizeof(float)) + align_up(2 * sizeof(int64_t));
   const size_t temp = sort_bytes > select_bytes ? sort_bytes : select_bytes;
-  char* base = static_cast<char*>(malloc_async(small + 2 * kb + 2 * vb + fb + temp, st));
+  const Scratch block(small + 2 * kb + 2 * vb + fb + temp, st);
+  char* base = block.as<char>();
   float* part = reinterpret_cast<float*>(base);
   int64_t* counters = reinterpret_cast<int64_t*>(base + align_up(kMinBlocks * 3 * sizeof(float)));
   char* c = base + small;
@@ -87,26 +89,20 @@ int64_t voxelize(const float* pts, int64_t n, int64_t stride, float voxel, int32
   void* cub_temp = c + 2 * kb + 2 * vb + fb;
 
   int64_t host[2] = {0, 0};
-  try {  // the scratch block goes back to the pool on every way out
-    WAFFLE_CUDA_CHECK(cudaMemsetAsync(counters, 0, 2 * sizeof(int64_t), s));
-    block_min_k<<<kMinBlocks, kThreads, 0, s>>>(pts, n, stride, part);
-    WAFFLE_CUDA_LAUNCH_CHECK("voxelize_min");
-    fold_min_k<<<1, 32, 0, s>>>(part, kMinBlocks);
-    WAFFLE_CUDA_LAUNCH_CHECK("voxelize_min_fold");
-    voxel_keys_k<<<grid_for(n, kThreads), kThreads, 0, s>>>(pts, n, stride, voxel, part, keys_in, vals_in,
-                                                            reinterpret_cast<unsigned long long*>(counters));
-    WAFFLE_CUDA_LAUNCH_CHECK("voxelize_keys");
-    WAFFLE_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(cub_temp, sort_bytes, keys_in, keys_out, vals_in, vals_out, n32,
-                                                      0, 63, s));
-    run_heads_k<<<grid_for(n, kThreads), kThreads, 0, s>>>(keys_out, n, head);
-    WAFFLE_CUDA_LAUNCH_CHECK("voxelize_heads");
-    WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(cub_temp, select_bytes, vals_out, head, out, counters + 1, n32, s));
-    memcpy_d2h(host, counters, sizeof host, st);
-  } catch (...) {
-    free_async(base, st);
-    throw;
-  }
-  free_async(base, st);
+  WAFFLE_CUDA_CHECK(cudaMemsetAsync(counters, 0, 2 * sizeof(int64_t), s));
+  block_min_k<<<kMinBlocks, kThreads, 0, s>>>(pts, n, stride, part);
+  WAFFLE_CUDA_LAUNCH_CHECK("voxelize_min");
+  fold_min_k<<<1, 32, 0, s>>>(part, kMinBlocks);
+  WAFFLE_CUDA_LAUNCH_CHECK("voxelize_min_fold");
+  voxel_keys_k<<<grid_for(n, kThreads), kThreads, 0, s>>>(pts, n, stride, voxel, part, keys_in, vals_in,
+                                                          reinterpret_cast<unsigned long long*>(counters));
+  WAFFLE_CUDA_LAUNCH_CHECK("voxelize_keys");
+  WAFFLE_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(cub_temp, sort_bytes, keys_in, keys_out, vals_in, vals_out, n32,
+                                                    0, 63, s));
+  run_heads_k<<<grid_for(n, kThreads), kThreads, 0, s>>>(keys_out, n, head);
+  WAFFLE_CUDA_LAUNCH_CHECK("voxelize_heads");
+  WAFFLE_CUDA_CHECK(cub::DeviceSelect::Flagged(cub_temp, select_bytes, vals_out, head, out, counters + 1, n32, s));
+  memcpy_d2h(host, counters, sizeof host, st);
   return host[0] >= (int64_t(1) << 21) ? -1 : host[1];
 }
 
