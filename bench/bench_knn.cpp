@@ -51,6 +51,14 @@ waffle::kernels::KnnParams graph_params(int64_t n) {
   return p;
 }
 
+// The floor traffic (bench_util.h's report): the points read once, the neighbour lists written.
+void report_graph(benchmark::State& state, int64_t n) {
+  waffle::bench::report(state, double(n) * (3 + waffle::kernels::knn_columns(graph_params(n))) * 4);
+}
+void report_nearest(benchmark::State& state, int64_t n, int64_t m) {
+  waffle::bench::report(state, double(3 * n + 3 * m + m) * 4);
+}
+
 void BM_knn_cpu(benchmark::State& state) {
   const KnnData& d = knn_data();
   const int64_t n = int64_t(d.xyz.size() / 3);
@@ -62,6 +70,7 @@ void BM_knn_cpu(benchmark::State& state) {
   }
   state.SetItemsProcessed(state.iterations() * n);
   state.counters["points"] = double(n);
+  report_graph(state, n);
 }
 BENCHMARK(BM_knn_cpu)->Unit(benchmark::kMillisecond)->UseRealTime();  // OpenMP: wall time
 
@@ -75,6 +84,7 @@ void BM_knn_grid_cpu(benchmark::State& state) {
     benchmark::DoNotOptimize(idx.data());
   }
   state.SetItemsProcessed(state.iterations() * n);
+  report_graph(state, n);
 }
 BENCHMARK(BM_knn_grid_cpu)->Unit(benchmark::kMillisecond)->UseRealTime();
 
@@ -87,6 +97,7 @@ void BM_knn_nearest_cpu(benchmark::State& state) {
     benchmark::DoNotOptimize(idx.data());
   }
   state.SetItemsProcessed(state.iterations() * m);
+  report_nearest(state, n, m);
 }
 BENCHMARK(BM_knn_nearest_cpu)->Unit(benchmark::kMillisecond)->UseRealTime();
 
@@ -128,6 +139,7 @@ void BM_knn_cuda(benchmark::State& state) {
   run();  // warm-up: memory pool, module load
   for (auto _ : state) waffle::bench::cuda_time(state, run);
   state.SetItemsProcessed(state.iterations() * d.n);
+  report_graph(state, d.n);
 #endif
 }
 BENCHMARK(BM_knn_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
@@ -140,6 +152,7 @@ void BM_knn_nearest_cuda(benchmark::State& state) {
   run();
   for (auto _ : state) waffle::bench::cuda_time(state, run);
   state.SetItemsProcessed(state.iterations() * d.m);
+  report_nearest(state, d.n, d.m);
 #endif
 }
 BENCHMARK(BM_knn_nearest_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);

@@ -42,8 +42,15 @@ BENCHMARK(BM_voxelize_crop_cpu)->Unit(benchmark::kMillisecond);
 void run_voxelize(benchmark::State& state, waffle::Device d) {
   const auto& c = scan();
   const double voxel = PreprocessConfig::semantickitti().voxel_size;
-  for (auto _ : state) benchmark::DoNotOptimize(waffle::model::voxelize_on(c.data.data(), c.size(), 4, voxel, d).data());
+  size_t kept = 0;
+  for (auto _ : state) {
+    const auto heads = waffle::model::voxelize_on(c.data.data(), c.size(), 4, voxel, d);
+    benchmark::DoNotOptimize(heads.data());
+    kept = heads.size();
+  }
   state.SetItemsProcessed(state.iterations() * c.size());
+  // The floor traffic: the scan's points read once, the kept points' indices written.
+  waffle::bench::report(state, double(c.size()) * 4 * sizeof(float) + double(kept) * sizeof(int64_t));
 }
 void BM_voxelize_cpu(benchmark::State& s) { run_voxelize(s, waffle::Device::CPU); }
 void BM_voxelize_cuda(benchmark::State& s) {
