@@ -6,8 +6,8 @@
 #include <algorithm>
 
 #include "kernels/cuda/check.cuh"
-#include "kernels/cuda/scratch.cuh"
 #include "kernels/cuda/reduce_util.cuh"
+#include "kernels/cuda/scratch.cuh"
 #include "kernels/device.h"
 #include "kernels/index.h"
 #include "kernels/max_rule.h"
