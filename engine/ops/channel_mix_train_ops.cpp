@@ -83,8 +83,7 @@ Tensor channel_mix_train(const Tensor& x_in, const BatchNormArgs& bn, const Tens
 
   Tensor x = x_in.contiguous();
   Params p{bn.weight.contiguous(), bn.bias.contiguous(), w1_in.contiguous(), b1_in.contiguous(), w2_in.contiguous(),
-           b2_in.contiguous(), scale_in.contiguous(), Tensor(), keep};
-  if (!keep.empty()) p.keep = Tensor::from_vector(keep, {B}).to(x.dtype()).to(x.device());
+           b2_in.contiguous(), scale_in.contiguous(), sample_factors(keep, x), keep};
   kernels::ChannelMixTrainShape s;
   s.B = B, s.F = F, s.H = H, s.N = N, s.momentum = bn.momentum, s.eps = bn.eps, s.tf32 = use_tf32();
   Tensor y = empty_like(x), h = Tensor::empty({B, H, N}, x.dtype(), x.device());

@@ -247,7 +247,7 @@ Tensor drop_path(const Tensor& x, double p, bool training, Generator& rng) {
   check_float("drop_path", "x", x);
   const std::vector<double> keep = drop_path_factors(x.size(0), p, training, rng);
   if (keep.empty()) return x;
-  Tensor s = Tensor::from_vector(keep, {x.size(0)}).to(x.dtype()).to(x.device());
+  Tensor s = sample_factors(keep, x);
   Tensor y = sample_scale(x, s);
   if (auto n = make_node<SampleScaleBackward>({&x})) {
     n->s = s;
@@ -269,7 +269,7 @@ Tensor scaled_residual(const Tensor& x_in, const Tensor& h_in, const Tensor& w_i
                " elements, one a channel of x ", x_in.describe());
   check_sample_factors(op, keep, x_in.size(0));
   Tensor x = x_in.contiguous(), h = h_in.contiguous(), w = w_in.contiguous();
-  Tensor k = keep.empty() ? Tensor() : Tensor::from_vector(keep, {x.size(0)}).to(x.dtype()).to(x.device());
+  Tensor k = sample_factors(keep, x);
   Tensor y = scaled_residual_impl(x, h, w, k);
   if (auto n = make_node<ScaledResidualBackward>({&x_in, &h_in, &w_in})) {
     if (n->needs_grad(2)) n->h = h.detach();

@@ -107,15 +107,11 @@ Tensor grid_filter(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
     check_float(op, "residual", residual->x);
     check_same(op, x_in, "x", residual->x, "residual");
     check_shape(op, "residual", residual->x, {s.B, s.C, s.N});
-    check_float(op, "scale", residual->scale);
-    check_same(op, x_in, "x", residual->scale, "scale");
-    WAFFLE_CHECK(residual->scale.numel() == s.C, op, ": scale ", residual->scale.describe(), " needs ", s.C,
-                 " elements, one a channel");
+    check_vector(op, "scale", residual->scale, x_in, s.C);
     check_sample_factors(op, residual->keep, s.B);
     res = residual->x.contiguous();
     res_scale = residual->scale.contiguous().reshape({s.C});
-    if (!residual->keep.empty())
-      keep = Tensor::from_vector(residual->keep, {s.B}).to(x_in.dtype()).to(x_in.device());
+    keep = sample_factors(residual->keep, x_in);
   }
   const Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), w1 = w1_in.contiguous(),
                b1 = b1_in.contiguous(), w2 = w2_in.contiguous(), b2 = b2_in.contiguous();

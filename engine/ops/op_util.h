@@ -73,6 +73,11 @@ inline void check_training_batch_norm(const char* op, const ops::BatchNormArgs& 
 inline void check_sample_factors(const char* op, const std::vector<double>& keep, int64_t B) {
   WAFFLE_CHECK(keep.empty() || int64_t(keep.size()) == B, op, ": ", keep.size(), " sample factors for a batch of ", B);
 }
+// The factors as a [B] tensor of like's dtype and device, for the kernels (undefined when none).
+inline Tensor sample_factors(const std::vector<double>& keep, const Tensor& like) {
+  if (keep.empty()) return Tensor();
+  return Tensor::from_vector(keep, {int64_t(keep.size())}).to(like.dtype()).to(like.device());
+}
 
 inline Tensor empty_like(const Tensor& t) { return Tensor::empty(t.shape(), t.dtype(), t.device()); }
 // An optional output's pointer: null when the tensor is undefined (not wanted).

@@ -82,8 +82,7 @@ Tensor spatial_mix_train(const Tensor& x_in, const BatchNormArgs& bn, const Scat
 
   const Tensor x = x_in.contiguous(), weight = weight_in.contiguous();
   Params p{bn.weight.contiguous(), bn.bias.contiguous(), w1.contiguous(), b1.contiguous(), w2.contiguous(),
-           b2.contiguous(), scale.contiguous().reshape({s.C}), Tensor(), bn.momentum, bn.eps};
-  if (!keep.empty()) p.keep = Tensor::from_vector(keep, {s.B}).to(x.dtype()).to(x.device());
+           b2.contiguous(), scale.contiguous().reshape({s.C}), sample_factors(keep, x), bn.momentum, bn.eps};
   const std::shared_ptr<const GridCellLists> cells = detail::cell_lists(plan, s.B, H, W);
   const kernels::GridCells& view = cells->view;
   Tensor grid = detail::compact_cells(x, s, view.n_occ);

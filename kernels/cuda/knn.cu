@@ -10,11 +10,12 @@
 #include <cuda_runtime.h>
 
 #include <cmath>
+#include <deque>
 #include <cub/device/device_radix_sort.cuh>
-#include <vector>
 
 #include "engine/error.h"
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/scratch.cuh"
 #include "kernels/device.h"
 #include "kernels/knn.h"
 #include "kernels/knn_grid.h"
@@ -115,24 +116,14 @@ void launch_query(const knn_grid::GridView& v, const float* qxyz, const int32_t*
   WAFFLE_CUDA_LAUNCH_CHECK("knn_query_kernel");
 }
 
-// Device buffers released on scope exit (also when an error is thrown).
+// Device buffers released on scope exit (also when an error is thrown): Scratch blocks.
 struct Buffers {
   Stream s;
-  std::vector<void*> ptrs;
+  std::deque<Scratch> blocks;  // a deque: Scratch does not move, and the blocks stay put
   explicit Buffers(Stream st) : s(st) {}
   template <class T>
   T* get(int64_t count) {
-    void* p = malloc_async(size_t(count > 0 ? count : 1) * sizeof(T), s);
-    ptrs.push_back(p);
-    return static_cast<T*>(p);
-  }
-  ~Buffers() {
-    for (void* p : ptrs) {
-      try {
-        free_async(p, s);
-      } catch (...) {
-      }
-    }
+    return blocks.emplace_back(size_t(count > 0 ? count : 1) * sizeof(T), s).template as<T>();
   }
 };
 
