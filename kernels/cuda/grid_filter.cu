@@ -281,7 +281,7 @@ Tables tables(const GridCells& gc, const GridFilterShape& s, const ScatterPlanVi
 size_t align_up(size_t b) { return (b + 255) & ~size_t(255); }
 
 unsigned blocks(int64_t n) { return grid_for(n, kThreads); }
-// n positions along x, `rows` (channels, or samples x channels) along y: no division an element.
+// n list entries along x, `rows` (channels, or groups of them) along y: no division an element.
 dim3 plane(int64_t n, int64_t rows) {
   return dim3(std::max(1u, std::min(blocks(n), 65535u)), unsigned(std::clamp<int64_t>(rows, 1, 65535)));
 }
@@ -290,7 +290,7 @@ dim3 plane(int64_t n, int64_t rows) {
 dim3 taps_grid(int64_t n, int64_t C) {
   const int64_t groups = (C + kTapChannels - 1) / kTapChannels;
   WAFFLE_CHECK(groups <= 65535, "grid_filter (CUDA): ", C, " channels exceed the taps' grid");
-  return dim3(std::max(1u, std::min(blocks(n), 65535u)), unsigned(std::max<int64_t>(groups, 1)));
+  return plane(n, groups);
 }
 
 // A block a (b, c) row.

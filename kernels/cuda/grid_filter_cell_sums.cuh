@@ -127,7 +127,8 @@ __global__ void cell_sums_k(const float* __restrict__ x, const float* __restrict
     }
 }
 
-// The shared memory a row kernel may take on this device (0 before the first call's query).
+// The dynamic shared memory the row kernel may take on this device, set once a process (0 when
+// the device cannot be queried: then every row takes the thread-a-cell kernel).
 inline size_t row_smem_limit() {
   static const size_t limit = [] {
     int dev = 0, optin = 0;
