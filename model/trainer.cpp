@@ -295,7 +295,6 @@ TrainState Trainer::run() {
   double epoch_seconds = 0;
   ReadyBatch rb;
   std::vector<double> step_times, wait_times, step_readbacks;  // for the run summary
-  auto readbacks = [&] { return opt_.device == Device::CUDA ? kernels::cuda::readbacks() : int64_t(0); };
   reset_peak_memory(opt_.device);
   for (;;) {
     const auto t_wait = Clock::now();
@@ -305,9 +304,9 @@ TrainState Trainer::run() {
                  "delivered batch ", rb.index, " of epoch ", rb.epoch, " where ", state_.batch, " of ",
                  state_.epoch, " was due");
     if (opt_.before_step) opt_.before_step(state_.step, *net_);
-    const int64_t readbacks0 = readbacks();
+    const int64_t readbacks0 = kernels::cuda::readbacks();  // 0 throughout on the CPU
     StepResult r = train_step(rb);
-    step_readbacks.push_back(double(readbacks() - readbacks0));
+    step_readbacks.push_back(double(kernels::cuda::readbacks() - readbacks0));
     const auto now = Clock::now();
     const double dt = std::chrono::duration<double>(now - t_prev).count();
     t_prev = now;

@@ -59,10 +59,11 @@ void channel_mix_train_bwd(const T* x, const T* h, const T* dy, const T* save_me
   conv1x1_bwd_weight<T>(h, dz, g.dw2, g.db2, p2);
   relu_bwd<T>(h, dh, dh, hidden);
   // xhat again, from the batch's statistics (the same values: the same kernel on the same x).
-  batch_norm_fwd<T>(x, w.bn_weight, w.bn_bias, nullptr, nullptr, xhat, mean, invstd, batch_norm_training(s.B, s.F, s.N, s.momentum, s.eps));
+  const BatchNormParams bn = batch_norm_training(s.B, s.F, s.N, s.momentum, s.eps);
+  batch_norm_fwd<T>(x, w.bn_weight, w.bn_bias, nullptr, nullptr, xhat, mean, invstd, bn);
   conv1x1_bwd_input<T>(dh, w.w1, dxhat, p1);
   conv1x1_bwd_weight<T>(xhat, dh, g.dw1, g.db1, p1);
-  batch_norm_bwd<T>(x, dxhat, w.bn_weight, save_mean, save_invstd, g.dx, g.dbn_weight, g.dbn_bias, batch_norm_training(s.B, s.F, s.N, s.momentum, s.eps));
+  batch_norm_bwd<T>(x, dxhat, w.bn_weight, save_mean, save_invstd, g.dx, g.dbn_weight, g.dbn_bias, bn);
   binary_fwd<T>(BinaryOp::Add, g.dx, dy, g.dx, tokens);
 }
 

@@ -1,10 +1,11 @@
 // CUDA grid filter on the touched cells (see kernels/grid_filter.h). Every list entry's 9
 // neighbours' positions in the other list, every token's cell position and the plan entries'
-// cells are tabulated once a plan (grid_tables), shared by the channels and the layers. Then: the cell sums a block per (sample, channel) row (grid_filter_cell_sums.cuh);
-// both convolutions and their input gradients a thread per list entry and 8 channels; the gather
-// and its backward a block per row; the weight sums a block per (part of a list, channel), the
-// parts then added in order (double partials, fixed trees: deterministic, no atomics). The cell
-// lists come from the plan's offsets by cub::DeviceSelect over flags.
+// cells are tabulated once a plan (grid_tables), shared by the channels and the layers. Then:
+// the cell sums a block per (sample, channel) row (grid_filter_cell_sums.cuh); both
+// convolutions and their input gradients a thread per list entry and 8 channels; the gather and
+// its backward a block per row; the weight sums a block per (part of a list, channel), the parts
+// then added in order (double partials, fixed trees: deterministic, no atomics). The cell lists
+// come from the plan's offsets by cub::DeviceSelect over flags.
 #include <algorithm>
 #include <optional>
 
