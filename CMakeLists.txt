@@ -31,7 +31,14 @@ if(NOT WAFFLE_CUDA STREQUAL "OFF")
 endif()
 if(WAFFLE_HAVE_CUDA)
   if(NOT CMAKE_CUDA_ARCHITECTURES)
-    set(CMAKE_CUDA_ARCHITECTURES 90)  # the H100 we are lent; override for other GPUs
+    # The H100 / H200 we are lent, with Hopper's arch-specific features (sm_90a: the warpgroup
+    # products of kernels/cuda/channel_mlp_last_wgmma.cu); override for other GPUs.
+    set(CMAKE_CUDA_ARCHITECTURES 90a)
+  endif()
+  # Whether the build holds sm_90a code: the host then takes the wgmma kernels on cc 9.0 devices.
+  set(WAFFLE_WGMMA OFF)
+  if("90a" IN_LIST CMAKE_CUDA_ARCHITECTURES OR "90a-real" IN_LIST CMAKE_CUDA_ARCHITECTURES)
+    set(WAFFLE_WGMMA ON)
   endif()
   enable_language(CUDA)
   # CMake 3.25 cannot give nvcc 13 a C++20 flag; the .cu files need no more than C++17.
@@ -63,6 +70,9 @@ if(WAFFLE_HAVE_CUDA)
   add_library(waffle_kernels STATIC ${WAFFLE_KERNEL_CPU} ${WAFFLE_KERNEL_CUDA})
   target_link_libraries(waffle_kernels PUBLIC CUDA::cudart_static CUDA::cublas CUDA::cublasLt)
   set_target_properties(waffle_kernels PROPERTIES CUDA_SEPARABLE_COMPILATION OFF)
+  if(WAFFLE_WGMMA)
+    target_compile_definitions(waffle_kernels PRIVATE WAFFLE_WGMMA)
+  endif()
 else()
   add_library(waffle_kernels STATIC ${WAFFLE_KERNEL_CPU})
 endif()

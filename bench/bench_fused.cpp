@@ -117,6 +117,17 @@ void BM_channel_mlp_last_fwd_cpu(benchmark::State& s) { run_mlp(s, Device::CPU, 
 void BM_channel_mlp_last_fwd_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false, kLast); }
 void BM_channel_mlp_last_fwd_tf32_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, true, kLast); }
 void BM_channel_mlp_last_fwd_f16_cuda(benchmark::State& s) { run_mlp(s, Device::CUDA, false, kLast, true); }
+// The fp16 channel mix with the one-kernel wgmma form on (1, where it serves: Hopper) or off
+// (0: the two cuBLASLt products), for the A/B in one run.
+void BM_channel_mlp_last_f16_variant_cuda(benchmark::State& s) {
+#ifdef WAFFLE_WITH_CUDA
+  kernels::cuda::set_channel_mlp_last_f16_wgmma(s.range(0) != 0);
+#endif
+  run_mlp(s, Device::CUDA, false, kLast, true);
+#ifdef WAFFLE_WITH_CUDA
+  kernels::cuda::set_channel_mlp_last_f16_wgmma(true);
+#endif
+}
 
 // One spatial mix on the real cell index of scan 00/000000 for projection `proj` (0 along z
 // 250 x 250, 1 along y 250 x 12, 3 the range image 64 x 1024): the channels-last kernels skip
@@ -270,6 +281,7 @@ BENCHMARK(BM_channel_mlp_last_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisec
 BENCHMARK(BM_channel_mlp_last_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_last_fwd_tf32_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_last_fwd_f16_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_channel_mlp_last_f16_variant_cuda)->ArgName("wgmma")->Arg(0)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 }  // namespace
 }  // namespace waffle::bench

@@ -12,7 +12,8 @@
 //   Eigen products on 256-point tiles; per-cell sums in double, as the channels-first kernel.
 // cuda: channel_mlp_last is two cuBLASLt products (kernels/cuda/channel_mlp_last.cu), the bias
 //   and ReLU in the first's epilogue, the bias and the residual (beta = 1 onto x) in the
-//   second's; strict fp32 or TF32 (MlpShape::tf32), the fast modes' algorithm timed once.
+//   second's; strict fp32 or TF32 (MlpShape::tf32), the fast modes' algorithm timed once. In
+//   fp16 on Hopper at F = H = 256 one wgmma kernel instead (kernels/cuda/channel_mlp_last_wgmma.cu).
 //   spatial_mix_last is three passes (kernels/cuda/spatial_mix_last.cu): the scatter with the
 //   affine (balanced chunks of the plan's order), both convolutions in one pass over 8 x 8 tiles
 //   in shared memory, the gather with the residual add;
@@ -53,6 +54,17 @@ void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanV
 // arithmetic: the --precision fp16 trunk. void* keeps cuda_fp16.h out of this header.
 void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
                               void* y, void* hidden, const MlpShape& s, Stream st);
+// The fp16 channel mix in one kernel on Hopper's warpgroup products (channel_mlp_last_wgmma.cu),
+// which channel_mlp_last_fwd_f16 takes where it serves: F = H = 256, a build with sm_90a code
+// (CMAKE_CUDA_ARCHITECTURES 90a), a compute capability 9.0 device, and not switched off (by
+// set_channel_mlp_last_f16_wgmma(false) or WAFFLE_WGMMA=0 in the environment: A/B timings).
+// It needs no hidden scratch. _fwd returns false, having run nothing, where it does not serve
+// (also for operands not 16-byte aligned).
+bool channel_mlp_last_f16_wgmma(const MlpShape& s);
+bool channel_mlp_last_f16_wgmma_built();  // whether this build holds the kernel's sm_90a code
+void set_channel_mlp_last_f16_wgmma(bool enabled);
+bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
+                                    void* y, const MlpShape& s, Stream st);
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,
                               const float* w2, const float* b2, void* y, void* grid, void* filtered, float* part,

@@ -25,6 +25,7 @@
 #include "engine/random.h"
 #include "kernels/device.h"
 #include "kernels/fused.h"
+#include "kernels/fused_last.h"
 #include "tests/op_registry.h"
 #include "tests/test_util.h"
 
@@ -74,11 +75,75 @@ void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed
               (long long)B, (long long)F, (long long)H, (long long)N, worst, rel);
 }
 
+// Whether the one-kernel wgmma form serves F = H = 256 here (then check_channel_mlp at that
+// width tests it; switched off, the two cuBLASLt products).
+bool wgmma_serves() {
+#ifdef WAFFLE_WITH_CUDA
+  kernels::MlpShape s;
+  s.F = s.H = 256;
+  return kernels::cuda::channel_mlp_last_f16_wgmma(s);
+#else
+  return false;
+#endif
+}
+
 TEST(Fp16Trunk, ChannelMlpWithinTheFp16Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  std::printf("  (F = H = 256 through %s)\n", wgmma_serves() ? "the wgmma kernel" : "the cuBLASLt products");
   check_channel_mlp(2, 48, 48, 333, 1);  // C not a multiple of the kernels' tiles, B > 1
-  check_channel_mlp(1, 256, 256, 58568, 2);  // the model's shape
+  check_channel_mlp(1, 256, 256, 58568, 2);  // the model's shape: 458 tiles of 128 points over the SMs
+  check_channel_mlp(2, 256, 256, 333, 3);  // a batch of two, the last tile part empty
+  check_channel_mlp(1, 256, 256, 1, 4);  // one point
 }
+
+#ifdef WAFFLE_WITH_CUDA
+// The same shapes through the cuBLASLt products with the wgmma kernel switched off (so that
+// both stay tested on Hopper), and the kernel where it serves against them: the same roundings in
+// another summation order, so within the fp16 bound of each other, and not trivially equal.
+TEST(Fp16Trunk, ChannelMlpProductsAndWgmmaKernel) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  kernels::cuda::set_channel_mlp_last_f16_wgmma(false);
+  struct Restore {
+    ~Restore() { kernels::cuda::set_channel_mlp_last_f16_wgmma(true); }
+  } restore;
+  EXPECT_FALSE(wgmma_serves());
+  check_channel_mlp(1, 256, 256, 58568, 2);
+  check_channel_mlp(2, 256, 256, 333, 3);
+}
+
+// On Hopper, a build with sm_90a code must take the wgmma kernel at the model's shape (else
+// the speed figures would be the products'); it is deterministic, and misaligned tokens go to
+// the products instead (the kernel's copies need 16-byte rows).
+TEST(Fp16Trunk, ChannelMlpWgmmaServesOnHopper) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  const std::string dev = kernels::cuda::device_description();
+  if (dev.find("(sm_90,") == std::string::npos) GTEST_SKIP() << "not a compute capability 9.0 device: " << dev;
+  if (!kernels::cuda::channel_mlp_last_f16_wgmma_built()) GTEST_SKIP() << "this build holds no sm_90a code";
+  ASSERT_TRUE(wgmma_serves()) << "the wgmma channel mix does not serve F = H = 256 on " << dev;
+  NoGradGuard ng;
+  Generator g(9);
+  auto half = [](const Tensor& t) { return t.to(Device::CUDA).to(DType::F16); };
+  Tensor x = half(randn({1, 4097, 256}, g)), w1 = half(ops::scale(randn({256, 256}, g), 1.0 / 16)),
+         b1 = half(randn({256}, g)), w2 = half(ops::scale(randn({256, 256}, g), 1.0 / 16)), b2 = half(randn({256}, g));
+  const Tensor a = ops::channel_mlp(x, w1, b1, w2, b2, kLast), b = ops::channel_mlp(x, w1, b1, w2, b2, kLast);
+  EXPECT_TRUE(test::bitwise_equal(a.to(DType::F32).to(Device::CPU), b.to(DType::F32).to(Device::CPU)));
+  // Tokens starting one point (512 bytes) in stay aligned; 8 bytes in they are not.
+  Tensor flat = half(randn({1, 4097 * 256 + 4}, g));
+  Tensor off = flat.narrow(1, 4, 4096 * 256).reshape({1, 4096, 256});
+  kernels::MlpShape s;
+  s.F = s.H = 256, s.N = 4096;
+  EXPECT_FALSE(kernels::cuda::channel_mlp_last_f16_wgmma_fwd(off.data_ptr(), w1.data_ptr(), b1.data_ptr(),
+                                                             w2.data_ptr(), b2.data_ptr(), flat.data_ptr(), s,
+                                                             kernels::cuda::current_stream()))
+      << "the kernel took operands that are not 16-byte aligned";
+  // The op then runs the products (with their own hidden scratch): the same values as the kernel
+  // on an aligned copy, within twice the fp16 bound's order.
+  const Tensor from_products = ops::channel_mlp(off, w1, b1, w2, b2, kLast).to(DType::F32).to(Device::CPU);
+  const Tensor from_kernel =
+      ops::channel_mlp(off.contiguous().clone(), w1, b1, w2, b2, kLast).to(DType::F32).to(Device::CPU);
+  EXPECT_LE(test::rel_l2(from_products.to(DType::F64), from_kernel.to(DType::F64)), 8 * kU);
+}
+#endif
 
 void check_spatial_mix(int64_t B, int64_t C, int64_t N, int64_t H, int64_t W, uint64_t seed) {
   SCOPED_TRACE(::testing::Message() << "B " << B << " C " << C << " N " << N << " grid " << H << " x " << W);

@@ -328,8 +328,10 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
                     fwd(x.data<T>(), w1.data<T>(), b1.data<T>(), w2.data<T>(), b2.data<T>(), y.data<T>(), s);
                   },
                   {
-                    // The fused channels-first TF32 kernel keeps the hidden layer in shared memory.
-                    const bool keeps_hidden = !last && kernels::cuda::channel_mlp_fused(s);
+                    // The fused channels-first TF32 kernel keeps the hidden layer in shared memory,
+                    // the fp16 wgmma kernel in registers.
+                    const bool keeps_hidden = last ? half && kernels::cuda::channel_mlp_last_f16_wgmma(s)
+                                                   : kernels::cuda::channel_mlp_fused(s);
                     Tensor hidden = keeps_hidden ? Tensor() : Tensor::empty({s.B * s.N * s.H}, x.dtype(), x.device());
                     if (half) {  // channels-last (check_tokens)
                       kernels::cuda::channel_mlp_last_fwd_f16(x.data_ptr(), w1.data_ptr(), b1.data_ptr(),

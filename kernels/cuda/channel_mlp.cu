@@ -23,6 +23,7 @@
 #include <algorithm>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/cp_async.cuh"
 #include "kernels/elementwise.h"
 #include "kernels/fused.h"
 #include "kernels/gemm.h"
@@ -50,23 +51,12 @@ using FragA = wmma::fragment<wmma::matrix_a, 16, 16, 8, wmma::precision::tf32, w
 using FragB = wmma::fragment<wmma::matrix_b, 16, 16, 8, wmma::precision::tf32, wmma::row_major>;
 using FragC = wmma::fragment<wmma::accumulator, 16, 16, 8, float>;
 
-// Asynchronous copies of 16 or 4 bytes of which the first `bytes` come from src, the rest zero.
-__device__ __forceinline__ void cp_async16(float* dst, const float* src, int bytes) {
-  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(
-                   static_cast<unsigned>(__cvta_generic_to_shared(dst))),
-               "l"(__cvta_generic_to_global(src)), "r"(bytes)
-               : "memory");
-}
+// An asynchronous copy of 4 bytes, or none (bytes = 0: a zero).
 __device__ __forceinline__ void cp_async4(float* dst, const float* src, int bytes) {
   asm volatile("cp.async.ca.shared.global [%0], [%1], 4, %2;\n" ::"r"(
                    static_cast<unsigned>(__cvta_generic_to_shared(dst))),
                "l"(__cvta_generic_to_global(src)), "r"(bytes)
                : "memory");
-}
-__device__ __forceinline__ void cp_commit() { asm volatile("cp.async.commit_group;\n" ::: "memory"); }
-template <int Pending>
-__device__ __forceinline__ void cp_wait() {
-  asm volatile("cp.async.wait_group %0;\n" ::"n"(Pending) : "memory");
 }
 
 // Four floats into 16-byte aligned dst, the first `valid` from src (which must be a readable

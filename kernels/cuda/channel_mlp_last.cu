@@ -214,8 +214,9 @@ void channel_mlp_last(const void* x, const void* w1, const void* b1, const void*
                       void* hidden, const MlpShape& s, cudaDataType_t type, Stream st) {
   const int64_t M = s.B * s.N;
   if (M == 0) return;
-  if (!hidden) throw Error("channel_mlp (CUDA, channels-last): needs the hidden scratch of B * N * H elements");
   thread_local LtHandle lt;
+  const Scratch own(hidden ? 0 : static_cast<size_t>(M * s.H) * (type == CUDA_R_16F ? 2 : 4), st);
+  if (!hidden) hidden = own.p;
   const Scratch ws(kWorkspaceBytes, st);
   void* workspace = ws.p;
   Product p1;
@@ -235,6 +236,7 @@ void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, cons
 
 void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
                               void* y, void* hidden, const MlpShape& s, Stream st) {
+  if (channel_mlp_last_f16_wgmma_fwd(x, w1, b1, w2, b2, y, s, st)) return;
   channel_mlp_last(x, w1, b1, w2, b2, y, hidden, s, CUDA_R_16F, st);
 }
 

@@ -11,8 +11,9 @@ namespace waffle::kernels::cuda {
 struct Scratch {
   void* p = nullptr;
   Stream st;
-  Scratch(size_t bytes, Stream s) : p(malloc_async(bytes, s)), st(s) {}
+  Scratch(size_t bytes, Stream s) : p(bytes ? malloc_async(bytes, s) : nullptr), st(s) {}  // 0 bytes: none
   ~Scratch() {
+    if (!p) return;
     try {
       free_async(p, st);
     } catch (...) {
