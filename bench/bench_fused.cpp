@@ -179,12 +179,9 @@ BENCHMARK(BM_spatial_mix_last_fwd_f16_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Ar
 // One pass of the channels-last spatial mix alone (stage 1 scatter, 2 the convolution pair,
 // 4 the gather), on scan 00/000000's cells for projection `proj`, f32 or f16 storage: where the
 // op's time goes. The grids hold a full run's values (one untimed run of all three first).
-void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
+void run_spatial_stage(benchmark::State& state, int proj, unsigned stage, bool f16) {
   if (skip_without_cuda(state)) return;
   const Device dev = Device::CUDA;
-  const int proj = int(state.range(0));
-  const unsigned stage = unsigned(state.range(1));
-  const bool f16 = state.range(2) != 0;
   const model::PreparedScan& scan = kitti_prepared();
   const model::Projection pr = model::PreprocessConfig::semantickitti().projections.at(proj);
   const int64_t H = pr.grid0, W = pr.grid1;
@@ -231,6 +228,19 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   report(state, bytes);
   state.SetLabel(scatter ? "scatter" : stage == kernels::cuda::kPairStage ? "convolution pair" : "gather");
 }
+void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
+  run_spatial_stage(state, int(state.range(0)), unsigned(state.range(1)), state.range(2) != 0);
+}
+// The convolution pair with 64 channels a block (two a lane, the default) or 32 (one a lane).
+void BM_spatial_mix_pair_variant_cuda(benchmark::State& state) {
+  kernels::cuda::set_spatial_mix_pair_channels(int(state.range(2)));
+  run_spatial_stage(state, int(state.range(0)), kernels::cuda::kPairStage, state.range(1) != 0);
+  kernels::cuda::set_spatial_mix_pair_channels(64);
+}
+BENCHMARK(BM_spatial_mix_pair_variant_cuda)
+    ->ArgNames({"proj", "f16", "channels"})
+    ->ArgsProduct({{0, 3, 1}, {0, 1}, {32, 64}})
+    ->UseManualTime()->Unit(benchmark::kMicrosecond);
 BENCHMARK(BM_spatial_mix_last_stage_cuda)
     ->ArgNames({"proj", "stage", "f16"})
     ->ArgsProduct({{0, 3, 1}, {1, 2, 4}, {0, 1}})

@@ -7,6 +7,7 @@
 #include "engine/random.h"
 #include "io/point_cloud.h"
 #include "kernels/device.h"
+#include "kernels/fused_last.h"
 #include "model/preprocess.h"
 #include "tests/kitti00_cells.h"
 #include "tests/op_registry.h"
@@ -46,6 +47,47 @@ TEST(SpatialMixCuda, MatchesTheCpuOnRealCells) {
     EXPECT_TRUE(test::bitwise_equal(gpu, mix(idx, H, W, Device::CUDA))) << "two CUDA runs differ";
   }
 }
+
+#ifdef WAFFLE_WITH_CUDA
+// The convolution pair two channels a lane (64 a block, the default) is the one-channel
+// kernel's bit for bit: the same taps in the same order, in fp32 and fp16 storage, on every
+// projection's real cells (C = 256), and at C = 66 (a block's pairs partly past C).
+TEST(SpatialMixCuda, PairTwoChannelsALaneIsTheOneChannelKernelBitForBit) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  NoGradGuard ng;
+  const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
+  const model::PreparedScan scan = test::kitti00_cells(cfg);
+  const int64_t N = scan.size();
+  struct Restore {
+    ~Restore() { kernels::cuda::set_spatial_mix_pair_channels(64); }
+  } restore;
+  for (const int64_t C : {int64_t(256), int64_t(66)}) {
+    Generator g(23);
+    Tensor x = randn({1, N, C}, g), weight = rand_uniform({1, N}, 0.0, 1.0, g), scale = randn({C}, g),
+           shift = randn({C}, g);
+    Tensor w1 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b1 = randn({C}, g);
+    Tensor w2 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b2 = randn({C}, g);
+    auto cu = [](const Tensor& t) { return t.to(Device::CUDA); };
+    for (const DType dt : {DType::F32, DType::F16}) {
+      for (size_t p = 0; p < cfg.projections.size(); ++p) {
+        SCOPED_TRACE(testing::Message() << "C " << C << ", " << (dt == DType::F16 ? "fp16" : "fp32") << ", projection " << p);
+        const int64_t H = cfg.projections[p].grid0, W = cfg.projections[p].grid1;
+        std::vector<int32_t> cells(scan.cells.begin() + int64_t(p) * N, scan.cells.begin() + int64_t(p + 1) * N);
+        const ops::ScatterPlan plan = ops::scatter_plan(cu(Tensor::from_vector(cells, {1, N})), H * W);
+        auto mix = [&](int per_block) {
+          kernels::cuda::set_spatial_mix_pair_channels(per_block);
+          return ops::spatial_mix(cu(x).to(dt), plan, cu(weight), cu(scale), cu(shift), cu(w1), cu(b1), cu(w2), cu(b2),
+                                  H, W, ops::TokenLayout::ChannelsLast)
+              .to(DType::F32)
+              .to(Device::CPU);
+        };
+        const Tensor one = mix(32), two = mix(64);
+        EXPECT_TRUE(test::bitwise_equal(one, two)) << "relative L2 " << test::rel_l2(two.to(DType::F64), one.to(DType::F64));
+      }
+    }
+  }
+}
+#endif
 
 }  // namespace
 }  // namespace waffle

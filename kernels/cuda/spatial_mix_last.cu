@@ -11,6 +11,7 @@
 #include <cuda_fp16.h>
 
 #include <algorithm>
+#include <atomic>
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/fused_last.h"
@@ -358,6 +359,152 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   }
 }
 
+__device__ __forceinline__ float2 to_float2(float2 v) { return v; }
+__device__ __forceinline__ float2 to_float2(__half2 v) { return __half22float2(v); }
+
+// The same pair with two channels a lane (64 a block): the cell lists, occupancy tests and tile
+// indices are made once for twice the channels, and each tap is one 8-byte shared-memory load
+// for two channels. The input tile is kept in the storage type (fp16 stores it exactly), the
+// hidden layer in fp32 as above; each channel's taps are summed in the same order, so the
+// result is the one-channel kernel's bit for bit (C even; it takes the others).
+constexpr int kPairChannels = 64;
+std::atomic<int> g_pair_channels{kPairChannels};  // set_spatial_mix_pair_channels
+template <class T>
+struct Two;  // two consecutive channels of T
+template <>
+struct Two<float> {
+  using type = float2;
+  __device__ static float2 load(const float* p) { return *reinterpret_cast<const float2*>(p); }
+  __device__ static float2 from_float(float2 v) { return v; }
+  __device__ static void store(float* p, float2 v) { *reinterpret_cast<float2*>(p) = v; }
+};
+template <>
+struct Two<__half> {
+  using type = __half2;
+  __device__ static __half2 load(const __half* p) { return *reinterpret_cast<const __half2*>(p); }
+  __device__ static __half2 from_float(float2 v) { return __floats2half2_rn(v.x, v.y); }
+  __device__ static void store(__half* p, float2 v) { *reinterpret_cast<__half2*>(p) = __floats2half2_rn(v.x, v.y); }
+};
+template <class T>
+constexpr int pair2_smem_bytes() {
+  return kTileIn * kTileIn * 32 * static_cast<int>(sizeof(typename Two<T>::type)) + kTileHid * kTileHid * 32 * 8;
+}
+
+// bias + the 3 x 3 taps around (r + 1, q + 1) of a [LD * LD][32] tile of channel pairs, by rows.
+template <int LD, class P>
+__device__ __forceinline__ float2 tile_taps2(const float (&k)[2][9], float2 bias, const P* tile, int r, int q,
+                                            int lane) {
+  float2 acc = bias;
+#pragma unroll
+  for (int dr = 0; dr < 3; ++dr) {
+    float2 row = make_float2(0.f, 0.f);
+#pragma unroll
+    for (int dc = 0; dc < 3; ++dc) {
+      const float2 v = to_float2(tile[((r + dr) * LD + q + dc) * 32 + lane]);
+      row.x += k[0][dr * 3 + dc] * v.x;
+      row.y += k[1][dr * 3 + dc] * v.y;
+    }
+    acc.x += row.x, acc.y += row.y;
+  }
+  return acc;
+}
+
+template <class T>
+__global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __restrict__ in,
+                                                                   const int32_t* __restrict__ offsets,
+                                                                   const float* __restrict__ w1,
+                                                                   const float* __restrict__ b1,
+                                                                   const float* __restrict__ w2,
+                                                                   const float* __restrict__ b2, T* __restrict__ out,
+                                                                   int H, int W, int C) {
+  using P = typename Two<T>::type;
+  extern __shared__ __align__(16) unsigned char pair_smem[];
+  P* in_s = reinterpret_cast<P*>(pair_smem);  // [kTileIn^2][32] channel pairs, 0 where empty
+  float2* hid_s = reinterpret_cast<float2*>(pair_smem + kTileIn * kTileIn * 32 * sizeof(P));  // [kTileHid^2][32]
+  __shared__ bool occ_s[kTileIn * kTileIn];
+  __shared__ int any_s;
+  __shared__ int16_t need_s[kTileHid * kTileHid];
+  __shared__ int needed_s;
+  const int tiles_w = (W + kTile - 1) / kTile, tiles_h = (H + kTile - 1) / kTile;
+  const int chunks = (C + kPairChannels - 1) / kPairChannels;
+  int64_t id = blockIdx.x;
+  const int chunk = static_cast<int>(id % chunks);
+  id /= chunks;
+  const int w0 = static_cast<int>(id % tiles_w) * kTile;
+  id /= tiles_w;
+  const int h0 = static_cast<int>(id % tiles_h) * kTile;
+  const int64_t b = id / tiles_h;
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, warps = kTileThreads / 32;
+  const int c = chunk * kPairChannels + 2 * lane;  // channels c, c + 1 (C even)
+  const bool live = c < C;
+  const int32_t* occ = offsets + b * H * W;
+  if (threadIdx.x == 0) any_s = 0, needed_s = 0;
+  __syncthreads();
+  for (int i = threadIdx.x; i < kTileIn * kTileIn; i += kTileThreads) {
+    const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
+    const bool o = hh >= 0 && hh < H && ww >= 0 && ww < W && occ[hh * W + ww + 1] > occ[hh * W + ww];
+    occ_s[i] = o;
+    const int r = i / kTileIn - 2, q = i % kTileIn - 2;
+    if (o && r >= 0 && r < kTile && q >= 0 && q < kTile) any_s = 1;
+  }
+  __syncthreads();
+  if (!any_s) return;
+  for (int j = threadIdx.x; j < kTileHid * kTileHid; j += kTileThreads) {
+    const int r = j / kTileHid, q = j % kTileHid;
+    bool need = false;
+    for (int ro = max(r - 2, 0); ro <= min(r, kTile - 1); ++ro)
+      for (int qo = max(q - 2, 0); qo <= min(q, kTile - 1); ++qo) need = need || occ_s[(ro + 2) * kTileIn + qo + 2];
+    if (need) need_s[atomicAdd(&needed_s, 1)] = static_cast<int16_t>(j);
+  }
+  const T* plane = in + b * H * W * C;
+  // A warp's share of the input tile, its loads issued together before the stores (fp32 pairs
+  // in two batches: all 18 took 36 registers and spilled).
+  constexpr int kLoadsPerWarp = (kTileIn * kTileIn + kTileThreads / 32 - 1) / (kTileThreads / 32);
+  constexpr int kBatch = sizeof(P) == 8 ? kLoadsPerWarp / 2 : kLoadsPerWarp;
+  static_assert(kLoadsPerWarp % kBatch == 0, "whole batches");
+#pragma unroll
+  for (int t0 = 0; t0 < kLoadsPerWarp; t0 += kBatch) {
+    P v[kBatch];
+#pragma unroll
+    for (int t = 0; t < kBatch; ++t) {
+      const int i = warp + (t0 + t) * warps;
+      v[t] = Two<T>::from_float(make_float2(0.f, 0.f));
+      if (i < kTileIn * kTileIn && live && occ_s[i]) {
+        const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
+        v[t] = Two<T>::load(plane + (int64_t(hh) * W + ww) * C + c);
+      }
+    }
+#pragma unroll
+    for (int t = 0; t < kBatch; ++t) {
+      const int i = warp + (t0 + t) * warps;
+      if (i < kTileIn * kTileIn) in_s[i * 32 + lane] = v[t];
+    }
+  }
+  float k[2][9];
+  float2 bias = make_float2(0.f, 0.f);
+#pragma unroll
+  for (int t = 0; t < 9; ++t) k[0][t] = live ? w1[c * 9 + t] : 0.f, k[1][t] = live ? w1[(c + 1) * 9 + t] : 0.f;
+  if (live) bias = make_float2(b1[c], b1[c + 1]);
+  __syncthreads();
+  for (int t = warp; t < needed_s; t += warps) {
+    const int j = need_s[t];
+    const int r = j / kTileHid, q = j % kTileHid, hh = h0 - 1 + r, ww = w0 - 1 + q;
+    const float2 acc = tile_taps2<kTileIn>(k, bias, in_s, r, q, lane);
+    const bool inside = hh >= 0 && hh < H && ww >= 0 && ww < W;
+    hid_s[j * 32 + lane] = inside ? make_float2(fmaxf(acc.x, 0.f), fmaxf(acc.y, 0.f)) : make_float2(0.f, 0.f);
+  }
+#pragma unroll
+  for (int t = 0; t < 9; ++t) k[0][t] = live ? w2[c * 9 + t] : 0.f, k[1][t] = live ? w2[(c + 1) * 9 + t] : 0.f;
+  bias = live ? make_float2(b2[c], b2[c + 1]) : make_float2(0.f, 0.f);
+  __syncthreads();
+  T* oplane = out + b * H * W * C;
+  for (int o = warp; o < kTile * kTile; o += warps) {
+    const int r = o / kTile, q = o % kTile;
+    if (!live || !occ_s[(r + 2) * kTileIn + q + 2]) continue;
+    Two<T>::store(oplane + (int64_t(h0 + r) * W + w0 + q) * C + c, tile_taps2<kTileHid>(k, bias, hid_s, r, q, lane));
+  }
+}
+
 // I: the index type of the flat loop (32-bit when B * N * C / V fits: cheaper divisions).
 template <class T, int V, class I>
 __global__ void __launch_bounds__(kThreads) gather_add_last_k(const T* __restrict__ filtered,
@@ -394,13 +541,26 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
     }
   }
   if (stages & kPairStage) {
+    const bool two = g_pair_channels.load() == kPairChannels && s.C % 2 == 0;
+    const int per_block = two ? kPairChannels : kTileChannels;
     const int64_t tiles = s.B * ((s.H + kTile - 1) / kTile) * ((s.W + kTile - 1) / kTile) *
-                          ((s.C + kTileChannels - 1) / kTileChannels);
+                          ((s.C + per_block - 1) / per_block);
     WAFFLE_CHECK(tiles < (int64_t(1) << 31) && s.H * s.W < (int64_t(1) << 31),
                  "spatial_mix (CUDA, channels-last): a ", s.B, " x ", s.H, " x ", s.W, " x ", s.C, " grid exceeds the kernels' index range");
-    dw3x3_pair_tile_k<T><<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(grid, plan.offsets, w1, b1, w2, b2, filtered,
-                                                                static_cast<int>(s.H), static_cast<int>(s.W),
-                                                                static_cast<int>(s.C));
+    const int H = static_cast<int>(s.H), W = static_cast<int>(s.W), C = static_cast<int>(s.C);
+    if (two) {
+      constexpr int smem = pair2_smem_bytes<T>();
+      static const bool opted_in = [] {  // above 48 KB for fp32 tiles, asked once
+        WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(dw3x3_pair_tile2_k<T>, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
+        return true;
+      }();
+      (void)opted_in;
+      dw3x3_pair_tile2_k<T><<<static_cast<unsigned>(tiles), kTileThreads, smem, st>>>(grid, plan.offsets, w1, b1, w2,
+                                                                                      b2, filtered, H, W, C);
+    } else {
+      dw3x3_pair_tile_k<T><<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(grid, plan.offsets, w1, b1, w2, b2,
+                                                                                 filtered, H, W, C);
+    }
     WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_tile");
   }
   if (stages & kGatherStage) {
@@ -426,6 +586,12 @@ void dispatch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const
 }
 
 }  // namespace
+
+void set_spatial_mix_pair_channels(int per_block) {
+  WAFFLE_CHECK(per_block == kTileChannels || per_block == kPairChannels, "spatial_mix (CUDA): the convolution pair takes ",
+               kTileChannels, " or ", kPairChannels, " channels a block, not ", per_block);
+  g_pair_channels = per_block;
+}
 
 int64_t spatial_mix_last_part_floats(const SpatialMixShape& s) {
   return 2 * ((s.B * s.N + kChunk - 1) / kChunk) * s.C;
