@@ -34,7 +34,7 @@
 namespace waffle::kernels::cuda {
 namespace {
 
-constexpr int kWidth = 256;    // F = H
+constexpr int kWidth = 256;  // F = H
 constexpr int kHalf = kWidth / 2;
 constexpr int kRows = 128;     // points a tile
 constexpr int kThreads = 256;  // two warpgroups
@@ -52,8 +52,8 @@ constexpr int kAhead = kStages - 2;
 constexpr int kTileBytes = kRows * kWidth * 2;                      // 64 KB
 constexpr int kSliceBytes = kHalf * kSliceK * 2;                    // 16 KB
 constexpr int kSmemBytes = 2 * kTileBytes + kStages * kSliceBytes;  // 208 KB
-constexpr uint32_t kCoreBytes = 128;             // core matrices adjacent along K
-constexpr uint32_t kStepBytes = 2 * kCoreBytes;  // one k step (16 columns)
+constexpr uint32_t kCoreBytes = 128;                                // core matrices adjacent along K
+constexpr uint32_t kStepBytes = 2 * kCoreBytes;                     // one k step (16 columns)
 // Bytes between groups of 8 rows: an operand's 8 rows x its columns.
 constexpr uint32_t group_bytes(int cols) { return 8 * cols * 2; }
 
@@ -78,12 +78,12 @@ __device__ __forceinline__ uint32_t pack_relu(float a, float b) {
 
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __half* __restrict__ x, const __half* __restrict__ w1, const __half* __restrict__ b1,
-                        const __half* __restrict__ w2, const __half* __restrict__ b2, __half* __restrict__ y,
-                        int64_t M, int64_t tiles) {
+                        const __half* __restrict__ w2, const __half* __restrict__ b2, __half* __restrict__ y, int64_t M,
+                        int64_t tiles) {
   extern __shared__ __align__(128) unsigned char smem[];
   __shared__ __align__(16) __half bias_s[2][kWidth];  // b1, b2
-  unsigned char* xbuf = smem;                   // two x tiles (then y)
-  unsigned char* ring = smem + 2 * kTileBytes;  // kStages weight slices
+  unsigned char* xbuf = smem;                         // two x tiles (then y)
+  unsigned char* ring = smem + 2 * kTileBytes;        // kStages weight slices
   const int tid = threadIdx.x, wg = tid >> 7, warp = (tid >> 5) & 3, lane = tid & 31;
   const int64_t mine = blockIdx.x < tiles ? (tiles - 1 - blockIdx.x) / gridDim.x + 1 : 0;
   const int64_t slices = mine * kSlicesPerTile;
@@ -189,8 +189,9 @@ __global__ void __launch_bounds__(kThreads, 1)
         const int step = j * kStepsPerSlice + kk;  // of the phase's 16
         const uint64_t b = wgmma::descriptor(slice + kk * kStepBytes, kCoreBytes, group_bytes(kSliceK));
         if (phase < 2) {  // x w1[half]^T, x from the tile
-          const uint64_t a = wgmma::descriptor(wgmma::smem_address(xt) + wg * 8 * group_bytes(kWidth) + step * kStepBytes,
-                                               kCoreBytes, group_bytes(kWidth));
+          const uint64_t a =
+              wgmma::descriptor(wgmma::smem_address(xt) + wg * 8 * group_bytes(kWidth) + step * kStepBytes, kCoreBytes,
+                                group_bytes(kWidth));
           if (step == 0)
             wgmma::mma_ss_n128_first(acc, a, b);
           else
@@ -220,8 +221,8 @@ __global__ void __launch_bounds__(kThreads, 1)
 }
 
 #else
-__global__ void channel_mlp_wgmma_k(const __half*, const __half*, const __half*, const __half*, const __half*,
-                                    __half*, int64_t, int64_t) {
+__global__ void channel_mlp_wgmma_k(const __half*, const __half*, const __half*, const __half*, const __half*, __half*,
+                                    int64_t, int64_t) {
   __trap();  // not built for sm_90a: the host never launches it (channel_mlp_last_f16_wgmma)
 }
 #endif

@@ -269,6 +269,61 @@ __device__ __forceinline__ float tile_taps(const float (&k)[9], float bias, cons
   return acc;
 }
 
+// A pair block's tile: its channel chunk, first cell and sample (block ids run over chunks,
+// then columns, rows and samples of tiles).
+struct PairTile {
+  int chunk, h0, w0;
+  int64_t b;
+};
+__device__ __forceinline__ PairTile pair_tile(int H, int W, int C, int per_block) {
+  const int tiles_w = (W + kTile - 1) / kTile, tiles_h = (H + kTile - 1) / kTile;
+  const int chunks = (C + per_block - 1) / per_block;
+  int64_t id = blockIdx.x;
+  PairTile t;
+  t.chunk = static_cast<int>(id % chunks);
+  id /= chunks;
+  t.w0 = static_cast<int>(id % tiles_w) * kTile;
+  id /= tiles_w;
+  t.h0 = static_cast<int>(id % tiles_h) * kTile;
+  t.b = id / tiles_h;
+  return t;
+}
+
+// Which of a tile's input cells hold points, and the list of hidden cells that an occupied
+// output reads (in shared memory).
+struct TileCells {
+  bool occ[kTileIn * kTileIn];        // (h0 - 2 + r, w0 - 2 + c) holds points
+  int16_t need[kTileHid * kTileHid];  // the hidden cells an occupied output reads
+  int any, needed;
+};
+// Fills `cells` for tile t of a plane whose cell i holds points iff occ[i + 1] > occ[i]; false
+// (for the whole block) when no output cell of the tile is occupied. The need list is read
+// after the caller's next barrier.
+__device__ __forceinline__ bool find_tile_cells(TileCells& cells, const int32_t* occ, const PairTile& t, int H,
+                                                int W) {
+  if (threadIdx.x == 0) cells.any = 0, cells.needed = 0;
+  __syncthreads();
+  for (int i = threadIdx.x; i < kTileIn * kTileIn; i += kTileThreads) {
+    const int hh = t.h0 - 2 + i / kTileIn, ww = t.w0 - 2 + i % kTileIn;
+    const bool o = hh >= 0 && hh < H && ww >= 0 && ww < W && occ[hh * W + ww + 1] > occ[hh * W + ww];
+    cells.occ[i] = o;
+    const int r = i / kTileIn - 2, q = i % kTileIn - 2;
+    if (o && r >= 0 && r < kTile && q >= 0 && q < kTile) cells.any = 1;
+  }
+  __syncthreads();
+  if (!cells.any) return false;  // the gather reads only occupied cells
+  // Hidden cell (r, q) is read by the outputs (r - 2..r, q - 2..q) of the tile: only those
+  // read by an occupied one are computed (their order in the list does not change a value).
+  for (int j = threadIdx.x; j < kTileHid * kTileHid; j += kTileThreads) {
+    const int r = j / kTileHid, q = j % kTileHid;
+    bool need = false;
+    for (int ro = max(r - 2, 0); ro <= min(r, kTile - 1); ++ro)
+      for (int qo = max(q - 2, 0); qo <= min(q, kTile - 1); ++qo) need = need || cells.occ[(ro + 2) * kTileIn + qo + 2];
+    if (need) cells.need[atomicAdd(&cells.needed, 1)] = static_cast<int16_t>(j);
+  }
+  return true;
+}
+
 template <class T>
 __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
                                                                   const float* __restrict__ w1,
@@ -276,45 +331,17 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
                                                                   const float* __restrict__ w2,
                                                                   const float* __restrict__ b2, T* __restrict__ out,
                                                                   int H, int W, int C) {
-  __shared__ bool occ_s[kTileIn * kTileIn];                   // (h0 - 2 + r, w0 - 2 + c) holds points
+  __shared__ TileCells cells;
   __shared__ float in_s[kTileIn * kTileIn][kTileChannels];    // the input tile, 0 where empty
   __shared__ float hid_s[kTileHid * kTileHid][kTileChannels];  // hidden cells (h0 - 1 + r, w0 - 1 + c)
-  __shared__ int any_s;
-  __shared__ int16_t need_s[kTileHid * kTileHid];  // the hidden cells an occupied output reads
-  __shared__ int needed_s;
-  const int tiles_w = (W + kTile - 1) / kTile, tiles_h = (H + kTile - 1) / kTile;
-  const int chunks = (C + kTileChannels - 1) / kTileChannels;
-  int64_t id = blockIdx.x;
-  const int chunk = static_cast<int>(id % chunks);
-  id /= chunks;
-  const int w0 = static_cast<int>(id % tiles_w) * kTile;
-  id /= tiles_w;
-  const int h0 = static_cast<int>(id % tiles_h) * kTile;
-  const int64_t b = id / tiles_h;
+  const PairTile tile = pair_tile(H, W, C, kTileChannels);
+  const int h0 = tile.h0, w0 = tile.w0;
+  const int64_t b = tile.b;
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, warps = kTileThreads / 32;
-  const int c = chunk * kTileChannels + lane;
+  const int c = tile.chunk * kTileChannels + lane;
   const bool live = c < C;
-  const int32_t* occ = offsets + b * H * W;  // cell i holds points iff occ[i + 1] > occ[i]
-  if (threadIdx.x == 0) any_s = 0, needed_s = 0;
-  __syncthreads();
-  for (int i = threadIdx.x; i < kTileIn * kTileIn; i += kTileThreads) {
-    const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
-    const bool o = hh >= 0 && hh < H && ww >= 0 && ww < W && occ[hh * W + ww + 1] > occ[hh * W + ww];
-    occ_s[i] = o;
-    const int r = i / kTileIn - 2, q = i % kTileIn - 2;
-    if (o && r >= 0 && r < kTile && q >= 0 && q < kTile) any_s = 1;
-  }
-  __syncthreads();
-  if (!any_s) return;  // the gather reads only occupied cells
-  // Hidden cell (r, q) is read by the outputs (r - 2..r, q - 2..q) of the tile: only those
-  // read by an occupied one are computed (their order in the list does not change a value).
-  for (int j = threadIdx.x; j < kTileHid * kTileHid; j += kTileThreads) {
-    const int r = j / kTileHid, q = j % kTileHid;
-    bool need = false;
-    for (int ro = max(r - 2, 0); ro <= min(r, kTile - 1); ++ro)
-      for (int qo = max(q - 2, 0); qo <= min(q, kTile - 1); ++qo) need = need || occ_s[(ro + 2) * kTileIn + qo + 2];
-    if (need) need_s[atomicAdd(&needed_s, 1)] = static_cast<int16_t>(j);
-  }
+  if (!find_tile_cells(cells, offsets + b * H * W, tile, H, W)) return;
+  const bool* occ_s = cells.occ;
   const T* plane = in + b * H * W * C;
   // A warp's share of the input tile, every load issued before the first store: a loop that
   // stored each cell as it came waited out one load's latency per cell (18 a warp).
@@ -339,8 +366,8 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   for (int t = 0; t < 9; ++t) k[t] = live ? w1[c * 9 + t] : 0.f;
   if (live) bias = b1[c];
   __syncthreads();
-  for (int t = warp; t < needed_s; t += warps) {
-    const int j = need_s[t];
+  for (int t = warp; t < cells.needed; t += warps) {
+    const int j = cells.need[t];
     const int r = j / kTileHid, q = j % kTileHid, hh = h0 - 1 + r, ww = w0 - 1 + q;
     const float acc = tile_taps<kTileIn>(k, bias, in_s, r, q, lane);
     // outside the plane the hidden layer is the second convolution's zero padding
@@ -421,41 +448,15 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __re
   extern __shared__ __align__(16) unsigned char pair_smem[];
   P* in_s = reinterpret_cast<P*>(pair_smem);  // [kTileIn^2][32] channel pairs, 0 where empty
   float2* hid_s = reinterpret_cast<float2*>(pair_smem + kTileIn * kTileIn * 32 * sizeof(P));  // [kTileHid^2][32]
-  __shared__ bool occ_s[kTileIn * kTileIn];
-  __shared__ int any_s;
-  __shared__ int16_t need_s[kTileHid * kTileHid];
-  __shared__ int needed_s;
-  const int tiles_w = (W + kTile - 1) / kTile, tiles_h = (H + kTile - 1) / kTile;
-  const int chunks = (C + kPairChannels - 1) / kPairChannels;
-  int64_t id = blockIdx.x;
-  const int chunk = static_cast<int>(id % chunks);
-  id /= chunks;
-  const int w0 = static_cast<int>(id % tiles_w) * kTile;
-  id /= tiles_w;
-  const int h0 = static_cast<int>(id % tiles_h) * kTile;
-  const int64_t b = id / tiles_h;
+  __shared__ TileCells cells;
+  const PairTile tile = pair_tile(H, W, C, kPairChannels);
+  const int h0 = tile.h0, w0 = tile.w0;
+  const int64_t b = tile.b;
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, warps = kTileThreads / 32;
-  const int c = chunk * kPairChannels + 2 * lane;  // channels c, c + 1 (C even)
+  const int c = tile.chunk * kPairChannels + 2 * lane;  // channels c, c + 1 (C even)
   const bool live = c < C;
-  const int32_t* occ = offsets + b * H * W;
-  if (threadIdx.x == 0) any_s = 0, needed_s = 0;
-  __syncthreads();
-  for (int i = threadIdx.x; i < kTileIn * kTileIn; i += kTileThreads) {
-    const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
-    const bool o = hh >= 0 && hh < H && ww >= 0 && ww < W && occ[hh * W + ww + 1] > occ[hh * W + ww];
-    occ_s[i] = o;
-    const int r = i / kTileIn - 2, q = i % kTileIn - 2;
-    if (o && r >= 0 && r < kTile && q >= 0 && q < kTile) any_s = 1;
-  }
-  __syncthreads();
-  if (!any_s) return;
-  for (int j = threadIdx.x; j < kTileHid * kTileHid; j += kTileThreads) {
-    const int r = j / kTileHid, q = j % kTileHid;
-    bool need = false;
-    for (int ro = max(r - 2, 0); ro <= min(r, kTile - 1); ++ro)
-      for (int qo = max(q - 2, 0); qo <= min(q, kTile - 1); ++qo) need = need || occ_s[(ro + 2) * kTileIn + qo + 2];
-    if (need) need_s[atomicAdd(&needed_s, 1)] = static_cast<int16_t>(j);
-  }
+  if (!find_tile_cells(cells, offsets + b * H * W, tile, H, W)) return;
+  const bool* occ_s = cells.occ;
   const T* plane = in + b * H * W * C;
   // A warp's share of the input tile, its loads issued together before the stores (fp32 pairs
   // in two batches: all 18 took 36 registers and spilled).
@@ -486,8 +487,8 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __re
   for (int t = 0; t < 9; ++t) k[0][t] = live ? w1[c * 9 + t] : 0.f, k[1][t] = live ? w1[(c + 1) * 9 + t] : 0.f;
   if (live) bias = make_float2(b1[c], b1[c + 1]);
   __syncthreads();
-  for (int t = warp; t < needed_s; t += warps) {
-    const int j = need_s[t];
+  for (int t = warp; t < cells.needed; t += warps) {
+    const int j = cells.need[t];
     const int r = j / kTileHid, q = j % kTileHid, hh = h0 - 1 + r, ww = w0 - 1 + q;
     const float2 acc = tile_taps2<kTileIn>(k, bias, in_s, r, q, lane);
     const bool inside = hh >= 0 && hh < H && ww >= 0 && ww < W;
@@ -551,7 +552,8 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
     if (two) {
       constexpr int smem = pair2_smem_bytes<T>();
       static const bool opted_in = [] {  // above 48 KB for fp32 tiles, asked once
-        WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(dw3x3_pair_tile2_k<T>, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
+        WAFFLE_CUDA_CHECK(
+            cudaFuncSetAttribute(dw3x3_pair_tile2_k<T>, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
         return true;
       }();
       (void)opted_in;
@@ -588,8 +590,9 @@ void dispatch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const
 }  // namespace
 
 void set_spatial_mix_pair_channels(int per_block) {
-  WAFFLE_CHECK(per_block == kTileChannels || per_block == kPairChannels, "spatial_mix (CUDA): the convolution pair takes ",
-               kTileChannels, " or ", kPairChannels, " channels a block, not ", per_block);
+  WAFFLE_CHECK(per_block == kTileChannels || per_block == kPairChannels,
+               "spatial_mix (CUDA): the convolution pair takes ", kTileChannels, " or ", kPairChannels,
+               " channels a block, not ", per_block);
   g_pair_channels = per_block;
 }
 
