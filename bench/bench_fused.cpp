@@ -53,6 +53,16 @@ void BM_edge_conv_max_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, tr
 void BM_edge_conv_max_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true); }
 void BM_edge_conv_max_fwd_tf32_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true, true); }
 void BM_edge_conv_max_fwd_f16_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true, false, true); }
+// The fp16 embedding with the wgmma form on (1, where it serves: Hopper) or off (0: the wmma kernel).
+void BM_edge_conv_f16_variant_cuda(benchmark::State& s) {
+#ifdef WAFFLE_WITH_CUDA
+  kernels::cuda::set_wgmma(s.range(0) != 0);
+#endif
+  run_edge(s, Device::CUDA, true, false, true);
+#ifdef WAFFLE_WITH_CUDA
+  kernels::cuda::set_wgmma(true);
+#endif
+}
 void BM_edge_conv_unfused_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, false); }
 void BM_edge_conv_unfused_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, false); }
 
@@ -121,11 +131,11 @@ void BM_channel_mlp_last_fwd_f16_cuda(benchmark::State& s) { run_mlp(s, Device::
 // (0: the two cuBLASLt products), for the A/B in one run.
 void BM_channel_mlp_last_f16_variant_cuda(benchmark::State& s) {
 #ifdef WAFFLE_WITH_CUDA
-  kernels::cuda::set_channel_mlp_last_f16_wgmma(s.range(0) != 0);
+  kernels::cuda::set_wgmma(s.range(0) != 0);
 #endif
   run_mlp(s, Device::CUDA, false, kLast, true);
 #ifdef WAFFLE_WITH_CUDA
-  kernels::cuda::set_channel_mlp_last_f16_wgmma(true);
+  kernels::cuda::set_wgmma(true);
 #endif
 }
 
@@ -281,6 +291,7 @@ BENCHMARK(BM_edge_conv_unfused_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillise
 BENCHMARK(BM_edge_conv_max_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_fwd_tf32_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_fwd_f16_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_edge_conv_f16_variant_cuda)->ArgName("wgmma")->Arg(0)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_unfused_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_bwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);

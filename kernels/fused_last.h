@@ -58,14 +58,10 @@ void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanV
 void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
                               void* y, void* hidden, const MlpShape& s, Stream st);
 // The fp16 channel mix in one kernel on Hopper's warpgroup products (channel_mlp_last_wgmma.cu),
-// which channel_mlp_last_fwd_f16 takes where it serves: F = H = 256, a build with sm_90a code
-// (CMAKE_CUDA_ARCHITECTURES 90a), a compute capability 9.0 device, and not switched off (by
-// set_channel_mlp_last_f16_wgmma(false) or WAFFLE_WGMMA=0 in the environment: A/B timings).
+// which channel_mlp_last_fwd_f16 takes where it serves: F = H = 256 and wgmma_on() (fused.h).
 // It needs no hidden scratch. _fwd returns false, having run nothing, where it does not serve
 // (also for operands not 16-byte aligned).
 bool channel_mlp_last_f16_wgmma(const MlpShape& s);
-bool channel_mlp_last_f16_wgmma_built();  // whether this build holds the kernel's sm_90a code
-void set_channel_mlp_last_f16_wgmma(bool enabled);
 bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
                                     void* y, const MlpShape& s, Stream st);
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,

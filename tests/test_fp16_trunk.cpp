@@ -102,9 +102,9 @@ TEST(Fp16Trunk, ChannelMlpWithinTheFp16Bound) {
 // another summation order, so within the fp16 bound of each other, and not trivially equal.
 TEST(Fp16Trunk, ChannelMlpProductsAndWgmmaKernel) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  kernels::cuda::set_channel_mlp_last_f16_wgmma(false);
+  kernels::cuda::set_wgmma(false);
   struct Restore {
-    ~Restore() { kernels::cuda::set_channel_mlp_last_f16_wgmma(true); }
+    ~Restore() { kernels::cuda::set_wgmma(true); }
   } restore;
   EXPECT_FALSE(wgmma_serves());
   check_channel_mlp(1, 256, 256, 58568, 2);
@@ -118,7 +118,7 @@ TEST(Fp16Trunk, ChannelMlpWgmmaServesOnHopper) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   const std::string dev = kernels::cuda::device_description();
   if (dev.find("(sm_90,") == std::string::npos) GTEST_SKIP() << "not a compute capability 9.0 device: " << dev;
-  if (!kernels::cuda::channel_mlp_last_f16_wgmma_built()) GTEST_SKIP() << "this build holds no sm_90a code";
+  if (!kernels::cuda::wgmma_built()) GTEST_SKIP() << "this build holds no sm_90a code";
   ASSERT_TRUE(wgmma_serves()) << "the wgmma channel mix does not serve F = H = 256 on " << dev;
   NoGradGuard ng;
   Generator g(9);
@@ -277,6 +277,41 @@ TEST(Fp16Trunk, EdgeConvF16OutsideItsShapesIsTheF32Product) {
   const auto full = ops::edge_conv_max(x, idx, w1, b1, w2).to_vector<float>();
   EXPECT_EQ(half, full);
 }
+
+#ifdef WAFFLE_WITH_CUDA
+// At F = 256 on Hopper the wgmma form serves (edge_conv_wgmma.cu); switched off, the wmma
+// kernel. Both within the bound; the wgmma form deterministic and served at the model's shape.
+TEST(Fp16Trunk, EdgeConvWgmmaAndWmmaKernels) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  kernels::EdgeConvShape model;
+  model.C = 5, model.K = 16, model.F = model.G = 256, model.N = 58568;
+  const std::string dev = kernels::cuda::device_description();
+  if (dev.find("(sm_90,") != std::string::npos && kernels::cuda::wgmma_built()) {
+    EXPECT_TRUE(kernels::cuda::edge_conv_wgmma(model)) << "the wgmma embedding does not serve the model on " << dev;
+  }
+  std::printf("  (F = 256 through %s)\n",
+              kernels::cuda::edge_conv_wgmma(model) ? "the wgmma kernel" : "the wmma kernel");
+  check_edge_conv(2, 5, 256, 515, 11);  // a batch of two, a part tile
+  {
+    kernels::cuda::set_wgmma(false);
+    struct Restore {
+      ~Restore() { kernels::cuda::set_wgmma(true); }
+    } restore;
+    EXPECT_FALSE(kernels::cuda::edge_conv_wgmma(model));
+    check_edge_conv(2, 5, 256, 515, 11);
+  }
+  NoGradGuard ng;
+  Generator g(12);
+  const int64_t N = 2000;
+  std::vector<int32_t> nbr(N * 16);
+  for (auto& m : nbr) m = static_cast<int32_t>(g.next_u64() % N);
+  const Tensor x = randn({1, 5, N}, g).to(Device::CUDA), idx = Tensor::from_vector(nbr, {1, N * 16}, Device::CUDA),
+               w1 = randn({256, 5}, g).to(Device::CUDA), b1 = randn({256}, g).to(Device::CUDA),
+               w2 = ops::scale(randn({256, 256}, g), 1.0 / 16).to(Device::CUDA).to(DType::F16);
+  EXPECT_TRUE(test::bitwise_equal(ops::edge_conv_max(x, idx, w1, b1, w2).to(Device::CPU),
+                                  ops::edge_conv_max(x, idx, w1, b1, w2).to(Device::CPU)));
+}
+#endif
 
 TEST(Fp16Trunk, EdgeConvF16ReportsABadNeighbour) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";

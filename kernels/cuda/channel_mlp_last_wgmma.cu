@@ -6,13 +6,14 @@
 //   - a persistent block an SM takes tiles of 128 points in turn, its two warpgroups 64 rows
 //     each;
 //   - the x tile comes into shared memory by cp.async into one of two buffers, so the next
-//     tile's loads run under this tile's products; both weights stream through a ring of
-//     32-column slices (256 KB a tile, from L2 after the first tiles), kAhead slices ahead;
-//   - hidden = x w1^T: wgmma m64n256k16, both operands in shared memory. Its fp32 accumulators
-//     become relu(. + b1) in fp16, and that register layout is the second product's A operand
-//     (a warp's 16 rows x 16 columns a k step), so it is used where it lies;
-//   - y = hidden w2^T with A from registers; y + b2 + x in fp32, rounded once, written over the
-//     x tile's buffer and stored from there in row segments.
+//     tile's loads run under this tile's products; the weights stream through a ring of 16 KB
+//     slices (256 KB a tile, from L2 after the first tiles), kAhead slices ahead;
+//   - four phases of 64 x 128 products a warpgroup (wgmma m64n128k16): the hidden layer's two
+//     column halves x w1[half]^T with both operands in shared memory, whose fp32 accumulators
+//     become relu(. + b1) in fp16 in exactly the register layout of the next products' A
+//     operand (a warp's 16 rows x 16 columns a k step); then y's halves hidden w2[half]^T with
+//     A from those registers; y + b2 + x in fp32, rounded once, written over the x tile's
+//     buffer and stored from there in row segments;
 // The shared-memory operands are in the no-swizzle K-major layout (kernels/cuda/wgmma.cuh): an
 // operand of R rows x C columns is R / 8 groups of 8 rows, each C / 8 core matrices of 8 rows x
 // 8 halves (128 contiguous bytes), so 16-byte chunk q of a tile lies at byte 16 q and a warp's
@@ -20,11 +21,9 @@
 // Roundings are the cuBLASLt path's (h and y to fp16, fp32 sums, fp32 epilogues); the order of
 // the sums inside the tensor cores differs, so the two agree within the fp16 bound, not bit for
 // bit. One fixed order: deterministic. The ReLU keeps a NaN (v < 0 ? 0 : v).
+// (ptxas: 255 registers and a few bytes spilled: it overlaps a phase's epilogue with the next
+// phase's products, keeping two phases' accumulators.)
 #include <cuda_fp16.h>
-
-#include <atomic>
-#include <cstdlib>
-#include <cstring>
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/cp_async.cuh"
@@ -227,36 +226,11 @@ __global__ void channel_mlp_wgmma_k(const __half*, const __half*, const __half*,
 }
 #endif
 
-// On unless WAFFLE_WGMMA=0 (so that a whole pipeline can be timed both ways in one run).
-std::atomic<bool>& wgmma_enabled() {
-  static std::atomic<bool> on{[] {
-    const char* v = std::getenv("WAFFLE_WGMMA");
-    return !(v && std::strcmp(v, "0") == 0);
-  }()};
-  return on;
-}
-
 }  // namespace
 
-void set_channel_mlp_last_f16_wgmma(bool enabled) { wgmma_enabled() = enabled; }
-
-bool channel_mlp_last_f16_wgmma_built() {
-#if defined(WAFFLE_WGMMA)
-  return true;
-#else
-  return false;
-#endif
-}
-
 bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
-#if defined(WAFFLE_WGMMA)
-  static const bool hopper = device_major() == 9 && device_attribute<cudaDevAttrComputeCapabilityMinor>() == 0 &&
-                             device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>() >= kSmemBytes;
-  return hopper && s.F == kWidth && s.H == kWidth && wgmma_enabled();
-#else
-  (void)s;
-  return false;
-#endif
+  return s.F == kWidth && s.H == kWidth && wgmma_on() &&
+         device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>() >= kSmemBytes;
 }
 
 bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,

@@ -192,6 +192,7 @@ bool edge_conv_f16_supported(const EdgeConvShape& s) {
 void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
                            float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
   if (s.B * s.G * s.N == 0) return;
+  if (edge_conv_wgmma(s)) return edge_conv_max_wgmma_fwd(x, nbr, w1, b1, w2, y, s, bad, st);
   WAFFLE_CHECK(edge_conv_f16_supported(s), "edge_conv_max (CUDA, fp16): needs ", kShapes, "; got K = ", s.K,
                ", G = ", s.G, ", F = ", s.F, ", C = ", s.C);
   static const bool opted_in = [] {  // the kernels' shared memory above 48 KB, asked once

@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Run ON the GPU machine (device tool, after tools/gpu/stage.sh here), a shorter call than
+# run_on_device.sh for one kernel change: its tests first, its benchmarks, `waffle segment`
+# (fp16 with the wgmma channel mix on, off, on again: WAFFLE_WGMMA; TF32 once) on 00/000000-000005,
+# the PyTorch reference in the same call, then one shard of the CUDA suite.
+#   AB_TESTS (gtest filter), AB_BENCH (benchmark regex; "none" skips), AB_MODELS ("48 12"),
+#   AB_SHARD ("0/2": shard 0 of 2; "none" skips), AB_SHARD_TIMEOUT (seconds, 220), AB_TORCH (1).
+set -uo pipefail
+cd "$(dirname "$0")/../.."
+OUT=${OUT:-/tmp/waffle-out}; mkdir -p "$OUT"
+rm -rf build-gpu/dist && tar -C build-gpu -xJf build-gpu/dist.tar.xz
+export LD_LIBRARY_PATH=$PWD/build-gpu/dist/lib WAFFLE_SOURCE=$PWD WAFFLE_DATA=$PWD/.devdata
+D=build-gpu/dist
+nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u +%T
+if [ -n "${AB_TESTS:-}" ]; then
+  echo "== tests: $AB_TESTS"
+  timeout 150 $D/waffle_tests --gtest_filter="$AB_TESTS" > "$OUT/tests_ab.log" 2>&1; echo "exit $?"
+  grep -E "^\[  (PASSED|FAILED|SKIPPED)|FAILED  \]|through|fp16 B|Failure|rror" "$OUT/tests_ab.log" | head -40
+fi
+if [ "${AB_BENCH:-none}" != none ]; then
+  echo "== benchmarks: $AB_BENCH"
+  timeout 120 $D/waffle_bench --benchmark_filter="$AB_BENCH" --benchmark_min_time=0.1 --benchmark_repetitions=3 \
+    --benchmark_report_aggregates_only=true --benchmark_out="$OUT/bench_ab.json" --benchmark_out_format=json \
+    > "$OUT/bench_ab.log" 2>&1
+  grep -E "median|rror" "$OUT/bench_ab.log" | cut -c1-130
+fi
+echo "== waffle segment, 00/000000-000005, placeholder weights"
+seg=.devdata/semantickitti/sequences/00
+for m in ${AB_MODELS:-48 12}; do
+  w=/tmp/w$m.safetensors
+  $D/waffle init --config configs/WaffleAndRange-$m-256__kitti.yaml -o $w > /dev/null
+  run() { timeout 60 $D/waffle segment --weights $w --input $seg --output /tmp/p$m --device cuda --precision "$1" \
+            --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -vE '^\[' | tail -4; }
+  for v in 1 0 1; do echo "-- L$m fp16, WAFFLE_WGMMA=$v"; WAFFLE_WGMMA=$v run fp16; done
+  echo "-- L$m tf32"; run tf32
+done 2>&1 | tee "$OUT/segment_ab.log"
+if [ "${AB_TORCH:-1}" = 1 ]; then
+  date -u +%T; echo "== PyTorch reference (same GPU, same call)"
+  PYTHONUNBUFFERED=1 timeout 100 python3 tools/reference/bench_ref.py --scan $seg/velodyne/000000.bin \
+    --models "$(echo ${AB_MODELS:-48 12} | sed 's/\([0-9]*\)/war\1/g; s/ /,/g')" --runs 5 --warmup 2 > "$OUT/torch.log" 2>&1
+  echo "exit $?"; tail -8 "$OUT/torch.log"
+fi
+if [ "${AB_SHARD:-0/2}" != none ]; then
+  i=${AB_SHARD%/*}; n=${AB_SHARD#*/}
+  date -u +%T; echo "== CUDA suite, shard $i of $n"
+  GTEST_TOTAL_SHARDS=$n GTEST_SHARD_INDEX=$i timeout "${AB_SHARD_TIMEOUT:-220}" $D/waffle_tests \
+    --gtest_filter='*Cuda*:*CUDA*:*cuda*' --gtest_output=json:"$OUT/shard$i.json" > "$OUT/shard$i.log" 2>&1
+  echo "exit $?"; grep -E "^\[  (PASSED|FAILED)|FAILED  \]" "$OUT/shard$i.log" | tail -8
+fi
+date -u +%T
