@@ -56,11 +56,11 @@ void BM_edge_conv_max_fwd_f16_cuda(benchmark::State& s) { run_edge(s, Device::CU
 // The fp16 embedding with the wgmma form on (1, where it serves: Hopper) or off (0: the wmma kernel).
 void BM_edge_conv_f16_variant_cuda(benchmark::State& s) {
 #ifdef WAFFLE_WITH_CUDA
-  kernels::cuda::set_wgmma(s.range(0) != 0);
+  const bool before = kernels::cuda::set_wgmma(s.range(0) != 0);
 #endif
   run_edge(s, Device::CUDA, true, false, true);
 #ifdef WAFFLE_WITH_CUDA
-  kernels::cuda::set_wgmma(true);
+  kernels::cuda::set_wgmma(before);
 #endif
 }
 void BM_edge_conv_unfused_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, false); }
@@ -131,11 +131,11 @@ void BM_channel_mlp_last_fwd_f16_cuda(benchmark::State& s) { run_mlp(s, Device::
 // (0: the two cuBLASLt products), for the A/B in one run.
 void BM_channel_mlp_last_f16_variant_cuda(benchmark::State& s) {
 #ifdef WAFFLE_WITH_CUDA
-  kernels::cuda::set_wgmma(s.range(0) != 0);
+  const bool before = kernels::cuda::set_wgmma(s.range(0) != 0);
 #endif
   run_mlp(s, Device::CUDA, false, kLast, true);
 #ifdef WAFFLE_WITH_CUDA
-  kernels::cuda::set_wgmma(true);
+  kernels::cuda::set_wgmma(before);
 #endif
 }
 
@@ -243,9 +243,9 @@ void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
 }
 // The convolution pair with 64 channels a block (two a lane, the default) or 32 (one a lane).
 void BM_spatial_mix_pair_variant_cuda(benchmark::State& state) {
-  kernels::cuda::set_spatial_mix_pair_channels(int(state.range(2)));
+  const int before = kernels::cuda::set_spatial_mix_pair_channels(int(state.range(2)));
   run_spatial_stage(state, int(state.range(0)), kernels::cuda::kPairStage, state.range(1) != 0);
-  kernels::cuda::set_spatial_mix_pair_channels(64);
+  kernels::cuda::set_spatial_mix_pair_channels(before);
 }
 BENCHMARK(BM_spatial_mix_pair_variant_cuda)
     ->ArgNames({"proj", "f16", "channels"})

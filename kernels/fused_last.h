@@ -42,9 +42,11 @@ enum SpatialMixStage : unsigned { kScatterStage = 1, kPairStage = 2, kGatherStag
 // hidden: scratch of B * N * H floats.
 void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, const float* w2, const float* b2,
                           float* y, float* hidden, const MlpShape& s, Stream st);
-// The convolution pair's form: 64 channels a block, two a lane (the default; C even), or 32,
-// one a lane (the earlier kernel, kept for the A/B and odd C); the same values bit for bit.
-void set_spatial_mix_pair_channels(int per_block);
+// The convolution pair's form: 64 channels a block, two a lane (C even), or 32, one a lane (the
+// earlier kernel, kept for the A/B and odd C); the same values bit for bit. Returns the previous
+// setting; the default is spatial_mix_last.cu's kPairChannelsByDefault, WAFFLE_PAIR_CHANNELS=32 /
+// 64 in the environment overrides it.
+int set_spatial_mix_pair_channels(int per_block);
 // grid, filtered: scratch of B * H * W * C floats each; part: spatial_mix_last_part_floats(s)
 // floats (the scatter's sums of cells cut by its chunks); idx must be in range (a plan's is).
 int64_t spatial_mix_last_part_floats(const SpatialMixShape& s);

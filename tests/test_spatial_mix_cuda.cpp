@@ -59,7 +59,8 @@ TEST(SpatialMixCuda, PairTwoChannelsALaneIsTheOneChannelKernelBitForBit) {
   const model::PreparedScan scan = test::kitti00_cells(cfg);
   const int64_t N = scan.size();
   struct Restore {
-    ~Restore() { kernels::cuda::set_spatial_mix_pair_channels(64); }
+    int before = kernels::cuda::set_spatial_mix_pair_channels(64);
+    ~Restore() { kernels::cuda::set_spatial_mix_pair_channels(before); }
   } restore;
   for (const int64_t C : {int64_t(256), int64_t(66)}) {
     Generator g(23);

@@ -12,6 +12,8 @@
 
 #include <algorithm>
 #include <atomic>
+#include <cstdlib>
+#include <cstring>
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/fused_last.h"
@@ -395,7 +397,14 @@ __device__ __forceinline__ float2 to_float2(__half2 v) { return __half22float2(v
 // hidden layer in fp32 as above; each channel's taps are summed in the same order, so the
 // result is the one-channel kernel's bit for bit (C even; it takes the others).
 constexpr int kPairChannels = 64;
-std::atomic<int> g_pair_channels{kPairChannels};  // set_spatial_mix_pair_channels
+// set_spatial_mix_pair_channels; WAFFLE_PAIR_CHANNELS=32 or 64 in the environment (A/B timings).
+constexpr int kPairChannelsByDefault = kPairChannels;
+std::atomic<int> g_pair_channels{[] {
+  const char* v = std::getenv("WAFFLE_PAIR_CHANNELS");
+  return v && std::strcmp(v, "32") == 0   ? kTileChannels
+         : v && std::strcmp(v, "64") == 0 ? kPairChannels
+                                          : kPairChannelsByDefault;
+}()};
 template <class T>
 struct Two;  // two consecutive channels of T
 template <>
@@ -589,11 +598,11 @@ void dispatch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const
 
 }  // namespace
 
-void set_spatial_mix_pair_channels(int per_block) {
+int set_spatial_mix_pair_channels(int per_block) {
   WAFFLE_CHECK(per_block == kTileChannels || per_block == kPairChannels,
                "spatial_mix (CUDA): the convolution pair takes ", kTileChannels, " or ", kPairChannels,
                " channels a block, not ", per_block);
-  g_pair_channels = per_block;
+  return g_pair_channels.exchange(per_block);
 }
 
 int64_t spatial_mix_last_part_floats(const SpatialMixShape& s) {

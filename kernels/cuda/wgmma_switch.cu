@@ -9,11 +9,13 @@
 namespace waffle::kernels::cuda {
 namespace {
 
-// On unless WAFFLE_WGMMA=0 (so that a whole pipeline can be timed both ways in one run).
+// Whether the wgmma kernels run where they serve, unless WAFFLE_WGMMA says otherwise ("0" or
+// "1": a whole pipeline timed both ways in one run).
+constexpr bool kOnByDefault = true;
 std::atomic<bool>& enabled() {
   static std::atomic<bool> on{[] {
     const char* v = std::getenv("WAFFLE_WGMMA");
-    return !(v && std::strcmp(v, "0") == 0);
+    return v && std::strcmp(v, "0") == 0 ? false : v && std::strcmp(v, "1") == 0 ? true : kOnByDefault;
   }()};
   return on;
 }
@@ -34,6 +36,6 @@ bool wgmma_on() {
   return wgmma_built() && hopper && enabled();
 }
 
-void set_wgmma(bool on) { enabled() = on; }
+bool set_wgmma(bool on) { return enabled().exchange(on); }
 
 }  // namespace waffle::kernels::cuda
