@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Run ON the GPU machine (device tool, after tools/gpu/stage.sh here), a shorter call than
 # run_on_device.sh for one kernel change: its tests first, its benchmarks, `waffle segment`
-# (fp16 with the wgmma channel mix on, off, on again: WAFFLE_WGMMA; TF32 once) on 00/000000-000005,
+# (fp16 with the new kernels on, off, on again: WAFFLE_WGMMA, WAFFLE_PAIR_CHANNELS; TF32 once) on
+# 00/000000-000005,
 # the PyTorch reference in the same call, then one shard of the CUDA suite.
 #   AB_TESTS (gtest filter), AB_BENCH (benchmark regex; "none" skips), AB_MODELS ("48 12"),
 #   AB_SHARD ("0/2": shard 0 of 2; "none" skips), AB_SHARD_TIMEOUT (seconds, 220), AB_TORCH (1).
@@ -31,7 +32,10 @@ for m in ${AB_MODELS:-48 12}; do
   $D/waffle init --config configs/WaffleAndRange-$m-256__kitti.yaml -o $w > /dev/null
   run() { timeout 60 $D/waffle segment --weights $w --input $seg --output /tmp/p$m --device cuda --precision "$1" \
             --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -vE '^\[' | tail -4; }
-  for v in 1 0 1; do echo "-- L$m fp16, WAFFLE_WGMMA=$v"; WAFFLE_WGMMA=$v run fp16; done
+  for v in 1 0 1; do  # the new kernels (wgmma, two channels a lane in the pair) against the earlier ones
+    p=$([ $v = 1 ] && echo 64 || echo 32)
+    echo "-- L$m fp16, WAFFLE_WGMMA=$v WAFFLE_PAIR_CHANNELS=$p"; WAFFLE_WGMMA=$v WAFFLE_PAIR_CHANNELS=$p run fp16
+  done
   echo "-- L$m tf32"; run tf32
 done 2>&1 | tee "$OUT/segment_ab.log"
 if [ "${AB_TORCH:-1}" = 1 ]; then
