@@ -11,7 +11,8 @@ namespace {
 
 // Whether the wgmma kernels run where they serve, unless WAFFLE_WGMMA says otherwise ("0" or
 // "1": a whole pipeline timed both ways in one run).
-constexpr bool kOnByDefault = true;
+// Off until a GPU run has verified them (session 15 built them without one): WAFFLE_WGMMA=1.
+constexpr bool kOnByDefault = false;
 std::atomic<bool>& enabled() {
   static std::atomic<bool> on{[] {
     const char* v = std::getenv("WAFFLE_WGMMA");
