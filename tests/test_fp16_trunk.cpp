@@ -329,13 +329,19 @@ TEST(Fp16Trunk, EdgeConvF16ReportsABadNeighbour) {
   ASSERT_TRUE(edge_f16_kernel(1, 5, N, K, 256, 256));
   std::vector<int32_t> nbr(N * K, 3);
   nbr[37] = static_cast<int32_t>(N);  // one past the last point
-  try {
-    ops::edge_conv_max(randn({1, 5, N}, g).to(Device::CUDA), Tensor::from_vector(nbr, {1, N * K}, Device::CUDA),
-                       randn({256, 5}, g).to(Device::CUDA), randn({256}, g).to(Device::CUDA),
-                       randn({256, 256}, g).to(Device::CUDA).to(DType::F16));
-    FAIL() << "an out-of-range neighbour must be refused";
-  } catch (const Error& e) {
-    EXPECT_NE(std::string(e.what()).find("idx[0, 37] = 64 is outside [0, 64)"), std::string::npos) << e.what();
+  for (const bool wgmma : {false, true}) {  // the wmma kernel and (where it serves) the wgmma one
+#ifdef WAFFLE_WITH_CUDA
+    const WgmmaSetting setting(wgmma);
+#endif
+    SCOPED_TRACE(wgmma ? "wgmma on" : "wgmma off");
+    try {
+      ops::edge_conv_max(randn({1, 5, N}, g).to(Device::CUDA), Tensor::from_vector(nbr, {1, N * K}, Device::CUDA),
+                         randn({256, 5}, g).to(Device::CUDA), randn({256}, g).to(Device::CUDA),
+                         randn({256, 256}, g).to(Device::CUDA).to(DType::F16));
+      FAIL() << "an out-of-range neighbour must be refused";
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find("idx[0, 37] = 64 is outside [0, 64)"), std::string::npos) << e.what();
+    }
   }
 }
 
