@@ -56,12 +56,9 @@ void BM_edge_conv_max_fwd_f16_cuda(benchmark::State& s) { run_edge(s, Device::CU
 // The fp16 embedding with the wgmma form on (1, where it serves: Hopper) or off (0: the wmma kernel).
 void BM_edge_conv_f16_variant_cuda(benchmark::State& s) {
 #ifdef WAFFLE_WITH_CUDA
-  const bool before = kernels::cuda::set_wgmma(s.range(0) != 0);
+  const kernels::cuda::ScopedWgmma setting(s.range(0) != 0);
 #endif
   run_edge(s, Device::CUDA, true, false, true);
-#ifdef WAFFLE_WITH_CUDA
-  kernels::cuda::set_wgmma(before);
-#endif
 }
 void BM_edge_conv_unfused_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, false); }
 void BM_edge_conv_unfused_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, false); }
@@ -131,12 +128,9 @@ void BM_channel_mlp_last_fwd_f16_cuda(benchmark::State& s) { run_mlp(s, Device::
 // (0: the two cuBLASLt products), for the A/B in one run.
 void BM_channel_mlp_last_f16_variant_cuda(benchmark::State& s) {
 #ifdef WAFFLE_WITH_CUDA
-  const bool before = kernels::cuda::set_wgmma(s.range(0) != 0);
+  const kernels::cuda::ScopedWgmma setting(s.range(0) != 0);
 #endif
   run_mlp(s, Device::CUDA, false, kLast, true);
-#ifdef WAFFLE_WITH_CUDA
-  kernels::cuda::set_wgmma(before);
-#endif
 }
 
 // One spatial mix on the real cell index of scan 00/000000 for projection `proj` (0 along z

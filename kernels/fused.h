@@ -89,6 +89,11 @@ bool edge_conv_f16_supported(const EdgeConvShape& s);
 bool wgmma_built();  // this build holds the sm_90a code
 bool wgmma_on();     // built, a compute capability 9.0 device, and switched on
 bool set_wgmma(bool enabled);
+struct ScopedWgmma {  // set_wgmma for a scope, then back as it was
+  bool before;
+  explicit ScopedWgmma(bool on) : before(set_wgmma(on)) {}
+  ~ScopedWgmma() { set_wgmma(before); }
+};
 // The fp16 embedding's wgmma form (edge_conv_max_f16_fwd takes it where it serves: K = 16,
 // G = F = 256, C <= 8, wgmma_on()).
 bool edge_conv_wgmma(const EdgeConvShape& s);

@@ -75,15 +75,6 @@ void check_channel_mlp(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed
               (long long)B, (long long)F, (long long)H, (long long)N, worst, rel);
 }
 
-#ifdef WAFFLE_WITH_CUDA
-// The wgmma kernels switched on or off for a scope (then back as they were).
-struct WgmmaSetting {
-  bool before;
-  explicit WgmmaSetting(bool on) : before(kernels::cuda::set_wgmma(on)) {}
-  ~WgmmaSetting() { kernels::cuda::set_wgmma(before); }
-};
-#endif
-
 // Whether the one-kernel wgmma form serves F = H = 256 here (then check_channel_mlp at that
 // width tests it; switched off, the two cuBLASLt products).
 bool wgmma_serves() {
@@ -99,7 +90,7 @@ bool wgmma_serves() {
 TEST(Fp16Trunk, ChannelMlpWithinTheFp16Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
 #ifdef WAFFLE_WITH_CUDA
-  const WgmmaSetting on(true);
+  const kernels::cuda::ScopedWgmma on(true);
 #endif
   std::printf("  (F = H = 256 through %s)\n", wgmma_serves() ? "the wgmma kernel" : "the cuBLASLt products");
   check_channel_mlp(2, 48, 48, 333, 1);  // C not a multiple of the kernels' tiles, B > 1
@@ -114,7 +105,7 @@ TEST(Fp16Trunk, ChannelMlpWithinTheFp16Bound) {
 // another summation order, so within the fp16 bound of each other, and not trivially equal.
 TEST(Fp16Trunk, ChannelMlpProductsAndWgmmaKernel) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  const WgmmaSetting off(false);
+  const kernels::cuda::ScopedWgmma off(false);
   EXPECT_FALSE(wgmma_serves());
   check_channel_mlp(1, 256, 256, 58568, 2);
   check_channel_mlp(2, 256, 256, 333, 3);
@@ -128,7 +119,7 @@ TEST(Fp16Trunk, ChannelMlpWgmmaServesOnHopper) {
   const std::string dev = kernels::cuda::device_description();
   if (dev.find("(sm_90,") == std::string::npos) GTEST_SKIP() << "not a compute capability 9.0 device: " << dev;
   if (!kernels::cuda::wgmma_built()) GTEST_SKIP() << "this build holds no sm_90a code";
-  const WgmmaSetting on(true);
+  const kernels::cuda::ScopedWgmma on(true);
   ASSERT_TRUE(wgmma_serves()) << "the wgmma channel mix does not serve F = H = 256 on " << dev;
   NoGradGuard ng;
   Generator g(9);
@@ -293,7 +284,7 @@ TEST(Fp16Trunk, EdgeConvF16OutsideItsShapesIsTheF32Product) {
 // kernel. Both within the bound; the wgmma form deterministic and served at the model's shape.
 TEST(Fp16Trunk, EdgeConvWgmmaAndWmmaKernels) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  const WgmmaSetting on(true);
+  const kernels::cuda::ScopedWgmma on(true);
   kernels::EdgeConvShape model;
   model.C = 5, model.K = 16, model.F = model.G = 256, model.N = 58568;
   const std::string dev = kernels::cuda::device_description();
@@ -304,7 +295,7 @@ TEST(Fp16Trunk, EdgeConvWgmmaAndWmmaKernels) {
               kernels::cuda::edge_conv_wgmma(model) ? "the wgmma kernel" : "the wmma kernel");
   check_edge_conv(2, 5, 256, 515, 11);  // a batch of two, a part tile
   {
-    const WgmmaSetting off(false);
+    const kernels::cuda::ScopedWgmma off(false);
     EXPECT_FALSE(kernels::cuda::edge_conv_wgmma(model));
     check_edge_conv(2, 5, 256, 515, 11);
   }
@@ -331,7 +322,7 @@ TEST(Fp16Trunk, EdgeConvF16ReportsABadNeighbour) {
   nbr[37] = static_cast<int32_t>(N);  // one past the last point
   for (const bool wgmma : {false, true}) {  // the wmma kernel and (where it serves) the wgmma one
 #ifdef WAFFLE_WITH_CUDA
-    const WgmmaSetting setting(wgmma);
+    const kernels::cuda::ScopedWgmma setting(wgmma);
 #endif
     SCOPED_TRACE(wgmma ? "wgmma on" : "wgmma off");
     try {
