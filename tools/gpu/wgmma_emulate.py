@@ -1,0 +1,161 @@
+#!/usr/bin/env python3
+"""Emulates the index math of the wgmma kernels on the CPU (no GPU needed; numpy).
+
+kernels/cuda/channel_mlp_last_wgmma.cu and kernels/cuda/edge_conv_wgmma.cu place their operands
+in shared memory, build wgmma descriptors and read accumulator fragments by the layouts that the
+PTX ISA documents (kernels/cuda/wgmma.cuh). This script mirrors each kernel's formulas for
+one tile -- the cp.async loaders (chunk q at byte 16 q), the no-swizzle K-major descriptors
+(LBO = 128 bytes between K-adjacent core matrices, SBO = 8 rows), the accumulator and
+register-A fragment layouts, the epilogues -- and checks the result against numpy's. It
+checks that the kernels agree with those documented layouts, not the hardware: that is the
+GPU tests' job (Fp16Trunk.*). Run: python3 tools/gpu/wgmma_emulate.py (Debian: python3-numpy).
+"""
+import numpy as np
+
+GB = lambda cols: 8 * cols * 2  # bytes between groups of 8 rows
+
+
+def chunk_at(q, cols):
+    return (q // cols) * 8 + (q & 7), ((q % cols) >> 3) * 8
+
+
+def put_tile(smem, base, mat, rows, cols):  # the cp.async loaders: chunk q -> byte 16 q
+    for q in range(rows * cols // 8):
+        r, k = chunk_at(q, cols)
+        for e in range(8):
+            smem[base + 16 * q + 2 * e] = mat[r, k + e]
+
+
+def operand(smem, start, lbo, sbo, rows, kdim):  # how wgmma reads a K-major no-swizzle operand
+    out = np.zeros((rows, kdim), np.float32)
+    for m in range(rows):
+        for k in range(kdim):
+            out[m, k] = smem[start + (m // 8) * sbo + (k // 8) * lbo + (m % 8) * 16 + (k % 8) * 2]
+    return out
+
+
+def acc_pos(t, i):  # thread t of a warpgroup, accumulator i of a 64 x N product: (row, column)
+    warp, lane = t // 32, t % 32
+    j, e = i // 4, i % 4
+    return 16 * warp + lane // 4 + 8 * (e >= 2), 8 * j + 2 * (lane % 4) + (e & 1)
+
+
+def a_from_registers(frag, step):  # a warpgroup's 64 x 16 A operand from its threads' fragments
+    A = np.zeros((64, 16), np.float32)
+    for t in range(128):
+        warp, lane = t // 32, t % 32
+        r, q = lane // 4, lane % 4
+        for reg, (dr, dc) in enumerate([(0, 0), (8, 0), (0, 8), (8, 8)]):
+            A[16 * warp + r + dr, dc + 2 * q: dc + 2 * q + 2] = frag[(t, step)][reg]
+    return A
+
+
+def channel_mix(rng):
+    """channel_mlp_wgmma_k on one tile: four phases a warpgroup, y through the x tile."""
+    W, HALF, ROWS = 256, 128, 128
+    x = rng.standard_normal((ROWS, W)).astype(np.float32)
+    w1, w2 = [(rng.standard_normal((W, W)) / 16).astype(np.float32) for _ in range(2)]
+    b1, b2 = [rng.standard_normal(W).astype(np.float32) for _ in range(2)]
+    smem, XT, RING = {}, 0, 1 << 20
+    put_tile(smem, XT, x, ROWS, W)
+    tile_offset = lambda r, k: (r >> 3) * GB(W) + (k >> 3) * 128 + (r & 7) * 16 + (k & 7) * 2
+    y = np.zeros((ROWS, W), np.float32)
+    relu = lambda v: max(v, 0.0)
+    for wg in range(2):
+        hid = {}
+        for phase in range(4):
+            D = np.zeros((64, HALF), np.float32)
+            for j in range(4):
+                n0 = (phase % 2) * HALF
+                put_tile(smem, RING, (w1 if phase < 2 else w2)[n0:n0 + HALF, 64 * j:64 * j + 64], HALF, 64)
+                for kk in range(4):
+                    step = j * 4 + kk
+                    B = operand(smem, RING + kk * 256, 128, GB(64), HALF, 16)
+                    A = (operand(smem, XT + wg * 8 * GB(W) + step * 256, 128, GB(W), 64, 16) if phase < 2
+                         else a_from_registers(hid, step))
+                    D += A @ B.T
+            for t in range(128):  # the thread code after the phase's wait
+                warp, lane = t // 32, t % 32
+                r0, c0 = wg * 64 + warp * 16 + (lane >> 2), 2 * (lane & 3)
+                acc = [D[acc_pos(t, i)] for i in range(64)]
+                if phase < 2:
+                    for c in range(8):
+                        col = phase * HALF + 16 * c + c0
+                        lo, hi = b1[col:col + 2], b1[col + 8:col + 10]
+                        hid[(t, phase * 8 + c)] = [(relu(acc[8 * c] + lo[0]), relu(acc[8 * c + 1] + lo[1])),
+                                                   (relu(acc[8 * c + 2] + lo[0]), relu(acc[8 * c + 3] + lo[1])),
+                                                   (relu(acc[8 * c + 4] + hi[0]), relu(acc[8 * c + 5] + hi[1])),
+                                                   (relu(acc[8 * c + 6] + hi[0]), relu(acc[8 * c + 7] + hi[1]))]
+                else:
+                    h, at = phase - 2, tile_offset(r0, c0)
+                    for j in range(16):
+                        c = h * HALF + 8 * j + c0
+                        for e in range(2):
+                            p = XT + at + e * GB(W) + (h * HALF // 8 + j) * 128
+                            assert p == XT + tile_offset(r0 + 8 * e, c)
+                            smem[p] += acc[4 * j + 2 * e] + b2[c]
+                            smem[p + 2] += acc[4 * j + 2 * e + 1] + b2[c + 1]
+        for warp in range(4):  # store_rows
+            g0 = (wg * 64 + warp * 16) // 8
+            for q in range(2 * W):
+                r, k = chunk_at(g0 * W + q, W)
+                y[r, k:k + 8] = [smem[XT + 16 * (g0 * W + q) + 2 * e] for e in range(8)]
+    ref = x + np.maximum(x @ w1.T + b1, 0) @ w2.T + b2
+    return np.abs(y - ref).max() / np.abs(ref).max()
+
+
+def edge_conv(rng):
+    """edge_conv_wgmma_k on a 37-point cloud (ten tiles, the last part empty)."""
+    K, G, F, C, N = 16, 256, 256, 5, 37
+    x = rng.standard_normal((C, N)).astype(np.float32)
+    nbr = rng.integers(0, N, size=(N, K))
+    w1, b1 = rng.standard_normal((F, C)).astype(np.float32), rng.standard_normal(F).astype(np.float32)
+    w2 = (rng.standard_normal((G, F)) / 16).astype(np.float32)
+    smem = {}
+    put_tile(smem, 0, w2, G, F)
+    y = np.full((G, N), np.nan, np.float32)
+    for tile in range((N + 3) // 4):
+        frag = {}
+        for t in range(128):
+            warp, lane = t // 32, t % 32
+            n, q2 = tile * 4 + warp, 2 * (lane & 3)
+            valid = n < N
+            rel = [[x[c, nbr[n, (lane >> 2) + 8 * e]] - x[c, n] if valid else 0.0 for c in range(C)] for e in range(2)]
+            for step in range(16):
+                h = [[0.0] * 4 for _ in range(2)]
+                for j in range(4):
+                    f = 16 * step + q2 + (j & 1) + 8 * (j >> 1)
+                    for e in range(2):
+                        h[e][j] = max(sum(w1[f, c] * rel[e][c] for c in range(C)) + b1[f], 0.0) if valid else 0.0
+                frag[(t, step)] = [(h[0][0], h[0][1]), (h[1][0], h[1][1]), (h[0][2], h[0][3]), (h[1][2], h[1][3])]
+        D = [np.zeros((64, 128), np.float32) for _ in range(2)]
+        for step in range(16):
+            A = a_from_registers(frag, step)
+            for half in range(2):
+                D[half] += A @ operand(smem, half * 16 * GB(F) + step * 256, 128, GB(F), 128, 16).T
+        out_s = np.zeros((4, G), np.float32)
+        for t in range(128):  # the two rows, then the 8 lanes of a column (lane < 4 writes)
+            warp, lane = t // 32, t % 32
+            if lane >= 4:
+                continue
+            for half in range(2):
+                for j in range(16):
+                    for e in range(2):
+                        v = max(max(D[half][acc_pos(l, 4 * j + e)], D[half][acc_pos(l, 4 * j + 2 + e)])
+                                for l in range(warp * 32 + lane, warp * 32 + 32, 4))
+                        out_s[warp, 128 * half + 8 * j + 2 * (lane & 3) + e] = v
+        for p in range(min(4, N - tile * 4)):
+            y[:, tile * 4 + p] = out_s[p]
+    h = np.maximum(np.einsum('fc,cnk->fnk', w1, x[:, nbr] - x[:, :, None]) + b1[:, None, None], 0)
+    ref = np.einsum('gf,fnk->gnk', w2, h).max(axis=2)
+    return np.abs(y - ref).max() / np.abs(ref).max()
+
+
+if __name__ == "__main__":
+    rng = np.random.default_rng(0)
+    ok = True
+    for name, check in (("channel mix", channel_mix), ("edge conv", edge_conv)):
+        err = check(rng)
+        print(f"{name}: max |emulated - numpy| / max |numpy| = {err:.2e}")
+        ok = ok and err < 1e-5  # fp32 sums in another order
+    raise SystemExit(0 if ok else 1)
