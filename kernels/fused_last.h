@@ -13,7 +13,8 @@
 // cuda: channel_mlp_last is two cuBLASLt products (kernels/cuda/channel_mlp_last.cu), the bias
 //   and ReLU in the first's epilogue, the bias and the residual (beta = 1 onto x) in the
 //   second's; strict fp32 or TF32 (MlpShape::tf32), the fast modes' algorithm timed once. In
-//   fp16 on Hopper at F = H = 256 one wgmma kernel instead (kernels/cuda/channel_mlp_last_wgmma.cu).
+//   fp16 on Hopper at F = H = 256, when switched on (wgmma_on, fused.h), one wgmma kernel instead
+//   (kernels/cuda/channel_mlp_last_wgmma.cu).
 //   spatial_mix_last is three passes (kernels/cuda/spatial_mix_last.cu): the scatter with the
 //   affine (balanced chunks of the plan's order), both convolutions in one pass over 8 x 8 tiles
 //   in shared memory, the gather with the residual add;
