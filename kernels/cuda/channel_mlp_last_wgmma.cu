@@ -50,7 +50,8 @@ constexpr int kStages = 5;                    // slices in the ring
 constexpr int kAhead = kStages - 2;
 constexpr int kTileBytes = kRows * kWidth * 2;                      // 64 KB
 constexpr int kSliceBytes = kHalf * kSliceK * 2;                    // 16 KB
-constexpr int kSmemBytes = 2 * kTileBytes + kStages * kSliceBytes;  // 208 KB
+constexpr int kSmemBytes = 2 * kTileBytes + kStages * kSliceBytes;  // 208 KB, dynamic
+constexpr int kBiasBytes = 2 * kWidth * 2;                          // b1, b2: static
 constexpr uint32_t kCoreBytes = 128;                                // core matrices adjacent along K
 constexpr uint32_t kStepBytes = 2 * kCoreBytes;                     // one k step (16 columns)
 // Bytes between groups of 8 rows: an operand's 8 rows x its columns.
@@ -81,6 +82,7 @@ __global__ void __launch_bounds__(kThreads, 1)
                         int64_t tiles) {
   extern __shared__ __align__(128) unsigned char smem[];
   __shared__ __align__(16) __half bias_s[2][kWidth];  // b1, b2
+  static_assert(sizeof(bias_s) == kBiasBytes, "the opt-in check counts the static bias buffer");
   unsigned char* xbuf = smem;                         // two x tiles (then y)
   unsigned char* ring = smem + 2 * kTileBytes;        // kStages weight slices
   const int tid = threadIdx.x, wg = tid >> 7, warp = (tid >> 5) & 3, lane = tid & 31;
@@ -230,7 +232,7 @@ __global__ void channel_mlp_wgmma_k(const __half*, const __half*, const __half*,
 
 bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
   return s.F == kWidth && s.H == kWidth && wgmma_on() &&
-         device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>() >= kSmemBytes;
+         device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>() >= kSmemBytes + kBiasBytes;
 }
 
 bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
