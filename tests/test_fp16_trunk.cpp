@@ -100,9 +100,14 @@ TEST(Fp16Trunk, ChannelMlpWithinTheFp16Bound) {
 }
 
 #ifdef WAFFLE_WITH_CUDA
-// The same shapes through the cuBLASLt products with the wgmma kernel switched off (so that
-// both stay tested on Hopper), and the kernel where it serves against them: the same roundings in
-// another summation order, so within the fp16 bound of each other, and not trivially equal.
+// Whether the wgmma kernels must serve here: a compute capability 9.0 device and a build that
+// holds their sm_90a code.
+bool wgmma_expected() {
+  return kernels::cuda::device_description().find("(sm_90,") != std::string::npos && kernels::cuda::wgmma_built();
+}
+
+// The model's shapes through the cuBLASLt products with the wgmma kernel switched off, so that
+// both forms stay tested on Hopper (each against the float64 bound).
 TEST(Fp16Trunk, ChannelMlpProductsAndWgmmaKernel) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   const kernels::cuda::ScopedWgmma off(false);
@@ -117,8 +122,7 @@ TEST(Fp16Trunk, ChannelMlpProductsAndWgmmaKernel) {
 TEST(Fp16Trunk, ChannelMlpWgmmaServesOnHopper) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   const std::string dev = kernels::cuda::device_description();
-  if (dev.find("(sm_90,") == std::string::npos) GTEST_SKIP() << "not a compute capability 9.0 device: " << dev;
-  if (!kernels::cuda::wgmma_built()) GTEST_SKIP() << "this build holds no sm_90a code";
+  if (!wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build: " << dev;
   const kernels::cuda::ScopedWgmma on(true);
   ASSERT_TRUE(wgmma_serves()) << "the wgmma channel mix does not serve F = H = 256 on " << dev;
   NoGradGuard ng;
@@ -128,7 +132,7 @@ TEST(Fp16Trunk, ChannelMlpWgmmaServesOnHopper) {
          b1 = half(randn({256}, g)), w2 = half(ops::scale(randn({256, 256}, g), 1.0 / 16)), b2 = half(randn({256}, g));
   const Tensor a = ops::channel_mlp(x, w1, b1, w2, b2, kLast), b = ops::channel_mlp(x, w1, b1, w2, b2, kLast);
   EXPECT_TRUE(test::bitwise_equal(a.to(DType::F32).to(Device::CPU), b.to(DType::F32).to(Device::CPU)));
-  // Tokens starting one point (512 bytes) in stay aligned; 8 bytes in they are not.
+  // Tokens starting 4 halves (8 bytes) into an allocation are not 16-byte aligned.
   Tensor flat = half(randn({1, 4097 * 256 + 4}, g));
   Tensor off = flat.narrow(1, 4, 4096 * 256).reshape({1, 4096, 256});
   kernels::MlpShape s;
@@ -287,9 +291,9 @@ TEST(Fp16Trunk, EdgeConvWgmmaAndWmmaKernels) {
   const kernels::cuda::ScopedWgmma on(true);
   kernels::EdgeConvShape model;
   model.C = 5, model.K = 16, model.F = model.G = 256, model.N = 58568;
-  const std::string dev = kernels::cuda::device_description();
-  if (dev.find("(sm_90,") != std::string::npos && kernels::cuda::wgmma_built()) {
-    EXPECT_TRUE(kernels::cuda::edge_conv_wgmma(model)) << "the wgmma embedding does not serve the model on " << dev;
+  if (wgmma_expected()) {
+    EXPECT_TRUE(kernels::cuda::edge_conv_wgmma(model))
+        << "the wgmma embedding does not serve the model on " << kernels::cuda::device_description();
   }
   std::printf("  (F = 256 through %s)\n",
               kernels::cuda::edge_conv_wgmma(model) ? "the wgmma kernel" : "the wmma kernel");
