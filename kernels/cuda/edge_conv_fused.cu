@@ -20,6 +20,7 @@
 #include <algorithm>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/edge_differences.cuh"
 #include "kernels/fused.h"
 #include "kernels/max_rule.h"
 
@@ -53,26 +54,6 @@ constexpr int64_t group_bytes(int F) {
   return max64(hidden, scratch) + kRelBytes;
 }
 constexpr int64_t smem_bytes(int F) { return w2_halves(F) * int64_t(sizeof(__half)) + kGroups * group_bytes(F); }
-
-// Tile column j's differences x[nbr] - x[n] over the channels (0 past C, and for a column past
-// the last point). A bad neighbour is recorded in *bad and read as the point itself (the op
-// throws afterwards).
-__device__ __forceinline__ void column_differences(const float* __restrict__ xb, const int32_t* __restrict__ nbr,
-                                                   int64_t b, int64_t N, int64_t n0, int j, int C, uint64_t* bad,
-                                                   float (&rel)[kMaxC]) {
-  const int64_t n = n0 + j / kK;
-#pragma unroll
-  for (int c = 0; c < kMaxC; ++c) rel[c] = 0.f;
-  if (n >= N) return;
-  const int64_t pos = (b * N + n) * kK + j % kK;
-  int64_t m = nbr[pos];
-  if (m < 0 || m >= N) {
-    if (bad) atomicMin(reinterpret_cast<unsigned long long*>(bad), (unsigned long long)pos);
-    m = n;
-  }
-#pragma unroll
-  for (int c = 0; c < kMaxC; ++c) rel[c] = c < C ? xb[c * N + m] - xb[c * N + n] : 0.f;
-}
 
 // The group's barrier (ids 1 and 2; 0 is __syncthreads).
 __device__ __forceinline__ void group_sync(int group) {
@@ -113,7 +94,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     if (gt < kCols) {
       const int j = gt;
       float rel[kMaxC];
-      column_differences(xb, nbr, b, N, n0, j, C, bad, rel);
+      neighbour_differences<kK, kMaxC>(xb, nbr, b, N, n0 + j / kK, j % kK, C, bad, rel);
       float4* dst = reinterpret_cast<float4*>(rel_s + j * kMaxC);
       dst[0] = make_float4(rel[0], rel[1], rel[2], rel[3]);
       dst[1] = make_float4(rel[4], rel[5], rel[6], rel[7]);

@@ -23,6 +23,7 @@
 #include <algorithm>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/edge_differences.cuh"
 #include "kernels/cuda/wgmma.cuh"
 #include "kernels/fused.h"
 #include "kernels/max_rule.h"
@@ -95,20 +96,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     // The thread's two neighbours' differences x[m] - x[n] (0 past C; all 0 past the last point).
     float rel[2][kMaxC];
 #pragma unroll
-    for (int e = 0; e < 2; ++e) {
-      const int k = (lane >> 2) + 8 * e;
-      int64_t m = n;
-      if (valid) {
-        const int64_t pos = (b * N + n) * kK + k;
-        m = nbr[pos];
-        if (m < 0 || m >= N) {  // recorded; read as the point itself (the op throws afterwards)
-          if (bad) atomicMin(reinterpret_cast<unsigned long long*>(bad), static_cast<unsigned long long>(pos));
-          m = n;
-        }
-      }
-#pragma unroll
-      for (int c = 0; c < kMaxC; ++c) rel[e][c] = valid && c < C ? xb[c * N + m] - xb[c * N + n] : 0.f;
-    }
+    for (int e = 0; e < 2; ++e) neighbour_differences<kK, kMaxC>(xb, nbr, b, N, n, (lane >> 2) + 8 * e, C, bad, rel[e]);
     float acc[2][64];
 #pragma unroll
     for (int step = 0; step < kF / 16; ++step) {
