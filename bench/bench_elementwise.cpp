@@ -45,6 +45,7 @@ WAFFLE_BENCH_PAIR(channel_scale_fwd, 2, ops::channel_scale(x, w))
 WAFFLE_BENCH_PAIR(concat_fwd, 4, ops::concat({x, y}, 1))
 WAFFLE_BENCH_PAIR(transpose_contiguous, 2, x.transpose(1, 2).contiguous())
 WAFFLE_BENCH_PAIR(cast_f16, 1.5, x.to(DType::F16))
+WAFFLE_BENCH_PAIR(transpose_cast_f16, 1.5, x.transpose(1, 2).to(DType::F16))  // the network's turn to fp16 tokens
 WAFFLE_BENCH_PAIR(sum, 1, ops::sum(x))
 #undef WAFFLE_BENCH_PAIR
 

@@ -7,6 +7,7 @@
 #include <algorithm>
 #include <cstdlib>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "bench/bench_util.h"
@@ -130,9 +131,27 @@ const DeviceData& device_data() {
 
 #endif
 
+#ifdef WAFFLE_WITH_CUDA
+// The search's shape from the benchmark's arguments (lanes, points a cell x 100), put back after.
+struct ScopedTuning {
+  kc::KnnTuning before;
+  explicit ScopedTuning(const benchmark::State& state)
+      : before(kc::set_knn_tuning({int(state.range(0)), double(state.range(1)) / 100})) {}
+  ~ScopedTuning() { kc::set_knn_tuning(before); }
+};
+#endif
+// lanes x points a cell (x 100): the default (8, 4) first, then the session 16 form's shape
+// (1, 0.25), then neighbours of the default (session 17 swept 1-16 lanes x 4-32 points).
+void knn_tuning_args(benchmark::internal::Benchmark* b) {
+  b->ArgNames({"lanes", "cell_points_x100"});
+  for (auto [lanes, cell] : {std::pair{8, 400}, {1, 25}, {8, 25}, {4, 400}, {16, 400}, {8, 200}, {8, 800}})
+    b->Args({lanes, cell});
+}
+
 void BM_knn_cuda(benchmark::State& state) {
   if (waffle::bench::skip_without_cuda(state)) return;
 #ifdef WAFFLE_WITH_CUDA
+  const ScopedTuning tuning(state);
   const DeviceData& d = device_data();
   const auto p = graph_params(d.n);
   auto run = [&] { kc::knn(d.xyz, d.xyz, p, d.idx, nullptr, kc::current_stream()); };
@@ -142,11 +161,12 @@ void BM_knn_cuda(benchmark::State& state) {
   report_graph(state, d.n);
 #endif
 }
-BENCHMARK(BM_knn_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_knn_cuda)->Apply(knn_tuning_args)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 void BM_knn_nearest_cuda(benchmark::State& state) {
   if (waffle::bench::skip_without_cuda(state)) return;
 #ifdef WAFFLE_WITH_CUDA
+  const ScopedTuning tuning(state);
   const DeviceData& d = device_data();
   auto run = [&] { kc::nearest(d.xyz, d.n, d.orig, d.m, d.idx, nullptr, kc::current_stream()); };
   run();
@@ -155,6 +175,6 @@ void BM_knn_nearest_cuda(benchmark::State& state) {
   report_nearest(state, d.n, d.m);
 #endif
 }
-BENCHMARK(BM_knn_nearest_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_knn_nearest_cuda)->Apply(knn_tuning_args)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 }  // namespace

@@ -43,13 +43,8 @@ kernels::CastType cast_type(DType t, const char* op) {
   }
 }
 
-void copy_strided(const Tensor& src, const Tensor& dst) {
-  WAFFLE_CHECK(src.shape() == dst.shape() && src.dtype() == dst.dtype() &&
-                   src.device() == dst.device(),
-               "copy: ", src.describe(), " into ", dst.describe(), " needs equal shapes, dtypes, devices");
-  WAFFLE_CHECK(src.ndim() <= kernels::kMaxDims, "copy: at most ", kernels::kMaxDims, " dims, got ",
-               src.ndim());
-  if (src.numel() == 0) return;
+kernels::StridedCopyParams copy_params(const Tensor& src, const Tensor& dst) {
+  WAFFLE_CHECK(src.ndim() <= kernels::kMaxDims, "copy: at most ", kernels::kMaxDims, " dims, got ", src.ndim());
   kernels::StridedCopyParams p;
   p.ndim = src.ndim();
   p.elem_size = dtype_size(src.dtype());
@@ -58,6 +53,15 @@ void copy_strided(const Tensor& src, const Tensor& dst) {
     p.src_strides[d] = src.strides()[d];
     p.dst_strides[d] = dst.strides()[d];
   }
+  return p;
+}
+
+void copy_strided(const Tensor& src, const Tensor& dst) {
+  WAFFLE_CHECK(src.shape() == dst.shape() && src.dtype() == dst.dtype() &&
+                   src.device() == dst.device(),
+               "copy: ", src.describe(), " into ", dst.describe(), " needs equal shapes, dtypes, devices");
+  if (src.numel() == 0) return;
+  const kernels::StridedCopyParams p = copy_params(src, dst);
   op_profile::Scope prof("", "copy (contiguous, strided)", src.device());
   if (src.is_cuda())
     WAFFLE_CUDA_ONLY(kernels::cuda::strided_copy(src.data_ptr(), dst.data_ptr(), p,

@@ -20,6 +20,7 @@ struct TensorImpl {
 
 // Strided copy between two tensors of one device and dtype with equal shapes.
 void copy_strided(const Tensor& src, const Tensor& dst);
+kernels::StridedCopyParams copy_params(const Tensor& src, const Tensor& dst);  // shapes and strides in elements
 kernels::CastType cast_type(DType t, const char* op);
 
 }  // namespace waffle

@@ -10,6 +10,13 @@
 #else
 #define WAFFLE_HD
 #endif
+// Loops over a register array in those headers: unrolled so its indices are fixed (no local
+// memory on the device); g++ unrolls them by itself where it pays (and warns at the pragma).
+#if defined(__CUDA_ARCH__)
+#define WAFFLE_UNROLL _Pragma("unroll")
+#else
+#define WAFFLE_UNROLL
+#endif
 
 namespace waffle::kernels {
 using Stream = void*;

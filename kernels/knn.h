@@ -63,8 +63,9 @@ void knn(const float* points, const float* queries, const KnnParams& p, int32_t*
 // Used to up-sample predictions to every original point.
 void nearest(const float* points, int64_t n_points, const float* queries, int64_t n_queries,
              int32_t* idx, float* dist2, Stream s = nullptr);
-// The CUDA kernel's uniform-grid algorithm run on the host (same search code, one thread per
-// query via OpenMP): a second CPU implementation, and the CPU check of the GPU algorithm.
+// The CUDA kernel's uniform-grid algorithm run on the host (same search code, a group of one
+// thread per query via OpenMP; k <= 64 as on the GPU): a second CPU implementation, and the
+// CPU check of the GPU algorithm.
 void knn_grid(const float* points, const float* queries, const KnnParams& p, int32_t* idx,
               float* dist2, Stream s = nullptr);
 }  // namespace cpu
@@ -75,6 +76,17 @@ void knn(const float* points, const float* queries, const KnnParams& p, int32_t*
 // bounds: the points' box on the host, or null (KnnParams::bounds).
 void nearest(const float* points, int64_t n_points, const float* queries, int64_t n_queries,
              int32_t* idx, float* dist2, Stream s, const float* bounds = nullptr);
+// The search's shape (benchmarks sweep it): threads a query (1, 4, 8 or 16) and the grid's
+// points a cell (knn_grid::make_grid_shape). Returns the one before. The defaults were the
+// fastest on an H100 at the model's shape (session 17, bench/RESULTS.md): 0.45 ms for the
+// graph, 0.32 for the up-sampling search, against 1.1 and 1.3 with one thread a query and the
+// host's 0.25 points a cell (the cells near the sensor are dense, most others empty: small
+// cells cost shells of empty cells).
+struct KnnTuning {
+  int lanes = 8;
+  double points_per_cell = 4;
+};
+KnnTuning set_knn_tuning(const KnnTuning& t);
 }  // namespace cuda
 
 }  // namespace waffle::kernels

@@ -408,8 +408,9 @@ double block_ms(std::chrono::steady_clock::time_point& since, Device d) {
 Embedded Segmenter::embed(const Tensor& feats, const PreparedInput& p) {
   const Device dev = feats.device();
   auto [tokens, local] = embed_->forward(feats, p, recompute_, trunk_f16(dev));
-  if (trunk_last(dev)) tokens = tokens.transpose(1, 2).contiguous();
-  if (trunk_f16(dev)) tokens = tokens.to(DType::F16);
+  // One pass each: the turn to channels-last and the cast to fp16 together (Tensor::to).
+  if (trunk_last(dev)) tokens = tokens.transpose(1, 2);
+  tokens = trunk_f16(dev) ? tokens.to(DType::F16) : tokens.contiguous();
   return {tokens, local};
 }
 
@@ -437,8 +438,8 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
                        tokens);
     if (times) times->channel_mix += block_ms(t, dev);
   }
-  if (f16) tokens = tokens.to(DType::F32);
-  if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2).contiguous();
+  if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2);
+  tokens = f16 ? tokens.to(DType::F32) : tokens.contiguous();
   if (cfg_.arch == Arch::WaffleAndRange) tokens = ops::add(tokens, local);  // the local-feature skip
   Tensor logits = classif_->forward(tokens);
   if (times) times->head = block_ms(t, dev);

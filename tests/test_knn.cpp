@@ -11,6 +11,7 @@
 #include <map>
 #include <random>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "engine/error.h"
@@ -241,6 +242,29 @@ TEST(Knn, CudaMatchesBruteForceOnRealScans) {
   // Other k (template sizes) and the query-major layout on one scan.
   const Scan& s = scans()[0];
   for (int k : {1, 5, 32, 64}) check_graph(s, k, kCuda, "cuda k");
+#endif
+}
+
+// Every shape of the search the benchmarks sweep (threads a query, points a cell), on a full
+// scan and on the raw RELLIS scan's 53k duplicates at the origin.
+TEST(Knn, CudaSearchShapesMatchBruteForce) {
+  if (waffle::kernels::cuda::device_count() == 0) {
+    GTEST_SKIP() << "no CUDA device";
+  }
+#ifdef WAFFLE_WITH_CUDA
+  namespace kc = waffle::kernels::cuda;
+  const Scan raw = load("rellis3d/example/000104.bin", false, false);
+  for (auto [lanes, cell] : {std::pair{1, 4.0}, {4, 4.0}, {16, 4.0}, {8, 0.25}, {8, 16.0}}) {
+    const kc::KnnTuning before = kc::set_knn_tuning({lanes, cell});
+    struct Restore {
+      kc::KnnTuning t;
+      ~Restore() { kc::set_knn_tuning(t); }
+    } restore{before};
+    const std::string what = "cuda lanes " + std::to_string(lanes) + " cell points " + std::to_string(cell);
+    check_graph(scans()[0], 16, kCuda, what.c_str());
+    check_nearest(scans()[0], kCuda, what.c_str());
+    check_graph(raw, 16, kCuda, (what + ", raw").c_str());
+  }
 #endif
 }
 

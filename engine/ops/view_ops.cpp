@@ -98,15 +98,22 @@ Tensor Tensor::to(Device device) const {
 
 Tensor Tensor::to(DType dtype) const {
   if (dtype == this->dtype()) return *this;
-  Tensor x = detach().contiguous();
   Tensor y = Tensor::empty(shape(), dtype, device());
   if (is_floating(dtype) && is_floating(this->dtype())) {
     auto from = cast_type(this->dtype(), "cast"), to = cast_type(dtype, "cast");
-    if (is_cuda())
-      WAFFLE_CUDA_ONLY(kernels::cuda::cast(x.data_ptr(), from, y.data_ptr(), to, numel(),
-                                           kernels::cuda::current_stream()));
-    else
-      kernels::cpu::cast(x.data_ptr(), from, y.data_ptr(), to, numel());
+    // A transposed view turns and casts in one pass on the GPU (the network's layout turns).
+    bool turned = false;
+    if (is_cuda() && !is_contiguous() && numel() > 0)
+      WAFFLE_CUDA_ONLY(turned = kernels::cuda::cast_turn(data_ptr(), from, y.data_ptr(), to, copy_params(*this, y),
+                                                         kernels::cuda::current_stream()));
+    if (!turned) {
+      const Tensor x = detach().contiguous();
+      if (is_cuda())
+        WAFFLE_CUDA_ONLY(kernels::cuda::cast(x.data_ptr(), from, y.data_ptr(), to, numel(),
+                                             kernels::cuda::current_stream()));
+      else
+        kernels::cpu::cast(x.data_ptr(), from, y.data_ptr(), to, numel());
+    }
     if (auto n = make_node<CastBackward>({this}, this->dtype())) attach(y, n);
     return y;
   }
@@ -114,7 +121,7 @@ Tensor Tensor::to(DType dtype) const {
   WAFFLE_CHECK(!is_floating(dtype) && !is_floating(this->dtype()), "cast: ", describe(), " to ",
                dtype_name(dtype), " is not supported (float<->index casts are not differentiable; "
                "convert on the host)");
-  Tensor h = x.to(Device::CPU);
+  Tensor h = detach().contiguous().to(Device::CPU);
   Tensor out = Tensor::empty(shape(), dtype, Device::CPU);
   auto get = [&](int64_t i) -> int64_t {
     switch (h.dtype()) {

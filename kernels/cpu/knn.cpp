@@ -9,6 +9,7 @@
 #include <cmath>
 #include <limits>
 #include <numeric>
+#include <type_traits>
 #include <vector>
 
 #include "engine/error.h"
@@ -215,6 +216,7 @@ void knn_grid(const float* points, const float* queries, const KnnParams& p, int
               float* dist2, Stream) {
   knn_check(p, "knn_grid (cpu)");
   WAFFLE_CHECK(idx != nullptr, "knn_grid (cpu): idx output is null");
+  WAFFLE_CHECK(p.k <= 64, "knn_grid (cpu): k = ", p.k, " exceeds the CUDA kernel's limit of 64 (it runs that kernel's search)");
   if (p.n_queries == 0) return;
   const int64_t n = p.n_points;
   float box[6];
@@ -244,17 +246,29 @@ void knn_grid(const float* points, const float* queries, const KnnParams& p, int
   v.begin = begin.data();
   v.end = end.data();
   const int64_t m = p.n_queries;
+  auto run = [&](auto kmax) {
 #pragma omp parallel
-  {
-    Scratch s(p.k);
+    {
+      Scratch s(p.k);
 #pragma omp for schedule(dynamic, 256)
-    for (int64_t qi = 0; qi < m; ++qi) {
-      const float* q = queries + 3 * qi;
-      const int32_t self = p.exclude_self ? int32_t(qi) : -1;
-      knn_grid::query(v, q[0], q[1], q[2], self, p.k, s.d.data(), s.i.data());
-      write_row(p, qi, s.d.data(), s.i.data(), idx, dist2);
+      for (int64_t qi = 0; qi < m; ++qi) {
+        const float* q = queries + 3 * qi;
+        const int32_t self = p.exclude_self ? int32_t(qi) : -1;
+        knn_grid::query_group<decltype(kmax)::value>(v, q[0], q[1], q[2], self, p.k, knn_grid::SoloGroup{},
+                                                     [&](int rank, float d, int32_t id) {
+                                                       s.d[size_t(rank)] = d;
+                                                       s.i[size_t(rank)] = id;
+                                                     });
+        write_row(p, qi, s.d.data(), s.i.data(), idx, dist2);
+      }
     }
-  }
+  };
+  // The CUDA kernel's list sizes (kernels/cuda/knn.cu).
+  if (p.k <= 1) run(std::integral_constant<int, 1>{});
+  else if (p.k <= 8) run(std::integral_constant<int, 8>{});
+  else if (p.k <= 16) run(std::integral_constant<int, 16>{});
+  else if (p.k <= 32) run(std::integral_constant<int, 32>{});
+  else run(std::integral_constant<int, 64>{});
 }
 
 }  // namespace cpu

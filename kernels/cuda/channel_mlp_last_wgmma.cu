@@ -34,9 +34,9 @@
 // Roundings are the cuBLASLt path's (h and y to fp16, fp32 sums, fp32 epilogues); the order of
 // the sums inside the tensor cores differs, so the two agree within the fp16 bound, not bit for
 // bit. One fixed order: deterministic. The ReLU keeps a NaN (v < 0 ? 0 : v).
-// H100, session 16, the form before the TMA (tree 00fd759): 0.074 ms against the products'
-// 0.072, so it is off by default (wgmma_switch.cu); bench/RESULTS.md has where its time went.
-// This TMA form is built (session 16, after the device time) and not yet run on a GPU.
+// H100: the form before the TMA (tree 00fd759) ran 0.074 ms against the products' 0.072
+// (session 16); this TMA form 0.058 against 0.075 in one run (session 17, 40 % of the tensor
+// rate), so it is on by default (wgmma_switch.cu); bench/RESULTS.md has both.
 #include <cuda.h>  // CUtensorMap (the header only: the encoder comes through the runtime)
 #include <cudaTypedefs.h>
 #include <cuda_fp16.h>

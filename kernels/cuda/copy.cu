@@ -1,6 +1,12 @@
-// CUDA copies, casts and fills (see kernels/copy.h): one thread per element, grid-stride.
+// CUDA copies, casts and fills (see kernels/copy.h): one thread per element, grid-stride;
+// a copy or cast that transposes a plane (the channels-first <-> channels-last turns of the
+// network: [B, F, N] -> [B, N, F]) goes through 32 x 32 tiles in shared memory, so both its
+// reads and its writes are coalesced (the per-element form ran a 60 MB turn in 154 us on an
+// H100, 0.8 TB/s).
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
+
+#include <type_traits>
 
 #include "kernels/copy.h"
 #include "kernels/cuda/check.cuh"
@@ -55,6 +61,53 @@ __global__ void cast_kernel(const void* src, CastType from, void* dst, CastType 
   }
 }
 
+// The element conversions of a cast (f64 only by the per-element kernel).
+__device__ inline float to_float(float v) { return v; }
+__device__ inline float to_float(__half v) { return __half2float(v); }
+__device__ inline float to_float(__nv_bfloat16 v) { return __bfloat162float(v); }
+template <class E>
+__device__ inline E from_float(float v);
+template <>
+__device__ inline float from_float<float>(float v) { return v; }
+template <>
+__device__ inline __half from_float<__half>(float v) { return __float2half_rn(v); }
+template <>
+__device__ inline __nv_bfloat16 from_float<__nv_bfloat16>(float v) { return __float2bfloat16_rn(v); }
+template <class In, class Out>
+__device__ inline Out convert(In v) {
+  if constexpr (std::is_same_v<In, Out>) return v;  // a copy: the bits as they are
+  else return from_float<Out>(to_float(v));
+}
+
+// A plane turn: dst[b][r][c] (contiguous [B, R, C]) = src[b * sb + r + c * sc]. A block moves
+// a 32 x 32 tile: reads along r (stride 1 in src), writes along c (stride 1 in dst).
+constexpr int kTile = 32, kTileRows = 8;
+template <class In, class Out>
+__global__ void transpose_tiles_k(const In* __restrict__ src, Out* __restrict__ dst, TurnShape t) {
+  __shared__ In tile[kTile][kTile + 1];  // +1: the column reads hit 32 banks
+  const int64_t b = blockIdx.z;
+  const int64_t r0 = int64_t(blockIdx.y) * kTile, c0 = int64_t(blockIdx.x) * kTile;
+  const In* sp = src + b * t.sb;
+  for (int i = threadIdx.y; i < kTile; i += kTileRows) {  // tile[c][r]
+    const int64_t r = r0 + threadIdx.x, c = c0 + i;
+    if (r < t.R && c < t.C) tile[i][threadIdx.x] = sp[r + c * t.sc];
+  }
+  __syncthreads();
+  Out* dp = dst + b * t.R * t.C;
+  for (int i = threadIdx.y; i < kTile; i += kTileRows) {
+    const int64_t r = r0 + i, c = c0 + threadIdx.x;
+    if (r < t.R && c < t.C) dp[r * t.C + c] = convert<In, Out>(tile[threadIdx.x][i]);
+  }
+}
+
+template <class In, class Out>
+void launch_turn(const void* src, void* dst, const TurnShape& t, Stream s) {
+  const dim3 grid(unsigned((t.C + kTile - 1) / kTile), unsigned((t.R + kTile - 1) / kTile), unsigned(t.B));
+  transpose_tiles_k<In, Out><<<grid, dim3(kTile, kTileRows), 0, as_cuda(s)>>>(static_cast<const In*>(src),
+                                                                          static_cast<Out*>(dst), t);
+  WAFFLE_CUDA_LAUNCH_CHECK("transpose_tiles");
+}
+
 template <class E>
 __global__ void fill_kernel(E* dst, E value, int64_t n) {
   for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < n;
@@ -83,6 +136,15 @@ void launch_fill(void* dst, const void* value, int64_t n, Stream s) {
 }  // namespace
 
 void strided_copy(const void* src, void* dst, const StridedCopyParams& p, Stream s) {
+  TurnShape t;
+  if (as_plane_turn(p, t)) {
+    switch (p.elem_size) {
+      case 1: return launch_turn<uint8_t, uint8_t>(src, dst, t, s);
+      case 2: return launch_turn<uint16_t, uint16_t>(src, dst, t, s);
+      case 4: return launch_turn<uint32_t, uint32_t>(src, dst, t, s);
+      default: return launch_turn<unsigned long long, unsigned long long>(src, dst, t, s);
+    }
+  }
   switch (p.elem_size) {
     case 1: launch_copy<uint8_t>(src, dst, p, s); break;
     case 2: launch_copy<uint16_t>(src, dst, p, s); break;
@@ -95,6 +157,18 @@ void cast(const void* src, CastType from, void* dst, CastType to, int64_t n, Str
   if (n == 0) return;
   cast_kernel<<<grid_for(n, 256), 256, 0, as_cuda(s)>>>(src, from, dst, to, n);
   WAFFLE_CUDA_LAUNCH_CHECK("cast");
+}
+
+bool cast_turn(const void* src, CastType from, void* dst, CastType to, const StridedCopyParams& p, Stream s) {
+  TurnShape t;
+  if (!as_plane_turn(p, t)) return false;
+  using F = CastType;
+  if (from == F::F32 && to == F::F16) launch_turn<float, __half>(src, dst, t, s);
+  else if (from == F::F16 && to == F::F32) launch_turn<__half, float>(src, dst, t, s);
+  else if (from == F::F32 && to == F::BF16) launch_turn<float, __nv_bfloat16>(src, dst, t, s);
+  else if (from == F::BF16 && to == F::F32) launch_turn<__nv_bfloat16, float>(src, dst, t, s);
+  else return false;
+  return true;
 }
 
 void fill(void* dst, size_t elem_size, const void* value, int64_t n, Stream s) {

@@ -2,6 +2,9 @@
 // column-major, so each product is issued transposed: Y^T = X^T W^T, etc.
 #include <cublas_v2.h>
 
+#include <algorithm>
+#include <cstdint>
+
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/cublas_handle.cuh"
 #include "kernels/cuda/reduce_util.cuh"
@@ -10,9 +13,20 @@
 namespace waffle::kernels::cuda {
 namespace {
 
-__global__ void bias_broadcast_k(const float* bias, float* y, int64_t Co, int64_t S, int64_t n) {
-  for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < n; i += (int64_t)gridDim.x * blockDim.x)
-    y[i] = bias[(i / S) % Co];
+// y[b][o][:] = bias[o]: a row (b, o) per blockIdx.y, 16-byte stores where the rows allow (the
+// per-element form with an index division wrote the embedding's 60 MB in 95 us on an H100).
+template <int V>
+__global__ void bias_broadcast_k(const float* __restrict__ bias, float* __restrict__ y, int64_t rows, int64_t Co,
+                                 int64_t S) {
+  for (int64_t row = blockIdx.y; row < rows; row += gridDim.y) {
+    const float v = bias[row % Co];
+    float* out = y + row * S;
+    for (int64_t i = (int64_t(blockIdx.x) * blockDim.x + threadIdx.x) * V; i < S;
+         i += int64_t(gridDim.x) * blockDim.x * V) {
+      if constexpr (V == 4) *reinterpret_cast<float4*>(out + i) = make_float4(v, v, v, v);
+      else out[i] = v;
+    }
+  }
 }
 // One block per output channel, fixed order: deterministic.
 __global__ void bias_grad_k(const float* dy, float* dbias, int64_t B, int64_t Co, int64_t S) {
@@ -31,7 +45,12 @@ void conv1x1_fwd(const float* x, const float* w, const float* bias, float* y, co
   if (n == 0) return;
   float beta = 0.f;
   if (bias) {
-    bias_broadcast_k<<<grid_for(n, 256), 256, 0, as_cuda(s)>>>(bias, y, g.Co, g.S, n);
+    const int64_t rows = g.B * g.Co;
+    const bool vec = g.S % 4 == 0 && reinterpret_cast<uintptr_t>(y) % 16 == 0;
+    const unsigned per_row = unsigned(std::min<int64_t>((g.S / (vec ? 4 : 1) + 255) / 256, 64));
+    const dim3 grid(per_row, unsigned(std::min<int64_t>(rows, 65535)));
+    if (vec) bias_broadcast_k<4><<<grid, 256, 0, as_cuda(s)>>>(bias, y, rows, g.Co, g.S);
+    else bias_broadcast_k<1><<<grid, 256, 0, as_cuda(s)>>>(bias, y, rows, g.Co, g.S);
     WAFFLE_CUDA_LAUNCH_CHECK("bias_broadcast");
     beta = 1.f;
   }

@@ -1,16 +1,18 @@
 // CUDA exact kNN (kernels/knn.h) on a uniform grid (kernels/knn_grid.h).
 // Build: bounding box (one block) -> grid shape on the host -> cell id per point -> stable
 // radix sort of (cell id, point index) -> per-cell [begin, end) and the points in cell order.
-// Query: one thread per query, queries taken in cell order (neighbouring threads read the
-// same cells), each keeping its k best in a small sorted local array; shells of cells grow
-// until the k-th best is provably final. Integer work only: no float atomics, and the result
-// (ties included) does not depend on scheduling.
+// Query: a group of KnnTuning::lanes threads per query (knn_grid::query_group), queries taken
+// in cell order (neighbouring groups read the same cells), each lane keeping the best of its
+// share of every cell's points in registers; shells of cells grow until the k-th best is
+// provably final. No float atomics: the result (ties included) does not depend on scheduling.
 //   points [n, 3], queries [m, 3] float32 device pointers; idx int32 / dist2 float32
 //   [m, cols] or [cols, m] device pointers. Temporaries come from the stream-ordered pool.
 #include <cuda_runtime.h>
 
 #include <cmath>
+#include <cstdlib>
 #include <deque>
+#include <utility>
 #include <cub/device/device_radix_sort.cuh>
 
 #include "engine/error.h"
@@ -80,39 +82,74 @@ __global__ void gather_xyz_kernel(const float* __restrict__ pts, const int32_t* 
   out[3 * j + 2] = pts[3 * i + 2];
 }
 
-// Thread t answers query qorder[t] (its coordinates at qxyz[3t]), writing its row of results.
-template <int KMAX>
+// The G threads of a warp that answer one query (knn_grid::query_group): shuffles among them.
+template <int G>
+struct LaneGroup {
+  static constexpr int kSize = G;
+  unsigned mask;
+  int lane_;
+  __device__ LaneGroup() : mask(((1u << G) - 1) << (threadIdx.x % 32 / G * G)), lane_(int(threadIdx.x % G)) {}
+  __device__ int lane() const { return lane_; }
+  __device__ int sum(int v) const {
+#pragma unroll
+    for (int o = G / 2; o > 0; o /= 2) v += __shfl_xor_sync(mask, v, o);
+    return v;
+  }
+  __device__ void min(float& d, int32_t& id) const {
+#pragma unroll
+    for (int o = G / 2; o > 0; o /= 2) {
+      const float od = __shfl_xor_sync(mask, d, o);
+      const int32_t oi = __shfl_xor_sync(mask, id, o);
+      if (knn_grid::closer(od, oi, d, id)) d = od, id = oi;
+    }
+  }
+};
+// WAFFLE_KNN_LANES sets the threads a query at start (A/B timings of a whole pipeline).
+KnnTuning& tuning() {
+  static KnnTuning t = [] {
+    KnnTuning d;
+    if (const char* v = std::getenv("WAFFLE_KNN_LANES")) d.lanes = std::atoi(v);
+    if (d.lanes != 1 && d.lanes != 4 && d.lanes != 16) d.lanes = 8;
+    return d;
+  }();
+  return t;
+}
+
+// Group t (threads G t ..) answers query qorder[t] (its coordinates at qxyz[3t]), writing its
+// row of results, rank r by the group's lane r % G.
+template <int KMAX, int G>
 __global__ void knn_query_kernel(knn_grid::GridView v, const float* __restrict__ qxyz,
                                  const int32_t* __restrict__ qorder, KnnParams p,
                                  int32_t* __restrict__ idx, float* __restrict__ dist2) {
-  const int64_t t = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (t >= p.n_queries) return;
+  const int64_t t = (int64_t(blockIdx.x) * blockDim.x + threadIdx.x) / G;
+  if (t >= p.n_queries) return;  // the whole group: its shuffles name only its own lanes
+  const LaneGroup<G> group;
   const int64_t qi = qorder[t];
-  float bd[KMAX];
-  int32_t bi[KMAX];
   const int32_t self = p.exclude_self ? int32_t(qi) : -1;
-  knn_grid::query(v, qxyz[3 * t], qxyz[3 * t + 1], qxyz[3 * t + 2], self, p.k, bd, bi);
   const int cols = knn_columns(p);
   const int off = p.self_first ? 1 : 0;
   const int64_t m = p.n_queries;
-  if (p.self_first) {
-    const int64_t o = p.neighbour_major ? qi : qi * cols;
-    idx[o] = int32_t(qi);
-    if (dist2) dist2[o] = 0.0f;
+  auto at = [&](int c) { return p.neighbour_major ? int64_t(c) * m + qi : qi * cols + c; };
+  if (p.self_first && group.lane() == 0) {
+    idx[at(0)] = int32_t(qi);
+    if (dist2) dist2[at(0)] = 0.0f;
   }
-  for (int j = 0; j < p.k; ++j) {
-    const int c = j + off;
-    const int64_t o = p.neighbour_major ? int64_t(c) * m + qi : qi * cols + c;
-    idx[o] = bi[j];
-    if (dist2) dist2[o] = bd[j];
-  }
+  knn_grid::query_group<KMAX>(v, qxyz[3 * t], qxyz[3 * t + 1], qxyz[3 * t + 2], self, p.k, group,
+                              [&](int rank, float d, int32_t id) {
+                                idx[at(rank + off)] = id;
+                                if (dist2) dist2[at(rank + off)] = d;
+                              });
 }
 
 template <int KMAX>
 void launch_query(const knn_grid::GridView& v, const float* qxyz, const int32_t* qorder,
                   const KnnParams& p, int32_t* idx, float* dist2, cudaStream_t st) {
-  knn_query_kernel<KMAX><<<blocks_for(p.n_queries), kThreads, 0, st>>>(v, qxyz, qorder, p, idx,
-                                                                       dist2);
+  const int lanes = tuning().lanes;
+  const unsigned blocks = blocks_for(p.n_queries * lanes);
+  if (lanes == 1) knn_query_kernel<KMAX, 1><<<blocks, kThreads, 0, st>>>(v, qxyz, qorder, p, idx, dist2);
+  else if (lanes == 4) knn_query_kernel<KMAX, 4><<<blocks, kThreads, 0, st>>>(v, qxyz, qorder, p, idx, dist2);
+  else if (lanes == 8) knn_query_kernel<KMAX, 8><<<blocks, kThreads, 0, st>>>(v, qxyz, qorder, p, idx, dist2);
+  else knn_query_kernel<KMAX, 16><<<blocks, kThreads, 0, st>>>(v, qxyz, qorder, p, idx, dist2);
   WAFFLE_CUDA_LAUNCH_CHECK("knn_query_kernel");
 }
 
@@ -166,7 +203,7 @@ void run(const float* points, const float* queries, const KnnParams& p, int32_t*
   }
   for (float v : hbox)
     WAFFLE_CHECK(std::isfinite(v), op, ": points hold NaN or Inf coordinates; clean the cloud");
-  const knn_grid::GridShape g = knn_grid::make_grid_shape(hbox, hbox + 3, n);
+  const knn_grid::GridShape g = knn_grid::make_grid_shape(hbox, hbox + 3, n, tuning().points_per_cell);
   const int bits = key_bits(g.cells());
 
   uint32_t* keys = buf.get<uint32_t>(n);
@@ -220,6 +257,13 @@ void run(const float* points, const float* queries, const KnnParams& p, int32_t*
 }
 
 }  // namespace
+
+KnnTuning set_knn_tuning(const KnnTuning& t) {
+  WAFFLE_CHECK(t.lanes == 1 || t.lanes == 4 || t.lanes == 8 || t.lanes == 16,
+               "set_knn_tuning: lanes must be 1, 4, 8 or 16, got ", t.lanes);
+  WAFFLE_CHECK(t.points_per_cell > 0, "set_knn_tuning: points_per_cell must be positive, got ", t.points_per_cell);
+  return std::exchange(tuning(), t);
+}
 
 void knn(const float* points, const float* queries, const KnnParams& p, int32_t* idx,
          float* dist2, Stream s) {
