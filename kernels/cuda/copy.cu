@@ -100,6 +100,11 @@ __global__ void transpose_tiles_k(const In* __restrict__ src, Out* __restrict__ 
   }
 }
 
+// A turn the tile grid can cover (grid y and z stop at 65,535).
+bool tiles_fit(const StridedCopyParams& p, TurnShape& t) {
+  return as_plane_turn(p, t) && (t.R + kTile - 1) / kTile <= 65535 && t.B <= 65535;
+}
+
 template <class In, class Out>
 void launch_turn(const void* src, void* dst, const TurnShape& t, Stream s) {
   const dim3 grid(unsigned((t.C + kTile - 1) / kTile), unsigned((t.R + kTile - 1) / kTile), unsigned(t.B));
@@ -137,7 +142,7 @@ void launch_fill(void* dst, const void* value, int64_t n, Stream s) {
 
 void strided_copy(const void* src, void* dst, const StridedCopyParams& p, Stream s) {
   TurnShape t;
-  if (as_plane_turn(p, t)) {
+  if (tiles_fit(p, t)) {
     switch (p.elem_size) {
       case 1: return launch_turn<uint8_t, uint8_t>(src, dst, t, s);
       case 2: return launch_turn<uint16_t, uint16_t>(src, dst, t, s);
@@ -161,7 +166,7 @@ void cast(const void* src, CastType from, void* dst, CastType to, int64_t n, Str
 
 bool cast_turn(const void* src, CastType from, void* dst, CastType to, const StridedCopyParams& p, Stream s) {
   TurnShape t;
-  if (!as_plane_turn(p, t)) return false;
+  if (!tiles_fit(p, t)) return false;
   using F = CastType;
   if (from == F::F32 && to == F::F16) launch_turn<float, __half>(src, dst, t, s);
   else if (from == F::F16 && to == F::F32) launch_turn<__half, float>(src, dst, t, s);
