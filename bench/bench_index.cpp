@@ -170,20 +170,21 @@ void BM_gather_cells_bwd_cuda(benchmark::State& s) { run_gather_bwd(s, Device::C
 // ---- scatter_add and its plan ----
 enum class Scatter { PerCall, Planned };
 
-void run_scatter_fwd(benchmark::State& state, Device dev, bool range, Scatter mode) {
+// C: channels (kF; 1 is the cells' point counts of prepare_input).
+void run_scatter_fwd(benchmark::State& state, Device dev, bool range, Scatter mode, int64_t C = kF) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   NoGradGuard ng;
   const ScanCells& sc = cells();
   const auto& iv = range ? sc.range : sc.xy;
   const int64_t N = sc.N, ncells = range ? kRangeCells : kXYCells;
-  Tensor x = random_tensor({1, kF, N}, dev, 1);
+  Tensor x = random_tensor({1, C, N}, dev, 1);
   Tensor idx = as_index(iv, dev), w = cell_weight(iv, ncells, dev);
   ops::ScatterPlan plan = mode == Scatter::Planned ? ops::scatter_plan(idx, ncells) : ops::ScatterPlan();
   timed(state, dev, [] {}, [&] {
     benchmark::DoNotOptimize(mode == Scatter::Planned ? ops::scatter_add(x, plan, w)
                                                       : ops::scatter_add(x, idx, w, ncells));
   });
-  report(state, 4.0 * (kF * N + kF * ncells + 3 * N + ncells));
+  report(state, 4.0 * (C * N + C * ncells + 3 * N + ncells));
   state.SetLabel(sc.label + (range ? ", range 64x1024" : ", XY 250x250"));
 }
 
@@ -216,6 +217,10 @@ void run_plan_build(benchmark::State& state, bool neighbours) {
 void BM_scatter_add_fwd_cpu(benchmark::State& s) { run_scatter_fwd(s, Device::CPU, false, Scatter::PerCall); }
 void BM_scatter_add_fwd_cuda(benchmark::State& s) { run_scatter_fwd(s, Device::CUDA, false, Scatter::PerCall); }
 void BM_scatter_add_planned_fwd_cuda(benchmark::State& s) { run_scatter_fwd(s, Device::CUDA, false, Scatter::Planned); }
+// The cells' point counts (one channel), XY and range planes.
+void BM_scatter_add_counts_cuda(benchmark::State& s) {
+  run_scatter_fwd(s, Device::CUDA, s.range(0) == 1, Scatter::Planned, 1);
+}
 void BM_scatter_add_range_fwd_cuda(benchmark::State& s) { run_scatter_fwd(s, Device::CUDA, true, Scatter::PerCall); }
 void BM_scatter_add_range_planned_fwd_cuda(benchmark::State& s) {
   run_scatter_fwd(s, Device::CUDA, true, Scatter::Planned);
@@ -273,6 +278,7 @@ CUDA_BENCH(BM_gather_cells_bwd_cuda);
 CPU_BENCH(BM_scatter_add_fwd_cpu);
 CUDA_BENCH(BM_scatter_add_fwd_cuda);
 CUDA_BENCH(BM_scatter_add_planned_fwd_cuda);
+CUDA_BENCH(BM_scatter_add_counts_cuda)->ArgName("range")->Arg(0)->Arg(1);
 CUDA_BENCH(BM_scatter_add_range_fwd_cuda);
 CUDA_BENCH(BM_scatter_add_range_planned_fwd_cuda);
 CPU_BENCH(BM_scatter_add_bwd_cpu);
