@@ -59,7 +59,7 @@ RegisterCases index_cases({
     // more than 32 cells, so several warps; cell 0 of batch 0 holds 100 points
     {"scatter_add", "scatter_add_skewed", {normal({2, 37, 300}), positive({2, 300}, false)},
      [](V& in) { return V{ops::scatter_add(in[0], skewed_index(2, 300, 70, in[0].device()), in[1], 70)}; }},
-    // one channel (the cells' point counts take their own kernel on CUDA), long segments
+    // one channel (the cells' point counts of prepare_input), long segments
     {"scatter_add", "scatter_add_one_channel", {normal({2, 1, 300}), positive({2, 300}, false)},
      [](V& in) { return V{ops::scatter_add(in[0], skewed_index(2, 300, 70, in[0].device()), in[1], 70)}; }},
     {"scatter_add", "scatter_add_padded", {normal({2, 3, 50}), index({2, 50}, 30), positive({2, 50}, false)},
