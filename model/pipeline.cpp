@@ -4,7 +4,6 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
-#include <cstdlib>
 #include <optional>
 
 #include "engine/autograd.h"
@@ -21,10 +20,6 @@ namespace {
 using Clock = std::chrono::steady_clock;
 double ms_since(Clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
-}
-bool search_after_network() {
-  const char* v = std::getenv("WAFFLE_UPSAMPLE_SEARCH");
-  return v && std::string(v) == "after";
 }
 bool ends_with(const std::string& s, const std::string& suffix) {
   return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
@@ -187,13 +182,13 @@ SegmentResult Pipeline::segment_prepared_on_gpu(const float* points, int64_t n, 
   in.cells = scan.cells;
   in.occupied = Tensor::full({1, N}, 1.0, DType::F32, device_);
   in.neighbors = model::knn_graph_tensor(scan.xyz, int(cfg_.neighbors), scan.box).reshape({1, cfg_.neighbors + 1, N});
-  // The search goes beside the network unless WAFFLE_UPSAMPLE_SEARCH=after (an A/B of what
-  // sharing the GPU costs the network against what the overlap hides).
-  const bool search_after = search_after_network();
+  // The search goes beside the network unless the network is timed alone.
+  const bool search_after = opt.isolate_network;
   std::optional<model::AsyncNearest> nearest;
   if (!search_after) nearest.emplace(scan.xyz, scan.queries, scan.box);
   r.times.preprocess_stages.knn = ms_since(tk);
-  if (opt.profile) WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));
+  if (opt.profile || opt.isolate_network)
+    WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));
   r.times.preprocess = ms_since(t0);
 
   const auto t1 = Clock::now();

@@ -39,6 +39,10 @@ struct StageTimes {
 struct SegmentOptions {
   bool probabilities = false;  // also return per-class probabilities for every point
   bool profile = false;        // fill SegmentResult::blocks (synchronizes the GPU between blocks)
+  // The network timed alone (CUDA): the pre-processing and the kNN graph finish before it
+  // starts and the up-sampling search runs after it, so StageTimes::network is the forward's
+  // own time (end to end is slower: nothing overlaps).
+  bool isolate_network = false;
 };
 
 struct SegmentResult {

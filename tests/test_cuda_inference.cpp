@@ -176,6 +176,20 @@ TEST(CudaPipeline, StrictLabelsMatchTheCpuPipeline) {
   }
 }
 
+// Timing the network alone (SegmentOptions::isolate_network: no overlap with the pre-processing
+// or the up-sampling search) changes only when things run: the same labels and probabilities,
+// bit for bit (the kernels are deterministic).
+TEST(CudaPipeline, IsolatedNetworkGivesTheSameResult) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  const Pipeline gpu = Pipeline::load(kTrained, "", Device::CUDA, Precision::FP16);
+  const io::PointCloud c = io::read_point_cloud(kData + "semantickitti/sequences/00/velodyne/000000.bin");
+  SegmentOptions isolated;
+  isolated.probabilities = isolated.isolate_network = true;
+  const SegmentResult a = gpu.segment(c.data.data(), c.size(), {true}), b = gpu.segment(c.data.data(), c.size(), isolated);
+  EXPECT_EQ(a.labels, b.labels);
+  EXPECT_EQ(a.probabilities, b.probabilities);
+}
+
 // The accuracy bar for the fast modes, with the trained L12 weights (the labels of an
 // untrained network sit on near ties that say nothing about a real model).
 void check_fast_mode(Precision mode, const char* name) {

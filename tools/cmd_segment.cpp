@@ -36,6 +36,8 @@ const char* kUsage =
     "  --format F         force the point format (kitti_bin, nuscenes_bin, pcd, ply, npy)\n"
     "  --profile          also print the time of each pre-processing stage and of each network\n"
     "                     block (means over the scans; the GPU is synchronized between blocks)\n"
+    "  --isolate-network  time the network alone (cuda): pre-processing and the kNN graph finish\n"
+    "                     before it, the up-sampling search runs after it (nothing overlaps)\n"
     "  --profile-ops      also print the time of each op (of many scans, the first left out; the\n"
     "                     GPU is synchronized around each op)\n"
     "On cuda the whole scan is pre-processed on the GPU (voxels, crop, features, cells, kNN).\n"
@@ -58,7 +60,8 @@ double percentile(std::vector<double> v, double q) {
 int cmd_segment(const Args& args) {
   auto a = parse_args(args, {{"weights", true}, {"config", true}, {"input", true}, {"output", true},
                              {"device", true}, {"png", true}, {"label-map", true}, {"format", true},
-                             {"precision", true}, {"profile", false}, {"profile-ops", false}, {"help", false}},
+                             {"precision", true}, {"profile", false}, {"profile-ops", false}, {"isolate-network", false},
+                             {"help", false}},
                       "segment");
   if (a.has("help")) {
     std::fputs(kUsage, stdout);
@@ -113,6 +116,7 @@ int cmd_segment(const Args& args) {
   double first_total = 0;
   SegmentOptions sopt;
   sopt.profile = a.has("profile");
+  sopt.isolate_network = a.has("isolate-network");
   BlockTimes block_sum(cfg.projections.size());
   model::PreprocessTimes prep_sum;
   op_profile::enable(a.has("profile-ops"));
