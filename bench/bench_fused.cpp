@@ -130,8 +130,10 @@ void BM_channel_mlp_last_f16_variant_cuda(benchmark::State& s) {
 #ifdef WAFFLE_WITH_CUDA
   const kernels::cuda::ScopedWgmma setting(kernels::cuda::WgmmaKernel::kChannelMix, s.range(0) != 0);
   const int before = kernels::cuda::set_channel_mlp_wgmma_cluster(static_cast<int>(s.range(1)));
+  const bool stagger_before = kernels::cuda::set_channel_mlp_wgmma_stagger(s.range(2) != 0);
   run_mlp(s, Device::CUDA, false, kLast, true);
   kernels::cuda::set_channel_mlp_wgmma_cluster(before);
+  kernels::cuda::set_channel_mlp_wgmma_stagger(stagger_before);
 #else
   run_mlp(s, Device::CUDA, false, kLast, true);
 #endif
@@ -301,10 +303,12 @@ BENCHMARK(BM_channel_mlp_last_fwd_cuda)->UseManualTime()->Unit(benchmark::kMilli
 BENCHMARK(BM_channel_mlp_last_fwd_tf32_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_last_fwd_f16_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_last_f16_variant_cuda)
-    ->ArgNames({"wgmma", "cluster"})
-    ->Args({0, 1})
-    ->Args({1, 1})
-    ->Args({1, 2})
+    ->ArgNames({"wgmma", "cluster", "stagger"})
+    ->Args({0, 1, 0})
+    ->Args({1, 1, 0})
+    ->Args({1, 2, 0})
+    ->Args({1, 1, 1})
+    ->Args({1, 2, 1})
     ->UseManualTime()
     ->Unit(benchmark::kMillisecond);
 

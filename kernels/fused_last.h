@@ -70,6 +70,10 @@ bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b
 // Its blocks in clusters of 1 or 2, which share each weight slice's loads (multicast);
 // WAFFLE_WGMMA_CLUSTER in the environment, else the file's kClusterByDefault. Returns the previous.
 int set_channel_mlp_wgmma_cluster(int blocks);
+// Its staggered form (a producer warp, the second warpgroup two slices behind the first so that
+// the epilogues overlap the other's products); off unless WAFFLE_WGMMA_STAGGER=1. Returns the
+// setting before.
+bool set_channel_mlp_wgmma_stagger(bool on);
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,
                               const float* w2, const float* b2, void* y, void* grid, void* filtered, float* part,

@@ -171,6 +171,32 @@ TEST(Fp16Trunk, ChannelMlpWgmmaClusters) {
     check_channel_mlp(1, 256, 256, 1, 4);
   }
 }
+
+// The staggered form (the second warpgroup two slices behind, each storing its own rows), in
+// clusters of 1 and 2, on the model's shape, a part tile and one point; one and two tiles a
+// block too (the x buffers change hands between rounds).
+TEST(Fp16Trunk, ChannelMlpWgmmaStaggered) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  if (!wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMix, true);
+  struct Restore {  // the settings as they were, also when a check throws
+    int blocks = kernels::cuda::set_channel_mlp_wgmma_cluster(1);
+    bool stagger = kernels::cuda::set_channel_mlp_wgmma_stagger(true);
+    ~Restore() {
+      kernels::cuda::set_channel_mlp_wgmma_cluster(blocks);
+      kernels::cuda::set_channel_mlp_wgmma_stagger(stagger);
+    }
+  } restore;
+  for (const int blocks : {1, 2}) {
+    SCOPED_TRACE("staggered, clusters of " + std::to_string(blocks));
+    std::printf("  staggered, clusters of %d blocks\n", blocks);
+    kernels::cuda::set_channel_mlp_wgmma_cluster(blocks);
+    check_channel_mlp(1, 256, 256, 58568, 5);
+    check_channel_mlp(2, 256, 256, 333, 6);
+    check_channel_mlp(1, 256, 256, 1, 7);
+    check_channel_mlp(1, 256, 256, 128 * 132 * 2, 8);  // two tiles a block on a 132-SM card
+  }
+}
 #endif
 
 void check_spatial_mix(int64_t B, int64_t C, int64_t N, int64_t H, int64_t W, uint64_t seed) {

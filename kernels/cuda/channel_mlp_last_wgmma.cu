@@ -44,6 +44,7 @@
 #include <algorithm>
 #include <atomic>
 #include <cstdlib>
+#include <string>
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/wgmma.cuh"
@@ -76,10 +77,21 @@ constexpr int kBoxBytes = kBoxCols * kRows * 2;                              // 
 constexpr int kTileBytes = kRows * kWidth * 2;                               // 64 KB
 constexpr int kAlign = 1024;                                                 // the swizzle pattern's period
 constexpr int kSmemBytes = kAlign + 2 * kTileBytes + kStages * kSliceBytes;  // 225 KB, dynamic
-constexpr int kStaticBytes = 2 * kWidth * 2 + (2 * kStages + 2) * 8;         // b1, b2 and the mbarriers
+constexpr int kStaticBytes = 2 * kWidth * 2 + (2 * kStages + 4) * 8;         // b1, b2 and the mbarriers
 constexpr int kStaticPadding = 128;  // what the compiler may add between them (ptxas: 1,152 bytes for 1,136)
 constexpr uint32_t kGroupBytes = 8 * kBoxCols * 2;  // 8 rows of a box: the descriptors' stride
 constexpr uint32_t kStepBytes = 32;                 // one k step (16 columns) inside a box
+// The staggered form (kStagger): the second warpgroup runs kStaggerSlices slices behind the
+// first, so that each one's epilogues fall under the other's products (they all came at the
+// phases' ends at once: 24 us of 71 in session 16's form). Each warpgroup stores its own 64
+// rows and says when they left the x buffer (xempty), the next x tile loads halfway through a
+// tile, and slices load one fewer ahead (a buffer is free only once the lagging warpgroup is
+// done with it). A producer warp of its own would cost registers: 9 warps a block get 168 a
+// thread (the SM's four register files split by warps), and the warpgroups need 180. Not yet
+// run on a GPU.
+constexpr int kStaggerSlices = 2;
+template <bool kStagger>
+constexpr int kSlicesAhead = kStagger ? kAhead - 1 : kAhead;
 
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 
@@ -140,6 +152,17 @@ __device__ __forceinline__ uint32_t cluster_rank() {
 __device__ __forceinline__ void cluster_sync() {
   asm volatile("barrier.cluster.arrive.release.aligned;\nbarrier.cluster.wait.acquire.aligned;" ::: "memory");
 }
+// Named barrier `id` of `count` threads (0 is __syncthreads'): wait for it, or only arrive.
+__device__ __forceinline__ void named_sync(int id, int count) {
+  asm volatile("bar.sync %0, %1;" ::"r"(id), "r"(count) : "memory");
+}
+__device__ __forceinline__ void named_arrive(int id, int count) {
+  asm volatile("bar.arrive %0, %1;" ::"r"(id), "r"(count) : "memory");
+}
+// One arrival on an mbarrier of this block.
+__device__ __forceinline__ void arrive(uint64_t* bar) {
+  asm volatile("mbarrier.arrive.shared::cta.b64 _, [%0];" ::"r"(wgmma::smem_address(bar)) : "memory");
+}
 
 // The box at column c, row r of `map` into dst (this block's shared memory; with kCluster > 1,
 // the same place in every block of the cluster), completing on the mbarrier bar (there too).
@@ -177,7 +200,7 @@ __device__ __forceinline__ void tma_wait_stores() {
     asm volatile("cp.async.bulk.wait_group 0;" ::: "memory");
 }
 
-template <int kCluster>
+template <int kCluster, bool kStagger>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
                         const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
@@ -187,7 +210,8 @@ __global__ void __launch_bounds__(kThreads, 1)
   __shared__ __align__(8) uint64_t full[kStages];     // a slice landed (all kCluster parts)
   __shared__ __align__(8) uint64_t empty[kStages];    // every warpgroup of the cluster is done with it
   __shared__ __align__(8) uint64_t xfull[2];          // an x tile landed in buffer 0 / 1
-  static_assert(sizeof(bias_s) + sizeof(full) + sizeof(empty) + sizeof(xfull) == kStaticBytes,
+  __shared__ __align__(8) uint64_t xempty[2];         // kStagger: both warpgroups' y left buffer 0 / 1
+  static_assert(sizeof(bias_s) + sizeof(full) + sizeof(empty) + sizeof(xfull) + sizeof(xempty) == kStaticBytes,
                 "the opt-in check counts them");
   constexpr int kPartRows = kHalf / kCluster;  // a block's rows of every slice (a box of the weight maps)
   // The swizzle is a function of the address bits: boxes on 1,024-byte boundaries.
@@ -241,15 +265,14 @@ __global__ void __launch_bounds__(kThreads, 1)
       barrier_init(&full[s], 1);
       barrier_init(&empty[s], 2 * kCluster);
     }
-    barrier_init(&xfull[0], 1);
-    barrier_init(&xfull[1], 1);
+    for (int b = 0; b < 2; ++b) barrier_init(&xfull[b], 1), barrier_init(&xempty[b], 2);
     fence_barrier_init();
   }
   for (int c = tid; c < kWidth; c += kThreads) bias_s[0][c] = b1[c], bias_s[1][c] = b2[c];
   cluster_sync();  // the barriers exist in every block before any multicast lands (also __syncthreads)
   if (tid == 0) {
     if (rounds > 0) load_x(0);
-    for (int64_t i = 0; i < kAhead && i < slices_total; ++i) produce(i);
+    for (int64_t i = 0; i < kSlicesAhead<kStagger> && i < slices_total; ++i) produce(i);
   }
 
   float acc[64];                 // a phase's 64 x 128 products
@@ -284,21 +307,33 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
     }
   };
-  // The tile's y out of its buffer, once every thread wrote its part (rows past M are not stored).
+  // The tile's y out of its buffer, once every thread wrote its part (rows past M are not
+  // stored); staggered, each warpgroup its own 64 rows (y_map's boxes are 64 rows then).
   auto store_tile = [&](const unsigned char* xt, int64_t t) {
     wgmma::fence_proxy_async();  // this thread's y writes visible to the TMA's reads
-    __syncthreads();
-    if (tid == 0) {
+    if constexpr (kStagger) {
+      named_sync(2 + wg, 128);
+      if ((tid & 127) == 0) {
 #pragma unroll
-      for (int b = 0; b < kWidth / kBoxCols; ++b) tma_store(&y_map, b * kBoxCols, first_row(t), xt + b * kBoxBytes);
-      tma_commit();
+        for (int b = 0; b < kWidth / kBoxCols; ++b)
+          tma_store(&y_map, b * kBoxCols, first_row(t) + 64 * wg, xt + b * kBoxBytes + wg * 64 * 128);
+        tma_commit();
+      }
+    } else {
+      __syncthreads();
+      if (tid == 0) {
+#pragma unroll
+        for (int b = 0; b < kWidth / kBoxCols; ++b) tma_store(&y_map, b * kBoxCols, first_row(t), xt + b * kBoxBytes);
+        tma_commit();
+      }
     }
   };
 
+  if (kStagger && wg == 1 && rounds > 0) named_sync(1, kThreads);  // start kStaggerSlices behind
   for (int64_t t = 0; t < rounds; ++t) {
     unsigned char* xt = xbuf + (t & 1) * kTileBytes;
     wait_parity(&xfull[t & 1], static_cast<uint32_t>((t >> 1) & 1));
-    if (tid == 0 && t + 1 < rounds) {
+    if (!kStagger && tid == 0 && t + 1 < rounds) {
       tma_wait_stores<true>();  // tile t - 1's y has left the buffer that takes tile t + 1
       load_x(t + 1);
     }
@@ -306,7 +341,20 @@ __global__ void __launch_bounds__(kThreads, 1)
     for (int s = 0; s < kSlicesPerTile; ++s) {
       const int64_t i = t * kSlicesPerTile + s;
       const int phase = s / kSlicesPerPhase, j = s % kSlicesPerPhase;
-      if (tid == 0 && i + kAhead < slices_total) produce(i + kAhead);
+      if (tid == 0 && i + kSlicesAhead<kStagger> < slices_total) produce(i + kSlicesAhead<kStagger>);
+      if (kStagger && s == kStaggerSlices) {
+        if (t == 0 && wg == 0) named_arrive(1, kThreads);  // the second warpgroup may start
+        if (t >= 1 && (tid & 127) == 0) {  // tile t - 1's y has left its buffer (read long ago)
+          tma_wait_stores<true>();
+          arrive(&xempty[(t - 1) & 1]);
+        }
+      }
+      // Halfway through tile t, tile t + 1's x into the buffer that tile t - 1's y left (both
+      // warpgroups told so at their slice kStaggerSlices of tile t).
+      if (kStagger && tid == 0 && s == kSlicesPerTile / 2 && t + 1 < rounds) {
+        if (t >= 1) wait_parity(&xempty[(t + 1) & 1], static_cast<uint32_t>(((t - 1) >> 1) & 1));
+        load_x(t + 1);
+      }
       wait_parity(&full[i % kStages], static_cast<uint32_t>((i / kStages) & 1));
       const uint32_t slice = wgmma::smem_address(ring + (i % kStages) * kSliceBytes);
       if (j > 0) wgmma::fence_operands(acc);  // (a phase's first step writes them without reading)
@@ -346,12 +394,12 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
     }
   }
-  if (tid == 0) tma_wait_stores<false>();
+  if (kStagger ? (tid & 127) == 0 : tid == 0) tma_wait_stores<false>();
   cluster_sync();  // no block leaves while another may still multicast to it or arrive on its barriers
 }
 
 #else
-template <int kCluster>
+template <int kCluster, bool kStagger>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                         const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
@@ -369,6 +417,14 @@ std::atomic<int>& cluster_setting() {
     return n == 1 || n == 2 ? n : kClusterByDefault;
   }()};
   return n;
+}
+// The staggered form: WAFFLE_WGMMA_STAGGER = 1 in the environment, else off.
+std::atomic<bool>& stagger_setting() {
+  static std::atomic<bool> on{[] {
+    const char* v = std::getenv("WAFFLE_WGMMA_STAGGER");
+    return v && std::string(v) == "1";
+  }()};
+  return on;
 }
 
 // A 2-d tensor map of a row-major [rows, 256] half matrix at `base`, boxes of 64 columns x
@@ -405,7 +461,7 @@ int clusters_that_fit(const void* kernel, cudaLaunchConfig_t cfg) {
   return n;
 }
 
-template <int kCluster>
+template <int kCluster, bool kStagger>
 void launch(const void* x, const void* w1, const void* b1, const void* w2, const void* b2, void* y, int64_t M,
             Stream st) {
   cudaLaunchAttribute cluster{};
@@ -418,14 +474,15 @@ void launch(const void* x, const void* w1, const void* b1, const void* w2, const
   cfg.dynamicSmemBytes = kSmemBytes;
   cfg.attrs = &cluster;
   cfg.numAttrs = 1;
-  static const int fit = clusters_that_fit(reinterpret_cast<const void*>(&channel_mlp_wgmma_k<kCluster>), cfg);
+  static const int fit =
+      clusters_that_fit(reinterpret_cast<const void*>(&channel_mlp_wgmma_k<kCluster, kStagger>), cfg);
   const int64_t tiles = (M + kRows - 1) / kRows;
   const int64_t clusters = std::min<int64_t>(fit, (tiles + kCluster - 1) / kCluster);
   cfg.gridDim = dim3(static_cast<unsigned>(clusters * kCluster));
   cfg.stream = as_cuda(st);
   const int part_rows = kHalf / kCluster;
-  WAFFLE_CUDA_CHECK(cudaLaunchKernelEx(&cfg, channel_mlp_wgmma_k<kCluster>, tensor_map(x, M, kRows),
-                                       tensor_map(y, M, kRows), tensor_map(w1, kWidth, part_rows),
+  WAFFLE_CUDA_CHECK(cudaLaunchKernelEx(&cfg, channel_mlp_wgmma_k<kCluster, kStagger>, tensor_map(x, M, kRows),
+                                       tensor_map(y, M, kStagger ? kRows / 2 : kRows), tensor_map(w1, kWidth, part_rows),
                                        tensor_map(w2, kWidth, part_rows), static_cast<const __half*>(b1),
                                        static_cast<const __half*>(b2), tiles));
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (fp16, wgmma)");
@@ -437,6 +494,8 @@ int set_channel_mlp_wgmma_cluster(int blocks) {
   WAFFLE_CHECK(blocks == 1 || blocks == 2, "channel_mlp (fp16, wgmma): clusters of 1 or 2 blocks, not ", blocks);
   return cluster_setting().exchange(blocks);
 }
+
+bool set_channel_mlp_wgmma_stagger(bool on) { return stagger_setting().exchange(on); }
 
 bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
   return s.F == kWidth && s.H == kWidth && wgmma_on(WgmmaKernel::kChannelMix) &&
@@ -452,7 +511,9 @@ bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b
   if (M == 0) return true;
   // The tile rows a block addresses (tiles past the last included) stay below 2^31.
   WAFFLE_CHECK(M < (int64_t{1} << 30), "channel_mlp (fp16, wgmma): ", M, " tokens, the kernel takes fewer than 2^30");
-  auto* run = cluster_setting().load() == 2 ? launch<2> : launch<1>;
+  const bool stagger = stagger_setting().load();
+  auto* run = cluster_setting().load() == 2 ? (stagger ? launch<2, true> : launch<2, false>)
+                                            : (stagger ? launch<1, true> : launch<1, false>);
   run(x, w1, b1, w2, b2, y, M, st);
   return true;
 }

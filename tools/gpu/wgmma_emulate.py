@@ -70,9 +70,10 @@ def swizzled_operand(smem, start, rows):  # how wgmma reads a 128-byte-swizzled 
     return out
 
 
-def channel_mix(rng, cluster=1):
-    """channel_mlp_wgmma_k<cluster> on one tile: the TMA boxes (x, the weight slices in
-    cluster parts), four phases a warpgroup by the swizzled descriptors, y through the x tile."""
+def channel_mix(rng, cluster=1, stagger=False):
+    """channel_mlp_wgmma_k<cluster, stagger> on one tile: the TMA boxes (x, the weight slices in
+    cluster parts), four phases a warpgroup by the swizzled descriptors, y through the x tile
+    (staggered: each warpgroup stores its 64 rows, boxes of 64 rows)."""
     W, HALF, ROWS, BOX = 256, 128, 128, 16384
     x = rng.standard_normal((ROWS - 5, W)).astype(np.float32)  # the tile's last rows past M
     w1, w2 = [(rng.standard_normal((W, W)) / 16).astype(np.float32) for _ in range(2)]
@@ -120,9 +121,12 @@ def channel_mix(rng, cluster=1):
                             smem[p + 2] += acc[4 * j + 2 * e + 1] + b2[c + 1]
     y = np.zeros_like(x)  # the TMA stores: rows past M are not written
     for b in range(4):
-        for r in range(x.shape[0]):
-            for c in range(64):
-                y[r, 64 * b + c] = smem[swizzle128(XT + b * BOX + r * 128 + 2 * c)]
+        for wg in range(2) if stagger else [None]:
+            src, row0, rows = (XT + b * BOX, 0, ROWS) if wg is None else (XT + b * BOX + wg * 64 * 128, 64 * wg, 64)
+            for r in range(rows):
+                if row0 + r < x.shape[0]:
+                    for c in range(64):
+                        y[row0 + r, 64 * b + c] = smem[swizzle128(src + r * 128 + 2 * c)]
     ref = x + np.maximum(x @ w1.T + b1, 0) @ w2.T + b2
     return np.abs(y - ref).max() / np.abs(ref).max()
 
@@ -178,6 +182,7 @@ if __name__ == "__main__":
     rng = np.random.default_rng(0)
     ok = True
     for name, check in (("channel mix", channel_mix), ("channel mix, clusters of 2", lambda r: channel_mix(r, 2)),
+                        ("channel mix, staggered", lambda r: channel_mix(r, 1, True)),
                         ("edge conv", edge_conv)):
         err = check(rng)
         print(f"{name}: max |emulated - numpy| / max |numpy| = {err:.2e}")
