@@ -150,52 +150,44 @@ TEST(Fp16Trunk, ChannelMlpWgmmaServesOnHopper) {
   EXPECT_LE(test::rel_l2(from_products.to(DType::F64), from_kernel.to(DType::F64)), 8 * kU);
 }
 
-// The kernel's blocks in clusters of 1 and 2 (each loads its part of every weight slice for
-// the cluster): each within the bound at the model's shape, with tiles left over for part of
-// the last round (458 tiles), at a part tile in a batch of two, and at one point (one tile, the
-// cluster's other block on an empty tile).
-TEST(Fp16Trunk, ChannelMlpWgmmaClusters) {
-  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  if (!wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
-  const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMix, true);
-  struct Restore {  // the setting as it was, also when a check throws
-    int before = kernels::cuda::set_channel_mlp_wgmma_cluster(1);
-    ~Restore() { kernels::cuda::set_channel_mlp_wgmma_cluster(before); }
-  } restore;
-  for (const int blocks : {1, 2}) {
-    SCOPED_TRACE("clusters of " + std::to_string(blocks));
-    std::printf("  clusters of %d blocks\n", blocks);
-    kernels::cuda::set_channel_mlp_wgmma_cluster(blocks);
-    check_channel_mlp(1, 256, 256, 58568, 2);
-    check_channel_mlp(2, 256, 256, 333, 3);
-    check_channel_mlp(1, 256, 256, 1, 4);
-  }
-}
-
-// The staggered form (the second warpgroup two slices behind, each storing its own rows), in
-// clusters of 1 and 2, on the model's shape, a part tile and one point; one and two tiles a
-// block too (the x buffers change hands between rounds).
-TEST(Fp16Trunk, ChannelMlpWgmmaStaggered) {
-  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  if (!wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+// One form of the wgmma kernel (staggered or not) in clusters of 1 and 2 (each block loads its
+// part of every weight slice for the cluster): within the bound at the model's shape, with
+// tiles left over for part of the last round (458 tiles), at a part tile in a batch of two, at
+// one point (one tile, the cluster's other block on an empty tile), and at two tiles a block
+// on a 132-SM card (the x buffers change hands between rounds).
+void check_wgmma_form(bool stagger, uint64_t seed) {
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMix, true);
   struct Restore {  // the settings as they were, also when a check throws
     int blocks = kernels::cuda::set_channel_mlp_wgmma_cluster(1);
-    bool stagger = kernels::cuda::set_channel_mlp_wgmma_stagger(true);
+    bool stagger;
+    explicit Restore(bool on) : stagger(kernels::cuda::set_channel_mlp_wgmma_stagger(on)) {}
     ~Restore() {
       kernels::cuda::set_channel_mlp_wgmma_cluster(blocks);
       kernels::cuda::set_channel_mlp_wgmma_stagger(stagger);
     }
-  } restore;
+  } restore(stagger);
   for (const int blocks : {1, 2}) {
-    SCOPED_TRACE("staggered, clusters of " + std::to_string(blocks));
-    std::printf("  staggered, clusters of %d blocks\n", blocks);
+    SCOPED_TRACE(std::string(stagger ? "staggered, " : "") + "clusters of " + std::to_string(blocks));
+    std::printf("  %sclusters of %d blocks\n", stagger ? "staggered, " : "", blocks);
     kernels::cuda::set_channel_mlp_wgmma_cluster(blocks);
-    check_channel_mlp(1, 256, 256, 58568, 5);
-    check_channel_mlp(2, 256, 256, 333, 6);
-    check_channel_mlp(1, 256, 256, 1, 7);
-    check_channel_mlp(1, 256, 256, 128 * 132 * 2, 8);  // two tiles a block on a 132-SM card
+    check_channel_mlp(1, 256, 256, 58568, seed);
+    check_channel_mlp(2, 256, 256, 333, seed + 1);
+    check_channel_mlp(1, 256, 256, 1, seed + 2);
+    check_channel_mlp(1, 256, 256, 128 * 132 * 2, seed + 3);
   }
+}
+
+TEST(Fp16Trunk, ChannelMlpWgmmaClusters) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  if (!wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  check_wgmma_form(false, 2);
+}
+
+// The staggered form: the second warpgroup two slices behind, each storing its own rows.
+TEST(Fp16Trunk, ChannelMlpWgmmaStaggered) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  if (!wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  check_wgmma_form(true, 10);
 }
 #endif
 
