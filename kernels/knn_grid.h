@@ -12,6 +12,7 @@
 #pragma once
 #include <cmath>
 #include <cstdint>
+#include <type_traits>
 
 #include "kernels/common.h"
 
@@ -222,6 +223,19 @@ WAFFLE_HD inline void query_group(const GridView& v, float qx, float qy, float q
       bd[KMAX - 1] = INFINITY, bi[KMAX - 1] = INT32_MAX;
     }
   }
+}
+
+// The largest k a query answers (its list lives in registers on the GPU), and the list sizes
+// built: f(std::integral_constant<int, KMAX>) with the smallest of 1, 8, 16, 32, 64 that holds
+// k (1 <= k <= kMaxK). Host only.
+constexpr int kMaxK = 64;
+template <class F>
+inline void with_list_size(int k, F&& f) {
+  if (k <= 1) f(std::integral_constant<int, 1>{});
+  else if (k <= 8) f(std::integral_constant<int, 8>{});
+  else if (k <= 16) f(std::integral_constant<int, 16>{});
+  else if (k <= 32) f(std::integral_constant<int, 32>{});
+  else f(std::integral_constant<int, kMaxK>{});
 }
 
 // The host's group: one thread.

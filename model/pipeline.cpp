@@ -183,9 +183,8 @@ SegmentResult Pipeline::segment_prepared_on_gpu(const float* points, int64_t n, 
   in.occupied = Tensor::full({1, N}, 1.0, DType::F32, device_);
   in.neighbors = model::knn_graph_tensor(scan.xyz, int(cfg_.neighbors), scan.box).reshape({1, cfg_.neighbors + 1, N});
   // The search goes beside the network unless the network is timed alone.
-  const bool search_after = opt.isolate_network;
   std::optional<model::AsyncNearest> nearest;
-  if (!search_after) nearest.emplace(scan.xyz, scan.queries, scan.box);
+  if (!opt.isolate_network) nearest.emplace(scan.xyz, scan.queries, scan.box);
   r.times.preprocess_stages.knn = ms_since(tk);
   if (opt.profile || opt.isolate_network)
     WAFFLE_CUDA_ONLY(kernels::cuda::synchronize(kernels::cuda::current_stream()));
@@ -197,8 +196,8 @@ SegmentResult Pipeline::segment_prepared_on_gpu(const float* points, int64_t n, 
   r.times.network = ms_since(t1);
 
   const auto t2 = Clock::now();
-  if (search_after) nearest.emplace(scan.xyz, scan.queries, scan.box);
-  const std::vector<int32_t> upsample = nearest->wait();  // what the network did not hide of the search
+  if (opt.isolate_network) nearest.emplace(scan.xyz, scan.queries, scan.box);
+  const std::vector<int32_t> upsample = nearest->wait();  // what the network did not hide of the search (or all)
   r.times.preprocess_stages.upsample = ms_since(t2);
   labels_to_points(labels.pred, labels.logits, cfg_.classes, N, upsample, r);
   r.times.upsample = ms_since(t2);

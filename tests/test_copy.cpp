@@ -65,7 +65,7 @@ TEST(Copy, PlaneTurnsAreTheTransposedPlanes) {
   EXPECT_EQ(t.B, 1);
   EXPECT_EQ(t.R, 777);
   EXPECT_EQ(t.C, 256);
-  t = turn_of(test::randn_cpu({4, 3, 5, 6}, 6).transpose(1, 3), &turn);  // [4, 6, 5, 3]: dims 2, 3 stay in order
+  t = turn_of(test::randn_cpu({4, 3, 5, 6}, 6).transpose(1, 3), &turn);  // [4, 6, 5, 3]
   EXPECT_FALSE(turn);  // src strides (90, 1, 6, 30): four dims that no merge joins
   turn_of(test::randn_cpu({4, 3, 5}, 7).transpose(0, 1), &turn);  // rows swapped, inner stride 1
   EXPECT_FALSE(turn);

@@ -9,7 +9,6 @@
 #include <cmath>
 #include <limits>
 #include <numeric>
-#include <type_traits>
 #include <vector>
 
 #include "engine/error.h"
@@ -216,7 +215,8 @@ void knn_grid(const float* points, const float* queries, const KnnParams& p, int
               float* dist2, Stream) {
   knn_check(p, "knn_grid (cpu)");
   WAFFLE_CHECK(idx != nullptr, "knn_grid (cpu): idx output is null");
-  WAFFLE_CHECK(p.k <= 64, "knn_grid (cpu): k = ", p.k, " exceeds the CUDA kernel's limit of 64 (it runs that kernel's search)");
+  WAFFLE_CHECK(p.k <= knn_grid::kMaxK, "knn_grid (cpu): k = ", p.k, " exceeds the CUDA kernel's limit of ",
+               knn_grid::kMaxK, " (it runs that kernel's search)");
   if (p.n_queries == 0) return;
   const int64_t n = p.n_points;
   float box[6];
@@ -246,7 +246,7 @@ void knn_grid(const float* points, const float* queries, const KnnParams& p, int
   v.begin = begin.data();
   v.end = end.data();
   const int64_t m = p.n_queries;
-  auto run = [&](auto kmax) {
+  knn_grid::with_list_size(p.k, [&](auto kmax) {  // the CUDA kernel's list sizes
 #pragma omp parallel
     {
       Scratch s(p.k);
@@ -262,13 +262,7 @@ void knn_grid(const float* points, const float* queries, const KnnParams& p, int
         write_row(p, qi, s.d.data(), s.i.data(), idx, dist2);
       }
     }
-  };
-  // The CUDA kernel's list sizes (kernels/cuda/knn.cu).
-  if (p.k <= 1) run(std::integral_constant<int, 1>{});
-  else if (p.k <= 8) run(std::integral_constant<int, 8>{});
-  else if (p.k <= 16) run(std::integral_constant<int, 16>{});
-  else if (p.k <= 32) run(std::integral_constant<int, 32>{});
-  else run(std::integral_constant<int, 64>{});
+  });
 }
 
 }  // namespace cpu

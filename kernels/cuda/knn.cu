@@ -104,12 +104,14 @@ struct LaneGroup {
     }
   }
 };
+// The threads a query that knn_query_kernel is built for (launch_query).
+bool lanes_built(int lanes) { return lanes == 1 || lanes == 4 || lanes == 8 || lanes == 16; }
 // WAFFLE_KNN_LANES sets the threads a query at start (A/B timings of a whole pipeline).
 KnnTuning& tuning() {
   static KnnTuning t = [] {
     KnnTuning d;
-    if (const char* v = std::getenv("WAFFLE_KNN_LANES")) d.lanes = std::atoi(v);
-    if (d.lanes != 1 && d.lanes != 4 && d.lanes != 16) d.lanes = 8;
+    const char* v = std::getenv("WAFFLE_KNN_LANES");
+    if (v && lanes_built(std::atoi(v))) d.lanes = std::atoi(v);
     return d;
   }();
   return t;
@@ -184,7 +186,7 @@ void sort_pairs(Buffers& buf, const uint32_t* keys, uint32_t* keys_out, const in
 void run(const float* points, const float* queries, const KnnParams& p, int32_t* idx,
          float* dist2, Stream s, const char* op) {
   knn_check(p, op);
-  WAFFLE_CHECK(p.k <= 64, op, ": k = ", p.k, " exceeds the CUDA kernel's limit of 64");
+  WAFFLE_CHECK(p.k <= knn_grid::kMaxK, op, ": k = ", p.k, " exceeds the CUDA kernel's limit of ", knn_grid::kMaxK);
   WAFFLE_CHECK(points != nullptr && queries != nullptr && idx != nullptr, op,
                ": null device pointer");
   if (p.n_queries == 0) return;
@@ -249,18 +251,14 @@ void run(const float* points, const float* queries, const KnnParams& p, int32_t*
     qorder = qord;
   }
 
-  if (p.k <= 1) launch_query<1>(v, qxyz, qorder, p, idx, dist2, st);
-  else if (p.k <= 8) launch_query<8>(v, qxyz, qorder, p, idx, dist2, st);
-  else if (p.k <= 16) launch_query<16>(v, qxyz, qorder, p, idx, dist2, st);
-  else if (p.k <= 32) launch_query<32>(v, qxyz, qorder, p, idx, dist2, st);
-  else launch_query<64>(v, qxyz, qorder, p, idx, dist2, st);
+  knn_grid::with_list_size(
+      p.k, [&](auto kmax) { launch_query<decltype(kmax)::value>(v, qxyz, qorder, p, idx, dist2, st); });
 }
 
 }  // namespace
 
 KnnTuning set_knn_tuning(const KnnTuning& t) {
-  WAFFLE_CHECK(t.lanes == 1 || t.lanes == 4 || t.lanes == 8 || t.lanes == 16,
-               "set_knn_tuning: lanes must be 1, 4, 8 or 16, got ", t.lanes);
+  WAFFLE_CHECK(lanes_built(t.lanes), "set_knn_tuning: lanes must be 1, 4, 8 or 16, got ", t.lanes);
   WAFFLE_CHECK(t.points_per_cell > 0, "set_knn_tuning: points_per_cell must be positive, got ", t.points_per_cell);
   return std::exchange(tuning(), t);
 }
