@@ -19,11 +19,12 @@
 namespace waffle::bench {
 namespace {
 
-constexpr int64_t kF = 256, kK = 16, kXYCells = 250 * 250, kRangeCells = 64 * 1024;
+constexpr int64_t kF = 256, kK = 16, kXYCells = 250 * 250, kRangeCells = 64 * 1024,
+                  kXZCells = 250 * 12;
 
 struct ScanCells {
   int64_t N = 58568;
-  std::vector<int32_t> xy, range;
+  std::vector<int32_t> xy, range, xz;  // xz: a 250 x 12 plane (long segments)
   std::string label;
 };
 
@@ -56,6 +57,7 @@ ScanCells load_cells() {
     for (int64_t n = 0; n < s.N; ++n) {
       s.xy.push_back(static_cast<int32_t>(g.next_u64() % kXYCells));
       s.range.push_back(static_cast<int32_t>(g.next_u64() % (32 * 1024)));
+      s.xz.push_back(static_cast<int32_t>(g.next_u64() % kXZCells));
     }
     s.label = "random cells (scan 00/000000 not found; set WAFFLE_DATA)";
     return s;
@@ -80,6 +82,7 @@ ScanCells load_cells() {
       return std::clamp<int64_t>(static_cast<int64_t>((v - l) / r), 0, g - 1);
     };
     s.xy.push_back(static_cast<int32_t>(q(p[0], -50, 0.4, 250) * 250 + q(p[1], -50, 0.4, 250)));
+    s.xz.push_back(static_cast<int32_t>(q(p[0], -50, 0.4, 250) * 12 + q(p[2], -3, 5.0 / 12, 12)));
     const float depth = std::sqrt((p[0] * p[0] + p[1] * p[1]) + p[2] * p[2]);
     const float yaw = -std::atan2(p[1], p[0]), pitch = depth > 0 ? std::asin(p[2] / depth) : 0.f;
     const float fov = std::fabs(up) + std::fabs(down);
@@ -170,13 +173,15 @@ void BM_gather_cells_bwd_cuda(benchmark::State& s) { run_gather_bwd(s, Device::C
 // ---- scatter_add and its plan ----
 enum class Scatter { PerCall, Planned };
 
+enum class Plane { XY, Range, XZ };
+
 // C: channels (kF; 1 is the cells' point counts of prepare_input).
-void run_scatter_fwd(benchmark::State& state, Device dev, bool range, Scatter mode, int64_t C = kF) {
+void run_scatter_fwd(benchmark::State& state, Device dev, Plane plane, Scatter mode, int64_t C = kF) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   NoGradGuard ng;
   const ScanCells& sc = cells();
-  const auto& iv = range ? sc.range : sc.xy;
-  const int64_t N = sc.N, ncells = range ? kRangeCells : kXYCells;
+  const auto& iv = plane == Plane::Range ? sc.range : plane == Plane::XZ ? sc.xz : sc.xy;
+  const int64_t N = sc.N, ncells = plane == Plane::Range ? kRangeCells : plane == Plane::XZ ? kXZCells : kXYCells;
   Tensor x = random_tensor({1, C, N}, dev, 1);
   Tensor idx = as_index(iv, dev), w = cell_weight(iv, ncells, dev);
   ops::ScatterPlan plan = mode == Scatter::Planned ? ops::scatter_plan(idx, ncells) : ops::ScatterPlan();
@@ -185,7 +190,7 @@ void run_scatter_fwd(benchmark::State& state, Device dev, bool range, Scatter mo
                                                       : ops::scatter_add(x, idx, w, ncells));
   });
   report(state, 4.0 * (C * N + C * ncells + 3 * N + ncells));
-  state.SetLabel(sc.label + (range ? ", range 64x1024" : ", XY 250x250"));
+  state.SetLabel(sc.label + (plane == Plane::Range ? ", range 64x1024" : plane == Plane::XZ ? ", XZ 250x12" : ", XY 250x250"));
 }
 
 void run_scatter_bwd(benchmark::State& state, Device dev) {
@@ -214,16 +219,16 @@ void run_plan_build(benchmark::State& state, bool neighbours) {
   state.SetLabel(neighbours ? "neighbour index, " + std::to_string(idx.numel()) + " keys" : sc.label + ", XY");
 }
 
-void BM_scatter_add_fwd_cpu(benchmark::State& s) { run_scatter_fwd(s, Device::CPU, false, Scatter::PerCall); }
-void BM_scatter_add_fwd_cuda(benchmark::State& s) { run_scatter_fwd(s, Device::CUDA, false, Scatter::PerCall); }
-void BM_scatter_add_planned_fwd_cuda(benchmark::State& s) { run_scatter_fwd(s, Device::CUDA, false, Scatter::Planned); }
-// The cells' point counts (one channel), XY and range planes.
+void BM_scatter_add_fwd_cpu(benchmark::State& s) { run_scatter_fwd(s, Device::CPU, Plane::XY, Scatter::PerCall); }
+void BM_scatter_add_fwd_cuda(benchmark::State& s) { run_scatter_fwd(s, Device::CUDA, Plane::XY, Scatter::PerCall); }
+void BM_scatter_add_planned_fwd_cuda(benchmark::State& s) { run_scatter_fwd(s, Device::CUDA, Plane::XY, Scatter::Planned); }
+// The cells' point counts (one channel): plane 0 XY 250 x 250, 1 range, 2 XZ 250 x 12.
 void BM_scatter_add_counts_cuda(benchmark::State& s) {
-  run_scatter_fwd(s, Device::CUDA, s.range(0) == 1, Scatter::Planned, 1);
+  run_scatter_fwd(s, Device::CUDA, static_cast<Plane>(s.range(0)), Scatter::Planned, 1);
 }
-void BM_scatter_add_range_fwd_cuda(benchmark::State& s) { run_scatter_fwd(s, Device::CUDA, true, Scatter::PerCall); }
+void BM_scatter_add_range_fwd_cuda(benchmark::State& s) { run_scatter_fwd(s, Device::CUDA, Plane::Range, Scatter::PerCall); }
 void BM_scatter_add_range_planned_fwd_cuda(benchmark::State& s) {
-  run_scatter_fwd(s, Device::CUDA, true, Scatter::Planned);
+  run_scatter_fwd(s, Device::CUDA, Plane::Range, Scatter::Planned);
 }
 void BM_scatter_add_bwd_cpu(benchmark::State& s) { run_scatter_bwd(s, Device::CPU); }
 void BM_scatter_add_bwd_cuda(benchmark::State& s) { run_scatter_bwd(s, Device::CUDA); }
@@ -278,7 +283,7 @@ CUDA_BENCH(BM_gather_cells_bwd_cuda);
 CPU_BENCH(BM_scatter_add_fwd_cpu);
 CUDA_BENCH(BM_scatter_add_fwd_cuda);
 CUDA_BENCH(BM_scatter_add_planned_fwd_cuda);
-CUDA_BENCH(BM_scatter_add_counts_cuda)->ArgName("range")->Arg(0)->Arg(1);
+CUDA_BENCH(BM_scatter_add_counts_cuda)->ArgName("plane")->DenseRange(0, 2);
 CUDA_BENCH(BM_scatter_add_range_fwd_cuda);
 CUDA_BENCH(BM_scatter_add_range_planned_fwd_cuda);
 CPU_BENCH(BM_scatter_add_bwd_cpu);

@@ -418,11 +418,12 @@ std::atomic<int>& cluster_setting() {
   }()};
   return n;
 }
-// The staggered form: WAFFLE_WGMMA_STAGGER = 1 in the environment, else off.
+// The staggered form, on by default (0.057 ms against 0.059, H100, session 18):
+// WAFFLE_WGMMA_STAGGER = 0 in the environment switches it off.
 std::atomic<bool>& stagger_setting() {
   static std::atomic<bool> on{[] {
     const char* v = std::getenv("WAFFLE_WGMMA_STAGGER");
-    return v && std::string(v) == "1";
+    return !(v && std::string(v) == "0");
   }()};
   return on;
 }

@@ -4,6 +4,8 @@
 #include <cub/device/device_radix_sort.cuh>
 
 #include <algorithm>
+#include <cstdlib>
+#include <string>
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/reduce_util.cuh"
@@ -77,6 +79,37 @@ __global__ void plan_offsets_k(const uint32_t* __restrict__ sorted, int64_t n, i
 }
 
 // ---- scatter-add (segment sums) ----
+// A single channel (the cells' point counts): a warp a cell, its lanes taking every 32nd point,
+// then a fixed shuffle tree. The kernel below gives 32 cells a warp and sums their long
+// segments one after another, which left a 250 x 12 plane's 3,000 cells (up to 693 points) to
+// 94 warps: 48 us on an H100 for one channel.
+__global__ void scatter_add_single_k(const float* __restrict__ x, ScatterPlanView plan, const float* __restrict__ w,
+                                     float* __restrict__ y) {
+  const int64_t cell = int64_t(blockIdx.x) * (blockDim.x / 32) + threadIdx.x / 32;
+  const int lane = threadIdx.x % 32;
+  const int64_t b = blockIdx.y;
+  if (cell >= plan.cells) return;  // the whole warp
+  const int32_t start = plan.offsets[b * plan.cells + cell], end = plan.offsets[b * plan.cells + cell + 1];
+  const float* xb = x + b * plan.N;
+  const float* wb = w ? w + b * plan.N : nullptr;
+  float part = 0.f;
+  for (int32_t j = start + lane; j < end; j += 32) {
+    const int32_t n = plan.order[j];
+    part += wb ? wb[n] * xb[n] : xb[n];
+  }
+  part = warp_sum(part);
+  if (lane == 0) y[b * plan.cells + cell] = part;
+}
+
+// WAFFLE_SCATTER_ONE_CHANNEL=0 in the environment falls back to the kernel below (for A/Bs).
+bool one_channel_kernel() {
+  static const bool on = [] {
+    const char* v = std::getenv("WAFFLE_SCATTER_ONE_CHANNEL");
+    return !(v && std::string(v) == "0");
+  }();
+  return on;
+}
+
 constexpr int kScatterWarps = 8;      // warps per block, each over a slice of the channels
 constexpr int kScatterChannels = 32;  // channels per block
 constexpr int kLongSegment = 16;      // longer segments are summed by the whole warp
@@ -248,6 +281,15 @@ void scatter_affine_fwd(const float* x, ScatterPlanView plan, const float* w, co
   if (plan.B == 0 || C == 0 || plan.cells == 0) return;
   WAFFLE_CHECK(plan.B <= 65535 && (C + kScatterChannels - 1) / kScatterChannels <= 65535,
                "scatter_add_fwd: B = ", plan.B, ", C = ", C, " exceed the CUDA grid");
+  // A warp a cell pays off where cells hold several points on average (the 250 x 12 planes);
+  // on the 250 x 250 and range planes (about one point a cell) most of its lanes would idle.
+  if (C == 1 && !scale && plan.N >= 2 * plan.cells && one_channel_kernel()) {
+    constexpr int kWarps = 8;
+    const dim3 grid(static_cast<unsigned>((plan.cells + kWarps - 1) / kWarps), static_cast<unsigned>(plan.B));
+    scatter_add_single_k<<<grid, 32 * kWarps, 0, as_cuda(st)>>>(x, plan, w, y);
+    WAFFLE_CUDA_LAUNCH_CHECK("scatter_add_fwd (one channel)");
+    return;
+  }
   dim3 grid(static_cast<unsigned>((plan.cells + 31) / 32),
             static_cast<unsigned>((C + kScatterChannels - 1) / kScatterChannels), static_cast<unsigned>(plan.B));
   scatter_add_fwd_k<<<grid, dim3(32, kScatterWarps), 0, as_cuda(st)>>>(x, plan, w, scale, shift, y, C);
