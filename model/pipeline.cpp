@@ -121,7 +121,9 @@ void check_enough_kept(int64_t kept, int64_t neighbors) {
 
 Pipeline::Labels Pipeline::run_network(const NetworkInput& in, const SegmentOptions& opt, SegmentResult& r) const {
   Labels out;
+  const auto t0 = Clock::now();
   const Tensor logits = net_->forward(in, opt.profile ? &r.blocks : nullptr);  // [1, C, N]
+  r.times.network_queued = ms_since(t0);
   // The labels on the logits' device: a GPU sends back N labels, not C x N logits.
   out.pred = ops::argmax_channels(logits).to_vector<int32_t>();
   if (opt.probabilities) out.logits = logits.to_vector<float>();

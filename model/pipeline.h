@@ -30,9 +30,11 @@ struct PreprocessConfig;
 // Milliseconds. On CUDA the scan is pre-processed on the GPU and the kNN graph queued there:
 // preprocess is the host's time up to the network (the GPU's pre-processing, which reads back
 // its counts, and the queuing of the graph), network the rest of the GPU's work up to the labels
-// (with SegmentOptions::profile the device is synchronized first, so the graph is not in it).
+// (with SegmentOptions::profile the device is synchronized first, so the graph is not in it);
+// network_queued the host's share of network: until the forward's kernels are all queued (on
+// CUDA, where it nears network the GPU waits on the host's launches).
 struct StageTimes {
-  double preprocess = 0, network = 0, upsample = 0, total = 0;
+  double preprocess = 0, network = 0, network_queued = 0, upsample = 0, total = 0;
   model::PreprocessTimes preprocess_stages;  // what preprocess is made of
 };
 

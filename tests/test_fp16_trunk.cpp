@@ -242,13 +242,27 @@ bool edge_f16_kernel(int64_t B, int64_t C, int64_t N, int64_t K, int64_t F, int6
 #endif
 }
 
-void check_edge_conv(int64_t B, int64_t C, int64_t F, int64_t N, uint64_t seed) {
-  SCOPED_TRACE(::testing::Message() << "B " << B << " C " << C << " F " << F << " N " << N);
+// scaled: features of different scales (channel 0 x 1e4 with its weights x 1e-4, as a folded
+// input norm evens out; channel 2 x 1e-3) and tiny weights (hidden rows 0-7 x 1e-6).
+void check_edge_conv(int64_t B, int64_t C, int64_t F, int64_t N, uint64_t seed, bool scaled = false) {
+  SCOPED_TRACE(::testing::Message() << "B " << B << " C " << C << " F " << F << " N " << N
+                                    << (scaled ? ", scaled" : ""));
   NoGradGuard ng;
   Generator g(seed);
   constexpr int64_t K = 16, G = 256;
   ASSERT_TRUE(edge_f16_kernel(B, C, N, K, F, G)) << "the fp16 kernel must take the model's shapes";
   Tensor x = randn({B, C, N}, g), w1 = ops::scale(randn({F, C}, g), 0.5), b1 = ops::scale(randn({F}, g), 0.1);
+  if (scaled) {
+    ASSERT_GE(C, 3);
+    std::vector<double> xs(C, 1.0), ws(C, 1.0), rows(F, 1.0);
+    xs[0] = 1e4, ws[0] = 1e-4, xs[2] = 1e-3;
+    for (int64_t f = 0; f < 8; ++f) rows[f] = 1e-6;
+    auto xv = x.to_vector<float>(), wv = w1.to_vector<float>();
+    for (int64_t i = 0; i < B * C * N; ++i) xv[i] = static_cast<float>(xv[i] * xs[(i / N) % C]);
+    for (int64_t i = 0; i < F * C; ++i) wv[i] = static_cast<float>(wv[i] * ws[i % C] * rows[i / C]);
+    x = Tensor::from_vector(xv, {B, C, N});
+    w1 = Tensor::from_vector(wv, {F, C});
+  }
   Tensor w2 = f16_rounded(ops::scale(randn({G, F}, g), 1 / std::sqrt(double(F))));
   std::vector<int32_t> nbr(B * N * K);
   for (auto& m : nbr) m = static_cast<int32_t>(g.next_u64() % N);
@@ -338,11 +352,14 @@ TEST(Fp16Trunk, EdgeConvWgmmaAndWmmaKernels) {
   }
   std::printf("  (F = 256 through %s)\n",
               kernels::cuda::edge_conv_wgmma(model) ? "the wgmma kernel" : "the wmma kernel");
-  check_edge_conv(2, 5, 256, 515, 11);  // a batch of two, a part tile
+  check_edge_conv(2, 5, 256, 515, 11);        // a batch of two, a part tile
+  check_edge_conv(1, 5, 256, 700, 13, true);  // the split hidden products at other scales
+  check_edge_conv(1, 3, 256, 300, 14);        // C < 5: the empty slots
   {
     const kernels::cuda::ScopedWgmma off(kernels::cuda::WgmmaKernel::kEmbedding, false);
     EXPECT_FALSE(kernels::cuda::edge_conv_wgmma(model));
     check_edge_conv(2, 5, 256, 515, 11);
+    check_edge_conv(1, 5, 256, 700, 13, true);
   }
   NoGradGuard ng;
   Generator g(12);

@@ -112,7 +112,7 @@ int cmd_segment(const Args& args) {
   std::vector<std::array<uint8_t, 3>> palette;
   for (int c = 0; c < cfg.classes; ++c)
     palette.push_back(c < map.num_classes() ? map.class_rgb(c) : std::array<uint8_t, 3>{200, 200, 200});
-  std::vector<double> t_pre, t_net, t_up, t_total;
+  std::vector<double> t_pre, t_net, t_queued, t_up, t_total;
   double first_total = 0;
   SegmentOptions sopt;
   sopt.profile = a.has("profile");
@@ -137,6 +137,7 @@ int cmd_segment(const Args& args) {
       if (sopt.profile) block_sum += r.blocks;
       t_pre.push_back(r.times.preprocess);
       t_net.push_back(r.times.network);
+      t_queued.push_back(r.times.network_queued);
       t_up.push_back(r.times.upsample);
       t_total.push_back(r.times.total);
     }
@@ -152,7 +153,8 @@ int cmd_segment(const Args& args) {
     std::fprintf(stderr, "first scan (warm-up): %.1f ms total\n", first_total);
     std::fprintf(stderr, "latency per scan (ms, the other %zu)  p50      p95      max\n", t_total.size());
     for (auto& [name, v] : std::vector<std::pair<const char*, std::vector<double>*>>{
-             {"pre-process + kNN", &t_pre}, {"network", &t_net}, {"up-sample", &t_up}, {"total", &t_total}})
+             {"pre-process + kNN", &t_pre}, {"network", &t_net}, {"network, host queuing", &t_queued},
+             {"up-sample", &t_up}, {"total", &t_total}})
       std::fprintf(stderr, "  %-24s %8.1f %8.1f %8.1f\n", name, percentile(*v, 0.5), percentile(*v, 0.95),
                    percentile(*v, 1.0));
     std::fprintf(stderr, "a 10 Hz sensor needs p95 total under 100 ms\n");

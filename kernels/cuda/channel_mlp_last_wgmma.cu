@@ -100,11 +100,6 @@ __device__ __forceinline__ uint32_t tile_offset(int r, int k) {
   return (k / kBoxCols) * kBoxBytes + r * 128 + ((((k % kBoxCols) >> 3) ^ (r & 7)) << 4) + (k & 7) * 2;
 }
 
-// A K-major operand with 128-byte swizzling at `address` (1,024-byte groups of 8 rows).
-__device__ __forceinline__ uint64_t swizzled_descriptor(uint32_t address) {
-  return wgmma::descriptor(address, 16, kGroupBytes) | uint64_t{1} << 62;  // layout 1: 128-byte swizzle
-}
-
 __device__ __forceinline__ uint32_t pack_relu(float a, float b) {
   const __half2 h = __floats2half2_rn(a < 0.f ? 0.f : a, b < 0.f ? 0.f : b);
   return *reinterpret_cast<const uint32_t*>(&h);
@@ -362,9 +357,9 @@ __global__ void __launch_bounds__(kThreads, 1)
 #pragma unroll
       for (int kk = 0; kk < kStepsPerSlice; ++kk) {
         const int step = j * kStepsPerSlice + kk;  // of the phase's 16
-        const uint64_t b = swizzled_descriptor(slice + kk * kStepBytes);
+        const uint64_t b = wgmma::swizzled_descriptor(slice + kk * kStepBytes);
         if (phase < 2) {  // x w1[half]^T, x from the tile
-          const uint64_t a = swizzled_descriptor(wgmma::smem_address(xt) + (step / 4) * kBoxBytes +
+          const uint64_t a = wgmma::swizzled_descriptor(wgmma::smem_address(xt) + (step / 4) * kBoxBytes +
                                                  wg * 8 * kGroupBytes + (step % 4) * kStepBytes);
           if (step == 0)
             wgmma::mma_ss_n128_first(acc, a, b);

@@ -1,26 +1,37 @@
 // edge_conv_max with fp16 products on Hopper's warpgroup products (wgmma, sm_90a), the fp16
-// embedding at the model's F = G = 256 (K = 16, C <= 8): y[b, g, n] = max over the 16
+// embedding at the model's F = G = 256 (K = 16, C <= 5): y[b, g, n] = max over the 16
 // neighbours m of (w2 h)[g], h = fp16(relu(b1 + w1 (x[m] - x[n]))).
-// The wmma kernel (edge_conv_fused.cu, 1.0 ms on an H100 at 12 % of the tensor rate) builds
-// each tile's hidden layer in shared memory and multiplies from there. Here the hidden layer is
-// made in registers, straight into the products' A operand:
-//   - w2 lies in shared memory for the block's life (128 KB, no-swizzle K-major core
-//     matrices, kernels/cuda/wgmma.cuh), with w1 and b1;
-//   - each of a block's two warpgroups takes tiles of 4 points x 16 neighbours = 64 rows, a
-//     warp a point and a lane two of its neighbours (rows lane / 4 and lane / 4 + 8);
-//   - per k step of 16 hidden channels a thread makes its 8 values of h (its two rows x
-//     columns 16 s + 2 (lane % 4) + {0, 1, 8, 9}), packs them as the A fragment and issues two
-//     64 x 128 products (the two halves of G) into fp32 accumulators;
-//   - the max over a point's 16 rows is taken from the accumulators: over the thread's two rows,
-//     then across the lanes holding the other rows (shuffles): max_k's maximum (kernels/max_rule.h:
-//     a NaN wins), the sign of a zero aside; then through shared memory to 16-byte row pieces
-//     of y [B, G, N].
-// h is the wmma kernel's bit for bit (the same fp32 sums in channel order, one rounding); the
-// products' sums run in another order inside the tensor cores, so the two agree within the fp16
-// bound, not bit for bit. Fixed orders: deterministic.
+// The wmma kernel (edge_conv_fused.cu, 1.0 ms on an H100 at 12 % of the tensor rate) makes each
+// tile's hidden layer in shared memory, C fp32 products an element on the CUDA cores. The first
+// wgmma form made it the same way in registers and ran 1.91 ms: those products, not the tensor
+// cores, bound it (two warps a scheduler issuing at 22 %). Here the hidden layer comes from the
+// tensor cores too, in the channel mix's shape (channel_mlp_last_wgmma.cu):
+//   - w1 (x[m] - x[n]) is one 64 x 128 x 16 product a half of F. Its 16 k slots hold the C <= 5
+//     differences and w1 split in fp16 pairs (v = hi + lo, both fp16): slots [0, 5) hi(d) x
+//     hi(w), [5, 10) lo(d) x hi(w), [10, 15) hi(d) x lo(w), all sums in fp32, so the hidden
+//     sums keep about 22 bits (the lo x lo term, 2^-22 relative, is left out) before their one
+//     rounding to fp16. Each row of differences and of w1 is split after scaling by a power of
+//     two into [0.5, 1) (undone, exactly, on the sums), and each channel by a power of two near
+//     its weights' largest (the differences multiplied, w1 divided): no part overflows fp16,
+//     and small weights, and features of other scales that the weights even out, keep their bits;
+//   - its fp32 accumulators become relu(. + b1) in fp16 in exactly the register layout of the
+//     next products' A operand, and the two halves of the output (w2's rows) are 16 k steps each
+//     with A from those registers and w2 from shared memory (128 KB, resident for the block's
+//     life, 128-byte swizzled as TMA would write it);
+//   - a warpgroup takes tiles of 4 points x 16 neighbours = 64 rows (a warp a point, a lane two of
+//     its neighbours: rows lane / 4 and lane / 4 + 8); the block's two warpgroups run their own
+//     tiles unsynchronized, so one's epilogue falls under the other's products; the next tile's
+//     differences load under the current tile's products;
+//   - the max over a point's 16 rows comes from the accumulators: over the thread's two rows,
+//     then across the lanes holding the other rows (shuffles): max_k's rule (kernels/max_rule.h:
+//     a NaN wins), the sign of a zero aside; then through shared memory to y [B, G, N].
+// The products' sums run in another order than the wmma kernel's and the hidden sums differ in
+// their last bits, so the two agree within the fp16 bound, not bit for bit. Fixed orders:
+// deterministic.
 #include <cuda_fp16.h>
 
 #include <algorithm>
+#include <utility>
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/edge_differences.cuh"
@@ -31,14 +42,21 @@
 namespace waffle::kernels::cuda {
 namespace {
 
-constexpr int kK = 16, kG = 256, kF = 256, kMaxC = 8;
-constexpr int kPoints = 4;                 // a warpgroup's tile: a warp a point
-constexpr int kThreads = 256;              // two warpgroups
-constexpr int kW2Bytes = kG * kF * 2;      // 128 KB
-constexpr uint32_t kGroupBytes = 8 * kF * 2;  // 8 rows of w2
-constexpr uint32_t kCoreBytes = 128, kStepBytes = 2 * kCoreBytes;
-constexpr int kStepsPerGroup = 4;  // k steps a commit group (bounds the A fragments in flight)
-constexpr int kSmemBytes = kW2Bytes + kF * kMaxC * 4 + kF * 4 + 2 * kPoints * kG * 4;
+constexpr int kK = 16, kG = 256, kF = 256, kMaxC = 5;
+constexpr int kPoints = 4;     // a warpgroup's tile: a warp a point
+constexpr int kThreads = 256;  // two warpgroups
+constexpr int kHalf = 128;     // a product's columns (wgmma m64n128k16)
+constexpr int kSteps = kF / 16;  // k steps of an output half
+// w2: 4 boxes of 64 input channels x 256 rows (128-byte rows, swizzled); then the hidden
+// products' B: w1's split pairs, 256 rows x 16 slots in no-swizzle core matrices (8 rows x 16
+// bytes, 128 bytes each; 256 bytes between groups of 8 rows); b1; each warpgroup's [kPoints][kG]
+// staging of y.
+constexpr int kBoxBytes = kG * 128;           // 32 KB
+constexpr int kW2Bytes = 4 * kBoxBytes;       // 128 KB
+constexpr int kW1Bytes = kF * 16 * 2;         // 8 KB
+constexpr uint32_t kW1GroupBytes = 8 * 16 * 2, kCoreBytes = 128;
+constexpr int kAlign = 1024;  // the swizzle pattern's period
+constexpr int kSmemBytes = kAlign + kW2Bytes + kW1Bytes + 2 * kF * 4 + 2 * kPoints * kG * 4;
 
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 
@@ -56,102 +74,212 @@ __device__ __forceinline__ float lanes_max(float v, int lane) {
   return v;
 }
 
-__device__ __forceinline__ uint32_t pack(float a, float b) {
-  const __half2 h = __floats2half2_rn(a, b);
+__device__ __forceinline__ uint32_t pack(__half a, __half b) {
+  const __half2 h = __halves2half2(a, b);
   return *reinterpret_cast<const uint32_t*>(&h);
+}
+__device__ __forceinline__ uint32_t pack_relu(float a, float b) {
+  const __half2 h = __floats2half2_rn(a < 0.f ? 0.f : a, b < 0.f ? 0.f : b);  // keeps a NaN
+  return *reinterpret_cast<const uint32_t*>(&h);
+}
+
+// The split of v into fp16 hi + lo; v is normalized (|v| < 1, see normalizer), so neither
+// overflows, and lo loses at most 2^-25 below fp16's normal range.
+struct Split {
+  __half hi, lo;
+};
+__device__ __forceinline__ Split split(float v) {
+  const __half hi = __float2half_rn(v);
+  return {hi, __float2half_rn(v - __half2float(hi))};
+}
+// Powers of two that bring a row of largest magnitude m into [0.5, 1) and back (both 1 for a
+// zero or non-finite m: a NaN or an infinity stays one); exact both ways.
+struct Scale {
+  float down, up;
+};
+__device__ __forceinline__ Scale normalizer(float m) {
+  int e = 0;
+  if (m > 0.f && isfinite(m)) frexpf(m, &e);
+  e = max(-100, min(100, e));
+  return {ldexpf(1.f, -e), ldexpf(1.f, e)};
+}
+template <int C>
+__device__ __forceinline__ float largest(const float (&v)[C]) {
+  float m = 0.f;
+#pragma unroll
+  for (int c = 0; c < C; ++c) m = fmaxf(m, fabsf(v[c]));
+  return m;
+}
+
+// k slot s (a constant) of a row of differences (A) or of w1 (B, kBSide): see the header.
+template <int s, bool kBSide>
+__device__ __forceinline__ __half slot(const Split (&v)[kMaxC]) {
+  if constexpr (s < kMaxC) return v[s].hi;
+  else if constexpr (s < 2 * kMaxC) return kBSide ? v[s - kMaxC].hi : v[s - kMaxC].lo;
+  else if constexpr (s < 3 * kMaxC) return kBSide ? v[s - 2 * kMaxC].lo : v[s - 2 * kMaxC].hi;
+  else return __float2half_rn(0.f);
+}
+template <bool kBSide, int... s>
+__device__ __forceinline__ void slots(const Split (&v)[kMaxC], __half* out, std::integer_sequence<int, s...>) {
+  ((out[s] = slot<s, kBSide>(v)), ...);
+}
+
+// The A fragment of the hidden products for the thread's rows (r, r + 8): slots 2q, 2q + 1,
+// 2q + 8, 2q + 9 (q = lane % 4), from the rows' differences. (A runtime slot index would put
+// the splits in local memory: one branch a q instead.)
+template <int q>
+__device__ __forceinline__ void difference_fragment_q(const Split (&d)[2][kMaxC], uint32_t (&a)[4]) {
+  a[0] = pack(slot<2 * q, false>(d[0]), slot<2 * q + 1, false>(d[0]));
+  a[1] = pack(slot<2 * q, false>(d[1]), slot<2 * q + 1, false>(d[1]));
+  a[2] = pack(slot<2 * q + 8, false>(d[0]), slot<2 * q + 9, false>(d[0]));
+  a[3] = pack(slot<2 * q + 8, false>(d[1]), slot<2 * q + 9, false>(d[1]));
+}
+// up[e]: the factor that takes row e's products back to the differences' scale.
+__device__ __forceinline__ void difference_fragment(float (&rel)[2][kMaxC], const Scale (&column)[kMaxC], int q,
+                                                    uint32_t (&a)[4], float (&up)[2]) {
+  Split d[2][kMaxC];
+#pragma unroll
+  for (int e = 0; e < 2; ++e) {
+#pragma unroll
+    for (int c = 0; c < kMaxC; ++c) rel[e][c] *= column[c].up;
+    const Scale sc = normalizer(largest(rel[e]));
+    up[e] = sc.up;
+#pragma unroll
+    for (int c = 0; c < kMaxC; ++c) d[e][c] = split(rel[e][c] * sc.down);
+  }
+  switch (q) {
+    case 0: difference_fragment_q<0>(d, a); break;
+    case 1: difference_fragment_q<1>(d, a); break;
+    case 2: difference_fragment_q<2>(d, a); break;
+    default: difference_fragment_q<3>(d, a); break;
+  }
 }
 
 __global__ void __launch_bounds__(kThreads, 1)
     edge_conv_wgmma_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, const float* __restrict__ w1,
                       const float* __restrict__ b1, const __half* __restrict__ w2, float* __restrict__ y,
                       EdgeConvShape s, uint64_t* bad) {
-  extern __shared__ __align__(128) unsigned char smem[];
-  unsigned char* w2s = smem;                                          // core-matrix layout
-  float* w1s = reinterpret_cast<float*>(smem + kW2Bytes);             // [kF][kMaxC], 0 past C
-  float* b1s = w1s + kF * kMaxC;                                      // [kF]
-  const int tid = threadIdx.x, wg = tid >> 7, warp = (tid >> 5) & 3, lane = tid & 31;
-  float* out_s = b1s + kF + wg * kPoints * kG;                        // the warpgroup's [kPoints][kG]
+  extern __shared__ __align__(128) unsigned char smem_raw[];
+  // The swizzle is a function of the address bits: w2's boxes on 1,024-byte boundaries.
+  unsigned char* smem = smem_raw + ((kAlign - wgmma::smem_address(smem_raw) % kAlign) % kAlign);
+  unsigned char* w2s = smem;
+  unsigned char* w1s = smem + kW2Bytes;
+  float* b1s = reinterpret_cast<float*>(w1s + kW1Bytes);
+  float* w1_up = b1s + kF;  // the factors that take w1's normalized rows back
+  const int tid = threadIdx.x, wg = tid >> 7, warp = (tid >> 5) & 3, lane = tid & 31, q = lane & 3;
+  float* out_s = w1_up + kF + wg * kPoints * kG;  // the warpgroup's [kPoints][kG]
   const int C = static_cast<int>(s.C);
   const int64_t N = s.N;
 
-  for (int q = tid; q < kG * kF / 8; q += kThreads) {  // w2: chunk q at byte 16 q
-    const int g = (q / kF) * 8 + (q & 7), f = ((q % kF) >> 3) * 8;
-    *reinterpret_cast<uint4*>(w2s + 16 * q) = *reinterpret_cast<const uint4*>(w2 + g * kF + f);
+  for (int i = tid; i < kG * kF / 8; i += kThreads) {  // w2's 16-byte chunk (g, c) to its swizzled place
+    const int g = i / (kF / 8), c = i % (kF / 8);
+    *reinterpret_cast<uint4*>(w2s + (c / 8) * kBoxBytes + g * 128 + (((c % 8) ^ (g % 8)) << 4)) =
+        *reinterpret_cast<const uint4*>(w2 + g * kF + c * 8);
   }
-  for (int i = tid; i < kF * kMaxC; i += kThreads) {
-    const int f = i / kMaxC, c = i % kMaxC;
-    w1s[i] = c < C ? w1[f * C + c] : 0.f;
+  // Column c's factor, a power of two near max_f |w1[f, c]|: the differences' channel c is
+  // multiplied by it and w1's column c divided (exact both), so that channels whose scales the
+  // weights undo (the folded input norm's) meet at similar magnitudes in a row of differences,
+  // whose split is relative to its largest. The max as float bits (non-negative: ordered as
+  // integers; a NaN's bits are the largest: then the factor is 1).
+  __shared__ unsigned column_bits[kMaxC];
+  if (tid < kMaxC) column_bits[tid] = 0;
+  __syncthreads();
+  for (int i = tid; i < kF * C; i += kThreads) atomicMax(&column_bits[i % C], __float_as_uint(fabsf(w1[i])));
+  __syncthreads();
+  Scale column[kMaxC];
+#pragma unroll
+  for (int c = 0; c < kMaxC; ++c) column[c] = normalizer(__uint_as_float(column_bits[c]));
+  for (int f = tid; f < kF; f += kThreads) {  // row f of the hidden products' B: w1[f]'s 16 slots
+    float v[kMaxC];
+#pragma unroll
+    for (int c = 0; c < kMaxC; ++c) v[c] = c < C ? w1[f * C + c] * column[c].down : 0.f;
+    const Scale sc = normalizer(largest(v));
+    Split w[kMaxC];
+#pragma unroll
+    for (int c = 0; c < kMaxC; ++c) w[c] = split(v[c] * sc.down);
+    __half row[16];
+    slots<true>(w, row, std::make_integer_sequence<int, 16>());
+#pragma unroll
+    for (int k = 0; k < 16; ++k)
+      *reinterpret_cast<__half*>(w1s + (f / 8) * kW1GroupBytes + (k / 8) * kCoreBytes + (f % 8) * 16 + (k % 8) * 2) =
+          row[k];
+    b1s[f] = b1[f];
+    w1_up[f] = sc.up;
   }
-  for (int f = tid; f < kF; f += kThreads) b1s[f] = b1[f];
-  wgmma::fence_proxy_async();
+  wgmma::fence_proxy_async();  // the operands' writes visible to the products
   __syncthreads();
 
-  const uint32_t w2a = wgmma::smem_address(w2s);
-  const int q2 = 2 * (lane & 3);  // the thread's first column of a k step
+  const uint32_t w2a = wgmma::smem_address(w2s), w1a = wgmma::smem_address(w1s);
   const int64_t per_batch = (N + kPoints - 1) / kPoints, tiles = s.B * per_batch;
-  for (int64_t t = static_cast<int64_t>(blockIdx.x) * 2 + wg; t < tiles; t += static_cast<int64_t>(gridDim.x) * 2) {
-    const int64_t b = t / per_batch, n = (t % per_batch) * kPoints + warp;  // the warp's point
-    const bool valid = n < N;
+  const int64_t stride = static_cast<int64_t>(gridDim.x) * 2;
+  // The thread's two neighbours' differences x[m] - x[n] of tile t (0 past C and past the last point).
+  auto differences = [&](int64_t t, float (&rel)[2][kMaxC]) {
+    const int64_t b = t / per_batch, n = (t % per_batch) * kPoints + warp;
     const float* xb = x + b * s.C * N;
-    // The thread's two neighbours' differences x[m] - x[n] (0 past C; all 0 past the last point).
-    float rel[2][kMaxC];
 #pragma unroll
     for (int e = 0; e < 2; ++e) neighbour_differences<kK, kMaxC>(xb, nbr, b, N, n, (lane >> 2) + 8 * e, C, bad, rel[e]);
-    float acc[2][64];
+  };
+
+  float acc[64];                 // a 64 x 128 product
+  uint32_t hid[kSteps][4];       // the hidden layer as A fragments, one a k step
+  float rel[2][kMaxC];
+  int64_t t = static_cast<int64_t>(blockIdx.x) * 2 + wg;
+  if (t < tiles) differences(t, rel);
+  for (; t < tiles; t += stride) {
+    // The hidden layer, a half of F at a time: relu(w1 d + b1) into its A fragments.
+    uint32_t a[4];
+    float up[2];
+    difference_fragment(rel, column, q, a, up);
 #pragma unroll
-    for (int step = 0; step < kF / 16; ++step) {
-      // h for rows (lane / 4, + 8) x columns f + {0, 1, 8, 9}: in channel order, then bias and ReLU.
-      float h[2][4];
+    for (int h = 0; h < 2; ++h) {
+      wgmma::fence();
+      wgmma::mma_rs_n128_first(acc, a, wgmma::descriptor(w1a + h * (kHalf / 8) * kW1GroupBytes, kCoreBytes,
+                                                          kW1GroupBytes));
+      wgmma::commit();
+      wgmma::wait<0>();
+      wgmma::fence_operands(acc);
 #pragma unroll
-      for (int j = 0; j < 4; ++j) {
-        const int f = 16 * step + q2 + (j & 1) + 8 * (j >> 1);
-        const float4 wa = *reinterpret_cast<const float4*>(w1s + f * kMaxC);
-        const float4 wb = *reinterpret_cast<const float4*>(w1s + f * kMaxC + 4);
-        const float w[kMaxC] = {wa.x, wa.y, wa.z, wa.w, wb.x, wb.y, wb.z, wb.w};
-        const float bias = b1s[f];
-#pragma unroll
-        for (int e = 0; e < 2; ++e) {
-          float z = 0.f;
-#pragma unroll
-          for (int c = 0; c < kMaxC; ++c)
-            if (c < C) z += w[c] * rel[e][c];
-          h[e][j] = valid ? fmaxf(z + bias, 0.f) : 0.f;
-        }
-      }
-      const uint32_t a[4] = {pack(h[0][0], h[0][1]), pack(h[1][0], h[1][1]), pack(h[0][2], h[0][3]),
-                             pack(h[1][2], h[1][3])};
-      wgmma::fence();  // the A fragment's registers were just written
-#pragma unroll
-      for (int half = 0; half < 2; ++half) {
-        const uint64_t desc = wgmma::descriptor(w2a + half * 16 * kGroupBytes + step * kStepBytes, kCoreBytes,
-                                                kGroupBytes);
-        if (step == 0)
-          wgmma::mma_rs_n128_first(acc[half], a, desc);
-        else
-          wgmma::mma_rs_n128(acc[half], a, desc);
-      }
-      if (step % kStepsPerGroup == kStepsPerGroup - 1) {
-        wgmma::commit();
-        wgmma::wait<1>();  // the group before: its A fragments may be reused
+      for (int c = 0; c < kHalf / 16; ++c) {
+        const int f = h * kHalf + 16 * c + 2 * q;
+        uint32_t(&frag)[4] = hid[h * kHalf / 16 + c];
+        // the sums back at their scale (powers of two: exact), then the bias: one rounding
+        const float2 bl = *reinterpret_cast<const float2*>(b1s + f), bh = *reinterpret_cast<const float2*>(b1s + f + 8);
+        const float2 ul = *reinterpret_cast<const float2*>(w1_up + f), uh = *reinterpret_cast<const float2*>(w1_up + f + 8);
+        auto z = [&](int i, int e, float u, float bias) { return fmaf(acc[8 * c + i] * up[e], u, bias); };
+        frag[0] = pack_relu(z(0, 0, ul.x, bl.x), z(1, 0, ul.y, bl.y));  // row r, columns f, f + 1
+        frag[1] = pack_relu(z(2, 1, ul.x, bl.x), z(3, 1, ul.y, bl.y));  // row r + 8
+        frag[2] = pack_relu(z(4, 0, uh.x, bh.x), z(5, 0, uh.y, bh.y));  // row r, columns + 8
+        frag[3] = pack_relu(z(6, 1, uh.x, bh.x), z(7, 1, uh.y, bh.y));  // row r + 8, columns + 8
       }
     }
-    wgmma::wait<0>();
-    wgmma::fence_operands(acc[0]);
-    wgmma::fence_operands(acc[1]);
-    // The max over the point's rows, for the thread's columns 128 half + 8 j + q2 (+ 1).
     asm volatile("bar.sync %0, 128;" ::"r"(wg + 1) : "memory");  // the last tile's out_s was read
+    // y's two halves (w2's rows 128 o ..): 16 k steps each, then the max over the point's rows.
 #pragma unroll
-    for (int half = 0; half < 2; ++half)
+    for (int o = 0; o < 2; ++o) {
+      wgmma::fence();
 #pragma unroll
-      for (int j = 0; j < 16; ++j)
+      for (int k = 0; k < kSteps; ++k) {
+        const uint64_t b = wgmma::swizzled_descriptor(w2a + (k / 4) * kBoxBytes + o * kHalf * 128 + (k % 4) * 32);
+        if (k == 0)
+          wgmma::mma_rs_n128_first(acc, hid[k], b);
+        else
+          wgmma::mma_rs_n128(acc, hid[k], b);
+      }
+      wgmma::commit();
+      if (o == 0 && t + stride < tiles) differences(t + stride, rel);  // under the products
+      wgmma::wait<0>();
+      wgmma::fence_operands(acc);
+#pragma unroll
+      for (int j = 0; j < kHalf / 8; ++j)
 #pragma unroll
         for (int e = 0; e < 2; ++e) {
-          const float v = lanes_max(first_max(acc[half][4 * j + e], acc[half][4 * j + 2 + e]), lane);
-          if (lane < 4) out_s[warp * kG + 128 * half + 8 * j + q2 + e] = v;
+          const float v = lanes_max(first_max(acc[4 * j + e], acc[4 * j + 2 + e]), lane);
+          if (lane < 4) out_s[warp * kG + kHalf * o + 8 * j + 2 * q + e] = v;
         }
+    }
     asm volatile("bar.sync %0, 128;" ::"r"(wg + 1) : "memory");
     // y[b, g, n0 .. n0 + 3]: a thread two channels g, each its 4 points' values in a row.
-    const int64_t n0 = (t % per_batch) * kPoints;
+    const int64_t b = t / per_batch, n0 = (t % per_batch) * kPoints;
     const int points = static_cast<int>(std::min<int64_t>(kPoints, N - n0));
     for (int g = tid & 127; g < kG; g += 128) {
       float* dst = y + (b * kG + g) * N + n0;
@@ -177,8 +305,8 @@ bool edge_conv_wgmma(const EdgeConvShape& s) {
 void edge_conv_max_wgmma_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
                              float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
   if (s.B * s.N == 0) return;
-  WAFFLE_CHECK(edge_conv_wgmma(s), "edge_conv_max (CUDA, wgmma): needs K = 16, G = F = 256, C <= 8 on a ",
-               "compute capability 9.0 device in an sm_90a build; got K = ", s.K, ", G = ", s.G, ", F = ", s.F,
+  WAFFLE_CHECK(edge_conv_wgmma(s), "edge_conv_max (CUDA, wgmma): needs K = 16, G = F = 256, C <= ", kMaxC,
+               " on a compute capability 9.0 device in an sm_90a build; got K = ", s.K, ", G = ", s.G, ", F = ", s.F,
                ", C = ", s.C);
   static const int sms = [] {
     WAFFLE_CUDA_CHECK(

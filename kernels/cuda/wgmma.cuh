@@ -22,6 +22,14 @@ __device__ __forceinline__ uint64_t descriptor(uint32_t address, uint32_t lbo, u
   return encode(address) | encode(lbo) << 16 | encode(sbo) << 32;
 }
 
+// A K-major operand with 128-byte swizzling at `address` (PTX ISA, "Shared memory matrix
+// layout", as TMA's CU_TENSOR_MAP_SWIZZLE_128B writes it): rows of 128 bytes (64 halves), row r's
+// 16-byte chunk c at chunk c ^ (r % 8), 1,024 bytes between groups of 8 rows (so the groups start
+// on 1,024-byte boundaries); a k step of 16 columns advances the address by 32 bytes.
+__device__ __forceinline__ uint64_t swizzled_descriptor(uint32_t address) {
+  return descriptor(address, 16, 1024) | uint64_t{1} << 62;  // layout 1: 128-byte swizzle
+}
+
 // Orders this thread's register writes before the products that read them (and the next
 // products after the accumulators' last reads).
 __device__ __forceinline__ void fence() { asm volatile("wgmma.fence.sync.aligned;\n" ::: "memory"); }

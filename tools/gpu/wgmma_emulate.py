@@ -4,10 +4,10 @@
 kernels/cuda/channel_mlp_last_wgmma.cu and kernels/cuda/edge_conv_wgmma.cu place their operands
 in shared memory, build wgmma descriptors and read accumulator fragments by the layouts that the
 PTX ISA documents (kernels/cuda/wgmma.cuh). This script mirrors each kernel's formulas for
-one tile -- the loaders (the edge conv's chunk q at byte 16 q; the channel mix's TMA boxes,
-128-byte swizzled), the K-major descriptors (the edge conv's no-swizzle ones: LBO = 128 bytes
-between K-adjacent core matrices, SBO = 8 rows; the channel mix's swizzled ones: 1,024 bytes
-between 8-row groups, a k step 32 bytes into the box), the accumulator and
+one tile -- the loaders (the edge conv's swizzling w2 loader and its w1 slots in core matrices;
+the channel mix's TMA boxes, 128-byte swizzled), the K-major descriptors (no-swizzle: LBO = 128
+bytes between K-adjacent core matrices, SBO = 8 rows; swizzled: 1,024 bytes between 8-row
+groups, a k step 32 bytes into the box), the accumulator and
 register-A fragment layouts, the epilogues -- and checks the result against numpy's. It
 checks that the kernels agree with those documented layouts, not the hardware: that is the
 GPU tests' job (Fp16Trunk.*). Run: python3 tools/gpu/wgmma_emulate.py (Debian: python3-numpy).
@@ -131,46 +131,100 @@ def channel_mix(rng, cluster=1, stagger=False):
     return np.abs(y - ref).max() / np.abs(ref).max()
 
 
+def split16(v):  # the kernel's split of a normalized value: hi, lo both fp16
+    hi = np.float16(v)
+    return float(hi), float(np.float16(np.float32(v) - np.float32(hi)))
+
+
+def normalizer(row):  # the kernel's: powers of two that bring max |row| into [0.5, 1) and back
+    m = max(abs(float(v)) for v in row)
+    e = int(np.frexp(np.float32(m))[1]) if m > 0 and np.isfinite(m) else 0
+    return 2.0 ** -e, 2.0 ** e
+
+
+def slot_value(v, s, b_side):  # k slot s of a row of differences (A) or of w1 (B): the kernel's slot()
+    C = 5
+    if s < C:
+        return split16(v[s])[0]
+    if s < 2 * C:
+        return split16(v[s - C])[0 if b_side else 1]
+    if s < 3 * C:
+        return split16(v[s - 2 * C])[1 if b_side else 0]
+    return 0.0
+
+
 def edge_conv(rng):
-    """edge_conv_wgmma_k on a 37-point cloud (ten tiles, the last part empty)."""
+    """edge_conv_wgmma_k on a 37-point cloud (ten tiles, the last part empty): w2 placed by the
+    kernel's swizzling loader, w1's split pairs in no-swizzle core matrices, the hidden products
+    from the differences' A fragments, relu(. + b1) into A fragments, y's halves by the swizzled
+    descriptors, the max over a point's rows."""
     K, G, F, C, N = 16, 256, 256, 5, 37
-    x = rng.standard_normal((C, N)).astype(np.float32)
+    x = (rng.standard_normal((C, N)) * [[1e4], [1], [1e-3], [1], [1]]).astype(np.float32)  # features' scales differ
     nbr = rng.integers(0, N, size=(N, K))
     w1, b1 = rng.standard_normal((F, C)).astype(np.float32), rng.standard_normal(F).astype(np.float32)
+    w1[:, 0] *= 1e-4
+    w1[:8] *= 1e-6  # small weights keep their bits (each row is normalized before its split)
     w2 = (rng.standard_normal((G, F)) / 16).astype(np.float32)
-    smem = {}
-    put_tile(smem, 0, w2, G, F)
+    smem, BOX, W1S = {}, 32768, 4 * 32768
+    for i in range(G * F // 8):  # the kernel's w2 loader: chunk (g, c) to its swizzled place
+        g, c = i // (F // 8), i % (F // 8)
+        dst = (c // 8) * BOX + g * 128 + (((c % 8) ^ (g % 8)) << 4)
+        assert dst == swizzle128((c // 8) * BOX + g * 128 + 16 * (c % 8))  # as TMA would place it
+        for e in range(8):
+            smem[dst + 2 * e] = w2[g, 8 * c + e]
+    column = [normalizer(w1[:, c]) for c in range(C)]  # channel c: differences times up, w1 times down
+    w1_up = np.zeros(F)
+    for f in range(F):  # row f of the hidden products' B: w1[f]'s slots, normalized
+        wf = [w1[f, c] * column[c][0] for c in range(C)]
+        down, w1_up[f] = normalizer(wf)
+        wf = [v * down for v in wf]
+        for k in range(16):
+            smem[W1S + (f // 8) * 256 + (k // 8) * 128 + (f % 8) * 16 + (k % 8) * 2] = slot_value(wf, k, True)
     y = np.full((G, N), np.nan, np.float32)
+    relu = lambda v: max(v, 0.0)
     for tile in range((N + 3) // 4):
-        frag = {}
+        fa, up = {}, {}
         for t in range(128):
             warp, lane = t // 32, t % 32
-            n, q2 = tile * 4 + warp, 2 * (lane & 3)
+            n, q = tile * 4 + warp, lane & 3
             valid = n < N
             rel = [[x[c, nbr[n, (lane >> 2) + 8 * e]] - x[c, n] if valid else 0.0 for c in range(C)] for e in range(2)]
-            for step in range(16):
-                h = [[0.0] * 4 for _ in range(2)]
-                for j in range(4):
-                    f = 16 * step + q2 + (j & 1) + 8 * (j >> 1)
-                    for e in range(2):
-                        h[e][j] = max(sum(w1[f, c] * rel[e][c] for c in range(C)) + b1[f], 0.0) if valid else 0.0
-                frag[(t, step)] = [(h[0][0], h[0][1]), (h[1][0], h[1][1]), (h[0][2], h[0][3]), (h[1][2], h[1][3])]
-        D = [np.zeros((64, 128), np.float32) for _ in range(2)]
-        for step in range(16):
-            A = a_from_registers(frag, step)
-            for half in range(2):
-                D[half] += A @ operand(smem, half * 16 * GB(F) + step * 256, 128, GB(F), 128, 16).T
+            rel = [[v * column[c][1] for c, v in enumerate(rel[e])] for e in range(2)]
+            scales = [normalizer(rel[e]) for e in range(2)]
+            up[t] = [u for _, u in scales]
+            rel = [[v * scales[e][0] for v in rel[e]] for e in range(2)]
+            sv = lambda e, s: slot_value(rel[e], s, False)
+            fa[(t, 0)] = [(sv(0, 2 * q), sv(0, 2 * q + 1)), (sv(1, 2 * q), sv(1, 2 * q + 1)),
+                          (sv(0, 2 * q + 8), sv(0, 2 * q + 9)), (sv(1, 2 * q + 8), sv(1, 2 * q + 9))]
+        A1 = a_from_registers(fa, 0)
+        hid = {}
+        for h in range(2):
+            D = A1 @ operand(smem, W1S + h * 16 * 256, 128, 256, 128, 16).T
+            for t in range(128):
+                lane = t % 32
+                acc = [D[acc_pos(t, i)] * up[t][(i % 4) // 2] * w1_up[acc_pos(t, i)[1] + h * 128] for i in range(64)]
+                for c in range(8):
+                    f = h * 128 + 16 * c + 2 * (lane & 3)
+                    lo, hi = b1[f:f + 2], b1[f + 8:f + 10]
+                    hid[(t, h * 8 + c)] = [(relu(acc[8 * c] + lo[0]), relu(acc[8 * c + 1] + lo[1])),
+                                           (relu(acc[8 * c + 2] + lo[0]), relu(acc[8 * c + 3] + lo[1])),
+                                           (relu(acc[8 * c + 4] + hi[0]), relu(acc[8 * c + 5] + hi[1])),
+                                           (relu(acc[8 * c + 6] + hi[0]), relu(acc[8 * c + 7] + hi[1]))]
         out_s = np.zeros((4, G), np.float32)
-        for t in range(128):  # the two rows, then the 8 lanes of a column (lane < 4 writes)
-            warp, lane = t // 32, t % 32
-            if lane >= 4:
-                continue
-            for half in range(2):
+        for o in range(2):
+            D = np.zeros((64, 128), np.float32)
+            for k in range(16):
+                D += a_from_registers(hid, k) @ swizzled_operand(smem, (k // 4) * BOX + o * 128 * 128 + (k % 4) * 32,
+                                                                 128).T
+            for t in range(128):  # the two rows, then the 8 lanes of a column (lane < 4 writes)
+                warp, lane = t // 32, t % 32
+                if lane >= 4:
+                    continue
                 for j in range(16):
                     for e in range(2):
-                        v = max(max(D[half][acc_pos(l, 4 * j + e)], D[half][acc_pos(l, 4 * j + 2 + e)])
+                        v = max(max(D[acc_pos(l, 4 * j + e)], D[acc_pos(l, 4 * j + 2 + e)])
                                 for l in range(warp * 32 + lane, warp * 32 + 32, 4))
-                        out_s[warp, 128 * half + 8 * j + 2 * (lane & 3) + e] = v
+                        out_s[warp, 128 * o + 8 * j + 2 * (lane & 3) + e] = v
         for p in range(min(4, N - tile * 4)):
             y[:, tile * 4 + p] = out_s[p]
     h = np.maximum(np.einsum('fc,cnk->fnk', w1, x[:, nbr] - x[:, :, None]) + b1[:, None, None], 0)
