@@ -371,6 +371,25 @@ TEST(Fp16Trunk, EdgeConvWgmmaAndWmmaKernels) {
                w2 = ops::scale(randn({256, 256}, g), 1.0 / 16).to(Device::CUDA).to(DType::F16);
   EXPECT_TRUE(test::bitwise_equal(ops::edge_conv_max(x, idx, w1, b1, w2).to(Device::CPU),
                                   ops::edge_conv_max(x, idx, w1, b1, w2).to(Device::CPU)));
+  // A NaN feature: every difference of its point is NaN, so is each of its outputs (the ReLU
+  // and the max keep a NaN), and those of the points that have it among their neighbours: in
+  // both kernels where the CPU op has them.
+  auto xv = x.to_vector<float>();
+  xv[1 * N + 5] = std::nanf("");
+  const Tensor xn = Tensor::from_vector(xv, {1, 5, N});
+  const auto cpu = ops::edge_conv_max(xn, idx.to(Device::CPU), w1.to(Device::CPU), b1.to(Device::CPU),
+                                      w2.to(Device::CPU).to(DType::F32)).to_vector<float>();
+  int64_t nans = 0;
+  for (int64_t i = 0; i < 256 * N; ++i) nans += std::isnan(cpu[i]);
+  EXPECT_GT(nans, 256);  // the point's and its neighbours'
+  for (const bool wgmma : {true, false}) {
+    SCOPED_TRACE(wgmma ? "wgmma on" : "wgmma off");
+    const kernels::cuda::ScopedWgmma setting(kernels::cuda::WgmmaKernel::kEmbedding, wgmma);
+    const auto got = ops::edge_conv_max(xn.to(Device::CUDA), idx, w1, b1, w2).to_vector<float>();
+    int64_t differ = 0;
+    for (int64_t i = 0; i < 256 * N; ++i) differ += std::isnan(got[i]) != std::isnan(cpu[i]);
+    EXPECT_EQ(differ, 0) << "outputs NaN in one of the CUDA kernel and the CPU op only";
+  }
 }
 #endif
 

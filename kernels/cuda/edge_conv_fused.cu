@@ -113,7 +113,8 @@ __global__ void __launch_bounds__(kThreads, 1)
 #pragma unroll
         for (int c = 0; c < kMaxC; ++c)
           if (c < C) z += wr[c] * rel[c];
-        hs[j * ldf + f] = __float2half_rn(n0 + j / kK < N ? fmaxf(z + bias, 0.f) : 0.f);
+        const float v = z + bias;  // the ReLU keeps a NaN (as the CPU's std::max; fmaxf would drop it)
+        hs[j * ldf + f] = __float2half_rn(n0 + j / kK < N ? (v < 0.f ? 0.f : v) : 0.f);
       }
     }
     group_sync(group);

@@ -23,8 +23,8 @@
 //     tiles unsynchronized, so one's epilogue falls under the other's products; the next tile's
 //     differences load under the current tile's products;
 //   - the max over a point's 16 rows comes from the accumulators: over the thread's two rows,
-//     then across the lanes holding the other rows (shuffles): max_k's rule (kernels/max_rule.h:
-//     a NaN wins), the sign of a zero aside; then through shared memory to y [B, G, N].
+//     then across the lanes holding the other rows (shuffles): max_k's maximum (a NaN wins), the
+//     sign of a zero and a NaN's payload aside; then through shared memory to y [B, G, N].
 // The products' sums run in another order than the wmma kernel's and the hidden sums differ in
 // their last bits, so the two agree within the fp16 bound, not bit for bit. Fixed orders:
 // deterministic.
@@ -37,7 +37,6 @@
 #include "kernels/cuda/edge_differences.cuh"
 #include "kernels/cuda/wgmma.cuh"
 #include "kernels/fused.h"
-#include "kernels/max_rule.h"
 
 namespace waffle::kernels::cuda {
 namespace {
@@ -60,17 +59,18 @@ constexpr int kSmemBytes = kAlign + kW2Bytes + kW1Bytes + 2 * kF * 4 + 2 * kPoin
 
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 
-// max_k's rule for two values: a (the lower neighbour) unless b beats it.
-__device__ __forceinline__ float first_max(float a, float b) { return max_beats(b, a) ? b : a; }
-
-// Across the 8 lanes holding one column's rows (lane / 4 = 0..7); partner lanes differ in one
-// bit of lane / 4, and the one with the bit clear holds the lower rows.
-__device__ __forceinline__ float lanes_max(float v, int lane) {
+// The larger of a and b, a NaN if either is one: max_k's maximum (kernels/max_rule.h), the
+// sign of a zero and a NaN's payload aside. One instruction (no branch: the two-way rule with
+// its NaN tests, on 64 values a tile, made the first form of this kernel branch-bound).
+__device__ __forceinline__ float nan_max(float a, float b) {
+  float r;
+  asm("max.NaN.f32 %0, %1, %2;" : "=f"(r) : "f"(a), "f"(b));
+  return r;
+}
+// Across the 8 lanes holding one column's rows (lane / 4 = 0..7).
+__device__ __forceinline__ float lanes_max(float v) {
 #pragma unroll
-  for (int bit = 4; bit <= 16; bit <<= 1) {
-    const float o = __shfl_xor_sync(0xffffffffu, v, bit);
-    v = (lane & bit) ? first_max(o, v) : first_max(v, o);
-  }
+  for (int bit = 4; bit <= 16; bit <<= 1) v = nan_max(v, __shfl_xor_sync(0xffffffffu, v, bit));
   return v;
 }
 
@@ -97,11 +97,13 @@ __device__ __forceinline__ Split split(float v) {
 struct Scale {
   float down, up;
 };
+// (From the exponent bits: frexpf and ldexpf branch on their special cases. m below fp32's
+// normal range takes 2^126, which leaves it below 0.5: a split relative to a smaller value.)
 __device__ __forceinline__ Scale normalizer(float m) {
-  int e = 0;
-  if (m > 0.f && isfinite(m)) frexpf(m, &e);
+  const int biased = (__float_as_int(m) >> 23) & 0xff;  // m >= 0
+  int e = biased == 0xff || m == 0.f ? 0 : max(biased, 1) - 126;
   e = max(-100, min(100, e));
-  return {ldexpf(1.f, -e), ldexpf(1.f, e)};
+  return {__int_as_float((127 - e) << 23), __int_as_float((127 + e) << 23)};
 }
 template <int C>
 __device__ __forceinline__ float largest(const float (&v)[C]) {
@@ -125,34 +127,30 @@ __device__ __forceinline__ void slots(const Split (&v)[kMaxC], __half* out, std:
 }
 
 // The A fragment of the hidden products for the thread's rows (r, r + 8): slots 2q, 2q + 1,
-// 2q + 8, 2q + 9 (q = lane % 4), from the rows' differences. (A runtime slot index would put
-// the splits in local memory: one branch a q instead.)
-template <int q>
-__device__ __forceinline__ void difference_fragment_q(const Split (&d)[2][kMaxC], uint32_t (&a)[4]) {
-  a[0] = pack(slot<2 * q, false>(d[0]), slot<2 * q + 1, false>(d[0]));
-  a[1] = pack(slot<2 * q, false>(d[1]), slot<2 * q + 1, false>(d[1]));
-  a[2] = pack(slot<2 * q + 8, false>(d[0]), slot<2 * q + 9, false>(d[0]));
-  a[3] = pack(slot<2 * q + 8, false>(d[1]), slot<2 * q + 9, false>(d[1]));
-}
-// up[e]: the factor that takes row e's products back to the differences' scale.
+// 2q + 8, 2q + 9 (q = lane % 4), from the rows' differences; up[e]: the factor that takes row
+// e's sums back to the differences' scale. (Every slot pair made, then chosen by selects: a
+// runtime slot index would put the splits in local memory, a branch a q diverges.)
 __device__ __forceinline__ void difference_fragment(float (&rel)[2][kMaxC], const Scale (&column)[kMaxC], int q,
                                                     uint32_t (&a)[4], float (&up)[2]) {
-  Split d[2][kMaxC];
+  uint32_t pairs[2][8];  // row e's slots 2i, 2i + 1
 #pragma unroll
   for (int e = 0; e < 2; ++e) {
 #pragma unroll
     for (int c = 0; c < kMaxC; ++c) rel[e][c] *= column[c].up;
     const Scale sc = normalizer(largest(rel[e]));
     up[e] = sc.up;
+    Split d[kMaxC];
 #pragma unroll
-    for (int c = 0; c < kMaxC; ++c) d[e][c] = split(rel[e][c] * sc.down);
+    for (int c = 0; c < kMaxC; ++c) d[c] = split(rel[e][c] * sc.down);
+    __half v[16];
+    slots<false>(d, v, std::make_integer_sequence<int, 16>());
+#pragma unroll
+    for (int i = 0; i < 8; ++i) pairs[e][i] = pack(v[2 * i], v[2 * i + 1]);
   }
-  switch (q) {
-    case 0: difference_fragment_q<0>(d, a); break;
-    case 1: difference_fragment_q<1>(d, a); break;
-    case 2: difference_fragment_q<2>(d, a); break;
-    default: difference_fragment_q<3>(d, a); break;
-  }
+  auto pick = [q](const uint32_t(&p)[8], int first) {
+    return q == 0 ? p[first] : q == 1 ? p[first + 1] : q == 2 ? p[first + 2] : p[first + 3];
+  };
+  a[0] = pick(pairs[0], 0), a[1] = pick(pairs[1], 0), a[2] = pick(pairs[0], 4), a[3] = pick(pairs[1], 4);
 }
 
 __global__ void __launch_bounds__(kThreads, 1)
@@ -273,7 +271,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       for (int j = 0; j < kHalf / 8; ++j)
 #pragma unroll
         for (int e = 0; e < 2; ++e) {
-          const float v = lanes_max(first_max(acc[4 * j + e], acc[4 * j + 2 + e]), lane);
+          const float v = lanes_max(nan_max(acc[4 * j + e], acc[4 * j + 2 + e]));
           if (lane < 4) out_s[warp * kG + kHalf * o + 8 * j + 2 * q + e] = v;
         }
     }
