@@ -13,8 +13,9 @@ namespace {
 constexpr int kKernels = 2;
 // Whether each wgmma kernel runs where it serves, unless WAFFLE_WGMMA says otherwise.
 // Measured on an H100 (bench/RESULTS.md): the channel mix's TMA form 0.058 ms against the cuBLASLt
-// products' 0.075 (session 17: on); the embedding 1.91 ms against the wmma kernel's 1.00 (session 16: off).
-constexpr std::array<bool, kKernels> kOnByDefault = {true, false};
+// products' 0.075 (session 17: on); the embedding with its hidden layer from the tensor cores
+// 0.479 ms against the wmma kernel's 1.03 (session 18: on; its first form, 1.91, was off).
+constexpr std::array<bool, kKernels> kOnByDefault = {true, true};
 constexpr std::array<const char*, kKernels> kNames = {"channel_mix", "embedding"};
 
 // WAFFLE_WGMMA: "1" all, "0" none, or a comma-separated list of kNames (A/B timings of a whole
