@@ -128,6 +128,18 @@ Tensor edge_conv_max(const Tensor& x, const Tensor& nbr, const Tensor& w1, const
 // x and the result [B, N, F] with TokenLayout::ChannelsLast.
 Tensor channel_mlp(const Tensor& x, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
                    TokenLayout layout = TokenLayout::ChannelsFirst);
+// The sum of pointwise linear maps of token tensors over one point set, y = sum_i w_i x_i + bias:
+// x_i [B, C_i, N] (layout ChannelsFirst) or [B, N, C_i] (ChannelsLast), f32 (f64 on the CPU;
+// f16 for the CUDA channels-last trunk: its product in fp16 with fp32 sums, w_i rounded to
+// fp16), w_i [F, C_i] (or [F, C_i, 1]), bias [F] or undefined; y in out_layout. On CUDA without
+// gradients, one GEMM a term summing into y: no term, turn or cast of an input is made (the
+// embedding's final conv into the channels-last trunk, the classifier straight from it).
+// Elsewhere, and where an input requires grad, conv1x1, add and transposes (differentiable).
+struct LinearTerm {
+  Tensor x, w;
+  TokenLayout layout = TokenLayout::ChannelsFirst;
+};
+Tensor linear_sum(const std::vector<LinearTerm>& terms, const Tensor& bias, TokenLayout out_layout);
 // The spatial mix (its BatchNorm as a per-channel affine): x [B, C, N], plan over H x W cells,
 // weight [B, N] (not differentiated), scale / shift [C], w1 / w2 [C, 1, 3, 3], b1 / b2 [C] ->
 // gather(conv_dw3x3(relu(conv_dw3x3(scatter_add(x, plan, weight), w1, b1)), w2, b2), plan) for

@@ -24,7 +24,19 @@ template <class T>
 void conv1x1_bwd_weight(const T* x, const T* dy, T* dw, T* dbias, const GemmShape& g);
 }  // namespace cpu
 
+// One term of ops::linear_sum: y (+)= w x over B samples of N points, x [B, C, N] (channels
+// first) or [B, N, C] (x_last), f32 or f16 (x_f16: w then comes as f16 too, the product in fp16
+// with fp32 sums), w [F, C], y f32 [B, F, N] or [B, N, F] (y_last); accumulate adds to y.
+struct LinearTermShape {
+  int64_t B = 1, N = 1, C = 1, F = 1;
+  bool x_last = false, x_f16 = false, y_last = false, accumulate = false;
+  bool tf32 = false;  // f32 terms: TF32 tensor cores for the product
+};
+
 namespace cuda {
+void linear_term_fwd(const void* x, const void* w, float* y, const LinearTermShape& t, Stream s);
+// y [B, F, N] (y_last false) or [B, N, F] = bias[f] at every point.
+void bias_fill(const float* bias, float* y, int64_t B, int64_t N, int64_t F, bool y_last, Stream s);
 void conv1x1_fwd(const float* x, const float* w, const float* bias, float* y, const GemmShape& g, Stream s);
 void conv1x1_bwd_input(const float* dy, const float* w, float* dx, const GemmShape& g, Stream s);
 void conv1x1_bwd_weight(const float* x, const float* dy, float* dw, float* dbias, const GemmShape& g,

@@ -160,7 +160,8 @@ Tensor Embedding::neighbourhood(const Tensor& x, const Tensor& nbr_idx, int64_t 
 }
 
 std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const PreparedInput& p, bool recompute,
-                                             bool half_products) {
+                                             bool half_products, ops::TokenLayout layout) {
+  const bool last = layout == ops::TokenLayout::ChannelsLast;
   // After folding, both branches read raw features: the norm lives in final_point_w_ (the
   // point branch) and in the one conv that holds BN(5) -> conv -> BN(F) over their differences.
   Tensor x = folded_ ? feats : norm_->forward(feats);
@@ -169,7 +170,10 @@ std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const Prepared
     // folded into the final conv too (its [B, 2F, N] concatenation never exists either).
     const bool half = half_products && x.is_cuda() && half_w2_.defined();  // the op widens it if it must
     Tensor local = ops::edge_conv_max(x, p.nbr_idx, folded_w_, folded_b_, half ? half_w2_ : conv_out_->weight);
-    return {ops::add(ops::conv1x1(local, final_local_w_, final_b_), ops::conv1x1(x, final_point_w_)), local};
+    // On CUDA the two products sum into the tokens in their layout (no turn, no add pass).
+    if (x.is_cuda()) return {ops::linear_sum({{local, final_local_w_}, {x, final_point_w_}}, final_b_, layout), local};
+    Tensor tokens = ops::add(ops::conv1x1(local, final_local_w_, final_b_), ops::conv1x1(x, final_point_w_));
+    return {last ? tokens.transpose(1, 2) : tokens, local};
   }
   Tensor point = conv1_->forward(x);
   Tensor local;
@@ -180,7 +184,8 @@ std::pair<Tensor, Tensor> Embedding::forward(const Tensor& feats, const Prepared
   } else {
     local = neighbourhood(x, p.nbr_idx, p.B, p.N, p.K);
   }
-  return {final_->forward(ops::concat({point, local}, 1)), local};
+  Tensor tokens = final_->forward(ops::concat({point, local}, 1));
+  return {last ? tokens.transpose(1, 2) : tokens, local};
 }
 
 void Embedding::fold() {
@@ -407,9 +412,9 @@ double block_ms(std::chrono::steady_clock::time_point& since, Device d) {
 
 Embedded Segmenter::embed(const Tensor& feats, const PreparedInput& p) {
   const Device dev = feats.device();
-  auto [tokens, local] = embed_->forward(feats, p, recompute_, trunk_f16(dev));
-  // One pass each: the turn to channels-last and the cast to fp16 together (Tensor::to).
-  if (trunk_last(dev)) tokens = tokens.transpose(1, 2);
+  const ops::TokenLayout layout = trunk_last(dev) ? ops::TokenLayout::ChannelsLast : ops::TokenLayout::ChannelsFirst;
+  auto [tokens, local] = embed_->forward(feats, p, recompute_, trunk_f16(dev), layout);
+  // One pass at most: a transposed view turns and casts together (Tensor::to).
   tokens = trunk_f16(dev) ? tokens.to(DType::F16) : tokens.contiguous();
   return {tokens, local};
 }
@@ -438,10 +443,19 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
                        tokens);
     if (times) times->channel_mix += block_ms(t, dev);
   }
-  if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2);
-  tokens = f16 ? tokens.to(DType::F32) : tokens.contiguous();
-  if (cfg_.arch == Arch::WaffleAndRange) tokens = ops::add(tokens, local);  // the local-feature skip
-  Tensor logits = classif_->forward(tokens);
+  Tensor logits;
+  if (dev == Device::CUDA && !grad_enabled()) {
+    // classif(tokens + local) as two products summed into the logits, the tokens read in their
+    // layout and storage: no turn, cast or add pass.
+    std::vector<ops::LinearTerm> terms = {{tokens, classif_->weight, layout}};
+    if (cfg_.arch == Arch::WaffleAndRange) terms.push_back({local, classif_->weight});  // the local-feature skip
+    logits = ops::linear_sum(terms, classif_->bias, ops::TokenLayout::ChannelsFirst);
+  } else {
+    if (layout == ops::TokenLayout::ChannelsLast) tokens = tokens.transpose(1, 2);
+    tokens = f16 ? tokens.to(DType::F32) : tokens.contiguous();
+    if (cfg_.arch == Arch::WaffleAndRange) tokens = ops::add(tokens, local);  // the local-feature skip
+    logits = classif_->forward(tokens);
+  }
   if (times) times->head = block_ms(t, dev);
   return logits;
 }

@@ -49,12 +49,14 @@ class Group : public Module {
 class Embedding : public Module {
  public:
   Embedding(int64_t in, int64_t channels, Generator& init);
-  // Returns tokens and the local (max over neighbours) features, both [B, F, N]. recompute:
-  // the neighbourhood branch keeps none of its [B, F, N, K] intermediates (engine/checkpoint.h).
-  // half_products: the folded branch's second product in fp16 (the CUDA fp16 trunk; where the
-  // shapes allow it, see kernels::cuda::edge_conv_f16_supported).
+  // Returns tokens (in `layout`: [B, F, N] or [B, N, F]; a transposed view unless folded on
+  // CUDA, where the final conv writes them so) and the local (max over neighbours) features
+  // [B, F, N]. recompute: the neighbourhood branch keeps none of its [B, F, N, K] intermediates
+  // (engine/checkpoint.h). half_products: the folded branch's second product in fp16 (the CUDA
+  // fp16 trunk; where the shapes allow it, see kernels::cuda::edge_conv_f16_supported).
   std::pair<Tensor, Tensor> forward(const Tensor& feats, const PreparedInput& p, bool recompute = false,
-                                    bool half_products = false);
+                                    bool half_products = false,
+                                    ops::TokenLayout layout = ops::TokenLayout::ChannelsFirst);
   void fold();
 
  private:

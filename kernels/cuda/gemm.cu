@@ -28,6 +28,12 @@ __global__ void bias_broadcast_k(const float* __restrict__ bias, float* __restri
     }
   }
 }
+// y[r][f] = bias[f] for the rows r of a [rows, F] matrix (the channels-last fill of bias_fill).
+__global__ void bias_rows_k(const float* __restrict__ bias, float* __restrict__ y, int64_t rows, int64_t F) {
+  const int64_t total = rows * F;
+  for (int64_t i = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; i < total; i += int64_t(gridDim.x) * blockDim.x)
+    y[i] = bias[i % F];
+}
 // One block per output channel, fixed order: deterministic.
 __global__ void bias_grad_k(const float* dy, float* dbias, int64_t B, int64_t Co, int64_t S) {
   const int64_t o = blockIdx.x;
@@ -39,6 +45,47 @@ __global__ void bias_grad_k(const float* dy, float* dbias, int64_t B, int64_t Co
 }
 
 }  // namespace
+
+void bias_fill(const float* bias, float* y, int64_t B, int64_t N, int64_t F, bool y_last, Stream s) {
+  if (B * N * F == 0) return;
+  if (y_last) {
+    bias_rows_k<<<grid_for(B * N * F, 256), 256, 0, as_cuda(s)>>>(bias, y, B * N, F);
+    WAFFLE_CUDA_LAUNCH_CHECK("bias_fill (channels last)");
+    return;
+  }
+  const int64_t rows = B * F;
+  const bool vec = N % 4 == 0 && reinterpret_cast<uintptr_t>(y) % 16 == 0;
+  const unsigned per_row = unsigned(std::min<int64_t>((N / (vec ? 4 : 1) + 255) / 256, 64));
+  const dim3 grid(per_row, unsigned(std::min<int64_t>(rows, 65535)));
+  if (vec) bias_broadcast_k<4><<<grid, 256, 0, as_cuda(s)>>>(bias, y, rows, F, N);
+  else bias_broadcast_k<1><<<grid, 256, 0, as_cuda(s)>>>(bias, y, rows, F, N);
+  WAFFLE_CUDA_LAUNCH_CHECK("bias_fill");
+}
+
+// Column-major, per sample: x is (N x C, ld N) channels first or (C x N, ld C) channels last,
+// w (C x F, ld C), y (N x F, ld N) channels first or (F x N, ld F) channels last. Channels-first
+// y = x w: A = x (transposed if channels last), B = w. Channels-last y = w^T x: A = w transposed,
+// B = x (transposed if channels first).
+void linear_term_fwd(const void* x, const void* w, float* y, const LinearTermShape& t, Stream s) {
+  if (t.B * t.N * t.F == 0) return;
+  const float alpha = 1.f, beta = t.accumulate ? 1.f : 0.f;
+  const int ldx = static_cast<int>(t.x_last ? t.C : t.N), ldw = static_cast<int>(t.C);
+  const cublasOperation_t x_op_cf = t.x_last ? CUBLAS_OP_T : CUBLAS_OP_N;  // as A of y = x w
+  const cublasOperation_t x_op_cl = t.x_last ? CUBLAS_OP_N : CUBLAS_OP_T;  // as B of y = w^T x
+  const void *A = t.y_last ? w : x, *Bm = t.y_last ? x : w;
+  const cublasOperation_t op_a = t.y_last ? CUBLAS_OP_T : x_op_cf, op_b = t.y_last ? x_op_cl : CUBLAS_OP_N;
+  const int lda = t.y_last ? ldw : ldx, ldb = t.y_last ? ldx : ldw;
+  const long long stride_a = t.y_last ? 0 : t.C * t.N, stride_b = t.y_last ? t.C * t.N : 0;
+  const int m = static_cast<int>(t.y_last ? t.F : t.N), n = static_cast<int>(t.y_last ? t.N : t.F);
+  const int ldy = m;
+  const cudaDataType_t type = t.x_f16 ? CUDA_R_16F : CUDA_R_32F;
+  const cublasComputeType_t compute =
+      t.x_f16 ? CUBLAS_COMPUTE_32F : (t.tf32 ? CUBLAS_COMPUTE_32F_FAST_TF32 : CUBLAS_COMPUTE_32F);
+  WAFFLE_CUBLAS_CHECK(cublasGemmStridedBatchedEx(cublas_handle(s, t.tf32), op_a, op_b, m, n, static_cast<int>(t.C),
+                                                 &alpha, A, type, lda, stride_a, Bm, type, ldb, stride_b, &beta, y,
+                                                 CUDA_R_32F, ldy, t.F * t.N, static_cast<int>(t.B), compute,
+                                                 CUBLAS_GEMM_DEFAULT));
+}
 
 void conv1x1_fwd(const float* x, const float* w, const float* bias, float* y, const GemmShape& g, Stream s) {
   const int64_t cig = g.Ci / g.groups, cog = g.Co / g.groups, n = g.B * g.Co * g.S;
