@@ -28,11 +28,12 @@ __global__ void bias_broadcast_k(const float* __restrict__ bias, float* __restri
     }
   }
 }
-// y[r][f] = bias[f] for the rows r of a [rows, F] matrix (the channels-last fill of bias_fill).
+// y[r][f] = bias[f] for the rows r of a [rows, F] matrix (the channels-last fill of bias_fill):
+// a block a row at a time, its threads along it (an index division a element took 64-bit
+// remainders over the 15 M elements of the embedding's tokens).
 __global__ void bias_rows_k(const float* __restrict__ bias, float* __restrict__ y, int64_t rows, int64_t F) {
-  const int64_t total = rows * F;
-  for (int64_t i = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; i < total; i += int64_t(gridDim.x) * blockDim.x)
-    y[i] = bias[i % F];
+  for (int64_t r = blockIdx.x; r < rows; r += gridDim.x)
+    for (int64_t f = threadIdx.x; f < F; f += blockDim.x) y[r * F + f] = bias[f];
 }
 // One block per output channel, fixed order: deterministic.
 __global__ void bias_grad_k(const float* dy, float* dbias, int64_t B, int64_t Co, int64_t S) {
@@ -49,7 +50,8 @@ __global__ void bias_grad_k(const float* dy, float* dbias, int64_t B, int64_t Co
 void bias_fill(const float* bias, float* y, int64_t B, int64_t N, int64_t F, bool y_last, Stream s) {
   if (B * N * F == 0) return;
   if (y_last) {
-    bias_rows_k<<<grid_for(B * N * F, 256), 256, 0, as_cuda(s)>>>(bias, y, B * N, F);
+    const unsigned blocks = unsigned(std::min<int64_t>(B * N, 8192));
+    bias_rows_k<<<blocks, 256, 0, as_cuda(s)>>>(bias, y, B * N, F);
     WAFFLE_CUDA_LAUNCH_CHECK("bias_fill (channels last)");
     return;
   }

@@ -2,8 +2,9 @@
 // x [B, N, C] and the grids [B, H, W, C], consecutive threads on consecutive channels (16-byte
 // vectors when C allows: 4 floats or 8 halves; 1 in the convolutions), so every access is a
 // coalesced row segment:
-//   1. scatter_chunks_last + scatter_fixup_last: w * (x * scale + shift) summed per cell, a warp
-//      per fixed chunk of the plan's order (balanced), parts of cells cut by chunks summed after;
+//   1. scatter_chunks_last: w * (x * scale + shift) summed per cell, a warp per fixed chunk of
+//      the plan's order (balanced), parts of cells cut by chunks summed by the chunk that
+//      completes them;
 //   2. dw3x3_pair_tile: both convolutions and the ReLU on 8 x 8 tiles in shared memory;
 //   3. gather_add_last: a thread per point and V channels, y = x + filtered[cell].
 // Storage is float or half (Storage::F16: tokens and grids rounded to fp16 once per pass);
@@ -83,8 +84,8 @@ struct alignas(sizeof(T) * V) Packed {
 // instead (points sorted by cell) and sums them cell by cell, kPointsAhead points' loads issued
 // together, P passes of 32 * V channels held at once (fp32: all 256 channels in one walk).
 // A cell that lies inside the chunk is stored; a cell cut by a chunk boundary leaves its part
-// in the chunk's slot 0 (the chunk's first cell) or 1 (its last), and scatter_fixup_last_k sums
-// those parts in chunk order. Fixed orders: deterministic.
+// in the chunk's slot 0 (the chunk's first cell) or 1 (its last), summed in chunk order (below).
+// Fixed orders: deterministic.
 // 32 positions: 16 took 10-15 % longer on every plane, 64 longer still (H100, session 9).
 constexpr int kChunk = 32;
 // fp32 rows: 8 points ahead took 128-140 registers (ptxas), too few warps; f16 rows, kept
@@ -95,10 +96,6 @@ constexpr int kPointsAhead = 4;
 __device__ __forceinline__ int64_t batch_at(const ScatterPlanView& plan, int64_t k) {
   return plan.B == 1 ? 0 : k / plan.N;
 }
-__device__ __forceinline__ int64_t key_at(const ScatterPlanView& plan, const int32_t* idx, int64_t k) {
-  const int64_t b = batch_at(plan, k);
-  return b * plan.cells + idx[b * plan.N + plan.order[k]];
-}
 
 // Lane i first loads position k0 + i's point, cell key and weight (one coalesced load each;
 // shuffles broadcast them), so a point's row load waits on nothing but itself, not on its order
@@ -106,6 +103,13 @@ __device__ __forceinline__ int64_t key_at(const ScatterPlanView& plan, const int
 // fp32 the same 36 / 41 / 33; H200, session 10).
 // (Two warps a chunk, each with half the channels, so that 3 blocks fit an SM for 1.5 times the
 // warps in flight, was slower: f16 36 / 43 / 32 us against 26 / 30 / 22; H100, session 11.)
+// Cells cut by chunk boundaries: after its passes, a chunk counts its parts of its first and
+// last cells if cut (counters: zero at the launch, one a chunk, a cut cell's at its first
+// chunk: only one cut cell starts in a chunk, its last), and the chunk that brings a cell's last
+// part sums them, in chunk order (as the fix-up kernel before it did: the same values), and
+// zeroes the counter. A part is made visible (fence) before it counts, and the last chunk reads
+// the parts from L2 after it (the CUDA programming guide's threadfence reduction). (The fix-up
+// kernel took 9.4 us a layer on an H100, ncu's clocks: latency, not work.)
 template <class T, int V, int P>
 __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __restrict__ x,
                                                                      const int32_t* __restrict__ idx,
@@ -113,7 +117,7 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
                                                                      const float* __restrict__ scale,
                                                                      const float* __restrict__ shift,
                                                                      T* __restrict__ grid, float* __restrict__ part,
-                                                                     int64_t C) {
+                                                                     unsigned* __restrict__ counters, int64_t C) {
   constexpr int U = sizeof(T) == 2 && V == 8 ? 8 : kPointsAhead;  // points ahead: 8 for f16 rows
   static_assert(kChunk == 32, "a lane per position of the chunk");
   const int lane = threadIdx.x & 31;
@@ -200,35 +204,29 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
       }
       flush();
     }
-  }
-}
-
-// A cell cut by chunk boundaries: the sum of its parts, chunk by chunk. A warp per boundary
-// j (positions j kChunk - 1 and j kChunk), which takes the cell across it if j is the first boundary that
-// the cell crosses: chunks - 1 warps, not one per cell of the planes.
-template <class T, int V>
-__global__ void __launch_bounds__(kThreads) scatter_fixup_last_k(ScatterPlanView plan, const int32_t* __restrict__ idx,
-                                                                 const float* __restrict__ part, T* __restrict__ grid,
-                                                                 int64_t C) {
-  const int lane = threadIdx.x & 31;
-  const int64_t total = plan.B * plan.N, boundaries = (total - 1) / kChunk;
-  const int64_t warps = (int64_t)gridDim.x * (kThreads / 32);
-  for (int64_t j = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32 + 1; j <= boundaries; j += warps) {
-    const int64_t key = key_at(plan, idx, j * kChunk);
-    if (key_at(plan, idx, j * kChunk - 1) != key) continue;  // no cell across this boundary
-    const int64_t beg = plan.offsets[key], end = plan.offsets[key + 1];
-    const int64_t c_first = beg / kChunk, c_last = (end - 1) / kChunk;
-    if (c_first + 1 != j) continue;  // taken at the cell's first boundary
-    // In its first chunk the cell is slot 0 if it opens the chunk, else slot 1; after it, slot 0.
-    const int first_slot = key_at(plan, idx, c_first * kChunk) == key ? 0 : 1;
-    for (int64_t c = lane * V; c < C; c += 32 * V) {
-      float acc[V] = {};
-      for (int64_t ch = c_first; ch <= c_last; ++ch) {
-        const float* src = part + (ch * 2 + (ch == c_first ? first_slot : 0)) * C + c;
+    // The cut cells among the chunk's first and last: count this chunk's parts, sum if complete.
+    const int64_t last = __shfl_sync(0xffffffffu, my_key, static_cast<int>(k1 - k0 - 1));
+    for (int e = 0; e < (last == first ? 1 : 2); ++e) {
+      const int64_t cell = e == 0 ? first : last, beg = plan.offsets[cell], end = plan.offsets[cell + 1];
+      if (beg >= k0 && end <= k1) continue;  // whole: stored
+      const int64_t c_first = beg / kChunk, c_last = (end - 1) / kChunk;
+      __threadfence();
+      __syncwarp();
+      unsigned done = 0;
+      if (lane == 0) done = atomicAdd(&counters[c_first], 1u) == static_cast<unsigned>(c_last - c_first);
+      if (!__shfl_sync(0xffffffffu, done, 0)) continue;
+      __threadfence();
+      const int first_slot = beg == c_first * kChunk ? 0 : 1;  // in its first chunk: slot 0 if it opens it
+      for (int64_t c = lane * V; c < C; c += 32 * V) {
+        float sum[V] = {};
+        for (int64_t ch = c_first; ch <= c_last; ++ch) {
+          const float* src = part + (ch * 2 + (ch == c_first ? first_slot : 0)) * C + c;
 #pragma unroll
-        for (int i = 0; i < V; ++i) acc[i] += src[i];
+          for (int i = 0; i < V; ++i) sum[i] += __ldcg(src + i);
+        }
+        store<T, V>(grid + cell * C + c, sum);
       }
-      store<T, V>(grid + key * C + c, acc);
+      if (lane == 0) counters[c_first] = 0u;
     }
   }
 }
@@ -543,14 +541,11 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
   if (stages & kScatterStage) {
     constexpr int P = V >= 8 ? 1 : 8 / V;  // 32 floats or halves of channels a lane at once
     const int64_t chunks = (s.B * s.N + kChunk - 1) / kChunk;
+    unsigned* counters = reinterpret_cast<unsigned*>(part + 2 * chunks * s.C);  // after the parts
+    WAFFLE_CUDA_CHECK(cudaMemsetAsync(counters, 0, chunks * sizeof(unsigned), st));
     scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-        x, idx, plan, weight, scale, shift, grid, part, s.C);
+        x, idx, plan, weight, scale, shift, grid, part, counters, s.C);
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
-    if (chunks > 1) {
-      scatter_fixup_last_k<T, V><<<grid_for((chunks - 1) * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-          plan, idx, part, grid, s.C);
-      WAFFLE_CUDA_LAUNCH_CHECK("scatter_fixup_last");
-    }
   }
   if (stages & kPairStage) {
     const bool two = g_pair_channels.load() == kPairChannels && s.C % 2 == 0;
@@ -608,7 +603,8 @@ int set_spatial_mix_pair_channels(int per_block) {
 }
 
 int64_t spatial_mix_last_part_floats(const SpatialMixShape& s) {
-  return 2 * ((s.B * s.N + kChunk - 1) / kChunk) * s.C;
+  const int64_t chunks = (s.B * s.N + kChunk - 1) / kChunk;
+  return 2 * chunks * s.C + chunks;  // two parts a chunk, then a counter a chunk
 }
 
 void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
