@@ -86,9 +86,11 @@ TEST_P(ModelReference, CudaLogitsMatchPyTorch) {
 // The folded trunk channels-last (CUDA's default, kernels/fused_last.h) and channels-first: the
 // same network, its sums in other orders (fp32: 1e-5 relative). The LayerNorm fixture has no
 // fused blocks, so it runs channels-first both times and must agree bit for bit.
-// That the channels-last trunk ran is seen in its two extra copies (the tokens transposed in and
-// out), counted by the op profiler: on the CPU its results can equal the channels-first ones bit
-// for bit (the same sums in the same order).
+// That the channels-last trunk ran: on the CPU in its two extra copies (the tokens transposed in
+// and out), counted by the op profiler (its results can equal the channels-first ones bit for bit:
+// the same sums in the same order); on CUDA, where the embedding writes the tokens and the
+// classifier reads them in either layout (linear_sum: no copy either way), in results that are
+// not the channels-first ones bit for bit (other kernels, deterministic each).
 void check_trunk_layouts(const Fixture& f, Device d, const std::string& io_case) {
   auto copies_in = [&](Segmenter::TrunkLayout l, Tensor& out) {
     op_profile::enable(true);
@@ -108,7 +110,12 @@ void check_trunk_layouts(const Fixture& f, Device d, const std::string& io_case)
     EXPECT_EQ(copies_last, copies_first) << io_case << ": no fused blocks, so no channels-last trunk";
   } else {
     EXPECT_LE(test::rel_l2(last, first), 1e-5) << io_case;
-    EXPECT_EQ(copies_last, copies_first + 2) << io_case << ": the channels-last trunk did not run";
+    if (d == Device::CPU) {
+      EXPECT_EQ(copies_last, copies_first + 2) << io_case << ": the channels-last trunk did not run";
+    } else {
+      EXPECT_EQ(copies_last, copies_first) << io_case << ": a turn of the tokens is back in the CUDA trunk";
+      EXPECT_FALSE(test::bitwise_equal(last, first)) << io_case << ": the channels-last trunk did not run";
+    }
   }
 }
 
