@@ -60,6 +60,13 @@ void BM_edge_conv_f16_variant_cuda(benchmark::State& s) {
 #endif
   run_edge(s, Device::CUDA, true, false, true);
 }
+// The TF32 embedding with its wgmma form on (1, where it serves: Hopper) or off (0: cuBLAS's chunks).
+void BM_edge_conv_tf32_variant_cuda(benchmark::State& s) {
+#ifdef WAFFLE_WITH_CUDA
+  const kernels::cuda::ScopedWgmma setting(kernels::cuda::WgmmaKernel::kEmbeddingTf32, s.range(0) != 0);
+#endif
+  run_edge(s, Device::CUDA, true, true);
+}
 void BM_edge_conv_unfused_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, false); }
 void BM_edge_conv_unfused_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, false); }
 
@@ -292,6 +299,7 @@ BENCHMARK(BM_edge_conv_max_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisec
 BENCHMARK(BM_edge_conv_max_fwd_tf32_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_fwd_f16_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_f16_variant_cuda)->ArgName("wgmma")->Arg(0)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_edge_conv_tf32_variant_cuda)->ArgName("wgmma")->Arg(0)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_unfused_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_bwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_channel_mlp_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillisecond);

@@ -82,12 +82,13 @@ void edge_conv_max_gemm_fwd(const float* x, const int32_t* nbr, const float* w1,
 bool edge_conv_f16_supported(const EdgeConvShape& s);
 // Hopper's warpgroup products (wgmma, sm_90a): the channels-last fp16 channel mix
 // (kernels/cuda/channel_mlp_last_wgmma.cu) and, at F = 256, the fp16 embedding
-// (kernels/cuda/edge_conv_wgmma.cu) take one-kernel wgmma forms on compute capability 9.0
+// (kernels/cuda/edge_conv_wgmma.cu; in TF32, kernels/cuda/edge_conv_tf32_wgmma.cu) take
+// one-kernel wgmma forms on compute capability 9.0
 // devices, in builds with sm_90a code (CMAKE_CUDA_ARCHITECTURES 90a), each when switched on:
 // set_wgmma (which returns the previous setting), or WAFFLE_WGMMA in the environment ("1" both,
 // "0" neither, or "channel_mix" / "embedding": A/B timings in one run); the defaults are
 // wgmma_switch.cu's kOnByDefault.
-enum class WgmmaKernel { kChannelMix, kEmbedding };
+enum class WgmmaKernel { kChannelMix, kEmbedding, kEmbeddingTf32 };
 bool wgmma_built();                 // this build holds the sm_90a code
 bool wgmma_on(WgmmaKernel kernel);  // built, a compute capability 9.0 device, and switched on
 bool set_wgmma(WgmmaKernel kernel, bool enabled);
@@ -98,12 +99,17 @@ struct ScopedWgmma {  // set_wgmma for a scope, then back as it was
   ~ScopedWgmma() { set_wgmma(kernel, before); }
 };
 // The fp16 embedding's wgmma form (edge_conv_max_f16_fwd takes it where it serves: K = 16,
-// G = F = 256, C <= 8, wgmma_on(kEmbedding)).
+// G = F = 256, C <= 5, wgmma_on(kEmbedding)).
 bool edge_conv_wgmma(const EdgeConvShape& s);
 void edge_conv_max_wgmma_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
                              float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
 void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
                            float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
+// The TF32 embedding's wgmma form (edge_conv_max takes it for f32 w2 in TF32 mode where it
+// serves: K = 16, G = F = 256, C <= 5, wgmma_on(kEmbeddingTf32)); w2 f32.
+bool edge_conv_tf32_wgmma(const EdgeConvShape& s);
+void edge_conv_max_tf32_wgmma_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
+                                  float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
 // grid, filtered: scratch of B * C * H * W floats each; idx must be in range (a plan's is).
 void spatial_mix_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                      const float* scale, const float* shift, const float* w1, const float* b1, const float* w2,

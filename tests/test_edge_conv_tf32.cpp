@@ -151,5 +151,49 @@ TEST(EdgeConvTf32, MatchesFloat64WithinTheTf32BoundAtTheModelShape) {
   check_tf32(1, 5, 58568, 16, 256, 256);
 }
 
+#ifdef WAFFLE_WITH_CUDA
+// The TF32 wgmma kernel (edge_conv_tf32_wgmma.cu, F = G = 256, C <= 5; off by default), switched
+// on: within the same TF32 bound, deterministic, NaN outputs where the CPU op has them, and a bad
+// neighbour named as in the other paths.
+TEST(EdgeConvTf32, WgmmaKernelWithinTheTf32Bound) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kEmbeddingTf32, true);
+  kernels::EdgeConvShape model;
+  model.C = 5, model.K = 16, model.F = model.G = 256, model.N = 58568;
+  const bool hopper = kernels::cuda::device_description().find("(sm_90,") != std::string::npos;
+  if (hopper && kernels::cuda::wgmma_built()) {
+    EXPECT_TRUE(kernels::cuda::edge_conv_tf32_wgmma(model)) << "the TF32 wgmma kernel does not serve the model";
+  }
+  std::printf("  (F = 256 in TF32 through %s)\n",
+              kernels::cuda::edge_conv_tf32_wgmma(model) ? "the wgmma kernel" : "cuBLAS's chunks");
+  check_tf32(2, 5, 515, 16, 256, 256);  // a batch of two, a part tile
+  check_tf32(1, 3, 301, 16, 256, 256);  // C < 5: the empty slots
+  check_tf32(1, 5, 58568, 16, 256, 256);
+  NoGradGuard ng;
+  MatmulPrecisionGuard tf32(MatmulPrecision::TF32);
+  EdgeInputs in = edge_inputs(1, 5, 2000, 16, 256, 256);
+  auto run = [&](const Tensor& x) {
+    return ops::edge_conv_max(x.to(Device::CUDA), in.nbr.to(Device::CUDA), in.w1.to(Device::CUDA),
+                              in.b1.to(Device::CUDA), in.w2.to(Device::CUDA)).to(Device::CPU);
+  };
+  EXPECT_TRUE(test::bitwise_equal(run(in.x), run(in.x)));
+  Tensor xn = in.x.clone();
+  xn.data<float>()[1 * 2000 + 5] = std::nanf("");  // point 5's channel 1
+  const auto got = run(xn).to_vector<float>();
+  const auto cpu = ops::edge_conv_max(xn, in.nbr, in.w1, in.b1, in.w2).to_vector<float>();
+  int64_t nans = 0, differ = 0;
+  for (size_t i = 0; i < cpu.size(); ++i) nans += std::isnan(cpu[i]), differ += std::isnan(got[i]) != std::isnan(cpu[i]);
+  EXPECT_GT(nans, 256);
+  EXPECT_EQ(differ, 0) << "outputs NaN in one of the TF32 kernel and the CPU op only";
+  Tensor bad = in.nbr.clone();
+  bad.data<int32_t>()[37] = 2000;
+  const std::string msg = test::error_of([&] {
+    ops::edge_conv_max(in.x.to(Device::CUDA), bad.to(Device::CUDA), in.w1.to(Device::CUDA), in.b1.to(Device::CUDA),
+                       in.w2.to(Device::CUDA));
+  });
+  EXPECT_NE(msg.find("idx[0, 37] = 2000 is outside [0, 2000)"), std::string::npos) << msg;
+}
+#endif
+
 }  // namespace
 }  // namespace waffle

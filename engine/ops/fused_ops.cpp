@@ -277,16 +277,23 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
                       bad.check(op, nbr, s.N, "the points of x", /*deferrable=*/true);
                       return y;  // not differentiable: an inference precision mode
                     }
-                    // cuBLAS's products in chunks of points, TF32 or strict: 2.2 / 4.6 ms against the
-                    // SIMT tile's 7.2 ms at the model's shape (bench/RESULTS.md, session 6); a TF32
-                    // form of the fp16 kernel took 6.4 ms (session 7).
-                    const int64_t chunk = kernels::cuda::kEdgeConvChunkCols;
-                    Tensor scratch = Tensor::empty({kernels::cuda::edge_conv_gemm_scratch_floats(s, chunk)},
-                                                   DType::F32, x.device());
-                    kernels::cuda::edge_conv_max_gemm_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(),
-                                                          b1.data<float>(), w2.data<float>(), y.data<float>(),
-                                                          scratch.data<float>(), chunk, use_tf32(), s, bad.ptr(),
-                                                          stream);
+                    if (use_tf32() && kernels::cuda::edge_conv_tf32_wgmma(s)) {  // TF32 on Hopper, where on
+                      kernels::cuda::edge_conv_max_tf32_wgmma_fwd(x.data<float>(), nbr.data<int32_t>(),
+                                                                  w1.data<float>(), b1.data<float>(),
+                                                                  w2.data<float>(), y.data<float>(), s, bad.ptr(),
+                                                                  stream);
+                    } else {
+                      // cuBLAS's products in chunks of points, TF32 or strict: 2.2 / 4.6 ms against the
+                      // SIMT tile's 7.2 ms at the model's shape (bench/RESULTS.md, session 6); a TF32
+                      // form of the fp16 kernel took 6.4 ms (session 7).
+                      const int64_t chunk = kernels::cuda::kEdgeConvChunkCols;
+                      Tensor scratch = Tensor::empty({kernels::cuda::edge_conv_gemm_scratch_floats(s, chunk)},
+                                                     DType::F32, x.device());
+                      kernels::cuda::edge_conv_max_gemm_fwd(x.data<float>(), nbr.data<int32_t>(), w1.data<float>(),
+                                                            b1.data<float>(), w2.data<float>(), y.data<float>(),
+                                                            scratch.data<float>(), chunk, use_tf32(), s, bad.ptr(),
+                                                            stream);
+                    }
                     bad.check(op, nbr, s.N, "the points of x", /*deferrable=*/true);
                   });
   if (auto n = make_node<EdgeConvMaxBackward>({&x_in, &nbr_in, &w1_in, &b1_in, &w2_in})) {

@@ -1,6 +1,7 @@
-// Hopper's warpgroup products (wgmma, sm_90a) as the few inline-PTX pieces the kernels use: a
-// 64 x 128 x 16 fp16 product with fp32 accumulators (A from shared memory or from registers, B
-// from shared memory), its fences and waits, and the no-swizzle shared-memory descriptor.
+// Hopper's warpgroup products (wgmma, sm_90a) as the few inline-PTX pieces the kernels use:
+// 64 x 128 x 16 fp16 products with fp32 accumulators (A from shared memory or from registers, B
+// from shared memory), a 64 x 64 x 16 one, a 64 x 128 x 8 TF32 one (A from registers), their
+// fences and waits, and the shared-memory descriptors.
 // Compiled only where __CUDA_ARCH_FEAT_SM90_ALL is defined (an sm_90a target); callers guard
 // their use the same way.
 #pragma once
@@ -106,8 +107,55 @@ __device__ __forceinline__ void mma_rs_n128(float (&d)[64], const uint32_t (&a)[
                : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "l"(b));
 }
 
+// TF32: d (64 x 128) += a (64 x 8) b (8 x 128), a in registers as mma.sync m16n8k8's TF32 A
+// fragment of the warp's 16 rows: (row, column) (r, q), (r + 8, q), (r, q + 4), (r + 8, q + 4),
+// b K-major TF32 in shared memory (a k step: 32 bytes). Taking an fp32 accumulator fragment,
+// columns (2q, 2q + 1) of each 8, as this A reads a k step's columns in the order 0, 2, 4, 6,
+// 1, 3, 5, 7: the B operand is stored with its k columns in that order.
+__device__ __forceinline__ void mma_tf32_rs_n128_first(float (&d)[64], const uint32_t (&a)[4], uint64_t b) {
+  asm volatile("{\n.reg .pred p;\nsetp.ne.b32 p, 0, 0;\n"
+               "wgmma.mma_async.sync.aligned.m64n128k8.f32.tf32.tf32 {" WAFFLE_WGMMA_D64
+               "}, {%64, %65, %66, %67}, %68, p, 1, 1;\n}\n"
+               : WAFFLE_WGMMA_D64_OPERANDS("=f")
+               : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "l"(b));
+}
+
+__device__ __forceinline__ void mma_tf32_rs_n128(float (&d)[64], const uint32_t (&a)[4], uint64_t b) {
+  asm volatile("{\n.reg .pred p;\nsetp.ne.b32 p, 1, 0;\n"
+               "wgmma.mma_async.sync.aligned.m64n128k8.f32.tf32.tf32 {" WAFFLE_WGMMA_D64
+               "}, {%64, %65, %66, %67}, %68, p, 1, 1;\n}\n"
+               : WAFFLE_WGMMA_D64_OPERANDS("+f")
+               : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "l"(b));
+}
+
+// v rounded to TF32 (10 explicit mantissa bits, to nearest, ties away), as the fp32 bits the
+// TF32 products read.
+__device__ __forceinline__ uint32_t to_tf32(float v) {
+  uint32_t r;
+  asm("cvt.rna.tf32.f32 %0, %1;" : "=r"(r) : "f"(v));
+  return r;
+}
+
 #undef WAFFLE_WGMMA_D64_OPERANDS
 #undef WAFFLE_WGMMA_D64
+
+// d (64 x 64, fp32; 32 accumulators, the layout of the 64 x 128 form's first 32) = a (64 x 16,
+// fp16 registers) b (16 x 64, fp16 K-major in shared memory).
+#define WAFFLE_WGMMA_D32 \
+  "%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15, " \
+  "%16, %17, %18, %19, %20, %21, %22, %23, %24, %25, %26, %27, %28, %29, %30, %31"
+__device__ __forceinline__ void mma_rs_n64_first(float (&d)[32], const uint32_t (&a)[4], uint64_t b) {
+  asm volatile("{\n.reg .pred p;\nsetp.ne.b32 p, 0, 0;\n"
+               "wgmma.mma_async.sync.aligned.m64n64k16.f32.f16.f16 {" WAFFLE_WGMMA_D32
+               "}, {%32, %33, %34, %35}, %36, p, 1, 1, 0;\n}\n"
+               : "=f"(d[0]), "=f"(d[1]), "=f"(d[2]), "=f"(d[3]), "=f"(d[4]), "=f"(d[5]), "=f"(d[6]), "=f"(d[7]),
+                 "=f"(d[8]), "=f"(d[9]), "=f"(d[10]), "=f"(d[11]), "=f"(d[12]), "=f"(d[13]), "=f"(d[14]), "=f"(d[15]),
+                 "=f"(d[16]), "=f"(d[17]), "=f"(d[18]), "=f"(d[19]), "=f"(d[20]), "=f"(d[21]), "=f"(d[22]),
+                 "=f"(d[23]), "=f"(d[24]), "=f"(d[25]), "=f"(d[26]), "=f"(d[27]), "=f"(d[28]), "=f"(d[29]),
+                 "=f"(d[30]), "=f"(d[31])
+               : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "l"(b));
+}
+#undef WAFFLE_WGMMA_D32
 
 #endif  // __CUDA_ARCH_FEAT_SM90_ALL
 

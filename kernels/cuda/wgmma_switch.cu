@@ -10,13 +10,14 @@
 namespace waffle::kernels::cuda {
 namespace {
 
-constexpr int kKernels = 2;
+constexpr int kKernels = 3;
 // Whether each wgmma kernel runs where it serves, unless WAFFLE_WGMMA says otherwise.
 // Measured on an H100 (bench/RESULTS.md): the channel mix's TMA form 0.058 ms against the cuBLASLt
 // products' 0.075 (session 17: on); the embedding with its hidden layer from the tensor cores
-// 0.479 ms against the wmma kernel's 1.03 (session 18: on; its first form, 1.91, was off).
-constexpr std::array<bool, kKernels> kOnByDefault = {true, true};
-constexpr std::array<const char*, kKernels> kNames = {"channel_mix", "embedding"};
+// 0.479 ms against the wmma kernel's 1.03 (session 18: on; its first form, 1.91, was off); the
+// TF32 embedding, built after session 18's device time: off until measured (cuBLAS's chunks: 2.39).
+constexpr std::array<bool, kKernels> kOnByDefault = {true, true, false};
+constexpr std::array<const char*, kKernels> kNames = {"channel_mix", "embedding", "embedding_tf32"};
 
 // WAFFLE_WGMMA: "1" all, "0" none, or a comma-separated list of kNames (A/B timings of a whole
 // pipeline in one run).
@@ -29,8 +30,8 @@ bool initial(WgmmaKernel k) {
 }
 
 std::atomic<bool>& enabled(WgmmaKernel k) {
-  static std::array<std::atomic<bool>, kKernels> on{initial(WgmmaKernel::kChannelMix),
-                                                    initial(WgmmaKernel::kEmbedding)};
+  static std::array<std::atomic<bool>, kKernels> on{initial(WgmmaKernel::kChannelMix), initial(WgmmaKernel::kEmbedding),
+                                                    initial(WgmmaKernel::kEmbeddingTf32)};
   return on[int(k)];
 }
 

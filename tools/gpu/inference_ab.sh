@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Run ON the GPU machine (device tool, after tools/gpu/stage.sh here), a shorter call than
 # run_on_device.sh for one kernel change: its tests first, its benchmarks, `waffle segment`
-# (fp16 with the new kernels on, off, on again: WAFFLE_WGMMA, WAFFLE_PAIR_CHANNELS; TF32 once;
+# (fp16 with the new kernels on, off, on again: WAFFLE_WGMMA, WAFFLE_PAIR_CHANNELS; TF32 on, off;
 # then fp16 and TF32 with --isolate-network, the forward's own time) on
 # 00/000000-000005,
 # the PyTorch reference in the same call, then one shard of the CUDA suite.
@@ -39,7 +39,7 @@ for m in $([ "${AB_MODELS:-}" = none ] || echo ${AB_MODELS:-48 12}); do
   for v in "$AB_NEW" "$AB_OLD" "$AB_NEW"; do  # the new kernels against the earlier ones
     echo "-- L$m fp16, $v"; (export $v; run fp16)
   done
-  echo "-- L$m tf32"; run tf32
+  for v in "$AB_NEW" "$AB_OLD"; do echo "-- L$m tf32, $v"; (export $v; run tf32); done
   for p in fp16 tf32; do echo "-- L$m $p, the network alone (--isolate-network)"; run $p --isolate-network; done
 done 2>&1 | tee "$OUT/segment_ab.log"
 if [ "${AB_TORCH:-1}" = 1 ]; then

@@ -232,13 +232,106 @@ def edge_conv(rng):
     return np.abs(y - ref).max() / np.abs(ref).max()
 
 
+def to_tf32(v):  # cvt.rna.tf32.f32: 10 explicit mantissa bits, to nearest, ties away
+    b = np.array([v], np.float32).view(np.uint32)
+    return float(((b + np.uint32(0x1000)) & np.uint32(0xFFFFE000)).view(np.float32)[0])
+
+
+def tf32_operand(smem, start, rows):  # a 128-byte-swizzled K-major TF32 operand, one k step (8 columns)
+    out = np.zeros((rows, 8), np.float64)
+    for m in range(rows):
+        for k in range(8):
+            out[m, k] = smem[swizzle128(start + (m // 8) * 1024 + (m % 8) * 128 + 4 * k)]
+    return out
+
+
+def a_tf32_from_registers(frag, step):  # a warpgroup's 64 x 8 TF32 A operand: (r, q), (r + 8, q), (r, q + 4), (r + 8, q + 4)
+    A = np.zeros((64, 8), np.float64)
+    for t in range(128):
+        warp, lane = t // 32, t % 32
+        r, q = lane // 4, lane % 4
+        for reg, (dr, dc) in enumerate([(0, 0), (8, 0), (0, 4), (8, 4)]):
+            A[16 * warp + r + dr, q + dc] = frag[(t, step)][reg]
+    return A
+
+
+def edge_conv_tf32(rng):
+    """edge_conv_tf32_wgmma_k on a 21-point cloud, output half 1 (rows 128 ..): w2's half placed by
+    the kernel's loader (columns in the A fragments' k order, 128-byte swizzled fp32 words), the
+    hidden layer a quarter (64 channels, a 64 x 64 product) at a time into TF32 A fragments taken
+    straight from the accumulators, 8 TF32 k steps a quarter, the max over a point's rows."""
+    K, G, F, C, N, HALF = 16, 256, 256, 5, 21, 1
+    x = rng.standard_normal((C, N)).astype(np.float32)
+    nbr = rng.integers(0, N, size=(N, K))
+    w1, b1 = rng.standard_normal((F, C)).astype(np.float32), rng.standard_normal(F).astype(np.float32)
+    w2 = (rng.standard_normal((G, F)) / 16).astype(np.float32)
+    w2_column = lambda k: 8 * (k // 8) + (k % 2) * 4 + (k % 8) // 2
+    assert sorted(w2_column(k) for k in range(F)) == list(range(F))
+    smem, BOX, W1S = {}, 16384, 8 * 16384
+    for g in range(128):  # the kernel's loader
+        for k in range(F):
+            col = w2_column(k)
+            cc = col % 32
+            dst = (col // 32) * BOX + g * 128 + (((cc // 4) ^ (g % 8)) << 4) + (cc % 4) * 4
+            assert dst == swizzle128((col // 32) * BOX + g * 128 + 4 * cc)
+            smem[dst] = to_tf32(w2[HALF * 128 + g, k])
+    column = [normalizer(w1[:, c]) for c in range(C)]
+    w1_up = np.zeros(F)
+    for f in range(F):
+        wf = [w1[f, c] * column[c][0] for c in range(C)]
+        down, w1_up[f] = normalizer(wf)
+        for k in range(16):
+            smem[W1S + (f // 8) * 256 + (k // 8) * 128 + (f % 8) * 16 + (k % 8) * 2] = slot_value([v * down for v in wf], k, True)
+    y = np.full((128, N), np.nan)
+    for tile in range((N + 3) // 4):
+        fa, up = {}, {}
+        for t in range(128):
+            warp, lane = t // 32, t % 32
+            n, q = tile * 4 + warp, lane & 3
+            rel = [[x[c, nbr[n, (lane >> 2) + 8 * e]] - x[c, n] if n < N else 0.0 for c in range(C)] for e in range(2)]
+            rel = [[v * column[c][1] for c, v in enumerate(rel[e])] for e in range(2)]
+            scales = [normalizer(rel[e]) for e in range(2)]
+            up[t] = [u for _, u in scales]
+            rel = [[v * scales[e][0] for v in rel[e]] for e in range(2)]
+            sv = lambda e, s: slot_value(rel[e], s, False)
+            fa[(t, 0)] = [(sv(0, 2 * q), sv(0, 2 * q + 1)), (sv(1, 2 * q), sv(1, 2 * q + 1)),
+                          (sv(0, 2 * q + 8), sv(0, 2 * q + 9)), (sv(1, 2 * q + 8), sv(1, 2 * q + 9))]
+        A1 = a_from_registers(fa, 0)
+        D = np.zeros((64, 128))
+        for u in range(4):
+            H = A1 @ operand(smem, W1S + u * 8 * 256, 128, 256, 64, 16).T  # 64 x 64
+            frag = {}
+            for t in range(128):
+                lane = t % 32
+                q = lane & 3
+                hacc = [H[acc_pos(t, i)] for i in range(32)]
+                for j in range(8):
+                    f = u * 64 + 8 * j + 2 * q
+                    h = lambda i, e, ff: to_tf32(max(hacc[4 * j + i] * up[t][e] * w1_up[ff] + b1[ff], 0.0))
+                    frag[(t, j)] = [h(0, 0, f), h(2, 1, f), h(1, 0, f + 1), h(3, 1, f + 1)]
+            for j in range(8):
+                step = u * 8 + j
+                D += a_tf32_from_registers(frag, j) @ tf32_operand(smem, (step // 4) * BOX + (step % 4) * 32, 128).T
+        for t in range(128):
+            warp, lane = t // 32, t % 32
+            if lane >= 4 or tile * 4 + warp >= N:
+                continue
+            for j in range(16):
+                for e in range(2):
+                    y[8 * j + 2 * lane + e, tile * 4 + warp] = max(
+                        max(D[acc_pos(l, 4 * j + e)], D[acc_pos(l, 4 * j + 2 + e)]) for l in range(warp * 32 + lane, warp * 32 + 32, 4))
+    h = np.maximum(np.einsum('fc,cnk->fnk', w1, x[:, nbr] - x[:, :, None]) + b1[:, None, None], 0)
+    ref = np.einsum('gf,fnk->gnk', w2[HALF * 128:], h).max(axis=2)
+    return np.abs(y - ref).max() / np.abs(ref).max()
+
+
 if __name__ == "__main__":
     rng = np.random.default_rng(0)
     ok = True
     for name, check in (("channel mix", channel_mix), ("channel mix, clusters of 2", lambda r: channel_mix(r, 2)),
                         ("channel mix, staggered", lambda r: channel_mix(r, 1, True)),
-                        ("edge conv", edge_conv)):
+                        ("edge conv", edge_conv), ("edge conv, TF32", edge_conv_tf32)):
         err = check(rng)
         print(f"{name}: max |emulated - numpy| / max |numpy| = {err:.2e}")
-        ok = ok and err < 1e-5  # fp32 sums in another order
+        ok = ok and err < (2e-3 if "TF32" in name else 1e-5)  # TF32 roundings (2^-11 each), or fp32 sums in another order
     raise SystemExit(0 if ok else 1)
