@@ -150,23 +150,18 @@ __global__ void edge_conv_tf32_wgmma_k(const float*, const int32_t*, const float
 
 }  // namespace
 
-bool edge_conv_tf32_wgmma(const EdgeConvShape& s) {
-  return s.K == kK && s.G == kG && s.F == kF && s.C >= 1 && s.C <= kMaxC && wgmma_on(WgmmaKernel::kEmbeddingTf32) &&
-         device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>() >= kSmemBytes;
-}
+bool edge_conv_tf32_wgmma(const EdgeConvShape& s) { return serves(s, WgmmaKernel::kEmbeddingTf32, kSmemBytes); }
 
 void edge_conv_max_tf32_wgmma_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const float* w2,
                                   float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
   if (s.B * s.N == 0) return;
-  WAFFLE_CHECK(edge_conv_tf32_wgmma(s), "edge_conv_max (CUDA, TF32 wgmma): needs K = 16, G = F = 256, C <= ", kMaxC,
-               " on a compute capability 9.0 device in an sm_90a build; got K = ", s.K, ", G = ", s.G, ", F = ", s.F,
-               ", C = ", s.C);
+  check_serves(edge_conv_tf32_wgmma(s), "TF32 wgmma", s);
   static const int sms = [] {
     WAFFLE_CUDA_CHECK(
         cudaFuncSetAttribute(edge_conv_tf32_wgmma_k, cudaFuncAttributeMaxDynamicSharedMemorySize, kSmemBytes));
     return device_attribute<cudaDevAttrMultiProcessorCount>();
   }();
-  const int64_t pairs = (s.B * ((s.N + kPoints - 1) / kPoints) + 1) / 2;  // tiles, two a block at a time
+  const int64_t pairs = tile_pairs(s);
   const unsigned per_half = static_cast<unsigned>(std::max<int64_t>(1, std::min<int64_t>(sms / 2, pairs)));
   edge_conv_tf32_wgmma_k<<<2 * per_half, kThreads, kSmemBytes, as_cuda(st)>>>(x, nbr, w1, b1, w2, y, s, bad);
   WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max (TF32, wgmma)");

@@ -159,23 +159,18 @@ __global__ void edge_conv_wgmma_k(const float*, const int32_t*, const float*, co
 
 }  // namespace
 
-bool edge_conv_wgmma(const EdgeConvShape& s) {
-  return s.K == kK && s.G == kG && s.F == kF && s.C >= 1 && s.C <= kMaxC && wgmma_on(WgmmaKernel::kEmbedding) &&
-         device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>() >= kSmemBytes;
-}
+bool edge_conv_wgmma(const EdgeConvShape& s) { return serves(s, WgmmaKernel::kEmbedding, kSmemBytes); }
 
 void edge_conv_max_wgmma_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
                              float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
   if (s.B * s.N == 0) return;
-  WAFFLE_CHECK(edge_conv_wgmma(s), "edge_conv_max (CUDA, wgmma): needs K = 16, G = F = 256, C <= ", kMaxC,
-               " on a compute capability 9.0 device in an sm_90a build; got K = ", s.K, ", G = ", s.G, ", F = ", s.F,
-               ", C = ", s.C);
+  check_serves(edge_conv_wgmma(s), "wgmma", s);
   static const int sms = [] {
     WAFFLE_CUDA_CHECK(
         cudaFuncSetAttribute(edge_conv_wgmma_k, cudaFuncAttributeMaxDynamicSharedMemorySize, kSmemBytes));
     return device_attribute<cudaDevAttrMultiProcessorCount>();
   }();
-  const int64_t pairs = (s.B * ((s.N + kPoints - 1) / kPoints) + 1) / 2;  // tiles, two a block at a time
+  const int64_t pairs = tile_pairs(s);
   const unsigned blocks = static_cast<unsigned>(std::max<int64_t>(1, std::min<int64_t>(sms, pairs)));
   edge_conv_wgmma_k<<<blocks, kThreads, kSmemBytes, as_cuda(st)>>>(x, nbr, w1, b1, static_cast<const __half*>(w2), y,
                                                                    s, bad);

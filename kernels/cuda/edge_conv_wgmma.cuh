@@ -9,6 +9,7 @@
 #include <utility>
 
 #include "kernels/cuda/edge_differences.cuh"
+#include "kernels/cuda/check.cuh"
 #include "kernels/cuda/wgmma.cuh"
 #include "kernels/fused.h"
 
@@ -22,6 +23,19 @@ constexpr int kThreads = 256;  // two warpgroups, each on its own tiles
 constexpr int kW1Bytes = kF * 16 * 2;  // 8 KB
 constexpr uint32_t kW1GroupBytes = 8 * 16 * 2, kCoreBytes = 128;
 constexpr int kAlign = 1024;  // the 128-byte swizzle's period
+
+// Host side: whether a wgmma embedding kernel (switched by k, needing smem_bytes of shared
+// memory) takes shape s; the refusal's message; the tiles, two a block at a time.
+inline bool serves(const EdgeConvShape& s, WgmmaKernel k, int smem_bytes) {
+  return s.K == kK && s.G == 256 && s.F == kF && s.C >= 1 && s.C <= kMaxC && wgmma_on(k) &&
+         device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>() >= smem_bytes;
+}
+inline void check_serves(bool ok, const char* what, const EdgeConvShape& s) {
+  WAFFLE_CHECK(ok, "edge_conv_max (CUDA, ", what, "): needs K = 16, G = F = 256, C <= ", kMaxC,
+               " on a compute capability 9.0 device in an sm_90a build; got K = ", s.K, ", G = ", s.G, ", F = ", s.F,
+               ", C = ", s.C);
+}
+inline int64_t tile_pairs(const EdgeConvShape& s) { return (s.B * ((s.N + kPoints - 1) / kPoints) + 1) / 2; }
 
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 

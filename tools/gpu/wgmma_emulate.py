@@ -153,6 +153,26 @@ def slot_value(v, s, b_side):  # k slot s of a row of differences (A) or of w1 (
     return 0.0
 
 
+def difference_operand(x, nbr, column, tile):
+    """Both embedding kernels' hidden-product A operand of a tile (difference_fragment): the
+    neighbours' differences times the channels' factors, a row's normalizer, the split slots;
+    and each thread's row factors back."""
+    C, N = x.shape
+    fa, up = {}, {}
+    for t in range(128):
+        warp, lane = t // 32, t % 32
+        n, q = tile * 4 + warp, lane & 3
+        rel = [[x[c, nbr[n, (lane >> 2) + 8 * e]] - x[c, n] if n < N else 0.0 for c in range(C)] for e in range(2)]
+        rel = [[v * column[c][1] for c, v in enumerate(rel[e])] for e in range(2)]
+        scales = [normalizer(rel[e]) for e in range(2)]
+        up[t] = [u for _, u in scales]
+        rel = [[v * scales[e][0] for v in rel[e]] for e in range(2)]
+        sv = lambda e, s: slot_value(rel[e], s, False)
+        fa[(t, 0)] = [(sv(0, 2 * q), sv(0, 2 * q + 1)), (sv(1, 2 * q), sv(1, 2 * q + 1)),
+                      (sv(0, 2 * q + 8), sv(0, 2 * q + 9)), (sv(1, 2 * q + 8), sv(1, 2 * q + 9))]
+    return a_from_registers(fa, 0), up
+
+
 def edge_conv(rng):
     """edge_conv_wgmma_k on a 37-point cloud (ten tiles, the last part empty): w2 placed by the
     kernel's swizzling loader, w1's split pairs in no-swizzle core matrices, the hidden products
@@ -183,20 +203,7 @@ def edge_conv(rng):
     y = np.full((G, N), np.nan, np.float32)
     relu = lambda v: max(v, 0.0)
     for tile in range((N + 3) // 4):
-        fa, up = {}, {}
-        for t in range(128):
-            warp, lane = t // 32, t % 32
-            n, q = tile * 4 + warp, lane & 3
-            valid = n < N
-            rel = [[x[c, nbr[n, (lane >> 2) + 8 * e]] - x[c, n] if valid else 0.0 for c in range(C)] for e in range(2)]
-            rel = [[v * column[c][1] for c, v in enumerate(rel[e])] for e in range(2)]
-            scales = [normalizer(rel[e]) for e in range(2)]
-            up[t] = [u for _, u in scales]
-            rel = [[v * scales[e][0] for v in rel[e]] for e in range(2)]
-            sv = lambda e, s: slot_value(rel[e], s, False)
-            fa[(t, 0)] = [(sv(0, 2 * q), sv(0, 2 * q + 1)), (sv(1, 2 * q), sv(1, 2 * q + 1)),
-                          (sv(0, 2 * q + 8), sv(0, 2 * q + 9)), (sv(1, 2 * q + 8), sv(1, 2 * q + 9))]
-        A1 = a_from_registers(fa, 0)
+        A1, up = difference_operand(x, nbr, column, tile)
         hid = {}
         for h in range(2):
             D = A1 @ operand(smem, W1S + h * 16 * 256, 128, 256, 128, 16).T
@@ -284,19 +291,7 @@ def edge_conv_tf32(rng):
             smem[W1S + (f // 8) * 256 + (k // 8) * 128 + (f % 8) * 16 + (k % 8) * 2] = slot_value([v * down for v in wf], k, True)
     y = np.full((128, N), np.nan)
     for tile in range((N + 3) // 4):
-        fa, up = {}, {}
-        for t in range(128):
-            warp, lane = t // 32, t % 32
-            n, q = tile * 4 + warp, lane & 3
-            rel = [[x[c, nbr[n, (lane >> 2) + 8 * e]] - x[c, n] if n < N else 0.0 for c in range(C)] for e in range(2)]
-            rel = [[v * column[c][1] for c, v in enumerate(rel[e])] for e in range(2)]
-            scales = [normalizer(rel[e]) for e in range(2)]
-            up[t] = [u for _, u in scales]
-            rel = [[v * scales[e][0] for v in rel[e]] for e in range(2)]
-            sv = lambda e, s: slot_value(rel[e], s, False)
-            fa[(t, 0)] = [(sv(0, 2 * q), sv(0, 2 * q + 1)), (sv(1, 2 * q), sv(1, 2 * q + 1)),
-                          (sv(0, 2 * q + 8), sv(0, 2 * q + 9)), (sv(1, 2 * q + 8), sv(1, 2 * q + 9))]
-        A1 = a_from_registers(fa, 0)
+        A1, up = difference_operand(x, nbr, column, tile)
         D = np.zeros((64, 128))
         for u in range(4):
             H = A1 @ operand(smem, W1S + u * 8 * 256, 128, 256, 64, 16).T  # 64 x 64
