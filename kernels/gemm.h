@@ -37,6 +37,11 @@ namespace cuda {
 void linear_term_fwd(const void* x, const void* w, float* y, const LinearTermShape& t, Stream s);
 // y [B, F, N] (y_last false) or [B, N, F] = bias[f] at every point.
 void bias_fill(const float* bias, float* y, int64_t B, int64_t N, int64_t F, bool y_last, Stream s);
+// y = bias + w x in one pass for a channels-first f32 term x [B, C, N] of few channels
+// (bias_small_product_fits(C)), w [F, C]: the fill and that term together.
+bool bias_small_product_fits(int64_t C);
+void bias_small_product(const float* bias, const float* x, const float* w, float* y, int64_t B, int64_t N, int64_t C,
+                        int64_t F, bool y_last, Stream s);
 void conv1x1_fwd(const float* x, const float* w, const float* bias, float* y, const GemmShape& g, Stream s);
 void conv1x1_bwd_input(const float* dy, const float* w, float* dx, const GemmShape& g, Stream s);
 void conv1x1_bwd_weight(const float* x, const float* dy, float* dw, float* dbias, const GemmShape& g,

@@ -1,7 +1,8 @@
 // The CPU strided copy (kernels/cpu/copy.cpp) against the index formula, on the layouts the
 // network makes: a concat along channels (one long contiguous block per input, split between
 // threads), a transpose (inner stride not 1) and a narrowed view. Then the plane turns that
-// the GPU moves by tiles (kernels/copy.h: as_plane_turn), copies and casts, against the host.
+// the GPU moves by tiles (kernels/copy.h: as_plane_turn), copies and casts (turned, contiguous
+// four a thread, offset), against the host.
 #include <gtest/gtest.h>
 
 #include <cstring>
@@ -101,6 +102,11 @@ TEST(Copy, CudaPlaneTurnsAreTheHostsBitForBit) {
       const Tensor h = host.to(from), g = h.to(Device::CUDA);
       same_bits(g.transpose(1, 2).to(to), h.transpose(1, 2).contiguous().to(to),
                 "cast " + at + dtype_name(from) + " -> " + dtype_name(to));
+      // contiguous casts: four a thread (this shape's element count is a multiple of 4, or
+      // not), and from a view one element in (not 16-byte aligned: the per-element kernel)
+      same_bits(g.to(to), h.to(to), "contiguous cast " + at + dtype_name(from) + " -> " + dtype_name(to));
+      const Tensor gv = g.reshape({g.numel()}).narrow(0, 1, g.numel() - 4), hv = h.reshape({h.numel()}).narrow(0, 1, h.numel() - 4);
+      same_bits(gv.to(to), hv.to(to), "offset cast " + at + dtype_name(from) + " -> " + dtype_name(to));
     }
   }
 }

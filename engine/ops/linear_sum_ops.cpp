@@ -64,6 +64,15 @@ Tensor composed(const std::vector<LinearTerm>& terms, const Tensor& bias, TokenL
   return is_last(out_layout) ? y.transpose(1, 2).contiguous() : y;
 }
 
+bool small_term(int64_t C) {
+#ifdef WAFFLE_WITH_CUDA
+  return kernels::cuda::bias_small_product_fits(C);
+#else
+  (void)C;
+  return false;
+#endif
+}
+
 }  // namespace
 
 Tensor linear_sum(const std::vector<LinearTerm>& terms, const Tensor& bias, TokenLayout out_layout) {
@@ -75,11 +84,23 @@ Tensor linear_sum(const std::vector<LinearTerm>& terms, const Tensor& bias, Toke
   Tensor y = Tensor::empty(last ? Shape{c.B, c.N, c.F} : Shape{c.B, c.F, c.N}, DType::F32, Device::CUDA);
   op_profile::Scope scope("", kOp, Device::CUDA);
   [[maybe_unused]] auto stream = detail::stream();
+  // A channels-first f32 term of few channels goes with the bias in one pass (the embedding's
+  // raw features); the others sum onto it through cuBLAS.
+  size_t with_bias = terms.size();
   if (bias.defined()) {
     const Tensor b = bias.contiguous();
-    WAFFLE_CUDA_ONLY(kernels::cuda::bias_fill(b.data<float>(), y.data<float>(), c.B, c.N, c.F, last, stream));
+    for (size_t i = 0; i < terms.size() && with_bias == terms.size(); ++i)
+      if (terms[i].x.dtype() == DType::F32 && !is_last(terms[i].layout) && small_term(terms[i].w.size(1))) with_bias = i;
+    if (with_bias < terms.size()) {
+      const Tensor x = terms[with_bias].x.contiguous(), w = terms[with_bias].w.contiguous();
+      WAFFLE_CUDA_ONLY(kernels::cuda::bias_small_product(b.data<float>(), x.data<float>(), w.data<float>(),
+                                                         y.data<float>(), c.B, c.N, w.size(1), c.F, last, stream));
+    } else {
+      WAFFLE_CUDA_ONLY(kernels::cuda::bias_fill(b.data<float>(), y.data<float>(), c.B, c.N, c.F, last, stream));
+    }
   }
   for (size_t i = 0; i < terms.size(); ++i) {
+    if (i == with_bias) continue;
     const LinearTerm& t = terms[i];
     const bool f16 = t.x.dtype() == DType::F16;
     const Tensor x = t.x.contiguous();
@@ -87,7 +108,7 @@ Tensor linear_sum(const std::vector<LinearTerm>& terms, const Tensor& bias, Toke
     kernels::LinearTermShape s;
     s.B = c.B, s.N = c.N, s.F = c.F, s.C = t.w.size(1);
     s.x_last = is_last(t.layout), s.x_f16 = f16, s.y_last = last;
-    s.accumulate = bias.defined() || i > 0;
+    s.accumulate = bias.defined() || i > 0;  // onto the bias (and its term) or an earlier term
     s.tf32 = use_tf32();
     WAFFLE_CUDA_ONLY(kernels::cuda::linear_term_fwd(x.data_ptr(), w.data_ptr(), y.data<float>(), s, stream));
   }

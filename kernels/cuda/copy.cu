@@ -79,6 +79,35 @@ __device__ inline Out convert(In v) {
   else return from_float<Out>(to_float(v));
 }
 
+// The typed cast of four elements a thread in one vector access each side, where n and the
+// pointers allow it (the same conversions as cast_kernel's, bit for bit). cast_kernel, with its
+// runtime types and 2-byte stores, moved the network's f32 -> f16 tokens (90 MB) in 55 us on
+// an H100 (session 18, ncu's clocks).
+template <class T>
+struct alignas(4 * sizeof(T)) Four {
+  T e[4];
+};
+template <class In, class Out>
+__global__ void cast_four_k(const Four<In>* __restrict__ src, Four<Out>* __restrict__ dst, int64_t n4) {
+  for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < n4; i += (int64_t)gridDim.x * blockDim.x) {
+    const Four<In> v = src[i];
+    Four<Out> o;
+#pragma unroll
+    for (int k = 0; k < 4; ++k) o.e[k] = convert<In, Out>(v.e[k]);
+    dst[i] = o;
+  }
+}
+template <class In, class Out>
+bool launch_cast_four(const void* src, void* dst, int64_t n, Stream s) {
+  if (n % 4 != 0 || reinterpret_cast<uintptr_t>(src) % sizeof(Four<In>) != 0 ||
+      reinterpret_cast<uintptr_t>(dst) % sizeof(Four<Out>) != 0)
+    return false;
+  cast_four_k<In, Out><<<grid_for(n / 4, 256), 256, 0, as_cuda(s)>>>(static_cast<const Four<In>*>(src),
+                                                                     static_cast<Four<Out>*>(dst), n / 4);
+  WAFFLE_CUDA_LAUNCH_CHECK("cast (four a thread)");
+  return true;
+}
+
 // A plane turn: dst[b][r][c] (contiguous [B, R, C]) = src[b * sb + r + c * sc]. A block moves
 // a 32 x 32 tile: reads along r (stride 1 in src), writes along c (stride 1 in dst).
 constexpr int kTile = 32, kTileRows = 8;
@@ -160,6 +189,11 @@ void strided_copy(const void* src, void* dst, const StridedCopyParams& p, Stream
 
 void cast(const void* src, CastType from, void* dst, CastType to, int64_t n, Stream s) {
   if (n == 0) return;
+  using F = CastType;
+  if (from == F::F32 && to == F::F16 && launch_cast_four<float, __half>(src, dst, n, s)) return;
+  if (from == F::F16 && to == F::F32 && launch_cast_four<__half, float>(src, dst, n, s)) return;
+  if (from == F::F32 && to == F::BF16 && launch_cast_four<float, __nv_bfloat16>(src, dst, n, s)) return;
+  if (from == F::BF16 && to == F::F32 && launch_cast_four<__nv_bfloat16, float>(src, dst, n, s)) return;
   cast_kernel<<<grid_for(n, 256), 256, 0, as_cuda(s)>>>(src, from, dst, to, n);
   WAFFLE_CUDA_LAUNCH_CHECK("cast");
 }

@@ -35,6 +35,47 @@ __global__ void bias_rows_k(const float* __restrict__ bias, float* __restrict__ 
   for (int64_t r = blockIdx.x; r < rows; r += gridDim.x)
     for (int64_t f = threadIdx.x; f < F; f += blockDim.x) y[r * F + f] = bias[f];
 }
+// y = bias + w x for a term of few channels (C <= kSmallC, f32, channels first): the bias fill
+// and that term's product in one pass (cuBLAS's product over K = 5 read and wrote the
+// embedding's 60 MB tokens once more: 50 us beside the fill's 25, H100, session 18, ncu).
+// Channels-last y: a block a point (b, n) at a time, its threads along f; channels-first: a
+// block row a (b, f), its threads along n. Sums in channel order from the bias, fp32.
+constexpr int kSmallC = 8;
+template <bool kYLast>
+__global__ void bias_small_product_k(const float* __restrict__ bias, const float* __restrict__ x,
+                                     const float* __restrict__ w, float* __restrict__ y, int64_t B, int64_t N, int C,
+                                     int64_t F) {
+  if constexpr (kYLast) {
+    for (int64_t r = blockIdx.x; r < B * N; r += gridDim.x) {
+      const int64_t b = r / N, n = r % N;
+      float xv[kSmallC];
+#pragma unroll
+      for (int c = 0; c < kSmallC; ++c) xv[c] = c < C ? x[(b * C + c) * N + n] : 0.f;
+      for (int64_t f = threadIdx.x; f < F; f += blockDim.x) {
+        float acc = bias[f];
+#pragma unroll
+        for (int c = 0; c < kSmallC; ++c)
+          if (c < C) acc = fmaf(w[f * C + c], xv[c], acc);
+        y[r * F + f] = acc;
+      }
+    }
+  } else {
+    for (int64_t r = blockIdx.y; r < B * F; r += gridDim.y) {
+      const int64_t b = r / F, f = r % F;
+      float wv[kSmallC];
+#pragma unroll
+      for (int c = 0; c < kSmallC; ++c) wv[c] = c < C ? w[f * C + c] : 0.f;
+      for (int64_t n = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; n < N; n += int64_t(gridDim.x) * blockDim.x) {
+        float acc = bias[f];
+#pragma unroll
+        for (int c = 0; c < kSmallC; ++c)
+          if (c < C) acc = fmaf(wv[c], x[(b * C + c) * N + n], acc);
+        y[r * N + n] = acc;
+      }
+    }
+  }
+}
+
 // One block per output channel, fixed order: deterministic.
 __global__ void bias_grad_k(const float* dy, float* dbias, int64_t B, int64_t Co, int64_t S) {
   const int64_t o = blockIdx.x;
@@ -62,6 +103,22 @@ void bias_fill(const float* bias, float* y, int64_t B, int64_t N, int64_t F, boo
   if (vec) bias_broadcast_k<4><<<grid, 256, 0, as_cuda(s)>>>(bias, y, rows, F, N);
   else bias_broadcast_k<1><<<grid, 256, 0, as_cuda(s)>>>(bias, y, rows, F, N);
   WAFFLE_CUDA_LAUNCH_CHECK("bias_fill");
+}
+
+bool bias_small_product_fits(int64_t C) { return C >= 1 && C <= kSmallC; }
+
+void bias_small_product(const float* bias, const float* x, const float* w, float* y, int64_t B, int64_t N, int64_t C,
+                        int64_t F, bool y_last, Stream s) {
+  WAFFLE_CHECK(bias_small_product_fits(C), "bias_small_product: C = ", C, " is not in [1, ", kSmallC, "]");
+  if (B * N * F == 0) return;
+  if (y_last) {
+    bias_small_product_k<true><<<unsigned(std::min<int64_t>(B * N, 8192)), 256, 0, as_cuda(s)>>>(bias, x, w, y, B, N,
+                                                                                                 int(C), F);
+  } else {
+    const dim3 grid(unsigned(std::min<int64_t>((N + 255) / 256, 64)), unsigned(std::min<int64_t>(B * F, 65535)));
+    bias_small_product_k<false><<<grid, 256, 0, as_cuda(s)>>>(bias, x, w, y, B, N, int(C), F);
+  }
+  WAFFLE_CUDA_LAUNCH_CHECK("bias_small_product");
 }
 
 // Column-major, per sample: x is (N x C, ld N) channels first or (C x N, ld C) channels last,
