@@ -53,12 +53,17 @@ void BM_edge_conv_max_fwd_cpu(benchmark::State& s) { run_edge(s, Device::CPU, tr
 void BM_edge_conv_max_fwd_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true); }
 void BM_edge_conv_max_fwd_tf32_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true, true); }
 void BM_edge_conv_max_fwd_f16_cuda(benchmark::State& s) { run_edge(s, Device::CUDA, true, false, true); }
-// The fp16 embedding with the wgmma form on (1, where it serves: Hopper) or off (0: the wmma kernel).
+// The fp16 embedding with the wgmma form on (1, where it serves: Hopper) or off (0: the wmma
+// kernel); overlap 1: the wgmma form with y in quarters.
 void BM_edge_conv_f16_variant_cuda(benchmark::State& s) {
 #ifdef WAFFLE_WITH_CUDA
   const kernels::cuda::ScopedWgmma setting(kernels::cuda::WgmmaKernel::kEmbedding, s.range(0) != 0);
+  const bool overlap_before = kernels::cuda::set_edge_conv_wgmma_overlap(s.range(1) != 0);
 #endif
   run_edge(s, Device::CUDA, true, false, true);
+#ifdef WAFFLE_WITH_CUDA
+  kernels::cuda::set_edge_conv_wgmma_overlap(overlap_before);
+#endif
 }
 // The TF32 embedding with its wgmma form on (1, where it serves: Hopper) or off (0: cuBLAS's chunks).
 void BM_edge_conv_tf32_variant_cuda(benchmark::State& s) {
@@ -298,7 +303,8 @@ BENCHMARK(BM_edge_conv_unfused_fwd_cpu)->UseRealTime()->Unit(benchmark::kMillise
 BENCHMARK(BM_edge_conv_max_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_fwd_tf32_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_fwd_f16_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
-BENCHMARK(BM_edge_conv_f16_variant_cuda)->ArgName("wgmma")->Arg(0)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_edge_conv_f16_variant_cuda)->ArgNames({"wgmma", "overlap"})->Args({0, 0})->Args({1, 0})->Args({1, 1})
+    ->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_tf32_variant_cuda)->ArgName("wgmma")->Arg(0)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_unfused_fwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_edge_conv_max_bwd_cuda)->UseManualTime()->Unit(benchmark::kMillisecond);

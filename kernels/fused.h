@@ -103,6 +103,9 @@ struct ScopedWgmma {  // set_wgmma for a scope, then back as it was
 bool edge_conv_wgmma(const EdgeConvShape& s);
 void edge_conv_max_wgmma_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
                              float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
+// Its form with y in quarters, two accumulator sets (one quarter's max under the next one's
+// products): off unless set or WAFFLE_EMBED_OVERLAP=1; returns the previous setting.
+bool set_edge_conv_wgmma_overlap(bool on);
 void edge_conv_max_f16_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
                            float* y, const EdgeConvShape& s, uint64_t* bad, Stream st);
 // The TF32 embedding's wgmma form (edge_conv_max takes it for f32 w2 in TF32 mode where it

@@ -355,6 +355,15 @@ TEST(Fp16Trunk, EdgeConvWgmmaAndWmmaKernels) {
   check_edge_conv(2, 5, 256, 515, 11);        // a batch of two, a part tile
   check_edge_conv(1, 5, 256, 700, 13, true);  // the split hidden products at other scales
   check_edge_conv(1, 3, 256, 300, 14);        // C < 5: the empty slots
+  {  // its form with y in quarters (two accumulator sets), off by default
+    struct Quarters {
+      bool before = kernels::cuda::set_edge_conv_wgmma_overlap(true);
+      ~Quarters() { kernels::cuda::set_edge_conv_wgmma_overlap(before); }
+    } quarters;
+    std::printf("  (the wgmma kernel's quarters form)\n");
+    check_edge_conv(2, 5, 256, 515, 11);
+    check_edge_conv(1, 5, 256, 700, 13, true);
+  }
   {
     const kernels::cuda::ScopedWgmma off(kernels::cuda::WgmmaKernel::kEmbedding, false);
     EXPECT_FALSE(kernels::cuda::edge_conv_wgmma(model));

@@ -31,6 +31,9 @@
 #include <cuda_fp16.h>
 
 #include <algorithm>
+#include <atomic>
+#include <cstdlib>
+#include <string>
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/edge_conv_wgmma.cuh"
@@ -51,6 +54,7 @@ constexpr int kSmemBytes = kAlign + kW2Bytes + kW1Bytes + 2 * kF * 4 + 2 * kPoin
 
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 
+template <bool kOverlap>
 __global__ void __launch_bounds__(kThreads, 1)
     edge_conv_wgmma_k(const float* __restrict__ x, const int32_t* __restrict__ nbr, const float* __restrict__ w1,
                       const float* __restrict__ b1, const __half* __restrict__ w2, float* __restrict__ y,
@@ -115,6 +119,46 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
     }
     asm volatile("bar.sync %0, 128;" ::"r"(wg + 1) : "memory");  // the last tile's out_s was read
+    if constexpr (kOverlap) {
+      // y in quarters (w2's rows 64 o ..), two sets of accumulators: quarter o's products run
+      // while quarter o - 1's max is taken.
+      float qa[2][32];
+      auto issue = [&](int o, float(&d)[32]) {
+        wgmma::fence();
+#pragma unroll
+        for (int k = 0; k < kSteps; ++k) {
+          const uint64_t b = wgmma::swizzled_descriptor(w2a + (k / 4) * kBoxBytes + o * 64 * 128 + (k % 4) * 32);
+          if (k == 0)
+            wgmma::mma_rs_n64_first(d, hid[k], b);
+          else
+            wgmma::mma_rs_n64(d, hid[k], b);
+        }
+        wgmma::commit();
+      };
+      auto take_max = [&](int o, float(&d)[32]) {
+        wgmma::fence_operands(d);
+#pragma unroll
+        for (int j = 0; j < 8; ++j)
+#pragma unroll
+          for (int e = 0; e < 2; ++e) {
+            const float v = lanes_max(nan_max(d[4 * j + e], d[4 * j + 2 + e]));
+            if (lane < 4) out_s[warp * kG + 64 * o + 8 * j + 2 * q + e] = v;
+          }
+      };
+      issue(0, qa[0]);
+      issue(1, qa[1]);
+      if (t + stride < tiles) differences(t + stride, rel);  // under the products
+      wgmma::wait<1>();
+      take_max(0, qa[0]);
+      issue(2, qa[0]);
+      wgmma::wait<1>();
+      take_max(1, qa[1]);
+      issue(3, qa[1]);
+      wgmma::wait<1>();
+      take_max(2, qa[0]);
+      wgmma::wait<0>();
+      take_max(3, qa[1]);
+    } else {
     // y's two halves (w2's rows 128 o ..): 16 k steps each, then the max over the point's rows.
 #pragma unroll
     for (int o = 0; o < 2; ++o) {
@@ -139,6 +183,7 @@ __global__ void __launch_bounds__(kThreads, 1)
           if (lane < 4) out_s[warp * kG + kHalf * o + 8 * j + 2 * q + e] = v;
         }
     }
+    }
     asm volatile("bar.sync %0, 128;" ::"r"(wg + 1) : "memory");
     // y[b, g, n0 .. n0 + 3]: a thread two channels g, each its 4 points' values in a row.
     const int64_t b = t / per_batch, n0 = (t % per_batch) * kPoints;
@@ -151,30 +196,51 @@ __global__ void __launch_bounds__(kThreads, 1)
 }
 
 #else
-__global__ void edge_conv_wgmma_k(const float*, const int32_t*, const float*, const float*, const __half*, float*,
-                                  EdgeConvShape, uint64_t*) {
+template <bool kOverlap>  // (the device pass's signature, __restrict__ included: a template's stub must match it)
+__global__ void __launch_bounds__(kThreads, 1)
+    edge_conv_wgmma_k(const float* __restrict__, const int32_t* __restrict__, const float* __restrict__,
+                      const float* __restrict__, const __half* __restrict__, float* __restrict__, EdgeConvShape,
+                      uint64_t*) {
   __trap();  // not built for sm_90a: the host never launches it (edge_conv_wgmma)
 }
 #endif
 
+// The overlapped form (y in quarters, kOverlap): WAFFLE_EMBED_OVERLAP = 1 in the environment,
+// else off (built after session 18's device time, not yet measured).
+std::atomic<bool>& overlap_setting() {
+  static std::atomic<bool> on{[] {
+    const char* v = std::getenv("WAFFLE_EMBED_OVERLAP");
+    return v && std::string(v) == "1";
+  }()};
+  return on;
+}
+template <bool kOverlap>
+void launch(const float* x, const int32_t* nbr, const float* w1, const float* b1, const __half* w2, float* y,
+            const EdgeConvShape& s, uint64_t* bad, Stream st) {
+  static const int sms = [] {
+    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(edge_conv_wgmma_k<kOverlap>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                           kSmemBytes));
+    return device_attribute<cudaDevAttrMultiProcessorCount>();
+  }();
+  const unsigned blocks = static_cast<unsigned>(std::max<int64_t>(1, std::min<int64_t>(sms, tile_pairs(s))));
+  edge_conv_wgmma_k<kOverlap><<<blocks, kThreads, kSmemBytes, as_cuda(st)>>>(x, nbr, w1, b1, w2, y, s, bad);
+  WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max (fp16, wgmma)");
+}
 }  // namespace
 
 bool edge_conv_wgmma(const EdgeConvShape& s) { return serves(s, WgmmaKernel::kEmbedding, kSmemBytes); }
+
+bool set_edge_conv_wgmma_overlap(bool on) { return overlap_setting().exchange(on); }
 
 void edge_conv_max_wgmma_fwd(const float* x, const int32_t* nbr, const float* w1, const float* b1, const void* w2,
                              float* y, const EdgeConvShape& s, uint64_t* bad, Stream st) {
   if (s.B * s.N == 0) return;
   check_serves(edge_conv_wgmma(s), "wgmma", s);
-  static const int sms = [] {
-    WAFFLE_CUDA_CHECK(
-        cudaFuncSetAttribute(edge_conv_wgmma_k, cudaFuncAttributeMaxDynamicSharedMemorySize, kSmemBytes));
-    return device_attribute<cudaDevAttrMultiProcessorCount>();
-  }();
-  const int64_t pairs = tile_pairs(s);
-  const unsigned blocks = static_cast<unsigned>(std::max<int64_t>(1, std::min<int64_t>(sms, pairs)));
-  edge_conv_wgmma_k<<<blocks, kThreads, kSmemBytes, as_cuda(st)>>>(x, nbr, w1, b1, static_cast<const __half*>(w2), y,
-                                                                   s, bad);
-  WAFFLE_CUDA_LAUNCH_CHECK("edge_conv_max (fp16, wgmma)");
+  const auto* w2h = static_cast<const __half*>(w2);
+  if (overlap_setting().load())
+    launch<true>(x, nbr, w1, b1, w2h, y, s, bad, st);
+  else
+    launch<false>(x, nbr, w1, b1, w2h, y, s, bad, st);
 }
 
 }  // namespace waffle::kernels::cuda

@@ -173,8 +173,8 @@ def difference_operand(x, nbr, column, tile):
     return a_from_registers(fa, 0), up
 
 
-def edge_conv(rng):
-    """edge_conv_wgmma_k on a 37-point cloud (ten tiles, the last part empty): w2 placed by the
+def edge_conv(rng, quarters=False):
+    """edge_conv_wgmma_k<quarters> on a 37-point cloud (ten tiles, the last part empty): w2 placed by the
     kernel's swizzling loader, w1's split pairs in no-swizzle core matrices, the hidden products
     from the differences' A fragments, relu(. + b1) into A fragments, y's halves by the swizzled
     descriptors, the max over a point's rows."""
@@ -218,20 +218,21 @@ def edge_conv(rng):
                                            (relu(acc[8 * c + 4] + hi[0]), relu(acc[8 * c + 5] + hi[1])),
                                            (relu(acc[8 * c + 6] + hi[0]), relu(acc[8 * c + 7] + hi[1]))]
         out_s = np.zeros((4, G), np.float32)
-        for o in range(2):
-            D = np.zeros((64, 128), np.float32)
+        width = 64 if quarters else 128  # quarters: the overlapped form's 64 x 64 products
+        for o in range(G // width):
+            D = np.zeros((64, width), np.float32)
             for k in range(16):
-                D += a_from_registers(hid, k) @ swizzled_operand(smem, (k // 4) * BOX + o * 128 * 128 + (k % 4) * 32,
-                                                                 128).T
+                D += a_from_registers(hid, k) @ swizzled_operand(smem, (k // 4) * BOX + o * width * 128 + (k % 4) * 32,
+                                                                 width).T
             for t in range(128):  # the two rows, then the 8 lanes of a column (lane < 4 writes)
                 warp, lane = t // 32, t % 32
                 if lane >= 4:
                     continue
-                for j in range(16):
+                for j in range(width // 8):
                     for e in range(2):
                         v = max(max(D[acc_pos(l, 4 * j + e)], D[acc_pos(l, 4 * j + 2 + e)])
                                 for l in range(warp * 32 + lane, warp * 32 + 32, 4))
-                        out_s[warp, 128 * o + 8 * j + 2 * (lane & 3) + e] = v
+                        out_s[warp, width * o + 8 * j + 2 * (lane & 3) + e] = v
         for p in range(min(4, N - tile * 4)):
             y[:, tile * 4 + p] = out_s[p]
     h = np.maximum(np.einsum('fc,cnk->fnk', w1, x[:, nbr] - x[:, :, None]) + b1[:, None, None], 0)
@@ -325,7 +326,8 @@ if __name__ == "__main__":
     ok = True
     for name, check in (("channel mix", channel_mix), ("channel mix, clusters of 2", lambda r: channel_mix(r, 2)),
                         ("channel mix, staggered", lambda r: channel_mix(r, 1, True)),
-                        ("edge conv", edge_conv), ("edge conv, TF32", edge_conv_tf32)):
+                        ("edge conv", edge_conv), ("edge conv, quarters", lambda r: edge_conv(r, True)),
+                        ("edge conv, TF32", edge_conv_tf32)):
         err = check(rng)
         print(f"{name}: max |emulated - numpy| / max |numpy| = {err:.2e}")
         ok = ok and err < (2e-3 if "TF32" in name else 1e-5)  # TF32 roundings (2^-11 each), or fp32 sums in another order
