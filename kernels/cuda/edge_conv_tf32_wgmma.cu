@@ -53,13 +53,11 @@ __global__ void __launch_bounds__(kThreads, 1)
                            const float* __restrict__ b1, const float* __restrict__ w2, float* __restrict__ y,
                            EdgeConvShape s, uint64_t* bad) {
   extern __shared__ __align__(128) unsigned char smem_raw[];
-  unsigned char* smem = smem_raw + ((kAlign - wgmma::smem_address(smem_raw) % kAlign) % kAlign);
-  unsigned char* w2s = smem;
-  unsigned char* w1s = smem + kW2Bytes;
-  float* b1s = reinterpret_cast<float*>(w1s + kW1Bytes);
-  float* w1_up = b1s + kF;
+  const SharedLayout l = shared_layout(smem_raw, kW2Bytes);
+  unsigned char *w2s = l.w2s, *w1s = l.w1s;
+  float *b1s = l.b1s, *w1_up = l.w1_up;
   const int tid = threadIdx.x, wg = tid >> 7, warp = (tid >> 5) & 3, lane = tid & 31, q = lane & 3;
-  float* out_s = w1_up + kF + wg * kPoints * kOut;  // the warpgroup's [kPoints][kOut]
+  float* out_s = l.rest + wg * kPoints * kOut;  // the warpgroup's [kPoints][kOut]
   const int half = static_cast<int>(blockIdx.x & 1);  // w2's rows 128 half ..
   const int64_t N = s.N;
 

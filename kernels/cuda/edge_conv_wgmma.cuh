@@ -171,6 +171,24 @@ __device__ __forceinline__ void load_hidden_operands(const float* __restrict__ w
   }
 }
 
+// The kernels' shared memory from the dynamic block (aligned up to the swizzle's period): w2
+// (w2_bytes), the hidden products' operands, b1 and w1's row factors (kF floats each), then
+// the kernel's own (rest).
+struct SharedLayout {
+  unsigned char *w2s, *w1s;
+  float *b1s, *w1_up, *rest;
+};
+__device__ __forceinline__ SharedLayout shared_layout(unsigned char* smem_raw, int w2_bytes) {
+  unsigned char* smem = smem_raw + ((kAlign - wgmma::smem_address(smem_raw) % kAlign) % kAlign);
+  SharedLayout l;
+  l.w2s = smem;
+  l.w1s = smem + w2_bytes;
+  l.b1s = reinterpret_cast<float*>(l.w1s + kW1Bytes);
+  l.w1_up = l.b1s + kF;
+  l.rest = l.w1_up + kF;
+  return l;
+}
+
 // The thread's two neighbours' differences x[m] - x[n] (rows lane / 4 and lane / 4 + 8 of its
 // warp's point) in tile t (per_batch tiles a sample; 0 past C and past the last point).
 __device__ __forceinline__ void tile_differences(const float* __restrict__ x, const int32_t* __restrict__ nbr,
