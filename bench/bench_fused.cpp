@@ -253,15 +253,19 @@ void run_spatial_stage(benchmark::State& state, int proj, unsigned stage, bool f
 void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   run_spatial_stage(state, int(state.range(0)), unsigned(state.range(1)), state.range(2) != 0);
 }
-// The convolution pair with 64 channels a block (two a lane, the default) or 32 (one a lane).
+// The convolution pair with 64 channels a block (two a lane, the default) or 32 (one a lane);
+// half 1: the fp16 pair in half2 arithmetic (64 channels a block).
 void BM_spatial_mix_pair_variant_cuda(benchmark::State& state) {
   const int before = kernels::cuda::set_spatial_mix_pair_channels(int(state.range(2)));
+  const bool half_before = kernels::cuda::set_spatial_mix_pair_half_math(state.range(3) != 0);
   run_spatial_stage(state, int(state.range(0)), kernels::cuda::kPairStage, state.range(1) != 0);
+  kernels::cuda::set_spatial_mix_pair_half_math(half_before);
   kernels::cuda::set_spatial_mix_pair_channels(before);
 }
 BENCHMARK(BM_spatial_mix_pair_variant_cuda)
-    ->ArgNames({"proj", "f16", "channels"})
-    ->ArgsProduct({{0, 3, 1}, {0, 1}, {32, 64}})
+    ->ArgNames({"proj", "f16", "channels", "half"})
+    ->ArgsProduct({{0, 3, 1}, {0, 1}, {32, 64}, {0}})
+    ->ArgsProduct({{0, 3, 1}, {1}, {64}, {1}})
     ->UseManualTime()->Unit(benchmark::kMicrosecond);
 BENCHMARK(BM_spatial_mix_last_stage_cuda)
     ->ArgNames({"proj", "stage", "f16"})

@@ -48,6 +48,9 @@ void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, cons
 // setting; the default is spatial_mix_last.cu's kPairChannelsByDefault, WAFFLE_PAIR_CHANNELS=32 /
 // 64 in the environment overrides it.
 int set_spatial_mix_pair_channels(int per_block);
+// The fp16 pair (64 channels a block) in half2 arithmetic: its taps' sums and hidden layer in
+// fp16 instead of fp32. Off unless set or WAFFLE_PAIR_HALF_MATH=1; returns the previous setting.
+bool set_spatial_mix_pair_half_math(bool on);
 // grid, filtered: scratch of B * H * W * C floats each; part: spatial_mix_last_part_floats(s)
 // floats (the scatter's sums of cells cut by its chunks); idx must be in range (a plan's is).
 int64_t spatial_mix_last_part_floats(const SpatialMixShape& s);

@@ -229,6 +229,21 @@ TEST(Fp16Trunk, SpatialMixWithinTheFp16Bound) {
   check_spatial_mix(1, 256, 58568, 250, 250, 5);  // the XY plane's real shape
 }
 
+#ifdef WAFFLE_WITH_CUDA
+// The convolution pair in half2 arithmetic (off by default): within the same fp16 bounds.
+TEST(Fp16Trunk, SpatialMixHalfMathPairWithinTheFp16Bound) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  struct HalfMath {
+    bool before = kernels::cuda::set_spatial_mix_pair_half_math(true);
+    ~HalfMath() { kernels::cuda::set_spatial_mix_pair_half_math(before); }
+  } half_math;
+  std::printf("  (the pair in half2 arithmetic)\n");
+  check_spatial_mix(2, 12, 900, 17, 23, 3);
+  check_spatial_mix(1, 256, 20000, 3, 40, 6);
+  check_spatial_mix(1, 256, 58568, 250, 250, 5);
+}
+#endif
+
 // Whether the fp16 kernel takes these shapes here (else the op widens w2: a test would then
 // pass on the f32 products, so the fp16 tests assert it).
 bool edge_f16_kernel(int64_t B, int64_t C, int64_t N, int64_t K, int64_t F, int64_t G) {

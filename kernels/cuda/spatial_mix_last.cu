@@ -15,6 +15,7 @@
 #include <atomic>
 #include <cstdlib>
 #include <cstring>
+#include <type_traits>
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/fused_last.h"
@@ -405,6 +406,15 @@ std::atomic<int> g_pair_channels{[] {
          : v && std::strcmp(v, "64") == 0 ? kPairChannels
                                           : kPairChannelsByDefault;
 }()};
+// The fp16 pair's half2 arithmetic (kHalfMath): its taps as HFMA2 in fp16 and its hidden layer
+// in fp16, against fp32 sums and an fp32 hidden layer. The pair is bound by its taps' fp32
+// instructions (~20 % of the memory's rate; session 18), so this halves its arithmetic at fp16
+// roundings in the 9-tap sums. Off unless set or WAFFLE_PAIR_HALF_MATH=1 (built after session
+// 18's device time, not yet measured).
+std::atomic<bool> g_pair_half_math{[] {
+  const char* v = std::getenv("WAFFLE_PAIR_HALF_MATH");
+  return v && std::strcmp(v, "1") == 0;
+}()};
 template <class T>
 struct Two;  // two consecutive channels of T
 template <>
@@ -421,9 +431,13 @@ struct Two<__half> {
   __device__ static __half2 from_float(float2 v) { return __floats2half2_rn(v.x, v.y); }
   __device__ static void store(__half* p, float2 v) { *reinterpret_cast<__half2*>(p) = __floats2half2_rn(v.x, v.y); }
 };
-template <class T>
+// The hidden layer's pairs: fp32, or fp16 with kHalfMath.
+template <bool kHalfMath>
+using HiddenPair = std::conditional_t<kHalfMath, __half2, float2>;
+template <class T, bool kHalfMath = false>
 constexpr int pair2_smem_bytes() {
-  return kTileIn * kTileIn * 32 * static_cast<int>(sizeof(typename Two<T>::type)) + kTileHid * kTileHid * 32 * 8;
+  return kTileIn * kTileIn * 32 * static_cast<int>(sizeof(typename Two<T>::type)) +
+         kTileHid * kTileHid * 32 * static_cast<int>(sizeof(HiddenPair<kHalfMath>));
 }
 
 // bias + the 3 x 3 taps around (r + 1, q + 1) of a [LD * LD][32] tile of channel pairs, by rows.
@@ -445,7 +459,22 @@ __device__ __forceinline__ float2 tile_taps2(const float (&k)[2][9], float2 bias
   return acc;
 }
 
-template <class T>
+// The same in half2 arithmetic: bias + the taps by rows, each row's three HFMA2 from zero.
+template <int LD>
+__device__ __forceinline__ __half2 tile_taps_half2(const __half2 (&k)[9], __half2 bias, const __half2* tile, int r,
+                                                   int q, int lane) {
+  __half2 acc = bias;
+#pragma unroll
+  for (int dr = 0; dr < 3; ++dr) {
+    __half2 row = __float2half2_rn(0.f);
+#pragma unroll
+    for (int dc = 0; dc < 3; ++dc) row = __hfma2(k[dr * 3 + dc], tile[((r + dr) * LD + q + dc) * 32 + lane], row);
+    acc = __hadd2(acc, row);
+  }
+  return acc;
+}
+
+template <class T, bool kHalfMath>
 __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __restrict__ in,
                                                                    const int32_t* __restrict__ offsets,
                                                                    const float* __restrict__ w1,
@@ -454,9 +483,10 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __re
                                                                    const float* __restrict__ b2, T* __restrict__ out,
                                                                    int H, int W, int C) {
   using P = typename Two<T>::type;
+  static_assert(!kHalfMath || std::is_same_v<T, __half>, "half2 arithmetic for fp16 tiles");
   extern __shared__ __align__(16) unsigned char pair_smem[];
   P* in_s = reinterpret_cast<P*>(pair_smem);  // [kTileIn^2][32] channel pairs, 0 where empty
-  float2* hid_s = reinterpret_cast<float2*>(pair_smem + kTileIn * kTileIn * 32 * sizeof(P));  // [kTileHid^2][32]
+  auto* hid_s = reinterpret_cast<HiddenPair<kHalfMath>*>(pair_smem + kTileIn * kTileIn * 32 * sizeof(P));  // [kTileHid^2][32]
   __shared__ TileCells cells;
   const PairTile tile = pair_tile(H, W, C, kPairChannels);
   const int h0 = tile.h0, w0 = tile.w0;
@@ -490,6 +520,32 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __re
       if (i < kTileIn * kTileIn) in_s[i * 32 + lane] = v[t];
     }
   }
+  if constexpr (kHalfMath) {
+    __half2 k[9];
+    const __half2 zero = __float2half2_rn(0.f);
+#pragma unroll
+    for (int t = 0; t < 9; ++t) k[t] = live ? __floats2half2_rn(w1[c * 9 + t], w1[(c + 1) * 9 + t]) : zero;
+    __half2 bias = live ? __floats2half2_rn(b1[c], b1[c + 1]) : zero;
+    __syncthreads();
+    for (int t = warp; t < cells.needed; t += warps) {
+      const int j = cells.need[t];
+      const int r = j / kTileHid, q = j % kTileHid, hh = h0 - 1 + r, ww = w0 - 1 + q;
+      const bool inside = hh >= 0 && hh < H && ww >= 0 && ww < W;
+      hid_s[j * 32 + lane] = inside ? __hmax2(tile_taps_half2<kTileIn>(k, bias, in_s, r, q, lane), zero) : zero;
+    }
+#pragma unroll
+    for (int t = 0; t < 9; ++t) k[t] = live ? __floats2half2_rn(w2[c * 9 + t], w2[(c + 1) * 9 + t]) : zero;
+    bias = live ? __floats2half2_rn(b2[c], b2[c + 1]) : zero;
+    __syncthreads();
+    T* oplane = out + b * H * W * C;
+    for (int o = warp; o < kTile * kTile; o += warps) {
+      const int r = o / kTile, q = o % kTile;
+      if (!live || !occ_s[(r + 2) * kTileIn + q + 2]) continue;
+      *reinterpret_cast<__half2*>(oplane + (int64_t(h0 + r) * W + w0 + q) * C + c) =
+          tile_taps_half2<kTileHid>(k, bias, hid_s, r, q, lane);
+    }
+    return;
+  } else {
   float k[2][9];
   float2 bias = make_float2(0.f, 0.f);
 #pragma unroll
@@ -512,6 +568,7 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __re
     const int r = o / kTile, q = o % kTile;
     if (!live || !occ_s[(r + 2) * kTileIn + q + 2]) continue;
     Two<T>::store(oplane + (int64_t(h0 + r) * W + w0 + q) * C + c, tile_taps2<kTileHid>(k, bias, hid_s, r, q, lane));
+  }
   }
 }
 
@@ -556,15 +613,24 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
                  "spatial_mix (CUDA, channels-last): a ", s.B, " x ", s.H, " x ", s.W, " x ", s.C, " grid exceeds the kernels' index range");
     const int H = static_cast<int>(s.H), W = static_cast<int>(s.W), C = static_cast<int>(s.C);
     if (two) {
-      constexpr int smem = pair2_smem_bytes<T>();
-      static const bool opted_in = [] {  // above 48 KB for fp32 tiles, asked once
-        WAFFLE_CUDA_CHECK(
-            cudaFuncSetAttribute(dw3x3_pair_tile2_k<T>, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
-        return true;
-      }();
-      (void)opted_in;
-      dw3x3_pair_tile2_k<T><<<static_cast<unsigned>(tiles), kTileThreads, smem, st>>>(grid, plan.offsets, w1, b1, w2,
-                                                                                      b2, filtered, H, W, C);
+      auto pair = [&](auto half_math) {
+        constexpr bool kHalf = decltype(half_math)::value;
+        constexpr int smem = pair2_smem_bytes<T, kHalf>();
+        static const bool opted_in = [] {  // above 48 KB for fp32 tiles, asked once
+          WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(dw3x3_pair_tile2_k<T, kHalf>,
+                                                 cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
+          return true;
+        }();
+        (void)opted_in;
+        dw3x3_pair_tile2_k<T, kHalf><<<static_cast<unsigned>(tiles), kTileThreads, smem, st>>>(
+            grid, plan.offsets, w1, b1, w2, b2, filtered, H, W, C);
+      };
+      if constexpr (std::is_same_v<T, __half>) {
+        if (g_pair_half_math.load()) pair(std::true_type{});
+        else pair(std::false_type{});
+      } else {
+        pair(std::false_type{});
+      }
     } else {
       dw3x3_pair_tile_k<T><<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(grid, plan.offsets, w1, b1, w2, b2,
                                                                                  filtered, H, W, C);
@@ -594,6 +660,8 @@ void dispatch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const
 }
 
 }  // namespace
+
+bool set_spatial_mix_pair_half_math(bool on) { return g_pair_half_math.exchange(on); }
 
 int set_spatial_mix_pair_channels(int per_block) {
   WAFFLE_CHECK(per_block == kTileChannels || per_block == kPairChannels,
