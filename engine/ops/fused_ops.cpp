@@ -41,8 +41,6 @@ Tensor leaf(const Tensor& t, bool grad) {
   return l;
 }
 
-bool is_last(TokenLayout l) { return l == TokenLayout::ChannelsLast; }
-
 // Tokens are f32 (f64 on the CPU), or f16 for the CUDA channels-last trunk (--precision fp16).
 // Returns whether they are f16.
 bool check_tokens(const char* op, const Tensor& x, TokenLayout l) {
@@ -62,8 +60,6 @@ void check_param(const char* op, const Tensor& x, const Tensor& t, const char* n
 }
 // Whether t's data allows the CUDA kernels' 16-byte vector accesses.
 bool aligned16(const Tensor& t) { return reinterpret_cast<uintptr_t>(t.data_ptr()) % 16 == 0; }
-// [B, N, C] <-> [B, C, N] for the channels-last forms' recomputing backwards (a view).
-Tensor swap_layout(const Tensor& t, TokenLayout l) { return is_last(l) ? t.transpose(1, 2) : t; }
 
 Tensor edge_conv_max_unfused(const Tensor& x, const Tensor& nbr, const Tensor& w1, const Tensor& b1,
                              const Tensor& w2, int64_t K) {

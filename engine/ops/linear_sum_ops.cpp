@@ -11,11 +11,6 @@ namespace {
 
 constexpr const char* kOp = "linear_sum";
 
-bool is_last(TokenLayout l) { return l == TokenLayout::ChannelsLast; }
-
-// The term's [B, C, N] view (channels first) and its channels.
-Tensor channels_first(const LinearTerm& t) { return is_last(t.layout) ? t.x.transpose(1, 2) : t.x; }
-
 struct Checked {
   int64_t B = 0, N = 0, F = 0;
 };
@@ -55,7 +50,7 @@ Checked check_terms(const std::vector<LinearTerm>& terms, const Tensor& bias) {
 Tensor composed(const std::vector<LinearTerm>& terms, const Tensor& bias, TokenLayout out_layout) {
   Tensor y;
   for (size_t i = 0; i < terms.size(); ++i) {
-    Tensor x = channels_first(terms[i]);
+    Tensor x = swap_layout(terms[i].x, terms[i].layout);  // [B, C, N]
     if (x.dtype() == DType::F16) x = x.to(DType::F32);
     const Tensor w = terms[i].w.reshape({terms[i].w.size(0), terms[i].w.size(1)});
     const Tensor p = conv1x1(x.contiguous(), w, i == 0 ? bias : Tensor());

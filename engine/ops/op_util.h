@@ -91,6 +91,10 @@ inline kernels::ScatterPlanView view_of(const ops::ScatterPlan& plan) {
 }
 inline bool use_tf32() { return matmul_precision() == MatmulPrecision::TF32; }
 
+// Token layouts: whether l is channels-last, and t's [B, C, N] <-> [B, N, C] view for it.
+inline bool is_last(ops::TokenLayout l) { return l == ops::TokenLayout::ChannelsLast; }
+inline Tensor swap_layout(const Tensor& t, ops::TokenLayout l) { return is_last(l) ? t.transpose(1, 2) : t; }
+
 }  // namespace waffle::detail
 
 #define WAFFLE_DISPATCH(op, x, T, cpu_body, cuda_body)                              \

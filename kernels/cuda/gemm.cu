@@ -151,13 +151,7 @@ void conv1x1_fwd(const float* x, const float* w, const float* bias, float* y, co
   if (n == 0) return;
   float beta = 0.f;
   if (bias) {
-    const int64_t rows = g.B * g.Co;
-    const bool vec = g.S % 4 == 0 && reinterpret_cast<uintptr_t>(y) % 16 == 0;
-    const unsigned per_row = unsigned(std::min<int64_t>((g.S / (vec ? 4 : 1) + 255) / 256, 64));
-    const dim3 grid(per_row, unsigned(std::min<int64_t>(rows, 65535)));
-    if (vec) bias_broadcast_k<4><<<grid, 256, 0, as_cuda(s)>>>(bias, y, rows, g.Co, g.S);
-    else bias_broadcast_k<1><<<grid, 256, 0, as_cuda(s)>>>(bias, y, rows, g.Co, g.S);
-    WAFFLE_CUDA_LAUNCH_CHECK("bias_broadcast");
+    bias_fill(bias, y, g.B, g.S, g.Co, false, s);  // y [B, Co, S] = bias, the products added onto it
     beta = 1.f;
   }
   const float alpha = 1.f;
