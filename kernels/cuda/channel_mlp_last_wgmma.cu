@@ -87,8 +87,8 @@ constexpr uint32_t kStepBytes = 32;                 // one k step (16 columns) i
 // rows and says when they left the x buffer (xempty), the next x tile loads halfway through a
 // tile, and slices load one fewer ahead (a buffer is free only once the lagging warpgroup is
 // done with it). A producer warp of its own would cost registers: 9 warps a block get 168 a
-// thread (the SM's four register files split by warps), and the warpgroups need 180. Not yet
-// run on a GPU.
+// thread (the SM's four register files split by warps), and the warpgroups need 180. On by
+// default: 0.057 ms against 0.059 (H100, session 18; stagger_setting).
 constexpr int kStaggerSlices = 2;
 template <bool kStagger>
 constexpr int kSlicesAhead = kStagger ? kAhead - 1 : kAhead;

@@ -107,9 +107,9 @@ __device__ __forceinline__ int64_t batch_at(const ScatterPlanView& plan, int64_t
 // Cells cut by chunk boundaries: after its passes, a chunk counts its parts of its first and
 // last cells if cut (counters: zero at the launch, one a chunk, a cut cell's at its first
 // chunk: only one cut cell starts in a chunk, its last), and the chunk that brings a cell's last
-// part sums them, in chunk order (as the fix-up kernel before it did: the same values), and
-// zeroes the counter. A part is made visible (fence) before it counts, and the last chunk reads
-// the parts from L2 after it (the CUDA programming guide's threadfence reduction). (The fix-up
+// part sums them, in chunk order (as the fix-up kernel before it did: the same values). A part
+// is made visible (fence) before it counts, and the last chunk reads the parts from L2 after it
+// (the CUDA programming guide's threadfence reduction). (The fix-up
 // kernel took 9.4 us a layer on an H100, ncu's clocks: latency, not work.)
 template <class T, int V, int P>
 __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __restrict__ x,
@@ -227,7 +227,6 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
         }
         store<T, V>(grid + cell * C + c, sum);
       }
-      if (lane == 0) counters[c_first] = 0u;
     }
   }
 }
