@@ -15,8 +15,9 @@ constexpr int kKernels = 3;
 // Measured on an H100 (bench/RESULTS.md): the channel mix's TMA form 0.058 ms against the cuBLASLt
 // products' 0.075 (session 17: on); the embedding with its hidden layer from the tensor cores
 // 0.479 ms against the wmma kernel's 1.03 (session 18: on; its first form, 1.91, was off); the
-// TF32 embedding, built after session 18's device time: off until measured (cuBLAS's chunks: 2.39).
-constexpr std::array<bool, kKernels> kOnByDefault = {true, true, false};
+// TF32 embedding on TF32 wgmma: the L48 TF32 network 12.8 ms against 14.2 with cuBLAS's chunks
+// (session 19: on).
+constexpr std::array<bool, kKernels> kOnByDefault = {true, true, true};
 constexpr std::array<const char*, kKernels> kNames = {"channel_mix", "embedding", "embedding_tf32"};
 
 // WAFFLE_WGMMA: "1" all, "0" none, or a comma-separated list of kNames (A/B timings of a whole
