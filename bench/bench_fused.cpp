@@ -198,6 +198,45 @@ BENCHMARK(BM_spatial_mix_last_fwd_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)
 BENCHMARK(BM_spatial_mix_last_fwd_f16_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 #ifdef WAFFLE_WITH_CUDA
+// The fp16 channel mix with the spatial mix's gather and residual made in its tile loads
+// (gather 1: channel_mlp's gathered residual in the wgmma kernel) or by the gather pass first
+// (gather 0: what the trunk ran before), on the real cells of scan 00/000000 for projection
+// `proj`; the filtered grid made once, outside the timing.
+void BM_gathered_channel_mlp_f16_cuda(benchmark::State& state) {
+  if (skip_without_cuda(state)) return;
+  NoGradGuard ng;
+  const int proj = static_cast<int>(state.range(0));
+  const bool before = kernels::cuda::set_channel_mlp_wgmma_gather(state.range(1) != 0);
+  const model::PreparedScan& scan = kitti_prepared();
+  const model::Projection pr = model::PreprocessConfig::semantickitti().projections.at(proj);
+  const int64_t H = pr.grid0, W = pr.grid1;
+  std::vector<int32_t> cells(scan.cells.begin() + proj * kN, scan.cells.begin() + (proj + 1) * kN);
+  const ops::ScatterPlan plan = ops::scatter_plan(Tensor::from_vector(cells, {1, kN}, Device::CUDA), H * W);
+  Generator g(12);
+  const Device dev = Device::CUDA;
+  auto half = [](Tensor t) { return t.to(DType::F16); };
+  const Tensor x = half(random_tensor(tokens_shape(kLast), dev, 1));
+  const ops::GatheredResidual gathered{
+      ops::spatial_mix_grid(x, plan, rand_uniform({1, kN}, 0.0, 1.0, g).to(dev), random_tensor({kF}, dev, 2),
+                            random_tensor({kF}, dev, 3), random_tensor({kF, 1, 3, 3}, dev, 4), random_tensor({kF}, dev, 5),
+                            random_tensor({kF, 1, 3, 3}, dev, 6), random_tensor({kF}, dev, 7), H, W),
+      plan};
+  const Tensor w1 = half(random_tensor({kF, kF}, dev, 8)), b1 = half(random_tensor({kF}, dev, 9)),
+               w2 = half(random_tensor({kF, kF}, dev, 10)), b2 = half(random_tensor({kF}, dev, 11));
+  auto run = [&] { benchmark::DoNotOptimize(ops::channel_mlp(x, w1, b1, w2, b2, kLast, &gathered)); };
+  warm_up(dev, run);
+  for (auto _ : state) cuda_time(state, run);
+  kernels::cuda::set_channel_mlp_wgmma_gather(before);
+  // Bytes: the tokens in and out and a grid row a point (what the fused kernel reads).
+  report(state, 2.0 * 3 * kF * kN + 4.0 * kN, 4.0 * kF * kF * kN);
+}
+BENCHMARK(BM_gathered_channel_mlp_f16_cuda)
+    ->ArgNames({"proj", "gather"})
+    ->Args({0, 0})->Args({0, 1})->Args({3, 0})->Args({3, 1})
+    ->UseManualTime()->Unit(benchmark::kMillisecond);
+#endif
+
+#ifdef WAFFLE_WITH_CUDA
 // One pass of the channels-last spatial mix alone (stage 1 scatter, 2 the convolution pair,
 // 4 the gather), on scan 00/000000's cells for projection `proj`, f32 or f16 storage: where the
 // op's time goes. The grids hold a full run's values (one untimed run of all three first).

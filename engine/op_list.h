@@ -7,7 +7,7 @@
 
 namespace waffle {
 
-inline constexpr std::array<std::string_view, 38> kOpNames = {
+inline constexpr std::array<std::string_view, 39> kOpNames = {
     "conv1x1",   "relu",        "gelu",          "add",           "sub",
     "mul",       "scale",       "channel_scale", "drop_path",     "concat",
     "contiguous", "to_device",  "cast",          "reshape",       "transpose",
@@ -16,7 +16,8 @@ inline constexpr std::array<std::string_view, 38> kOpNames = {
     "log_softmax", "cross_entropy", "lovasz_softmax", "adamw",
     "edge_conv_max", "channel_mlp", "spatial_mix", "argmax_channels", "scaled_residual",
     "grid_filter", "channel_mix_train", "spatial_mix_train", "linear_sum",
+    "spatial_mix_grid",
 };
-static_assert(kOpNames.size() == 38, "adding an op: add its test case and benchmark too");
+static_assert(kOpNames.size() == 39, "adding an op: add its test case and benchmark too");
 
 }  // namespace waffle

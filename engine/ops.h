@@ -126,8 +126,13 @@ enum class TokenLayout { ChannelsFirst, ChannelsLast };
 Tensor edge_conv_max(const Tensor& x, const Tensor& nbr, const Tensor& w1, const Tensor& b1, const Tensor& w2);
 // x [B, F, N], w1 [H, F], b1 [H], w2 [F, H], b2 [F] -> x + w2 relu(w1 x + b1) + b2 (the channel mix, folded);
 // x and the result [B, N, F] with TokenLayout::ChannelsLast.
+// With `gathered` (channels-last, inference only: no gradient), x is the spatial mix's input and
+// the channel mix's input its output, x + grid[b, plan.idx[b, n]] (spatial_mix_grid's grid): the
+// fp16 wgmma kernel makes it in its tile loads, saving the gather's pass over the tokens;
+// elsewhere the gather runs first (the same values).
+struct GatheredResidual;
 Tensor channel_mlp(const Tensor& x, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
-                   TokenLayout layout = TokenLayout::ChannelsFirst);
+                   TokenLayout layout = TokenLayout::ChannelsFirst, const GatheredResidual* gathered = nullptr);
 // The sum of pointwise linear maps of token tensors over one point set, y = sum_i w_i x_i + bias:
 // x_i [B, C_i, N] (layout ChannelsFirst) or [B, N, C_i] (ChannelsLast), f32 (f64 on the CPU;
 // f16 for the CUDA channels-last trunk: its product in fp16 with fp32 sums, w_i rounded to
@@ -166,6 +171,16 @@ Tensor spatial_mix_train(const Tensor& x, const BatchNormArgs& bn, const Scatter
 Tensor spatial_mix(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,
                    const Tensor& shift, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
                    int64_t H, int64_t W, TokenLayout layout = TokenLayout::ChannelsFirst);
+// The spatial mix before its gather, channels-last x [B, N, C] -> its filtered grid [B, H * W, C]
+// in x's storage, conv_dw3x3(relu(conv_dw3x3(scatter_add(x * scale + shift, plan, weight), w1, b1)),
+// w2, b2): for channel_mlp's gathered residual. Inference only (no gradient).
+Tensor spatial_mix_grid(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,
+                        const Tensor& shift, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
+                        int64_t H, int64_t W);
+struct GatheredResidual {
+  Tensor grid;  // [B, cells, F]
+  ScatterPlan plan;
+};
 
 // --- softmax and losses (kernels/softmax, kernels/lovasz) ---
 Tensor softmax(const Tensor& x);      // over dim 1

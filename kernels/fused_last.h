@@ -35,6 +35,13 @@ template <class T>
 void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight,
                           const T* scale, const T* shift, const T* w1, const T* b1, const T* w2, const T* b2,
                           T* y, const SpatialMixShape& s);
+// Its two halves: the filtered grid [B, H * W, C] (scatter, both convolutions), then
+// y = x + filtered[b, idx[b, n]] (the gather and the residual).
+template <class T>
+void spatial_mix_last_grid(const T* x, const ScatterPlanView& plan, const T* weight, const T* scale, const T* shift,
+                           const T* w1, const T* b1, const T* w2, const T* b2, T* filtered, const SpatialMixShape& s);
+template <class T>
+void gather_add_last(const T* x, const int32_t* idx, const T* filtered, T* y, const SpatialMixShape& s);
 }  // namespace cpu
 
 namespace cuda {
@@ -67,9 +74,17 @@ void channel_mlp_last_fwd_f16(const void* x, const void* w1, const void* b1, con
 // which channel_mlp_last_fwd_f16 takes where it serves: F = H = 256 and wgmma_on(kChannelMix) (fused.h).
 // It needs no hidden scratch. _fwd returns false, having run nothing, where it does not serve
 // (also for operands not 16-byte aligned).
+// With rows, x is the spatial mix's input and the kernel's x the spatial mix's output, made in
+// its tile loads: x + grid[b, idx[b, n]] (the gather stage's values bit for bit), which saves
+// the gather's pass over the tokens (its write and this kernel's read).
+struct GatheredRows {
+  const void* grid;    // [B, cells, F] half, the spatial mix's filtered grid (16-byte aligned)
+  const int32_t* idx;  // [B, N], each in [0, cells) (a plan's)
+  int64_t cells;
+};
 bool channel_mlp_last_f16_wgmma(const MlpShape& s);
 bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
-                                    void* y, const MlpShape& s, Stream st);
+                                    void* y, const MlpShape& s, Stream st, const GatheredRows* rows = nullptr);
 // Its blocks in clusters of 1 or 2, which share each weight slice's loads (multicast);
 // WAFFLE_WGMMA_CLUSTER in the environment, else the file's kClusterByDefault. Returns the previous.
 int set_channel_mlp_wgmma_cluster(int blocks);
@@ -77,6 +92,9 @@ int set_channel_mlp_wgmma_cluster(int blocks);
 // the epilogues overlap the other's products); off unless WAFFLE_WGMMA_STAGGER=1. Returns the
 // setting before.
 bool set_channel_mlp_wgmma_stagger(bool on);
+// Whether it takes GatheredRows (else _fwd declines them and the op gathers first): off unless
+// set or WAFFLE_WGMMA_GATHER=1. Returns the setting before.
+bool set_channel_mlp_wgmma_gather(bool on);
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,
                               const float* w2, const float* b2, void* y, void* grid, void* filtered, float* part,

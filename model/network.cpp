@@ -255,11 +255,13 @@ ChannelMix::ChannelMix(int64_t f, double drop, bool layer_norm, Generator& g) {
   drop_.p = drop;
 }
 
-Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng, ops::TokenLayout layout) {
+Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng, ops::TokenLayout layout,
+                           const ops::GatheredResidual* gathered) {
   if (fused()) {  // the whole mix as one fused op; f16 tokens take the f16 copies
     const auto [w1, b1, w2, b2] = mlp(tokens.dtype() == DType::F16);
-    return ops::channel_mlp(tokens, w1, b1, w2, b2, layout);
+    return ops::channel_mlp(tokens, w1, b1, w2, b2, layout, gathered);
   }
+  WAFFLE_CHECK(!gathered, "channel mix: a gathered residual needs the fused block (a folded BatchNorm model in eval)");
   WAFFLE_CHECK(layout == ops::TokenLayout::ChannelsFirst,
                "channel mix: channels-last tokens need the fused block (a folded BatchNorm model in eval)");
   auto* bn = dynamic_cast<BatchNorm*>(norm_);
@@ -357,6 +359,12 @@ Tensor SpatialMix::forward(const Tensor& tokens, const ops::ScatterPlan& plan, c
   return ops::scaled_residual(tokens, h, scale_->weight, drop_.factors(B, training(), rng));
 }
 
+Tensor SpatialMix::filtered_grid(const Tensor& tokens, const ops::ScatterPlan& plan, const Tensor& cell_weight) const {
+  WAFFLE_CHECK(fused(), "spatial mix: its filtered grid needs the fused block (a folded BatchNorm model in eval)");
+  return ops::spatial_mix_grid(tokens, plan, cell_weight, norm_scale_, norm_shift_, dw1_->weight, dw1_->bias,
+                               dw2_->weight, dw2_->bias, proj_.grid_h, proj_.grid_w);
+}
+
 void SpatialMix::fold() {
   const int64_t F = dw2_->weight.size(0);
   auto g = host_f64(scale_->weight), w = host_f64(dw2_->weight), b = host_f64(dw2_->bias);
@@ -432,7 +440,18 @@ Tensor Segmenter::forward(const NetworkInput& in, BlockTimes* times) {
   const bool f16 = trunk_f16(dev);
   auto [tokens, local] = embed(in.feats, p);
   if (times) times->embedding = block_ms(t, dev);
+  // Inference in channels-last: each spatial mix stops at its filtered grid and the channel mix
+  // after it makes its input (tokens + grid[cell]) itself: no gather pass over the tokens.
+  const bool gather_in_channel_mix = layout == ops::TokenLayout::ChannelsLast && !grad_enabled();
   for (size_t d = 0; d < spatial_.size(); ++d) {
+    if (gather_in_channel_mix) {
+      const ops::GatheredResidual g{spatial_[d]->filtered_grid(tokens, p.plans[d % P], p.cell_weight[d % P]),
+                                    p.plans[d % P]};
+      if (times) times->spatial_mix[d % P] += block_ms(t, dev);
+      tokens = channel_[d]->forward(tokens, rng_, layout, &g);
+      if (times) times->channel_mix += block_ms(t, dev);
+      continue;
+    }
     // The plan and weights by value: a recomputing backward runs after this forward returned.
     tokens = run_block("spatial_mix", [s = spatial_[d], plan = p.plans[d % P], w = p.cell_weight[d % P], layout](
                                           const Tensor& x, Generator& g) { return s->forward(x, plan, w, g, layout); },

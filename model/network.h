@@ -86,7 +86,10 @@ class ChannelMix : public Module {
  public:
   ChannelMix(int64_t channels, double drop, bool layer_norm, Generator& init);
   // tokens [B, F, N], or [B, N, F] with TokenLayout::ChannelsLast (only when fused()).
-  Tensor forward(const Tensor& tokens, Generator& rng, ops::TokenLayout layout = ops::TokenLayout::ChannelsFirst);
+  // gathered (fused, channels-last, no gradient): tokens are the spatial mix's input and its
+  // output is made from them and the gathered grid (ops::channel_mlp's gathered residual).
+  Tensor forward(const Tensor& tokens, Generator& rng, ops::TokenLayout layout = ops::TokenLayout::ChannelsFirst,
+                 const ops::GatheredResidual* gathered = nullptr);
   void fold();
   // Whether forward is one ops::channel_mlp (folded, BatchNorm, eval).
   bool fused() const { return norm_folded_ && folded_ && !training(); }
@@ -118,6 +121,9 @@ class SpatialMix : public Module {
   // tokens [B, C, N], or [B, N, C] with TokenLayout::ChannelsLast (only when fused()).
   Tensor forward(const Tensor& tokens, const ops::ScatterPlan& plan, const Tensor& cell_weight, Generator& rng,
                  ops::TokenLayout layout = ops::TokenLayout::ChannelsFirst);
+  // Channels-last tokens [B, N, C] (fused, no gradient) -> the filtered grid [B, H * W, C] that
+  // forward gathers from (ops::spatial_mix_grid), for the channel mix's gathered residual.
+  Tensor filtered_grid(const Tensor& tokens, const ops::ScatterPlan& plan, const Tensor& cell_weight) const;
   void fold();
   // Whether forward is one ops::spatial_mix (folded, BatchNorm, eval).
   bool fused() const { return folded_ && norm_scale_.defined() && !training(); }

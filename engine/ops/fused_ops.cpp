@@ -142,10 +142,19 @@ struct SpatialMixBackward : Node {
 
 }  // namespace
 
-Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& weight_in, const Tensor& scale_in,
-                   const Tensor& shift_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
-                   const Tensor& b2_in, int64_t H, int64_t W, TokenLayout layout) {
-  const char* op = "spatial_mix";
+namespace {
+
+// spatial_mix's operands checked and made contiguous (spatial_mix_grid's too).
+struct SpatialMixOperands {
+  kernels::SpatialMixShape s;
+  bool half = false;
+  Tensor x, weight, scale, shift, w1, b1, w2, b2;
+};
+
+SpatialMixOperands spatial_mix_operands(const char* op, const Tensor& x_in, const ScatterPlan& plan,
+                                        const Tensor& weight_in, const Tensor& scale_in, const Tensor& shift_in,
+                                        const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
+                                        const Tensor& b2_in, int64_t H, int64_t W, TokenLayout layout) {
   const bool last = is_last(layout), half = check_tokens(op, x_in, layout);
   WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), last ? ", expected [B, N, C]" : ", expected [B, C, N]");
   kernels::SpatialMixShape s{x_in.size(0), x_in.size(last ? 2 : 1), x_in.size(last ? 1 : 2), H, W};
@@ -168,9 +177,56 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
   for (auto [t, name] : {std::pair{&weight_in, "weight"}, {&scale_in, "scale"}, {&shift_in, "shift"}, {&w1_in, "w1"},
                          {&b1_in, "b1"}, {&w2_in, "w2"}, {&b2_in, "b2"}})
     check_param(op, x_in, *t, name, half ? DType::F32 : x_in.dtype());  // f16 tokens: f32 parameters
-  Tensor x = x_in.contiguous(), weight = weight_in.contiguous(), scale = scale_in.contiguous(),
-         shift = shift_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
-         b2 = b2_in.contiguous();
+  return {s,
+          half,
+          x_in.contiguous(),
+          weight_in.contiguous(),
+          scale_in.contiguous(),
+          shift_in.contiguous(),
+          w1_in.contiguous(),
+          b1_in.contiguous(),
+          w2_in.contiguous(),
+          b2_in.contiguous()};
+}
+
+// The CUDA channels-last passes of the spatial mix (`stages`: all three, or the scatter and the
+// pair into `filtered`); y only for the gather.
+void spatial_mix_last_cuda(const SpatialMixOperands& o, const ScatterPlan& plan, void* y, void* filtered,
+                           unsigned stages) {
+  WAFFLE_CUDA_ONLY({
+    const kernels::SpatialMixShape& s = o.s;
+    const Tensor& x = o.x;
+    Tensor grid = Tensor::empty({s.B, s.C * s.H * s.W}, x.dtype(), x.device());
+    Tensor part = Tensor::empty({kernels::cuda::spatial_mix_last_part_floats(s)}, DType::F32, x.device());
+    const kernels::ScatterPlanView v = view_of(plan);
+    // The plan checked idx when it was built: no bad-index word, no sync.
+    if (o.half) {
+      kernels::cuda::spatial_mix_last_fwd_f16(x.data_ptr(), plan.idx.data<int32_t>(), v, o.weight.data<float>(), o.scale.data<float>(),
+          o.shift.data<float>(), o.w1.data<float>(), o.b1.data<float>(), o.w2.data<float>(), o.b2.data<float>(), y,
+          grid.data_ptr(), filtered, part.data<float>(), s, detail::stream(), stages);
+    } else {
+      kernels::cuda::spatial_mix_last_fwd(x.data<float>(), plan.idx.data<int32_t>(), v, o.weight.data<float>(),
+                                          o.scale.data<float>(), o.shift.data<float>(), o.w1.data<float>(),
+                                          o.b1.data<float>(), o.w2.data<float>(), o.b2.data<float>(),
+                                          static_cast<float*>(y), grid.data<float>(), static_cast<float*>(filtered),
+                                          part.data<float>(), s, detail::stream(), stages);
+    }
+  });
+}
+
+}  // namespace
+
+Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& weight_in, const Tensor& scale_in,
+                   const Tensor& shift_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
+                   const Tensor& b2_in, int64_t H, int64_t W, TokenLayout layout) {
+  const char* op = "spatial_mix";
+  const bool last = is_last(layout);
+  const SpatialMixOperands o =
+      spatial_mix_operands(op, x_in, plan, weight_in, scale_in, shift_in, w1_in, b1_in, w2_in, b2_in, H, W, layout);
+  const kernels::SpatialMixShape& s = o.s;
+  const bool half = o.half;
+  const Tensor &x = o.x, &weight = o.weight, &scale = o.scale, &shift = o.shift, &w1 = o.w1, &b1 = o.b1, &w2 = o.w2,
+               &b2 = o.b2;
   Tensor y = empty_like(x);
   const kernels::ScatterPlanView v = view_of(plan);
   WAFFLE_DISPATCH(op, x, T,
@@ -180,28 +236,16 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
                         w1.data<T>(), b1.data<T>(), w2.data<T>(), b2.data<T>(), y.data<T>(), s);
                   },
                   {
-                    Tensor grid = Tensor::empty({s.B, s.C * H * W}, x.dtype(), x.device());
                     Tensor filtered = Tensor::empty({s.B, s.C * H * W}, x.dtype(), x.device());
-                    Tensor part = last ? Tensor::empty({kernels::cuda::spatial_mix_last_part_floats(s)}, DType::F32, x.device())
-                                       : Tensor();
-                    // The plan checked idx when it was built: no bad-index word, no sync.
-                    if (half) {
-                      kernels::cuda::spatial_mix_last_fwd_f16(
-                          x.data_ptr(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
-                          shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
-                          y.data_ptr(), grid.data_ptr(), filtered.data_ptr(), part.data<float>(), s, stream);
+                    if (last) {
+                      spatial_mix_last_cuda(o, plan, y.data_ptr(), filtered.data_ptr(),
+                                            kernels::cuda::kAllSpatialStages);
                     } else {
-                      if (last)
-                        kernels::cuda::spatial_mix_last_fwd(
-                            x.data<float>(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
-                            shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
-                            b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(),
-                            part.data<float>(), s, stream);
-                      else
-                        kernels::cuda::spatial_mix_fwd(
-                            x.data<float>(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
-                            shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
-                            b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(), s, stream);
+                      Tensor grid = Tensor::empty({s.B, s.C * H * W}, x.dtype(), x.device());
+                      kernels::cuda::spatial_mix_fwd(
+                          x.data<float>(), plan.idx.data<int32_t>(), v, weight.data<float>(), scale.data<float>(),
+                          shift.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(),
+                          b2.data<float>(), y.data<float>(), grid.data<float>(), filtered.data<float>(), s, stream);
                     }
                   });
   if (half) return y;  // not differentiable: an inference storage mode
@@ -221,6 +265,27 @@ Tensor spatial_mix(const Tensor& x_in, const ScatterPlan& plan, const Tensor& we
     attach(y, n);
   }
   return y;
+}
+
+Tensor spatial_mix_grid(const Tensor& x_in, const ScatterPlan& plan, const Tensor& weight_in, const Tensor& scale_in,
+                        const Tensor& shift_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
+                        const Tensor& b2_in, int64_t H, int64_t W) {
+  const char* op = "spatial_mix_grid";
+  const SpatialMixOperands o = spatial_mix_operands(op, x_in, plan, weight_in, scale_in, shift_in, w1_in, b1_in, w2_in,
+                                                    b2_in, H, W, TokenLayout::ChannelsLast);
+  for (const Tensor* t : {&x_in, &scale_in, &shift_in, &w1_in, &b1_in, &w2_in, &b2_in})
+    WAFFLE_CHECK(!(grad_enabled() && t->requires_grad()), op,
+                 ": inference only (no gradient); train through spatial_mix or spatial_mix_train");
+  const kernels::SpatialMixShape& s = o.s;
+  Tensor filtered = Tensor::empty({s.B, H * W, s.C}, o.x.dtype(), o.x.device());
+  const kernels::ScatterPlanView v = view_of(plan);
+  WAFFLE_DISPATCH(op, o.x, T,
+                  kernels::cpu::spatial_mix_last_grid<T>(o.x.data<T>(), v, o.weight.data<T>(), o.scale.data<T>(),
+                                                         o.shift.data<T>(), o.w1.data<T>(), o.b1.data<T>(),
+                                                         o.w2.data<T>(), o.b2.data<T>(), filtered.data<T>(), s),
+                  spatial_mix_last_cuda(o, plan, nullptr, filtered.data_ptr(),
+                                        kernels::cuda::kScatterStage | kernels::cuda::kPairStage));
+  return filtered;
 }
 
 Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_in, const Tensor& b1_in,
@@ -304,9 +369,78 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
   return y;
 }
 
+namespace {
+
+// x + grid[b, idx[b, n]] (channels-last; the spatial mix's gather and residual).
+Tensor gather_residual(const char* op, const Tensor& x, const GatheredResidual& g) {
+  const Tensor grid = g.grid.contiguous();
+  const int64_t B = x.size(0), N = x.size(1), C = x.size(2), cells = grid.size(1);
+  kernels::SpatialMixShape s{B, C, N, cells, 1};
+  Tensor y = empty_like(x);
+  WAFFLE_DISPATCH(op, x, T,
+                  kernels::cpu::gather_add_last<T>(x.data<T>(), g.plan.idx.data<int32_t>(), grid.data<T>(),
+                                                   y.data<T>(), s),
+                  {
+                    const unsigned gather = kernels::cuda::kGatherStage;
+                    if (x.dtype() == DType::F16)
+                      kernels::cuda::spatial_mix_last_fwd_f16(x.data_ptr(), g.plan.idx.data<int32_t>(), {}, nullptr,
+                                                              nullptr, nullptr, nullptr, nullptr, nullptr, nullptr,
+                                                              y.data_ptr(), nullptr, grid.data_ptr(), nullptr, s,
+                                                              stream, gather);
+                    else
+                      kernels::cuda::spatial_mix_last_fwd(x.data<float>(), g.plan.idx.data<int32_t>(), {}, nullptr,
+                                                          nullptr, nullptr, nullptr, nullptr, nullptr, nullptr,
+                                                          y.data<float>(), nullptr, grid.data<float>(), nullptr, s,
+                                                          stream, gather);
+                  });
+  return y;
+}
+
+}  // namespace
+
 Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in, const Tensor& w2_in,
-                   const Tensor& b2_in, TokenLayout layout) {
+                   const Tensor& b2_in, TokenLayout layout, const GatheredResidual* gathered) {
   const char* op = "channel_mlp";
+  if (gathered) {
+    check_tokens(op, x_in, layout);
+    WAFFLE_CHECK(is_last(layout) && x_in.ndim() == 3, op, ": a gathered residual takes channels-last x [B, N, F], got ",
+                 x_in.describe());
+    const int64_t B = x_in.size(0), N = x_in.size(1), F = x_in.size(2);
+    const Tensor& grid = gathered->grid;
+    const ScatterPlan& plan = gathered->plan;
+    check_defined(op, "grid", grid);
+    WAFFLE_CHECK(grid.ndim() == 3 && grid.size(0) == B && grid.size(2) == F && grid.dtype() == x_in.dtype() &&
+                     grid.device() == x_in.device(),
+                 op, ": the gathered grid is ", grid.describe(), ", expected [", B, ", cells, ", F, "] ",
+                 dtype_name(x_in.dtype()), " on ", device_name(x_in.device()), " (spatial_mix_grid's)");
+    const bool plan_ok = plan.defined() && plan.cells == grid.size(1) && plan.idx.shape() == Shape{B, N} &&
+                         plan.idx.device() == x_in.device();
+    WAFFLE_CHECK(plan_ok,
+                 op, ": the gathered residual's plan must index x's ", B, " x ", N, " points into the grid's ",
+                 grid.size(1), " cells, got ", plan.defined() ? plan.idx.describe() : "no plan");
+    for (const Tensor* t : {&x_in, &grid, &w1_in, &b1_in, &w2_in, &b2_in})
+      WAFFLE_CHECK(!(grad_enabled() && t->requires_grad()), op,
+                   ": a gathered residual is inference only (no gradient); train through spatial_mix then channel_mlp");
+    if (x_in.dtype() == DType::F16 && x_in.is_cuda()) {
+      WAFFLE_CUDA_ONLY({
+        kernels::MlpShape s;
+        s.B = B, s.N = N, s.F = F, s.H = w1_in.size(0), s.tf32 = use_tf32();
+        check_matrix(op, "w1", w1_in, s.H, s.F);
+        check_matrix(op, "w2", w2_in, s.F, s.H);
+        for (auto [t, name] : {std::pair{&w1_in, "w1"}, {&b1_in, "b1"}, {&w2_in, "w2"}, {&b2_in, "b2"}})
+          check_param(op, x_in, *t, name, x_in.dtype());
+        const Tensor x = x_in.contiguous(), g = grid.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(),
+                     w2 = w2_in.contiguous(), b2 = b2_in.contiguous();
+        Tensor y = empty_like(x);
+        const kernels::cuda::GatheredRows rows{g.data_ptr(), plan.idx.data<int32_t>(), grid.size(1)};
+        ::waffle::op_profile::Scope profile("", op, x.device());
+        if (kernels::cuda::channel_mlp_last_f16_wgmma_fwd(x.data_ptr(), w1.data_ptr(), b1.data_ptr(), w2.data_ptr(),
+                                                          b2.data_ptr(), y.data_ptr(), s, detail::stream(), &rows))
+          return y;  // the gather inside the kernel's tile loads
+      });
+    }
+    return channel_mlp(gather_residual(op, x_in, *gathered), w1_in, b1_in, w2_in, b2_in, layout);
+  }
   const bool last = is_last(layout), half = check_tokens(op, x_in, layout);
   WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), last ? ", expected [B, N, F]" : ", expected [B, F, N]");
   check_defined(op, "w1", w1_in);

@@ -66,11 +66,10 @@ void channel_mlp_last_fwd(const T* x, const T* w1, const T* b1, const T* w2, con
 }
 
 template <class T>
-void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight,
-                          const T* scale, const T* shift, const T* w1, const T* b1, const T* w2, const T* b2,
-                          T* y, const SpatialMixShape& s) {
+void spatial_mix_last_grid(const T* x, const ScatterPlanView& plan, const T* weight, const T* scale, const T* shift,
+                           const T* w1, const T* b1, const T* w2, const T* b2, T* filtered, const SpatialMixShape& s) {
   const int64_t C = s.C, cells = s.H * s.W;
-  std::vector<T> grid(cells * C), hidden(cells * C), out(cells * C);
+  std::vector<T> grid(cells * C), hidden(cells * C);
   for (int64_t b = 0; b < s.B; ++b) {
     const T* xb = x + b * s.N * C;
 #pragma omp parallel
@@ -90,21 +89,37 @@ void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView&
       }
     }
     dw3x3_last<true>(grid.data(), w1, b1, hidden.data(), s.H, s.W, C);
-    dw3x3_last<false>(hidden.data(), w2, b2, out.data(), s.H, s.W, C);
-    T* yb = y + b * s.N * C;
-#pragma omp parallel for schedule(static)
-    for (int64_t n = 0; n < s.N; ++n) {
-      const T* o = out.data() + idx[b * s.N + n] * C;
-      for (int64_t c = 0; c < C; ++c) yb[n * C + c] = xb[n * C + c] + o[c];
-    }
+    dw3x3_last<false>(hidden.data(), w2, b2, filtered + b * cells * C, s.H, s.W, C);
   }
+}
+
+template <class T>
+void gather_add_last(const T* x, const int32_t* idx, const T* filtered, T* y, const SpatialMixShape& s) {
+  const int64_t C = s.C, cells = s.H * s.W;
+#pragma omp parallel for schedule(static)
+  for (int64_t p = 0; p < s.B * s.N; ++p) {
+    const T* o = filtered + ((p / s.N) * cells + idx[p]) * C;
+    for (int64_t c = 0; c < C; ++c) y[p * C + c] = x[p * C + c] + o[c];
+  }
+}
+
+template <class T>
+void spatial_mix_last_fwd(const T* x, const int32_t* idx, const ScatterPlanView& plan, const T* weight,
+                          const T* scale, const T* shift, const T* w1, const T* b1, const T* w2, const T* b2,
+                          T* y, const SpatialMixShape& s) {
+  std::vector<T> filtered(s.B * s.H * s.W * s.C);
+  spatial_mix_last_grid(x, plan, weight, scale, shift, w1, b1, w2, b2, filtered.data(), s);
+  gather_add_last(x, idx, filtered.data(), y, s);
 }
 
 #define WAFFLE_INSTANTIATE(T)                                                                               \
   template void channel_mlp_last_fwd<T>(const T*, const T*, const T*, const T*, const T*, T*, const MlpShape&); \
   template void spatial_mix_last_fwd<T>(const T*, const int32_t*, const ScatterPlanView&, const T*, const T*,      \
                                         const T*, const T*, const T*, const T*, const T*, T*,                      \
-                                        const SpatialMixShape&);
+                                        const SpatialMixShape&);                                          \
+  template void spatial_mix_last_grid<T>(const T*, const ScatterPlanView&, const T*, const T*, const T*, const T*,  \
+                                         const T*, const T*, const T*, T*, const SpatialMixShape&);               \
+  template void gather_add_last<T>(const T*, const int32_t*, const T*, T*, const SpatialMixShape&);
 WAFFLE_INSTANTIATE(float)
 WAFFLE_INSTANTIATE(double)
 #undef WAFFLE_INSTANTIATE

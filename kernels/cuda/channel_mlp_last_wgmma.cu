@@ -93,6 +93,14 @@ constexpr int kStaggerSlices = 2;
 template <bool kStagger>
 constexpr int kSlicesAhead = kStagger ? kAhead - 1 : kAhead;
 
+// The gathered residual's operands in the kernel (GatheredRows, with the token count M and the
+// batch: row p's filtered row is (p / N) cells + idx[p]).
+struct GatherView {
+  const __half* grid = nullptr;
+  const int32_t* idx = nullptr;
+  int64_t M = 0, B = 1, N = 1, cells = 0;
+};
+
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 
 // Byte offset of element (r, k) of an x tile (4 swizzled boxes of 64 columns).
@@ -195,11 +203,12 @@ __device__ __forceinline__ void tma_wait_stores() {
     asm volatile("cp.async.bulk.wait_group 0;" ::: "memory");
 }
 
-template <int kCluster, bool kStagger>
+template <int kCluster, bool kStagger, bool kGather>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
                         const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
-                        const __half* __restrict__ b1, const __half* __restrict__ b2, int64_t tiles) {
+                        const __half* __restrict__ b1, const __half* __restrict__ b2, int64_t tiles,
+                        GatherView gather) {
   extern __shared__ __align__(128) unsigned char smem_raw[];
   __shared__ __align__(16) __half bias_s[2][kWidth];  // b1, b2
   __shared__ __align__(8) uint64_t full[kStages];     // a slice landed (all kCluster parts)
@@ -288,6 +297,42 @@ __global__ void __launch_bounds__(kThreads, 1)
       f[3] = pack_relu(acc[8 * c + 6] + hi.x, acc[8 * c + 7] + hi.y);  // row r0 + 8, columns + 8
     }
   };
+  // kGather: the spatial mix's gather and residual into this warpgroup's 64 rows of the tile
+  // before its products read them, s = x + filtered[cell] (fp32 sums rounded once to fp16, as
+  // gather_add_last_k: the same s bit for bit). A warp takes rows 64 wg + warp + 4 i (i < 16),
+  // its lanes a row's 32 16-byte chunks (one 512-byte row a load: coalesced, and each quarter of
+  // the warp one swizzled 128-byte box row: no bank conflicts); lane i < 16 finds row i's cell,
+  // the shuffles hand it on, and all 16 rows' loads are in flight at once (the accumulators and
+  // the hidden layer are dead between tiles, so their registers hold them).
+  auto gather_add = [&](unsigned char* xt, int64_t t) {
+    const int row = wg * 64 + warp;
+    long long cell = -1;  // lane i < 16: the filtered row of tile row `row + 4 i`, or -1 past M
+    if (lane < 16) {
+      const int64_t p = int64_t{first_row(t)} + row + 4 * lane;
+      if (p < gather.M) cell = (gather.B == 1 ? 0 : p / gather.N) * gather.cells + gather.idx[p];
+    }
+    uint4 f[16];
+#pragma unroll
+    for (int i = 0; i < 16; ++i) {
+      const long long c = __shfl_sync(0xffffffffu, cell, i);
+      f[i] = c >= 0 ? __ldg(reinterpret_cast<const uint4*>(gather.grid + c * kWidth) + lane) : make_uint4(0, 0, 0, 0);
+    }
+#pragma unroll
+    for (int i = 0; i < 16; ++i) {
+      uint4* q = reinterpret_cast<uint4*>(xt + tile_offset(row + 4 * i, 8 * lane));
+      uint4 v = *q;
+      __half2* vh = reinterpret_cast<__half2*>(&v);
+      const __half2* fh = reinterpret_cast<const __half2*>(&f[i]);
+#pragma unroll
+      for (int e = 0; e < 4; ++e) {
+        const float2 a = __half22float2(vh[e]), b = __half22float2(fh[e]);
+        vh[e] = __floats2half2_rn(a.x + b.x, a.y + b.y);
+      }
+      *q = v;
+    }
+    wgmma::fence_proxy_async();  // the writes visible to the products' (async proxy) reads
+    named_sync(2 + wg, 128);     // the warpgroup's 64 rows all written
+  };
   // y = acc + b2 + x for columns [h kHalf, (h + 1) kHalf), over the x tile.
   auto y_half = [&](unsigned char* xt, int h) {
 #pragma unroll
@@ -332,6 +377,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       tma_wait_stores<true>();  // tile t - 1's y has left the buffer that takes tile t + 1
       load_x(t + 1);
     }
+    if constexpr (kGather) gather_add(xt, t);
 #pragma unroll
     for (int s = 0; s < kSlicesPerTile; ++s) {
       const int64_t i = t * kSlicesPerTile + s;
@@ -394,11 +440,11 @@ __global__ void __launch_bounds__(kThreads, 1)
 }
 
 #else
-template <int kCluster, bool kStagger>
+template <int kCluster, bool kStagger, bool kGather>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                         const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
-                        const __half* __restrict__, const __half* __restrict__, int64_t) {
+                        const __half* __restrict__, const __half* __restrict__, int64_t, GatherView) {
   __trap();  // not built for sm_90a: the host never launches it (channel_mlp_last_f16_wgmma)
 }
 #endif
@@ -419,6 +465,17 @@ std::atomic<bool>& stagger_setting() {
   static std::atomic<bool> on{[] {
     const char* v = std::getenv("WAFFLE_WGMMA_STAGGER");
     return !(v && std::string(v) == "0");
+  }()};
+  return on;
+}
+
+// The gathered residual in the kernel's tile loads (GatheredRows): off by default until measured
+// (built after session 19's first call); WAFFLE_WGMMA_GATHER = 1 in the environment switches it
+// on. Off, channel_mlp_last_f16_wgmma_fwd declines rows (the op gathers first).
+std::atomic<bool>& gather_setting() {
+  static std::atomic<bool> on{[] {
+    const char* v = std::getenv("WAFFLE_WGMMA_GATHER");
+    return v && std::string(v) == "1";
   }()};
   return on;
 }
@@ -457,9 +514,9 @@ int clusters_that_fit(const void* kernel, cudaLaunchConfig_t cfg) {
   return n;
 }
 
-template <int kCluster, bool kStagger>
+template <int kCluster, bool kStagger, bool kGather>
 void launch(const void* x, const void* w1, const void* b1, const void* w2, const void* b2, void* y, int64_t M,
-            Stream st) {
+            const GatherView& gather, Stream st) {
   cudaLaunchAttribute cluster{};
   cluster.id = cudaLaunchAttributeClusterDimension;
   cluster.val.clusterDim.x = kCluster;
@@ -471,16 +528,16 @@ void launch(const void* x, const void* w1, const void* b1, const void* w2, const
   cfg.attrs = &cluster;
   cfg.numAttrs = 1;
   static const int fit =
-      clusters_that_fit(reinterpret_cast<const void*>(&channel_mlp_wgmma_k<kCluster, kStagger>), cfg);
+      clusters_that_fit(reinterpret_cast<const void*>(&channel_mlp_wgmma_k<kCluster, kStagger, kGather>), cfg);
   const int64_t tiles = (M + kRows - 1) / kRows;
   const int64_t clusters = std::min<int64_t>(fit, (tiles + kCluster - 1) / kCluster);
   cfg.gridDim = dim3(static_cast<unsigned>(clusters * kCluster));
   cfg.stream = as_cuda(st);
   const int part_rows = kHalf / kCluster;
-  WAFFLE_CUDA_CHECK(cudaLaunchKernelEx(&cfg, channel_mlp_wgmma_k<kCluster, kStagger>, tensor_map(x, M, kRows),
+  WAFFLE_CUDA_CHECK(cudaLaunchKernelEx(&cfg, channel_mlp_wgmma_k<kCluster, kStagger, kGather>, tensor_map(x, M, kRows),
                                        tensor_map(y, M, kStagger ? kRows / 2 : kRows), tensor_map(w1, kWidth, part_rows),
                                        tensor_map(w2, kWidth, part_rows), static_cast<const __half*>(b1),
-                                       static_cast<const __half*>(b2), tiles));
+                                       static_cast<const __half*>(b2), tiles, gather));
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (fp16, wgmma)");
 }
 
@@ -492,6 +549,7 @@ int set_channel_mlp_wgmma_cluster(int blocks) {
 }
 
 bool set_channel_mlp_wgmma_stagger(bool on) { return stagger_setting().exchange(on); }
+bool set_channel_mlp_wgmma_gather(bool on) { return gather_setting().exchange(on); }
 
 bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
   return s.F == kWidth && s.H == kWidth && wgmma_on(WgmmaKernel::kChannelMix) &&
@@ -499,18 +557,23 @@ bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
 }
 
 bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
-                                    void* y, const MlpShape& s, Stream st) {
-  if (!channel_mlp_last_f16_wgmma(s)) return false;
-  for (const void* p : {x, w1, b1, w2, b2, static_cast<const void*>(y)})
+                                    void* y, const MlpShape& s, Stream st, const GatheredRows* rows) {
+  if (!channel_mlp_last_f16_wgmma(s) || (rows && !gather_setting().load())) return false;
+  for (const void* p : {x, w1, b1, w2, b2, static_cast<const void*>(y), rows ? rows->grid : x})
     if (!aligned16(p)) return false;
   const int64_t M = s.B * s.N;
   if (M == 0) return true;
   // The tile rows a block addresses (tiles past the last included) stay below 2^31.
   WAFFLE_CHECK(M < (int64_t{1} << 30), "channel_mlp (fp16, wgmma): ", M, " tokens, the kernel takes fewer than 2^30");
   const bool stagger = stagger_setting().load();
-  auto* run = cluster_setting().load() == 2 ? (stagger ? launch<2, true> : launch<2, false>)
-                                            : (stagger ? launch<1, true> : launch<1, false>);
-  run(x, w1, b1, w2, b2, y, M, st);
+  if (rows) {  // the gathered residual: clusters of 1 (the default) only, fewer kernels to build
+    const GatherView g{static_cast<const __half*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
+    (stagger ? launch<1, true, true> : launch<1, false, true>)(x, w1, b1, w2, b2, y, M, g, st);
+    return true;
+  }
+  auto* run = cluster_setting().load() == 2 ? (stagger ? launch<2, true, false> : launch<2, false, false>)
+                                            : (stagger ? launch<1, true, false> : launch<1, false, false>);
+  run(x, w1, b1, w2, b2, y, M, GatherView{}, st);
   return true;
 }
 

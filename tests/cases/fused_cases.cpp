@@ -82,6 +82,31 @@ RegisterCases fused_cases({
        return V{ops::spatial_mix(in[0], ops::scatter_plan(in[1], kGridXY * kGridXY), in[2], in[3], in[4], in[5],
                                  b1, in[7], in[8], kGridXY, kGridXY, ops::TokenLayout::ChannelsLast)};
      }, true, 1e-5, 1e-6, 3},
+    // The spatial mix before its gather (inference only: nothing requires grad) and the channel
+    // mix taking its gather: CUDA against the CPU, and determinism.
+    {"spatial_mix_grid", "spatial_mix_grid_small",  // B = 2: the batch's grids; C = 4
+     {normal({2, 11, 4}, false), index({2, 11}, 15), uniform01({2, 11}, false), normal({4}, false),
+      normal({4}, false), normal({4, 1, 3, 3}, false), normal({4}, false), normal({4, 1, 3, 3}, false),
+      normal({4}, false)},
+     [](V& in) {
+       return V{ops::spatial_mix_grid(in[0], ops::scatter_plan(in[1], 15), in[2], in[3], in[4], in[5], in[6], in[7],
+                                      in[8], 3, 5)};
+     }},
+    {"spatial_mix_grid", "spatial_mix_grid_model",
+     {normal({1, kN, kF}, false), index({1, kN}, kGridXY * kGridXY), uniform01({1, kN}, false), normal({kF}, false),
+      normal({kF}, false), normal({kF, 1, 3, 3}, false), normal({kF}, false), normal({kF, 1, 3, 3}, false),
+      normal({kF}, false)},
+     [](V& in) {
+       return V{ops::spatial_mix_grid(in[0], ops::scatter_plan(in[1], kGridXY * kGridXY), in[2], in[3], in[4], in[5],
+                                      in[6], in[7], in[8], kGridXY, kGridXY)};
+     }, true},
+    {"channel_mlp", "channel_mlp_gathered",  // x [2, 9, 8] + grid [2, 6, 8][cell]: the batch's cell offsets
+     {normal({2, 9, 8}, false), normal({2, 6, 8}, false), index({2, 9}, 6), normal({8, 8}, false), normal({8}, false),
+      normal({8, 8}, false), normal({8}, false)},
+     [](V& in) {
+       const ops::GatheredResidual g{in[1], ops::scatter_plan(in[2], 6)};
+       return V{ops::channel_mlp(in[0], in[3], in[4], in[5], in[6], ops::TokenLayout::ChannelsLast, &g)};
+     }},
 });
 
 }  // namespace
