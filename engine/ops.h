@@ -173,7 +173,8 @@ Tensor spatial_mix(const Tensor& x, const ScatterPlan& plan, const Tensor& weigh
                    int64_t H, int64_t W, TokenLayout layout = TokenLayout::ChannelsFirst);
 // The spatial mix before its gather, channels-last x [B, N, C] -> its filtered grid [B, H * W, C]
 // in x's storage, conv_dw3x3(relu(conv_dw3x3(scatter_add(x * scale + shift, plan, weight), w1, b1)),
-// w2, b2): for channel_mlp's gathered residual. Inference only (no gradient).
+// w2, b2): for channel_mlp's gathered residual. Inference only (no gradient). Only the cells that
+// points fall in are defined (the CUDA kernels skip the others; the gather reads no other).
 Tensor spatial_mix_grid(const Tensor& x, const ScatterPlan& plan, const Tensor& weight, const Tensor& scale,
                         const Tensor& shift, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
                         int64_t H, int64_t W);

@@ -56,7 +56,7 @@ void channel_mlp_last_fwd(const float* x, const float* w1, const float* b1, cons
 // 64 in the environment overrides it.
 int set_spatial_mix_pair_channels(int per_block);
 // The fp16 pair (64 channels a block) in half2 arithmetic: its taps' sums and hidden layer in
-// fp16 instead of fp32. Off unless set or WAFFLE_PAIR_HALF_MATH=1; returns the previous setting.
+// fp16 instead of fp32. On unless set off or WAFFLE_PAIR_HALF_MATH=0; returns the previous setting.
 bool set_spatial_mix_pair_half_math(bool on);
 // grid, filtered: scratch of B * H * W * C floats each; part: spatial_mix_last_part_floats(s)
 // floats (the scatter's sums of cells cut by its chunks); idx must be in range (a plan's is).
@@ -92,8 +92,8 @@ int set_channel_mlp_wgmma_cluster(int blocks);
 // the epilogues overlap the other's products); off unless WAFFLE_WGMMA_STAGGER=1. Returns the
 // setting before.
 bool set_channel_mlp_wgmma_stagger(bool on);
-// Whether it takes GatheredRows (else _fwd declines them and the op gathers first): off unless
-// set or WAFFLE_WGMMA_GATHER=1. Returns the setting before.
+// Whether it takes GatheredRows (else _fwd declines them and the op gathers first): on unless
+// set off or WAFFLE_WGMMA_GATHER=0. Returns the setting before.
 bool set_channel_mlp_wgmma_gather(bool on);
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,

@@ -223,6 +223,12 @@ void check_spatial_mix(int64_t B, int64_t C, int64_t N, int64_t H, int64_t W, ui
 
 TEST(Fp16Trunk, SpatialMixWithinTheFp16Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+#ifdef WAFFLE_WITH_CUDA
+  struct FloatTaps {  // the pair's fp32 arithmetic (its half2 form: the test below)
+    bool before = kernels::cuda::set_spatial_mix_pair_half_math(false);
+    ~FloatTaps() { kernels::cuda::set_spatial_mix_pair_half_math(before); }
+  } float_taps;
+#endif
   check_spatial_mix(2, 12, 900, 17, 23, 3);       // the 8-half vectors
   check_spatial_mix(1, 5, 300, 9, 11, 4);         // C = 5: the scalar path
   check_spatial_mix(1, 256, 20000, 3, 40, 6);     // ~170 points a cell, as the scans' crowded cells
@@ -230,7 +236,7 @@ TEST(Fp16Trunk, SpatialMixWithinTheFp16Bound) {
 }
 
 #ifdef WAFFLE_WITH_CUDA
-// The convolution pair in half2 arithmetic (off by default): within the same fp16 bounds.
+// The convolution pair in half2 arithmetic (on by default): within the same fp16 bounds.
 TEST(Fp16Trunk, SpatialMixHalfMathPairWithinTheFp16Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   struct HalfMath {

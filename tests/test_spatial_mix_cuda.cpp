@@ -58,9 +58,13 @@ TEST(SpatialMixCuda, PairTwoChannelsALaneIsTheOneChannelKernelBitForBit) {
   const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
   const model::PreparedScan scan = test::kitti00_cells(cfg);
   const int64_t N = scan.size();
-  struct Restore {
+  struct Restore {  // (the fp16 pair in fp32 arithmetic: its half2 form rounds its taps' sums)
     int before = kernels::cuda::set_spatial_mix_pair_channels(64);
-    ~Restore() { kernels::cuda::set_spatial_mix_pair_channels(before); }
+    bool half_math = kernels::cuda::set_spatial_mix_pair_half_math(false);
+    ~Restore() {
+      kernels::cuda::set_spatial_mix_pair_channels(before);
+      kernels::cuda::set_spatial_mix_pair_half_math(half_math);
+    }
   } restore;
   for (const int64_t C : {int64_t(256), int64_t(66)}) {
     Generator g(23);

@@ -469,13 +469,14 @@ std::atomic<bool>& stagger_setting() {
   return on;
 }
 
-// The gathered residual in the kernel's tile loads (GatheredRows): off by default until measured
-// (built after session 19's first call); WAFFLE_WGMMA_GATHER = 1 in the environment switches it
-// on. Off, channel_mlp_last_f16_wgmma_fwd declines rows (the op gathers first).
+// The gathered residual in the kernel's tile loads (GatheredRows): on by default (H100, session
+// 19: the L48 fp16 network alone 6.9 ms against 7.4, the benchmark 74 us against the gather
+// pass + kernel's 83); WAFFLE_WGMMA_GATHER = 0 in the environment switches it off, and then
+// channel_mlp_last_f16_wgmma_fwd declines rows (the op gathers first).
 std::atomic<bool>& gather_setting() {
   static std::atomic<bool> on{[] {
     const char* v = std::getenv("WAFFLE_WGMMA_GATHER");
-    return v && std::string(v) == "1";
+    return !(v && std::string(v) == "0");
   }()};
   return on;
 }

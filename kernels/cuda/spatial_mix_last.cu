@@ -408,11 +408,13 @@ std::atomic<int> g_pair_channels{[] {
 // The fp16 pair's half2 arithmetic (kHalfMath): its taps as HFMA2 in fp16 and its hidden layer
 // in fp16, against fp32 sums and an fp32 hidden layer. The pair is bound by its taps' fp32
 // instructions (~20 % of the memory's rate; session 18), so this halves its arithmetic at fp16
-// roundings in the 9-tap sums. Off unless set or WAFFLE_PAIR_HALF_MATH=1 (built after session
-// 18's device time, not yet measured).
+// roundings in the 9-tap sums. On by default (H100, session 19: the L48 fp16 network alone
+// 6.7-6.8 ms against 6.9, the pair's benchmark 34.7 / 39.4 us against 38.1 / 45.2 on the z /
+// range planes; the fp16 labels 99.985 % with strict's on every real scan, the lowest 99.968 %);
+// WAFFLE_PAIR_HALF_MATH=0 switches it off.
 std::atomic<bool> g_pair_half_math{[] {
   const char* v = std::getenv("WAFFLE_PAIR_HALF_MATH");
-  return v && std::strcmp(v, "1") == 0;
+  return !(v && std::strcmp(v, "0") == 0);
 }()};
 template <class T>
 struct Two;  // two consecutive channels of T

@@ -8,6 +8,11 @@ namespace waffle::test {
 namespace {
 using V = std::vector<Tensor>;
 
+// A channels-last grid [B, cells, C]'s rows at the plan's cells, [B, C, N] (ops::gather).
+Tensor occupied_rows(const Tensor& grid, const ops::ScatterPlan& plan) {
+  return ops::gather(grid.transpose(1, 2).contiguous(), plan);
+}
+
 RegisterCases fused_cases({
     {"edge_conv_max", "edge_conv_max_small",
      {normal({2, 5, 9}), index({2, 9 * 3}, 9), normal({6, 5}), normal({6}), normal({4, 6})},
@@ -83,22 +88,25 @@ RegisterCases fused_cases({
                                  b1, in[7], in[8], kGridXY, kGridXY, ops::TokenLayout::ChannelsLast)};
      }, true, 1e-5, 1e-6, 3},
     // The spatial mix before its gather (inference only: nothing requires grad) and the channel
-    // mix taking its gather: CUDA against the CPU, and determinism.
+    // mix taking its gather: CUDA against the CPU, and determinism. The grid's cells that points
+    // fall in, gathered (the others are not defined: the CUDA kernels skip them).
     {"spatial_mix_grid", "spatial_mix_grid_small",  // B = 2: the batch's grids; C = 4
      {normal({2, 11, 4}, false), index({2, 11}, 15), uniform01({2, 11}, false), normal({4}, false),
       normal({4}, false), normal({4, 1, 3, 3}, false), normal({4}, false), normal({4, 1, 3, 3}, false),
       normal({4}, false)},
      [](V& in) {
-       return V{ops::spatial_mix_grid(in[0], ops::scatter_plan(in[1], 15), in[2], in[3], in[4], in[5], in[6], in[7],
-                                      in[8], 3, 5)};
+       const ops::ScatterPlan plan = ops::scatter_plan(in[1], 15);
+       return V{occupied_rows(ops::spatial_mix_grid(in[0], plan, in[2], in[3], in[4], in[5], in[6], in[7], in[8], 3, 5),
+                              plan)};
      }},
     {"spatial_mix_grid", "spatial_mix_grid_model",
      {normal({1, kN, kF}, false), index({1, kN}, kGridXY * kGridXY), uniform01({1, kN}, false), normal({kF}, false),
       normal({kF}, false), normal({kF, 1, 3, 3}, false), normal({kF}, false), normal({kF, 1, 3, 3}, false),
       normal({kF}, false)},
      [](V& in) {
-       return V{ops::spatial_mix_grid(in[0], ops::scatter_plan(in[1], kGridXY * kGridXY), in[2], in[3], in[4], in[5],
-                                      in[6], in[7], in[8], kGridXY, kGridXY)};
+       const ops::ScatterPlan plan = ops::scatter_plan(in[1], kGridXY * kGridXY);
+       return V{occupied_rows(
+           ops::spatial_mix_grid(in[0], plan, in[2], in[3], in[4], in[5], in[6], in[7], in[8], kGridXY, kGridXY), plan)};
      }, true},
     {"channel_mlp", "channel_mlp_gathered",  // x [2, 9, 8] + grid [2, 6, 8][cell]: the batch's cell offsets
      {normal({2, 9, 8}, false), normal({2, 6, 8}, false), index({2, 9}, 6), normal({8, 8}, false), normal({8}, false),
