@@ -203,7 +203,7 @@ __device__ __forceinline__ void tma_wait_stores() {
     asm volatile("cp.async.bulk.wait_group 0;" ::: "memory");
 }
 
-template <int kCluster, bool kStagger, bool kGather>
+template <int kCluster, bool kStagger, int kGather>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
                         const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
@@ -299,18 +299,57 @@ __global__ void __launch_bounds__(kThreads, 1)
   };
   // kGather: the spatial mix's gather and residual into this warpgroup's 64 rows of the tile
   // before its products read them, s = x + filtered[cell] (fp32 sums rounded once to fp16, as
-  // gather_add_last_k: the same s bit for bit). A warp takes rows 64 wg + warp + 4 i (i < 16),
-  // its lanes a row's 32 16-byte chunks (one 512-byte row a load: coalesced, and each quarter of
-  // the warp one swizzled 128-byte box row: no bank conflicts); lane i < 16 finds row i's cell,
-  // the shuffles hand it on, and all 16 rows' loads are in flight at once (the accumulators and
-  // the hidden layer are dead between tiles, so their registers hold them).
-  auto gather_add = [&](unsigned char* xt, int64_t t) {
-    const int row = wg * 64 + warp;
-    long long cell = -1;  // lane i < 16: the filtered row of tile row `row + 4 i`, or -1 past M
+  // gather_add_last_k: the same s bit for bit). A warp takes rows 64 wg + warp + 4 i (i < 16);
+  // lane i < 16 finds row i's cell (row_cell) and shuffles hand it on.
+  // kGather 1 (gather_add): at the tile's start, the lanes a row's 32 16-byte chunks (one
+  // 512-byte row a load: coalesced, and each quarter of the warp one swizzled 128-byte box row:
+  // no bank conflicts), all 16 rows' loads in flight at once (the accumulators and the hidden
+  // layer are dead between tiles, so their registers hold them).
+  // kGather 2 (load_box, add_box): a box (64 columns) at a time, each added just before the
+  // first product that reads it (phase 0's slice b reads box b only), its loads issued two
+  // slices ahead under the products: boxes 0 and 1 of the next tile in phase 3, boxes 2 and 3 in
+  // slices 0 and 1 (the SMs' gathers spread over the tile instead of all at its start).
+  auto row_cell = [&](int64_t t) {
+    long long cell = -1;  // lane i < 16: the filtered row of tile row 64 wg + warp + 4 i, or -1 past M
     if (lane < 16) {
-      const int64_t p = int64_t{first_row(t)} + row + 4 * lane;
+      const int64_t p = int64_t{first_row(t)} + wg * 64 + warp + 4 * lane;
       if (p < gather.M) cell = (gather.B == 1 ? 0 : p / gather.N) * gather.cells + gather.idx[p];
     }
+    return cell;
+  };
+  // Box b's 4 chunks of this thread: rows 64 wg + warp + 4 k, k = 4 i + lane / 8, the 16 bytes at
+  // column 64 b + 8 (lane % 8) (8 lanes a row's 128 bytes of the box).
+  auto load_box = [&](uint4 (&r)[4], long long cells, int b) {
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      const long long c = __shfl_sync(0xffffffffu, cells, 4 * i + (lane >> 3));
+      r[i] = c >= 0 ? __ldg(reinterpret_cast<const uint4*>(gather.grid + c * kWidth + b * kBoxCols) + (lane & 7))
+                    : make_uint4(0, 0, 0, 0);
+    }
+  };
+  auto add_chunk = [](uint4* q, const uint4& f) {
+    uint4 v = *q;
+    __half2* vh = reinterpret_cast<__half2*>(&v);
+    const __half2* fh = reinterpret_cast<const __half2*>(&f);
+#pragma unroll
+    for (int e = 0; e < 4; ++e) {
+      const float2 a = __half22float2(vh[e]), b = __half22float2(fh[e]);
+      vh[e] = __floats2half2_rn(a.x + b.x, a.y + b.y);
+    }
+    *q = v;
+  };
+  auto add_box = [&](unsigned char* xt, const uint4 (&r)[4], int b) {
+#pragma unroll
+    for (int i = 0; i < 4; ++i)
+      add_chunk(reinterpret_cast<uint4*>(xt + tile_offset(wg * 64 + warp + 4 * (4 * i + (lane >> 3)),
+                                                          b * kBoxCols + 8 * (lane & 7))),
+                r[i]);
+    wgmma::fence_proxy_async();  // the writes visible to the products' (async proxy) reads
+    named_sync(2 + wg, 128);     // the warpgroup's 64 rows of the box all written
+  };
+  auto gather_add = [&](unsigned char* xt, int64_t t) {
+    const int row = wg * 64 + warp;
+    const long long cell = row_cell(t);
     uint4 f[16];
 #pragma unroll
     for (int i = 0; i < 16; ++i) {
@@ -318,18 +357,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       f[i] = c >= 0 ? __ldg(reinterpret_cast<const uint4*>(gather.grid + c * kWidth) + lane) : make_uint4(0, 0, 0, 0);
     }
 #pragma unroll
-    for (int i = 0; i < 16; ++i) {
-      uint4* q = reinterpret_cast<uint4*>(xt + tile_offset(row + 4 * i, 8 * lane));
-      uint4 v = *q;
-      __half2* vh = reinterpret_cast<__half2*>(&v);
-      const __half2* fh = reinterpret_cast<const __half2*>(&f[i]);
-#pragma unroll
-      for (int e = 0; e < 4; ++e) {
-        const float2 a = __half22float2(vh[e]), b = __half22float2(fh[e]);
-        vh[e] = __floats2half2_rn(a.x + b.x, a.y + b.y);
-      }
-      *q = v;
-    }
+    for (int i = 0; i < 16; ++i) add_chunk(reinterpret_cast<uint4*>(xt + tile_offset(row + 4 * i, 8 * lane)), f[i]);
     wgmma::fence_proxy_async();  // the writes visible to the products' (async proxy) reads
     named_sync(2 + wg, 128);     // the warpgroup's 64 rows all written
   };
@@ -369,6 +397,13 @@ __global__ void __launch_bounds__(kThreads, 1)
     }
   };
 
+  uint4 box_a[4], box_b[4];  // kGather 2: the boxes loaded ahead (even, odd)
+  long long cells_now = -1, cells_next = -1;  // kGather 2: row_cell of this tile, of the next
+  if (kGather == 2 && rounds > 0) {
+    cells_now = row_cell(0);
+    load_box(box_a, cells_now, 0);
+    load_box(box_b, cells_now, 1);
+  }
   if (kStagger && wg == 1 && rounds > 0) named_sync(1, kThreads);  // start kStaggerSlices behind
   for (int64_t t = 0; t < rounds; ++t) {
     unsigned char* xt = xbuf + (t & 1) * kTileBytes;
@@ -377,7 +412,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       tma_wait_stores<true>();  // tile t - 1's y has left the buffer that takes tile t + 1
       load_x(t + 1);
     }
-    if constexpr (kGather) gather_add(xt, t);
+    if constexpr (kGather == 1) gather_add(xt, t);
 #pragma unroll
     for (int s = 0; s < kSlicesPerTile; ++s) {
       const int64_t i = t * kSlicesPerTile + s;
@@ -395,6 +430,10 @@ __global__ void __launch_bounds__(kThreads, 1)
       if (kStagger && tid == 0 && s == kSlicesPerTile / 2 && t + 1 < rounds) {
         if (t >= 1) wait_parity(&xempty[(t + 1) & 1], static_cast<uint32_t>(((t - 1) >> 1) & 1));
         load_x(t + 1);
+      }
+      if constexpr (kGather == 2) {
+        if (s < 4) add_box(xt, s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
+        if (s == 4 && t + 1 < rounds) cells_next = row_cell(t + 1);
       }
       wait_parity(&full[i % kStages], static_cast<uint32_t>((i / kStages) & 1));
       const uint32_t slice = wgmma::smem_address(ring + (i % kStages) * kSliceBytes);
@@ -418,6 +457,14 @@ __global__ void __launch_bounds__(kThreads, 1)
         }
       }
       wgmma::commit();
+      if constexpr (kGather == 2) {  // the loads two slices ahead of their adds, under these products
+        if (s < 2) load_box(s == 0 ? box_a : box_b, cells_now, s + 2);
+        if (s == 13 && t + 1 < rounds) {
+          load_box(box_a, cells_next, 0);
+          load_box(box_b, cells_next, 1);
+          cells_now = cells_next;
+        }
+      }
       if (j == kSlicesPerPhase - 1) {  // the phase's products done: use them
         wgmma::wait<0>();
         release(i - 1);
@@ -440,7 +487,7 @@ __global__ void __launch_bounds__(kThreads, 1)
 }
 
 #else
-template <int kCluster, bool kStagger, bool kGather>
+template <int kCluster, bool kStagger, int kGather>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                         const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
@@ -469,16 +516,18 @@ std::atomic<bool>& stagger_setting() {
   return on;
 }
 
-// The gathered residual in the kernel's tile loads (GatheredRows): on by default (H100, session
-// 19: the L48 fp16 network alone 6.9 ms against 7.4, the benchmark 74 us against the gather
-// pass + kernel's 83); WAFFLE_WGMMA_GATHER = 0 in the environment switches it off, and then
-// channel_mlp_last_f16_wgmma_fwd declines rows (the op gathers first).
-std::atomic<bool>& gather_setting() {
-  static std::atomic<bool> on{[] {
+// The gathered residual in the kernel's tile loads (GatheredRows), form 1 (at each tile's start)
+// by default (H100, session 19: the L48 fp16 network alone 6.9 ms against 7.4, the benchmark
+// 74 us against the gather pass + kernel's 83); form 2 (a box at a time under the products)
+// built after that call, not yet measured. WAFFLE_WGMMA_GATHER = 0, 1 or 2 in the environment;
+// with 0 channel_mlp_last_f16_wgmma_fwd declines rows (the op gathers first).
+std::atomic<int>& gather_setting() {
+  static std::atomic<int> form{[] {
     const char* v = std::getenv("WAFFLE_WGMMA_GATHER");
-    return !(v && std::string(v) == "0");
+    const int n = v ? std::atoi(v) : 1;
+    return n >= 0 && n <= 2 ? n : 1;
   }()};
-  return on;
+  return form;
 }
 
 // A 2-d tensor map of a row-major [rows, 256] half matrix at `base`, boxes of 64 columns x
@@ -515,7 +564,7 @@ int clusters_that_fit(const void* kernel, cudaLaunchConfig_t cfg) {
   return n;
 }
 
-template <int kCluster, bool kStagger, bool kGather>
+template <int kCluster, bool kStagger, int kGather>
 void launch(const void* x, const void* w1, const void* b1, const void* w2, const void* b2, void* y, int64_t M,
             const GatherView& gather, Stream st) {
   cudaLaunchAttribute cluster{};
@@ -550,7 +599,10 @@ int set_channel_mlp_wgmma_cluster(int blocks) {
 }
 
 bool set_channel_mlp_wgmma_stagger(bool on) { return stagger_setting().exchange(on); }
-bool set_channel_mlp_wgmma_gather(bool on) { return gather_setting().exchange(on); }
+int set_channel_mlp_wgmma_gather(int form) {
+  WAFFLE_CHECK(form >= 0 && form <= 2, "channel_mlp (fp16, wgmma): the gathered residual's form is 0, 1 or 2, not ", form);
+  return gather_setting().exchange(form);
+}
 
 bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
   return s.F == kWidth && s.H == kWidth && wgmma_on(WgmmaKernel::kChannelMix) &&
@@ -559,7 +611,7 @@ bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
 
 bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
                                     void* y, const MlpShape& s, Stream st, const GatheredRows* rows) {
-  if (!channel_mlp_last_f16_wgmma(s) || (rows && !gather_setting().load())) return false;
+  if (!channel_mlp_last_f16_wgmma(s) || (rows && gather_setting().load() == 0)) return false;
   for (const void* p : {x, w1, b1, w2, b2, static_cast<const void*>(y), rows ? rows->grid : x})
     if (!aligned16(p)) return false;
   const int64_t M = s.B * s.N;
@@ -569,11 +621,14 @@ bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b
   const bool stagger = stagger_setting().load();
   if (rows) {  // the gathered residual: clusters of 1 (the default) only, fewer kernels to build
     const GatherView g{static_cast<const __half*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
-    (stagger ? launch<1, true, true> : launch<1, false, true>)(x, w1, b1, w2, b2, y, M, g, st);
+    if (gather_setting().load() == 2)
+      (stagger ? launch<1, true, 2> : launch<1, false, 2>)(x, w1, b1, w2, b2, y, M, g, st);
+    else
+      (stagger ? launch<1, true, 1> : launch<1, false, 1>)(x, w1, b1, w2, b2, y, M, g, st);
     return true;
   }
-  auto* run = cluster_setting().load() == 2 ? (stagger ? launch<2, true, false> : launch<2, false, false>)
-                                            : (stagger ? launch<1, true, false> : launch<1, false, false>);
+  auto* run = cluster_setting().load() == 2 ? (stagger ? launch<2, true, 0> : launch<2, false, 0>)
+                                            : (stagger ? launch<1, true, 0> : launch<1, false, 0>);
   run(x, w1, b1, w2, b2, y, M, GatherView{}, st);
   return true;
 }
