@@ -199,15 +199,14 @@ BENCHMARK(BM_spatial_mix_last_fwd_f16_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Ar
 
 #ifdef WAFFLE_WITH_CUDA
 // The fp16 channel mix with the spatial mix's gather and residual made in its tile loads
-// (channel_mlp's gathered residual in the wgmma kernel: gather 1 at each tile's start, 2 a box
-// at a time under the products) or by the gather pass first (gather 0: what the trunk ran
-// before), on the real cells of scan 00/000000 for projection
+// (gather 1: channel_mlp's gathered residual in the wgmma kernel) or by the gather pass first
+// (gather 0: what the trunk ran before), on the real cells of scan 00/000000 for projection
 // `proj`; the filtered grid made once, outside the timing.
 void BM_gathered_channel_mlp_f16_cuda(benchmark::State& state) {
   if (skip_without_cuda(state)) return;
   NoGradGuard ng;
   const int proj = static_cast<int>(state.range(0));
-  const int before = kernels::cuda::set_channel_mlp_wgmma_gather(static_cast<int>(state.range(1)));
+  const bool before = kernels::cuda::set_channel_mlp_wgmma_gather(state.range(1) != 0);
   const model::PreparedScan& scan = kitti_prepared();
   const model::Projection pr = model::PreprocessConfig::semantickitti().projections.at(proj);
   const int64_t H = pr.grid0, W = pr.grid1;
@@ -233,7 +232,7 @@ void BM_gathered_channel_mlp_f16_cuda(benchmark::State& state) {
 }
 BENCHMARK(BM_gathered_channel_mlp_f16_cuda)
     ->ArgNames({"proj", "gather"})
-    ->Args({0, 0})->Args({0, 1})->Args({0, 2})->Args({3, 0})->Args({3, 1})->Args({3, 2})
+    ->Args({0, 0})->Args({0, 1})->Args({3, 0})->Args({3, 1})
     ->UseManualTime()->Unit(benchmark::kMillisecond);
 #endif
 

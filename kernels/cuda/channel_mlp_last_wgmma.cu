@@ -24,6 +24,10 @@
 //     operand (a warp's 16 rows x 16 columns a k step); then y's halves hidden w2[half]^T with
 //     A from those registers; y + b2 + x in fp32, rounded once, written over the x tile's
 //     buffer and stored from there in row segments.
+// With GatheredRows (the trunk's inference layers), x is made in the tile: the spatial mix's
+// input plus its filtered grid's row of each point's cell, a box at a time under the products
+// (kGather): the spatial mix's gather pass (21 us a layer at the model's shape), its write of
+// the tokens and this kernel's read of them are saved.
 // The shared-memory operands are K-major with 128-byte swizzling (PTX ISA, "Shared memory
 // matrix layout", as TMA's CU_TENSOR_MAP_SWIZZLE_128B writes them): a box of 64 columns x R rows
 // holds row r at byte 128 r, its 16-byte chunk c at chunk c ^ (r % 8); the descriptor's stride
@@ -203,7 +207,7 @@ __device__ __forceinline__ void tma_wait_stores() {
     asm volatile("cp.async.bulk.wait_group 0;" ::: "memory");
 }
 
-template <int kCluster, bool kStagger, int kGather>
+template <int kCluster, bool kStagger, bool kGather>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
                         const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
@@ -299,16 +303,12 @@ __global__ void __launch_bounds__(kThreads, 1)
   };
   // kGather: the spatial mix's gather and residual into this warpgroup's 64 rows of the tile
   // before its products read them, s = x + filtered[cell] (fp32 sums rounded once to fp16, as
-  // gather_add_last_k: the same s bit for bit). A warp takes rows 64 wg + warp + 4 i (i < 16);
-  // lane i < 16 finds row i's cell (row_cell) and shuffles hand it on.
-  // kGather 1 (gather_add): at the tile's start, the lanes a row's 32 16-byte chunks (one
-  // 512-byte row a load: coalesced, and each quarter of the warp one swizzled 128-byte box row:
-  // no bank conflicts), all 16 rows' loads in flight at once (the accumulators and the hidden
-  // layer are dead between tiles, so their registers hold them).
-  // kGather 2 (load_box, add_box): a box (64 columns) at a time, each added just before the
-  // first product that reads it (phase 0's slice b reads box b only), its loads issued two
-  // slices ahead under the products: boxes 0 and 1 of the next tile in phase 3, boxes 2 and 3 in
-  // slices 0 and 1 (the SMs' gathers spread over the tile instead of all at its start).
+  // gather_add_last_k: the same s bit for bit). A warp takes rows 64 wg + warp + 4 k (k < 16);
+  // lane k < 16 finds row k's cell (row_cell) and shuffles hand it on. A box (64 columns) at a
+  // time, each added just before the first product that reads it (phase 0's slice b reads box b
+  // only), its loads issued two slices ahead under the products: boxes 0 and 1 of the next tile
+  // in phase 3, boxes 2 and 3 in slices 0 and 1. (All 16 rows' loads at the tile's start, the
+  // SMs' gathers all at once: 0.074 ms at the model's shape against 0.069; H100, session 19.)
   auto row_cell = [&](int64_t t) {
     long long cell = -1;  // lane i < 16: the filtered row of tile row 64 wg + warp + 4 i, or -1 past M
     if (lane < 16) {
@@ -347,20 +347,6 @@ __global__ void __launch_bounds__(kThreads, 1)
     wgmma::fence_proxy_async();  // the writes visible to the products' (async proxy) reads
     named_sync(2 + wg, 128);     // the warpgroup's 64 rows of the box all written
   };
-  auto gather_add = [&](unsigned char* xt, int64_t t) {
-    const int row = wg * 64 + warp;
-    const long long cell = row_cell(t);
-    uint4 f[16];
-#pragma unroll
-    for (int i = 0; i < 16; ++i) {
-      const long long c = __shfl_sync(0xffffffffu, cell, i);
-      f[i] = c >= 0 ? __ldg(reinterpret_cast<const uint4*>(gather.grid + c * kWidth) + lane) : make_uint4(0, 0, 0, 0);
-    }
-#pragma unroll
-    for (int i = 0; i < 16; ++i) add_chunk(reinterpret_cast<uint4*>(xt + tile_offset(row + 4 * i, 8 * lane)), f[i]);
-    wgmma::fence_proxy_async();  // the writes visible to the products' (async proxy) reads
-    named_sync(2 + wg, 128);     // the warpgroup's 64 rows all written
-  };
   // y = acc + b2 + x for columns [h kHalf, (h + 1) kHalf), over the x tile.
   auto y_half = [&](unsigned char* xt, int h) {
 #pragma unroll
@@ -397,9 +383,9 @@ __global__ void __launch_bounds__(kThreads, 1)
     }
   };
 
-  uint4 box_a[4], box_b[4];  // kGather 2: the boxes loaded ahead (even, odd)
-  long long cells_now = -1, cells_next = -1;  // kGather 2: row_cell of this tile, of the next
-  if (kGather == 2 && rounds > 0) {
+  uint4 box_a[4], box_b[4];  // kGather: the boxes loaded ahead (even, odd)
+  long long cells_now = -1, cells_next = -1;  // kGather: row_cell of this tile, of the next
+  if (kGather && rounds > 0) {
     cells_now = row_cell(0);
     load_box(box_a, cells_now, 0);
     load_box(box_b, cells_now, 1);
@@ -412,7 +398,6 @@ __global__ void __launch_bounds__(kThreads, 1)
       tma_wait_stores<true>();  // tile t - 1's y has left the buffer that takes tile t + 1
       load_x(t + 1);
     }
-    if constexpr (kGather == 1) gather_add(xt, t);
 #pragma unroll
     for (int s = 0; s < kSlicesPerTile; ++s) {
       const int64_t i = t * kSlicesPerTile + s;
@@ -431,7 +416,7 @@ __global__ void __launch_bounds__(kThreads, 1)
         if (t >= 1) wait_parity(&xempty[(t + 1) & 1], static_cast<uint32_t>(((t - 1) >> 1) & 1));
         load_x(t + 1);
       }
-      if constexpr (kGather == 2) {
+      if constexpr (kGather) {
         if (s < 4) add_box(xt, s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
         if (s == 4 && t + 1 < rounds) cells_next = row_cell(t + 1);
       }
@@ -457,7 +442,7 @@ __global__ void __launch_bounds__(kThreads, 1)
         }
       }
       wgmma::commit();
-      if constexpr (kGather == 2) {  // the loads two slices ahead of their adds, under these products
+      if constexpr (kGather) {  // the loads two slices ahead of their adds, under these products
         if (s < 2) load_box(s == 0 ? box_a : box_b, cells_now, s + 2);
         if (s == 13 && t + 1 < rounds) {
           load_box(box_a, cells_next, 0);
@@ -487,7 +472,7 @@ __global__ void __launch_bounds__(kThreads, 1)
 }
 
 #else
-template <int kCluster, bool kStagger, int kGather>
+template <int kCluster, bool kStagger, bool kGather>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                         const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
@@ -516,18 +501,16 @@ std::atomic<bool>& stagger_setting() {
   return on;
 }
 
-// The gathered residual in the kernel's tile loads (GatheredRows), form 1 (at each tile's start)
-// by default (H100, session 19: the L48 fp16 network alone 6.9 ms against 7.4, the benchmark
-// 74 us against the gather pass + kernel's 83); form 2 (a box at a time under the products)
-// built after that call, not yet measured. WAFFLE_WGMMA_GATHER = 0, 1 or 2 in the environment;
-// with 0 channel_mlp_last_f16_wgmma_fwd declines rows (the op gathers first).
-std::atomic<int>& gather_setting() {
-  static std::atomic<int> form{[] {
+// The gathered residual in the kernel's tile loads (GatheredRows): on by default (H100, session
+// 19: the L48 fp16 network alone 6.6 ms against 7.2, the benchmark 0.069 ms against the gather
+// pass + kernel's 0.084); WAFFLE_WGMMA_GATHER = 0 in the environment switches it off, and then
+// channel_mlp_last_f16_wgmma_fwd declines rows (the op gathers first).
+std::atomic<bool>& gather_setting() {
+  static std::atomic<bool> on{[] {
     const char* v = std::getenv("WAFFLE_WGMMA_GATHER");
-    const int n = v ? std::atoi(v) : 1;
-    return n >= 0 && n <= 2 ? n : 1;
+    return !(v && std::string(v) == "0");
   }()};
-  return form;
+  return on;
 }
 
 // A 2-d tensor map of a row-major [rows, 256] half matrix at `base`, boxes of 64 columns x
@@ -564,7 +547,7 @@ int clusters_that_fit(const void* kernel, cudaLaunchConfig_t cfg) {
   return n;
 }
 
-template <int kCluster, bool kStagger, int kGather>
+template <int kCluster, bool kStagger, bool kGather>
 void launch(const void* x, const void* w1, const void* b1, const void* w2, const void* b2, void* y, int64_t M,
             const GatherView& gather, Stream st) {
   cudaLaunchAttribute cluster{};
@@ -599,10 +582,7 @@ int set_channel_mlp_wgmma_cluster(int blocks) {
 }
 
 bool set_channel_mlp_wgmma_stagger(bool on) { return stagger_setting().exchange(on); }
-int set_channel_mlp_wgmma_gather(int form) {
-  WAFFLE_CHECK(form >= 0 && form <= 2, "channel_mlp (fp16, wgmma): the gathered residual's form is 0, 1 or 2, not ", form);
-  return gather_setting().exchange(form);
-}
+bool set_channel_mlp_wgmma_gather(bool on) { return gather_setting().exchange(on); }
 
 bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
   return s.F == kWidth && s.H == kWidth && wgmma_on(WgmmaKernel::kChannelMix) &&
@@ -611,7 +591,7 @@ bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
 
 bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
                                     void* y, const MlpShape& s, Stream st, const GatheredRows* rows) {
-  if (!channel_mlp_last_f16_wgmma(s) || (rows && gather_setting().load() == 0)) return false;
+  if (!channel_mlp_last_f16_wgmma(s) || (rows && !gather_setting().load())) return false;
   for (const void* p : {x, w1, b1, w2, b2, static_cast<const void*>(y), rows ? rows->grid : x})
     if (!aligned16(p)) return false;
   const int64_t M = s.B * s.N;
@@ -621,14 +601,11 @@ bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b
   const bool stagger = stagger_setting().load();
   if (rows) {  // the gathered residual: clusters of 1 (the default) only, fewer kernels to build
     const GatherView g{static_cast<const __half*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
-    if (gather_setting().load() == 2)
-      (stagger ? launch<1, true, 2> : launch<1, false, 2>)(x, w1, b1, w2, b2, y, M, g, st);
-    else
-      (stagger ? launch<1, true, 1> : launch<1, false, 1>)(x, w1, b1, w2, b2, y, M, g, st);
+    (stagger ? launch<1, true, true> : launch<1, false, true>)(x, w1, b1, w2, b2, y, M, g, st);
     return true;
   }
-  auto* run = cluster_setting().load() == 2 ? (stagger ? launch<2, true, 0> : launch<2, false, 0>)
-                                            : (stagger ? launch<1, true, 0> : launch<1, false, 0>);
+  auto* run = cluster_setting().load() == 2 ? (stagger ? launch<2, true, false> : launch<2, false, false>)
+                                            : (stagger ? launch<1, true, false> : launch<1, false, false>);
   run(x, w1, b1, w2, b2, y, M, GatherView{}, st);
   return true;
 }
