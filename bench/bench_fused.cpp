@@ -154,7 +154,9 @@ void BM_channel_mlp_last_f16_variant_cuda(benchmark::State& s) {
 // One spatial mix on the real cell index of scan 00/000000 for projection `proj` (0 along z
 // 250 x 250, 1 along y 250 x 12, 3 the range image 64 x 1024): the channels-last kernels skip
 // empty cells, so the scan's occupancy, not a uniform random index, sets their work.
-void run_spatial(benchmark::State& state, Device dev, int proj, ops::TokenLayout layout = kFirst, bool f16 = false) {
+// grid_only: ops::spatial_mix_grid (channels-last), the mix stopped before its gather.
+void run_spatial(benchmark::State& state, Device dev, int proj, ops::TokenLayout layout = kFirst, bool f16 = false,
+                 bool grid_only = false) {
   if (dev == Device::CUDA && skip_without_cuda(state)) return;
   NoGradGuard ng;
   Generator g(11);
@@ -169,7 +171,10 @@ void run_spatial(benchmark::State& state, Device dev, int proj, ops::TokenLayout
   Tensor scale = random_tensor({kF}, dev, 2), shift = random_tensor({kF}, dev, 3);
   Tensor w1 = random_tensor({kF, 1, 3, 3}, dev, 4), b1 = random_tensor({kF}, dev, 5);
   Tensor w2 = random_tensor({kF, 1, 3, 3}, dev, 6), b2 = random_tensor({kF}, dev, 7);
-  auto run = [&] { return ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W, layout); };
+  auto run = [&] {
+    return grid_only ? ops::spatial_mix_grid(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W)
+                     : ops::spatial_mix(x, plan, weight, scale, shift, w1, b1, w2, b2, H, W, layout);
+  };
   warm_up(dev, run);
   for (auto _ : state) {
     if (dev == Device::CUDA)
@@ -184,7 +189,7 @@ void run_spatial(benchmark::State& state, Device dev, int proj, ops::TokenLayout
   int64_t occupied = 0;
   for (int32_t c : cells) occupied += !seen[c]++;
   state.counters["occupied"] = double(occupied) / double(H * W);
-  report(state, (f16 ? 2.0 : 4.0) * (2 * kF * kN + 4 * kF * occupied) + 8.0 * kN);
+  report(state, (f16 ? 2.0 : 4.0) * ((grid_only ? 1 : 2) * kF * kN + 4 * kF * occupied) + 8.0 * kN);
 }
 void BM_spatial_mix_fwd_cpu(benchmark::State& s) { run_spatial(s, Device::CPU, int(s.range(0))); }
 void BM_spatial_mix_fwd_cuda(benchmark::State& s) { run_spatial(s, Device::CUDA, int(s.range(0))); }
@@ -196,6 +201,8 @@ BENCHMARK(BM_spatial_mix_fwd_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->Use
 BENCHMARK(BM_spatial_mix_last_fwd_cpu)->ArgName("proj")->Arg(0)->UseRealTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_spatial_mix_last_fwd_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_spatial_mix_last_fwd_f16_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
+void BM_spatial_mix_grid_f16_cuda(benchmark::State& s) { run_spatial(s, Device::CUDA, int(s.range(0)), kLast, true, true); }
+BENCHMARK(BM_spatial_mix_grid_f16_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 #ifdef WAFFLE_WITH_CUDA
 // The fp16 channel mix with the spatial mix's gather and residual made in its tile loads

@@ -17,7 +17,8 @@
 //   (kernels/cuda/channel_mlp_last_wgmma.cu).
 //   spatial_mix_last is three passes (kernels/cuda/spatial_mix_last.cu): the scatter with the
 //   affine (balanced chunks of the plan's order), both convolutions in one pass over 8 x 8 tiles
-//   in shared memory, the gather with the residual add;
+//   in shared memory, the gather with the residual add (in the fp16 trunk's inference layers the
+//   wgmma channel mix makes that gather itself: GatheredRows);
 //   consecutive threads take consecutive channels, and only occupied cells (and the cells around
 //   them that the convolutions need) are read or written.
 #pragma once
