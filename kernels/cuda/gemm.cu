@@ -38,26 +38,42 @@ __global__ void bias_rows_k(const float* __restrict__ bias, float* __restrict__ 
 // y = bias + w x for a term of few channels (C <= kSmallC, f32, channels first): the bias fill
 // and that term's product in one pass (cuBLAS's product over K = 5 read and wrote the
 // embedding's 60 MB tokens once more: 50 us beside the fill's 25, H100, session 18, ncu).
-// Channels-last y: a block a point (b, n) at a time, its threads along f; channels-first: a
-// block row a (b, f), its threads along n. Sums in channel order from the bias, fp32.
+// Channels-last y: a block kSmallPoints points at a time, their x (strided by N) staged in
+// shared memory by coalesced loads, its threads along f with w's row and the bias in registers
+// (a block a point, each thread loading the point's C channels itself, waited on those loads
+// point after point: 138 us for the embedding's 60 MB, H100, session 19, ncu); channels-first:
+// a block row a (b, f), its threads along n. Sums in channel order from the bias, fp32.
 constexpr int kSmallC = 8;
+constexpr int kSmallPoints = 32;
 template <bool kYLast>
 __global__ void bias_small_product_k(const float* __restrict__ bias, const float* __restrict__ x,
                                      const float* __restrict__ w, float* __restrict__ y, int64_t B, int64_t N, int C,
                                      int64_t F) {
   if constexpr (kYLast) {
-    for (int64_t r = blockIdx.x; r < B * N; r += gridDim.x) {
-      const int64_t b = r / N, n = r % N;
-      float xv[kSmallC];
-#pragma unroll
-      for (int c = 0; c < kSmallC; ++c) xv[c] = c < C ? x[(b * C + c) * N + n] : 0.f;
-      for (int64_t f = threadIdx.x; f < F; f += blockDim.x) {
-        float acc = bias[f];
-#pragma unroll
-        for (int c = 0; c < kSmallC; ++c)
-          if (c < C) acc = fmaf(w[f * C + c], xv[c], acc);
-        y[r * F + f] = acc;
+    __shared__ float xs[kSmallC][kSmallPoints];
+    const int64_t rows = B * N;
+    for (int64_t r0 = int64_t(blockIdx.x) * kSmallPoints; r0 < rows; r0 += int64_t(gridDim.x) * kSmallPoints) {
+      for (int i = threadIdx.x; i < C * kSmallPoints; i += blockDim.x) {
+        const int c = i / kSmallPoints, p = i % kSmallPoints;
+        const int64_t r = r0 + p;
+        xs[c][p] = r < rows ? x[((r / N) * C + c) * N + r % N] : 0.f;
       }
+      __syncthreads();
+      const int points = static_cast<int>(rows - r0 < kSmallPoints ? rows - r0 : kSmallPoints);
+      for (int64_t f = threadIdx.x; f < F; f += blockDim.x) {
+        float wv[kSmallC];
+#pragma unroll
+        for (int c = 0; c < kSmallC; ++c) wv[c] = c < C ? w[f * C + c] : 0.f;
+        const float b0 = bias[f];
+        for (int p = 0; p < points; ++p) {
+          float acc = b0;
+#pragma unroll
+          for (int c = 0; c < kSmallC; ++c)
+            if (c < C) acc = fmaf(wv[c], xs[c][p], acc);
+          y[(r0 + p) * F + f] = acc;
+        }
+      }
+      __syncthreads();  // xs is rewritten for the next points
     }
   } else {
     for (int64_t r = blockIdx.y; r < B * F; r += gridDim.y) {
@@ -112,8 +128,8 @@ void bias_small_product(const float* bias, const float* x, const float* w, float
   WAFFLE_CHECK(bias_small_product_fits(C), "bias_small_product: C = ", C, " is not in [1, ", kSmallC, "]");
   if (B * N * F == 0) return;
   if (y_last) {
-    bias_small_product_k<true><<<unsigned(std::min<int64_t>(B * N, 8192)), 256, 0, as_cuda(s)>>>(bias, x, w, y, B, N,
-                                                                                                 int(C), F);
+    const int64_t blocks = std::min<int64_t>((B * N + kSmallPoints - 1) / kSmallPoints, 8192);
+    bias_small_product_k<true><<<unsigned(blocks), 256, 0, as_cuda(s)>>>(bias, x, w, y, B, N, int(C), F);
   } else {
     const dim3 grid(unsigned(std::min<int64_t>((N + 255) / 256, 64)), unsigned(std::min<int64_t>(B * F, 65535)));
     bias_small_product_k<false><<<grid, 256, 0, as_cuda(s)>>>(bias, x, w, y, B, N, int(C), F);

@@ -30,11 +30,18 @@ __global__ void block_min_k(const float* __restrict__ p, int64_t n, int64_t stri
   if (threadIdx.x < 3) part[blockIdx.x * 3 + threadIdx.x] = red[threadIdx.x][0];
 }
 
-__global__ void fold_min_k(float* part, int blocks) {
-  if (threadIdx.x >= 3) return;
-  float m = FLT_MAX;
-  for (int b = 0; b < blocks; ++b) m = fminf(m, part[b * 3 + threadIdx.x]);
-  part[threadIdx.x] = m;  // part[0..2] = the minima
+// One block of kMinBlocks threads, a partial each, reduced in shared memory (three threads
+// walking the 256 partials in turn took 25 us, H100, session 19, ncu).
+__global__ void fold_min_k(float* part) {
+  __shared__ float red[3][kMinBlocks];
+  for (int a = 0; a < 3; ++a) red[a][threadIdx.x] = part[threadIdx.x * 3 + a];
+  __syncthreads();
+  for (int h = kMinBlocks / 2; h > 0; h /= 2) {
+    if (threadIdx.x < h)
+      for (int a = 0; a < 3; ++a) red[a][threadIdx.x] = fminf(red[a][threadIdx.x], red[a][threadIdx.x + h]);
+    __syncthreads();
+  }
+  if (threadIdx.x < 3) part[threadIdx.x] = red[threadIdx.x][0];  // part[0..2] = the minima
 }
 
 // key = qx << 42 | qy << 21 | qz with q = int((p - min) / voxel) (float32, truncated: d >= 0).
@@ -52,7 +59,13 @@ __global__ void voxel_keys_k(const float* __restrict__ p, int64_t n, int64_t str
     keys[i] = key;
     vals[i] = static_cast<int32_t>(i);
   }
-  atomicMax(qmax, local);  // integers: the same value on every run
+  // The warp's largest, then one atomic a warp (an atomic a thread on the one word took 95 us
+  // for 124,668 points, H100, session 19, ncu). Integers: the same value on every run.
+  for (int o = 16; o > 0; o /= 2) {
+    const unsigned long long other = __shfl_xor_sync(0xffffffffu, local, o);
+    local = other > local ? other : local;
+  }
+  if ((threadIdx.x & 31) == 0) atomicMax(qmax, local);
 }
 
 __global__ void run_heads_k(const uint64_t* __restrict__ sorted, int64_t n, uint8_t* __restrict__ head) {
@@ -92,7 +105,7 @@ int64_t voxelize(const float* pts, int64_t n, int64_t stride, float voxel, int32
   WAFFLE_CUDA_CHECK(cudaMemsetAsync(counters, 0, 2 * sizeof(int64_t), s));
   block_min_k<<<kMinBlocks, kThreads, 0, s>>>(pts, n, stride, part);
   WAFFLE_CUDA_LAUNCH_CHECK("voxelize_min");
-  fold_min_k<<<1, 32, 0, s>>>(part, kMinBlocks);
+  fold_min_k<<<1, kMinBlocks, 0, s>>>(part);
   WAFFLE_CUDA_LAUNCH_CHECK("voxelize_min_fold");
   voxel_keys_k<<<grid_for(n, kThreads), kThreads, 0, s>>>(pts, n, stride, voxel, part, keys_in, vals_in,
                                                           reinterpret_cast<unsigned long long*>(counters));
