@@ -213,7 +213,7 @@ void BM_gathered_channel_mlp_f16_cuda(benchmark::State& state) {
   if (skip_without_cuda(state)) return;
   NoGradGuard ng;
   const int proj = static_cast<int>(state.range(0));
-  const int before = kernels::cuda::set_channel_mlp_wgmma_gather(static_cast<int>(state.range(1)));
+  const bool before = kernels::cuda::set_channel_mlp_wgmma_gather(state.range(1) != 0);
   const model::PreparedScan& scan = kitti_prepared();
   const model::Projection pr = model::PreprocessConfig::semantickitti().projections.at(proj);
   const int64_t H = pr.grid0, W = pr.grid1;
@@ -239,7 +239,7 @@ void BM_gathered_channel_mlp_f16_cuda(benchmark::State& state) {
 }
 BENCHMARK(BM_gathered_channel_mlp_f16_cuda)
     ->ArgNames({"proj", "gather"})
-    ->Args({0, 0})->Args({0, 1})->Args({0, 2})->Args({3, 0})->Args({3, 1})->Args({3, 2})
+    ->Args({0, 0})->Args({0, 1})->Args({3, 0})->Args({3, 1})
     ->UseManualTime()->Unit(benchmark::kMillisecond);
 #endif
 

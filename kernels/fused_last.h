@@ -93,10 +93,9 @@ int set_channel_mlp_wgmma_cluster(int blocks);
 // the epilogues overlap the other's products); off unless WAFFLE_WGMMA_STAGGER=1. Returns the
 // setting before.
 bool set_channel_mlp_wgmma_stagger(bool on);
-// How it takes GatheredRows: 0 not (_fwd declines them and the op gathers first), 1 or 2 (the
-// kernel's forms: channel_mlp_last_wgmma.cu); WAFFLE_WGMMA_GATHER in the environment, else 1.
-// Returns the setting before.
-int set_channel_mlp_wgmma_gather(int form);
+// Whether it takes GatheredRows (else _fwd declines them and the op gathers first): on unless
+// set off or WAFFLE_WGMMA_GATHER=0. Returns the setting before.
+bool set_channel_mlp_wgmma_gather(bool on);
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,
                               const float* w2, const float* b2, void* y, void* grid, void* filtered, float* part,

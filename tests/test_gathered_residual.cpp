@@ -135,7 +135,7 @@ TEST(GatheredResidual, Fp16WgmmaKernelIsTheGatherPassBitForBit) {
     GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMix, true);
   struct Restore {
-    int gather = kernels::cuda::set_channel_mlp_wgmma_gather(1);
+    bool gather = kernels::cuda::set_channel_mlp_wgmma_gather(true);
     bool stagger = kernels::cuda::set_channel_mlp_wgmma_stagger(true);
     ~Restore() {
       kernels::cuda::set_channel_mlp_wgmma_gather(gather);
@@ -145,26 +145,24 @@ TEST(GatheredResidual, Fp16WgmmaKernelIsTheGatherPassBitForBit) {
   for (const auto& l : {Layer(1, 256, 58568, 250, 250, 6), Layer(2, 256, 333, 17, 23, 7), Layer(1, 256, 1, 3, 3, 8),
                         Layer(1, 256, 128 * 132 * 2, 64, 64, 11)}) {
     const Tensor ref = l.run(Device::CPU, DType::F64, false);
-    kernels::cuda::set_channel_mlp_wgmma_gather(0);
+    kernels::cuda::set_channel_mlp_wgmma_gather(false);
     const Tensor passes = l.run(Device::CUDA, DType::F16, true);
     expect_same_bits(passes, l.run(Device::CUDA, DType::F16, false));
+    kernels::cuda::set_channel_mlp_wgmma_gather(true);
     for (const bool stagger : {true, false}) {
-      for (const int form : {1, 2}) {
-        SCOPED_TRACE(::testing::Message() << "B " << l.B << " N " << l.N << (stagger ? ", staggered" : "") << ", form " << form);
-        kernels::cuda::set_channel_mlp_wgmma_stagger(stagger);
-        kernels::cuda::set_channel_mlp_wgmma_gather(form);
-        const Tensor fused = l.run(Device::CUDA, DType::F16, true);
-        expect_same_bits(fused, passes);
-        const double rel = test::rel_l2(fused.to(DType::F32).to(Device::CPU).to(DType::F64), ref);
-        EXPECT_LE(rel, 4.0 / 2048);  // the fp16 trunk's bound (tests/test_fp16_trunk.cpp)
-        std::printf("  gathered residual, fp16 wgmma%s, form %d, B %lld N %lld: relative L2 %.3g against float64\n",
-                    stagger ? " (staggered)" : "", form, (long long)l.B, (long long)l.N, rel);
-      }
+      SCOPED_TRACE(::testing::Message() << "B " << l.B << " N " << l.N << (stagger ? ", staggered" : ""));
+      kernels::cuda::set_channel_mlp_wgmma_stagger(stagger);
+      const Tensor fused = l.run(Device::CUDA, DType::F16, true);
+      expect_same_bits(fused, passes);
+      const double rel = test::rel_l2(fused.to(DType::F32).to(Device::CPU).to(DType::F64), ref);
+      EXPECT_LE(rel, 4.0 / 2048);  // the fp16 trunk's bound (tests/test_fp16_trunk.cpp)
+      std::printf("  gathered residual, fp16 wgmma%s, B %lld N %lld: relative L2 %.3g against float64\n",
+                  stagger ? " (staggered)" : "", (long long)l.B, (long long)l.N, rel);
     }
   }
   // The kernel takes the rows (the checks above would pass on the gather pass alone).
   NoGradGuard ng;
-  kernels::cuda::set_channel_mlp_wgmma_gather(1);
+  kernels::cuda::set_channel_mlp_wgmma_gather(true);
   const Layer l(1, 256, 1000, 8, 8, 9);
   auto half = [](const Tensor& t) { return t.to(Device::CUDA).to(DType::F16); };
   const Tensor x = half(l.x), w1 = half(l.w1), b1 = half(l.b1), w2 = half(l.w2), b2 = half(l.b2);

@@ -207,7 +207,7 @@ __device__ __forceinline__ void tma_wait_stores() {
     asm volatile("cp.async.bulk.wait_group 0;" ::: "memory");
 }
 
-template <int kCluster, bool kStagger, int kGather>
+template <int kCluster, bool kStagger, bool kGather>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
                         const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
@@ -327,21 +327,14 @@ __global__ void __launch_bounds__(kThreads, 1)
                     : make_uint4(0, 0, 0, 0);
     }
   };
-  // (kGather 2: in half2 arithmetic, HADD2's one rounding of the exact sum; the fp32 sum rounded
-  // to fp16 is the same value, fp32 holding more than 2 x 11 + 2 bits: double rounding is then
-  // innocuous.)
   auto add_chunk = [](uint4* q, const uint4& f) {
     uint4 v = *q;
     __half2* vh = reinterpret_cast<__half2*>(&v);
     const __half2* fh = reinterpret_cast<const __half2*>(&f);
 #pragma unroll
     for (int e = 0; e < 4; ++e) {
-      if constexpr (kGather == 2) {
-        vh[e] = __hadd2(vh[e], fh[e]);
-      } else {
-        const float2 a = __half22float2(vh[e]), b = __half22float2(fh[e]);
-        vh[e] = __floats2half2_rn(a.x + b.x, a.y + b.y);
-      }
+      const float2 a = __half22float2(vh[e]), b = __half22float2(fh[e]);
+      vh[e] = __floats2half2_rn(a.x + b.x, a.y + b.y);
     }
     *q = v;
   };
@@ -392,7 +385,7 @@ __global__ void __launch_bounds__(kThreads, 1)
 
   uint4 box_a[4], box_b[4];  // kGather: the boxes loaded ahead (even, odd)
   long long cells_now = -1, cells_next = -1;  // kGather: row_cell of this tile, of the next
-  if (kGather > 0 && rounds > 0) {
+  if (kGather && rounds > 0) {
     cells_now = row_cell(0);
     load_box(box_a, cells_now, 0);
     load_box(box_b, cells_now, 1);
@@ -423,10 +416,8 @@ __global__ void __launch_bounds__(kThreads, 1)
         if (t >= 1) wait_parity(&xempty[(t + 1) & 1], static_cast<uint32_t>(((t - 1) >> 1) & 1));
         load_x(t + 1);
       }
-      if constexpr (kGather > 0) {
-        // box s before the products that read it (kGather 2: box 0 of tiles after the first in
-        // the tile before, under its products)
-        if (s < 4 && (kGather == 1 || s > 0 || t == 0)) add_box(xt, s % 2 == 0 ? box_a : box_b, s);
+      if constexpr (kGather) {
+        if (s < 4) add_box(xt, s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
         if (s == 4 && t + 1 < rounds) cells_next = row_cell(t + 1);
       }
       wait_parity(&full[i % kStages], static_cast<uint32_t>((i / kStages) & 1));
@@ -451,16 +442,12 @@ __global__ void __launch_bounds__(kThreads, 1)
         }
       }
       wgmma::commit();
-      if constexpr (kGather > 0) {  // the loads two slices ahead of their adds, under these products
+      if constexpr (kGather) {  // the loads two slices ahead of their adds, under these products
         if (s < 2) load_box(s == 0 ? box_a : box_b, cells_now, s + 2);
-        if (s == (kGather == 2 ? 11 : 13) && t + 1 < rounds) {
+        if (s == 13 && t + 1 < rounds) {
           load_box(box_a, cells_next, 0);
           load_box(box_b, cells_next, 1);
           cells_now = cells_next;
-        }
-        if (kGather == 2 && s == 14 && t + 1 < rounds) {  // the next tile's box 0, once its x landed
-          wait_parity(&xfull[(t + 1) & 1], static_cast<uint32_t>(((t + 1) >> 1) & 1));
-          add_box(xbuf + ((t + 1) & 1) * kTileBytes, box_a, 0);
         }
       }
       if (j == kSlicesPerPhase - 1) {  // the phase's products done: use them
@@ -485,7 +472,7 @@ __global__ void __launch_bounds__(kThreads, 1)
 }
 
 #else
-template <int kCluster, bool kStagger, int kGather>
+template <int kCluster, bool kStagger, bool kGather>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                         const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
@@ -517,16 +504,13 @@ std::atomic<bool>& stagger_setting() {
 // The gathered residual in the kernel's tile loads (GatheredRows): on by default (H100, session
 // 19: the L48 fp16 network alone 6.6 ms against 7.2, the benchmark 0.069 ms against the gather
 // pass + kernel's 0.084); WAFFLE_WGMMA_GATHER = 0 in the environment switches it off, and then
-// channel_mlp_last_f16_wgmma_fwd declines rows (the op gathers first). Form 2 (WAFFLE_WGMMA_GATHER=2,
-// built after call 5, not yet measured): the adds in half2 arithmetic, and each tile's box 0
-// added in the tile before, under its products (the first tile's box 0 waited on no products).
-std::atomic<int>& gather_setting() {
-  static std::atomic<int> form{[] {
+// channel_mlp_last_f16_wgmma_fwd declines rows (the op gathers first).
+std::atomic<bool>& gather_setting() {
+  static std::atomic<bool> on{[] {
     const char* v = std::getenv("WAFFLE_WGMMA_GATHER");
-    const int n = v ? std::atoi(v) : 1;
-    return n >= 0 && n <= 2 ? n : 1;
+    return !(v && std::string(v) == "0");
   }()};
-  return form;
+  return on;
 }
 
 // A 2-d tensor map of a row-major [rows, 256] half matrix at `base`, boxes of 64 columns x
@@ -563,7 +547,7 @@ int clusters_that_fit(const void* kernel, cudaLaunchConfig_t cfg) {
   return n;
 }
 
-template <int kCluster, bool kStagger, int kGather>
+template <int kCluster, bool kStagger, bool kGather>
 void launch(const void* x, const void* w1, const void* b1, const void* w2, const void* b2, void* y, int64_t M,
             const GatherView& gather, Stream st) {
   cudaLaunchAttribute cluster{};
@@ -598,10 +582,7 @@ int set_channel_mlp_wgmma_cluster(int blocks) {
 }
 
 bool set_channel_mlp_wgmma_stagger(bool on) { return stagger_setting().exchange(on); }
-int set_channel_mlp_wgmma_gather(int form) {
-  WAFFLE_CHECK(form >= 0 && form <= 2, "channel_mlp (fp16, wgmma): the gathered residual's form is 0, 1 or 2, not ", form);
-  return gather_setting().exchange(form);
-}
+bool set_channel_mlp_wgmma_gather(bool on) { return gather_setting().exchange(on); }
 
 bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
   return s.F == kWidth && s.H == kWidth && wgmma_on(WgmmaKernel::kChannelMix) &&
@@ -610,7 +591,7 @@ bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
 
 bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
                                     void* y, const MlpShape& s, Stream st, const GatheredRows* rows) {
-  if (!channel_mlp_last_f16_wgmma(s) || (rows && gather_setting().load() == 0)) return false;
+  if (!channel_mlp_last_f16_wgmma(s) || (rows && !gather_setting().load())) return false;
   for (const void* p : {x, w1, b1, w2, b2, static_cast<const void*>(y), rows ? rows->grid : x})
     if (!aligned16(p)) return false;
   const int64_t M = s.B * s.N;
@@ -620,14 +601,11 @@ bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b
   const bool stagger = stagger_setting().load();
   if (rows) {  // the gathered residual: clusters of 1 (the default) only, fewer kernels to build
     const GatherView g{static_cast<const __half*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
-    if (gather_setting().load() == 2)
-      (stagger ? launch<1, true, 2> : launch<1, false, 2>)(x, w1, b1, w2, b2, y, M, g, st);
-    else
-      (stagger ? launch<1, true, 1> : launch<1, false, 1>)(x, w1, b1, w2, b2, y, M, g, st);
+    (stagger ? launch<1, true, true> : launch<1, false, true>)(x, w1, b1, w2, b2, y, M, g, st);
     return true;
   }
-  auto* run = cluster_setting().load() == 2 ? (stagger ? launch<2, true, 0> : launch<2, false, 0>)
-                                            : (stagger ? launch<1, true, 0> : launch<1, false, 0>);
+  auto* run = cluster_setting().load() == 2 ? (stagger ? launch<2, true, false> : launch<2, false, false>)
+                                            : (stagger ? launch<1, true, false> : launch<1, false, false>);
   run(x, w1, b1, w2, b2, y, M, GatherView{}, st);
   return true;
 }
