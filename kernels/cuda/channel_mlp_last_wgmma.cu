@@ -308,7 +308,9 @@ __global__ void __launch_bounds__(kThreads, 1)
   // time, each added just before the first product that reads it (phase 0's slice b reads box b
   // only), its loads issued two slices ahead under the products: boxes 0 and 1 of the next tile
   // in phase 3, boxes 2 and 3 in slices 0 and 1. (All 16 rows' loads at the tile's start, the
-  // SMs' gathers all at once: 0.074 ms at the model's shape against 0.069; H100, session 19.)
+  // SMs' gathers all at once: 0.074 ms at the model's shape against 0.069; the adds in half2
+  // arithmetic with each tile's box 0 added in the tile before, under its products: 0.070
+  // against 0.068; H100, session 19.)
   auto row_cell = [&](int64_t t) {
     long long cell = -1;  // lane i < 16: the filtered row of tile row 64 wg + warp + 4 i, or -1 past M
     if (lane < 16) {
