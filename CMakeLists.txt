@@ -63,8 +63,8 @@ if(WAFFLE_HAVE_CUDA)
   # Hopper's warpgroup-product kernels need its arch-specific code (sm_90a), which runs on
   # compute capability 9.0 only: they build apart, always for 90a, and the host takes them on
   # such a device (kernels/fused.h, wgmma_on); the others keep CMAKE_CUDA_ARCHITECTURES.
-  set(WAFFLE_KERNEL_SM90A kernels/cuda/channel_mlp_last_wgmma.cu kernels/cuda/edge_conv_wgmma.cu
-                          kernels/cuda/edge_conv_tf32_wgmma.cu
+  set(WAFFLE_KERNEL_SM90A kernels/cuda/channel_mlp_last_wgmma.cu kernels/cuda/channel_mlp_last_tf32_wgmma.cu
+                          kernels/cuda/edge_conv_wgmma.cu kernels/cuda/edge_conv_tf32_wgmma.cu
                           kernels/cuda/wgmma_switch.cu)
   list(FILTER WAFFLE_KERNEL_CUDA EXCLUDE REGEX "(_wgmma|wgmma_switch)\\.cu$")
   add_library(waffle_kernels_sm90a OBJECT ${WAFFLE_KERNEL_SM90A})

@@ -205,15 +205,19 @@ void BM_spatial_mix_grid_f16_cuda(benchmark::State& s) { run_spatial(s, Device::
 BENCHMARK(BM_spatial_mix_grid_f16_cuda)->ArgName("proj")->Arg(0)->Arg(3)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 
 #ifdef WAFFLE_WITH_CUDA
-// The fp16 channel mix with the spatial mix's gather and residual made in its tile loads
-// (gather 1: channel_mlp's gathered residual in the wgmma kernel) or by the gather pass first
-// (gather 0: what the trunk ran before), on the real cells of scan 00/000000 for projection
-// `proj`; the filtered grid made once, outside the timing.
-void BM_gathered_channel_mlp_f16_cuda(benchmark::State& state) {
+// The channel mix with the spatial mix's gather and residual made in its tile loads (gather 1:
+// channel_mlp's gathered residual in the fp16 or TF32 wgmma kernel) or by the gather pass first
+// (gather 0: the gather pass, then the fp16 wgmma kernel; in TF32 cuBLASLt's two products), on
+// the real cells of scan 00/000000 for projection `proj`; the filtered grid made once, outside
+// the timing.
+void run_gathered(benchmark::State& state, bool f16) {
   if (skip_without_cuda(state)) return;
   NoGradGuard ng;
+  MatmulPrecisionGuard pg(f16 ? MatmulPrecision::Strict : MatmulPrecision::TF32);
   const int proj = static_cast<int>(state.range(0));
-  const bool before = kernels::cuda::set_channel_mlp_wgmma_gather(state.range(1) != 0);
+  const bool on = state.range(1) != 0;
+  const bool before = kernels::cuda::set_channel_mlp_wgmma_gather(on);
+  const kernels::cuda::ScopedWgmma tf32_kernel(kernels::cuda::WgmmaKernel::kChannelMixTf32, !f16 && on);
   const model::PreparedScan& scan = kitti_prepared();
   const model::Projection pr = model::PreprocessConfig::semantickitti().projections.at(proj);
   const int64_t H = pr.grid0, W = pr.grid1;
@@ -221,7 +225,7 @@ void BM_gathered_channel_mlp_f16_cuda(benchmark::State& state) {
   const ops::ScatterPlan plan = ops::scatter_plan(Tensor::from_vector(cells, {1, kN}, Device::CUDA), H * W);
   Generator g(12);
   const Device dev = Device::CUDA;
-  auto half = [](Tensor t) { return t.to(DType::F16); };
+  auto half = [f16](Tensor t) { return f16 ? t.to(DType::F16) : t; };
   const Tensor x = half(random_tensor(tokens_shape(kLast), dev, 1));
   const ops::GatheredResidual gathered{
       ops::spatial_mix_grid(x, plan, rand_uniform({1, kN}, 0.0, 1.0, g).to(dev), random_tensor({kF}, dev, 2),
@@ -235,12 +239,24 @@ void BM_gathered_channel_mlp_f16_cuda(benchmark::State& state) {
   for (auto _ : state) cuda_time(state, run);
   kernels::cuda::set_channel_mlp_wgmma_gather(before);
   // Bytes: the tokens in and out and a grid row a point (what the fused kernel reads).
-  report(state, 2.0 * 3 * kF * kN + 4.0 * kN, 4.0 * kF * kF * kN);
+  report(state, (f16 ? 2.0 : 4.0) * 3 * kF * kN + 4.0 * kN, 4.0 * kF * kF * kN);
 }
+void BM_gathered_channel_mlp_f16_cuda(benchmark::State& s) { run_gathered(s, true); }
+void BM_gathered_channel_mlp_tf32_cuda(benchmark::State& s) { run_gathered(s, false); }
 BENCHMARK(BM_gathered_channel_mlp_f16_cuda)
     ->ArgNames({"proj", "gather"})
     ->Args({0, 0})->Args({0, 1})->Args({3, 0})->Args({3, 1})
     ->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_gathered_channel_mlp_tf32_cuda)
+    ->ArgNames({"proj", "gather"})
+    ->Args({0, 0})->Args({0, 1})
+    ->UseManualTime()->Unit(benchmark::kMillisecond);
+// The TF32 channel mix alone (no gather): cuBLASLt's products (wgmma 0) or the wgmma kernel (1).
+void BM_channel_mlp_last_tf32_variant_cuda(benchmark::State& s) {
+  const kernels::cuda::ScopedWgmma setting(kernels::cuda::WgmmaKernel::kChannelMixTf32, s.range(0) != 0);
+  run_mlp(s, Device::CUDA, true, kLast);
+}
+BENCHMARK(BM_channel_mlp_last_tf32_variant_cuda)->ArgName("wgmma")->Arg(0)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
 #endif
 
 #ifdef WAFFLE_WITH_CUDA

@@ -86,9 +86,10 @@ bool edge_conv_f16_supported(const EdgeConvShape& s);
 // one-kernel wgmma forms on compute capability 9.0
 // devices, in builds with sm_90a code (CMAKE_CUDA_ARCHITECTURES 90a), each when switched on:
 // set_wgmma (which returns the previous setting), or WAFFLE_WGMMA in the environment ("1" both,
-// "0" neither, or "channel_mix" / "embedding": A/B timings in one run); the defaults are
+// "0" none, or a list of "channel_mix", "embedding", "embedding_tf32", "channel_mix_tf32": A/B
+// timings in one run); the defaults are
 // wgmma_switch.cu's kOnByDefault.
-enum class WgmmaKernel { kChannelMix, kEmbedding, kEmbeddingTf32 };
+enum class WgmmaKernel { kChannelMix, kEmbedding, kEmbeddingTf32, kChannelMixTf32 };
 bool wgmma_built();                 // this build holds the sm_90a code
 bool wgmma_on(WgmmaKernel kernel);  // built, a compute capability 9.0 device, and switched on
 bool set_wgmma(WgmmaKernel kernel, bool enabled);

@@ -86,6 +86,15 @@ struct GatheredRows {
 bool channel_mlp_last_f16_wgmma(const MlpShape& s);
 bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b1, const void* w2, const void* b2,
                                     void* y, const MlpShape& s, Stream st, const GatheredRows* rows = nullptr);
+// The TF32 channel mix in one kernel on Hopper's TF32 warpgroup products
+// (channel_mlp_last_tf32_wgmma.cu): F = H = 256, s.tf32 and wgmma_on(kChannelMixTf32) (fused.h),
+// f32 tokens; w2_scratch: 256 x 256 floats (w2 with its columns in the kernel's order). With
+// rows (their grid f32) x is the spatial mix's input, as the fp16 kernel's. _fwd returns false,
+// having run nothing, where it does not serve (also for operands not 16-byte aligned).
+bool channel_mlp_last_tf32_wgmma(const MlpShape& s);
+bool channel_mlp_last_tf32_wgmma_fwd(const float* x, const float* w1, const float* b1, const float* w2,
+                                     const float* b2, float* y, float* w2_scratch, const MlpShape& s, Stream st,
+                                     const GatheredRows* rows = nullptr);
 // Its blocks in clusters of 1 or 2, which share each weight slice's loads (multicast);
 // WAFFLE_WGMMA_CLUSTER in the environment, else the file's kClusterByDefault. Returns the previous.
 int set_channel_mlp_wgmma_cluster(int blocks);

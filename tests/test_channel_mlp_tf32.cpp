@@ -27,6 +27,7 @@
 #include "engine/random.h"
 #include "kernels/device.h"
 #include "kernels/fused.h"
+#include "kernels/fused_last.h"
 #include "tests/op_registry.h"
 #include "tests/test_util.h"
 
@@ -106,6 +107,42 @@ TEST(ChannelMlpTf32, ChannelsLastWithinTheTf32Bound) {
   check_tf32(3, 64, 112, 130, 5, ops::TokenLayout::ChannelsLast);
   check_tf32(1, 256, 256, 58568, 6, ops::TokenLayout::ChannelsLast);
 }
+
+#ifdef WAFFLE_WITH_CUDA
+// The one-kernel TF32 wgmma form (off by default until measured): within the same bound -- its
+// shared-memory operands (x, w1, w2) go to the products as fp32 words, which they truncate to
+// TF32 (2^-10 relative, twice the rounding's u: first order 2 x 2^-10 = 4u of S12, what the
+// bound allows) -- at the model's shape (458 tiles), a batch of two with a part tile, one point
+// and two tiles a block on a 132-SM card (each warpgroup reloads its rows between tiles);
+// deterministic; and the kernel itself ran.
+TEST(ChannelMlpTf32, WgmmaKernelWithinTheTf32Bound) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  if (kernels::cuda::device_description().find("(sm_90,") == std::string::npos || !kernels::cuda::wgmma_built())
+    GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMixTf32, true);
+  std::printf("  (F = H = 256 through the TF32 wgmma kernel)\n");
+  check_tf32(1, 256, 256, 58568, 7, ops::TokenLayout::ChannelsLast);
+  check_tf32(2, 256, 256, 333, 8, ops::TokenLayout::ChannelsLast);
+  check_tf32(1, 256, 256, 1, 9, ops::TokenLayout::ChannelsLast);
+  check_tf32(1, 256, 256, 128 * 132 * 2, 10, ops::TokenLayout::ChannelsLast);
+  NoGradGuard ng;
+  MatmulPrecisionGuard pg(MatmulPrecision::TF32);
+  Generator g(11);
+  const Tensor x = randn({1, 4000, 256}, g).to(Device::CUDA), w1 = ops::scale(randn({256, 256}, g), 1.0 / 16).to(Device::CUDA),
+               b1 = randn({256}, g).to(Device::CUDA), w2 = ops::scale(randn({256, 256}, g), 1.0 / 16).to(Device::CUDA),
+               b2 = randn({256}, g).to(Device::CUDA);
+  const auto last = ops::TokenLayout::ChannelsLast;
+  EXPECT_TRUE(test::bitwise_equal(ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU),
+                                  ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU)))
+      << "two runs differ";
+  kernels::MlpShape s{1, 256, 256, 4000, true};
+  Tensor y = Tensor::empty({1, 4000, 256}, DType::F32, Device::CUDA), w2p = Tensor::empty({256 * 256}, DType::F32, Device::CUDA);
+  EXPECT_TRUE(kernels::cuda::channel_mlp_last_tf32_wgmma_fwd(x.data<float>(), w1.data<float>(), b1.data<float>(),
+                                                             w2.data<float>(), b2.data<float>(), y.data<float>(),
+                                                             w2p.data<float>(), s, kernels::cuda::current_stream()))
+      << "the TF32 wgmma kernel did not serve the model's width";
+}
+#endif
 
 TEST(ChannelMlpTf32, ModelShapeWithinTheTf32Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";

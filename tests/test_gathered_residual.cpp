@@ -12,6 +12,7 @@
 
 #include "engine/autograd.h"
 #include "engine/ops.h"
+#include "engine/precision.h"
 #include "engine/random.h"
 #include "kernels/device.h"
 #include "kernels/fused.h"
@@ -161,6 +162,7 @@ TEST(GatheredResidual, Fp16WgmmaKernelIsTheGatherPassBitForBit) {
     }
   }
   // The kernel takes the rows (the checks above would pass on the gather pass alone).
+  // (TF32's kernel: GatheredResidual.Tf32WgmmaKernelIsTheGatherPassBitForBit.)
   NoGradGuard ng;
   kernels::cuda::set_channel_mlp_wgmma_gather(true);
   const Layer l(1, 256, 1000, 8, 8, 9);
@@ -175,6 +177,26 @@ TEST(GatheredResidual, Fp16WgmmaKernelIsTheGatherPassBitForBit) {
   EXPECT_TRUE(kernels::cuda::channel_mlp_last_f16_wgmma_fwd(x.data_ptr(), w1.data_ptr(), b1.data_ptr(), w2.data_ptr(),
                                                             b2.data_ptr(), y.data_ptr(), s,
                                                             kernels::cuda::current_stream(), &rows));
+}
+
+// The TF32 wgmma kernel (off by default until measured) with the gather in its tile loads
+// against the spatial mix's gather pass then the same kernel: the same bits (fp32 sums of x and
+// the grid row either way), at the model's shape, a batch of two and one point.
+TEST(GatheredResidual, Tf32WgmmaKernelIsTheGatherPassBitForBit) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  if (kernels::cuda::device_description().find("(sm_90,") == std::string::npos || !kernels::cuda::wgmma_built())
+    GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMixTf32, true);
+  MatmulPrecisionGuard pg(MatmulPrecision::TF32);
+  for (const auto& l : {Layer(1, 256, 58568, 250, 250, 12), Layer(2, 256, 333, 17, 23, 13), Layer(1, 256, 1, 3, 3, 14)}) {
+    SCOPED_TRACE(::testing::Message() << "B " << l.B << " N " << l.N);
+    const Tensor fused = l.run(Device::CUDA, DType::F32, true);
+    expect_same_bits(fused, l.run(Device::CUDA, DType::F32, false));
+    const double rel = test::rel_l2(fused.to(Device::CPU).to(DType::F64), l.run(Device::CPU, DType::F64, false));
+    EXPECT_LE(rel, 4.0 / 2048);  // the TF32 bound's relative L2 (tests/test_channel_mlp_tf32.cpp)
+    std::printf("  gathered residual, TF32 wgmma, B %lld N %lld: relative L2 %.3g against float64\n", (long long)l.B,
+                (long long)l.N, rel);
+  }
 }
 #endif
 

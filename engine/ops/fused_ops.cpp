@@ -421,7 +421,7 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
     for (const Tensor* t : {&x_in, &grid, &w1_in, &b1_in, &w2_in, &b2_in})
       WAFFLE_CHECK(!(grad_enabled() && t->requires_grad()), op,
                    ": a gathered residual is inference only (no gradient); train through spatial_mix then channel_mlp");
-    if (x_in.dtype() == DType::F16 && x_in.is_cuda()) {
+    if (x_in.is_cuda()) {  // the fp16 or TF32 wgmma kernel, where it serves
       WAFFLE_CUDA_ONLY({
         kernels::MlpShape s;
         s.B = B, s.N = N, s.F = F, s.H = w1_in.size(0), s.tf32 = use_tf32();
@@ -434,9 +434,17 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
         Tensor y = empty_like(x);
         const kernels::cuda::GatheredRows rows{g.data_ptr(), plan.idx.data<int32_t>(), grid.size(1)};
         ::waffle::op_profile::Scope profile("", op, x.device());
-        if (kernels::cuda::channel_mlp_last_f16_wgmma_fwd(x.data_ptr(), w1.data_ptr(), b1.data_ptr(), w2.data_ptr(),
+        if (x.dtype() == DType::F16 &&
+            kernels::cuda::channel_mlp_last_f16_wgmma_fwd(x.data_ptr(), w1.data_ptr(), b1.data_ptr(), w2.data_ptr(),
                                                           b2.data_ptr(), y.data_ptr(), s, detail::stream(), &rows))
           return y;  // the gather inside the kernel's tile loads
+        if (x.dtype() == DType::F32 && kernels::cuda::channel_mlp_last_tf32_wgmma(s)) {
+          Tensor w2p = Tensor::empty({s.F * s.H}, DType::F32, x.device());
+          if (kernels::cuda::channel_mlp_last_tf32_wgmma_fwd(x.data<float>(), w1.data<float>(), b1.data<float>(),
+                                                             w2.data<float>(), b2.data<float>(), y.data<float>(),
+                                                             w2p.data<float>(), s, detail::stream(), &rows))
+            return y;
+        }
       });
     }
     return channel_mlp(gather_residual(op, x_in, *gathered), w1_in, b1_in, w2_in, b2_in, layout);
@@ -466,15 +474,22 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
                   },
                   {
                     // The fused channels-first TF32 kernel keeps the hidden layer in shared memory,
-                    // the fp16 wgmma kernel in registers.
-                    const bool keeps_hidden = last ? half && kernels::cuda::channel_mlp_last_f16_wgmma(s)
-                                                   : kernels::cuda::channel_mlp_fused(s);
+                    // the fp16 and TF32 wgmma kernels in registers.
+                    bool done = false;
+                    if (last && !half && kernels::cuda::channel_mlp_last_tf32_wgmma(s)) {
+                      Tensor w2p = Tensor::empty({s.F * s.H}, DType::F32, x.device());
+                      done = kernels::cuda::channel_mlp_last_tf32_wgmma_fwd(
+                          x.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
+                          y.data<float>(), w2p.data<float>(), s, stream);
+                    }
+                    const bool keeps_hidden = done || (last ? half && kernels::cuda::channel_mlp_last_f16_wgmma(s)
+                                                            : kernels::cuda::channel_mlp_fused(s));
                     Tensor hidden = keeps_hidden ? Tensor() : Tensor::empty({s.B * s.N * s.H}, x.dtype(), x.device());
                     if (half) {  // channels-last (check_tokens)
                       kernels::cuda::channel_mlp_last_fwd_f16(x.data_ptr(), w1.data_ptr(), b1.data_ptr(),
                                                               w2.data_ptr(), b2.data_ptr(), y.data_ptr(),
                                                               keeps_hidden ? nullptr : hidden.data_ptr(), s, stream);
-                    } else {
+                    } else if (!done) {
                       auto* fwd = last ? kernels::cuda::channel_mlp_last_fwd : kernels::cuda::channel_mlp_fwd;
                       fwd(x.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
                           y.data<float>(), keeps_hidden ? nullptr : hidden.data<float>(), s, stream);

@@ -1,6 +1,6 @@
 // Hopper's warpgroup products (wgmma, sm_90a) as the few inline-PTX pieces the kernels use:
 // 64 x 128 x 16 fp16 products with fp32 accumulators (A from shared memory or from registers, B
-// from shared memory), a 64 x 64 x 16 one, a 64 x 128 x 8 TF32 one (A from registers), their
+// from shared memory), a 64 x 64 x 16 one, 64 x 128 x 8 TF32 ones (A from registers or shared memory), their
 // fences and waits, and the shared-memory descriptors.
 // Compiled only where __CUDA_ARCH_FEAT_SM90_ALL is defined (an sm_90a target); callers guard
 // their use the same way.
@@ -126,6 +126,24 @@ __device__ __forceinline__ void mma_tf32_rs_n128(float (&d)[64], const uint32_t 
                "}, {%64, %65, %66, %67}, %68, p, 1, 1;\n}\n"
                : WAFFLE_WGMMA_D64_OPERANDS("+f")
                : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "l"(b));
+}
+
+// TF32 with both operands K-major in shared memory (a k step of 8: 32 bytes; the products read
+// fp32 words' top 19 bits).
+__device__ __forceinline__ void mma_tf32_ss_n128_first(float (&d)[64], uint64_t a, uint64_t b) {
+  asm volatile("{\n.reg .pred p;\nsetp.ne.b32 p, 0, 0;\n"
+               "wgmma.mma_async.sync.aligned.m64n128k8.f32.tf32.tf32 {" WAFFLE_WGMMA_D64
+               "}, %64, %65, p, 1, 1;\n}\n"
+               : WAFFLE_WGMMA_D64_OPERANDS("=f")
+               : "l"(a), "l"(b));
+}
+
+__device__ __forceinline__ void mma_tf32_ss_n128(float (&d)[64], uint64_t a, uint64_t b) {
+  asm volatile("{\n.reg .pred p;\nsetp.ne.b32 p, 1, 0;\n"
+               "wgmma.mma_async.sync.aligned.m64n128k8.f32.tf32.tf32 {" WAFFLE_WGMMA_D64
+               "}, %64, %65, p, 1, 1;\n}\n"
+               : WAFFLE_WGMMA_D64_OPERANDS("+f")
+               : "l"(a), "l"(b));
 }
 
 // v rounded to TF32 (10 explicit mantissa bits, to nearest, ties away), as the fp32 bits the

@@ -10,15 +10,16 @@
 namespace waffle::kernels::cuda {
 namespace {
 
-constexpr int kKernels = 3;
+constexpr int kKernels = 4;
 // Whether each wgmma kernel runs where it serves, unless WAFFLE_WGMMA says otherwise.
 // Measured on an H100 (bench/RESULTS.md): the channel mix's TMA form 0.058 ms against the cuBLASLt
 // products' 0.075 (session 17: on); the embedding with its hidden layer from the tensor cores
 // 0.479 ms against the wmma kernel's 1.03 (session 18: on; its first form, 1.91, was off); the
 // TF32 embedding on TF32 wgmma: the L48 TF32 network 12.8 ms against 14.2 with cuBLAS's chunks
-// (session 19: on).
-constexpr std::array<bool, kKernels> kOnByDefault = {true, true, true};
-constexpr std::array<const char*, kKernels> kNames = {"channel_mix", "embedding", "embedding_tf32"};
+// (session 19: on); the TF32 channel mix, built after session 19's device time: off until measured
+// (cuBLASLt's products and the f32 gather pass it would replace: 2 x 55.7 + 41.7 us a layer).
+constexpr std::array<bool, kKernels> kOnByDefault = {true, true, true, false};
+constexpr std::array<const char*, kKernels> kNames = {"channel_mix", "embedding", "embedding_tf32", "channel_mix_tf32"};
 
 // WAFFLE_WGMMA: "1" all, "0" none, or a comma-separated list of kNames (A/B timings of a whole
 // pipeline in one run).
@@ -32,7 +33,8 @@ bool initial(WgmmaKernel k) {
 
 std::atomic<bool>& enabled(WgmmaKernel k) {
   static std::array<std::atomic<bool>, kKernels> on{initial(WgmmaKernel::kChannelMix), initial(WgmmaKernel::kEmbedding),
-                                                    initial(WgmmaKernel::kEmbeddingTf32)};
+                                                    initial(WgmmaKernel::kEmbeddingTf32),
+                                                    initial(WgmmaKernel::kChannelMixTf32)};
   return on[int(k)];
 }
 

@@ -1,0 +1,345 @@
+// The TF32 channels-last channel mix in one kernel on Hopper's TF32 warpgroup products (wgmma,
+// sm_90a): y = s + w2 relu(w1 s + b1) + b2 with s = x, or with GatheredRows s = x + grid[cell]
+// (the spatial mix's gather, made here), x [M, 256] fp32 (the --precision tf32 trunk), F = H = 256.
+// cuBLASLt's two TF32 products (channel_mlp_last.cu) write the 60 MB hidden layer and read it
+// back, and the f32 gather pass before them writes and reads the tokens once more: 2 x 55.7 +
+// 41.7 us a layer on an H100 (session 19, ncu). Here, as in the fp16 kernel
+// (channel_mlp_last_wgmma.cu, whose mbarrier and TMA pieces kernels/cuda/tma.cuh shares):
+//   - a persistent block an SM takes tiles of 128 points in turn, its two warpgroups 64 rows
+//     each; the weights stream through a ring of 16 KB slices (32 fp32 columns x 128 rows) by
+//     TMA with full / empty mbarriers, thread 0 producing;
+//   - fp32 doubles the tile: one 128 KB x buffer (8 swizzled boxes of 32 columns), so each
+//     warpgroup stores its own 64 rows of y and then reloads its rows of the next tile (thread
+//     32 of the warpgroup), while the other warpgroup's products run;
+//   - four phases of 64 x 128 products a warpgroup (wgmma m64n128k8, 32 k steps a phase): the
+//     hidden layer's halves s w1[half]^T with both operands in shared memory, relu(. + b1)
+//     rounded to TF32 into the next products' A fragments (all 256 hidden channels: 128
+//     registers), then y's halves hidden w2p[half]^T;
+//   - the fp32 accumulator fragment holds columns (2q, 2q + 1) of each 8, the TF32 A fragment
+//     (q, q + 4): taking the one as the other reads a k step's hidden channels in the order 0,
+//     2, 4, 6, 1, 3, 5, 7, so w2's columns are permuted that way first (w2p, permute_w2_k: a
+//     256 KB pass a call);
+//   - with GatheredRows, box b of this warpgroup's rows gets its grid rows added just before
+//     the first product that reads it (phase 0's slice b), loaded two slices ahead (fp32 sums:
+//     the gather pass's values bit for bit).
+// Roundings: s, w1 and w2 as the TF32 products read fp32 words (their top 19 bits), the hidden
+// layer to TF32 to nearest, fp32 sums and epilogues; cuBLASLt's TF32 products differ in their
+// order of sums, so the two agree within the TF32 bound (tests/test_channel_mlp_tf32.cpp).
+// One fixed order: deterministic. The ReLU keeps a NaN (v < 0 ? 0 : v). Built after session 19's
+// device time: off until measured (WgmmaKernel::kChannelMixTf32).
+#include <algorithm>
+
+#include "kernels/cuda/check.cuh"
+#include "kernels/cuda/tma.cuh"
+#include "kernels/cuda/wgmma.cuh"
+#include "kernels/fused_last.h"
+
+namespace waffle::kernels::cuda {
+namespace {
+using namespace tma;
+
+constexpr int kWidth = 256;    // F = H
+constexpr int kHalf = kWidth / 2;
+constexpr int kRows = 128;     // points a tile
+constexpr int kThreads = 256;  // two warpgroups
+constexpr int kBoxCols = 32;   // fp32 columns a TMA box: 128 bytes
+constexpr int kBoxes = kWidth / kBoxCols;
+constexpr int kBoxBytes = kBoxCols * 4 * kRows;  // a box of the x tile: 16 KB
+constexpr int kWgBoxBytes = kBoxBytes / 2;       // a warpgroup's 64 rows of it
+constexpr int kTileBytes = kRows * kWidth * 4;   // 128 KB
+constexpr int kPhases = 4, kSlicesPerPhase = kBoxes, kSlicesPerTile = kPhases * kSlicesPerPhase;
+constexpr int kStepsPerSlice = kBoxCols / 8;     // TF32 k steps of 8
+constexpr int kStages = 6;                       // slices in the ring
+constexpr int kSliceBytes = kHalf * kBoxCols * 4;  // 16 KB
+constexpr int kAhead = kStages - 2;  // slice i + kAhead reuses slice i - 2's buffer (released at i - 1)
+constexpr int kAlign = 1024;         // the swizzle pattern's period
+constexpr int kSmemBytes = kAlign + kTileBytes + kStages * kSliceBytes;  // 225 KB, dynamic
+// (The biases come through L1, not shared memory: fp32 b1 and b2 would take the 2 KB that
+// the opt-in maximum leaves no room for.)
+constexpr int kStaticBytes = (2 * kStages + 2) * 8;  // the mbarriers
+constexpr int kStaticPadding = 128;
+constexpr uint32_t kGroupBytes = 8 * 128;  // 8 rows of a box: the descriptors' stride
+constexpr uint32_t kStepBytes = 32;        // one k step (8 columns) inside a box
+
+struct GatherView {  // GatheredRows in the kernel: row p's grid row is (p / N) cells + idx[p]
+  const float* grid = nullptr;
+  const int32_t* idx = nullptr;
+  int64_t M = 0, B = 1, N = 1, cells = 0;
+};
+
+// w2p[n][8 c + l] = w2[n][8 c + perm[l]], perm = 0, 2, 4, 6, 1, 3, 5, 7 (the A fragments' k order).
+__global__ void permute_w2_k(const float* __restrict__ w2, float* __restrict__ w2p) {
+  const int i = blockIdx.x * blockDim.x + threadIdx.x;
+  if (i >= kWidth * kWidth) return;
+  const int l = i % 8;
+  w2p[i] = w2[i - l + (l < 4 ? 2 * l : 2 * (l - 4) + 1)];
+}
+
+#if defined(__CUDA_ARCH_FEAT_SM90_ALL)
+
+// Byte offset of fp32 element (r, k) of the x tile (8 swizzled boxes of 32 columns).
+__device__ __forceinline__ uint32_t tile_offset(int r, int k) {
+  return (k / kBoxCols) * kBoxBytes + r * 128 + ((((k % kBoxCols) >> 2) ^ (r & 7)) << 4) + (k & 3) * 4;
+}
+
+__device__ __forceinline__ uint32_t relu_tf32(float v) { return wgmma::to_tf32(v < 0.f ? 0.f : v); }
+
+template <bool kGather>
+__global__ void __launch_bounds__(kThreads, 1)
+    channel_mlp_tf32_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
+                             const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
+                             const float* __restrict__ b1, const float* __restrict__ b2, int64_t tiles,
+                             GatherView gather) {
+  extern __shared__ __align__(128) unsigned char smem_raw[];
+  __shared__ __align__(8) uint64_t full[kStages];   // a slice landed
+  __shared__ __align__(8) uint64_t empty[kStages];  // both warpgroups are done with it
+  __shared__ __align__(8) uint64_t xfull[2];        // warpgroup 0's / 1's rows of the tile landed
+  static_assert(sizeof(full) + sizeof(empty) + sizeof(xfull) == kStaticBytes, "the opt-in check counts them");
+  unsigned char* smem = smem_raw + ((kAlign - wgmma::smem_address(smem_raw) % kAlign) % kAlign);
+  unsigned char* xt = smem;                // the x tile (then y)
+  unsigned char* ring = smem + kTileBytes;  // kStages weight slices
+  const int tid = threadIdx.x, wg = tid >> 7, warp = (tid >> 5) & 3, lane = tid & 31;
+  const bool mover = (tid & 127) == 32;  // the warpgroup's x and y traffic (thread 0 produces the slices)
+  const int64_t per_round = static_cast<int64_t>(gridDim.x);
+  const int64_t rounds = tiles > blockIdx.x ? (tiles - blockIdx.x + per_round - 1) / per_round : 0;
+  const int64_t slices_total = rounds * kSlicesPerTile;
+  // (Rows below 2^31: the host checks.)
+  auto first_row = [&](int64_t t) { return static_cast<int>((t * per_round + blockIdx.x) * kRows); };
+
+  // This warpgroup's 64 rows of tile t into its half of every box (rows past M are zero).
+  auto load_x = [&](int64_t t) {
+    arrive_expect(&xfull[wg], kTileBytes / 2);
+#pragma unroll
+    for (int b = 0; b < kBoxes; ++b)
+      tma_load<1>(xt + b * kBoxBytes + wg * kWgBoxBytes, &x_map, b * kBoxCols, first_row(t) + 64 * wg, &xfull[wg]);
+  };
+  // Slice i (the block's slices in order, tile after tile) into its ring buffer; thread 0.
+  auto produce = [&](int64_t i) {
+    const int stage = static_cast<int>(i % kStages);
+    const int64_t use = i / kStages;
+    if (use > 0) wait_parity(&empty[stage], static_cast<uint32_t>((use - 1) & 1));
+    arrive_expect(&full[stage], kSliceBytes);
+    const int s = static_cast<int>(i % kSlicesPerTile), phase = s / kSlicesPerPhase;
+    tma_load<1>(ring + stage * kSliceBytes, phase < 2 ? &w1_map : &w2_map, (s % kSlicesPerPhase) * kBoxCols,
+                (phase % 2) * kHalf, &full[stage]);
+  };
+  auto release = [&](int64_t i) {
+    if ((tid & 127) == 0) arrive(&empty[i % kStages]);
+  };
+
+  if (tid == 0) {
+    for (int s = 0; s < kStages; ++s) barrier_init(&full[s], 1), barrier_init(&empty[s], 2);
+    for (int b = 0; b < 2; ++b) barrier_init(&xfull[b], 1);
+    fence_barrier_init();
+  }
+  __syncthreads();
+  if (mover && rounds > 0) load_x(0);
+  if (tid == 0)
+    for (int64_t i = 0; i < kAhead && i < slices_total; ++i) produce(i);
+
+  float acc[64];                // a phase's 64 x 128 products
+  uint32_t hid[kWidth / 8][4];  // the hidden layer as TF32 A fragments, one a k step
+  const int r0 = wg * 64 + warp * 16 + (lane >> 2), q = lane & 3;
+
+  // relu(acc + b1) rounded to TF32 into the A fragments of hidden columns [h kHalf, (h + 1) kHalf):
+  // fragment k q <- column 2q, k q + 4 <- column 2q + 1 of each 8 (w2p's order).
+  auto hidden_half = [&](int h) {
+#pragma unroll
+    for (int c = 0; c < kHalf / 8; ++c) {
+      const float2 bias = __ldg(reinterpret_cast<const float2*>(b1 + h * kHalf + 8 * c + 2 * q));
+      uint32_t(&f)[4] = hid[h * kHalf / 8 + c];
+      f[0] = relu_tf32(acc[4 * c + 0] + bias.x);  // row r0, column 2q
+      f[1] = relu_tf32(acc[4 * c + 2] + bias.x);  // row r0 + 8, column 2q
+      f[2] = relu_tf32(acc[4 * c + 1] + bias.y);  // row r0, column 2q + 1
+      f[3] = relu_tf32(acc[4 * c + 3] + bias.y);  // row r0 + 8, column 2q + 1
+    }
+  };
+  // y = acc + b2 + s for columns [h kHalf, (h + 1) kHalf), over the x tile.
+  auto y_half = [&](int h) {
+#pragma unroll
+    for (int j = 0; j < kHalf / 8; ++j) {
+      const int c = h * kHalf + 8 * j + 2 * q;
+      const float2 bias = __ldg(reinterpret_cast<const float2*>(b2 + c));
+#pragma unroll
+      for (int e = 0; e < 2; ++e) {
+        float2* p = reinterpret_cast<float2*>(xt + tile_offset(r0 + 8 * e, c));
+        const float2 res = *p;
+        *p = make_float2(acc[4 * j + 2 * e] + bias.x + res.x, acc[4 * j + 2 * e + 1] + bias.y + res.y);
+      }
+    }
+  };
+  // This warpgroup's 64 rows of y out once all its threads wrote them, then its rows of the
+  // next tile in, once the store has read them.
+  auto store_rows = [&](int64_t t) {
+    wgmma::fence_proxy_async();  // this thread's y writes visible to the TMA's reads
+    named_sync(2 + wg, 128);
+    if (mover) {
+#pragma unroll
+      for (int b = 0; b < kBoxes; ++b)
+        tma_store(&y_map, b * kBoxCols, first_row(t) + 64 * wg, xt + b * kBoxBytes + wg * kWgBoxBytes);
+      tma_commit();
+      if (t + 1 < rounds) {
+        tma_wait_stores<true>();
+        load_x(t + 1);
+      }
+    }
+  };
+
+  // kGather: a warp takes rows 64 wg + warp + 4 k (k < 16); lane k < 16 finds row k's cell.
+  auto row_cell = [&](int64_t t) {
+    long long cell = -1;  // -1 past M
+    if (lane < 16) {
+      const int64_t p = int64_t{first_row(t)} + wg * 64 + warp + 4 * lane;
+      if (p < gather.M) cell = (gather.B == 1 ? 0 : p / gather.N) * gather.cells + gather.idx[p];
+    }
+    return cell;
+  };
+  // Box b's 4 chunks of this thread: rows 64 wg + warp + 4 k, k = 4 i + lane / 8, the 16 bytes
+  // at column 32 b + 4 (lane % 8) (8 lanes a row's 128 bytes of the box).
+  auto load_box = [&](uint4 (&r)[4], long long cells, int b) {
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      const long long c = __shfl_sync(0xffffffffu, cells, 4 * i + (lane >> 3));
+      r[i] = c >= 0 ? __ldg(reinterpret_cast<const uint4*>(gather.grid + c * kWidth + b * kBoxCols) + (lane & 7))
+                    : make_uint4(0, 0, 0, 0);
+    }
+  };
+  auto add_box = [&](const uint4 (&r)[4], int b) {
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      float4* p = reinterpret_cast<float4*>(
+          xt + tile_offset(wg * 64 + warp + 4 * (4 * i + (lane >> 3)), b * kBoxCols + 4 * (lane & 7)));
+      float4 v = *p;
+      const float4 f = *reinterpret_cast<const float4*>(&r[i]);
+      v.x += f.x, v.y += f.y, v.z += f.z, v.w += f.w;  // x + grid row, as gather_add_last_k
+      *p = v;
+    }
+    wgmma::fence_proxy_async();  // the writes visible to the products' (async proxy) reads
+    named_sync(2 + wg, 128);     // the warpgroup's 64 rows of the box all written
+  };
+
+  uint4 box_a[4], box_b[4];  // kGather: boxes loaded ahead (even, odd)
+  long long cells = -1;
+  for (int64_t t = 0; t < rounds; ++t) {
+    if constexpr (kGather) {  // (the grid rows need no x: their loads run while it lands)
+      cells = row_cell(t);
+      load_box(box_a, cells, 0);
+      load_box(box_b, cells, 1);
+    }
+    wait_parity(&xfull[wg], static_cast<uint32_t>(t & 1));
+#pragma unroll
+    for (int s = 0; s < kSlicesPerTile; ++s) {
+      const int64_t i = t * kSlicesPerTile + s;
+      const int phase = s / kSlicesPerPhase, j = s % kSlicesPerPhase;
+      if (tid == 0 && i + kAhead < slices_total) produce(i + kAhead);
+      if constexpr (kGather) {
+        if (s < kBoxes) add_box(s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
+      }
+      wait_parity(&full[i % kStages], static_cast<uint32_t>((i / kStages) & 1));
+      const uint32_t slice = wgmma::smem_address(ring + (i % kStages) * kSliceBytes);
+      if (j > 0) wgmma::fence_operands(acc);  // (a phase's first step writes them without reading)
+      wgmma::fence();
+#pragma unroll
+      for (int kk = 0; kk < kStepsPerSlice; ++kk) {
+        const int step = j * kStepsPerSlice + kk;  // of the phase's 32
+        const uint64_t b = wgmma::swizzled_descriptor(slice + kk * kStepBytes);
+        if (phase < 2) {  // s w1[half]^T, s from the tile (box j, this warpgroup's rows)
+          const uint64_t a = wgmma::swizzled_descriptor(wgmma::smem_address(xt) + j * kBoxBytes +
+                                                        wg * 8 * kGroupBytes + kk * kStepBytes);
+          if (step == 0)
+            wgmma::mma_tf32_ss_n128_first(acc, a, b);
+          else
+            wgmma::mma_tf32_ss_n128(acc, a, b);
+        } else if (step == 0) {  // hidden w2p[half]^T, the hidden layer from the registers
+          wgmma::mma_tf32_rs_n128_first(acc, hid[step], b);
+        } else {
+          wgmma::mma_tf32_rs_n128(acc, hid[step], b);
+        }
+      }
+      wgmma::commit();
+      if constexpr (kGather) {  // two boxes ahead of their adds, under these products
+        if (s < kBoxes - 2) load_box(s % 2 == 0 ? box_a : box_b, cells, s + 2);
+      }
+      if (j == kSlicesPerPhase - 1) {  // the phase's products done: use them
+        wgmma::wait<0>();
+        release(i - 1);
+        release(i);
+        wgmma::fence_operands(acc);
+        if (phase < 2) {
+          hidden_half(phase);
+        } else {
+          y_half(phase - 2);
+          if (phase == 3) store_rows(t);
+        }
+      } else {
+        wgmma::wait<1>();  // slice i - 1's products are done
+        if (j > 0) release(i - 1);
+      }
+    }
+  }
+  if (mover) tma_wait_stores<false>();
+}
+
+#else
+template <bool kGather>
+__global__ void __launch_bounds__(kThreads, 1)
+    channel_mlp_tf32_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
+                             const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
+                             const float* __restrict__, const float* __restrict__, int64_t, GatherView) {
+  __trap();  // not built for sm_90a: the host never launches it (channel_mlp_last_tf32_wgmma)
+}
+#endif
+
+// A 2-d tensor map of a row-major [rows, 256] fp32 matrix, boxes of 32 columns x box_rows rows.
+CUtensorMap tensor_map(const void* base, int64_t rows, int box_rows) {
+  return row_tensor_map(base, CU_TENSOR_MAP_DATA_TYPE_FLOAT32, 4, rows, kWidth, kBoxCols, box_rows,
+                        "channel_mlp (TF32, wgmma)");
+}
+
+template <bool kGather>
+void launch(const float* x, const float* w1, const float* b1, const float* w2p, const float* b2, float* y, int64_t M,
+            const GatherView& gather, Stream st) {
+  static const int blocks_per_sm = [] {
+    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(channel_mlp_tf32_wgmma_k<kGather>,
+                                           cudaFuncAttributeMaxDynamicSharedMemorySize, kSmemBytes));
+    return 1;
+  }();
+  const int64_t tiles = (M + kRows - 1) / kRows;
+  const int64_t sms = device_attribute<cudaDevAttrMultiProcessorCount>();
+  const unsigned blocks = static_cast<unsigned>(std::min<int64_t>(sms * blocks_per_sm, tiles));
+  channel_mlp_tf32_wgmma_k<kGather><<<blocks, kThreads, kSmemBytes, as_cuda(st)>>>(
+      tensor_map(x, M, kRows / 2), tensor_map(y, M, kRows / 2), tensor_map(w1, kWidth, kHalf),
+      tensor_map(w2p, kWidth, kHalf), b1, b2, tiles, gather);
+  WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (TF32, wgmma)");
+}
+
+}  // namespace
+
+bool channel_mlp_last_tf32_wgmma(const MlpShape& s) {
+  return s.F == kWidth && s.H == kWidth && s.tf32 && wgmma_on(WgmmaKernel::kChannelMixTf32) &&
+         device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>() >= kSmemBytes + kStaticBytes + kStaticPadding;
+}
+
+bool channel_mlp_last_tf32_wgmma_fwd(const float* x, const float* w1, const float* b1, const float* w2,
+                                     const float* b2, float* y, float* w2_scratch, const MlpShape& s, Stream st,
+                                     const GatheredRows* rows) {
+  if (!channel_mlp_last_tf32_wgmma(s)) return false;
+  for (const void* p : {static_cast<const void*>(x), static_cast<const void*>(w1), static_cast<const void*>(b1),
+                        static_cast<const void*>(w2), static_cast<const void*>(b2), static_cast<const void*>(y),
+                        static_cast<const void*>(w2_scratch), rows ? rows->grid : static_cast<const void*>(x)})
+    if (!aligned16(p)) return false;
+  const int64_t M = s.B * s.N;
+  if (M == 0) return true;
+  WAFFLE_CHECK(M < (int64_t{1} << 30), "channel_mlp (TF32, wgmma): ", M, " tokens, the kernel takes fewer than 2^30");
+  permute_w2_k<<<kWidth * kWidth / 256, 256, 0, as_cuda(st)>>>(w2, w2_scratch);
+  WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (TF32, wgmma): w2's columns");
+  if (rows) {
+    const GatherView g{static_cast<const float*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
+    launch<true>(x, w1, b1, w2_scratch, b2, y, M, g, st);
+  } else {
+    launch<false>(x, w1, b1, w2_scratch, b2, y, M, GatherView{}, st);
+  }
+  return true;
+}
+
+}  // namespace waffle::kernels::cuda
