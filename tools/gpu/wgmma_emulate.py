@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Emulates the index math of the wgmma kernels on the CPU (no GPU needed; numpy).
 
-kernels/cuda/channel_mlp_last_wgmma.cu and kernels/cuda/edge_conv_wgmma.cu place their operands
+kernels/cuda/channel_mlp_last_wgmma.cu, channel_mlp_last_tf32_wgmma.cu and edge_conv_wgmma.cu place their operands
 in shared memory, build wgmma descriptors and read accumulator fragments by the layouts that the
 PTX ISA documents (kernels/cuda/wgmma.cuh). This script mirrors each kernel's formulas for
 one tile -- the loaders (the edge conv's swizzling w2 loader and its w1 slots in core matrices;
@@ -321,13 +321,103 @@ def edge_conv_tf32(rng):
     return np.abs(y - ref).max() / np.abs(ref).max()
 
 
+def truncate_tf32(v):  # what the TF32 products read of an fp32 word in shared memory: its top 19 bits
+    b = np.array([v], np.float32).view(np.uint32)
+    return float((b & np.uint32(0xFFFFE000)).view(np.float32)[0])
+
+
+def channel_mix_tf32(rng, gather=False):
+    """channel_mlp_tf32_wgmma_k<gather> on one tile: each warpgroup's 64 rows of the x tile in 8
+    TMA boxes of 32 fp32 columns (swizzled), (gather: box b's grid rows added by add_box's
+    addresses), the weight slices (32 columns x 128 rows; w2's columns permuted by
+    permute_w2_k), four phases of 32 TF32 k steps, the hidden layer into TF32 A fragments straight
+    from the accumulators, y through the x tile and out by each warpgroup's 64-row boxes."""
+    W, HALF, ROWS, BOX = 256, 128, 128, 16384
+    M = ROWS - 5  # the tile's last rows past M
+    x = rng.standard_normal((M, W)).astype(np.float32)
+    cells = 7
+    grid = rng.standard_normal((cells, W)).astype(np.float32)
+    idx = rng.integers(0, cells, size=M)
+    w1, w2 = [(rng.standard_normal((W, W)) / 16).astype(np.float32) for _ in range(2)]
+    b1, b2 = [rng.standard_normal(W).astype(np.float32) for _ in range(2)]
+    perm = lambda l: 2 * l if l < 4 else 2 * (l - 4) + 1
+    w2p = np.array([[w2[n, i - i % 8 + perm(i % 8)] for i in range(W)] for n in range(W)], np.float32)
+    smem, XT, RING = {}, 0, 1 << 20
+
+    def box32(base, mat, r0, c0, rows):  # a TMA box of 32 fp32 columns x rows, 128-byte swizzled
+        for r in range(rows):
+            for c in range(32):
+                smem[swizzle128(base + r * 128 + 4 * c)] = mat[r0 + r, c0 + c] if r0 + r < mat.shape[0] else 0.0
+
+    def operand32(start, rows):  # one TF32 k step (8 columns) of a swizzled K-major operand, as read
+        return np.array([[truncate_tf32(smem[swizzle128(start + (m // 8) * 1024 + (m % 8) * 128 + 4 * k)])
+                          for k in range(8)] for m in range(rows)], np.float64)
+
+    tile_offset = lambda r, k: (k // 32) * BOX + r * 128 + ((((k % 32) >> 2) ^ (r & 7)) << 4) + (k & 3) * 4
+    for wg in range(2):
+        for b in range(8):
+            box32(XT + b * BOX + wg * 8192, x, 64 * wg, 32 * b, 64)
+    if gather:  # add_box: thread (warp, lane) of warpgroup wg, chunk i of box b
+        for wg in range(2):
+            for b in range(8):
+                for t in range(128):
+                    warp, lane = t // 32, t % 32
+                    for i in range(4):
+                        row = wg * 64 + warp + 4 * (4 * i + (lane >> 3))
+                        for e in range(4):
+                            col = b * 32 + 4 * (lane & 7) + e
+                            p = XT + tile_offset(row, col)
+                            assert p == swizzle128(XT + b * BOX + row * 128 + 4 * (col % 32))
+                            if row < M:
+                                smem[p] = np.float32(smem[p]) + grid[idx[row], col]
+    for wg in range(2):
+        hid = {}
+        for phase in range(4):
+            D = np.zeros((64, HALF))
+            for j in range(8):
+                box32(RING, w1 if phase < 2 else w2p, (phase % 2) * HALF, 32 * j, HALF)
+                for kk in range(4):
+                    step = j * 4 + kk
+                    B = operand32(RING + kk * 32, HALF)
+                    A = (operand32(XT + j * BOX + wg * 8 * 1024 + kk * 32, 64) if phase < 2
+                         else a_tf32_from_registers(hid, step))
+                    D += A @ B.T
+            for t in range(128):
+                warp, lane = t // 32, t % 32
+                r0, q = wg * 64 + warp * 16 + (lane >> 2), lane & 3
+                acc = [D[acc_pos(t, i)] for i in range(64)]
+                if phase < 2:
+                    for c in range(16):
+                        col = phase * HALF + 8 * c + 2 * q
+                        h = lambda i, bb: to_tf32(max(np.float32(acc[4 * c + i]) + b1[bb], 0.0))
+                        hid[(t, phase * 16 + c)] = [h(0, col), h(2, col), h(1, col + 1), h(3, col + 1)]
+                else:
+                    for j in range(16):
+                        c = (phase - 2) * HALF + 8 * j + 2 * q
+                        for e in range(2):
+                            for d in range(2):
+                                p = XT + tile_offset(r0 + 8 * e, c + d)
+                                smem[p] = acc[4 * j + 2 * e + d] + b2[c + d] + smem[p]
+    y = np.zeros_like(x)
+    for wg in range(2):
+        for b in range(8):
+            for r in range(64):
+                if 64 * wg + r < M:
+                    for c in range(32):
+                        y[64 * wg + r, 32 * b + c] = smem[swizzle128(XT + b * BOX + wg * 8192 + r * 128 + 4 * c)]
+    s = x + grid[idx] if gather else x
+    ref = s + np.maximum(s @ w1.T + b1, 0) @ w2.T + b2
+    return np.abs(y - ref).max() / np.abs(ref).max()
+
+
 if __name__ == "__main__":
     rng = np.random.default_rng(0)
     ok = True
     for name, check in (("channel mix", channel_mix), ("channel mix, clusters of 2", lambda r: channel_mix(r, 2)),
                         ("channel mix, staggered", lambda r: channel_mix(r, 1, True)),
                         ("edge conv", edge_conv), ("edge conv, quarters", lambda r: edge_conv(r, True)),
-                        ("edge conv, TF32", edge_conv_tf32)):
+                        ("edge conv, TF32", edge_conv_tf32), ("channel mix, TF32", channel_mix_tf32),
+                        ("channel mix, TF32, gathered", lambda r: channel_mix_tf32(r, True))):
         err = check(rng)
         print(f"{name}: max |emulated - numpy| / max |numpy| = {err:.2e}")
         ok = ok and err < (2e-3 if "TF32" in name else 1e-5)  # TF32 roundings (2^-11 each), or fp32 sums in another order
