@@ -10,7 +10,7 @@
 //     TMA with full / empty mbarriers, thread 0 producing;
 //   - fp32 doubles the tile: one 128 KB x buffer (8 swizzled boxes of 32 columns), so each
 //     warpgroup stores its own 64 rows of y and then reloads its rows of the next tile (thread
-//     32 of the warpgroup), while the other warpgroup's products run;
+//     32 of the warpgroup), which it asked into L2 halfway through the tile;
 //   - four phases of 64 x 128 products a warpgroup (wgmma m64n128k8, 32 k steps a phase): the
 //     hidden layer's halves s w1[half]^T with both operands in shared memory, relu(. + b1)
 //     rounded to TF32 into the next products' A fragments (all 256 hidden channels: 128
@@ -259,6 +259,10 @@ __global__ void __launch_bounds__(kThreads, 1)
       wgmma::commit();
       if constexpr (kGather) {  // two boxes ahead of their adds, under these products
         if (s < kBoxes - 2) load_box(s % 2 == 0 ? box_a : box_b, cells, s + 2);
+      }
+      if (s == 2 * kSlicesPerPhase && mover && t + 1 < rounds) {  // the next rows into L2 for their reload
+#pragma unroll
+        for (int b = 0; b < kBoxes; ++b) tma_prefetch(&x_map, b * kBoxCols, first_row(t + 1) + 64 * wg);
       }
       if (j == kSlicesPerPhase - 1) {  // the phase's products done: use them
         wgmma::wait<0>();

@@ -95,6 +95,11 @@ __device__ __forceinline__ void tma_store(const CUtensorMap* map, int c, int r, 
                "r"(r), "r"(wgmma::smem_address(src))
                : "memory");
 }
+// The box at column c, row r of `map` fetched into L2 ahead of a tma_load of it (a hint: no
+// completion to wait on).
+__device__ __forceinline__ void tma_prefetch(const CUtensorMap* map, int c, int r) {
+  asm volatile("cp.async.bulk.prefetch.tensor.2d.L2.global.tile [%0, {%1, %2}];" ::"l"(map), "r"(c), "r"(r) : "memory");
+}
 __device__ __forceinline__ void tma_commit() { asm volatile("cp.async.bulk.commit_group;" ::: "memory"); }
 // Until this thread's stores have read their shared memory (kRead) or completed.
 template <bool kRead>
