@@ -251,12 +251,18 @@ BENCHMARK(BM_gathered_channel_mlp_tf32_cuda)
     ->ArgNames({"proj", "gather"})
     ->Args({0, 0})->Args({0, 1})
     ->UseManualTime()->Unit(benchmark::kMillisecond);
-// The TF32 channel mix alone (no gather): cuBLASLt's products (wgmma 0) or the wgmma kernel (1).
+// The TF32 channel mix alone (no gather): cuBLASLt's products (wgmma 0) or the wgmma kernel (1),
+// its x tile reloaded in halves (split 1) or whole (0).
 void BM_channel_mlp_last_tf32_variant_cuda(benchmark::State& s) {
   const kernels::cuda::ScopedWgmma setting(kernels::cuda::WgmmaKernel::kChannelMixTf32, s.range(0) != 0);
+  const bool before = kernels::cuda::set_channel_mlp_tf32_wgmma_split(s.range(1) != 0);
   run_mlp(s, Device::CUDA, true, kLast);
+  kernels::cuda::set_channel_mlp_tf32_wgmma_split(before);
 }
-BENCHMARK(BM_channel_mlp_last_tf32_variant_cuda)->ArgName("wgmma")->Arg(0)->Arg(1)->UseManualTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_channel_mlp_last_tf32_variant_cuda)
+    ->ArgNames({"wgmma", "split"})
+    ->Args({0, 1})->Args({1, 0})->Args({1, 1})
+    ->UseManualTime()->Unit(benchmark::kMillisecond);
 #endif
 
 #ifdef WAFFLE_WITH_CUDA

@@ -95,6 +95,9 @@ bool channel_mlp_last_tf32_wgmma(const MlpShape& s);
 bool channel_mlp_last_tf32_wgmma_fwd(const float* x, const float* w1, const float* b1, const float* w2,
                                      const float* b2, float* y, float* w2_scratch, const MlpShape& s, Stream st,
                                      const GatheredRows* rows = nullptr);
+// Its x tile reloaded in halves under the products (the default) or whole at each tile's end;
+// WAFFLE_TF32_SPLIT_RELOAD=0 in the environment for the latter. Returns the setting before.
+bool set_channel_mlp_tf32_wgmma_split(bool on);
 // Its blocks in clusters of 1 or 2, which share each weight slice's loads (multicast);
 // WAFFLE_WGMMA_CLUSTER in the environment, else the file's kClusterByDefault. Returns the previous.
 int set_channel_mlp_wgmma_cluster(int blocks);

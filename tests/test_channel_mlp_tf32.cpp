@@ -113,18 +113,27 @@ TEST(ChannelMlpTf32, ChannelsLastWithinTheTf32Bound) {
 // shared-memory operands (x, w1, w2) go to the products as fp32 words, which they truncate to
 // TF32 (2^-10 relative, twice the rounding's u: first order 2 x 2^-10 = 4u of S12, what the
 // bound allows) -- at the model's shape (458 tiles), a batch of two with a part tile, one point
-// and two tiles a block on a 132-SM card (each warpgroup reloads its rows between tiles);
-// deterministic; and the kernel itself ran.
+// and two tiles a block on a 132-SM card (each warpgroup reloads its rows between tiles), with
+// its x tile reloaded in halves under the products and whole at each tile's end; deterministic;
+// and the kernel itself ran.
 TEST(ChannelMlpTf32, WgmmaKernelWithinTheTf32Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   if (kernels::cuda::device_description().find("(sm_90,") == std::string::npos || !kernels::cuda::wgmma_built())
     GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMixTf32, true);
-  std::printf("  (F = H = 256 through the TF32 wgmma kernel)\n");
-  check_tf32(1, 256, 256, 58568, 7, ops::TokenLayout::ChannelsLast);
-  check_tf32(2, 256, 256, 333, 8, ops::TokenLayout::ChannelsLast);
-  check_tf32(1, 256, 256, 1, 9, ops::TokenLayout::ChannelsLast);
-  check_tf32(1, 256, 256, 128 * 132 * 2, 10, ops::TokenLayout::ChannelsLast);
+  struct Restore {
+    bool split = kernels::cuda::set_channel_mlp_tf32_wgmma_split(true);
+    ~Restore() { kernels::cuda::set_channel_mlp_tf32_wgmma_split(split); }
+  } restore;
+  for (const bool split : {true, false}) {
+    kernels::cuda::set_channel_mlp_tf32_wgmma_split(split);
+    std::printf("  (F = H = 256 through the TF32 wgmma kernel, x reloaded %s)\n", split ? "in halves" : "whole");
+    check_tf32(1, 256, 256, 58568, 7, ops::TokenLayout::ChannelsLast);
+    check_tf32(2, 256, 256, 333, 8, ops::TokenLayout::ChannelsLast);
+    check_tf32(1, 256, 256, 1, 9, ops::TokenLayout::ChannelsLast);
+    check_tf32(1, 256, 256, 128 * 132 * 2, 10, ops::TokenLayout::ChannelsLast);
+  }
+  kernels::cuda::set_channel_mlp_tf32_wgmma_split(true);
   NoGradGuard ng;
   MatmulPrecisionGuard pg(MatmulPrecision::TF32);
   Generator g(11);

@@ -188,14 +188,22 @@ TEST(GatheredResidual, Tf32WgmmaKernelIsTheGatherPassBitForBit) {
     GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMixTf32, true);
   MatmulPrecisionGuard pg(MatmulPrecision::TF32);
+  struct Restore {
+    bool split = kernels::cuda::set_channel_mlp_tf32_wgmma_split(true);
+    ~Restore() { kernels::cuda::set_channel_mlp_tf32_wgmma_split(split); }
+  } restore;
   for (const auto& l : {Layer(1, 256, 58568, 250, 250, 12), Layer(2, 256, 333, 17, 23, 13), Layer(1, 256, 1, 3, 3, 14)}) {
-    SCOPED_TRACE(::testing::Message() << "B " << l.B << " N " << l.N);
-    const Tensor fused = l.run(Device::CUDA, DType::F32, true);
-    expect_same_bits(fused, l.run(Device::CUDA, DType::F32, false));
-    const double rel = test::rel_l2(fused.to(Device::CPU).to(DType::F64), l.run(Device::CPU, DType::F64, false));
-    EXPECT_LE(rel, 4.0 / 2048);  // the TF32 bound's relative L2 (tests/test_channel_mlp_tf32.cpp)
-    std::printf("  gathered residual, TF32 wgmma, B %lld N %lld: relative L2 %.3g against float64\n", (long long)l.B,
-                (long long)l.N, rel);
+    const Tensor ref = l.run(Device::CPU, DType::F64, false);
+    for (const bool split : {true, false}) {
+      SCOPED_TRACE(::testing::Message() << "B " << l.B << " N " << l.N << (split ? ", split reload" : ""));
+      kernels::cuda::set_channel_mlp_tf32_wgmma_split(split);
+      const Tensor fused = l.run(Device::CUDA, DType::F32, true);
+      expect_same_bits(fused, l.run(Device::CUDA, DType::F32, false));
+      const double rel = test::rel_l2(fused.to(Device::CPU).to(DType::F64), ref);
+      EXPECT_LE(rel, 4.0 / 2048);  // the TF32 bound's relative L2 (tests/test_channel_mlp_tf32.cpp)
+      std::printf("  gathered residual, TF32 wgmma%s, B %lld N %lld: relative L2 %.3g against float64\n",
+                  split ? " (split reload)" : "", (long long)l.B, (long long)l.N, rel);
+    }
   }
 }
 #endif

@@ -9,8 +9,12 @@
 //     each; the weights stream through a ring of 16 KB slices (32 fp32 columns x 128 rows) by
 //     TMA with full / empty mbarriers, thread 0 producing;
 //   - fp32 doubles the tile: one 128 KB x buffer (8 swizzled boxes of 32 columns), so each
-//     warpgroup stores its own 64 rows of y and then reloads its rows of the next tile (thread
-//     32 of the warpgroup), which it asked into L2 halfway through the tile;
+//     warpgroup stores its own 64 rows of y and reloads its rows of the next tile (thread 32 of
+//     the warpgroup), which it asked into L2 halfway through the tile. Split (kSplit, the
+//     default): y's first half (boxes 0-3) leaves after phase 2 and the next tile's boxes 0-3
+//     come in under phase 3's products (which read only the hidden layer and boxes 4-7); boxes
+//     4-7 leave at the tile's end and come in under the next tile's first four slices, which
+//     read boxes 0-3 only: the reload waits on no products. Otherwise all 8 at the tile's end;
 //   - four phases of 64 x 128 products a warpgroup (wgmma m64n128k8, 32 k steps a phase): the
 //     hidden layer's halves s w1[half]^T with both operands in shared memory, relu(. + b1)
 //     rounded to TF32 into the next products' A fragments (all 256 hidden channels: 128
@@ -28,6 +32,9 @@
 // One fixed order: deterministic. The ReLU keeps a NaN (v < 0 ? 0 : v). Built after session 19's
 // device time: off until measured (WgmmaKernel::kChannelMixTf32).
 #include <algorithm>
+#include <atomic>
+#include <cstdlib>
+#include <string>
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/tma.cuh"
@@ -56,7 +63,7 @@ constexpr int kAlign = 1024;         // the swizzle pattern's period
 constexpr int kSmemBytes = kAlign + kTileBytes + kStages * kSliceBytes;  // 225 KB, dynamic
 // (The biases come through L1, not shared memory: fp32 b1 and b2 would take the 2 KB that
 // the opt-in maximum leaves no room for.)
-constexpr int kStaticBytes = (2 * kStages + 2) * 8;  // the mbarriers
+constexpr int kStaticBytes = (2 * kStages + 4) * 8;  // the mbarriers
 constexpr int kStaticPadding = 128;
 constexpr uint32_t kGroupBytes = 8 * 128;  // 8 rows of a box: the descriptors' stride
 constexpr uint32_t kStepBytes = 32;        // one k step (8 columns) inside a box
@@ -84,7 +91,7 @@ __device__ __forceinline__ uint32_t tile_offset(int r, int k) {
 
 __device__ __forceinline__ uint32_t relu_tf32(float v) { return wgmma::to_tf32(v < 0.f ? 0.f : v); }
 
-template <bool kGather>
+template <bool kGather, bool kSplit>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_tf32_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
                              const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
@@ -93,7 +100,8 @@ __global__ void __launch_bounds__(kThreads, 1)
   extern __shared__ __align__(128) unsigned char smem_raw[];
   __shared__ __align__(8) uint64_t full[kStages];   // a slice landed
   __shared__ __align__(8) uint64_t empty[kStages];  // both warpgroups are done with it
-  __shared__ __align__(8) uint64_t xfull[2];        // warpgroup 0's / 1's rows of the tile landed
+  // Warpgroup w's rows of the tile landed: [w][0] boxes 0-3, [w][1] boxes 4-7 (kSplit), else [w][0] all.
+  __shared__ __align__(8) uint64_t xfull[2][2];
   static_assert(sizeof(full) + sizeof(empty) + sizeof(xfull) == kStaticBytes, "the opt-in check counts them");
   unsigned char* smem = smem_raw + ((kAlign - wgmma::smem_address(smem_raw) % kAlign) % kAlign);
   unsigned char* xt = smem;                // the x tile (then y)
@@ -106,12 +114,20 @@ __global__ void __launch_bounds__(kThreads, 1)
   // (Rows below 2^31: the host checks.)
   auto first_row = [&](int64_t t) { return static_cast<int>((t * per_round + blockIdx.x) * kRows); };
 
-  // This warpgroup's 64 rows of tile t into its half of every box (rows past M are zero).
+  // Boxes [b0, b0 + n) of this warpgroup's 64 rows of tile t into its half of them (rows past M
+  // are zero), completing on `bar`.
+  auto load_boxes = [&](int64_t t, int b0, int n, uint64_t* bar) {
+    arrive_expect(bar, n * kWgBoxBytes);
+    for (int b = b0; b < b0 + n; ++b)
+      tma_load<1>(xt + b * kBoxBytes + wg * kWgBoxBytes, &x_map, b * kBoxCols, first_row(t) + 64 * wg, bar);
+  };
   auto load_x = [&](int64_t t) {
-    arrive_expect(&xfull[wg], kTileBytes / 2);
-#pragma unroll
-    for (int b = 0; b < kBoxes; ++b)
-      tma_load<1>(xt + b * kBoxBytes + wg * kWgBoxBytes, &x_map, b * kBoxCols, first_row(t) + 64 * wg, &xfull[wg]);
+    if (kSplit) {
+      load_boxes(t, 0, kBoxes / 2, &xfull[wg][0]);
+      load_boxes(t, kBoxes / 2, kBoxes / 2, &xfull[wg][1]);
+    } else {
+      load_boxes(t, 0, kBoxes, &xfull[wg][0]);
+    }
   };
   // Slice i (the block's slices in order, tile after tile) into its ring buffer; thread 0.
   auto produce = [&](int64_t i) {
@@ -129,7 +145,7 @@ __global__ void __launch_bounds__(kThreads, 1)
 
   if (tid == 0) {
     for (int s = 0; s < kStages; ++s) barrier_init(&full[s], 1), barrier_init(&empty[s], 2);
-    for (int b = 0; b < 2; ++b) barrier_init(&xfull[b], 1);
+    for (int w = 0; w < 2; ++w) barrier_init(&xfull[w][0], 1), barrier_init(&xfull[w][1], 1);
     fence_barrier_init();
   }
   __syncthreads();
@@ -168,21 +184,20 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
     }
   };
-  // This warpgroup's 64 rows of y out once all its threads wrote them, then its rows of the
-  // next tile in, once the store has read them.
-  auto store_rows = [&](int64_t t) {
+  // Boxes [b0, b0 + n) of this warpgroup's 64 rows of y out, once all its threads wrote them.
+  auto store_boxes = [&](int64_t t, int b0, int n) {
     wgmma::fence_proxy_async();  // this thread's y writes visible to the TMA's reads
     named_sync(2 + wg, 128);
     if (mover) {
-#pragma unroll
-      for (int b = 0; b < kBoxes; ++b)
+      for (int b = b0; b < b0 + n; ++b)
         tma_store(&y_map, b * kBoxCols, first_row(t) + 64 * wg, xt + b * kBoxBytes + wg * kWgBoxBytes);
       tma_commit();
-      if (t + 1 < rounds) {
-        tma_wait_stores<true>();
-        load_x(t + 1);
-      }
     }
+  };
+  // The next tile's boxes [b0, b0 + n) in, once this thread's stores have read them (the mover).
+  auto reload_boxes = [&](int64_t t, int b0, int n, uint64_t* bar) {
+    tma_wait_stores<true>();
+    load_boxes(t, b0, n, bar);
   };
 
   // kGather: a warp takes rows 64 wg + warp + 4 k (k < 16); lane k < 16 finds row k's cell.
@@ -226,12 +241,13 @@ __global__ void __launch_bounds__(kThreads, 1)
       load_box(box_a, cells, 0);
       load_box(box_b, cells, 1);
     }
-    wait_parity(&xfull[wg], static_cast<uint32_t>(t & 1));
+    wait_parity(&xfull[wg][0], static_cast<uint32_t>(t & 1));
 #pragma unroll
     for (int s = 0; s < kSlicesPerTile; ++s) {
       const int64_t i = t * kSlicesPerTile + s;
       const int phase = s / kSlicesPerPhase, j = s % kSlicesPerPhase;
       if (tid == 0 && i + kAhead < slices_total) produce(i + kAhead);
+      if (kSplit && s == kBoxes / 2) wait_parity(&xfull[wg][1], static_cast<uint32_t>(t & 1));
       if constexpr (kGather) {
         if (s < kBoxes) add_box(s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
       }
@@ -264,6 +280,11 @@ __global__ void __launch_bounds__(kThreads, 1)
 #pragma unroll
         for (int b = 0; b < kBoxes; ++b) tma_prefetch(&x_map, b * kBoxCols, first_row(t + 1) + 64 * wg);
       }
+      if (kSplit && mover) {  // under these products: the next tile's boxes 0-3 late in phase 3 (their
+                              // y left in phase 2), this tile's boxes 4-7 (tile t - 1's y left at its end)
+        if (s == 3 * kSlicesPerPhase + 2 && t + 1 < rounds) reload_boxes(t + 1, 0, kBoxes / 2, &xfull[wg][0]);
+        if (s == 0 && t > 0) reload_boxes(t, kBoxes / 2, kBoxes / 2, &xfull[wg][1]);
+      }
       if (j == kSlicesPerPhase - 1) {  // the phase's products done: use them
         wgmma::wait<0>();
         release(i - 1);
@@ -273,7 +294,12 @@ __global__ void __launch_bounds__(kThreads, 1)
           hidden_half(phase);
         } else {
           y_half(phase - 2);
-          if (phase == 3) store_rows(t);
+          if (kSplit) {  // each half of y out as it is done
+            store_boxes(t, (phase - 2) * kBoxes / 2, kBoxes / 2);
+          } else if (phase == 3) {  // all of y, then the next tile's rows once the store read them
+            store_boxes(t, 0, kBoxes);
+            if (mover && t + 1 < rounds) reload_boxes(t + 1, 0, kBoxes, &xfull[wg][0]);
+          }
         }
       } else {
         wgmma::wait<1>();  // slice i - 1's products are done
@@ -285,7 +311,7 @@ __global__ void __launch_bounds__(kThreads, 1)
 }
 
 #else
-template <bool kGather>
+template <bool kGather, bool kSplit>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_tf32_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                              const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
@@ -294,30 +320,41 @@ __global__ void __launch_bounds__(kThreads, 1)
 }
 #endif
 
+// The split reload (kSplit): on unless WAFFLE_TF32_SPLIT_RELOAD=0 (both forms unmeasured).
+std::atomic<bool>& split_setting() {
+  static std::atomic<bool> on{[] {
+    const char* v = std::getenv("WAFFLE_TF32_SPLIT_RELOAD");
+    return !(v && std::string(v) == "0");
+  }()};
+  return on;
+}
+
 // A 2-d tensor map of a row-major [rows, 256] fp32 matrix, boxes of 32 columns x box_rows rows.
 CUtensorMap tensor_map(const void* base, int64_t rows, int box_rows) {
   return row_tensor_map(base, CU_TENSOR_MAP_DATA_TYPE_FLOAT32, 4, rows, kWidth, kBoxCols, box_rows,
                         "channel_mlp (TF32, wgmma)");
 }
 
-template <bool kGather>
+template <bool kGather, bool kSplit>
 void launch(const float* x, const float* w1, const float* b1, const float* w2p, const float* b2, float* y, int64_t M,
             const GatherView& gather, Stream st) {
   static const int blocks_per_sm = [] {
-    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(channel_mlp_tf32_wgmma_k<kGather>,
+    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(channel_mlp_tf32_wgmma_k<kGather, kSplit>,
                                            cudaFuncAttributeMaxDynamicSharedMemorySize, kSmemBytes));
     return 1;
   }();
   const int64_t tiles = (M + kRows - 1) / kRows;
   const int64_t sms = device_attribute<cudaDevAttrMultiProcessorCount>();
   const unsigned blocks = static_cast<unsigned>(std::min<int64_t>(sms * blocks_per_sm, tiles));
-  channel_mlp_tf32_wgmma_k<kGather><<<blocks, kThreads, kSmemBytes, as_cuda(st)>>>(
+  channel_mlp_tf32_wgmma_k<kGather, kSplit><<<blocks, kThreads, kSmemBytes, as_cuda(st)>>>(
       tensor_map(x, M, kRows / 2), tensor_map(y, M, kRows / 2), tensor_map(w1, kWidth, kHalf),
       tensor_map(w2p, kWidth, kHalf), b1, b2, tiles, gather);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (TF32, wgmma)");
 }
 
 }  // namespace
+
+bool set_channel_mlp_tf32_wgmma_split(bool on) { return split_setting().exchange(on); }
 
 bool channel_mlp_last_tf32_wgmma(const MlpShape& s) {
   return s.F == kWidth && s.H == kWidth && s.tf32 && wgmma_on(WgmmaKernel::kChannelMixTf32) &&
@@ -337,11 +374,12 @@ bool channel_mlp_last_tf32_wgmma_fwd(const float* x, const float* w1, const floa
   WAFFLE_CHECK(M < (int64_t{1} << 30), "channel_mlp (TF32, wgmma): ", M, " tokens, the kernel takes fewer than 2^30");
   permute_w2_k<<<kWidth * kWidth / 256, 256, 0, as_cuda(st)>>>(w2, w2_scratch);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (TF32, wgmma): w2's columns");
+  const bool split = split_setting().load();
   if (rows) {
     const GatherView g{static_cast<const float*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
-    launch<true>(x, w1, b1, w2_scratch, b2, y, M, g, st);
+    (split ? launch<true, true> : launch<true, false>)(x, w1, b1, w2_scratch, b2, y, M, g, st);
   } else {
-    launch<false>(x, w1, b1, w2_scratch, b2, y, M, GatherView{}, st);
+    (split ? launch<false, true> : launch<false, false>)(x, w1, b1, w2_scratch, b2, y, M, GatherView{}, st);
   }
   return true;
 }
