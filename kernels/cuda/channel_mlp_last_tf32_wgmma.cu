@@ -37,6 +37,7 @@
 #include <string>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/gathered_rows.cuh"
 #include "kernels/cuda/tma.cuh"
 #include "kernels/cuda/wgmma.cuh"
 #include "kernels/fused_last.h"
@@ -68,11 +69,6 @@ constexpr int kStaticPadding = 128;
 constexpr uint32_t kGroupBytes = 8 * 128;  // 8 rows of a box: the descriptors' stride
 constexpr uint32_t kStepBytes = 32;        // one k step (8 columns) inside a box
 
-struct GatherView {  // GatheredRows in the kernel: row p's grid row is (p / N) cells + idx[p]
-  const float* grid = nullptr;
-  const int32_t* idx = nullptr;
-  int64_t M = 0, B = 1, N = 1, cells = 0;
-};
 
 // w2p[n][8 c + l] = w2[n][8 c + perm[l]], perm = 0, 2, 4, 6, 1, 3, 5, 7 (the A fragments' k order).
 __global__ void permute_w2_k(const float* __restrict__ w2, float* __restrict__ w2p) {
@@ -96,7 +92,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_tf32_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
                              const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
                              const float* __restrict__ b1, const float* __restrict__ b2, int64_t tiles,
-                             GatherView gather) {
+                             GatherView<float> gather) {
   extern __shared__ __align__(128) unsigned char smem_raw[];
   __shared__ __align__(8) uint64_t full[kStages];   // a slice landed
   __shared__ __align__(8) uint64_t empty[kStages];  // both warpgroups are done with it
@@ -201,24 +197,8 @@ __global__ void __launch_bounds__(kThreads, 1)
   };
 
   // kGather: a warp takes rows 64 wg + warp + 4 k (k < 16); lane k < 16 finds row k's cell.
-  auto row_cell = [&](int64_t t) {
-    long long cell = -1;  // -1 past M
-    if (lane < 16) {
-      const int64_t p = int64_t{first_row(t)} + wg * 64 + warp + 4 * lane;
-      if (p < gather.M) cell = (gather.B == 1 ? 0 : p / gather.N) * gather.cells + gather.idx[p];
-    }
-    return cell;
-  };
-  // Box b's 4 chunks of this thread: rows 64 wg + warp + 4 k, k = 4 i + lane / 8, the 16 bytes
-  // at column 32 b + 4 (lane % 8) (8 lanes a row's 128 bytes of the box).
-  auto load_box = [&](uint4 (&r)[4], long long cells, int b) {
-#pragma unroll
-    for (int i = 0; i < 4; ++i) {
-      const long long c = __shfl_sync(0xffffffffu, cells, 4 * i + (lane >> 3));
-      r[i] = c >= 0 ? __ldg(reinterpret_cast<const uint4*>(gather.grid + c * kWidth + b * kBoxCols) + (lane & 7))
-                    : make_uint4(0, 0, 0, 0);
-    }
-  };
+  auto row_cell_of = [&](int64_t t) { return row_cell(gather, first_row(t), wg, warp, lane); };
+  auto load_box_of = [&](uint4 (&r)[4], long long cells, int b) { load_box<kWidth, kBoxCols>(r, gather, cells, b, lane); };
   auto add_box = [&](const uint4 (&r)[4], int b) {
 #pragma unroll
     for (int i = 0; i < 4; ++i) {
@@ -237,9 +217,9 @@ __global__ void __launch_bounds__(kThreads, 1)
   long long cells = -1;
   for (int64_t t = 0; t < rounds; ++t) {
     if constexpr (kGather) {  // (the grid rows need no x: their loads run while it lands)
-      cells = row_cell(t);
-      load_box(box_a, cells, 0);
-      load_box(box_b, cells, 1);
+      cells = row_cell_of(t);
+      load_box_of(box_a, cells, 0);
+      load_box_of(box_b, cells, 1);
     }
     wait_parity(&xfull[wg][0], static_cast<uint32_t>(t & 1));
 #pragma unroll
@@ -274,7 +254,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
       wgmma::commit();
       if constexpr (kGather) {  // two boxes ahead of their adds, under these products
-        if (s < kBoxes - 2) load_box(s % 2 == 0 ? box_a : box_b, cells, s + 2);
+        if (s < kBoxes - 2) load_box_of(s % 2 == 0 ? box_a : box_b, cells, s + 2);
       }
       if (s == 2 * kSlicesPerPhase && mover && t + 1 < rounds) {  // the next rows into L2 for their reload
 #pragma unroll
@@ -315,7 +295,7 @@ template <bool kGather, bool kSplit>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_tf32_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                              const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
-                             const float* __restrict__, const float* __restrict__, int64_t, GatherView) {
+                             const float* __restrict__, const float* __restrict__, int64_t, GatherView<float>) {
   __trap();  // not built for sm_90a: the host never launches it (channel_mlp_last_tf32_wgmma)
 }
 #endif
@@ -337,7 +317,7 @@ CUtensorMap tensor_map(const void* base, int64_t rows, int box_rows) {
 
 template <bool kGather, bool kSplit>
 void launch(const float* x, const float* w1, const float* b1, const float* w2p, const float* b2, float* y, int64_t M,
-            const GatherView& gather, Stream st) {
+            const GatherView<float>& gather, Stream st) {
   static const int blocks_per_sm = [] {
     WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(channel_mlp_tf32_wgmma_k<kGather, kSplit>,
                                            cudaFuncAttributeMaxDynamicSharedMemorySize, kSmemBytes));
@@ -376,10 +356,10 @@ bool channel_mlp_last_tf32_wgmma_fwd(const float* x, const float* w1, const floa
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (TF32, wgmma): w2's columns");
   const bool split = split_setting().load();
   if (rows) {
-    const GatherView g{static_cast<const float*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
+    const GatherView<float> g{static_cast<const float*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
     (split ? launch<true, true> : launch<true, false>)(x, w1, b1, w2_scratch, b2, y, M, g, st);
   } else {
-    (split ? launch<false, true> : launch<false, false>)(x, w1, b1, w2_scratch, b2, y, M, GatherView{}, st);
+    (split ? launch<false, true> : launch<false, false>)(x, w1, b1, w2_scratch, b2, y, M, GatherView<float>{}, st);
   }
   return true;
 }

@@ -49,6 +49,7 @@
 #include <string>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/gathered_rows.cuh"
 #include "kernels/cuda/tma.cuh"
 #include "kernels/cuda/wgmma.cuh"
 #include "kernels/fused_last.h"
@@ -97,14 +98,6 @@ constexpr int kStaggerSlices = 2;
 template <bool kStagger>
 constexpr int kSlicesAhead = kStagger ? kAhead - 1 : kAhead;
 
-// The gathered residual's operands in the kernel (GatheredRows, with the token count M and the
-// batch: row p's filtered row is (p / N) cells + idx[p]).
-struct GatherView {
-  const __half* grid = nullptr;
-  const int32_t* idx = nullptr;
-  int64_t M = 0, B = 1, N = 1, cells = 0;
-};
-
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 
 // Byte offset of element (r, k) of an x tile (4 swizzled boxes of 64 columns).
@@ -122,7 +115,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
                         const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
                         const __half* __restrict__ b1, const __half* __restrict__ b2, int64_t tiles,
-                        GatherView gather) {
+                        GatherView<__half> gather) {
   extern __shared__ __align__(128) unsigned char smem_raw[];
   __shared__ __align__(16) __half bias_s[2][kWidth];  // b1, b2
   __shared__ __align__(8) uint64_t full[kStages];     // a slice landed (all kCluster parts)
@@ -221,24 +214,8 @@ __global__ void __launch_bounds__(kThreads, 1)
   // SMs' gathers all at once: 0.074 ms at the model's shape against 0.069; the adds in half2
   // arithmetic with each tile's box 0 added in the tile before, under its products: 0.070
   // against 0.068; H100, session 19.)
-  auto row_cell = [&](int64_t t) {
-    long long cell = -1;  // lane i < 16: the filtered row of tile row 64 wg + warp + 4 i, or -1 past M
-    if (lane < 16) {
-      const int64_t p = int64_t{first_row(t)} + wg * 64 + warp + 4 * lane;
-      if (p < gather.M) cell = (gather.B == 1 ? 0 : p / gather.N) * gather.cells + gather.idx[p];
-    }
-    return cell;
-  };
-  // Box b's 4 chunks of this thread: rows 64 wg + warp + 4 k, k = 4 i + lane / 8, the 16 bytes at
-  // column 64 b + 8 (lane % 8) (8 lanes a row's 128 bytes of the box).
-  auto load_box = [&](uint4 (&r)[4], long long cells, int b) {
-#pragma unroll
-    for (int i = 0; i < 4; ++i) {
-      const long long c = __shfl_sync(0xffffffffu, cells, 4 * i + (lane >> 3));
-      r[i] = c >= 0 ? __ldg(reinterpret_cast<const uint4*>(gather.grid + c * kWidth + b * kBoxCols) + (lane & 7))
-                    : make_uint4(0, 0, 0, 0);
-    }
-  };
+  auto row_cell_of = [&](int64_t t) { return row_cell(gather, first_row(t), wg, warp, lane); };
+  auto load_box_of = [&](uint4 (&r)[4], long long cells, int b) { load_box<kWidth, kBoxCols>(r, gather, cells, b, lane); };
   auto add_chunk = [](uint4* q, const uint4& f) {
     uint4 v = *q;
     __half2* vh = reinterpret_cast<__half2*>(&v);
@@ -298,9 +275,9 @@ __global__ void __launch_bounds__(kThreads, 1)
   uint4 box_a[4], box_b[4];  // kGather: the boxes loaded ahead (even, odd)
   long long cells_now = -1, cells_next = -1;  // kGather: row_cell of this tile, of the next
   if (kGather && rounds > 0) {
-    cells_now = row_cell(0);
-    load_box(box_a, cells_now, 0);
-    load_box(box_b, cells_now, 1);
+    cells_now = row_cell_of(0);
+    load_box_of(box_a, cells_now, 0);
+    load_box_of(box_b, cells_now, 1);
   }
   if (kStagger && wg == 1 && rounds > 0) named_sync(1, kThreads);  // start kStaggerSlices behind
   for (int64_t t = 0; t < rounds; ++t) {
@@ -330,7 +307,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
       if constexpr (kGather) {
         if (s < 4) add_box(xt, s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
-        if (s == 4 && t + 1 < rounds) cells_next = row_cell(t + 1);
+        if (s == 4 && t + 1 < rounds) cells_next = row_cell_of(t + 1);
       }
       wait_parity(&full[i % kStages], static_cast<uint32_t>((i / kStages) & 1));
       const uint32_t slice = wgmma::smem_address(ring + (i % kStages) * kSliceBytes);
@@ -355,10 +332,10 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
       wgmma::commit();
       if constexpr (kGather) {  // the loads two slices ahead of their adds, under these products
-        if (s < 2) load_box(s == 0 ? box_a : box_b, cells_now, s + 2);
+        if (s < 2) load_box_of(s == 0 ? box_a : box_b, cells_now, s + 2);
         if (s == 13 && t + 1 < rounds) {
-          load_box(box_a, cells_next, 0);
-          load_box(box_b, cells_next, 1);
+          load_box_of(box_a, cells_next, 0);
+          load_box_of(box_b, cells_next, 1);
           cells_now = cells_next;
         }
       }
@@ -388,7 +365,7 @@ template <int kCluster, bool kStagger, bool kGather>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                         const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
-                        const __half* __restrict__, const __half* __restrict__, int64_t, GatherView) {
+                        const __half* __restrict__, const __half* __restrict__, int64_t, GatherView<__half>) {
   __trap();  // not built for sm_90a: the host never launches it (channel_mlp_last_f16_wgmma)
 }
 #endif
@@ -445,7 +422,7 @@ int clusters_that_fit(const void* kernel, cudaLaunchConfig_t cfg) {
 
 template <int kCluster, bool kStagger, bool kGather>
 void launch(const void* x, const void* w1, const void* b1, const void* w2, const void* b2, void* y, int64_t M,
-            const GatherView& gather, Stream st) {
+            const GatherView<__half>& gather, Stream st) {
   cudaLaunchAttribute cluster{};
   cluster.id = cudaLaunchAttributeClusterDimension;
   cluster.val.clusterDim.x = kCluster;
@@ -496,13 +473,13 @@ bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b
   WAFFLE_CHECK(M < (int64_t{1} << 30), "channel_mlp (fp16, wgmma): ", M, " tokens, the kernel takes fewer than 2^30");
   const bool stagger = stagger_setting().load();
   if (rows) {  // the gathered residual: clusters of 1 (the default) only, fewer kernels to build
-    const GatherView g{static_cast<const __half*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
+    const GatherView<__half> g{static_cast<const __half*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
     (stagger ? launch<1, true, true> : launch<1, false, true>)(x, w1, b1, w2, b2, y, M, g, st);
     return true;
   }
   auto* run = cluster_setting().load() == 2 ? (stagger ? launch<2, true, false> : launch<2, false, false>)
                                             : (stagger ? launch<1, true, false> : launch<1, false, false>);
-  run(x, w1, b1, w2, b2, y, M, GatherView{}, st);
+  run(x, w1, b1, w2, b2, y, M, GatherView<__half>{}, st);
   return true;
 }
 
