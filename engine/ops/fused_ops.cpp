@@ -201,9 +201,10 @@ void spatial_mix_last_cuda(const SpatialMixOperands& o, const ScatterPlan& plan,
     const kernels::ScatterPlanView v = view_of(plan);
     // The plan checked idx when it was built: no bad-index word, no sync.
     if (o.half) {
-      kernels::cuda::spatial_mix_last_fwd_f16(x.data_ptr(), plan.idx.data<int32_t>(), v, o.weight.data<float>(), o.scale.data<float>(),
-          o.shift.data<float>(), o.w1.data<float>(), o.b1.data<float>(), o.w2.data<float>(), o.b2.data<float>(), y,
-          grid.data_ptr(), filtered, part.data<float>(), s, detail::stream(), stages);
+      kernels::cuda::spatial_mix_last_fwd_f16(x.data_ptr(), plan.idx.data<int32_t>(), v, o.weight.data<float>(),
+                                              o.scale.data<float>(), o.shift.data<float>(), o.w1.data<float>(),
+                                              o.b1.data<float>(), o.w2.data<float>(), o.b2.data<float>(), y,
+                                              grid.data_ptr(), filtered, part.data<float>(), s, detail::stream(), stages);
     } else {
       kernels::cuda::spatial_mix_last_fwd(x.data<float>(), plan.idx.data<int32_t>(), v, o.weight.data<float>(),
                                           o.scale.data<float>(), o.shift.data<float>(), o.w1.data<float>(),

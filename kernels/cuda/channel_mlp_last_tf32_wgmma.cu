@@ -198,7 +198,9 @@ __global__ void __launch_bounds__(kThreads, 1)
 
   // kGather: a warp takes rows 64 wg + warp + 4 k (k < 16); lane k < 16 finds row k's cell.
   auto row_cell_of = [&](int64_t t) { return row_cell(gather, first_row(t), wg, warp, lane); };
-  auto load_box_of = [&](uint4 (&r)[4], long long cells, int b) { load_box<kWidth, kBoxCols>(r, gather, cells, b, lane); };
+  auto load_box_of = [&](uint4 (&r)[4], long long cells, int b) {
+    load_box<kWidth, kBoxCols>(r, gather, cells, b, lane);
+  };
   auto add_box = [&](const uint4 (&r)[4], int b) {
 #pragma unroll
     for (int i = 0; i < 4; ++i) {

@@ -215,7 +215,9 @@ __global__ void __launch_bounds__(kThreads, 1)
   // arithmetic with each tile's box 0 added in the tile before, under its products: 0.070
   // against 0.068; H100, session 19.)
   auto row_cell_of = [&](int64_t t) { return row_cell(gather, first_row(t), wg, warp, lane); };
-  auto load_box_of = [&](uint4 (&r)[4], long long cells, int b) { load_box<kWidth, kBoxCols>(r, gather, cells, b, lane); };
+  auto load_box_of = [&](uint4 (&r)[4], long long cells, int b) {
+    load_box<kWidth, kBoxCols>(r, gather, cells, b, lane);
+  };
   auto add_chunk = [](uint4* q, const uint4& f) {
     uint4 v = *q;
     __half2* vh = reinterpret_cast<__half2*>(&v);
