@@ -6,6 +6,8 @@
 # 00/000000-000005,
 # the PyTorch reference in the same call, then one shard of the CUDA suite.
 #   AB_TESTS (gtest filter), AB_BENCH (benchmark regex; "none" skips), AB_MODELS ("48 12"; "none"),
+#   AB_TESTS_TIMEOUT / AB_BENCH_TIMEOUT (seconds, 150 / 120: the registry's model-sized
+#   DeterministicOnCuda cases take 3-7 s each, a benchmark family ~8 s to prepare),
 #   AB_SHARD ("0/2": shard 0 of 2; "none" skips), AB_SHARD_TIMEOUT (seconds, 220), AB_TORCH (1),
 #   AB_NEW / AB_OLD (the environments of segment's A/B).
 set -uo pipefail
@@ -19,12 +21,12 @@ AB_OLD=${AB_OLD:-WAFFLE_WGMMA=0 WAFFLE_PAIR_CHANNELS=32}
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u +%T
 if [ -n "${AB_TESTS:-}" ]; then
   echo "== tests: $AB_TESTS"
-  timeout 150 $D/waffle_tests --gtest_filter="$AB_TESTS" > "$OUT/tests_ab.log" 2>&1; echo "exit $?"
+  timeout "${AB_TESTS_TIMEOUT:-150}" $D/waffle_tests --gtest_filter="$AB_TESTS" > "$OUT/tests_ab.log" 2>&1; echo "exit $?"
   grep -E "^\[  (PASSED|FAILED|SKIPPED)|FAILED  \]|through|fp16 B|Failure|rror" "$OUT/tests_ab.log" | head -40
 fi
 if [ "${AB_BENCH:-none}" != none ]; then
   echo "== benchmarks: $AB_BENCH"
-  timeout 120 $D/waffle_bench --benchmark_filter="$AB_BENCH" --benchmark_min_time=0.1 --benchmark_repetitions=3 \
+  timeout "${AB_BENCH_TIMEOUT:-120}" $D/waffle_bench --benchmark_filter="$AB_BENCH" --benchmark_min_time=0.1 --benchmark_repetitions=3 \
     --benchmark_report_aggregates_only=true --benchmark_out="$OUT/bench_ab.json" --benchmark_out_format=json \
     > "$OUT/bench_ab.log" 2>&1
   grep -E "median|rror" "$OUT/bench_ab.log" | cut -c1-130
