@@ -102,6 +102,12 @@ TEST(GatheredResidual, ClearErrors) {
   const ops::GatheredResidual other_cells{grid, ops::scatter_plan(l.idx, l.H * l.W + 1)};
   EXPECT_NE(message(other_cells).find("plan must index"), std::string::npos) << message(other_cells);
   const ops::GatheredResidual ok{grid, plan};
+  try {  // the products' shapes are checked before any kernel runs
+    ops::channel_mlp(l.x, l.w1, l.b1.narrow(0, 0, 7).contiguous(), l.w2, l.b2, kLast, &ok);
+    ADD_FAILURE() << "a 7-element b1 for 8 hidden channels was taken";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("'b1'"), std::string::npos) << e.what();
+  }
   EXPECT_THROW(ops::channel_mlp(l.x.transpose(1, 2).contiguous(), l.w1, l.b1, l.w2, l.b2,
                                 ops::TokenLayout::ChannelsFirst, &ok),
                Error);

@@ -372,6 +372,26 @@ Tensor edge_conv_max(const Tensor& x_in, const Tensor& nbr_in, const Tensor& w1_
 
 namespace {
 
+// channel_mlp's products checked against x (F its channels) and described: w1 [H, F], b1 [H],
+// w2 [F, H], b2 [F], of x's dtype on its device.
+kernels::MlpShape mlp_shape(const char* op, const Tensor& x, const Tensor& w1, const Tensor& b1, const Tensor& w2,
+                            const Tensor& b2, bool last) {
+  check_defined(op, "w1", w1);
+  kernels::MlpShape s;
+  s.B = x.size(0);
+  s.F = x.size(last ? 2 : 1);
+  s.N = x.size(last ? 1 : 2);
+  s.H = w1.size(0);
+  s.tf32 = use_tf32();
+  check_matrix(op, "w1", w1, s.H, s.F);
+  check_matrix(op, "w2", w2, s.F, s.H);
+  check_vector(op, "b1", b1, s.H);
+  check_vector(op, "b2", b2, s.F);
+  for (auto [t, name] : {std::pair{&w1, "w1"}, {&b1, "b1"}, {&w2, "w2"}, {&b2, "b2"}})
+    check_param(op, x, *t, name, x.dtype());  // f16 tokens: f16 weights and biases (cuBLASLt's rule)
+  return s;
+}
+
 // x + grid[b, idx[b, n]] (channels-last; the spatial mix's gather and residual).
 Tensor gather_residual(const char* op, const Tensor& x, const GatheredResidual& g) {
   const Tensor grid = g.grid.contiguous();
@@ -422,14 +442,9 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
     for (const Tensor* t : {&x_in, &grid, &w1_in, &b1_in, &w2_in, &b2_in})
       WAFFLE_CHECK(!(grad_enabled() && t->requires_grad()), op,
                    ": a gathered residual is inference only (no gradient); train through spatial_mix then channel_mlp");
+    [[maybe_unused]] const kernels::MlpShape s = mlp_shape(op, x_in, w1_in, b1_in, w2_in, b2_in, true);
     if (x_in.is_cuda()) {  // the fp16 or TF32 wgmma kernel, where it serves
       WAFFLE_CUDA_ONLY({
-        kernels::MlpShape s;
-        s.B = B, s.N = N, s.F = F, s.H = w1_in.size(0), s.tf32 = use_tf32();
-        check_matrix(op, "w1", w1_in, s.H, s.F);
-        check_matrix(op, "w2", w2_in, s.F, s.H);
-        for (auto [t, name] : {std::pair{&w1_in, "w1"}, {&b1_in, "b1"}, {&w2_in, "w2"}, {&b2_in, "b2"}})
-          check_param(op, x_in, *t, name, x_in.dtype());
         const Tensor x = x_in.contiguous(), g = grid.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(),
                      w2 = w2_in.contiguous(), b2 = b2_in.contiguous();
         Tensor y = empty_like(x);
@@ -452,19 +467,7 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
   }
   const bool last = is_last(layout), half = check_tokens(op, x_in, layout);
   WAFFLE_CHECK(x_in.ndim() == 3, op, ": x is ", x_in.describe(), last ? ", expected [B, N, F]" : ", expected [B, F, N]");
-  check_defined(op, "w1", w1_in);
-  kernels::MlpShape s;
-  s.B = x_in.size(0);
-  s.F = x_in.size(last ? 2 : 1);
-  s.N = x_in.size(last ? 1 : 2);
-  s.H = w1_in.size(0);
-  s.tf32 = use_tf32();
-  check_matrix(op, "w1", w1_in, s.H, s.F);
-  check_matrix(op, "w2", w2_in, s.F, s.H);
-  check_vector(op, "b1", b1_in, s.H);
-  check_vector(op, "b2", b2_in, s.F);
-  for (auto [t, name] : {std::pair{&w1_in, "w1"}, {&b1_in, "b1"}, {&w2_in, "w2"}, {&b2_in, "b2"}})
-    check_param(op, x_in, *t, name, x_in.dtype());  // f16 tokens: f16 weights and biases (cuBLASLt's rule)
+  const kernels::MlpShape s = mlp_shape(op, x_in, w1_in, b1_in, w2_in, b2_in, last);
   Tensor x = x_in.contiguous(), w1 = w1_in.contiguous(), b1 = b1_in.contiguous(), w2 = w2_in.contiguous(),
          b2 = b2_in.contiguous();
   Tensor y = empty_like(x);
