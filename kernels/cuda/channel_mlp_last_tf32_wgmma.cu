@@ -21,8 +21,8 @@
 //     registers), then y's halves hidden w2p[half]^T;
 //   - the fp32 accumulator fragment holds columns (2q, 2q + 1) of each 8, the TF32 A fragment
 //     (q, q + 4): taking the one as the other reads a k step's hidden channels in the order 0,
-//     2, 4, 6, 1, 3, 5, 7, so w2's columns are permuted that way first (w2p, permute_w2_k: a
-//     256 KB pass a call);
+//     2, 4, 6, 1, 3, 5, 7, so w2's columns are permuted that way first (w2p, permute_w2_k with
+//     wgmma::tf32_fragment_column, as the TF32 embedding places its w2: a 256 KB pass a call);
 //   - with GatheredRows, box b of this warpgroup's rows gets its grid rows added just before
 //     the first product that reads it (phase 0's slice b), loaded two slices ahead (fp32 sums:
 //     the gather pass's values bit for bit).
@@ -70,12 +70,12 @@ constexpr uint32_t kGroupBytes = 8 * 128;  // 8 rows of a box: the descriptors' 
 constexpr uint32_t kStepBytes = 32;        // one k step (8 columns) inside a box
 
 
-// w2p[n][8 c + l] = w2[n][8 c + perm[l]], perm = 0, 2, 4, 6, 1, 3, 5, 7 (the A fragments' k order).
+// w2's columns in the A fragments' k order: w2p[n][tf32_fragment_column(k)] = w2[n][k].
 __global__ void permute_w2_k(const float* __restrict__ w2, float* __restrict__ w2p) {
   const int i = blockIdx.x * blockDim.x + threadIdx.x;
   if (i >= kWidth * kWidth) return;
-  const int l = i % 8;
-  w2p[i] = w2[i - l + (l < 4 ? 2 * l : 2 * (l - 4) + 1)];
+  const int k = i % kWidth;
+  w2p[i - k + wgmma::tf32_fragment_column(k)] = w2[i];
 }
 
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
@@ -320,14 +320,15 @@ CUtensorMap tensor_map(const void* base, int64_t rows, int box_rows) {
 template <bool kGather, bool kSplit>
 void launch(const float* x, const float* w1, const float* b1, const float* w2p, const float* b2, float* y, int64_t M,
             const GatherView<float>& gather, Stream st) {
-  static const int blocks_per_sm = [] {
+  static const bool opted_in = [] {  // above 48 KB of shared memory, asked once
     WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(channel_mlp_tf32_wgmma_k<kGather, kSplit>,
                                            cudaFuncAttributeMaxDynamicSharedMemorySize, kSmemBytes));
-    return 1;
+    return true;
   }();
-  const int64_t tiles = (M + kRows - 1) / kRows;
+  (void)opted_in;
+  const int64_t tiles = (M + kRows - 1) / kRows;  // a persistent block an SM
   const int64_t sms = device_attribute<cudaDevAttrMultiProcessorCount>();
-  const unsigned blocks = static_cast<unsigned>(std::min<int64_t>(sms * blocks_per_sm, tiles));
+  const unsigned blocks = static_cast<unsigned>(std::min<int64_t>(sms, tiles));
   channel_mlp_tf32_wgmma_k<kGather, kSplit><<<blocks, kThreads, kSmemBytes, as_cuda(st)>>>(
       tensor_map(x, M, kRows / 2), tensor_map(y, M, kRows / 2), tensor_map(w1, kWidth, kHalf),
       tensor_map(w2p, kWidth, kHalf), b1, b2, tiles, gather);

@@ -12,7 +12,7 @@
 //     twice: two small products a tile); each quarter's 8 k steps are 64 x 128 x 8 TF32 products;
 //   - the fp32 accumulator fragment holds columns (2q, 2q + 1) of each 8, the TF32 A fragment
 //     (q, q + 4): taking the one as the other reads a k step's hidden channels in the order
-//     0, 2, 4, 6, 1, 3, 5, 7, so w2's columns are stored in that order (w2_column);
+//     0, 2, 4, 6, 1, 3, 5, 7, so w2's columns are stored in that order (wgmma::tf32_fragment_column);
 //   - the max over a point's 16 rows from the accumulators (nan_max, lanes_max), then through
 //     shared memory to y [B, G, N].
 // Roundings: h and w2 to TF32 once (to nearest, ties away), fp32 sums; the CPU's fp32 sums in
@@ -40,12 +40,6 @@ constexpr int kBoxBytes = kOut * 128;                  // 16 KB
 constexpr int kW2Bytes = (kF / kBoxCols) * kBoxBytes;  // 128 KB
 constexpr int kSmemBytes = kAlign + kW2Bytes + kW1Bytes + 2 * kF * 4 + 2 * kPoints * kOut * 4;
 
-// Where hidden channel k sits in a row of w2's half: its k step's 8 in the order the A
-// fragments read them (0, 2, 4, 6, 1, 3, 5, 7).
-__host__ __device__ constexpr int w2_column(int k) { return 8 * (k / 8) + (k % 2) * 4 + (k % 8) / 2; }
-static_assert(w2_column(0) == 0 && w2_column(2) == 1 && w2_column(6) == 3 && w2_column(1) == 4 &&
-              w2_column(7) == 7 && w2_column(9) == 12, "the A fragments' k order");
-
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 
 __global__ void __launch_bounds__(kThreads, 1)
@@ -62,7 +56,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   const int64_t N = s.N;
 
   for (int i = tid; i < kOut * kF; i += kThreads) {  // w2[128 half + g][k], rounded to TF32, to its place
-    const int g = i / kF, k = i % kF, col = w2_column(k), cc = col % kBoxCols;
+    const int g = i / kF, k = i % kF, col = wgmma::tf32_fragment_column(k), cc = col % kBoxCols;
     *reinterpret_cast<uint32_t*>(w2s + (col / kBoxCols) * kBoxBytes + g * 128 + (((cc / 4) ^ (g % 8)) << 4) +
                                  (cc % 4) * 4) = wgmma::to_tf32(w2[(half * kOut + g) * kF + k]);
   }

@@ -9,6 +9,14 @@
 
 namespace waffle::kernels::cuda::wgmma {
 
+// Where hidden channel k sits in a TF32 B operand's k columns when the A fragments are taken
+// from fp32 accumulators (mma_tf32_rs below): its k step's 8 in the order the fragments read
+// them, 0, 2, 4, 6, 1, 3, 5, 7.
+__host__ __device__ constexpr int tf32_fragment_column(int k) { return 8 * (k / 8) + (k % 2) * 4 + (k % 8) / 2; }
+static_assert(tf32_fragment_column(0) == 0 && tf32_fragment_column(2) == 1 && tf32_fragment_column(6) == 3 &&
+                  tf32_fragment_column(1) == 4 && tf32_fragment_column(7) == 7 && tf32_fragment_column(9) == 12,
+              "the A fragments' k order");
+
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 
 __device__ __forceinline__ uint32_t smem_address(const void* p) {
