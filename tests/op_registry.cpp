@@ -6,6 +6,7 @@
 
 #include "engine/random.h"
 #include "kernels/device.h"
+#include "kernels/fused.h"
 
 namespace waffle::test {
 
@@ -87,5 +88,14 @@ bool bitwise_equal(const Tensor& a, const Tensor& b) {
 }
 
 bool have_cuda() { return kernels::cuda::device_count() > 0; }
+
+bool wgmma_expected() {
+#ifdef WAFFLE_WITH_CUDA
+  return have_cuda() && kernels::cuda::device_description().find("(sm_90,") != std::string::npos &&
+         kernels::cuda::wgmma_built();
+#else
+  return false;
+#endif
+}
 
 }  // namespace waffle::test

@@ -65,5 +65,8 @@ std::vector<std::string> case_names();
 double rel_l2(const Tensor& a, const Tensor& b);
 bool bitwise_equal(const Tensor& a, const Tensor& b);
 bool have_cuda();
+// Whether the wgmma kernels must serve here: a compute capability 9.0 device and a build that
+// holds their sm_90a code.
+bool wgmma_expected();
 
 }  // namespace waffle::test

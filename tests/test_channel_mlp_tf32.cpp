@@ -118,8 +118,7 @@ TEST(ChannelMlpTf32, ChannelsLastWithinTheTf32Bound) {
 // and the kernel itself ran.
 TEST(ChannelMlpTf32, WgmmaKernelWithinTheTf32Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  if (kernels::cuda::device_description().find("(sm_90,") == std::string::npos || !kernels::cuda::wgmma_built())
-    GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMixTf32, true);
   struct Restore {
     bool split = kernels::cuda::set_channel_mlp_tf32_wgmma_split(true);

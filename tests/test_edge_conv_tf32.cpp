@@ -160,8 +160,7 @@ TEST(EdgeConvTf32, WgmmaKernelWithinTheTf32Bound) {
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kEmbeddingTf32, true);
   kernels::EdgeConvShape model;
   model.C = 5, model.K = 16, model.F = model.G = 256, model.N = 58568;
-  const bool hopper = kernels::cuda::device_description().find("(sm_90,") != std::string::npos;
-  if (hopper && kernels::cuda::wgmma_built()) {
+  if (test::wgmma_expected()) {
     EXPECT_TRUE(kernels::cuda::edge_conv_tf32_wgmma(model)) << "the TF32 wgmma kernel does not serve the model";
   }
   std::printf("  (F = 256 in TF32 through %s)\n",

@@ -101,12 +101,6 @@ TEST(Fp16Trunk, ChannelMlpWithinTheFp16Bound) {
 }
 
 #ifdef WAFFLE_WITH_CUDA
-// Whether the wgmma kernels must serve here: a compute capability 9.0 device and a build that
-// holds their sm_90a code.
-bool wgmma_expected() {
-  return kernels::cuda::device_description().find("(sm_90,") != std::string::npos && kernels::cuda::wgmma_built();
-}
-
 // The model's shapes through the cuBLASLt products with the wgmma kernel switched off, so that
 // both forms stay tested on Hopper (each against the float64 bound).
 TEST(Fp16Trunk, ChannelMlpProductsAndWgmmaKernel) {
@@ -123,7 +117,7 @@ TEST(Fp16Trunk, ChannelMlpProductsAndWgmmaKernel) {
 TEST(Fp16Trunk, ChannelMlpWgmmaServesOnHopper) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   const std::string dev = kernels::cuda::device_description();
-  if (!wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build: " << dev;
+  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build: " << dev;
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMix, true);
   ASSERT_TRUE(wgmma_serves()) << "the wgmma channel mix does not serve F = H = 256 on " << dev;
   NoGradGuard ng;
@@ -179,14 +173,14 @@ void check_wgmma_form(bool stagger, uint64_t seed) {
 
 TEST(Fp16Trunk, ChannelMlpWgmmaClusters) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  if (!wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
   check_wgmma_form(false, 2);
 }
 
 // The staggered form: the second warpgroup two slices behind, each storing its own rows.
 TEST(Fp16Trunk, ChannelMlpWgmmaStaggered) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  if (!wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
   check_wgmma_form(true, 10);
 }
 #endif
@@ -367,7 +361,7 @@ TEST(Fp16Trunk, EdgeConvWgmmaAndWmmaKernels) {
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kEmbedding, true);
   kernels::EdgeConvShape model;
   model.C = 5, model.K = 16, model.F = model.G = 256, model.N = 58568;
-  if (wgmma_expected()) {
+  if (test::wgmma_expected()) {
     EXPECT_TRUE(kernels::cuda::edge_conv_wgmma(model))
         << "the wgmma embedding does not serve the model on " << kernels::cuda::device_description();
   }

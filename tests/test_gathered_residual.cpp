@@ -138,8 +138,7 @@ TEST(GatheredResidual, CudaF32WithinFp32RoundingOfTheCpu) {
 // card (the boxes loaded ahead for the next tile).
 TEST(GatheredResidual, Fp16WgmmaKernelIsTheGatherPassBitForBit) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  if (kernels::cuda::device_description().find("(sm_90,") == std::string::npos || !kernels::cuda::wgmma_built())
-    GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMix, true);
   struct Restore {
     bool gather = kernels::cuda::set_channel_mlp_wgmma_gather(true);
@@ -190,8 +189,7 @@ TEST(GatheredResidual, Fp16WgmmaKernelIsTheGatherPassBitForBit) {
 // the grid row either way), at the model's shape, a batch of two and one point.
 TEST(GatheredResidual, Tf32WgmmaKernelIsTheGatherPassBitForBit) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  if (kernels::cuda::device_description().find("(sm_90,") == std::string::npos || !kernels::cuda::wgmma_built())
-    GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMixTf32, true);
   MatmulPrecisionGuard pg(MatmulPrecision::TF32);
   struct Restore {
