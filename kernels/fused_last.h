@@ -88,12 +88,14 @@ bool channel_mlp_last_f16_wgmma_fwd(const void* x, const void* w1, const void* b
                                     void* y, const MlpShape& s, Stream st, const GatheredRows* rows = nullptr);
 // The TF32 channel mix in one kernel on Hopper's TF32 warpgroup products
 // (channel_mlp_last_tf32_wgmma.cu): F = H = 256, s.tf32 and wgmma_on(kChannelMixTf32) (fused.h),
-// f32 tokens; w2_scratch: 256 x 256 floats (w2 with its columns in the kernel's order). With
+// f32 tokens; weight_scratch: 2 x 256 x 256 floats (w1 and w2 rounded to TF32, w2's columns in
+// the kernel's order: kTf32ChannelMixScratch). With
 // rows (their grid f32) x is the spatial mix's input, as the fp16 kernel's. _fwd returns false,
 // having run nothing, where it does not serve (also for operands not 16-byte aligned).
+constexpr int64_t kTf32ChannelMixScratch = 2 * 256 * 256;
 bool channel_mlp_last_tf32_wgmma(const MlpShape& s);
 bool channel_mlp_last_tf32_wgmma_fwd(const float* x, const float* w1, const float* b1, const float* w2,
-                                     const float* b2, float* y, float* w2_scratch, const MlpShape& s, Stream st,
+                                     const float* b2, float* y, float* weight_scratch, const MlpShape& s, Stream st,
                                      const GatheredRows* rows = nullptr);
 // Its x tile reloaded in halves under the products (the default) or whole at each tile's end;
 // WAFFLE_TF32_SPLIT_RELOAD=0 in the environment for the latter. Returns the setting before.

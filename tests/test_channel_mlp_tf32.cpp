@@ -36,8 +36,12 @@ namespace {
 
 constexpr double kU = 1.0 / 2048;  // TF32 unit roundoff, 2^-11
 
-// Returns whether the fused kernel (not the cuBLAS composition) ran.
-bool check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed,
+struct Tf32Run {
+  bool fused = false;  // the channels-first fused kernel (not the cuBLAS composition) ran
+  double rel_l2 = 0;   // against the float64 reference
+};
+
+Tf32Run check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed,
                 ops::TokenLayout layout = ops::TokenLayout::ChannelsFirst) {
   const bool last = layout == ops::TokenLayout::ChannelsLast;
   SCOPED_TRACE(::testing::Message() << "B " << B << " F " << F << " H " << H << " N " << N
@@ -84,15 +88,19 @@ bool check_tf32(int64_t B, int64_t F, int64_t H, int64_t N, uint64_t seed,
   // Without this the test would pass on the strict path too: TF32 must actually have run.
   EXPECT_FALSE(test::bitwise_equal(tf32, strict)) << "TF32 result equals the strict fp32 one";
 #ifdef WAFFLE_WITH_CUDA
-  const bool fused = !last && kernels::cuda::channel_mlp_fused(kernels::MlpShape{B, F, H, N, true});
+  const kernels::MlpShape shape{B, F, H, N, true};
+  const bool fused = !last && kernels::cuda::channel_mlp_fused(shape);
+  const bool wgmma = last && kernels::cuda::channel_mlp_last_tf32_wgmma(shape);
 #else
-  const bool fused = false;
+  const bool fused = false, wgmma = false;
 #endif
+  const char* path = last ? (wgmma ? "TF32 wgmma kernel, channels-last" : "cuBLASLt, channels-last")
+                          : fused ? "fused kernel" : "cuBLAS composition";
   std::printf("  channel_mlp TF32 B %lld F %lld H %lld N %lld (%s): worst error / bound %.3g, relative L2 %.3g "
               "(strict fp32 %.3g)\n",
               static_cast<long long>(B), static_cast<long long>(F), static_cast<long long>(H),
-              static_cast<long long>(N), last ? "cuBLASLt, channels-last" : fused ? "fused kernel" : "cuBLAS composition", worst, rel, rel_strict);
-  return fused;
+              static_cast<long long>(N), path, worst, rel, rel_strict);
+  return {fused, rel};
 }
 
 TEST(ChannelMlpTf32, SmallOddShapesWithinTheTf32Bound) {
@@ -109,13 +117,15 @@ TEST(ChannelMlpTf32, ChannelsLastWithinTheTf32Bound) {
 }
 
 #ifdef WAFFLE_WITH_CUDA
-// The one-kernel TF32 wgmma form (off by default until measured): within the same bound -- its
-// shared-memory operands (x, w1, w2) go to the products as fp32 words, which they truncate to
-// TF32 (2^-10 relative, twice the rounding's u: first order 2 x 2^-10 = 4u of S12, what the
-// bound allows) -- at the model's shape (458 tiles), a batch of two with a part tile, one point
-// and two tiles a block on a 132-SM card (each warpgroup reloads its rows between tiles), with
-// its x tile reloaded in halves under the products and whole at each tile's end; deterministic;
-// and the kernel itself ran.
+// The one-kernel TF32 wgmma form: within the same bound, with every product operand rounded to
+// nearest (w1 and w2 in its weight pass, x stored biased for the products, which truncate):
+// its relative L2 error at most u, where rounding to nearest gives ~u / 2 (the simulation
+// above, 2.4e-4; cuBLASLt 2.4e-4 at the model's shape) and truncation ~1.3u (the kernel's first
+// form: 6.5e-4, which put the trained model's labels below the 99.9 %) -- at the model's
+// shape (458 tiles), a batch of two with a part tile, one point and two tiles a block on a
+// 132-SM card (each warpgroup reloads its rows between tiles), with its x tile reloaded in
+// halves under the products and whole at each tile's end; deterministic; and the kernel itself
+// ran.
 TEST(ChannelMlpTf32, WgmmaKernelWithinTheTf32Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
@@ -124,13 +134,18 @@ TEST(ChannelMlpTf32, WgmmaKernelWithinTheTf32Bound) {
     bool split = kernels::cuda::set_channel_mlp_tf32_wgmma_split(true);
     ~Restore() { kernels::cuda::set_channel_mlp_tf32_wgmma_split(split); }
   } restore;
+  const struct {
+    int64_t B, N;
+  } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 128 * 132 * 2}};
+  const auto last = ops::TokenLayout::ChannelsLast;
   for (const bool split : {true, false}) {
     kernels::cuda::set_channel_mlp_tf32_wgmma_split(split);
-    std::printf("  (F = H = 256 through the TF32 wgmma kernel, x reloaded %s)\n", split ? "in halves" : "whole");
-    check_tf32(1, 256, 256, 58568, 7, ops::TokenLayout::ChannelsLast);
-    check_tf32(2, 256, 256, 333, 8, ops::TokenLayout::ChannelsLast);
-    check_tf32(1, 256, 256, 1, 9, ops::TokenLayout::ChannelsLast);
-    check_tf32(1, 256, 256, 128 * 132 * 2, 10, ops::TokenLayout::ChannelsLast);
+    std::printf("  (x reloaded %s)\n", split ? "in halves" : "whole");
+    uint64_t seed = 7;
+    for (const auto& sh : shapes) {
+      EXPECT_LE(check_tf32(sh.B, 256, 256, sh.N, seed++, last).rel_l2, kU)
+          << "B " << sh.B << " N " << sh.N << ": the products' operands are not rounded to nearest";
+    }
   }
   kernels::cuda::set_channel_mlp_tf32_wgmma_split(true);
   NoGradGuard ng;
@@ -139,22 +154,22 @@ TEST(ChannelMlpTf32, WgmmaKernelWithinTheTf32Bound) {
   const Tensor x = randn({1, 4000, 256}, g).to(Device::CUDA), w1 = ops::scale(randn({256, 256}, g), 1.0 / 16).to(Device::CUDA),
                b1 = randn({256}, g).to(Device::CUDA), w2 = ops::scale(randn({256, 256}, g), 1.0 / 16).to(Device::CUDA),
                b2 = randn({256}, g).to(Device::CUDA);
-  const auto last = ops::TokenLayout::ChannelsLast;
   EXPECT_TRUE(test::bitwise_equal(ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU),
                                   ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU)))
       << "two runs differ";
   kernels::MlpShape s{1, 256, 256, 4000, true};
-  Tensor y = Tensor::empty({1, 4000, 256}, DType::F32, Device::CUDA), w2p = Tensor::empty({256 * 256}, DType::F32, Device::CUDA);
+  Tensor y = Tensor::empty({1, 4000, 256}, DType::F32, Device::CUDA),
+         scratch = Tensor::empty({kernels::cuda::kTf32ChannelMixScratch}, DType::F32, Device::CUDA);
   EXPECT_TRUE(kernels::cuda::channel_mlp_last_tf32_wgmma_fwd(x.data<float>(), w1.data<float>(), b1.data<float>(),
                                                              w2.data<float>(), b2.data<float>(), y.data<float>(),
-                                                             w2p.data<float>(), s, kernels::cuda::current_stream()))
+                                                             scratch.data<float>(), s, kernels::cuda::current_stream()))
       << "the TF32 wgmma kernel did not serve the model's width";
 }
 #endif
 
 TEST(ChannelMlpTf32, ModelShapeWithinTheTf32Bound) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  const bool fused = check_tf32(1, 256, 256, 58568, 3);
+  const bool fused = check_tf32(1, 256, 256, 58568, 3).fused;
   // Hopper's 227 KB of shared memory per block holds the kernel's 216 KB: the fused kernel
   // must serve the model's shape there (else the speed figures would be the fallback's).
   if (kernels::cuda::device_description().find("sm_9") != std::string::npos) {

@@ -455,10 +455,10 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
                                                           b2.data_ptr(), y.data_ptr(), s, detail::stream(), &rows))
           return y;  // the gather inside the kernel's tile loads
         if (x.dtype() == DType::F32 && kernels::cuda::channel_mlp_last_tf32_wgmma(s)) {
-          Tensor w2p = Tensor::empty({s.F * s.H}, DType::F32, x.device());
+          Tensor scratch = Tensor::empty({kernels::cuda::kTf32ChannelMixScratch}, DType::F32, x.device());
           if (kernels::cuda::channel_mlp_last_tf32_wgmma_fwd(x.data<float>(), w1.data<float>(), b1.data<float>(),
                                                              w2.data<float>(), b2.data<float>(), y.data<float>(),
-                                                             w2p.data<float>(), s, detail::stream(), &rows))
+                                                             scratch.data<float>(), s, detail::stream(), &rows))
             return y;
         }
       });
@@ -481,10 +481,10 @@ Tensor channel_mlp(const Tensor& x_in, const Tensor& w1_in, const Tensor& b1_in,
                     // the fp16 and TF32 wgmma kernels in registers.
                     bool done = false;
                     if (last && !half && kernels::cuda::channel_mlp_last_tf32_wgmma(s)) {
-                      Tensor w2p = Tensor::empty({s.F * s.H}, DType::F32, x.device());
+                      Tensor scratch = Tensor::empty({kernels::cuda::kTf32ChannelMixScratch}, DType::F32, x.device());
                       done = kernels::cuda::channel_mlp_last_tf32_wgmma_fwd(
                           x.data<float>(), w1.data<float>(), b1.data<float>(), w2.data<float>(), b2.data<float>(),
-                          y.data<float>(), w2p.data<float>(), s, stream);
+                          y.data<float>(), scratch.data<float>(), s, stream);
                     }
                     const bool keeps_hidden = done || (last ? half && kernels::cuda::channel_mlp_last_f16_wgmma(s)
                                                             : kernels::cuda::channel_mlp_fused(s));

@@ -21,16 +21,21 @@
 //     registers), then y's halves hidden w2p[half]^T;
 //   - the fp32 accumulator fragment holds columns (2q, 2q + 1) of each 8, the TF32 A fragment
 //     (q, q + 4): taking the one as the other reads a k step's hidden channels in the order 0,
-//     2, 4, 6, 1, 3, 5, 7, so w2's columns are permuted that way first (w2p, permute_w2_k with
-//     wgmma::tf32_fragment_column, as the TF32 embedding places its w2: a 256 KB pass a call);
+//     2, 4, 6, 1, 3, 5, 7, so w2's columns are permuted that way first (w2p, prepare_weights_k
+//     with wgmma::tf32_fragment_column, as the TF32 embedding places its w2: with w1's rounding
+//     a 512 KB pass a call);
 //   - with GatheredRows, box b of this warpgroup's rows gets its grid rows added just before
 //     the first product that reads it (phase 0's slice b), loaded two slices ahead (fp32 sums:
 //     the gather pass's values bit for bit).
-// Roundings: s, w1 and w2 as the TF32 products read fp32 words (their top 19 bits), the hidden
-// layer to TF32 to nearest, fp32 sums and epilogues; cuBLASLt's TF32 products differ in their
-// order of sums, so the two agree within the TF32 bound (tests/test_channel_mlp_tf32.cpp).
-// One fixed order: deterministic. The ReLU keeps a NaN (v < 0 ? 0 : v). Built after session 19's
-// device time: off until measured (WgmmaKernel::kChannelMixTf32).
+// Roundings: every product operand to TF32 to nearest, as cuBLASLt's -- w1 and w2 by
+// prepare_weights_k, the hidden layer as it goes into its fragments, s stored biased in the tile
+// (wgmma::tf32_biased: the products, which truncate, see it rounded; the residual takes it back
+// exact) -- then fp32 sums and epilogues. (Truncated operands, this kernel's first form, put
+// the trained L12's TF32 labels at 99.83-99.92 % of strict's a KITTI scan.) cuBLASLt's products
+// differ in their order of sums, so the two agree within the TF32 bound
+// (tests/test_channel_mlp_tf32.cpp).
+// One fixed order: deterministic. The ReLU keeps a NaN (v < 0 ? 0 : v). On by default since
+// session 20 (WgmmaKernel::kChannelMixTf32; bench/RESULTS.md).
 #include <algorithm>
 #include <atomic>
 #include <cstdlib>
@@ -70,12 +75,16 @@ constexpr uint32_t kGroupBytes = 8 * 128;  // 8 rows of a box: the descriptors' 
 constexpr uint32_t kStepBytes = 32;        // one k step (8 columns) inside a box
 
 
-// w2's columns in the A fragments' k order: w2p[n][tf32_fragment_column(k)] = w2[n][k].
-__global__ void permute_w2_k(const float* __restrict__ w2, float* __restrict__ w2p) {
+// The products' weights rounded to TF32 to nearest (the products would truncate fp32 words),
+// w1r = tf32(w1), w2p[n][tf32_fragment_column(k)] = tf32(w2[n][k]): w2's columns in the A
+// fragments' k order.
+__global__ void prepare_weights_k(const float* __restrict__ w1, const float* __restrict__ w2, float* __restrict__ w1r,
+                                  float* __restrict__ w2p) {
   const int i = blockIdx.x * blockDim.x + threadIdx.x;
   if (i >= kWidth * kWidth) return;
   const int k = i % kWidth;
-  w2p[i - k + wgmma::tf32_fragment_column(k)] = w2[i];
+  w1r[i] = wgmma::tf32_rounded(w1[i]);
+  w2p[i - k + wgmma::tf32_fragment_column(k)] = wgmma::tf32_rounded(w2[i]);
 }
 
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
@@ -175,8 +184,9 @@ __global__ void __launch_bounds__(kThreads, 1)
 #pragma unroll
       for (int e = 0; e < 2; ++e) {
         float2* p = reinterpret_cast<float2*>(xt + tile_offset(r0 + 8 * e, c));
-        const float2 res = *p;
-        *p = make_float2(acc[4 * j + 2 * e] + bias.x + res.x, acc[4 * j + 2 * e + 1] + bias.y + res.y);
+        const float2 res = *p;  // biased (prepare_box)
+        *p = make_float2(acc[4 * j + 2 * e] + bias.x + wgmma::tf32_unbiased(res.x),
+                         acc[4 * j + 2 * e + 1] + bias.y + wgmma::tf32_unbiased(res.y));
       }
     }
   };
@@ -201,15 +211,21 @@ __global__ void __launch_bounds__(kThreads, 1)
   auto load_box_of = [&](uint4 (&r)[4], long long cells, int b) {
     load_box<kWidth, kBoxCols>(r, gather, cells, b, lane);
   };
-  auto add_box = [&](const uint4 (&r)[4], int b) {
+  // Box b of this warpgroup's rows as the products read it: (kGather: + its grid rows, as
+  // gather_add_last_k), stored biased (wgmma::tf32_biased) so the products see it rounded to
+  // nearest and the epilogue takes the residual back exactly.
+  auto prepare_box = [&](const uint4 (&r)[4], int b) {
 #pragma unroll
     for (int i = 0; i < 4; ++i) {
       float4* p = reinterpret_cast<float4*>(
           xt + tile_offset(wg * 64 + warp + 4 * (4 * i + (lane >> 3)), b * kBoxCols + 4 * (lane & 7)));
       float4 v = *p;
-      const float4 f = *reinterpret_cast<const float4*>(&r[i]);
-      v.x += f.x, v.y += f.y, v.z += f.z, v.w += f.w;  // x + grid row, as gather_add_last_k
-      *p = v;
+      if constexpr (kGather) {
+        const float4 f = *reinterpret_cast<const float4*>(&r[i]);
+        v.x += f.x, v.y += f.y, v.z += f.z, v.w += f.w;
+      }
+      *p = make_float4(wgmma::tf32_biased(v.x), wgmma::tf32_biased(v.y), wgmma::tf32_biased(v.z),
+                       wgmma::tf32_biased(v.w));
     }
     wgmma::fence_proxy_async();  // the writes visible to the products' (async proxy) reads
     named_sync(2 + wg, 128);     // the warpgroup's 64 rows of the box all written
@@ -230,9 +246,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       const int phase = s / kSlicesPerPhase, j = s % kSlicesPerPhase;
       if (tid == 0 && i + kAhead < slices_total) produce(i + kAhead);
       if (kSplit && s == kBoxes / 2) wait_parity(&xfull[wg][1], static_cast<uint32_t>(t & 1));
-      if constexpr (kGather) {
-        if (s < kBoxes) add_box(s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
-      }
+      if (s < kBoxes) prepare_box(s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
       wait_parity(&full[i % kStages], static_cast<uint32_t>((i / kStages) & 1));
       const uint32_t slice = wgmma::smem_address(ring + (i % kStages) * kSliceBytes);
       if (j > 0) wgmma::fence_operands(acc);  // (a phase's first step writes them without reading)
@@ -302,7 +316,8 @@ __global__ void __launch_bounds__(kThreads, 1)
 }
 #endif
 
-// The split reload (kSplit): on unless WAFFLE_TF32_SPLIT_RELOAD=0 (both forms unmeasured).
+// The split reload (kSplit): on unless WAFFLE_TF32_SPLIT_RELOAD=0 (session 20: 0.104 ms a layer
+// against the whole reload's 0.118).
 std::atomic<bool>& split_setting() {
   static std::atomic<bool> on{[] {
     const char* v = std::getenv("WAFFLE_TF32_SPLIT_RELOAD");
@@ -345,24 +360,25 @@ bool channel_mlp_last_tf32_wgmma(const MlpShape& s) {
 }
 
 bool channel_mlp_last_tf32_wgmma_fwd(const float* x, const float* w1, const float* b1, const float* w2,
-                                     const float* b2, float* y, float* w2_scratch, const MlpShape& s, Stream st,
+                                     const float* b2, float* y, float* weight_scratch, const MlpShape& s, Stream st,
                                      const GatheredRows* rows) {
   if (!channel_mlp_last_tf32_wgmma(s)) return false;
   for (const void* p : {static_cast<const void*>(x), static_cast<const void*>(w1), static_cast<const void*>(b1),
                         static_cast<const void*>(w2), static_cast<const void*>(b2), static_cast<const void*>(y),
-                        static_cast<const void*>(w2_scratch), rows ? rows->grid : static_cast<const void*>(x)})
+                        static_cast<const void*>(weight_scratch), rows ? rows->grid : static_cast<const void*>(x)})
     if (!aligned16(p)) return false;
   const int64_t M = s.B * s.N;
   if (M == 0) return true;
   WAFFLE_CHECK(M < (int64_t{1} << 30), "channel_mlp (TF32, wgmma): ", M, " tokens, the kernel takes fewer than 2^30");
-  permute_w2_k<<<kWidth * kWidth / 256, 256, 0, as_cuda(st)>>>(w2, w2_scratch);
-  WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (TF32, wgmma): w2's columns");
+  float *w1r = weight_scratch, *w2p = weight_scratch + kWidth * kWidth;
+  prepare_weights_k<<<kWidth * kWidth / 256, 256, 0, as_cuda(st)>>>(w1, w2, w1r, w2p);
+  WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (TF32, wgmma): the weights rounded");
   const bool split = split_setting().load();
   if (rows) {
     const GatherView<float> g{static_cast<const float*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
-    (split ? launch<true, true> : launch<true, false>)(x, w1, b1, w2_scratch, b2, y, M, g, st);
+    (split ? launch<true, true> : launch<true, false>)(x, w1r, b1, w2p, b2, y, M, g, st);
   } else {
-    (split ? launch<false, true> : launch<false, false>)(x, w1, b1, w2_scratch, b2, y, M, GatherView<float>{}, st);
+    (split ? launch<false, true> : launch<false, false>)(x, w1r, b1, w2p, b2, y, M, GatherView<float>{}, st);
   }
   return true;
 }

@@ -17,6 +17,23 @@ static_assert(tf32_fragment_column(0) == 0 && tf32_fragment_column(2) == 1 && tf
                   tf32_fragment_column(1) == 4 && tf32_fragment_column(7) == 7 && tf32_fragment_column(9) == 12,
               "the A fragments' k order");
 
+// The TF32 products read an fp32 word in shared memory as its top 19 bits: they truncate, and
+// truncation's bias (every |v| shrinks) builds up through a residual stream (session 20: the
+// trained L12's TF32 labels 99.83-99.92 % of strict's a KITTI scan with the channel mix's
+// operands truncated, 99.99-99.997 % with cuBLASLt's rounded ones).
+// A word stored as its bits + 2^12 truncates to v rounded to nearest (ties away: cvt.rna's
+// TF32) and still gives v back exactly (tf32_unbiased): for an operand the kernel also needs
+// exact (the channel mix's residual).
+constexpr uint32_t kTf32RoundingBias = 1u << 12;
+__device__ __forceinline__ float tf32_biased(float v) { return __uint_as_float(__float_as_uint(v) + kTf32RoundingBias); }
+__device__ __forceinline__ float tf32_unbiased(float v) {
+  return __uint_as_float(__float_as_uint(v) - kTf32RoundingBias);
+}
+// v rounded to TF32 to nearest, ties away (cvt.rna's value, for any architecture).
+__device__ __forceinline__ float tf32_rounded(float v) {
+  return __uint_as_float((__float_as_uint(v) + kTf32RoundingBias) & ~(2 * kTf32RoundingBias - 1));
+}
+
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 
 __device__ __forceinline__ uint32_t smem_address(const void* p) {

@@ -16,9 +16,10 @@ constexpr int kKernels = 4;
 // products' 0.075 (session 17: on); the embedding with its hidden layer from the tensor cores
 // 0.479 ms against the wmma kernel's 1.03 (session 18: on; its first form, 1.91, was off); the
 // TF32 embedding on TF32 wgmma: the L48 TF32 network 12.8 ms against 14.2 with cuBLAS's chunks
-// (session 19: on); the TF32 channel mix, built after session 19's device time: off until measured
-// (cuBLASLt's products and the f32 gather pass it would replace: 2 x 55.7 + 41.7 us a layer).
-constexpr std::array<bool, kKernels> kOnByDefault = {true, true, true, false};
+// (session 19: on); the TF32 channel mix with the gather inside, 0.125 ms a layer against the
+// f32 gather pass + cuBLASLt's products' 0.173, the L48 TF32 network 10.8 ms against 12.7,
+// labels 99.994 % of strict's over the real scans with its operands rounded (session 20: on).
+constexpr std::array<bool, kKernels> kOnByDefault = {true, true, true, true};
 constexpr std::array<const char*, kKernels> kNames = {"channel_mix", "embedding", "embedding_tf32", "channel_mix_tf32"};
 
 // WAFFLE_WGMMA: "1" all, "0" none, or a comma-separated list of kNames (A/B timings of a whole

@@ -326,12 +326,19 @@ def truncate_tf32(v):  # what the TF32 products read of an fp32 word in shared m
     return float((b & np.uint32(0xFFFFE000)).view(np.float32)[0])
 
 
+def tf32_biased(v, sign=1):  # wgmma::tf32_biased (sign -1: tf32_unbiased): the fp32 bits +- 2^12
+    b = np.array([v], np.float32).view(np.uint32)
+    return float((b + np.uint32(4096) if sign > 0 else b - np.uint32(4096)).view(np.float32)[0])
+
+
 def channel_mix_tf32(rng, gather=False):
     """channel_mlp_tf32_wgmma_k<gather> on one tile: each warpgroup's 64 rows of the x tile in 8
-    TMA boxes of 32 fp32 columns (swizzled), (gather: box b's grid rows added by add_box's
-    addresses), the weight slices (32 columns x 128 rows; w2's columns permuted by
-    permute_w2_k), four phases of 32 TF32 k steps, the hidden layer into TF32 A fragments straight
-    from the accumulators, y through the x tile and out by each warpgroup's 64-row boxes."""
+    TMA boxes of 32 fp32 columns (swizzled), each box then stored biased by prepare_box's
+    addresses (gather: with its grid rows added), the weight slices (32 columns x 128 rows; w1
+    and w2 rounded to TF32, w2's columns permuted, by prepare_weights_k), four phases of 32 TF32
+    k steps, the hidden layer into TF32 A fragments straight from the accumulators, y (the
+    residual unbiased) through the x tile and out by each warpgroup's 64-row boxes. Returns the
+    max error and the relative L2 error against float64 (TF32's rounding to nearest: ~2.4e-4)."""
     W, HALF, ROWS, BOX = 256, 128, 128, 16384
     M = ROWS - 5  # the tile's last rows past M
     x = rng.standard_normal((M, W)).astype(np.float32)
@@ -341,7 +348,8 @@ def channel_mix_tf32(rng, gather=False):
     w1, w2 = [(rng.standard_normal((W, W)) / 16).astype(np.float32) for _ in range(2)]
     b1, b2 = [rng.standard_normal(W).astype(np.float32) for _ in range(2)]
     perm = lambda l: 2 * l if l < 4 else 2 * (l - 4) + 1
-    w2p = np.array([[w2[n, i - i % 8 + perm(i % 8)] for i in range(W)] for n in range(W)], np.float32)
+    w1r = np.vectorize(to_tf32)(w1).astype(np.float32)
+    w2p = np.array([[to_tf32(w2[n, i - i % 8 + perm(i % 8)]) for i in range(W)] for n in range(W)], np.float32)
     smem, XT, RING = {}, 0, 1 << 20
 
     def box32(base, mat, r0, c0, rows):  # a TMA box of 32 fp32 columns x rows, 128-byte swizzled
@@ -357,7 +365,7 @@ def channel_mix_tf32(rng, gather=False):
     for wg in range(2):
         for b in range(8):
             box32(XT + b * BOX + wg * 8192, x, 64 * wg, 32 * b, 64)
-    if gather:  # add_box: thread (warp, lane) of warpgroup wg, chunk i of box b
+    for _ in [0]:  # prepare_box: thread (warp, lane) of warpgroup wg, chunk i of box b
         for wg in range(2):
             for b in range(8):
                 for t in range(128):
@@ -368,14 +376,14 @@ def channel_mix_tf32(rng, gather=False):
                             col = b * 32 + 4 * (lane & 7) + e
                             p = XT + tile_offset(row, col)
                             assert p == swizzle128(XT + b * BOX + row * 128 + 4 * (col % 32))
-                            if row < M:
-                                smem[p] = np.float32(smem[p]) + grid[idx[row], col]
+                            v = np.float32(smem[p]) + (grid[idx[row], col] if gather and row < M else 0)
+                            smem[p] = tf32_biased(v)
     for wg in range(2):
         hid = {}
         for phase in range(4):
             D = np.zeros((64, HALF))
             for j in range(8):
-                box32(RING, w1 if phase < 2 else w2p, (phase % 2) * HALF, 32 * j, HALF)
+                box32(RING, w1r if phase < 2 else w2p, (phase % 2) * HALF, 32 * j, HALF)
                 for kk in range(4):
                     step = j * 4 + kk
                     B = operand32(RING + kk * 32, HALF)
@@ -397,7 +405,7 @@ def channel_mix_tf32(rng, gather=False):
                         for e in range(2):
                             for d in range(2):
                                 p = XT + tile_offset(r0 + 8 * e, c + d)
-                                smem[p] = acc[4 * j + 2 * e + d] + b2[c + d] + smem[p]
+                                smem[p] = np.float32(acc[4 * j + 2 * e + d] + b2[c + d]) + np.float32(tf32_biased(smem[p], -1))
     y = np.zeros_like(x)
     for wg in range(2):
         for b in range(8):
@@ -405,8 +413,9 @@ def channel_mix_tf32(rng, gather=False):
                 if 64 * wg + r < M:
                     for c in range(32):
                         y[64 * wg + r, 32 * b + c] = smem[swizzle128(XT + b * BOX + wg * 8192 + r * 128 + 4 * c)]
-    s = x + grid[idx] if gather else x
-    ref = s + np.maximum(s @ w1.T + b1, 0) @ w2.T + b2
+    s = (x + grid[idx] if gather else x).astype(np.float64)
+    ref = s + np.maximum(s @ w1.T.astype(np.float64) + b1, 0) @ w2.T.astype(np.float64) + b2
+    print(f"  relative L2 {np.linalg.norm(y - ref) / np.linalg.norm(ref):.2e}")
     return np.abs(y - ref).max() / np.abs(ref).max()
 
 
