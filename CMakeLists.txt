@@ -65,7 +65,7 @@ if(WAFFLE_HAVE_CUDA)
   # such a device (kernels/fused.h, wgmma_on); the others keep CMAKE_CUDA_ARCHITECTURES.
   set(WAFFLE_KERNEL_SM90A kernels/cuda/channel_mlp_last_wgmma.cu kernels/cuda/channel_mlp_last_tf32_wgmma.cu
                           kernels/cuda/edge_conv_wgmma.cu kernels/cuda/edge_conv_tf32_wgmma.cu
-                          kernels/cuda/wgmma_switch.cu)
+                          kernels/cuda/peak_wgmma.cu kernels/cuda/wgmma_switch.cu)
   list(FILTER WAFFLE_KERNEL_CUDA EXCLUDE REGEX "(_wgmma|wgmma_switch)\\.cu$")
   add_library(waffle_kernels_sm90a OBJECT ${WAFFLE_KERNEL_SM90A})
   set_target_properties(waffle_kernels_sm90a PROPERTIES CUDA_ARCHITECTURES 90a)
