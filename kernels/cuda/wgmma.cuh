@@ -23,7 +23,8 @@ static_assert(tf32_fragment_column(0) == 0 && tf32_fragment_column(2) == 1 && tf
 // operands truncated, 99.99-99.997 % with cuBLASLt's rounded ones).
 // A word stored as its bits + 2^12 truncates to v rounded to nearest (ties away: cvt.rna's
 // TF32) and still gives v back exactly (tf32_unbiased): for an operand the kernel also needs
-// exact (the channel mix's residual).
+// exact (the channel mix's residual). (An infinite v reaches the products as a NaN: a row with
+// an infinity comes out NaN, where fp32 products might give an infinity.)
 constexpr uint32_t kTf32RoundingBias = 1u << 12;
 __device__ __forceinline__ float tf32_biased(float v) { return __uint_as_float(__float_as_uint(v) + kTf32RoundingBias); }
 __device__ __forceinline__ float tf32_unbiased(float v) {
