@@ -128,8 +128,8 @@ Tensor edge_conv_max(const Tensor& x, const Tensor& nbr, const Tensor& w1, const
 // x and the result [B, N, F] with TokenLayout::ChannelsLast.
 // With `gathered` (channels-last, inference only: no gradient), x is the spatial mix's input and
 // the channel mix's input its output, x + grid[b, plan.idx[b, n]] (spatial_mix_grid's grid): the
-// fp16 wgmma kernel makes it in its tile loads, saving the gather's pass over the tokens;
-// elsewhere the gather runs first (the same values).
+// fp16 and TF32 wgmma kernels make it in their tile loads, saving the gather's pass over the
+// tokens; elsewhere the gather runs first (the same values).
 struct GatheredResidual;
 Tensor channel_mlp(const Tensor& x, const Tensor& w1, const Tensor& b1, const Tensor& w2, const Tensor& b2,
                    TokenLayout layout = TokenLayout::ChannelsFirst, const GatheredResidual* gathered = nullptr);

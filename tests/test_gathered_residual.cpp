@@ -184,9 +184,9 @@ TEST(GatheredResidual, Fp16WgmmaKernelIsTheGatherPassBitForBit) {
                                                             kernels::cuda::current_stream(), &rows));
 }
 
-// The TF32 wgmma kernel (off by default until measured) with the gather in its tile loads
-// against the spatial mix's gather pass then the same kernel: the same bits (fp32 sums of x and
-// the grid row either way), at the model's shape, a batch of two and one point.
+// The TF32 wgmma kernel with the gather in its tile loads against the spatial mix's gather pass
+// then the same kernel: the same bits (fp32 sums of x and the grid row either way), at the
+// model's shape, a batch of two and one point.
 TEST(GatheredResidual, Tf32WgmmaKernelIsTheGatherPassBitForBit) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
