@@ -91,7 +91,8 @@ bool edge_conv_f16_supported(const EdgeConvShape& s);
 // wgmma_switch.cu's kOnByDefault.
 enum class WgmmaKernel { kChannelMix, kEmbedding, kEmbeddingTf32, kChannelMixTf32 };
 bool wgmma_built();                 // this build holds the sm_90a code
-bool wgmma_on(WgmmaKernel kernel);  // built, a compute capability 9.0 device, and switched on
+bool wgmma_device();                // built, and a compute capability 9.0 device
+bool wgmma_on(WgmmaKernel kernel);  // wgmma_device(), and the kernel switched on
 bool set_wgmma(WgmmaKernel kernel, bool enabled);
 struct ScopedWgmma {  // set_wgmma for a scope, then back as it was
   WgmmaKernel kernel;

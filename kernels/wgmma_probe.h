@@ -15,7 +15,7 @@ struct WgmmaProbe {
   int warpgroups = 2;    // a block's: 1-4 (128 accumulators a thread: 1-3; rs: 1-2), one block an SM
   int accumulators = 1;  // independent accumulator chains a warpgroup takes in turn (2: n 128 only)
   int blocks = 132;
-  int groups = 1024;     // committed groups a warpgroup
+  int groups = 1024;     // committed groups a warpgroup (a multiple of accumulators)
   int steps = 4;         // k steps a group: 4 (a channel mix ring slice's), or 8 (n 128, one chain)
   // k columns each product multiplies, m 64 a warpgroup: 2 m n k multiply-adds count as FLOPs.
   double flops() const { return 2.0 * blocks * warpgroups * groups * steps * (tf32 ? 8 : 16) * 64.0 * n; }

@@ -20,6 +20,9 @@ constexpr int kABytes = 64 * 128;  // a warpgroup's 64 rows x 128 bytes (one swi
 constexpr int max_warpgroups(int n, int accumulators, bool rs) {
   return rs ? 2 : n / 2 * accumulators >= 128 ? 3 : 4;
 }
+// The operands' bytes: B's steps / 4 boxes (n rows x 128 bytes each; a box row holds 4 k
+// steps), then each warpgroup's A boxes.
+constexpr int operand_bytes(int n, int steps, int warpgroups) { return steps / 4 * (n * 128 + warpgroups * kABytes); }
 
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 using namespace wgmma;
@@ -98,9 +101,9 @@ __device__ __forceinline__ void mma_n128(float (&d)[64], uint64_t a, const uint3
 #endif  // __CUDA_ARCH_FEAT_SM90_ALL
 
 // Each warpgroup: `groups` committed groups of kSteps k steps (wait<1> after each, as the
-// channel mix with its ring slices' four), its accumulators in kAcc independent chains of kN columns taken in turn
-// (groups rounded up to a multiple of kAcc).
-// Shared memory: B's kSteps / 4 boxes (kN rows x 128 bytes each), then each warpgroup's A boxes.
+// channel mix with its ring slices' four), its accumulators in kAcc independent chains of kN
+// columns taken in turn (groups a multiple of kAcc: wgmma_probe_serves). Shared memory as
+// operand_bytes lays it out.
 template <bool kTf32, int kN, bool kRs, int kAcc, int kSteps>
 __global__ void __launch_bounds__(128 * max_warpgroups(kN, kAcc, kRs), 1) wgmma_probe_k(int groups, float* __restrict__ out) {
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
@@ -108,13 +111,12 @@ __global__ void __launch_bounds__(128 * max_warpgroups(kN, kAcc, kRs), 1) wgmma_
   extern __shared__ __align__(128) unsigned char smem_raw[];
   unsigned char* smem = smem_raw + ((kAlign - smem_address(smem_raw) % kAlign) % kAlign);
   const int wg = threadIdx.x >> 7;
-  constexpr int kBoxes = kSteps / 4;  // a 128-byte box row holds 4 k steps
-  const int bytes = kBoxes * (kN * 128 + (blockDim.x / 128) * kABytes);
+  const int bytes = operand_bytes(kN, kSteps, blockDim.x / 128);
   const uint32_t one = kTf32 ? __float_as_uint(1.f) : 0x3C003C00u;  // 1.0f, or two halves of 1
   for (int i = threadIdx.x; i < bytes / 4; i += blockDim.x) reinterpret_cast<uint32_t*>(smem)[i] = one;
   fence_proxy_async();
   __syncthreads();
-  const uint32_t b0 = smem_address(smem), a0 = b0 + kBoxes * (kN * 128 + wg * kABytes);
+  const uint32_t b0 = smem_address(smem), a0 = b0 + operand_bytes(kN, kSteps, wg);  // (B's, then wg's A)
   uint32_t r[kSteps][4];  // a k step's A fragments (kRs), each its own registers
 #pragma unroll
   for (int k = 0; k < kSteps; ++k) r[k][0] = r[k][1] = r[k][2] = r[k][3] = one;
@@ -154,11 +156,17 @@ __global__ void __launch_bounds__(128 * max_warpgroups(kN, kAcc, kRs), 1) wgmma_
   __trap();  // not built for sm_90a: the host never launches it (wgmma_probe_serves)
 #endif
 }
+
 template <bool kTf32, int kN, bool kRs, int kAcc, int kSteps = 4>
 void launch(const WgmmaProbe& p, float* out, Stream st) {
-  const int smem = kAlign + kN * 128 * (kSteps / 4) + p.warpgroups * kABytes * (kSteps / 4);
   auto* kernel = wgmma_probe_k<kTf32, kN, kRs, kAcc, kSteps>;
-  WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
+  static const bool opted_in = [kernel] {  // above 48 KB for the most warpgroups, asked once
+    const int most = kAlign + operand_bytes(kN, kSteps, max_warpgroups(kN, kAcc, kRs));
+    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, most));
+    return true;
+  }();
+  (void)opted_in;
+  const int smem = kAlign + operand_bytes(kN, kSteps, p.warpgroups);
   kernel<<<p.blocks, 128 * p.warpgroups, smem, as_cuda(st)>>>(p.groups, out);
   WAFFLE_CUDA_LAUNCH_CHECK("wgmma probe");
 }
@@ -181,8 +189,7 @@ bool wgmma_probe_serves(const WgmmaProbe& p) {
                                   : p.steps == 4 && ((p.n == 256 && p.accumulators == 1) ||
                                                      (p.n == 128 && (p.accumulators == 1 || p.accumulators == 2)));
   return form && p.warpgroups >= 1 && p.warpgroups <= max_warpgroups(p.n, p.accumulators, p.rs) && p.blocks > 0 &&
-         p.groups > 0 && wgmma_built() &&
-         device_major() == 9 && device_attribute<cudaDevAttrComputeCapabilityMinor>() == 0;
+         p.groups > 0 && p.groups % p.accumulators == 0 && wgmma_device();
 }
 
 bool wgmma_probe(const WgmmaProbe& p, float* out, Stream st) {

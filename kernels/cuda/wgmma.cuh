@@ -30,10 +30,14 @@ __device__ __forceinline__ float tf32_biased(float v) { return __uint_as_float(_
 __device__ __forceinline__ float tf32_unbiased(float v) {
   return __uint_as_float(__float_as_uint(v) - kTf32RoundingBias);
 }
-// v rounded to TF32 to nearest, ties away (cvt.rna's value, for any architecture).
-__device__ __forceinline__ float tf32_rounded(float v) {
-  return __uint_as_float((__float_as_uint(v) + kTf32RoundingBias) & ~(2 * kTf32RoundingBias - 1));
+// v rounded to TF32 (10 explicit mantissa bits, to nearest, ties away), as the fp32 bits the
+// TF32 products read; tf32_rounded as a float.
+__device__ __forceinline__ uint32_t to_tf32(float v) {
+  uint32_t r;
+  asm("cvt.rna.tf32.f32 %0, %1;" : "=r"(r) : "f"(v));
+  return r;
 }
+__device__ __forceinline__ float tf32_rounded(float v) { return __uint_as_float(to_tf32(v)); }
 
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 
@@ -170,14 +174,6 @@ __device__ __forceinline__ void mma_tf32_ss_n128(float (&d)[64], uint64_t a, uin
                "}, %64, %65, p, 1, 1;\n}\n"
                : WAFFLE_WGMMA_D64_OPERANDS("+f")
                : "l"(a), "l"(b));
-}
-
-// v rounded to TF32 (10 explicit mantissa bits, to nearest, ties away), as the fp32 bits the
-// TF32 products read.
-__device__ __forceinline__ uint32_t to_tf32(float v) {
-  uint32_t r;
-  asm("cvt.rna.tf32.f32 %0, %1;" : "=r"(r) : "f"(v));
-  return r;
 }
 
 #undef WAFFLE_WGMMA_D64_OPERANDS

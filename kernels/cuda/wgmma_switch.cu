@@ -49,10 +49,12 @@ bool wgmma_built() {
 #endif
 }
 
-bool wgmma_on(WgmmaKernel k) {
+bool wgmma_device() {
   static const bool hopper = device_major() == 9 && device_attribute<cudaDevAttrComputeCapabilityMinor>() == 0;
-  return wgmma_built() && hopper && enabled(k);
+  return wgmma_built() && hopper;
 }
+
+bool wgmma_on(WgmmaKernel k) { return wgmma_device() && enabled(k); }
 
 bool set_wgmma(WgmmaKernel k, bool on) { return enabled(k).exchange(on); }
 
