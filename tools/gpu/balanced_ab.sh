@@ -9,7 +9,7 @@
 set -uo pipefail
 source "$(dirname "$0")/device_env.sh"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u +%T
-timeout 120 $D/waffle_tests --gtest_filter='ChannelMlpTf32.*:Fp16Trunk.ChannelMlpWgmma*:GatheredResidual.*Wgmma*:CudaFastMode.*' 2>&1 |
+timeout 120 $D/waffle_tests --gtest_filter='ChannelMlpTf32.*:Fp16Trunk.ChannelMlpWgmma*:GatheredResidual.*Wgmma*:CudaFastMode.*:CudaSpin.*' 2>&1 |
   grep -E "OK \]|FAILED|Failure|Expected|SKIPPED|balanced\)|all scans" | head -40
 bench() {  # NAME FILTER [ENV]: the benchmarks' medians
   env ${3:-} timeout 60 $D/waffle_bench --benchmark_filter="$2" --benchmark_min_time=0.1 --benchmark_repetitions=3 \
