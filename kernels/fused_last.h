@@ -116,7 +116,7 @@ int set_channel_mlp_wgmma_cluster(int blocks);
 // overlap the other's products); on unless WAFFLE_WGMMA_STAGGER=0. Returns the setting before.
 bool set_channel_mlp_wgmma_stagger(bool on);
 // Its blocks given equal runs of 64-row halves (balanced) rather than 128-row tiles in turn,
-// in the staggered form without clusters (else no effect); off unless WAFFLE_WGMMA_BALANCED=1.
+// in the staggered form without clusters (else no effect); on unless WAFFLE_WGMMA_BALANCED=0 (session 22).
 // Returns the setting before.
 bool set_channel_mlp_wgmma_balanced(bool on);
 // Whether it takes GatheredRows (else _fwd declines them and the op gathers first): on unless

@@ -123,25 +123,26 @@ __global__ void __launch_bounds__(kThreads, 1)
   const bool balanced = halves > 0;
   const int64_t per_round = static_cast<int64_t>(gridDim.x);
   const int64_t h0 = blockIdx.x * halves / per_round, h1 = (blockIdx.x + 1) * halves / per_round;
-  const int64_t rounds = balanced ? (h1 - h0 + 1) / 2
-                         : tiles > blockIdx.x ? (tiles - blockIdx.x + per_round - 1) / per_round : 0;
-  const int64_t slices_total = rounds * kSlicesPerTile;
+  // (Rounds and slice counts in 32 bits: rows below 2^30, the host checks.)
+  const int rounds = static_cast<int>(balanced ? (h1 - h0 + 1) / 2
+                                      : tiles > blockIdx.x ? (tiles - blockIdx.x + per_round - 1) / per_round : 0);
+  const int slices_total = rounds * kSlicesPerTile;
   // Warpgroup w's 64 rows of tile t start at base + 64 w + t step; its rows end before `end`
   // (rows below 2^30: the host checks; ints keep the gather form's registers below 256).
   const int base = static_cast<int>(balanced ? h0 * 64 : blockIdx.x * kRows);
   const int step = static_cast<int>(balanced ? 2 * 64 : per_round * kRows);
   const int end = balanced ? static_cast<int>(h1 * 64) : INT_MAX;
-  auto wg_row = [&](int64_t t, int w) { return base + 64 * w + static_cast<int>(t) * step; };
-  auto active = [&](int64_t t) { return wg_row(t, wg) < end; };  // this warpgroup has rows in tile t
+  auto wg_row = [&](int t, int w) { return base + 64 * w + t * step; };
+  auto active = [&](int t) { return wg_row(t, wg) < end; };  // this warpgroup has rows in tile t
 
   // Boxes [b0, b0 + n) of this warpgroup's 64 rows of tile t into its half of them (rows past M
   // are zero), completing on `bar`.
-  auto load_boxes = [&](int64_t t, int b0, int n, uint64_t* bar) {
+  auto load_boxes = [&](int t, int b0, int n, uint64_t* bar) {
     arrive_expect(bar, n * kWgBoxBytes);
     for (int b = b0; b < b0 + n; ++b)
       tma_load<1>(xt + b * kBoxBytes + wg * kWgBoxBytes, &x_map, b * kBoxCols, wg_row(t, wg), bar);
   };
-  auto load_x = [&](int64_t t) {
+  auto load_x = [&](int t) {
     if (kSplit) {
       load_boxes(t, 0, kBoxes / 2, &xfull[wg][0]);
       load_boxes(t, kBoxes / 2, kBoxes / 2, &xfull[wg][1]);
@@ -149,18 +150,20 @@ __global__ void __launch_bounds__(kThreads, 1)
       load_boxes(t, 0, kBoxes, &xfull[wg][0]);
     }
   };
-  // Slice i (the block's slices in order, tile after tile) into its ring buffer; thread 0.
-  auto produce = [&](int64_t i) {
-    const int stage = static_cast<int>(i % kStages);
-    const int64_t use = i / kStages;
-    if (use > 0) wait_parity(&empty[stage], static_cast<uint32_t>((use - 1) & 1));
-    arrive_expect(&full[stage], kSliceBytes);
-    const int s = static_cast<int>(i % kSlicesPerTile), phase = s / kSlicesPerPhase;
-    tma_load<1>(ring + stage * kSliceBytes, phase < 2 ? &w1_map : &w2_map, (s % kSlicesPerPhase) * kBoxCols,
-                (phase % 2) * kHalf, &full[stage]);
+  // The next slice of the block's (tile after tile), slice s of its tile, into its ring
+  // buffer; thread 0, whose position in the ring is `made` (after `produced` slices).
+  RingPosition<kStages> made;
+  int produced = 0;
+  auto produce = [&](int s) {
+    if (produced++ >= kStages) wait_parity(&empty[made.stage], made.parity ^ 1);  // its last use released
+    arrive_expect(&full[made.stage], kSliceBytes);
+    const int phase = s / kSlicesPerPhase;
+    tma_load<1>(ring + made.stage * kSliceBytes, phase < 2 ? &w1_map : &w2_map, (s % kSlicesPerPhase) * kBoxCols,
+                (phase % 2) * kHalf, &full[made.stage]);
+    made.advance();
   };
-  auto release = [&](int64_t i) {
-    if ((tid & 127) == 0) arrive(&empty[i % kStages]);
+  auto release = [&](uint32_t stage) {
+    if ((tid & 127) == 0) arrive(&empty[stage]);
   };
 
   if (tid == 0) {
@@ -171,7 +174,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   __syncthreads();
   if (mover && rounds > 0 && active(0)) load_x(0);
   if (tid == 0)
-    for (int64_t i = 0; i < kAhead && i < slices_total; ++i) produce(i);
+    for (int i = 0; i < kAhead && i < slices_total; ++i) produce(i);
 
   float acc[64];                // a phase's 64 x 128 products
   uint32_t hid[kWidth / 8][4];  // the hidden layer as TF32 A fragments, one a k step
@@ -206,7 +209,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     }
   };
   // Boxes [b0, b0 + n) of this warpgroup's 64 rows of y out, once all its threads wrote them.
-  auto store_boxes = [&](int64_t t, int b0, int n) {
+  auto store_boxes = [&](int t, int b0, int n) {
     wgmma::fence_proxy_async();  // this thread's y writes visible to the TMA's reads
     named_sync(2 + wg, 128);
     if (mover) {
@@ -216,13 +219,13 @@ __global__ void __launch_bounds__(kThreads, 1)
     }
   };
   // The next tile's boxes [b0, b0 + n) in, once this thread's stores have read them (the mover).
-  auto reload_boxes = [&](int64_t t, int b0, int n, uint64_t* bar) {
+  auto reload_boxes = [&](int t, int b0, int n, uint64_t* bar) {
     tma_wait_stores<true>();
     load_boxes(t, b0, n, bar);
   };
 
   // kGather: a warp takes rows 64 wg + warp + 4 k (k < 16); lane k < 16 finds row k's cell.
-  auto row_cell_of = [&](int64_t t) { return row_cell(gather, wg_row(t, wg) - 64 * wg, wg, warp, lane); };
+  auto row_cell_of = [&](int t) { return row_cell(gather, wg_row(t, wg) - 64 * wg, wg, warp, lane); };
   auto load_box_of = [&](uint4 (&r)[4], long long cells, int b) {
     load_box<kWidth, kBoxCols>(r, gather, cells, b, lane);
   };
@@ -248,13 +251,20 @@ __global__ void __launch_bounds__(kThreads, 1)
 
   uint4 box_a[4], box_b[4];  // kGather: boxes loaded ahead (even, odd)
   long long cells = -1;
-  for (int64_t t = 0; t < rounds; ++t) {
+  // This warpgroup's slice in the ring, and the one before it (released one slice late).
+  RingPosition<kStages> pos;
+  uint32_t before = 0;
+  // The operands' descriptors at the ring's first slice and at this warpgroup's rows of the
+  // tile's box 0, the others a fixed offset from them (descriptor_plus).
+  const uint64_t ring_desc = wgmma::swizzled_descriptor(wgmma::smem_address(ring));
+  const uint64_t x_desc = wgmma::swizzled_descriptor(wgmma::smem_address(xt) + wg * 8 * kGroupBytes);
+  for (int t = 0; t < rounds; ++t) {
     if (!active(t)) {  // an idle warpgroup (balanced, a last tile): it waits on and releases
                        // every slice, as the ring's barriers count it, and does nothing else
       for (int s = 0; s < kSlicesPerTile; ++s) {
-        const int64_t i = t * kSlicesPerTile + s;
-        wait_parity(&full[i % kStages], static_cast<uint32_t>((i / kStages) & 1));
-        release(i);
+        wait_parity(&full[pos.stage], pos.parity);
+        release(pos.stage);
+        pos.advance();
       }
       continue;
     }
@@ -267,22 +277,21 @@ __global__ void __launch_bounds__(kThreads, 1)
     wait_parity(&xfull[wg][0], static_cast<uint32_t>(t & 1));
 #pragma unroll
     for (int s = 0; s < kSlicesPerTile; ++s) {
-      const int64_t i = t * kSlicesPerTile + s;
+      const int i = t * kSlicesPerTile + s;  // the block's slice
       const int phase = s / kSlicesPerPhase, j = s % kSlicesPerPhase;
-      if (tid == 0 && i + kAhead < slices_total) produce(i + kAhead);
+      if (tid == 0 && i + kAhead < slices_total) produce((s + kAhead) % kSlicesPerTile);
       if (kSplit && s == kBoxes / 2) wait_parity(&xfull[wg][1], static_cast<uint32_t>(t & 1));
       if (s < kBoxes) prepare_box(s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
-      wait_parity(&full[i % kStages], static_cast<uint32_t>((i / kStages) & 1));
-      const uint32_t slice = wgmma::smem_address(ring + (i % kStages) * kSliceBytes);
+      wait_parity(&full[pos.stage], pos.parity);
+      const uint64_t slice = wgmma::descriptor_plus(ring_desc, pos.stage * kSliceBytes);
       if (j > 0) wgmma::fence_operands(acc);  // (a phase's first step writes them without reading)
       wgmma::fence();
 #pragma unroll
       for (int kk = 0; kk < kStepsPerSlice; ++kk) {
         const int step = j * kStepsPerSlice + kk;  // of the phase's 32
-        const uint64_t b = wgmma::swizzled_descriptor(slice + kk * kStepBytes);
+        const uint64_t b = wgmma::descriptor_plus(slice, kk * kStepBytes);
         if (phase < 2) {  // s w1[half]^T, s from the tile (box j, this warpgroup's rows)
-          const uint64_t a = wgmma::swizzled_descriptor(wgmma::smem_address(xt) + j * kBoxBytes +
-                                                        wg * 8 * kGroupBytes + kk * kStepBytes);
+          const uint64_t a = wgmma::descriptor_plus(x_desc, j * kBoxBytes + kk * kStepBytes);
           if (step == 0)
             wgmma::mma_tf32_ss_n128_first(acc, a, b);
           else
@@ -308,8 +317,8 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
       if (j == kSlicesPerPhase - 1) {  // the phase's products done: use them
         wgmma::wait<0>();
-        release(i - 1);
-        release(i);
+        release(before);
+        release(pos.stage);
         wgmma::fence_operands(acc);
         if (phase < 2) {
           hidden_half(phase);
@@ -324,8 +333,10 @@ __global__ void __launch_bounds__(kThreads, 1)
         }
       } else {
         wgmma::wait<1>();  // slice i - 1's products are done
-        if (j > 0) release(i - 1);
+        if (j > 0) release(before);
       }
+      before = pos.stage;
+      pos.advance();
     }
   }
   if (mover) tma_wait_stores<false>();

@@ -142,30 +142,34 @@ __global__ void __launch_bounds__(kThreads, 1)
   const bool balanced = kCluster == 1 && kStagger && halves > 0;
   const int64_t per_round = static_cast<int64_t>(gridDim.x), first = blockIdx.x - rank;
   const int64_t h0 = blockIdx.x * halves / per_round, h1 = (blockIdx.x + 1) * halves / per_round;
-  const int64_t rounds = balanced ? (h1 - h0 + 1) / 2 : tiles > first ? (tiles - first + per_round - 1) / per_round : 0;
-  const int64_t slices_total = rounds * kSlicesPerTile;
-  // (Rows below 2^31: the host checks.)
-  auto first_row = [&](int64_t t) {
+  // (Rounds and slice counts in 32 bits: rows below 2^31, the host checks.)
+  const int rounds = static_cast<int>(balanced ? (h1 - h0 + 1) / 2
+                                      : tiles > first ? (tiles - first + per_round - 1) / per_round : 0);
+  const int slices_total = rounds * kSlicesPerTile;
+  auto first_row = [&](int t) {
     return static_cast<int>(balanced ? (h0 + 2 * t) * 64 : (t * per_round + first + rank) * kRows);
   };
-  auto active = [&](int64_t t) { return !balanced || h0 + 2 * t + wg < h1; };  // this warpgroup has rows in tile t
+  auto active = [&](int t) { return !balanced || h0 + 2 * t + wg < h1; };  // this warpgroup has rows in tile t
 
   // The x tile of round t into buffer t % 2 (rows past M are zero); one thread.
-  auto load_x = [&](int64_t t) {
+  auto load_x = [&](int t) {
     unsigned char* xt = xbuf + (t & 1) * kTileBytes;
     arrive_expect(&xfull[t & 1], kTileBytes);
 #pragma unroll
     for (int b = 0; b < kWidth / kBoxCols; ++b)
       tma_load<1>(xt + b * kBoxBytes, &x_map, b * kBoxCols, first_row(t), &xfull[t & 1]);
   };
-  // Slice i (the block's slices in order, tile after tile) into its ring buffer: this block's
-  // part, multicast to the cluster; one thread.
-  auto produce = [&](int64_t i) {
-    const int stage = static_cast<int>(i % kStages);
-    const int64_t use = i / kStages;
-    if (use > 0) wait_parity(&empty[stage], static_cast<uint32_t>((use - 1) & 1));
+  // The next slice of the block's (tile after tile), slice s of its tile, into its ring buffer:
+  // this block's part, multicast to the cluster; thread 0, whose position in the ring is `made`
+  // (after `produced` slices).
+  RingPosition<kStages> made;
+  int produced = 0;
+  auto produce = [&](int s) {
+    const uint32_t stage = made.stage;
+    if (produced++ >= kStages) wait_parity(&empty[stage], made.parity ^ 1);  // its last use released
+    made.advance();
     arrive_expect(&full[stage], kSliceBytes);
-    const int s = static_cast<int>(i % kSlicesPerTile), phase = s / kSlicesPerPhase;
+    const int phase = s / kSlicesPerPhase;
     const CUtensorMap* w = phase < 2 ? &w1_map : &w2_map;
     const int col = (s % kSlicesPerPhase) * kSliceK, row = (phase % 2) * kHalf;
     unsigned char* dst = ring + stage * kSliceBytes;
@@ -176,9 +180,9 @@ __global__ void __launch_bounds__(kThreads, 1)
       tma_load<kCluster>(dst + rank * kPartRows * 128, w, col, row + static_cast<int>(rank) * kPartRows, &full[stage]);
     }
   };
-  // Slice i's buffer is free as far as this warpgroup goes: tell every block of the cluster.
-  auto release = [&](int64_t i) {
-    if ((tid & 127) < kCluster) arrive_in(&empty[i % kStages], tid & 127);
+  // Ring buffer `stage` is free as far as this warpgroup goes: tell every block of the cluster.
+  auto release = [&](uint32_t stage) {
+    if ((tid & 127) < kCluster) arrive_in(&empty[stage], tid & 127);
   };
 
   if (tid == 0) {
@@ -193,7 +197,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   cluster_sync();  // the barriers exist in every block before any multicast lands (also __syncthreads)
   if (tid == 0) {
     if (rounds > 0) load_x(0);
-    for (int64_t i = 0; i < kSlicesAhead<kStagger> && i < slices_total; ++i) produce(i);
+    for (int i = 0; i < kSlicesAhead<kStagger> && i < slices_total; ++i) produce(i);
   }
 
   float acc[64];                 // a phase's 64 x 128 products
@@ -224,7 +228,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   // SMs' gathers all at once: 0.074 ms at the model's shape against 0.069; the adds in half2
   // arithmetic with each tile's box 0 added in the tile before, under its products: 0.070
   // against 0.068; H100, session 19.)
-  auto row_cell_of = [&](int64_t t) { return row_cell(gather, first_row(t), wg, warp, lane); };
+  auto row_cell_of = [&](int t) { return row_cell(gather, first_row(t), wg, warp, lane); };
   auto load_box_of = [&](uint4 (&r)[4], long long cells, int b) {
     load_box<kWidth, kBoxCols>(r, gather, cells, b, lane);
   };
@@ -264,7 +268,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   };
   // The tile's y out of its buffer, once every thread wrote its part (rows past M are not
   // stored); staggered, each warpgroup its own 64 rows (y_map's boxes are 64 rows then).
-  auto store_tile = [&](const unsigned char* xt, int64_t t) {
+  auto store_tile = [&](const unsigned char* xt, int t) {
     wgmma::fence_proxy_async();  // this thread's y writes visible to the TMA's reads
     if constexpr (kStagger) {
       named_sync(2 + wg, 128);
@@ -292,18 +296,23 @@ __global__ void __launch_bounds__(kThreads, 1)
     load_box_of(box_b, cells_now, 1);
   }
   if (kStagger && wg == 1 && rounds > 0) named_sync(1, kThreads);  // start kStaggerSlices behind
-  for (int64_t t = 0; t < rounds; ++t) {
+  // This warpgroup's slice in the ring, and the one before it (released one slice late); the
+  // B operands' descriptor at the ring's first slice (the others a fixed offset from it).
+  RingPosition<kStages> pos;
+  uint32_t before = 0;
+  const uint64_t ring_desc = wgmma::swizzled_descriptor(wgmma::smem_address(ring));
+  for (int t = 0; t < rounds; ++t) {
     if (!active(t)) {  // an idle warpgroup (balanced, so staggered; a last tile): it says tile t - 1's
                        // y left its buffer, waits on and releases every slice, as the barriers count
                        // it, and does nothing else
       for (int s = 0; s < kSlicesPerTile; ++s) {
-        const int64_t i = t * kSlicesPerTile + s;
         if (s == kStaggerSlices && t >= 1 && (tid & 127) == 0) {
           tma_wait_stores<true>();
           arrive(&xempty[(t - 1) & 1]);
         }
-        wait_parity(&full[i % kStages], static_cast<uint32_t>((i / kStages) & 1));
-        release(i);
+        wait_parity(&full[pos.stage], pos.parity);
+        release(pos.stage);
+        pos.advance();
       }
       continue;
     }
@@ -315,9 +324,10 @@ __global__ void __launch_bounds__(kThreads, 1)
     }
 #pragma unroll
     for (int s = 0; s < kSlicesPerTile; ++s) {
-      const int64_t i = t * kSlicesPerTile + s;
+      const int i = t * kSlicesPerTile + s;  // the block's slice
       const int phase = s / kSlicesPerPhase, j = s % kSlicesPerPhase;
-      if (tid == 0 && i + kSlicesAhead<kStagger> < slices_total) produce(i + kSlicesAhead<kStagger>);
+      if (tid == 0 && i + kSlicesAhead<kStagger> < slices_total)
+        produce((s + kSlicesAhead<kStagger>) % kSlicesPerTile);
       if (kStagger && s == kStaggerSlices) {
         if (t == 0 && wg == 0) named_arrive(1, kThreads);  // the second warpgroup may start
         if (t >= 1 && (tid & 127) == 0) {  // tile t - 1's y has left its buffer (read long ago)
@@ -335,14 +345,14 @@ __global__ void __launch_bounds__(kThreads, 1)
         if (s < 4) add_box(xt, s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
         if (s == 4 && t + 1 < rounds) cells_next = row_cell_of(t + 1);
       }
-      wait_parity(&full[i % kStages], static_cast<uint32_t>((i / kStages) & 1));
-      const uint32_t slice = wgmma::smem_address(ring + (i % kStages) * kSliceBytes);
+      wait_parity(&full[pos.stage], pos.parity);
+      const uint64_t slice = wgmma::descriptor_plus(ring_desc, pos.stage * kSliceBytes);
       if (j > 0) wgmma::fence_operands(acc);  // (a phase's first step writes them without reading)
       wgmma::fence();
 #pragma unroll
       for (int kk = 0; kk < kStepsPerSlice; ++kk) {
         const int step = j * kStepsPerSlice + kk;  // of the phase's 16
-        const uint64_t b = wgmma::swizzled_descriptor(slice + kk * kStepBytes);
+        const uint64_t b = wgmma::descriptor_plus(slice, kk * kStepBytes);
         if (phase < 2) {  // x w1[half]^T, x from the tile
           const uint64_t a = wgmma::swizzled_descriptor(wgmma::smem_address(xt) + (step / 4) * kBoxBytes +
                                                  wg * 8 * kGroupBytes + (step % 4) * kStepBytes);
@@ -367,8 +377,8 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
       if (j == kSlicesPerPhase - 1) {  // the phase's products done: use them
         wgmma::wait<0>();
-        release(i - 1);
-        release(i);
+        release(before);
+        release(pos.stage);
         wgmma::fence_operands(acc);
         if (phase < 2) {
           hidden_half(phase);
@@ -378,8 +388,10 @@ __global__ void __launch_bounds__(kThreads, 1)
         }
       } else {
         wgmma::wait<1>();  // slice i - 1's products are done
-        if (j > 0) release(i - 1);
+        if (j > 0) release(before);
       }
+      before = pos.stage;
+      pos.advance();
     }
   }
   if (kStagger ? (tid & 127) == 0 : tid == 0) tma_wait_stores<false>();
@@ -414,10 +426,11 @@ std::atomic<bool>& stagger_setting() {
   return on;
 }
 
-// Balanced tiles (the staggered form without clusters): off unless WAFFLE_WGMMA_BALANCED=1
-// until measured (the TF32 kernel's: session 21).
+// Balanced tiles (the staggered form without clusters): on unless WAFFLE_WGMMA_BALANCED=0
+// (session 22, H200: the same bits; gathered 0.058 ms a layer against 0.060-0.061, the L48
+// fp16 network 6.3 ms against 6.3-6.4).
 std::atomic<bool>& balanced_setting() {
-  static std::atomic<bool> on{env_switch("WAFFLE_WGMMA_BALANCED", false)};
+  static std::atomic<bool> on{env_switch("WAFFLE_WGMMA_BALANCED", true)};
   return on;
 }
 

@@ -61,6 +61,10 @@ __device__ __forceinline__ uint64_t swizzled_descriptor(uint32_t address) {
   return descriptor(address, 16, 1024) | uint64_t{1} << 62;  // layout 1: 128-byte swizzle
 }
 
+// The descriptor of the operand `bytes` (a multiple of 16) past `desc`'s: its address field is
+// bits 0-13 of the address / 16, which a shared-memory address (below 256 KB) never carries out of.
+__device__ __forceinline__ uint64_t descriptor_plus(uint64_t desc, uint32_t bytes) { return desc + (bytes >> 4); }
+
 // Orders this thread's register writes before the products that read them (and the next
 // products after the accumulators' last reads).
 __device__ __forceinline__ void fence() { asm volatile("wgmma.fence.sync.aligned;\n" ::: "memory"); }
