@@ -3,7 +3,7 @@
 # (a kernel's bookkeeping, say). Here: `cp build-gpu/dist.tar.xz build-gpu/dist-old.tar.xz`
 # before the change, tools/gpu/stage.sh after it; carry both tarballs and .devdata. Runs the
 # new build's tests of the channel mixes (BUILD_AB_TESTS, a gtest filter), both builds'
-# channel-mix benchmarks (BUILD_AB_BENCH, a regex), the L48 networks alone on scan
+# channel-mix benchmarks after the networks (BUILD_AB_BENCH, a regex; none skips), the L48 networks alone on scan
 # 00/000000-000005 alternated old, new, old, new (TF32 and fp16), and the PyTorch reference
 # in the same call (BUILD_AB_TORCH=0 skips it). ~5 minutes.
 set -uo pipefail
@@ -15,14 +15,6 @@ tests=${BUILD_AB_TESTS:-ChannelMlpTf32.*:Fp16Trunk.ChannelMlp*:GatheredResidual.
 echo "== new build's tests: $tests"
 timeout 150 $D/waffle_tests --gtest_filter="$tests" > "$OUT/tests.log" 2>&1; echo "exit $?"
 grep -E "^\[  (PASSED|FAILED|SKIPPED)|FAILED  \]|Failure|all scans" "$OUT/tests.log" | head -30
-bench=${BUILD_AB_BENCH:-channel_mlp_last_(tf32|f16)_variant_cuda/.*(balanced:1/rows:58568|stagger:1/balanced:1)|gathered_channel_mlp_(tf32|f16)_cuda/proj:0/gather:1}
-for b in old new; do
-  dir=$D; [ $b = old ] && dir=$OLD
-  LD_LIBRARY_PATH=$PWD/$dir/lib:$LD_LIBRARY_PATH timeout 90 $dir/waffle_bench --benchmark_filter="$bench" \
-    --benchmark_min_time=0.1 --benchmark_repetitions=3 --benchmark_report_aggregates_only=true \
-    --benchmark_out="$OUT/bench_$b.json" --benchmark_out_format=json > "$OUT/bench_$b.log" 2>&1
-  echo "== benchmarks, $b build: exit $?"; grep -E "median|rror" "$OUT/bench_$b.log" | cut -c1-110
-done
 w=/tmp/w48.safetensors
 $D/waffle init --config configs/WaffleAndRange-48-256__kitti.yaml -o $w > /dev/null
 seg=.devdata/semantickitti/sequences/00
@@ -33,6 +25,14 @@ for p in tf32 fp16; do
     timeout 60 $dir/waffle segment --weights $w --input $seg --output /tmp/p48 --device cuda --precision $p \
       --isolate-network 2>&1 | grep -E '^  (network|total)|rror'
   done
+done
+bench=${BUILD_AB_BENCH:-channel_mlp_last_(tf32|f16)_variant_cuda/.*(balanced:1/rows:58568|stagger:1/balanced:1)|gathered_channel_mlp_(tf32|f16)_cuda/proj:0/gather:1}
+[ "$bench" = none ] || for b in old new; do
+  dir=$D; [ $b = old ] && dir=$OLD
+  LD_LIBRARY_PATH=$PWD/$dir/lib:$LD_LIBRARY_PATH timeout 45 $dir/waffle_bench --benchmark_filter="$bench" \
+    --benchmark_min_time=0.1 --benchmark_repetitions=3 --benchmark_report_aggregates_only=true \
+    --benchmark_out="$OUT/bench_$b.json" --benchmark_out_format=json > "$OUT/bench_$b.log" 2>&1
+  echo "== benchmarks, $b build: exit $?"; grep -E "median|rror" "$OUT/bench_$b.log" | cut -c1-110
 done
 if [ "${BUILD_AB_TORCH:-1}" = 1 ]; then
   date -u +%T; echo "== PyTorch reference, L48 (same GPU, same call)"
