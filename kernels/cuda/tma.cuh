@@ -9,6 +9,7 @@
 #include <cstdint>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/ring_position.h"
 #include "kernels/cuda/wgmma.cuh"
 
 namespace waffle::kernels::cuda::tma {
@@ -111,18 +112,6 @@ __device__ __forceinline__ void tma_wait_stores() {
 }
 
 #endif  // __CUDA_ARCH_FEAT_SM90_ALL
-
-// A position in a ring of kStages buffers guarded by full / empty mbarriers: the buffer and the
-// parity of its current use, advanced a slice at a time in 32-bit arithmetic. (A 64-bit slice
-// index's i % kStages and i / kStages, a division by 6, took ~15 dependent instructions a
-// slice on the products' issue path: ncu's warp samples, session 22.)
-template <int kStages>
-struct RingPosition {
-  uint32_t stage = 0, parity = 0;
-  __host__ __device__ __forceinline__ void advance() {
-    if (++stage == kStages) stage = 0, parity ^= 1;
-  }
-};
 
 // A 2-d tensor map of a row-major [rows, cols] matrix of `type` (element_bytes each) at `base`,
 // boxes of box_cols (128 bytes) x box_rows, 128-byte swizzled in shared memory; reads past the
