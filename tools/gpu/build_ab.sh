@@ -1,17 +1,21 @@
 #!/usr/bin/env bash
 # Run ON the GPU machine: two builds side by side in one call, for a change that has no switch
 # (a kernel's bookkeeping, say). Here: `cp build-gpu/dist.tar.xz build-gpu/dist-old.tar.xz`
-# before the change, tools/gpu/stage.sh after it; carry both tarballs and .devdata. Runs the
+# before the change, STAGE_DATA=kitti tools/gpu/stage.sh after it (the tree, two builds and all the
+# scans pass the 64 MiB the tool carries); carry both tarballs and .devdata. (With the old build
+# gone: `git worktree add /tmp/w-old REV && /tmp/w-old/tools/gpu/stage.sh`, then copy its
+# build-gpu/dist.tar.xz here as build-gpu/dist-old.tar.xz.) Runs the
 # new build's tests of the channel mixes (BUILD_AB_TESTS, a gtest filter), both builds'
 # channel-mix benchmarks after the networks (BUILD_AB_BENCH, a regex; none skips), the L48 networks alone on scan
-# 00/000000-000005 alternated old, new, old, new (TF32 and fp16), and the PyTorch reference
+# 00/000000-000005 alternated old, new, old, new (TF32 and fp16; their labels compared across
+# the builds), and the PyTorch reference
 # in the same call (BUILD_AB_TORCH=0 skips it). ~5 minutes.
 set -uo pipefail
 source "$(dirname "$0")/device_env.sh"
 OLD=build-gpu/dist-old
 rm -rf "$OLD" && mkdir -p "$OLD" && tar -C "$OLD" --strip-components=1 -xJf build-gpu/dist-old.tar.xz
 nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv,noheader; date -u +%T
-tests=${BUILD_AB_TESTS:-ChannelMlpTf32.*:Fp16Trunk.ChannelMlp*:GatheredResidual.*:CudaFastMode.*}
+tests=${BUILD_AB_TESTS:-ChannelMlpTf32.*:Fp16Trunk.ChannelMlp*:GatheredResidual.*}  # (no real scans needed)
 echo "== new build's tests: $tests"
 timeout 150 $D/waffle_tests --gtest_filter="$tests" > "$OUT/tests.log" 2>&1; echo "exit $?"
 grep -E "^\[  (PASSED|FAILED|SKIPPED)|FAILED  \]|Failure|all scans" "$OUT/tests.log" | head -30
@@ -22,9 +26,13 @@ for p in tf32 fp16; do
   for b in old new old new; do
     dir=$D; [ $b = old ] && dir=$OLD
     echo "-- L48 $p, the network alone, $b build"
-    timeout 60 $dir/waffle segment --weights $w --input $seg --output /tmp/p48 --device cuda --precision $p \
+    rm -rf /tmp/p48_${p}_$b
+    timeout 60 $dir/waffle segment --weights $w --input $seg --output /tmp/p48_${p}_$b --device cuda --precision $p \
       --isolate-network 2>&1 | grep -E '^  (network|total)|rror'
   done
+  # The same labels from both builds: a change meant to keep the bits keeps them.
+  diff -rq /tmp/p48_${p}_old /tmp/p48_${p}_new > /dev/null && echo "   $p labels: the same from both builds" ||
+    echo "   $p labels: DIFFER between the builds"
 done
 bench=${BUILD_AB_BENCH:-channel_mlp_last_(tf32|f16)_variant_cuda/.*(balanced:1/rows:58568|stagger:1/balanced:1)|gathered_channel_mlp_(tf32|f16)_cuda/proj:0/gather:1}
 [ "$bench" = none ] || for b in old new; do

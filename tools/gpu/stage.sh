@@ -4,7 +4,8 @@
 #   build-gpu/dist.tar.xz  the test and benchmark programs, the waffle command, and the one shared
 #                    library the GPU machine lacks (Debian Google Benchmark 1.7: libbenchmark.so.1debian),
 #                    packed: the device tool carries at most 64 MiB with the tree
-#   .devdata/        the real scans the CUDA tests and benchmarks read (a copy of ../shared/data)
+#   .devdata/        the real scans the CUDA tests and benchmarks read (a copy of ../shared/data;
+#                    STAGE_DATA=kitti: only SemanticKITTI's, for tools/gpu/build_ab.sh's two builds)
 # Then call the device tool with carry ["build-gpu/dist.tar.xz", ".devdata"] and the command
 #   bash tools/gpu/run_on_device.sh
 set -euo pipefail
@@ -19,6 +20,10 @@ strip build-gpu/dist/waffle_* build-gpu/dist/waffle 2>/dev/null || true
 tar -C build-gpu -cJf build-gpu/dist.tar.xz dist
 data=../shared/data
 rm -rf .devdata && mkdir -p .devdata
+if [ "${STAGE_DATA:-all}" = kitti ]; then  # only the KITTI scans the networks' timings read (16 MB:
+  cp -r "$data"/semantickitti "$data"/semantic-kitti.yaml .devdata/  # room to carry two builds)
+  du -sh build-gpu/dist.tar.xz .devdata; exit 0
+fi
 cp -r "$data"/semantickitti "$data"/semantickitti_tiny "$data"/nuscenes_lidarseg "$data"/nuscenes_tiny \
       "$data"/nuscenes_mmdet3d_demo "$data"/semantic-kitti.yaml .devdata/
 # Only the scans of KITTI object, RELLIS-3D and the Open3D .npy that the CUDA tests read (the
