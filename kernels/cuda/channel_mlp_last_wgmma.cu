@@ -317,6 +317,9 @@ __global__ void __launch_bounds__(kThreads, 1)
       continue;
     }
     unsigned char* xt = xbuf + (t & 1) * kTileBytes;
+    // The A operands' descriptor at this warpgroup's rows of the tile's box 0 (the others a fixed
+    // offset from it).
+    const uint64_t x_desc = wgmma::swizzled_descriptor(wgmma::smem_address(xt) + wg * 8 * kGroupBytes);
     wait_parity(&xfull[t & 1], static_cast<uint32_t>((t >> 1) & 1));
     if (!kStagger && tid == 0 && t + 1 < rounds) {
       tma_wait_stores<true>();  // tile t - 1's y has left the buffer that takes tile t + 1
@@ -354,8 +357,7 @@ __global__ void __launch_bounds__(kThreads, 1)
         const int step = j * kStepsPerSlice + kk;  // of the phase's 16
         const uint64_t b = wgmma::descriptor_plus(slice, kk * kStepBytes);
         if (phase < 2) {  // x w1[half]^T, x from the tile
-          const uint64_t a = wgmma::swizzled_descriptor(wgmma::smem_address(xt) + (step / 4) * kBoxBytes +
-                                                 wg * 8 * kGroupBytes + (step % 4) * kStepBytes);
+          const uint64_t a = wgmma::descriptor_plus(x_desc, (step / 4) * kBoxBytes + (step % 4) * kStepBytes);
           if (step == 0)
             wgmma::mma_ss_n128_first(acc, a, b);
           else
