@@ -200,6 +200,36 @@ TEST(ChannelMlpTf32, BalancedTilesAreTheTilesInTurnBitForBit) {
   }
 }
 
+// The eager producer (each weight slice loaded as soon as its buffer is free, not a fixed four
+// ahead) loads the same slices in the same order: the same bits, with tiles in turn and
+// balanced, at the model's shape, a batch of two with a part tile, one point and three halves.
+TEST(ChannelMlpTf32, EagerSlicesAreTheSlicesInTurnBitForBit) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMixTf32, true);
+  const test::Tf32MixSettings restore;
+  NoGradGuard ng;
+  MatmulPrecisionGuard pg(MatmulPrecision::TF32);
+  const auto last = ops::TokenLayout::ChannelsLast;
+  Generator g(19);
+  const auto [w1, b1, w2, b2] = model_width_weights(g);
+  const struct {
+    int64_t B, N;
+  } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 3 * 64}};
+  for (const bool balanced : {false, true}) {
+    kernels::cuda::set_channel_mlp_tf32_wgmma_balanced(balanced);
+    for (const auto& sh : shapes) {
+      SCOPED_TRACE(::testing::Message() << "B " << sh.B << " N " << sh.N << (balanced ? ", balanced" : ""));
+      const Tensor x = randn({sh.B, sh.N, 256}, g).to(Device::CUDA);
+      kernels::cuda::set_channel_mlp_tf32_wgmma_eager(false);
+      const Tensor in_turn = ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU);
+      kernels::cuda::set_channel_mlp_tf32_wgmma_eager(true);
+      const Tensor eager = ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU);
+      EXPECT_TRUE(test::bitwise_equal(eager, in_turn)) << "the eager producer changed the rows' bits";
+    }
+  }
+}
+
 // The kernel's weights made once (ops::tf32_mlp_weights, as a folded model's ChannelMix keeps
 // them) give the bits of the weights made in the call, plain and gathered, at the model's shape
 // and at a part tile in a batch of two; and the kernel reads that copy, not w1 and w2 (another

@@ -22,19 +22,24 @@ grep -E "^\[  (PASSED|FAILED|SKIPPED)|FAILED  \]|Failure|all scans" "$OUT/tests.
 w=/tmp/w48.safetensors
 $D/waffle init --config configs/WaffleAndRange-48-256__kitti.yaml -o $w > /dev/null
 seg=.devdata/semantickitti/sequences/00
+# BUILD_AB_EXTRA: an environment for a third form, the new build with it (a switch's A/B), e.g.
+# WAFFLE_TF32_EAGER_SLICES=1; its labels are compared too.
+extra=${BUILD_AB_EXTRA:-}
 for p in tf32 fp16; do
-  for b in old new old new; do
+  for b in old new ${extra:+extra} old new ${extra:+extra}; do
     dir=$D; [ $b = old ] && dir=$OLD
-    echo "-- L48 $p, the network alone, $b build"
+    echo "-- L48 $p, the network alone, $b build${extra:+$([ $b = extra ] && echo " ($extra)")}"
     rm -rf /tmp/p48_${p}_$b
-    timeout 60 $dir/waffle segment --weights $w --input $seg --output /tmp/p48_${p}_$b --device cuda --precision $p \
-      --isolate-network 2>&1 | grep -E '^  (network|total)|rror'
+    env $([ $b = extra ] && echo "$extra") timeout 60 $dir/waffle segment --weights $w --input $seg \
+      --output /tmp/p48_${p}_$b --device cuda --precision $p --isolate-network 2>&1 | grep -E '^  (network|total)|rror'
   done
   # The same labels from both builds: a change meant to keep the bits keeps them.
-  diff -rq /tmp/p48_${p}_old /tmp/p48_${p}_new > /dev/null && echo "   $p labels: the same from both builds" ||
-    echo "   $p labels: DIFFER between the builds"
+  for b in new ${extra:+extra}; do
+    diff -rq /tmp/p48_${p}_old /tmp/p48_${p}_$b > /dev/null && echo "   $p labels: old and $b the same" ||
+      echo "   $p labels: old and $b DIFFER"
+  done
 done
-bench=${BUILD_AB_BENCH:-channel_mlp_last_(tf32|f16)_variant_cuda/.*(balanced:1/rows:58568|stagger:1/balanced:1)|gathered_channel_mlp_(tf32|f16)_cuda/proj:0/gather:1}
+bench=${BUILD_AB_BENCH:-channel_mlp_last_(tf32|f16)_variant_cuda/.*(balanced:1/(eager:[01]/)?rows:58568|stagger:1/balanced:1)|gathered_channel_mlp_(tf32|f16)_cuda/proj:0/gather:1}
 [ "$bench" = none ] || for b in old new; do
   dir=$D; [ $b = old ] && dir=$OLD
   LD_LIBRARY_PATH=$PWD/$dir/lib:$LD_LIBRARY_PATH timeout 45 $dir/waffle_bench --benchmark_filter="$bench" \
