@@ -169,65 +169,51 @@ TEST(ChannelMlpTf32, WgmmaKernelWithinTheTf32Bound) {
                                                              scratch.data<float>(), s, kernels::cuda::current_stream()))
       << "the TF32 wgmma kernel did not serve the model's width";
 }
-// Balanced tiles (each block a run of 64-row halves, a warpgroup idle where its count is odd)
-// compute each row as the tiles in turn do: the same bits, at the model's shape (6 or 7 halves a
-// block on a 132-SM card), a batch of two with a part tile, one point, and three halves on two
-// blocks (the first block's second warpgroup idle), with either reload.
-TEST(ChannelMlpTf32, BalancedTilesAreTheTilesInTurnBitForBit) {
-  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+// A setting of the TF32 wgmma kernel that must keep every row's bits (`changed`: set it, return
+// the one before), off against on, under each value of another (`under`), at the model's shape
+// (6 or 7 halves a block on a 132-SM card), a batch of two with a part tile, one point, and
+// three halves on two blocks (the first block's second warpgroup idle when balanced).
+void expect_the_same_bits(bool (*changed)(bool), bool (*under)(bool), const char* what, uint64_t seed) {
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMixTf32, true);
   const test::Tf32MixSettings restore;
   NoGradGuard ng;
   MatmulPrecisionGuard pg(MatmulPrecision::TF32);
   const auto last = ops::TokenLayout::ChannelsLast;
-  Generator g(17);
+  Generator g(seed);
   const auto [w1, b1, w2, b2] = model_width_weights(g);
   const struct {
     int64_t B, N;
   } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 3 * 64}};
-  for (const bool split : {true, false}) {
-    kernels::cuda::set_channel_mlp_tf32_wgmma_split(split);
+  for (const bool other : {true, false}) {
+    under(other);
     for (const auto& sh : shapes) {
-      SCOPED_TRACE(::testing::Message() << "B " << sh.B << " N " << sh.N << (split ? ", split reload" : ""));
+      SCOPED_TRACE(::testing::Message() << "B " << sh.B << " N " << sh.N << (other ? "" : ", the other setting off"));
       const Tensor x = randn({sh.B, sh.N, 256}, g).to(Device::CUDA);
-      kernels::cuda::set_channel_mlp_tf32_wgmma_balanced(false);
-      const Tensor in_turn = ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU);
-      kernels::cuda::set_channel_mlp_tf32_wgmma_balanced(true);
-      const Tensor balanced = ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU);
-      EXPECT_TRUE(test::bitwise_equal(balanced, in_turn)) << "balanced tiles changed the rows' bits";
+      changed(false);
+      const Tensor before = ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU);
+      changed(true);
+      EXPECT_TRUE(test::bitwise_equal(ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU), before))
+          << what << " changed the rows' bits";
     }
   }
 }
 
+// Balanced tiles (each block a run of 64-row halves, a warpgroup idle where its count is odd)
+// compute each row as the tiles in turn do, with either reload.
+TEST(ChannelMlpTf32, BalancedTilesAreTheTilesInTurnBitForBit) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  expect_the_same_bits(kernels::cuda::set_channel_mlp_tf32_wgmma_balanced, kernels::cuda::set_channel_mlp_tf32_wgmma_split,
+                       "balanced tiles", 17);
+}
+
 // The eager producer (each weight slice loaded as soon as its buffer is free, not a fixed four
-// ahead) loads the same slices in the same order: the same bits, with tiles in turn and
-// balanced, at the model's shape, a batch of two with a part tile, one point and three halves.
+// ahead) loads the same slices in the same order: the same bits, balanced or tiles in turn.
 TEST(ChannelMlpTf32, EagerSlicesAreTheSlicesInTurnBitForBit) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
-  const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMixTf32, true);
-  const test::Tf32MixSettings restore;
-  NoGradGuard ng;
-  MatmulPrecisionGuard pg(MatmulPrecision::TF32);
-  const auto last = ops::TokenLayout::ChannelsLast;
-  Generator g(19);
-  const auto [w1, b1, w2, b2] = model_width_weights(g);
-  const struct {
-    int64_t B, N;
-  } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 3 * 64}};
-  for (const bool balanced : {false, true}) {
-    kernels::cuda::set_channel_mlp_tf32_wgmma_balanced(balanced);
-    for (const auto& sh : shapes) {
-      SCOPED_TRACE(::testing::Message() << "B " << sh.B << " N " << sh.N << (balanced ? ", balanced" : ""));
-      const Tensor x = randn({sh.B, sh.N, 256}, g).to(Device::CUDA);
-      kernels::cuda::set_channel_mlp_tf32_wgmma_eager(false);
-      const Tensor in_turn = ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU);
-      kernels::cuda::set_channel_mlp_tf32_wgmma_eager(true);
-      const Tensor eager = ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU);
-      EXPECT_TRUE(test::bitwise_equal(eager, in_turn)) << "the eager producer changed the rows' bits";
-    }
-  }
+  expect_the_same_bits(kernels::cuda::set_channel_mlp_tf32_wgmma_eager, kernels::cuda::set_channel_mlp_tf32_wgmma_balanced,
+                       "the eager producer", 19);
 }
 
 // The kernel's weights made once (ops::tf32_mlp_weights, as a folded model's ChannelMix keeps
