@@ -182,7 +182,11 @@ __global__ void __launch_bounds__(kThreads, 1)
   };
   // Ring buffer `stage` is free as far as this warpgroup goes: tell every block of the cluster.
   auto release = [&](uint32_t stage) {
-    if ((tid & 127) < kCluster) arrive_in(&empty[stage], tid & 127);
+    if constexpr (kCluster == 1) {  // (this block's barrier: no cluster address to map)
+      if ((tid & 127) == 0) arrive(&empty[stage]);
+    } else if ((tid & 127) < kCluster) {
+      arrive_in(&empty[stage], tid & 127);
+    }
   };
 
   if (tid == 0) {
