@@ -18,8 +18,9 @@ void expect_the_index_formulas() {
   for (int64_t i = 0; i < 100000; ++i) {
     ASSERT_EQ(pos.stage, static_cast<uint32_t>(i % kStages)) << "slice " << i << ", " << kStages << " stages";
     ASSERT_EQ(pos.parity, static_cast<uint32_t>((i / kStages) & 1)) << "slice " << i << ", " << kStages << " stages";
-    if (i >= kStages)  // the producer waits for the use before this one to be released
+    if (i >= kStages) {  // the producer waits for the use before this one to be released
       ASSERT_EQ(pos.parity ^ 1u, static_cast<uint32_t>((i / kStages - 1) & 1)) << "slice " << i;
+    }
     pos.advance();
   }
 }
