@@ -162,23 +162,24 @@ __global__ void __launch_bounds__(kThreads, 1)
     made.advance();
     ++produced;
   };
+  // Whether the next slice's buffer is free (its last use released by both warpgroups):
+  // block, until it is; else as it stands.
+  auto buffer_free = [&](bool block) {
+    if (produced < kStages) return true;
+    if (!block) return test_parity(&empty[made.stage], made.parity ^ 1);
+    wait_parity(&empty[made.stage], made.parity ^ 1);
+    return true;
+  };
   auto produce = [&](int s) {
-    if (produced >= kStages) wait_parity(&empty[made.stage], made.parity ^ 1);  // its last use released
+    buffer_free(true);
     issue(s);
   };
-  // kEager: the block's next slice (`produced`), where its buffer's last use was released
-  // (block: once it is; else only if it already is); whether it was made. The producer then
-  // fills every buffer as soon as both warpgroups free it -- at a phase's end, before the
-  // epilogue that held slice j 4's load back (session 22's warp samples: the most waited
-  // slice of every phase) -- rather than one slice a slice, kAhead ahead.
+  // kEager: the block's next slice (`produced`) where its buffer is free (buffer_free); whether
+  // it was made. The producer then fills every buffer as soon as both warpgroups free it -- at
+  // a phase's end, before the epilogue that held slice j 4's load back (session 22's warp
+  // samples: the most waited slice of every phase) -- rather than one slice a slice, kAhead ahead.
   auto produce_next = [&](bool block) {
-    if (produced >= slices_total) return false;
-    if (produced >= kStages) {
-      if (block)
-        wait_parity(&empty[made.stage], made.parity ^ 1);
-      else if (!test_parity(&empty[made.stage], made.parity ^ 1))
-        return false;
-    }
+    if (produced >= slices_total || !buffer_free(block)) return false;
     issue(produced % kSlicesPerTile);
     return true;
   };
