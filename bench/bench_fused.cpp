@@ -257,22 +257,19 @@ BENCHMARK(BM_gathered_channel_mlp_tf32_cuda)
     ->UseManualTime()->Unit(benchmark::kMillisecond);
 // The TF32 channel mix alone (no gather): cuBLASLt's products (wgmma 0) or the wgmma kernel (1),
 // its x tile reloaded in halves (split 1) or whole (0), its tiles in turn (balanced 0) or in
-// equal runs of halves (1), its slices a fixed four ahead (eager 0) or loaded as soon as their
-// buffers are free (1), over `rows` tokens (the model's 58,568, or 4 whole rounds).
+// equal runs of halves (1), over `rows` tokens (the model's 58,568, or 4 whole rounds).
 void BM_channel_mlp_last_tf32_variant_cuda(benchmark::State& s) {
   const kernels::cuda::ScopedWgmma setting(kernels::cuda::WgmmaKernel::kChannelMixTf32, s.range(0) != 0);
   const bool split = kernels::cuda::set_channel_mlp_tf32_wgmma_split(s.range(1) != 0);
   const bool balanced = kernels::cuda::set_channel_mlp_tf32_wgmma_balanced(s.range(2) != 0);
-  const bool eager = kernels::cuda::set_channel_mlp_tf32_wgmma_eager(s.range(3) != 0);
-  run_mlp(s, Device::CUDA, true, kLast, false, s.range(4));
+  run_mlp(s, Device::CUDA, true, kLast, false, s.range(3));
   kernels::cuda::set_channel_mlp_tf32_wgmma_split(split);
   kernels::cuda::set_channel_mlp_tf32_wgmma_balanced(balanced);
-  kernels::cuda::set_channel_mlp_tf32_wgmma_eager(eager);
 }
 BENCHMARK(BM_channel_mlp_last_tf32_variant_cuda)
-    ->ArgNames({"wgmma", "split", "balanced", "eager", "rows"})
-    ->Args({0, 1, 0, 0, kN})->Args({1, 0, 0, 0, kN})->Args({1, 1, 0, 0, kN})->Args({1, 1, 1, 0, kN})
-    ->Args({1, 1, 1, 1, kN})->Args({1, 1, 0, 0, 67584})->Args({1, 1, 1, 0, 67584})->Args({1, 1, 1, 1, 67584})
+    ->ArgNames({"wgmma", "split", "balanced", "rows"})
+    ->Args({0, 1, 0, kN})->Args({1, 0, 0, kN})->Args({1, 1, 0, kN})->Args({1, 1, 1, kN})
+    ->Args({1, 1, 0, 67584})->Args({1, 1, 1, 67584})
     ->UseManualTime()->Unit(benchmark::kMillisecond);
 // The channels-last channel mix (the default kernels: fp16 1, TF32 0) over `rows` tokens: 2, 3
 // and 4 whole rounds of 128-row tiles on 132 SMs (33,792, 50,688, 67,584) and the model's

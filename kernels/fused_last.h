@@ -109,10 +109,6 @@ bool set_channel_mlp_tf32_wgmma_split(bool on);
 // tiles in turn, a warpgroup idle where its block's count is odd; WAFFLE_TF32_BALANCED=0 in
 // the environment for the tiles in turn. Returns the setting before.
 bool set_channel_mlp_tf32_wgmma_balanced(bool on);
-// Its weight slices loaded as soon as both warpgroups free their buffers (eager; with the split
-// reload only), rather than one a slice, a fixed four ahead; off unless WAFFLE_TF32_EAGER_SLICES=1
-// until measured. The same loads in the same order: the same bits. Returns the setting before.
-bool set_channel_mlp_tf32_wgmma_eager(bool on);
 // Its blocks in clusters of 1 or 2, which share each weight slice's loads (multicast);
 // WAFFLE_WGMMA_CLUSTER in the environment, else the file's kClusterByDefault. Returns the previous.
 int set_channel_mlp_wgmma_cluster(int blocks);

@@ -7,14 +7,12 @@
 
 namespace waffle::test {
 
-struct Tf32MixSettings {  // from: x reloaded in halves, tiles in turn, slices a fixed four ahead
+struct Tf32MixSettings {  // from: x reloaded in halves, tiles in turn
   bool split = kernels::cuda::set_channel_mlp_tf32_wgmma_split(true);
   bool balanced = kernels::cuda::set_channel_mlp_tf32_wgmma_balanced(false);
-  bool eager = kernels::cuda::set_channel_mlp_tf32_wgmma_eager(false);
   ~Tf32MixSettings() {
     kernels::cuda::set_channel_mlp_tf32_wgmma_split(split);
     kernels::cuda::set_channel_mlp_tf32_wgmma_balanced(balanced);
-    kernels::cuda::set_channel_mlp_tf32_wgmma_eager(eager);
   }
 };
 

@@ -207,15 +207,6 @@ TEST(ChannelMlpTf32, BalancedTilesAreTheTilesInTurnBitForBit) {
                        "balanced tiles", 17);
 }
 
-// The eager producer (each weight slice loaded as soon as its buffer is free, not a fixed four
-// ahead) loads the same slices in the same order: the same bits, balanced or tiles in turn.
-TEST(ChannelMlpTf32, EagerSlicesAreTheSlicesInTurnBitForBit) {
-  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
-  expect_the_same_bits(kernels::cuda::set_channel_mlp_tf32_wgmma_eager, kernels::cuda::set_channel_mlp_tf32_wgmma_balanced,
-                       "the eager producer", 19);
-}
-
 // The kernel's weights made once (ops::tf32_mlp_weights, as a folded model's ChannelMix keeps
 // them) give the bits of the weights made in the call, plain and gathered, at the model's shape
 // and at a part tile in a batch of two; and the kernel reads that copy, not w1 and w2 (another

@@ -185,8 +185,8 @@ TEST(GatheredResidual, Fp16WgmmaKernelIsTheGatherPassBitForBit) {
 
 // The TF32 wgmma kernel with the gather in its tile loads against the spatial mix's gather pass
 // then the same kernel with its tiles in turn: the same bits (fp32 sums of x and the grid row
-// either way), with either reload, with balanced tiles and with the eager producer (split reload
-// only), at the model's shape, a batch of two and one point.
+// either way), with either reload and with balanced tiles, at the model's shape, a batch of two
+// and one point.
 TEST(GatheredResidual, Tf32WgmmaKernelIsTheGatherPassBitForBit) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
@@ -197,21 +197,19 @@ TEST(GatheredResidual, Tf32WgmmaKernelIsTheGatherPassBitForBit) {
     const Tensor ref = l.run(Device::CPU, DType::F64, false);
     kernels::cuda::set_channel_mlp_tf32_wgmma_balanced(false);
     const Tensor in_turn = l.run(Device::CUDA, DType::F32, false);  // the gather pass, then tiles in turn
-    for (const int form : {0, 1, 2}) {  // split reload, whole reload, split with the eager producer
-      const bool split = form != 1, eager = form == 2;
+    for (const bool split : {true, false}) {
       for (const bool balanced : {false, true}) {  // (balanced tiles: each row's bits as the tiles' in turn)
         SCOPED_TRACE(::testing::Message() << "B " << l.B << " N " << l.N << (split ? ", split reload" : "")
-                                          << (balanced ? ", balanced tiles" : "") << (eager ? ", eager" : ""));
+                                          << (balanced ? ", balanced tiles" : ""));
         kernels::cuda::set_channel_mlp_tf32_wgmma_split(split);
         kernels::cuda::set_channel_mlp_tf32_wgmma_balanced(balanced);
-        kernels::cuda::set_channel_mlp_tf32_wgmma_eager(eager);
         const Tensor fused = l.run(Device::CUDA, DType::F32, true);
         expect_same_bits(fused, in_turn);
         const double rel = test::rel_l2(fused.to(Device::CPU).to(DType::F64), ref);
         EXPECT_LE(rel, 4.0 / 2048);  // the TF32 bound's relative L2 (tests/test_channel_mlp_tf32.cpp)
-        std::printf("  gathered residual, TF32 wgmma%s%s%s, B %lld N %lld: relative L2 %.3g against float64\n",
-                    split ? " (split reload)" : "", balanced ? " (balanced)" : "", eager ? " (eager)" : "",
-                    (long long)l.B, (long long)l.N, rel);
+        std::printf("  gathered residual, TF32 wgmma%s%s, B %lld N %lld: relative L2 %.3g against float64\n",
+                    split ? " (split reload)" : "", balanced ? " (balanced)" : "", (long long)l.B, (long long)l.N,
+                    rel);
       }
     }
   }

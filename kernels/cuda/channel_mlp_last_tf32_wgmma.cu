@@ -98,7 +98,7 @@ __device__ __forceinline__ uint32_t tile_offset(int r, int k) {
 
 __device__ __forceinline__ uint32_t relu_tf32(float v) { return wgmma::to_tf32(v < 0.f ? 0.f : v); }
 
-template <bool kGather, bool kSplit, bool kEager>
+template <bool kGather, bool kSplit>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_tf32_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
                              const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
@@ -150,38 +150,18 @@ __global__ void __launch_bounds__(kThreads, 1)
       load_boxes(t, 0, kBoxes, &xfull[wg][0]);
     }
   };
-  // The next slice of the block's (tile after tile), slice s of its tile, into its ring
-  // buffer; thread 0, whose position in the ring is `made` (after `produced` slices).
+  // Slice s of the block's next tile's (tile after tile) into its ring buffer once both
+  // warpgroups freed it; thread 0, whose position in the ring is `made` (after `produced` slices).
   RingPosition<kStages> made;
   int produced = 0;
-  auto issue = [&](int s) {  // (its buffer free)
+  auto produce = [&](int s) {
+    if (produced >= kStages) wait_parity(&empty[made.stage], made.parity ^ 1);
     arrive_expect(&full[made.stage], kSliceBytes);
     const int phase = s / kSlicesPerPhase;
     tma_load<1>(ring + made.stage * kSliceBytes, phase < 2 ? &w1_map : &w2_map, (s % kSlicesPerPhase) * kBoxCols,
                 (phase % 2) * kHalf, &full[made.stage]);
     made.advance();
     ++produced;
-  };
-  // Whether the next slice's buffer is free (its last use released by both warpgroups):
-  // block, until it is; else as it stands.
-  auto buffer_free = [&](bool block) {
-    if (produced < kStages) return true;
-    if (!block) return test_parity(&empty[made.stage], made.parity ^ 1);
-    wait_parity(&empty[made.stage], made.parity ^ 1);
-    return true;
-  };
-  auto produce = [&](int s) {
-    buffer_free(true);
-    issue(s);
-  };
-  // kEager: the block's next slice (`produced`) where its buffer is free (buffer_free); whether
-  // it was made. The producer then fills every buffer as soon as both warpgroups free it -- at
-  // a phase's end, before the epilogue that held slice j 4's load back (session 22's warp
-  // samples: the most waited slice of every phase) -- rather than one slice a slice, kAhead ahead.
-  auto produce_next = [&](bool block) {
-    if (produced >= slices_total || !buffer_free(block)) return false;
-    issue(produced % kSlicesPerTile);
-    return true;
   };
   auto release = [&](uint32_t stage) {
     if ((tid & 127) == 0) arrive(&empty[stage]);
@@ -195,7 +175,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   __syncthreads();
   if (mover && rounds > 0 && active(0)) load_x(0);
   if (tid == 0)
-    for (int i = 0; i < (kEager ? kStages : kAhead) && i < slices_total; ++i) produce(i);
+    for (int i = 0; i < kAhead && i < slices_total; ++i) produce(i);
 
   float acc[64];                // a phase's 64 x 128 products
   uint32_t hid[kWidth / 8][4];  // the hidden layer as TF32 A fragments, one a k step
@@ -300,15 +280,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     for (int s = 0; s < kSlicesPerTile; ++s) {
       const int i = t * kSlicesPerTile + s;  // the block's slice
       const int phase = s / kSlicesPerPhase, j = s % kSlicesPerPhase;
-      if (tid == 0) {
-        if constexpr (kEager) {
-          while (produced <= i) produce_next(true);  // (rare: the ring is normally further ahead)
-          while (produce_next(false)) {
-          }
-        } else if (i + kAhead < slices_total) {
-          produce((s + kAhead) % kSlicesPerTile);
-        }
-      }
+      if (tid == 0 && i + kAhead < slices_total) produce((s + kAhead) % kSlicesPerTile);
       if (kSplit && s == kBoxes / 2) wait_parity(&xfull[wg][1], static_cast<uint32_t>(t & 1));
       if (s < kBoxes) prepare_box(s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
       wait_parity(&full[pos.stage], pos.parity);
@@ -348,9 +320,6 @@ __global__ void __launch_bounds__(kThreads, 1)
         wgmma::wait<0>();
         release(before);
         release(pos.stage);
-        if (kEager && tid == 0)
-          while (produce_next(false)) {
-          }
         wgmma::fence_operands(acc);
         if (phase < 2) {
           hidden_half(phase);
@@ -375,7 +344,7 @@ __global__ void __launch_bounds__(kThreads, 1)
 }
 
 #else
-template <bool kGather, bool kSplit, bool kEager>
+template <bool kGather, bool kSplit>
 __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_tf32_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                              const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
@@ -399,24 +368,17 @@ std::atomic<bool>& balanced_setting() {
   return on;
 }
 
-// The eager producer (kEager, with the split reload only): off unless WAFFLE_TF32_EAGER_SLICES=1
-// until measured (built in session 22 after its device time).
-std::atomic<bool>& eager_setting() {
-  static std::atomic<bool> on{env_switch("WAFFLE_TF32_EAGER_SLICES", false)};
-  return on;
-}
-
 // A 2-d tensor map of a row-major [rows, 256] fp32 matrix, boxes of 32 columns x box_rows rows.
 CUtensorMap tensor_map(const void* base, int64_t rows, int box_rows) {
   return row_tensor_map(base, CU_TENSOR_MAP_DATA_TYPE_FLOAT32, 4, rows, kWidth, kBoxCols, box_rows,
                         "channel_mlp (TF32, wgmma)");
 }
 
-template <bool kGather, bool kSplit, bool kEager>
+template <bool kGather, bool kSplit>
 void launch(const float* x, const float* w1, const float* b1, const float* w2p, const float* b2, float* y, int64_t M,
             const GatherView<float>& gather, Stream st) {
   static const bool opted_in = [] {  // above 48 KB of shared memory, asked once
-    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(channel_mlp_tf32_wgmma_k<kGather, kSplit, kEager>,
+    WAFFLE_CUDA_CHECK(cudaFuncSetAttribute(channel_mlp_tf32_wgmma_k<kGather, kSplit>,
                                            cudaFuncAttributeMaxDynamicSharedMemorySize, kSmemBytes));
     return true;
   }();
@@ -425,7 +387,7 @@ void launch(const float* x, const float* w1, const float* b1, const float* w2p, 
   const int64_t sms = device_attribute<cudaDevAttrMultiProcessorCount>();
   const unsigned blocks = static_cast<unsigned>(std::min<int64_t>(sms, tiles));
   const int64_t halves = balanced_setting().load() ? (M + 63) / 64 : 0;
-  channel_mlp_tf32_wgmma_k<kGather, kSplit, kEager><<<blocks, kThreads, kSmemBytes, as_cuda(st)>>>(
+  channel_mlp_tf32_wgmma_k<kGather, kSplit><<<blocks, kThreads, kSmemBytes, as_cuda(st)>>>(
       tensor_map(x, M, kRows / 2), tensor_map(y, M, kRows / 2), tensor_map(w1, kWidth, kHalf),
       tensor_map(w2p, kWidth, kHalf), b1, b2, tiles, halves, gather);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (TF32, wgmma)");
@@ -434,7 +396,6 @@ void launch(const float* x, const float* w1, const float* b1, const float* w2p, 
 }  // namespace
 
 bool set_channel_mlp_tf32_wgmma_split(bool on) { return split_setting().exchange(on); }
-bool set_channel_mlp_tf32_wgmma_eager(bool on) { return eager_setting().exchange(on); }
 
 void channel_mlp_tf32_wgmma_weights(const float* w1, const float* w2, float* out, Stream st) {
   prepare_weights_k<<<kWidth * kWidth / 256, 256, 0, as_cuda(st)>>>(w1, w2, out, out + kWidth * kWidth);
@@ -463,13 +424,13 @@ bool channel_mlp_last_tf32_wgmma_fwd(const float* x, const float* w1, const floa
   static const bool once = env_switch("WAFFLE_TF32_WEIGHTS_ONCE", true);
   if (!weights_prepared || !once)
     channel_mlp_tf32_wgmma_weights(w1, w2, weight_scratch, st);
-  const bool split = split_setting().load(), eager = split && eager_setting().load();
+  const bool split = split_setting().load();
   if (rows) {
     const GatherView<float> g{static_cast<const float*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
-    (!split ? launch<true, false, false> : eager ? launch<true, true, true> : launch<true, true, false>)(
+    (split ? launch<true, true> : launch<true, false>)(
         x, w1r, b1, w2p, b2, y, M, g, st);
   } else {
-    (!split ? launch<false, false, false> : eager ? launch<false, true, true> : launch<false, true, false>)(
+    (split ? launch<false, true> : launch<false, false>)(
         x, w1r, b1, w2p, b2, y, M, GatherView<float>{}, st);
   }
   return true;

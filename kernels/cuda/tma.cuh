@@ -50,16 +50,6 @@ __device__ __forceinline__ void wait_parity(uint64_t* bar, uint32_t parity) {
       "r"(parity)
       : "memory");
 }
-// Whether the barrier's phase of this parity has completed, without waiting.
-__device__ __forceinline__ bool test_parity(uint64_t* bar, uint32_t parity) {
-  uint32_t done;
-  asm volatile(
-      "{\n .reg .pred p;\n mbarrier.test_wait.parity.shared::cta.b64 p, [%1], %2;\n selp.u32 %0, 1, 0, p;\n}"
-      : "=r"(done)
-      : "r"(wgmma::smem_address(bar)), "r"(parity)
-      : "memory");
-  return done != 0;
-}
 __device__ __forceinline__ uint32_t cluster_rank() {
   uint32_t r;
   asm volatile("mov.u32 %0, %%cluster_ctarank;" : "=r"(r));

@@ -23,7 +23,7 @@ w=/tmp/w48.safetensors
 $D/waffle init --config configs/WaffleAndRange-48-256__kitti.yaml -o $w > /dev/null
 seg=.devdata/semantickitti/sequences/00
 # BUILD_AB_EXTRA: an environment for a third form, the new build with it (a switch's A/B), e.g.
-# WAFFLE_TF32_EAGER_SLICES=1; its labels are compared too.
+# WAFFLE_TF32_SPLIT_RELOAD=0; its labels are compared too.
 extra=${BUILD_AB_EXTRA:-}
 for p in tf32 fp16; do
   for b in old new ${extra:+extra} old new ${extra:+extra}; do
@@ -39,7 +39,7 @@ for p in tf32 fp16; do
       echo "   $p labels: old and $b DIFFER"
   done
 done
-bench=${BUILD_AB_BENCH:-channel_mlp_last_(tf32|f16)_variant_cuda/.*(balanced:1/(eager:[01]/)?rows:58568|stagger:1/balanced:1)|gathered_channel_mlp_(tf32|f16)_cuda/proj:0/gather:1}
+bench=${BUILD_AB_BENCH:-channel_mlp_last_(tf32|f16)_variant_cuda/.*(balanced:1/rows:58568|stagger:1/balanced:1)|gathered_channel_mlp_(tf32|f16)_cuda/proj:0/gather:1}
 [ "$bench" = none ] || for b in old new; do
   dir=$D; [ $b = old ] && dir=$OLD
   LD_LIBRARY_PATH=$PWD/$dir/lib:$LD_LIBRARY_PATH timeout 45 $dir/waffle_bench --benchmark_filter="$bench" \

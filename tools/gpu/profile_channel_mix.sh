@@ -8,7 +8,7 @@ set -uo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 source "$here/device_env.sh"
 echo "== TF32 channel mix, samples by instruction"
-bash "$here/ncu_source.sh" channel_mlp_tf32_wgmma_k 'channel_mlp_last_tf32_variant.*split:1/balanced:1/eager:0/rows:58568'
+bash "$here/ncu_source.sh" channel_mlp_tf32_wgmma_k 'channel_mlp_last_tf32_variant.*split:1/balanced:1/rows:58568'
 echo "== fp16 channel mix, samples by instruction"
 bash "$here/ncu_source.sh" channel_mlp_wgmma_k 'channel_mlp_last_f16_variant.*cluster:1/stagger:1/balanced:0'
 for r in 33792 67584; do
