@@ -41,6 +41,7 @@
 #include <algorithm>
 #include <atomic>
 #include <climits>
+#include <type_traits>
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/gathered_rows.cuh"
@@ -262,6 +263,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   for (int t = 0; t < rounds; ++t) {
     if (!active(t)) {  // an idle warpgroup (balanced, a last tile): it waits on and releases
                        // every slice, as the ring's barriers count it, and does nothing else
+#pragma unroll 1  // (not unrolled: no products to schedule, and the instruction cache is short)
       for (int s = 0; s < kSlicesPerTile; ++s) {
         wait_parity(&full[pos.stage], pos.parity);
         release(pos.stage);
@@ -276,53 +278,62 @@ __global__ void __launch_bounds__(kThreads, 1)
       load_box_of(box_b, cells, 1);
     }
     wait_parity(&xfull[wg][0], static_cast<uint32_t>(t & 1));
-#pragma unroll
-    for (int s = 0; s < kSlicesPerTile; ++s) {
-      const int i = t * kSlicesPerTile + s;  // the block's slice
-      const int phase = s / kSlicesPerPhase, j = s % kSlicesPerPhase;
+    // Slice j of a phase: its products (SS: s w1[half]^T, phases 0 and 1; else hidden w2p[half]^T)
+    // and what the tile does around them. The phases run as a loop over pairs of phases whose
+    // products are the same code (the j loop unrolled, the phase not): 4,700 instructions
+    // rather than 6,800 with every slice unrolled, whose instruction fetches stalled the warps
+    // (session 23: 14.5 % of the samples "no instruction", fp16's 4,100-instruction kernel 2.4 %).
+    auto slice = [&](auto ss, const int phase, const int j) {
+      constexpr bool kSS = decltype(ss)::value;
+      const int s = phase * kSlicesPerPhase + j, i = t * kSlicesPerTile + s;  // of the tile's, of the block's
       if (tid == 0 && i + kAhead < slices_total) produce((s + kAhead) % kSlicesPerTile);
-      if (kSplit && s == kBoxes / 2) wait_parity(&xfull[wg][1], static_cast<uint32_t>(t & 1));
-      if (s < kBoxes) prepare_box(s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
+      if (kSS && phase == 0) {
+        if (kSplit && j == kBoxes / 2) wait_parity(&xfull[wg][1], static_cast<uint32_t>(t & 1));
+        prepare_box(j % 2 == 0 ? box_a : box_b, j);  // box j before the products that read it
+      }
       wait_parity(&full[pos.stage], pos.parity);
-      const uint64_t slice = wgmma::descriptor_plus(ring_desc, pos.stage * kSliceBytes);
+      const uint64_t ring_slice = wgmma::descriptor_plus(ring_desc, pos.stage * kSliceBytes);
       if (j > 0) wgmma::fence_operands(acc);  // (a phase's first step writes them without reading)
       wgmma::fence();
 #pragma unroll
       for (int kk = 0; kk < kStepsPerSlice; ++kk) {
         const int step = j * kStepsPerSlice + kk;  // of the phase's 32
-        const uint64_t b = wgmma::descriptor_plus(slice, kk * kStepBytes);
-        if (phase < 2) {  // s w1[half]^T, s from the tile (box j, this warpgroup's rows)
+        const uint64_t b = wgmma::descriptor_plus(ring_slice, kk * kStepBytes);
+        if constexpr (kSS) {  // s from the tile (box j, this warpgroup's rows)
           const uint64_t a = wgmma::descriptor_plus(x_desc, j * kBoxBytes + kk * kStepBytes);
           if (step == 0)
             wgmma::mma_tf32_ss_n128_first(acc, a, b);
           else
             wgmma::mma_tf32_ss_n128(acc, a, b);
-        } else if (step == 0) {  // hidden w2p[half]^T, the hidden layer from the registers
+        } else if (step == 0) {  // the hidden layer from the registers
           wgmma::mma_tf32_rs_n128_first(acc, hid[step], b);
         } else {
           wgmma::mma_tf32_rs_n128(acc, hid[step], b);
         }
       }
       wgmma::commit();
-      if constexpr (kGather) {  // two boxes ahead of their adds, under these products
-        if (s < kBoxes - 2) load_box_of(s % 2 == 0 ? box_a : box_b, cells, s + 2);
+      if constexpr (kGather && kSS) {  // two boxes ahead of their adds, under these products
+        if (phase == 0 && j < kBoxes - 2) load_box_of(j % 2 == 0 ? box_a : box_b, cells, j + 2);
       }
-      if (s == 2 * kSlicesPerPhase && mover && next()) {  // the next rows into L2 for their reload
+      if (!kSS && phase == 2 && j == 0 && mover && next()) {  // the next rows into L2 for their reload
 #pragma unroll
         for (int b = 0; b < kBoxes; ++b) tma_prefetch(&x_map, b * kBoxCols, wg_row(t + 1, wg));
       }
       if (kSplit && mover) {  // under these products: the next tile's boxes 0-3 late in phase 3 (their
                               // y left in phase 2), this tile's boxes 4-7 (tile t - 1's y left at its end)
-        if (s == 3 * kSlicesPerPhase + 2 && next()) reload_boxes(t + 1, 0, kBoxes / 2, &xfull[wg][0]);
-        if (s == 0 && t > 0) reload_boxes(t, kBoxes / 2, kBoxes / 2, &xfull[wg][1]);
+        if (!kSS && phase == 3 && j == 2 && next()) reload_boxes(t + 1, 0, kBoxes / 2, &xfull[wg][0]);
+        if (kSS && phase == 0 && j == 0 && t > 0) reload_boxes(t, kBoxes / 2, kBoxes / 2, &xfull[wg][1]);
       }
       if (j == kSlicesPerPhase - 1) {  // the phase's products done: use them
         wgmma::wait<0>();
         release(before);
         release(pos.stage);
         wgmma::fence_operands(acc);
-        if (phase < 2) {
-          hidden_half(phase);
+        if constexpr (kSS) {
+          if (phase == 0)  // (the fragments' index fixed at compile time: two copies)
+            hidden_half(0);
+          else
+            hidden_half(1);
         } else {
           y_half(phase - 2);
           if (kSplit) {  // each half of y out as it is done
@@ -338,6 +349,16 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
       before = pos.stage;
       pos.advance();
+    };
+#pragma unroll
+    for (int phase = 0; phase < 2; ++phase) {
+#pragma unroll
+      for (int j = 0; j < kSlicesPerPhase; ++j) slice(std::true_type{}, phase, j);
+    }
+#pragma unroll 1
+    for (int phase = 2; phase < kPhases; ++phase) {
+#pragma unroll
+      for (int j = 0; j < kSlicesPerPhase; ++j) slice(std::false_type{}, phase, j);
     }
   }
   if (mover) tma_wait_stores<false>();
