@@ -309,6 +309,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     if (!active(t)) {  // an idle warpgroup (balanced, so staggered; a last tile): it says tile t - 1's
                        // y left its buffer, waits on and releases every slice, as the barriers count
                        // it, and does nothing else
+#pragma unroll 1  // (not unrolled: no products to schedule, and the instruction cache is short)
       for (int s = 0; s < kSlicesPerTile; ++s) {
         if (s == kStaggerSlices && t >= 1 && (tid & 127) == 0) {
           tma_wait_stores<true>();

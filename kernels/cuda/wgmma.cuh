@@ -63,7 +63,12 @@ __device__ __forceinline__ uint64_t swizzled_descriptor(uint32_t address) {
 
 // The descriptor of the operand `bytes` (a multiple of 16) past `desc`'s: its address field is
 // bits 0-13 of the address / 16, which a shared-memory address (below 256 KB) never carries out of.
-__device__ __forceinline__ uint64_t descriptor_plus(uint64_t desc, uint32_t bytes) { return desc + (bytes >> 4); }
+// Added in the low word only (the same value): the high word, strides and layout, is then the
+// same register for every operand, with no carry to make (a 64-bit add took 2 more instructions
+// and a copy a product, in the TF32 kernel's SASS).
+__device__ __forceinline__ uint64_t descriptor_plus(uint64_t desc, uint32_t bytes) {
+  return (desc & ~uint64_t{0xffffffff}) | (static_cast<uint32_t>(desc) + (bytes >> 4));
+}
 
 // Orders this thread's register writes before the products that read them (and the next
 // products after the accumulators' last reads).
