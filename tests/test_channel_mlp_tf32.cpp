@@ -222,6 +222,11 @@ TEST(ChannelMlpTf32, WeightsMadeOnceAreTheCallsBitForBit) {
   const auto [w1, b1, w2, b2] = model_width_weights(g);
   const Tensor made = ops::tf32_mlp_weights(w1, w2), other = ops::tf32_mlp_weights(w2, w1);
   ASSERT_TRUE(made.defined()) << "tf32_mlp_weights did not serve where the TF32 kernel does";
+  // The model's Conv1x1 weights, [256, 256, 1] (ChannelMix's fc1 and fc2): the same copy. (Until
+  // session 23 they got none, and the network remade the copy every call.)
+  const Tensor from_layers = ops::tf32_mlp_weights(w1.reshape({256, 256, 1}), w2.reshape({256, 256, 1}));
+  ASSERT_TRUE(from_layers.defined()) << "tf32_mlp_weights did not serve the model's [256, 256, 1] weights";
+  EXPECT_TRUE(test::bitwise_equal(from_layers.to(Device::CPU), made.to(Device::CPU)));
   for (const Shape& shape : {Shape{1, 58568, 256}, Shape{2, 333, 256}}) {
     SCOPED_TRACE(shape_str(shape));
     const Tensor x = randn(shape, g).to(Device::CUDA);

@@ -425,8 +425,9 @@ Tensor tf32_mlp_weights(const Tensor& w1, const Tensor& w2) {
   check_defined(op, "w2", w2);
   WAFFLE_CHECK(w1.shape() == w2.shape() && w1.dtype() == w2.dtype() && w1.device() == w2.device(), op,
                ": w1 is ", w1.describe(), " and w2 ", w2.describe(), ", expected both [256, 256] on one device");
-  if (!w1.is_cuda() || w1.dtype() != DType::F32 || w1.ndim() != 2 || w1.size(0) != 256 || w1.size(1) != 256)
-    return Tensor();
+  // [256, 256] or a Conv1x1's [256, 256, 1] (the model's layers: the same rows).
+  const bool shape_ok = (w1.ndim() == 2 || (w1.ndim() == 3 && w1.size(2) == 1)) && w1.size(0) == 256 && w1.size(1) == 256;
+  if (!w1.is_cuda() || w1.dtype() != DType::F32 || !shape_ok) return Tensor();
   Tensor out;
   WAFFLE_CUDA_ONLY({
     kernels::MlpShape s{1, 256, 256, 1, true};
