@@ -195,18 +195,32 @@ __global__ void __launch_bounds__(kThreads, 1)
       f[3] = relu_tf32(acc[4 * c + 3] + bias.y);  // row r0 + 8, column 2q + 1
     }
   };
-  // y = acc + b2 + s for columns [h kHalf, (h + 1) kHalf), over the x tile.
+  // y = acc + b2 + s for columns [h kHalf, (h + 1) kHalf), over the x tile. The residuals and
+  // biases of kYGroup column groups are read before any of their y is written: a write over the
+  // tile may alias a later read for all the compiler knows, so read-write in turn waited out
+  // each read's latency (session 23's warp samples: short-scoreboard stalls on them).
   auto y_half = [&](int h) {
+    constexpr int kYGroup = 4;  // (253-255 registers; 8 spilled)
 #pragma unroll
-    for (int j = 0; j < kHalf / 8; ++j) {
-      const int c = h * kHalf + 8 * j + 2 * q;
-      const float2 bias = __ldg(reinterpret_cast<const float2*>(b2 + c));
+    for (int j0 = 0; j0 < kHalf / 8; j0 += kYGroup) {
+      float2 res[kYGroup][2], bias[kYGroup];
 #pragma unroll
-      for (int e = 0; e < 2; ++e) {
-        float2* p = reinterpret_cast<float2*>(xt + tile_offset(r0 + 8 * e, c));
-        const float2 res = *p;  // biased (prepare_box)
-        *p = make_float2(acc[4 * j + 2 * e] + bias.x + wgmma::tf32_unbiased(res.x),
-                         acc[4 * j + 2 * e + 1] + bias.y + wgmma::tf32_unbiased(res.y));
+      for (int j = 0; j < kYGroup; ++j) {
+        const int c = h * kHalf + 8 * (j0 + j) + 2 * q;
+        bias[j] = __ldg(reinterpret_cast<const float2*>(b2 + c));
+#pragma unroll
+        for (int e = 0; e < 2; ++e) res[j][e] = *reinterpret_cast<const float2*>(xt + tile_offset(r0 + 8 * e, c));
+      }
+#pragma unroll
+      for (int j = 0; j < kYGroup; ++j) {
+        const int c = h * kHalf + 8 * (j0 + j) + 2 * q;
+#pragma unroll
+        for (int e = 0; e < 2; ++e) {  // (the residual stored biased: prepare_box)
+          const float* a = &acc[4 * (j0 + j) + 2 * e];
+          *reinterpret_cast<float2*>(xt + tile_offset(r0 + 8 * e, c)) =
+              make_float2(a[0] + bias[j].x + wgmma::tf32_unbiased(res[j][e].x),
+                          a[1] + bias[j].y + wgmma::tf32_unbiased(res[j][e].y));
+        }
       }
     }
   };
@@ -234,18 +248,25 @@ __global__ void __launch_bounds__(kThreads, 1)
   // Box b of this warpgroup's rows as the products read it: (kGather: + its grid rows, as
   // gather_add_last_k), stored biased (wgmma::tf32_biased) so the products see it rounded to
   // nearest and the epilogue takes the residual back exactly.
+  // (The four chunks read before any is written, as y_half's residuals.)
   auto prepare_box = [&](const uint4 (&r)[4], int b) {
+    float4* p[4];
+    float4 x4[4];
 #pragma unroll
     for (int i = 0; i < 4; ++i) {
-      float4* p = reinterpret_cast<float4*>(
+      p[i] = reinterpret_cast<float4*>(
           xt + tile_offset(wg * 64 + warp + 4 * (4 * i + (lane >> 3)), b * kBoxCols + 4 * (lane & 7)));
-      float4 v = *p;
+      x4[i] = *p[i];
+    }
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      float4 v = x4[i];
       if constexpr (kGather) {
         const float4 f = *reinterpret_cast<const float4*>(&r[i]);
         v.x += f.x, v.y += f.y, v.z += f.z, v.w += f.w;
       }
-      *p = make_float4(wgmma::tf32_biased(v.x), wgmma::tf32_biased(v.y), wgmma::tf32_biased(v.z),
-                       wgmma::tf32_biased(v.w));
+      *p[i] = make_float4(wgmma::tf32_biased(v.x), wgmma::tf32_biased(v.y), wgmma::tf32_biased(v.z),
+                          wgmma::tf32_biased(v.w));
     }
     wgmma::fence_proxy_async();  // the writes visible to the products' (async proxy) reads
     named_sync(2 + wg, 128);     // the warpgroup's 64 rows of the box all written

@@ -236,8 +236,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   auto load_box_of = [&](uint4 (&r)[4], long long cells, int b) {
     load_box<kWidth, kBoxCols>(r, gather, cells, b, lane);
   };
-  auto add_chunk = [](uint4* q, const uint4& f) {
-    uint4 v = *q;
+  auto add_chunk = [](uint4 v, const uint4& f) {
     __half2* vh = reinterpret_cast<__half2*>(&v);
     const __half2* fh = reinterpret_cast<const __half2*>(&f);
 #pragma unroll
@@ -245,28 +244,50 @@ __global__ void __launch_bounds__(kThreads, 1)
       const float2 a = __half22float2(vh[e]), b = __half22float2(fh[e]);
       vh[e] = __floats2half2_rn(a.x + b.x, a.y + b.y);
     }
-    *q = v;
+    return v;
   };
+  // (The four chunks read before any is written, as y_half's residuals.)
   auto add_box = [&](unsigned char* xt, const uint4 (&r)[4], int b) {
+    uint4* q[4];
+    uint4 v[4];
 #pragma unroll
-    for (int i = 0; i < 4; ++i)
-      add_chunk(reinterpret_cast<uint4*>(xt + tile_offset(wg * 64 + warp + 4 * (4 * i + (lane >> 3)),
-                                                          b * kBoxCols + 8 * (lane & 7))),
-                r[i]);
+    for (int i = 0; i < 4; ++i) {
+      q[i] = reinterpret_cast<uint4*>(xt + tile_offset(wg * 64 + warp + 4 * (4 * i + (lane >> 3)),
+                                                       b * kBoxCols + 8 * (lane & 7)));
+      v[i] = *q[i];
+    }
+#pragma unroll
+    for (int i = 0; i < 4; ++i) *q[i] = add_chunk(v[i], r[i]);
     wgmma::fence_proxy_async();  // the writes visible to the products' (async proxy) reads
     named_sync(2 + wg, 128);     // the warpgroup's 64 rows of the box all written
   };
-  // y = acc + b2 + x for columns [h kHalf, (h + 1) kHalf), over the x tile.
+  // y = acc + b2 + x for columns [h kHalf, (h + 1) kHalf), over the x tile. The residuals and
+  // biases of kYGroup column groups are read before any of their y is written: a write over the
+  // tile may alias a later read for all the compiler knows, so read-write in turn waited out
+  // each read's latency (session 23's warp samples: the y epilogues 36 % of the fp16 kernel's,
+  // mostly on its residual's loads).
   auto y_half = [&](unsigned char* xt, int h) {
+    constexpr int kYGroup = 16;  // (all of the half: 32 registers of residuals, 182-214 in all)
 #pragma unroll
-    for (int j = 0; j < kHalf / 8; ++j) {
-      const int c = h * kHalf + 8 * j + c0;
-      const float2 bias = __half22float2(*reinterpret_cast<const __half2*>(&bias_s[1][c]));
+    for (int j0 = 0; j0 < kHalf / 8; j0 += kYGroup) {
+      __half2 res[kYGroup][2], bias[kYGroup];
 #pragma unroll
-      for (int e = 0; e < 2; ++e) {
-        __half2* p = reinterpret_cast<__half2*>(xt + tile_offset(r0 + 8 * e, c));
-        const float2 res = __half22float2(*p);
-        *p = __floats2half2_rn(acc[4 * j + 2 * e] + bias.x + res.x, acc[4 * j + 2 * e + 1] + bias.y + res.y);
+      for (int j = 0; j < kYGroup; ++j) {
+        const int c = h * kHalf + 8 * (j0 + j) + c0;
+        bias[j] = *reinterpret_cast<const __half2*>(&bias_s[1][c]);
+#pragma unroll
+        for (int e = 0; e < 2; ++e) res[j][e] = *reinterpret_cast<const __half2*>(xt + tile_offset(r0 + 8 * e, c));
+      }
+#pragma unroll
+      for (int j = 0; j < kYGroup; ++j) {
+        const int c = h * kHalf + 8 * (j0 + j) + c0;
+        const float2 b = __half22float2(bias[j]);
+#pragma unroll
+        for (int e = 0; e < 2; ++e) {
+          const float2 r = __half22float2(res[j][e]);
+          const float* a = &acc[4 * (j0 + j) + 2 * e];
+          *reinterpret_cast<__half2*>(xt + tile_offset(r0 + 8 * e, c)) = __floats2half2_rn(a[0] + b.x + r.x, a[1] + b.y + r.y);
+        }
       }
     }
   };
