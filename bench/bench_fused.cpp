@@ -354,6 +354,16 @@ BENCHMARK(BM_spatial_mix_pair_variant_cuda)
     ->ArgsProduct({{0, 3, 1}, {0, 1}, {32, 64}, {0}})
     ->ArgsProduct({{0, 3, 1}, {1}, {64}, {1}})
     ->UseManualTime()->Unit(benchmark::kMicrosecond);
+// The scatter with each chunk's rows asked into L2 first (prefetch 1) or not (0).
+void BM_spatial_mix_scatter_variant_cuda(benchmark::State& state) {
+  const bool before = kernels::cuda::set_spatial_mix_scatter_prefetch(state.range(2) != 0);
+  run_spatial_stage(state, int(state.range(0)), kernels::cuda::kScatterStage, state.range(1) != 0);
+  kernels::cuda::set_spatial_mix_scatter_prefetch(before);
+}
+BENCHMARK(BM_spatial_mix_scatter_variant_cuda)
+    ->ArgNames({"proj", "f16", "prefetch"})
+    ->ArgsProduct({{0, 3, 1}, {0, 1}, {0, 1}})
+    ->UseManualTime()->Unit(benchmark::kMicrosecond);
 BENCHMARK(BM_spatial_mix_last_stage_cuda)
     ->ArgNames({"proj", "stage", "f16"})
     ->ArgsProduct({{0, 3, 1}, {1, 2, 4}, {0, 1}})

@@ -59,6 +59,9 @@ int set_spatial_mix_pair_channels(int per_block);
 // The fp16 pair (64 channels a block) in half2 arithmetic: its taps' sums and hidden layer in
 // fp16 instead of fp32. On unless set off or WAFFLE_PAIR_HALF_MATH=0; returns the previous setting.
 bool set_spatial_mix_pair_half_math(bool on);
+// The scatter asks each chunk's rows into L2 (prefetch) before its loads walk them; off unless
+// set or WAFFLE_SCATTER_PREFETCH=1; the same values. Returns the previous setting.
+bool set_spatial_mix_scatter_prefetch(bool on);
 // grid, filtered: scratch of B * H * W * C floats each; part: spatial_mix_last_part_floats(s)
 // floats (the scatter's sums of cells cut by its chunks); idx must be in range (a plan's is).
 int64_t spatial_mix_last_part_floats(const SpatialMixShape& s);

@@ -92,6 +92,48 @@ TEST(SpatialMixCuda, PairTwoChannelsALaneIsTheOneChannelKernelBitForBit) {
     }
   }
 }
+
+// The scatter with its rows asked into L2 first (set_spatial_mix_scatter_prefetch) sums the
+// same rows in the same order: the spatial mix's bits, fp32 and fp16, on every projection's
+// real cells (crowded cells cut by many chunks) and at C = 66 (rows of 264 / 132 bytes, not
+// whole 128-byte lines: a row's last prefetch starts inside it).
+TEST(SpatialMixCuda, ScatterPrefetchIsTheScatterBitForBit) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  NoGradGuard ng;
+  const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
+  const model::PreparedScan scan = test::kitti00_cells(cfg);
+  const int64_t N = scan.size();
+  struct Restore {
+    bool before = kernels::cuda::set_spatial_mix_scatter_prefetch(false);
+    ~Restore() { kernels::cuda::set_spatial_mix_scatter_prefetch(before); }
+  } restore;
+  for (const int64_t C : {int64_t(256), int64_t(66)}) {
+    Generator g(29);
+    Tensor x = randn({1, N, C}, g), weight = rand_uniform({1, N}, 0.0, 1.0, g), scale = randn({C}, g),
+           shift = randn({C}, g);
+    Tensor w1 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b1 = randn({C}, g);
+    Tensor w2 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b2 = randn({C}, g);
+    auto cu = [](const Tensor& t) { return t.to(Device::CUDA); };
+    for (const DType dt : {DType::F32, DType::F16}) {
+      for (size_t p = 0; p < cfg.projections.size(); ++p) {
+        SCOPED_TRACE(testing::Message() << "C " << C << ", " << (dt == DType::F16 ? "fp16" : "fp32") << ", projection " << p);
+        const int64_t H = cfg.projections[p].grid0, W = cfg.projections[p].grid1;
+        std::vector<int32_t> cells(scan.cells.begin() + int64_t(p) * N, scan.cells.begin() + int64_t(p + 1) * N);
+        const ops::ScatterPlan plan = ops::scatter_plan(cu(Tensor::from_vector(cells, {1, N})), H * W);
+        auto mix = [&](bool prefetch) {
+          kernels::cuda::set_spatial_mix_scatter_prefetch(prefetch);
+          return ops::spatial_mix(cu(x).to(dt), plan, cu(weight), cu(scale), cu(shift), cu(w1), cu(b1), cu(w2), cu(b2),
+                                  H, W, ops::TokenLayout::ChannelsLast)
+              .to(DType::F32)
+              .to(Device::CPU);
+        };
+        const Tensor plain = mix(false), prefetched = mix(true);
+        EXPECT_TRUE(test::bitwise_equal(plain, prefetched))
+            << "relative L2 " << test::rel_l2(prefetched.to(DType::F64), plain.to(DType::F64));
+      }
+    }
+  }
+}
 #endif
 
 }  // namespace

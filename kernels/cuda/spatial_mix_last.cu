@@ -93,6 +93,13 @@ constexpr int kChunk = 32;
 // fp32 rows: 8 points ahead took 128-140 registers (ptxas), too few warps; f16 rows, kept
 // packed, take 8 (scatter_chunks_last_k's U).
 constexpr int kPointsAhead = 4;
+// The prefetch (g_scatter_prefetch): lane i asks position k0 + i's whole row into L2 as soon as
+// it knows the row, so that the chunk's groups of kPointsAhead (U) loads, one after another
+// (4 groups in fp16, 8 in fp32 for a chunk's 32 points), wait on L2 rather than each on DRAM.
+// Off unless WAFFLE_SCATTER_PREFETCH=1 until measured (built in session 23 after its device
+// time: the kernel ran 23.5 us in fp16 a layer for 30 MB of rows, ~25 % of the memory's rate);
+// set_spatial_mix_scatter_prefetch. No value changes.
+std::atomic<bool> g_scatter_prefetch{env_switch("WAFFLE_SCATTER_PREFETCH", false)};
 
 // The batch of plan position k (no 64-bit division for the usual single scan).
 __device__ __forceinline__ int64_t batch_at(const ScatterPlanView& plan, int64_t k) {
@@ -119,7 +126,8 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
                                                                      const float* __restrict__ scale,
                                                                      const float* __restrict__ shift,
                                                                      T* __restrict__ grid, float* __restrict__ part,
-                                                                     unsigned* __restrict__ counters, int64_t C) {
+                                                                     unsigned* __restrict__ counters, int64_t C,
+                                                                     bool prefetch) {
   constexpr int U = sizeof(T) == 2 && V == 8 ? 8 : kPointsAhead;  // points ahead: 8 for f16 rows
   static_assert(kChunk == 32, "a lane per position of the chunk");
   const int lane = threadIdx.x & 31;
@@ -133,6 +141,11 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
     if (k0 + lane < k1) {
       const int64_t b = batch_at(plan, k0 + lane);
       my_row = b * plan.N + plan.order[k0 + lane];
+      if (prefetch) {  // (g_scatter_prefetch)
+        const char* row = reinterpret_cast<const char*>(x + my_row * C);
+        for (int64_t at = 0; at < C * static_cast<int64_t>(sizeof(T)); at += 128)
+          asm volatile("prefetch.global.L2 [%0];" ::"l"(row + at));
+      }
       my_key = b * plan.cells + idx[my_row];
       my_w = w[my_row];
     }
@@ -600,7 +613,7 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
     unsigned* counters = reinterpret_cast<unsigned*>(part + 2 * chunks * s.C);  // after the parts
     WAFFLE_CUDA_CHECK(cudaMemsetAsync(counters, 0, chunks * sizeof(unsigned), st));
     scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-        x, idx, plan, weight, scale, shift, grid, part, counters, s.C);
+        x, idx, plan, weight, scale, shift, grid, part, counters, s.C, g_scatter_prefetch.load());
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
   }
   if (stages & kPairStage) {
@@ -661,6 +674,7 @@ void dispatch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const
 }  // namespace
 
 bool set_spatial_mix_pair_half_math(bool on) { return g_pair_half_math.exchange(on); }
+bool set_spatial_mix_scatter_prefetch(bool on) { return g_scatter_prefetch.exchange(on); }
 
 int set_spatial_mix_pair_channels(int per_block) {
   WAFFLE_CHECK(per_block == kTileChannels || per_block == kPairChannels,
