@@ -6,7 +6,8 @@
 # gone: `git worktree add /tmp/w-old REV && /tmp/w-old/tools/gpu/stage.sh`, then copy its
 # build-gpu/dist.tar.xz here as build-gpu/dist-old.tar.xz.) Runs the
 # new build's tests of the channel mixes (BUILD_AB_TESTS, a gtest filter), both builds'
-# channel-mix benchmarks after the networks (BUILD_AB_BENCH, a regex; none skips), the L48 networks alone on scan
+# channel-mix benchmarks after the networks (BUILD_AB_BENCH, a regex; none skips; BUILD_AB_BENCH_TIMEOUT s
+# a build, 45), the L48 networks alone on scan
 # 00/000000-000005 alternated old, new, old, new (TF32 and fp16; their labels compared across
 # the builds), and the PyTorch reference
 # in the same call (BUILD_AB_TORCH=0 skips it). ~5 minutes.
@@ -42,7 +43,7 @@ done
 bench=${BUILD_AB_BENCH:-channel_mlp_last_(tf32|f16)_variant_cuda/.*(balanced:1/rows:58568|stagger:1/balanced:1)|gathered_channel_mlp_(tf32|f16)_cuda/proj:0/gather:1}
 [ "$bench" = none ] || for b in old new; do
   dir=$D; [ $b = old ] && dir=$OLD
-  LD_LIBRARY_PATH=$PWD/$dir/lib:$LD_LIBRARY_PATH timeout 45 $dir/waffle_bench --benchmark_filter="$bench" \
+  LD_LIBRARY_PATH=$PWD/$dir/lib:$LD_LIBRARY_PATH timeout ${BUILD_AB_BENCH_TIMEOUT:-45} $dir/waffle_bench --benchmark_filter="$bench" \
     --benchmark_min_time=0.1 --benchmark_repetitions=3 --benchmark_report_aggregates_only=true \
     --benchmark_out="$OUT/bench_$b.json" --benchmark_out_format=json > "$OUT/bench_$b.log" 2>&1
   echo "== benchmarks, $b build: exit $?"; grep -E "median|rror" "$OUT/bench_$b.log" | cut -c1-110
