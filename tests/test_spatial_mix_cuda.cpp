@@ -1,6 +1,7 @@
 // The CUDA channels-last spatial mix (kernels/cuda/spatial_mix_last.cu) on real cells.
 #include <gtest/gtest.h>
 
+#include <functional>
 
 #include "engine/autograd.h"
 #include "engine/ops.h"
@@ -49,15 +50,46 @@ TEST(SpatialMixCuda, MatchesTheCpuOnRealCells) {
 }
 
 #ifdef WAFFLE_WITH_CUDA
-// The convolution pair two channels a lane (64 a block, the default) is the one-channel
-// kernel's bit for bit: the same taps in the same order, in fp32 and fp16 storage, on every
-// projection's real cells (C = 256), and at C = 66 (a block's pairs partly past C).
-TEST(SpatialMixCuda, PairTwoChannelsALaneIsTheOneChannelKernelBitForBit) {
-  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+// The channels-last spatial mix with a kernel setting off and on (`set`), bit for bit, in fp32
+// and fp16 storage, on every projection's real cells of scan 00/000000 (crowded cells cut by
+// many scatter chunks, tiles at the planes' edges), at C = 256 and at C = 66 (a pair block's
+// channels partly past C; rows of 264 / 132 bytes, not whole 128-byte lines).
+void expect_setting_keeps_the_bits(uint64_t seed, const std::function<void(bool)>& set) {
   NoGradGuard ng;
   const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
   const model::PreparedScan scan = test::kitti00_cells(cfg);
   const int64_t N = scan.size();
+  for (const int64_t C : {int64_t(256), int64_t(66)}) {
+    Generator g(seed);
+    Tensor x = randn({1, N, C}, g), weight = rand_uniform({1, N}, 0.0, 1.0, g), scale = randn({C}, g),
+           shift = randn({C}, g);
+    Tensor w1 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b1 = randn({C}, g);
+    Tensor w2 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b2 = randn({C}, g);
+    auto cu = [](const Tensor& t) { return t.to(Device::CUDA); };
+    for (const DType dt : {DType::F32, DType::F16}) {
+      for (size_t p = 0; p < cfg.projections.size(); ++p) {
+        SCOPED_TRACE(testing::Message() << "C " << C << ", " << (dt == DType::F16 ? "fp16" : "fp32") << ", projection " << p);
+        const int64_t H = cfg.projections[p].grid0, W = cfg.projections[p].grid1;
+        std::vector<int32_t> cells(scan.cells.begin() + int64_t(p) * N, scan.cells.begin() + int64_t(p + 1) * N);
+        const ops::ScatterPlan plan = ops::scatter_plan(cu(Tensor::from_vector(cells, {1, N})), H * W);
+        auto mix = [&](bool on) {
+          set(on);
+          return ops::spatial_mix(cu(x).to(dt), plan, cu(weight), cu(scale), cu(shift), cu(w1), cu(b1), cu(w2), cu(b2),
+                                  H, W, ops::TokenLayout::ChannelsLast)
+              .to(DType::F32)
+              .to(Device::CPU);
+        };
+        const Tensor off = mix(false), on = mix(true);
+        EXPECT_TRUE(test::bitwise_equal(off, on)) << "relative L2 " << test::rel_l2(on.to(DType::F64), off.to(DType::F64));
+      }
+    }
+  }
+}
+
+// The convolution pair two channels a lane (64 a block, the default) is the one-channel
+// kernel's bit for bit: the same taps in the same order.
+TEST(SpatialMixCuda, PairTwoChannelsALaneIsTheOneChannelKernelBitForBit) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
   struct Restore {  // (the fp16 pair in fp32 arithmetic: its half2 form rounds its taps' sums)
     int before = kernels::cuda::set_spatial_mix_pair_channels(64);
     bool half_math = kernels::cuda::set_spatial_mix_pair_half_math(false);
@@ -66,73 +98,18 @@ TEST(SpatialMixCuda, PairTwoChannelsALaneIsTheOneChannelKernelBitForBit) {
       kernels::cuda::set_spatial_mix_pair_half_math(half_math);
     }
   } restore;
-  for (const int64_t C : {int64_t(256), int64_t(66)}) {
-    Generator g(23);
-    Tensor x = randn({1, N, C}, g), weight = rand_uniform({1, N}, 0.0, 1.0, g), scale = randn({C}, g),
-           shift = randn({C}, g);
-    Tensor w1 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b1 = randn({C}, g);
-    Tensor w2 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b2 = randn({C}, g);
-    auto cu = [](const Tensor& t) { return t.to(Device::CUDA); };
-    for (const DType dt : {DType::F32, DType::F16}) {
-      for (size_t p = 0; p < cfg.projections.size(); ++p) {
-        SCOPED_TRACE(testing::Message() << "C " << C << ", " << (dt == DType::F16 ? "fp16" : "fp32") << ", projection " << p);
-        const int64_t H = cfg.projections[p].grid0, W = cfg.projections[p].grid1;
-        std::vector<int32_t> cells(scan.cells.begin() + int64_t(p) * N, scan.cells.begin() + int64_t(p + 1) * N);
-        const ops::ScatterPlan plan = ops::scatter_plan(cu(Tensor::from_vector(cells, {1, N})), H * W);
-        auto mix = [&](int per_block) {
-          kernels::cuda::set_spatial_mix_pair_channels(per_block);
-          return ops::spatial_mix(cu(x).to(dt), plan, cu(weight), cu(scale), cu(shift), cu(w1), cu(b1), cu(w2), cu(b2),
-                                  H, W, ops::TokenLayout::ChannelsLast)
-              .to(DType::F32)
-              .to(Device::CPU);
-        };
-        const Tensor one = mix(32), two = mix(64);
-        EXPECT_TRUE(test::bitwise_equal(one, two)) << "relative L2 " << test::rel_l2(two.to(DType::F64), one.to(DType::F64));
-      }
-    }
-  }
+  expect_setting_keeps_the_bits(23, [](bool two) { kernels::cuda::set_spatial_mix_pair_channels(two ? 64 : 32); });
 }
 
 // The scatter with its rows asked into L2 first (set_spatial_mix_scatter_prefetch) sums the
-// same rows in the same order: the spatial mix's bits, fp32 and fp16, on every projection's
-// real cells (crowded cells cut by many chunks) and at C = 66 (rows of 264 / 132 bytes, not
-// whole 128-byte lines: a row's last prefetch starts inside it).
+// same rows in the same order.
 TEST(SpatialMixCuda, ScatterPrefetchIsTheScatterBitForBit) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
-  NoGradGuard ng;
-  const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
-  const model::PreparedScan scan = test::kitti00_cells(cfg);
-  const int64_t N = scan.size();
   struct Restore {
     bool before = kernels::cuda::set_spatial_mix_scatter_prefetch(false);
     ~Restore() { kernels::cuda::set_spatial_mix_scatter_prefetch(before); }
   } restore;
-  for (const int64_t C : {int64_t(256), int64_t(66)}) {
-    Generator g(29);
-    Tensor x = randn({1, N, C}, g), weight = rand_uniform({1, N}, 0.0, 1.0, g), scale = randn({C}, g),
-           shift = randn({C}, g);
-    Tensor w1 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b1 = randn({C}, g);
-    Tensor w2 = ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3), b2 = randn({C}, g);
-    auto cu = [](const Tensor& t) { return t.to(Device::CUDA); };
-    for (const DType dt : {DType::F32, DType::F16}) {
-      for (size_t p = 0; p < cfg.projections.size(); ++p) {
-        SCOPED_TRACE(testing::Message() << "C " << C << ", " << (dt == DType::F16 ? "fp16" : "fp32") << ", projection " << p);
-        const int64_t H = cfg.projections[p].grid0, W = cfg.projections[p].grid1;
-        std::vector<int32_t> cells(scan.cells.begin() + int64_t(p) * N, scan.cells.begin() + int64_t(p + 1) * N);
-        const ops::ScatterPlan plan = ops::scatter_plan(cu(Tensor::from_vector(cells, {1, N})), H * W);
-        auto mix = [&](bool prefetch) {
-          kernels::cuda::set_spatial_mix_scatter_prefetch(prefetch);
-          return ops::spatial_mix(cu(x).to(dt), plan, cu(weight), cu(scale), cu(shift), cu(w1), cu(b1), cu(w2), cu(b2),
-                                  H, W, ops::TokenLayout::ChannelsLast)
-              .to(DType::F32)
-              .to(Device::CPU);
-        };
-        const Tensor plain = mix(false), prefetched = mix(true);
-        EXPECT_TRUE(test::bitwise_equal(plain, prefetched))
-            << "relative L2 " << test::rel_l2(prefetched.to(DType::F64), plain.to(DType::F64));
-      }
-    }
-  }
+  expect_setting_keeps_the_bits(29, [](bool on) { kernels::cuda::set_spatial_mix_scatter_prefetch(on); });
 }
 #endif
 
