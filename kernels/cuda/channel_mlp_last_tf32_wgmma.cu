@@ -300,10 +300,12 @@ __global__ void __launch_bounds__(kThreads, 1)
     }
     wait_parity(&xfull[wg][0], static_cast<uint32_t>(t & 1));
     // Slice j of a phase: its products (SS: s w1[half]^T, phases 0 and 1; else hidden w2p[half]^T)
-    // and what the tile does around them. The phases run as a loop over pairs of phases whose
-    // products are the same code (the j loop unrolled, the phase not): 4,700 instructions
-    // rather than 6,800 with every slice unrolled, whose instruction fetches stalled the warps
-    // (session 23: 14.5 % of the samples "no instruction", fp16's 4,100-instruction kernel 2.4 %).
+    // and what the tile does around them. Phases 2 and 3, the same products' code, run as a
+    // loop (the j loop unrolled, the phase not): with the idle warpgroup's loop rolled too, 4,904
+    // instructions rather than 6,776 (gathered 5,736 rather than 7,664), whose instruction
+    // fetches had stalled the warps (session 23: "no instruction" 14.5 % of the warp samples ->
+    // 5.9 %; the L48 TF32 network 9.4 ms against 9.8). (Phases 0 and 1 as a loop spilled the
+    // gathered form: its boxes ahead stayed live through phase 1.)
     auto slice = [&](auto ss, const int phase, const int j) {
       constexpr bool kSS = decltype(ss)::value;
       const int s = phase * kSlicesPerPhase + j, i = t * kSlicesPerTile + s;  // of the tile's, of the block's
