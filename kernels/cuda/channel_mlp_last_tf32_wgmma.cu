@@ -72,7 +72,7 @@ constexpr int kAlign = 1024;         // the swizzle pattern's period
 constexpr int kSmemBytes = kAlign + kTileBytes + kStages * kSliceBytes;  // 225 KB, dynamic
 // (The biases come through L1, not shared memory: fp32 b1 and b2 would take the 2 KB that
 // the opt-in maximum leaves no room for.)
-constexpr int kStaticBytes = (2 * kStages + 4) * 8;  // the mbarriers
+constexpr int kStaticBytes = (2 * kStages + 4 + 8) * 8;  // the mbarriers
 constexpr int kStaticPadding = 128;
 constexpr uint32_t kGroupBytes = 8 * 128;  // 8 rows of a box: the descriptors' stride
 constexpr uint32_t kStepBytes = 32;        // one k step (8 columns) inside a box
@@ -110,7 +110,13 @@ __global__ void __launch_bounds__(kThreads, 1)
   __shared__ __align__(8) uint64_t empty[kStages];  // both warpgroups are done with it
   // Warpgroup w's rows of the tile landed: [w][0] boxes 0-3, [w][1] boxes 4-7 (kSplit), else [w][0] all.
   __shared__ __align__(8) uint64_t xfull[2][2];
-  static_assert(sizeof(full) + sizeof(empty) + sizeof(xfull) == kStaticBytes, "the opt-in check counts them");
+  // kSplit: the block's first tile's boxes 0-3 landed, one by one ([w][b]; boxes 4-7 on
+  // xfull[w][1]), so that its first slices start on the first box rather than on four: every
+  // SM loads its first tile from DRAM at once (session 23's samples: the tile's start 14 % of
+  // the kernel's). xfull[w][0] then completes first for tile 1.
+  __shared__ __align__(8) uint64_t xfirst[2][kBoxes / 2];
+  static_assert(sizeof(full) + sizeof(empty) + sizeof(xfull) + sizeof(xfirst) == kStaticBytes,
+                "the opt-in check counts them");
   unsigned char* smem = smem_raw + ((kAlign - wgmma::smem_address(smem_raw) % kAlign) % kAlign);
   unsigned char* xt = smem;                // the x tile (then y)
   unsigned char* ring = smem + kTileBytes;  // kStages weight slices
@@ -143,12 +149,12 @@ __global__ void __launch_bounds__(kThreads, 1)
     for (int b = b0; b < b0 + n; ++b)
       tma_load<1>(xt + b * kBoxBytes + wg * kWgBoxBytes, &x_map, b * kBoxCols, wg_row(t, wg), bar);
   };
-  auto load_x = [&](int t) {
+  auto load_first_x = [&] {  // tile 0's
     if (kSplit) {
-      load_boxes(t, 0, kBoxes / 2, &xfull[wg][0]);
-      load_boxes(t, kBoxes / 2, kBoxes / 2, &xfull[wg][1]);
+      for (int b = 0; b < kBoxes / 2; ++b) load_boxes(0, b, 1, &xfirst[wg][b]);
+      load_boxes(0, kBoxes / 2, kBoxes / 2, &xfull[wg][1]);
     } else {
-      load_boxes(t, 0, kBoxes, &xfull[wg][0]);
+      load_boxes(0, 0, kBoxes, &xfull[wg][0]);
     }
   };
   // Slice s of the block's next tile's (tile after tile) into its ring buffer once both
@@ -170,11 +176,14 @@ __global__ void __launch_bounds__(kThreads, 1)
 
   if (tid == 0) {
     for (int s = 0; s < kStages; ++s) barrier_init(&full[s], 1), barrier_init(&empty[s], 2);
-    for (int w = 0; w < 2; ++w) barrier_init(&xfull[w][0], 1), barrier_init(&xfull[w][1], 1);
+    for (int w = 0; w < 2; ++w) {
+      barrier_init(&xfull[w][0], 1), barrier_init(&xfull[w][1], 1);
+      for (int b = 0; b < kBoxes / 2; ++b) barrier_init(&xfirst[w][b], 1);
+    }
     fence_barrier_init();
   }
   __syncthreads();
-  if (mover && rounds > 0 && active(0)) load_x(0);
+  if (mover && rounds > 0 && active(0)) load_first_x();
   if (tid == 0)
     for (int i = 0; i < kAhead && i < slices_total; ++i) produce(i);
 
@@ -298,7 +307,10 @@ __global__ void __launch_bounds__(kThreads, 1)
       load_box_of(box_a, cells, 0);
       load_box_of(box_b, cells, 1);
     }
-    wait_parity(&xfull[wg][0], static_cast<uint32_t>(t & 1));
+    if (!kSplit)
+      wait_parity(&xfull[wg][0], static_cast<uint32_t>(t & 1));
+    else if (t > 0)
+      wait_parity(&xfull[wg][0], static_cast<uint32_t>((t - 1) & 1));  // (tile 0's boxes on xfirst)
     // Slice j of a phase: its products (SS: s w1[half]^T, phases 0 and 1; else hidden w2p[half]^T)
     // and what the tile does around them. Phases 2 and 3, the same products' code, run as a
     // loop (the j loop unrolled, the phase not): with the idle warpgroup's loop rolled too, 4,904
@@ -312,6 +324,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       if (tid == 0 && i + kAhead < slices_total) produce((s + kAhead) % kSlicesPerTile);
       if (kSS && phase == 0) {
         if (kSplit && j == kBoxes / 2) wait_parity(&xfull[wg][1], static_cast<uint32_t>(t & 1));
+        if (kSplit && t == 0 && j < kBoxes / 2) wait_parity(&xfirst[wg][j], 0);
         prepare_box(j % 2 == 0 ? box_a : box_b, j);  // box j before the products that read it
       }
       wait_parity(&full[pos.stage], pos.parity);
