@@ -82,8 +82,8 @@ constexpr int kBoxBytes = kBoxCols * kRows * 2;                              // 
 constexpr int kTileBytes = kRows * kWidth * 2;                               // 64 KB
 constexpr int kAlign = 1024;                                                 // the swizzle pattern's period
 constexpr int kSmemBytes = kAlign + 2 * kTileBytes + kStages * kSliceBytes;  // 225 KB, dynamic
-constexpr int kStaticBytes = 2 * kWidth * 2 + (2 * kStages + 4) * 8;         // b1, b2 and the mbarriers
-constexpr int kStaticPadding = 128;  // what the compiler may add between them (ptxas: 1,152 bytes for 1,136)
+constexpr int kStaticBytes = 2 * kWidth * 2 + (2 * kStages + 4 + 4) * 8;     // b1, b2 and the mbarriers
+constexpr int kStaticPadding = 128;  // what the compiler may add between them (ptxas: 1,280 bytes for 1,184)
 constexpr uint32_t kGroupBytes = 8 * kBoxCols * 2;  // 8 rows of a box: the descriptors' stride
 constexpr uint32_t kStepBytes = 32;                 // one k step (16 columns) inside a box
 // The staggered form (kStagger): the second warpgroup runs kStaggerSlices slices behind the
@@ -122,7 +122,12 @@ __global__ void __launch_bounds__(kThreads, 1)
   __shared__ __align__(8) uint64_t empty[kStages];    // every warpgroup of the cluster is done with it
   __shared__ __align__(8) uint64_t xfull[2];          // an x tile landed in buffer 0 / 1
   __shared__ __align__(8) uint64_t xempty[2];         // kStagger: both warpgroups' y left buffer 0 / 1
-  static_assert(sizeof(bias_s) + sizeof(full) + sizeof(empty) + sizeof(xfull) + sizeof(xempty) == kStaticBytes,
+  // The block's first tile box by box (xfull[0] then completes first for tile 2), so that
+  // its first slices start on the first box rather than on all four: every SM loads its first
+  // tile from DRAM at once (session 23's samples: that wait 6 % of the kernel's).
+  __shared__ __align__(8) uint64_t xfirst[kWidth / kBoxCols];
+  static_assert(sizeof(bias_s) + sizeof(full) + sizeof(empty) + sizeof(xfull) + sizeof(xempty) + sizeof(xfirst) ==
+                    kStaticBytes,
                 "the opt-in check counts them");
   constexpr int kPartRows = kHalf / kCluster;  // a block's rows of every slice (a box of the weight maps)
   // The swizzle is a function of the address bits: boxes on 1,024-byte boundaries.
@@ -158,6 +163,13 @@ __global__ void __launch_bounds__(kThreads, 1)
 #pragma unroll
     for (int b = 0; b < kWidth / kBoxCols; ++b)
       tma_load<1>(xt + b * kBoxBytes, &x_map, b * kBoxCols, first_row(t), &xfull[t & 1]);
+  };
+  auto load_first_x = [&] {  // tile 0's, into buffer 0, box b on xfirst[b]
+#pragma unroll
+    for (int b = 0; b < kWidth / kBoxCols; ++b) {
+      arrive_expect(&xfirst[b], kBoxBytes);
+      tma_load<1>(xbuf + b * kBoxBytes, &x_map, b * kBoxCols, first_row(0), &xfirst[b]);
+    }
   };
   // The next slice of the block's (tile after tile), slice s of its tile, into its ring buffer:
   // this block's part, multicast to the cluster; thread 0, whose position in the ring is `made`
@@ -195,12 +207,13 @@ __global__ void __launch_bounds__(kThreads, 1)
       barrier_init(&empty[s], 2 * kCluster);
     }
     for (int b = 0; b < 2; ++b) barrier_init(&xfull[b], 1), barrier_init(&xempty[b], 2);
+    for (int b = 0; b < kWidth / kBoxCols; ++b) barrier_init(&xfirst[b], 1);
     fence_barrier_init();
   }
   for (int c = tid; c < kWidth; c += kThreads) bias_s[0][c] = b1[c], bias_s[1][c] = b2[c];
   cluster_sync();  // the barriers exist in every block before any multicast lands (also __syncthreads)
   if (tid == 0) {
-    if (rounds > 0) load_x(0);
+    if (rounds > 0) load_first_x();
     for (int i = 0; i < kSlicesAhead<kStagger> && i < slices_total; ++i) produce(i);
   }
 
@@ -346,7 +359,8 @@ __global__ void __launch_bounds__(kThreads, 1)
     // The A operands' descriptor at this warpgroup's rows of the tile's box 0 (the others a fixed
     // offset from it).
     const uint64_t x_desc = wgmma::swizzled_descriptor(wgmma::smem_address(xt) + wg * 8 * kGroupBytes);
-    wait_parity(&xfull[t & 1], static_cast<uint32_t>((t >> 1) & 1));
+    // (Buffer t % 2's earlier tiles: t / 2 for odd t, t / 2 - 1 for even, tile 0 on xfirst.)
+    if (t > 0) wait_parity(&xfull[t & 1], static_cast<uint32_t>(((t >> 1) - (t & 1 ? 0 : 1)) & 1));
     if (!kStagger && tid == 0 && t + 1 < rounds) {
       tma_wait_stores<true>();  // tile t - 1's y has left the buffer that takes tile t + 1
       load_x(t + 1);
@@ -370,6 +384,7 @@ __global__ void __launch_bounds__(kThreads, 1)
         if (t >= 1) wait_parity(&xempty[(t + 1) & 1], static_cast<uint32_t>(((t - 1) >> 1) & 1));
         load_x(t + 1);
       }
+      if (t == 0 && s < kWidth / kBoxCols) wait_parity(&xfirst[s], 0);  // phase 0's slice s reads box s only
       if constexpr (kGather) {
         if (s < 4) add_box(xt, s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
         if (s == 4 && t + 1 < rounds) cells_next = row_cell_of(t + 1);
