@@ -141,7 +141,8 @@ TEST(ChannelMlpTf32, WgmmaKernelWithinTheTf32Bound) {
   const test::Tf32MixSettings restore;
   const struct {
     int64_t B, N;
-  } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 128 * 132 * 2}};
+  } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 128 * 132 * 2},
+                {1, 128 * 132 * 6 + 77}};  // (six rounds and a part: each barrier past its second reuse)
   const auto last = ops::TokenLayout::ChannelsLast;
   for (const bool split : {true, false}) {
     kernels::cuda::set_channel_mlp_tf32_wgmma_split(split);
@@ -171,8 +172,9 @@ TEST(ChannelMlpTf32, WgmmaKernelWithinTheTf32Bound) {
 }
 // A setting of the TF32 wgmma kernel that must keep every row's bits (`changed`: set it, return
 // the one before), off against on, under each value of another (`under`), at the model's shape
-// (6 or 7 halves a block on a 132-SM card), a batch of two with a part tile, one point, and
-// three halves on two blocks (the first block's second warpgroup idle when balanced).
+// (6 or 7 halves a block on a 132-SM card), a batch of two with a part tile, one point,
+// three halves on two blocks (the first block's second warpgroup idle when balanced), and six
+// rounds and a part (the x tile's barriers past their second reuse).
 void expect_the_same_bits(bool (*changed)(bool), bool (*under)(bool), const char* what, uint64_t seed) {
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMixTf32, true);
   const test::Tf32MixSettings restore;
@@ -183,7 +185,7 @@ void expect_the_same_bits(bool (*changed)(bool), bool (*under)(bool), const char
   const auto [w1, b1, w2, b2] = model_width_weights(g);
   const struct {
     int64_t B, N;
-  } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 3 * 64}};
+  } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 3 * 64}, {1, 128 * 132 * 6 + 77}};
   for (const bool other : {true, false}) {
     under(other);
     for (const auto& sh : shapes) {

@@ -148,8 +148,9 @@ TEST(Fp16Trunk, ChannelMlpWgmmaServesOnHopper) {
 // One form of the wgmma kernel (staggered or not) in clusters of 1 and 2 (each block loads its
 // part of every weight slice for the cluster): within the bound at the model's shape, with
 // tiles left over for part of the last round (458 tiles), at a part tile in a batch of two, at
-// one point (one tile, the cluster's other block on an empty tile), and at two tiles a block
-// on a 132-SM card (the x buffers change hands between rounds).
+// one point (one tile, the cluster's other block on an empty tile), at two tiles a block
+// on a 132-SM card (the x buffers change hands between rounds), and at six rounds and a part
+// (each x buffer's barrier past its second reuse, the first tile's on barriers of its own).
 void check_wgmma_form(bool stagger, uint64_t seed) {
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMix, true);
   const test::Fp16MixSettings restore;
@@ -162,6 +163,7 @@ void check_wgmma_form(bool stagger, uint64_t seed) {
     check_channel_mlp(2, 256, 256, 333, seed + 1);
     check_channel_mlp(1, 256, 256, 1, seed + 2);
     check_channel_mlp(1, 256, 256, 128 * 132 * 2, seed + 3);
+    check_channel_mlp(1, 256, 256, 128 * 132 * 6 + 77, seed + 4);
   }
 }
 
@@ -181,8 +183,8 @@ TEST(Fp16Trunk, ChannelMlpWgmmaStaggered) {
 // Balanced tiles in the staggered form (each block a run of 64-row halves, its second
 // warpgroup idle where the count is odd) compute each row as the tiles in turn do: the same
 // bits, at the model's shape (6 or 7 halves a block on a 132-SM card), a batch of two with a
-// part tile, one point, and three halves on two blocks (the first block's second warpgroup idle
-// in its only tile).
+// part tile, one point, three halves on two blocks (the first block's second warpgroup idle
+// in its only tile), and six rounds and a part (the x buffers' barriers past their second reuse).
 TEST(Fp16Trunk, ChannelMlpWgmmaBalancedTilesAreTheTilesInTurnBitForBit) {
   if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
   if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
@@ -195,7 +197,7 @@ TEST(Fp16Trunk, ChannelMlpWgmmaBalancedTilesAreTheTilesInTurnBitForBit) {
                w2 = half(ops::scale(randn({256, 256}, g), 1.0 / 16)), b2 = half(randn({256}, g));
   const struct {
     int64_t B, N;
-  } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 3 * 64}};
+  } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 3 * 64}, {1, 128 * 132 * 6 + 77}};
   for (const auto& sh : shapes) {
     SCOPED_TRACE(::testing::Message() << "B " << sh.B << " N " << sh.N);
     const Tensor x = half(randn({sh.B, sh.N, 256}, g));
