@@ -280,7 +280,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   // each read's latency (session 23's warp samples: the y epilogues 36 % of the fp16 kernel's,
   // mostly on its residual's loads).
   auto y_half = [&](unsigned char* xt, int h) {
-    constexpr int kYGroup = 16;  // (all of the half: 32 registers of residuals, 182-214 in all)
+    constexpr int kYGroup = 16;  // (all of the half: 32 registers of residuals, 179-215 in all)
 #pragma unroll
     for (int j0 = 0; j0 < kHalf / 8; j0 += kYGroup) {
       __half2 res[kYGroup][2], bias[kYGroup];
@@ -299,7 +299,8 @@ __global__ void __launch_bounds__(kThreads, 1)
         for (int e = 0; e < 2; ++e) {
           const float2 r = __half22float2(res[j][e]);
           const float* a = &acc[4 * (j0 + j) + 2 * e];
-          *reinterpret_cast<__half2*>(xt + tile_offset(r0 + 8 * e, c)) = __floats2half2_rn(a[0] + b.x + r.x, a[1] + b.y + r.y);
+          *reinterpret_cast<__half2*>(xt + tile_offset(r0 + 8 * e, c)) =
+              __floats2half2_rn(a[0] + b.x + r.x, a[1] + b.y + r.y);
         }
       }
     }
