@@ -112,6 +112,11 @@ bool set_channel_mlp_tf32_wgmma_split(bool on);
 // tiles in turn, a warpgroup idle where its block's count is odd; WAFFLE_TF32_BALANCED=0 in
 // the environment for the tiles in turn. Returns the setting before.
 bool set_channel_mlp_tf32_wgmma_balanced(bool on);
+// Both wgmma channel mixes (fp16 and TF32): a block's first x tile lands box by box, so its
+// first products wait for one box rather than the tile; the same loads and bits. On unless set
+// off or WAFFLE_WGMMA_FIRST_TILE_BY_BOX=0; the setter returns the setting before.
+bool set_channel_mlp_first_tile_by_box(bool on);
+bool channel_mlp_first_tile_by_box();
 // Its blocks in clusters of 1 or 2, which share each weight slice's loads (multicast);
 // WAFFLE_WGMMA_CLUSTER in the environment, else the file's kClusterByDefault. Returns the previous.
 int set_channel_mlp_wgmma_cluster(int blocks);

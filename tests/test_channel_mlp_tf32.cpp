@@ -209,6 +209,15 @@ TEST(ChannelMlpTf32, BalancedTilesAreTheTilesInTurnBitForBit) {
                        "balanced tiles", 17);
 }
 
+// The first tile box by box (its first products waiting for one box, not four) loads the same
+// tile: the same bits, balanced or tiles in turn.
+TEST(ChannelMlpTf32, FirstTileByBoxIsTheWholeTileBitForBit) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  expect_the_same_bits(kernels::cuda::set_channel_mlp_first_tile_by_box, kernels::cuda::set_channel_mlp_tf32_wgmma_balanced,
+                       "the first tile box by box", 19);
+}
+
 // The kernel's weights made once (ops::tf32_mlp_weights, as a folded model's ChannelMix keeps
 // them) give the bits of the weights made in the call, plain and gathered, at the model's shape
 // and at a part tile in a batch of two; and the kernel reads that copy, not w1 and w2 (another

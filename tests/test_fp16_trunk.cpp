@@ -180,33 +180,54 @@ TEST(Fp16Trunk, ChannelMlpWgmmaStaggered) {
   check_wgmma_form(true, 10);
 }
 
-// Balanced tiles in the staggered form (each block a run of 64-row halves, its second
-// warpgroup idle where the count is odd) compute each row as the tiles in turn do: the same
-// bits, at the model's shape (6 or 7 halves a block on a 132-SM card), a batch of two with a
-// part tile, one point, three halves on two blocks (the first block's second warpgroup idle
-// in its only tile), and six rounds and a part (the x buffers' barriers past their second reuse).
-TEST(Fp16Trunk, ChannelMlpWgmmaBalancedTilesAreTheTilesInTurnBitForBit) {
-  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
-  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+// A setting of the fp16 wgmma kernel that must keep every row's bits (`changed`: set it,
+// return the one before), off against on, under each value of another (`under`), in the
+// staggered form: at the model's shape (6 or 7 halves a block on a 132-SM card), a batch of two
+// with a part tile, one point, three halves on two blocks (the first block's second warpgroup
+// idle in its only tile when balanced), and six rounds and a part (the x buffers' barriers past
+// their second reuse).
+void expect_fp16_setting_keeps_the_bits(bool (*changed)(bool), bool (*under)(bool), const char* what,
+                                        uint64_t seed) {
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMix, true);
   const test::Fp16MixSettings restore;
   NoGradGuard ng;
-  Generator g(23);
+  Generator g(seed);
   auto half = [](const Tensor& t) { return t.to(Device::CUDA).to(DType::F16); };
   const Tensor w1 = half(ops::scale(randn({256, 256}, g), 1.0 / 16)), b1 = half(randn({256}, g)),
                w2 = half(ops::scale(randn({256, 256}, g), 1.0 / 16)), b2 = half(randn({256}, g));
   const struct {
     int64_t B, N;
   } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 3 * 64}, {1, 128 * 132 * 6 + 77}};
-  for (const auto& sh : shapes) {
-    SCOPED_TRACE(::testing::Message() << "B " << sh.B << " N " << sh.N);
-    const Tensor x = half(randn({sh.B, sh.N, 256}, g));
-    kernels::cuda::set_channel_mlp_wgmma_balanced(false);
-    const Tensor in_turn = ops::channel_mlp(x, w1, b1, w2, b2, kLast).to(Device::CPU);
-    kernels::cuda::set_channel_mlp_wgmma_balanced(true);
-    const Tensor balanced = ops::channel_mlp(x, w1, b1, w2, b2, kLast).to(Device::CPU);
-    EXPECT_TRUE(test::bitwise_equal(balanced, in_turn)) << "balanced tiles changed the rows' bits";
+  for (const bool other : {true, false}) {
+    under(other);
+    for (const auto& sh : shapes) {
+      SCOPED_TRACE(::testing::Message() << "B " << sh.B << " N " << sh.N << (other ? "" : ", the other setting off"));
+      const Tensor x = half(randn({sh.B, sh.N, 256}, g));
+      changed(false);
+      const Tensor before = ops::channel_mlp(x, w1, b1, w2, b2, kLast).to(Device::CPU);
+      changed(true);
+      EXPECT_TRUE(test::bitwise_equal(ops::channel_mlp(x, w1, b1, w2, b2, kLast).to(Device::CPU), before))
+          << what << " changed the rows' bits";
+    }
   }
+}
+
+// Balanced tiles in the staggered form (each block a run of 64-row halves, its second
+// warpgroup idle where the count is odd) compute each row as the tiles in turn do.
+TEST(Fp16Trunk, ChannelMlpWgmmaBalancedTilesAreTheTilesInTurnBitForBit) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  expect_fp16_setting_keeps_the_bits(kernels::cuda::set_channel_mlp_wgmma_balanced,
+                                     kernels::cuda::set_channel_mlp_first_tile_by_box, "balanced tiles", 23);
+}
+
+// The first tile box by box (its first products waiting for one box, not the whole tile)
+// loads the same tile: the same bits, balanced or tiles in turn.
+TEST(Fp16Trunk, ChannelMlpWgmmaFirstTileByBoxIsTheWholeTileBitForBit) {
+  if (!test::have_cuda()) GTEST_SKIP() << "no CUDA device";
+  if (!test::wgmma_expected()) GTEST_SKIP() << "not a compute capability 9.0 device with sm_90a code in the build";
+  expect_fp16_setting_keeps_the_bits(kernels::cuda::set_channel_mlp_first_tile_by_box,
+                                     kernels::cuda::set_channel_mlp_wgmma_balanced, "the first tile box by box", 29);
 }
 #endif
 

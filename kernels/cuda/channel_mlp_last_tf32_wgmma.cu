@@ -104,16 +104,16 @@ __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_tf32_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
                              const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
                              const float* __restrict__ b1, const float* __restrict__ b2, int64_t tiles,
-                             int64_t halves, GatherView<float> gather) {
+                             int64_t halves, GatherView<float> gather, bool by_box) {
   extern __shared__ __align__(128) unsigned char smem_raw[];
   __shared__ __align__(8) uint64_t full[kStages];   // a slice landed
   __shared__ __align__(8) uint64_t empty[kStages];  // both warpgroups are done with it
   // Warpgroup w's rows of the tile landed: [w][0] boxes 0-3, [w][1] boxes 4-7 (kSplit), else [w][0] all.
   __shared__ __align__(8) uint64_t xfull[2][2];
-  // kSplit: the block's first tile's boxes 0-3 landed, one by one ([w][b]; boxes 4-7 on
-  // xfull[w][1]), so that its first slices start on the first box rather than on four: every
-  // SM loads its first tile from DRAM at once (session 23's samples: the tile's start 14 % of
-  // the kernel's). xfull[w][0] then completes first for tile 1.
+  // kSplit and by_box: the block's first tile's boxes 0-3 landed, one by one ([w][b]; boxes
+  // 4-7 on xfull[w][1]), so that its first slices start on the first box rather than on four:
+  // every SM loads its first tile from DRAM at once (session 23's samples: the tile's start 14 %
+  // of the kernel's). xfull[w][0] then completes first for tile 1.
   __shared__ __align__(8) uint64_t xfirst[2][kBoxes / 2];
   static_assert(sizeof(full) + sizeof(empty) + sizeof(xfull) + sizeof(xfirst) == kStaticBytes,
                 "the opt-in check counts them");
@@ -149,9 +149,13 @@ __global__ void __launch_bounds__(kThreads, 1)
     for (int b = b0; b < b0 + n; ++b)
       tma_load<1>(xt + b * kBoxBytes + wg * kWgBoxBytes, &x_map, b * kBoxCols, wg_row(t, wg), bar);
   };
+  const bool first_by_box = kSplit && by_box;
   auto load_first_x = [&] {  // tile 0's
     if (kSplit) {
-      for (int b = 0; b < kBoxes / 2; ++b) load_boxes(0, b, 1, &xfirst[wg][b]);
+      if (first_by_box)
+        for (int b = 0; b < kBoxes / 2; ++b) load_boxes(0, b, 1, &xfirst[wg][b]);
+      else
+        load_boxes(0, 0, kBoxes / 2, &xfull[wg][0]);
       load_boxes(0, kBoxes / 2, kBoxes / 2, &xfull[wg][1]);
     } else {
       load_boxes(0, 0, kBoxes, &xfull[wg][0]);
@@ -307,7 +311,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       load_box_of(box_a, cells, 0);
       load_box_of(box_b, cells, 1);
     }
-    if (!kSplit)
+    if (!first_by_box)
       wait_parity(&xfull[wg][0], static_cast<uint32_t>(t & 1));
     else if (t > 0)
       wait_parity(&xfull[wg][0], static_cast<uint32_t>((t - 1) & 1));  // (tile 0's boxes on xfirst)
@@ -324,7 +328,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       if (tid == 0 && i + kAhead < slices_total) produce((s + kAhead) % kSlicesPerTile);
       if (kSS && phase == 0) {
         if (kSplit && j == kBoxes / 2) wait_parity(&xfull[wg][1], static_cast<uint32_t>(t & 1));
-        if (kSplit && t == 0 && j < kBoxes / 2) wait_parity(&xfirst[wg][j], 0);
+        if (first_by_box && t == 0 && j < kBoxes / 2) wait_parity(&xfirst[wg][j], 0);
         prepare_box(j % 2 == 0 ? box_a : box_b, j);  // box j before the products that read it
       }
       wait_parity(&full[pos.stage], pos.parity);
@@ -406,7 +410,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_tf32_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                              const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                              const float* __restrict__, const float* __restrict__, int64_t, int64_t,
-                             GatherView<float>) {
+                             GatherView<float>, bool) {
   __trap();  // not built for sm_90a: the host never launches it (channel_mlp_last_tf32_wgmma)
 }
 #endif
@@ -446,7 +450,7 @@ void launch(const float* x, const float* w1, const float* b1, const float* w2p, 
   const int64_t halves = balanced_setting().load() ? (M + 63) / 64 : 0;
   channel_mlp_tf32_wgmma_k<kGather, kSplit><<<blocks, kThreads, kSmemBytes, as_cuda(st)>>>(
       tensor_map(x, M, kRows / 2), tensor_map(y, M, kRows / 2), tensor_map(w1, kWidth, kHalf),
-      tensor_map(w2p, kWidth, kHalf), b1, b2, tiles, halves, gather);
+      tensor_map(w2p, kWidth, kHalf), b1, b2, tiles, halves, gather, channel_mlp_first_tile_by_box());
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (TF32, wgmma)");
 }
 

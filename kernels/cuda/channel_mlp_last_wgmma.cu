@@ -115,16 +115,16 @@ __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap x_map, const __grid_constant__ CUtensorMap y_map,
                         const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
                         const __half* __restrict__ b1, const __half* __restrict__ b2, int64_t tiles,
-                        int64_t halves, GatherView<__half> gather) {
+                        int64_t halves, GatherView<__half> gather, bool by_box) {
   extern __shared__ __align__(128) unsigned char smem_raw[];
   __shared__ __align__(16) __half bias_s[2][kWidth];  // b1, b2
   __shared__ __align__(8) uint64_t full[kStages];     // a slice landed (all kCluster parts)
   __shared__ __align__(8) uint64_t empty[kStages];    // every warpgroup of the cluster is done with it
   __shared__ __align__(8) uint64_t xfull[2];          // an x tile landed in buffer 0 / 1
   __shared__ __align__(8) uint64_t xempty[2];         // kStagger: both warpgroups' y left buffer 0 / 1
-  // The block's first tile box by box (xfull[0] then completes first for tile 2), so that
-  // its first slices start on the first box rather than on all four: every SM loads its first
-  // tile from DRAM at once (session 23's samples: that wait 6 % of the kernel's).
+  // by_box: the block's first tile box by box (xfull[0] then completes first for tile 2), so
+  // that its first slices start on the first box rather than on all four: every SM loads its
+  // first tile from DRAM at once (session 23's samples: that wait 6 % of the kernel's).
   __shared__ __align__(8) uint64_t xfirst[kWidth / kBoxCols];
   static_assert(sizeof(bias_s) + sizeof(full) + sizeof(empty) + sizeof(xfull) + sizeof(xempty) + sizeof(xfirst) ==
                     kStaticBytes,
@@ -213,7 +213,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   for (int c = tid; c < kWidth; c += kThreads) bias_s[0][c] = b1[c], bias_s[1][c] = b2[c];
   cluster_sync();  // the barriers exist in every block before any multicast lands (also __syncthreads)
   if (tid == 0) {
-    if (rounds > 0) load_first_x();
+    if (rounds > 0) by_box ? load_first_x() : load_x(0);
     for (int i = 0; i < kSlicesAhead<kStagger> && i < slices_total; ++i) produce(i);
   }
 
@@ -360,8 +360,9 @@ __global__ void __launch_bounds__(kThreads, 1)
     // The A operands' descriptor at this warpgroup's rows of the tile's box 0 (the others a fixed
     // offset from it).
     const uint64_t x_desc = wgmma::swizzled_descriptor(wgmma::smem_address(xt) + wg * 8 * kGroupBytes);
-    // (Buffer t % 2's earlier tiles: t / 2 for odd t, t / 2 - 1 for even, tile 0 on xfirst.)
-    if (t > 0) wait_parity(&xfull[t & 1], static_cast<uint32_t>(((t >> 1) - (t & 1 ? 0 : 1)) & 1));
+    // (Buffer t % 2's earlier tiles: t / 2, less tile 0 where it came by_box.)
+    if (!by_box || t > 0)
+      wait_parity(&xfull[t & 1], static_cast<uint32_t>(((t >> 1) - (by_box && !(t & 1) ? 1 : 0)) & 1));
     if (!kStagger && tid == 0 && t + 1 < rounds) {
       tma_wait_stores<true>();  // tile t - 1's y has left the buffer that takes tile t + 1
       load_x(t + 1);
@@ -385,7 +386,7 @@ __global__ void __launch_bounds__(kThreads, 1)
         if (t >= 1) wait_parity(&xempty[(t + 1) & 1], static_cast<uint32_t>(((t - 1) >> 1) & 1));
         load_x(t + 1);
       }
-      if (t == 0 && s < kWidth / kBoxCols) wait_parity(&xfirst[s], 0);  // phase 0's slice s reads box s only
+      if (by_box && t == 0 && s < kWidth / kBoxCols) wait_parity(&xfirst[s], 0);  // phase 0's slice s reads box s only
       if constexpr (kGather) {
         if (s < 4) add_box(xt, s % 2 == 0 ? box_a : box_b, s);  // box s before the products that read it
         if (s == 4 && t + 1 < rounds) cells_next = row_cell_of(t + 1);
@@ -448,7 +449,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     channel_mlp_wgmma_k(const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                         const __grid_constant__ CUtensorMap, const __grid_constant__ CUtensorMap,
                         const __half* __restrict__, const __half* __restrict__, int64_t, int64_t,
-                        GatherView<__half>) {
+                        GatherView<__half>, bool) {
   __trap();  // not built for sm_90a: the host never launches it (channel_mlp_last_f16_wgmma)
 }
 #endif
@@ -467,6 +468,14 @@ std::atomic<int>& cluster_setting() {
 // WAFFLE_WGMMA_STAGGER = 0 in the environment switches it off.
 std::atomic<bool>& stagger_setting() {
   static std::atomic<bool> on{env_switch("WAFFLE_WGMMA_STAGGER", true)};
+  return on;
+}
+
+// The first tile box by box (both channel mixes' kernels: by_box): on unless
+// WAFFLE_WGMMA_FIRST_TILE_BY_BOX=0 (built in session 23 after its device time; the same loads
+// and bits, the switch kept until it is measured).
+std::atomic<bool>& first_tile_by_box_setting() {
+  static std::atomic<bool> on{env_switch("WAFFLE_WGMMA_FIRST_TILE_BY_BOX", true)};
   return on;
 }
 
@@ -529,7 +538,8 @@ void launch(const void* x, const void* w1, const void* b1, const void* w2, const
   WAFFLE_CUDA_CHECK(cudaLaunchKernelEx(&cfg, channel_mlp_wgmma_k<kCluster, kStagger, kGather>, tensor_map(x, M, kRows),
                                        tensor_map(y, M, kStagger ? kRows / 2 : kRows), tensor_map(w1, kWidth, part_rows),
                                        tensor_map(w2, kWidth, part_rows), static_cast<const __half*>(b1),
-                                       static_cast<const __half*>(b2), tiles, halves, gather));
+                                       static_cast<const __half*>(b2), tiles, halves, gather,
+                                       first_tile_by_box_setting().load()));
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (fp16, wgmma)");
 }
 
@@ -543,6 +553,8 @@ int set_channel_mlp_wgmma_cluster(int blocks) {
 bool set_channel_mlp_wgmma_stagger(bool on) { return stagger_setting().exchange(on); }
 bool set_channel_mlp_wgmma_gather(bool on) { return gather_setting().exchange(on); }
 bool set_channel_mlp_wgmma_balanced(bool on) { return balanced_setting().exchange(on); }
+bool set_channel_mlp_first_tile_by_box(bool on) { return first_tile_by_box_setting().exchange(on); }
+bool channel_mlp_first_tile_by_box() { return first_tile_by_box_setting().load(); }
 
 bool channel_mlp_last_f16_wgmma(const MlpShape& s) {
   return s.F == kWidth && s.H == kWidth && wgmma_on(WgmmaKernel::kChannelMix) &&

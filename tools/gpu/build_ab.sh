@@ -18,8 +18,11 @@ rm -rf "$OLD" && mkdir -p "$OLD" && tar -C "$OLD" --strip-components=1 -xJf buil
 nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv,noheader; date -u +%T
 tests=${BUILD_AB_TESTS:-ChannelMlpTf32.*:Fp16Trunk.ChannelMlp*:GatheredResidual.*}  # (no real scans needed)
 echo "== new build's tests: $tests"
-timeout 150 $D/waffle_tests --gtest_filter="$tests" > "$OUT/tests.log" 2>&1; echo "exit $?"
+timeout ${BUILD_AB_TESTS_TIMEOUT:-150} $D/waffle_tests --gtest_filter="$tests" > "$OUT/tests.log" 2>&1; rc=$?; echo "exit $rc"
 grep -E "^\[  (PASSED|FAILED|SKIPPED)|FAILED  \]|Failure|all scans" "$OUT/tests.log" | head -30
+# A test that ran out its time may be a kernel that never returns: the networks would too (60 s
+# each), so the call ends here with the last test that started.
+if [ $rc = 124 ]; then grep "^\[ RUN" "$OUT/tests.log" | tail -1; echo "tests timed out: no networks run"; exit 1; fi
 w=/tmp/w48.safetensors
 $D/waffle init --config configs/WaffleAndRange-48-256__kitti.yaml -o $w > /dev/null
 seg=.devdata/semantickitti/sequences/00
