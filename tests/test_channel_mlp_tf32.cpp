@@ -170,34 +170,18 @@ TEST(ChannelMlpTf32, WgmmaKernelWithinTheTf32Bound) {
                                                              scratch.data<float>(), s, kernels::cuda::current_stream()))
       << "the TF32 wgmma kernel did not serve the model's width";
 }
-// A setting of the TF32 wgmma kernel that must keep every row's bits (`changed`: set it, return
-// the one before), off against on, under each value of another (`under`), at the model's shape
-// (6 or 7 halves a block on a 132-SM card), a batch of two with a part tile, one point,
-// three halves on two blocks (the first block's second warpgroup idle when balanced), and six
-// rounds and a part (the x tile's barriers past their second reuse).
+// A setting of the TF32 wgmma kernel that keeps every row's bits, under each value of another
+// (test::expect_setting_keeps_the_bits's shapes).
 void expect_the_same_bits(bool (*changed)(bool), bool (*under)(bool), const char* what, uint64_t seed) {
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMixTf32, true);
   const test::Tf32MixSettings restore;
   NoGradGuard ng;
   MatmulPrecisionGuard pg(MatmulPrecision::TF32);
-  const auto last = ops::TokenLayout::ChannelsLast;
   Generator g(seed);
   const auto [w1, b1, w2, b2] = model_width_weights(g);
-  const struct {
-    int64_t B, N;
-  } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 3 * 64}, {1, 128 * 132 * 6 + 77}};
-  for (const bool other : {true, false}) {
-    under(other);
-    for (const auto& sh : shapes) {
-      SCOPED_TRACE(::testing::Message() << "B " << sh.B << " N " << sh.N << (other ? "" : ", the other setting off"));
-      const Tensor x = randn({sh.B, sh.N, 256}, g).to(Device::CUDA);
-      changed(false);
-      const Tensor before = ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU);
-      changed(true);
-      EXPECT_TRUE(test::bitwise_equal(ops::channel_mlp(x, w1, b1, w2, b2, last).to(Device::CPU), before))
-          << what << " changed the rows' bits";
-    }
-  }
+  test::expect_setting_keeps_the_bits(
+      changed, under, what, [&](int64_t B, int64_t N) { return randn({B, N, 256}, g).to(Device::CUDA); },
+      [&](const Tensor& x) { return ops::channel_mlp(x, w1, b1, w2, b2, ops::TokenLayout::ChannelsLast); });
 }
 
 // Balanced tiles (each block a run of 64-row halves, a warpgroup idle where its count is odd)

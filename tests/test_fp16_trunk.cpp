@@ -180,12 +180,8 @@ TEST(Fp16Trunk, ChannelMlpWgmmaStaggered) {
   check_wgmma_form(true, 10);
 }
 
-// A setting of the fp16 wgmma kernel that must keep every row's bits (`changed`: set it,
-// return the one before), off against on, under each value of another (`under`), in the
-// staggered form: at the model's shape (6 or 7 halves a block on a 132-SM card), a batch of two
-// with a part tile, one point, three halves on two blocks (the first block's second warpgroup
-// idle in its only tile when balanced), and six rounds and a part (the x buffers' barriers past
-// their second reuse).
+// A setting of the fp16 wgmma kernel that keeps every row's bits, under each value of another,
+// in the staggered form (test::expect_setting_keeps_the_bits's shapes).
 void expect_fp16_setting_keeps_the_bits(bool (*changed)(bool), bool (*under)(bool), const char* what,
                                         uint64_t seed) {
   const kernels::cuda::ScopedWgmma on(kernels::cuda::WgmmaKernel::kChannelMix, true);
@@ -195,21 +191,9 @@ void expect_fp16_setting_keeps_the_bits(bool (*changed)(bool), bool (*under)(boo
   auto half = [](const Tensor& t) { return t.to(Device::CUDA).to(DType::F16); };
   const Tensor w1 = half(ops::scale(randn({256, 256}, g), 1.0 / 16)), b1 = half(randn({256}, g)),
                w2 = half(ops::scale(randn({256, 256}, g), 1.0 / 16)), b2 = half(randn({256}, g));
-  const struct {
-    int64_t B, N;
-  } shapes[] = {{1, 58568}, {2, 333}, {1, 1}, {1, 3 * 64}, {1, 128 * 132 * 6 + 77}};
-  for (const bool other : {true, false}) {
-    under(other);
-    for (const auto& sh : shapes) {
-      SCOPED_TRACE(::testing::Message() << "B " << sh.B << " N " << sh.N << (other ? "" : ", the other setting off"));
-      const Tensor x = half(randn({sh.B, sh.N, 256}, g));
-      changed(false);
-      const Tensor before = ops::channel_mlp(x, w1, b1, w2, b2, kLast).to(Device::CPU);
-      changed(true);
-      EXPECT_TRUE(test::bitwise_equal(ops::channel_mlp(x, w1, b1, w2, b2, kLast).to(Device::CPU), before))
-          << what << " changed the rows' bits";
-    }
-  }
+  test::expect_setting_keeps_the_bits(
+      changed, under, what, [&](int64_t B, int64_t N) { return half(randn({B, N, 256}, g)); },
+      [&](const Tensor& x) { return ops::channel_mlp(x, w1, b1, w2, b2, kLast); });
 }
 
 // Balanced tiles in the staggered form (each block a run of 64-row halves, its second
