@@ -6,6 +6,7 @@
 #include "engine/autograd.h"
 #include "engine/checkpoint.h"
 #include "engine/ops.h"
+#include "engine/precision.h"
 #include "kernels/device.h"
 #include "kernels/index.h"
 
@@ -261,7 +262,8 @@ Tensor ChannelMix::forward(const Tensor& tokens, Generator& rng, ops::TokenLayou
                   // CUDA the TF32 kernel's (where it serves)
     const auto [w1, b1, w2, b2] = mlp(tokens.dtype() == DType::F16);
     const bool f32_cuda = tokens.is_cuda() && tokens.dtype() == DType::F32;
-    if (f32_cuda && !tf32_weights_tried_) {
+    // (Made at the first TF32 forward: strict fp32 runs never read the copy.)
+    if (f32_cuda && matmul_precision() == MatmulPrecision::TF32 && !tf32_weights_tried_) {
       tf32_weights_ = ops::tf32_mlp_weights(w1, w2);
       tf32_weights_tried_ = true;
     }

@@ -114,7 +114,7 @@ class ChannelMix : public Module {
   TrainingFusion fusion_ = TrainingFusion::Auto;
   Tensor half_w1_, half_b1_, half_w2_, half_b2_;  // f16 copies of the folded products, for f16 tokens
   // The TF32 wgmma kernel's copy of the folded w1 and w2 (ops::tf32_mlp_weights), made at the
-  // first fused forward of f32 CUDA tokens, dropped by fold and on_to (not remade each call).
+  // first fused TF32 forward of f32 CUDA tokens, dropped by fold and on_to (not remade each call).
   Tensor tf32_weights_;
   bool tf32_weights_tried_ = false;  // (undefined where that kernel does not serve)
 };
