@@ -488,11 +488,9 @@ bool channel_mlp_last_tf32_wgmma_fwd(const float* x, const float* w1, const floa
   const bool split = split_setting().load();
   if (rows) {
     const GatherView<float> g{static_cast<const float*>(rows->grid), rows->idx, M, s.B, s.N, rows->cells};
-    (split ? launch<true, true> : launch<true, false>)(
-        x, w1r, b1, w2p, b2, y, M, g, st);
+    (split ? launch<true, true> : launch<true, false>)(x, w1r, b1, w2p, b2, y, M, g, st);
   } else {
-    (split ? launch<false, true> : launch<false, false>)(
-        x, w1r, b1, w2p, b2, y, M, GatherView<float>{}, st);
+    (split ? launch<false, true> : launch<false, false>)(x, w1r, b1, w2p, b2, y, M, GatherView<float>{}, st);
   }
   return true;
 }

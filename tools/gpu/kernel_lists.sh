@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Run ON the GPU machine: an L48 scan's kernels (TF32, then fp16) at the GPU's own clocks, each
 # kernel's calls, mean and total (kernel_times.sh over `waffle segment --isolate-network`, whose
-# repeats are in the totals: read the means), after the network's own timing. ~3 minutes.
+# repeats are in the totals: read the means), after the network's own timing. Under a
+# minute a precision (session 23: 14-30 s).
 # KERNEL_LIST_PRECISIONS ("tf32 fp16"), KERNEL_LAUNCHES (700: about
 # the first two scans').
 set -uo pipefail
