@@ -189,19 +189,25 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
         int64_t key[U];
         float wt[U];
         Packed<T, V> v[U][P];
+        // The rows first, then the cell keys and weights: a row's load waits on its order
+        // only, not on the key's and weight's loads behind it (the chunk's first group).
 #pragma unroll
         for (int u = 0; u < U; ++u) {
           // m is the warp's: every lane takes part in the shuffles
           const int from = static_cast<int>(k - k0) + (u < m ? u : 0);
           const int64_t row = __shfl_sync(0xffffffffu, my_row, from);
-          key[u] = __shfl_sync(0xffffffffu, my_key, from);
-          wt[u] = __shfl_sync(0xffffffffu, my_w, from);
           if (u < m) {
             const T* src = x + row * C + c0;
 #pragma unroll
             for (int p = 0; p < P; ++p)
               if (live[p]) v[u][p] = *reinterpret_cast<const Packed<T, V>*>(src + p * 32 * V);
           }
+        }
+#pragma unroll
+        for (int u = 0; u < U; ++u) {
+          const int from = static_cast<int>(k - k0) + (u < m ? u : 0);
+          key[u] = __shfl_sync(0xffffffffu, my_key, from);
+          wt[u] = __shfl_sync(0xffffffffu, my_w, from);
         }
 #pragma unroll
         for (int u = 0; u < U; ++u) {
