@@ -19,8 +19,7 @@ bench() {  # NAME FILTER [ENV]: the benchmarks' medians
 bench variant 'channel_mlp_last_(tf32|f16)_variant'
 bench rows 'channel_mlp_last_rows'  # 2, 3, 3.47, 4 rounds, the GPU's time alone (session 21 counted the host's too)
 for v in 0 1; do bench gathered_$v 'gathered_channel_mlp_(tf32|f16)' "WAFFLE_TF32_BALANCED=$v WAFFLE_WGMMA_BALANCED=$v"; done
-w=/tmp/w48.safetensors
-$D/waffle init --config configs/WaffleAndRange-48-256__kitti.yaml -o $w > /dev/null
+w=$(placeholder_weights 48)
 segment() {  # PRECISION ENV...: the L48 network alone on 00/000000-000005
   local p=$1; shift
   echo "-- L48 $p, the network alone, $*"

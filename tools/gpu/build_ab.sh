@@ -23,8 +23,7 @@ grep -E "^\[  (PASSED|FAILED|SKIPPED)|FAILED  \]|Failure|all scans" "$OUT/tests.
 # A test that ran out its time may be a kernel that never returns: the networks would too (60 s
 # each), so the call ends here with the last test that started.
 if [ $rc = 124 ]; then grep "^\[ RUN" "$OUT/tests.log" | tail -1; echo "tests timed out: no networks run"; exit 1; fi
-w=/tmp/w48.safetensors
-$D/waffle init --config configs/WaffleAndRange-48-256__kitti.yaml -o $w > /dev/null
+w=$(placeholder_weights 48)
 seg=.devdata/semantickitti/sequences/00
 # BUILD_AB_EXTRA: an environment for a third form, the new build with it (a switch's A/B), e.g.
 # WAFFLE_TF32_SPLIT_RELOAD=0; its labels are compared too.

@@ -9,3 +9,9 @@ if [ -f build-gpu/dist.tar.xz ] && [ build-gpu/dist.tar.xz -nt build-gpu/dist/wa
 fi
 export WAFFLE_SOURCE=$PWD WAFFLE_DATA=$PWD/.devdata LD_LIBRARY_PATH=$PWD/build-gpu/dist/lib:${LD_LIBRARY_PATH:-}
 D=build-gpu/dist
+# placeholder_weights L: the L-layer KITTI model's placeholder weights made by $D at
+# /tmp/wL.safetensors (each call: a warm machine's /tmp may hold another build's), its path.
+placeholder_weights() {
+  local w=/tmp/w$1.safetensors
+  $D/waffle init --config configs/WaffleAndRange-$1-256__kitti.yaml -o $w > /dev/null && echo $w
+}

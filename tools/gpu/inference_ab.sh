@@ -30,8 +30,7 @@ fi
 seg=.devdata/semantickitti/sequences/00
 [ "${AB_MODELS:-}" = none ] || echo "== waffle segment, 00/000000-000005, placeholder weights"
 for m in $([ "${AB_MODELS:-}" = none ] || echo ${AB_MODELS:-48 12}); do
-  w=/tmp/w$m.safetensors
-  $D/waffle init --config configs/WaffleAndRange-$m-256__kitti.yaml -o $w > /dev/null
+  w=$(placeholder_weights $m)
   run() { timeout 60 $D/waffle segment --weights $w --input $seg --output /tmp/p$m --device cuda --precision "$1" \
             ${2:-} --label-map .devdata/semantic-kitti.yaml 2>&1 | grep -E '^  (pre-process|network|up-sample|total)|rror'; }
   for v in "$AB_NEW" "$AB_OLD" "$AB_NEW"; do  # the new kernels against the earlier ones

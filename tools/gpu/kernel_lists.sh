@@ -7,7 +7,7 @@
 # the first two scans').
 set -uo pipefail
 source tools/gpu/device_env.sh
-w=/tmp/w48.safetensors; $D/waffle init --config configs/WaffleAndRange-48-256__kitti.yaml -o $w > /dev/null
+w=$(placeholder_weights 48)
 seq=.devdata/semantickitti/sequences/00  # six scans: the first is the warm-up
 for p in ${KERNEL_LIST_PRECISIONS:-tf32 fp16}; do
   $D/waffle segment --weights $w --input $seq --output /tmp/o_$p --device cuda --precision $p --isolate-network 2>&1 | grep -E '^  (network|total)'

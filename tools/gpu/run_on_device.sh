@@ -48,8 +48,7 @@ if [ "${WAFFLE_SKIP_SEGMENT:-0}" != 1 ] && [ -x build-gpu/dist/waffle ]; then
   echo "== waffle segment end to end (00/000000-000005, read -> labels written), placeholder weights"
   seg=.devdata/semantickitti/sequences/00
   for m in 12 48; do
-    w=/tmp/war$m.safetensors
-    build-gpu/dist/waffle init --config configs/WaffleAndRange-$m-256__kitti.yaml -o $w >/dev/null
+    w=$(placeholder_weights $m)
     for prec in ${WAFFLE_PRECISIONS:-strict tf32 fp16}; do
       echo "-- WaffleAndRange L$m F256, cuda, $prec"
       build-gpu/dist/waffle segment --weights $w --input $seg --output /tmp/pred$m --device cuda \
@@ -121,8 +120,7 @@ if [ "${WAFFLE_TRAIN_KERNELS:-0}" = 1 ]; then  # issue 6: every kernel of two L4
 fi
 if [ "${WAFFLE_PROFILE_OPS:-0}" = 1 ]; then  # issue 6: where the GPU time goes, per op
   echo "== time per op: L48 F256 inference (${WAFFLE_PROFILE_PREC:-fp16}, scans 000000-000005) and training steps 4-6 (B=4, strict)"
-  w=/tmp/war48.safetensors
-  [ -f $w ] || build-gpu/dist/waffle init --config configs/WaffleAndRange-48-256__kitti.yaml -o $w >/dev/null
+  w=$(placeholder_weights 48)
   {
     build-gpu/dist/waffle segment --weights $w --input .devdata/semantickitti/sequences/00 --output /tmp/pred48 \
       --device cuda --precision ${WAFFLE_PROFILE_PREC:-fp16} --label-map .devdata/semantic-kitti.yaml --profile-ops 2>&1 |
@@ -136,8 +134,7 @@ if [ -n "${WAFFLE_THREADS:-}" ]; then  # issue 7: forward time against threads, 
   echo "== CPU thread scaling, scan 00/000000, placeholder weights"
   scan=.devdata/semantickitti/sequences/00/velodyne/000000.bin
   for m in 12 48; do
-    w=/tmp/war$m.safetensors
-    [ -f $w ] || build-gpu/dist/waffle init --config configs/WaffleAndRange-$m-256__kitti.yaml -o $w >/dev/null
+    w=$(placeholder_weights $m)
     for t in $WAFFLE_THREADS; do
       echo "-- WaffleAndRange L$m F256, cpu, $t thread(s)"
       OMP_NUM_THREADS=$t build-gpu/dist/waffle segment --weights $w --input $scan --output /tmp/predcpu.label \
