@@ -95,14 +95,17 @@ struct GridCellLists;  // grid_filter's occupied and needed cells (engine/ops/gr
 struct GridCellCache {
   std::shared_ptr<const GridCellLists> lists;  // for a W-wide grid
   int64_t W = 0;
+  // The CUDA channels-last scatter's counters of cut cells (i32, zero between its calls, which
+  // leave them so): one set for all the plan's layers, no memset a layer.
+  Tensor scatter_counters;
 };
 struct ScatterPlan {
   Tensor idx;      // i32 [B, N], what it was built from
   Tensor order;    // i32 [B*N]: points of each batch sorted by cell, stable
   Tensor offsets;  // i32 [B*cells + 1]: CSR segment starts
   int64_t cells = 0;
-  // Filled by the first grid_filter through the plan and shared by its copies: the layers of a
-  // projection filter the same cells, so they find them once.
+  // Filled by the first grid_filter (or CUDA spatial mix) through the plan and shared by its
+  // copies: the layers of a projection filter the same cells, so they find them once.
   std::shared_ptr<GridCellCache> grid_cache = std::make_shared<GridCellCache>();
   bool defined() const { return idx.defined(); }
 };

@@ -64,11 +64,16 @@ bool set_spatial_mix_pair_half_math(bool on);
 bool set_spatial_mix_scatter_prefetch(bool on);
 // grid, filtered: scratch of B * H * W * C floats each; part: spatial_mix_last_part_floats(s)
 // floats (the scatter's sums of cells cut by its chunks); idx must be in range (a plan's is).
+// counters: spatial_mix_last_counters(s) words, zero at the call and left zero (a plan can keep
+// one set for all its layers, on one stream at a time: no memset a call), or nullptr: part's
+// tail, zeroed by the call.
 int64_t spatial_mix_last_part_floats(const SpatialMixShape& s);
+int64_t spatial_mix_last_counters(const SpatialMixShape& s);
 void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                           const float* scale, const float* shift, const float* w1, const float* b1,
                           const float* w2, const float* b2, float* y, float* grid, float* filtered, float* part,
-                          const SpatialMixShape& s, Stream st, unsigned stages = kAllSpatialStages);
+                          const SpatialMixShape& s, Stream st, unsigned stages = kAllSpatialStages,
+                          unsigned* counters = nullptr);
 // The same with fp16 storage (tokens, grids, the hidden layer, and channel_mlp's weights and
 // biases as __half; scale, shift, the cell weights and the depth-wise taps fp32), fp32
 // arithmetic: the --precision fp16 trunk. void* keeps cuda_fp16.h out of this header.
@@ -133,7 +138,8 @@ bool set_channel_mlp_wgmma_gather(bool on);
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,
                               const float* w2, const float* b2, void* y, void* grid, void* filtered, float* part,
-                              const SpatialMixShape& s, Stream st, unsigned stages = kAllSpatialStages);
+                              const SpatialMixShape& s, Stream st, unsigned stages = kAllSpatialStages,
+                              unsigned* counters = nullptr);
 }  // namespace cuda
 
 }  // namespace waffle::kernels

@@ -50,6 +50,45 @@ TEST(SpatialMixCuda, MatchesTheCpuOnRealCells) {
 }
 
 #ifdef WAFFLE_WITH_CUDA
+// A plan keeps one set of the scatter's counters for all its layers (no memset a call): each
+// call leaves them zero for the next. The same plan through five calls (fp32 and fp16, the
+// crowded 250 x 12 planes' cells cut by up to 22 chunks) against a fresh plan each time, bit for
+// bit, and its counters zero after.
+TEST(SpatialMixCuda, APlansCountersServeItsLayers) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  NoGradGuard ng;
+  const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
+  const model::PreparedScan scan = test::kitti00_cells(cfg);
+  const int64_t N = scan.size(), C = 256;
+  Generator g(31);
+  auto cu = [](const Tensor& t) { return t.to(Device::CUDA); };
+  Tensor x = cu(randn({1, N, C}, g)), weight = cu(rand_uniform({1, N}, 0.0, 1.0, g)), scale = cu(randn({C}, g)),
+         shift = cu(randn({C}, g));
+  Tensor w1 = cu(ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3)), b1 = cu(randn({C}, g));
+  Tensor w2 = cu(ops::scale(randn({C, 1, 3, 3}, g), 1.0 / 3)), b2 = cu(randn({C}, g));
+  for (size_t p = 0; p < cfg.projections.size(); ++p) {
+    const int64_t H = cfg.projections[p].grid0, W = cfg.projections[p].grid1;
+    std::vector<int32_t> cells(scan.cells.begin() + int64_t(p) * N, scan.cells.begin() + int64_t(p + 1) * N);
+    const Tensor idx = cu(Tensor::from_vector(cells, {1, N}));
+    const ops::ScatterPlan kept = ops::scatter_plan(idx, H * W);
+    for (const DType dt : {DType::F32, DType::F16}) {
+      auto mix = [&](const ops::ScatterPlan& plan) {
+        return ops::spatial_mix_grid(x.to(dt), plan, weight, scale, shift, w1, b1, w2, b2, H, W)
+            .to(DType::F32)
+            .to(Device::CPU);
+      };
+      for (int call = 0; call < 5; ++call) {
+        SCOPED_TRACE(testing::Message() << "projection " << p << (dt == DType::F16 ? ", fp16" : ", fp32") << ", call " << call);
+        EXPECT_TRUE(test::bitwise_equal(mix(kept), mix(ops::scatter_plan(idx, H * W))));
+      }
+    }
+    const Tensor& counters = kept.grid_cache->scatter_counters;
+    ASSERT_TRUE(counters.defined());
+    EXPECT_EQ(counters.numel(), kernels::cuda::spatial_mix_last_counters({1, C, N, H, W}));
+    EXPECT_EQ(counters.to(Device::CPU).to_vector<int32_t>(), std::vector<int32_t>(counters.numel(), 0));
+  }
+}
+
 // The channels-last spatial mix with a kernel setting off and on (`set`), bit for bit, in fp32
 // and fp16 storage, on every projection's real cells of scan 00/000000 (crowded cells cut by
 // many scatter chunks, tiles at the planes' edges), at C = 256 and at C = 66 (a pair block's

@@ -198,19 +198,25 @@ SpatialMixOperands spatial_mix_operands(const char* op, const Tensor& x_in, cons
     const Tensor& x = o.x;
     Tensor grid = Tensor::empty({s.B, s.C * s.H * s.W}, x.dtype(), x.device());
     Tensor part = Tensor::empty({kernels::cuda::spatial_mix_last_part_floats(s)}, DType::F32, x.device());
+    Tensor& counters = plan.grid_cache->scatter_counters;  // (the plan's layers run on one stream)
+    const int64_t chunks = kernels::cuda::spatial_mix_last_counters(s);
+    if (!counters.defined() || counters.numel() != chunks || counters.device() != x.device())
+      counters = Tensor::zeros({chunks}, DType::I32, x.device());
+    auto* counts = reinterpret_cast<unsigned*>(counters.data<int32_t>());
     const kernels::ScatterPlanView v = view_of(plan);
     // The plan checked idx when it was built: no bad-index word, no sync.
     if (o.half) {
       kernels::cuda::spatial_mix_last_fwd_f16(x.data_ptr(), plan.idx.data<int32_t>(), v, o.weight.data<float>(),
                                               o.scale.data<float>(), o.shift.data<float>(), o.w1.data<float>(),
                                               o.b1.data<float>(), o.w2.data<float>(), o.b2.data<float>(), y,
-                                              grid.data_ptr(), filtered, part.data<float>(), s, detail::stream(), stages);
+                                              grid.data_ptr(), filtered, part.data<float>(), s, detail::stream(), stages,
+                                              counts);
     } else {
       kernels::cuda::spatial_mix_last_fwd(x.data<float>(), plan.idx.data<int32_t>(), v, o.weight.data<float>(),
                                           o.scale.data<float>(), o.shift.data<float>(), o.w1.data<float>(),
                                           o.b1.data<float>(), o.w2.data<float>(), o.b2.data<float>(),
                                           static_cast<float*>(y), grid.data<float>(), static_cast<float*>(filtered),
-                                          part.data<float>(), s, detail::stream(), stages);
+                                          part.data<float>(), s, detail::stream(), stages, counts);
     }
   });
 }

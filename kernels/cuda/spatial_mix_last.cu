@@ -115,7 +115,9 @@ __device__ __forceinline__ int64_t batch_at(const ScatterPlanView& plan, int64_t
 // Cells cut by chunk boundaries: after its passes, a chunk counts its parts of its first and
 // last cells if cut (counters: zero at the launch, one a chunk, a cut cell's at its first
 // chunk: only one cut cell starts in a chunk, its last), and the chunk that brings a cell's last
-// part sums them, in chunk order (as the fix-up kernel before it did: the same values). A part
+// part sums them, in chunk order (as the fix-up kernel before it did: the same values), and sets
+// the counter back to zero (no other chunk counts it after: the launch leaves every counter
+// zero, so a plan's counters serve all its layers without a memset a call). A part
 // is made visible (fence) before it counts, and the last chunk reads the parts from L2 after it
 // (the CUDA programming guide's threadfence reduction). (The fix-up
 // kernel took 9.4 us a layer on an H100, ncu's clocks: latency, not work.)
@@ -234,7 +236,10 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
       __threadfence();
       __syncwarp();
       unsigned done = 0;
-      if (lane == 0) done = atomicAdd(&counters[c_first], 1u) == static_cast<unsigned>(c_last - c_first);
+      if (lane == 0) {
+        done = atomicAdd(&counters[c_first], 1u) == static_cast<unsigned>(c_last - c_first);
+        if (done) counters[c_first] = 0u;  // for the next launch (the cell's chunks all counted)
+      }
       if (!__shfl_sync(0xffffffffu, done, 0)) continue;
       __threadfence();
       const int first_slot = beg == c_first * kChunk ? 0 : 1;  // in its first chunk: slot 0 if it opens it
@@ -611,13 +616,16 @@ __global__ void __launch_bounds__(kThreads) gather_add_last_k(const T* __restric
 template <class T, int V>
 void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* scale,
             const float* shift, const float* w1, const float* b1, const float* w2, const float* b2, T* y, T* grid,
-            T* filtered, float* part, const SpatialMixShape& s, unsigned stages, cudaStream_t st) {
+            T* filtered, float* part, unsigned* counters, const SpatialMixShape& s, unsigned stages,
+            cudaStream_t st) {
   const int64_t cells = s.H * s.W, total = s.B * s.N * (s.C / V);
   if (stages & kScatterStage) {
     constexpr int P = V >= 8 ? 1 : 8 / V;  // 32 floats or halves of channels a lane at once
     const int64_t chunks = (s.B * s.N + kChunk - 1) / kChunk;
-    unsigned* counters = reinterpret_cast<unsigned*>(part + 2 * chunks * s.C);  // after the parts
-    WAFFLE_CUDA_CHECK(cudaMemsetAsync(counters, 0, chunks * sizeof(unsigned), st));
+    if (!counters) {  // the caller's are zero; else part's tail, made so
+      counters = reinterpret_cast<unsigned*>(part + 2 * chunks * s.C);
+      WAFFLE_CUDA_CHECK(cudaMemsetAsync(counters, 0, chunks * sizeof(unsigned), st));
+    }
     scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
         x, idx, plan, weight, scale, shift, grid, part, counters, s.C, g_scatter_prefetch.load());
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
@@ -668,13 +676,14 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
 template <class T>
 void dispatch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight, const float* scale,
               const float* shift, const float* w1, const float* b1, const float* w2, const float* b2, T* y, T* grid,
-              T* filtered, float* part, const SpatialMixShape& s, unsigned stages, cudaStream_t st) {
+              T* filtered, float* part, unsigned* counters, const SpatialMixShape& s, unsigned stages,
+              cudaStream_t st) {
   constexpr int V = 16 / sizeof(T);
   const bool vec = s.C % V == 0 && aligned16(x) && aligned16(y) && aligned16(grid) && aligned16(filtered);
   if (vec)
-    launch<T, V>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, part, s, stages, st);
+    launch<T, V>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, part, counters, s, stages, st);
   else
-    launch<T, 1>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, part, s, stages, st);
+    launch<T, 1>(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, part, counters, s, stages, st);
 }
 
 }  // namespace
@@ -690,25 +699,28 @@ int set_spatial_mix_pair_channels(int per_block) {
 }
 
 int64_t spatial_mix_last_part_floats(const SpatialMixShape& s) {
-  const int64_t chunks = (s.B * s.N + kChunk - 1) / kChunk;
+  const int64_t chunks = spatial_mix_last_counters(s);
   return 2 * chunks * s.C + chunks;  // two parts a chunk, then a counter a chunk
 }
+int64_t spatial_mix_last_counters(const SpatialMixShape& s) { return (s.B * s.N + kChunk - 1) / kChunk; }
 
 void spatial_mix_last_fwd(const float* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                           const float* scale, const float* shift, const float* w1, const float* b1,
                           const float* w2, const float* b2, float* y, float* grid, float* filtered,
-                          float* part, const SpatialMixShape& s, Stream st, unsigned stages) {
+                          float* part, const SpatialMixShape& s, Stream st, unsigned stages, unsigned* counters) {
   if (s.B * s.N * s.C == 0) return;
-  dispatch(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, part, s, stages, as_cuda(st));
+  dispatch(x, idx, plan, weight, scale, shift, w1, b1, w2, b2, y, grid, filtered, part, counters, s, stages,
+           as_cuda(st));
 }
 
 void spatial_mix_last_fwd_f16(const void* x, const int32_t* idx, const ScatterPlanView& plan, const float* weight,
                               const float* scale, const float* shift, const float* w1, const float* b1,
                               const float* w2, const float* b2, void* y, void* grid, void* filtered,
-                              float* part, const SpatialMixShape& s, Stream st, unsigned stages) {
+                              float* part, const SpatialMixShape& s, Stream st, unsigned stages,
+                              unsigned* counters) {
   if (s.B * s.N * s.C == 0) return;
   dispatch(static_cast<const __half*>(x), idx, plan, weight, scale, shift, w1, b1, w2, b2, static_cast<__half*>(y),
-           static_cast<__half*>(grid), static_cast<__half*>(filtered), part, s, stages, as_cuda(st));
+           static_cast<__half*>(grid), static_cast<__half*>(filtered), part, counters, s, stages, as_cuda(st));
 }
 
 }  // namespace waffle::kernels::cuda
