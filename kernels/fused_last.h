@@ -62,6 +62,11 @@ bool set_spatial_mix_pair_half_math(bool on);
 // The scatter asks each chunk's rows into L2 (prefetch) before its loads walk them; off unless
 // set or WAFFLE_SCATTER_PREFETCH=1; the same values. Returns the previous setting.
 bool set_spatial_mix_scatter_prefetch(bool on);
+// The trunk's kernels (scatter, convolution pair, channel mixes) launched chained
+// (kernels/cuda/pdl.cuh: each may start while the one before it finishes, and waits for it
+// before it touches what the chain makes): the same values. Off unless set or WAFFLE_PDL=1;
+// returns the previous setting.
+bool set_chained_launches(bool on);
 // grid, filtered: scratch of B * H * W * C floats each; part: spatial_mix_last_part_floats(s)
 // floats (the scatter's sums of cells cut by its chunks); idx must be in range (a plan's is).
 // counters: spatial_mix_last_counters(s) words, zero at the call and left zero (a plan can keep

@@ -9,6 +9,7 @@
 
 #include "io/point_cloud.h"
 #include "kernels/device.h"
+#include "kernels/fused_last.h"
 #include "kernels/knn_grid.h"
 #include "model/network.h"
 #include "model/pipeline.h"
@@ -189,6 +190,37 @@ TEST(CudaPipeline, IsolatedNetworkGivesTheSameResult) {
   EXPECT_EQ(a.labels, b.labels);
   EXPECT_EQ(a.probabilities, b.probabilities);
 }
+
+#ifdef WAFFLE_WITH_CUDA
+// The trunk's kernels launched chained (kernels/cuda/pdl.cuh: each may start while the one before
+// it finishes) change only when they start: the trained L12's TF32 and fp16 labels and
+// probabilities on a real scan are those of unchained launches, bit for bit, three runs each (a
+// read of the chain's data before a kernel's wait would show as a difference, at least in some
+// run).
+TEST(CudaPipeline, ChainedLaunchesGiveTheSameResult) {
+  if (!have_cuda()) GTEST_SKIP() << "no CUDA device";
+  struct Restore {
+    bool before = kernels::cuda::set_chained_launches(false);
+    ~Restore() { kernels::cuda::set_chained_launches(before); }
+  } restore;
+  const io::PointCloud c = io::read_point_cloud(kData + "semantickitti/sequences/00/velodyne/000000.bin");
+  SegmentOptions o;
+  o.probabilities = o.isolate_network = true;
+  for (const Precision p : {Precision::TF32, Precision::FP16}) {
+    SCOPED_TRACE(p == Precision::TF32 ? "tf32" : "fp16");
+    const Pipeline gpu = Pipeline::load(kTrained, "", Device::CUDA, p);
+    kernels::cuda::set_chained_launches(false);
+    const SegmentResult unchained = gpu.segment(c.data.data(), c.size(), o);
+    kernels::cuda::set_chained_launches(true);
+    for (int run = 0; run < 3; ++run) {
+      const SegmentResult chained = gpu.segment(c.data.data(), c.size(), o);
+      EXPECT_EQ(chained.labels, unchained.labels) << "run " << run;
+      EXPECT_EQ(chained.probabilities, unchained.probabilities) << "run " << run;
+    }
+    EXPECT_TRUE(kernels::cuda::set_chained_launches(true)) << "the runtime refused the chained launches";
+  }
+}
+#endif
 
 // The accuracy bar for the fast modes, with the trained L12 weights (the labels of an
 // untrained network sit on near ties that say nothing about a real model).

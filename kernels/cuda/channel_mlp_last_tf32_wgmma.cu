@@ -45,6 +45,7 @@
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/gathered_rows.cuh"
+#include "kernels/cuda/pdl.cuh"
 #include "kernels/cuda/tma.cuh"
 #include "kernels/cuda/wgmma.cuh"
 #include "kernels/env_switch.h"
@@ -178,6 +179,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     if ((tid & 127) == 0) arrive(&empty[stage]);
   };
 
+  pdl_launch_dependents();
   if (tid == 0) {
     for (int s = 0; s < kStages; ++s) barrier_init(&full[s], 1), barrier_init(&empty[s], 2);
     for (int w = 0; w < 2; ++w) {
@@ -187,6 +189,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     fence_barrier_init();
   }
   __syncthreads();
+  pdl_wait();  // x, the grid rows, y: the chain's (the barriers' set-up above ran under the kernel before)
   if (mover && rounds > 0 && active(0)) load_first_x();
   if (tid == 0)
     for (int i = 0; i < kAhead && i < slices_total; ++i) produce(i);
@@ -448,9 +451,9 @@ void launch(const float* x, const float* w1, const float* b1, const float* w2p, 
   const int64_t sms = device_attribute<cudaDevAttrMultiProcessorCount>();
   const unsigned blocks = static_cast<unsigned>(std::min<int64_t>(sms, tiles));
   const int64_t halves = balanced_setting().load() ? (M + 63) / 64 : 0;
-  channel_mlp_tf32_wgmma_k<kGather, kSplit><<<blocks, kThreads, kSmemBytes, as_cuda(st)>>>(
-      tensor_map(x, M, kRows / 2), tensor_map(y, M, kRows / 2), tensor_map(w1, kWidth, kHalf),
-      tensor_map(w2p, kWidth, kHalf), b1, b2, tiles, halves, gather, channel_mlp_first_tile_by_box());
+  launch_chained(channel_mlp_tf32_wgmma_k<kGather, kSplit>, blocks, kThreads, kSmemBytes, as_cuda(st),
+                 tensor_map(x, M, kRows / 2), tensor_map(y, M, kRows / 2), tensor_map(w1, kWidth, kHalf),
+                 tensor_map(w2p, kWidth, kHalf), b1, b2, tiles, halves, gather, channel_mlp_first_tile_by_box());
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (TF32, wgmma)");
 }
 

@@ -49,6 +49,7 @@
 
 #include "kernels/cuda/check.cuh"
 #include "kernels/cuda/gathered_rows.cuh"
+#include "kernels/cuda/pdl.cuh"
 #include "kernels/cuda/tma.cuh"
 #include "kernels/cuda/wgmma.cuh"
 #include "kernels/env_switch.h"
@@ -116,6 +117,7 @@ __global__ void __launch_bounds__(kThreads, 1)
                         const __grid_constant__ CUtensorMap w1_map, const __grid_constant__ CUtensorMap w2_map,
                         const __half* __restrict__ b1, const __half* __restrict__ b2, int64_t tiles,
                         int64_t halves, GatherView<__half> gather, bool by_box) {
+  pdl_launch_dependents();
   extern __shared__ __align__(128) unsigned char smem_raw[];
   __shared__ __align__(16) __half bias_s[2][kWidth];  // b1, b2
   __shared__ __align__(8) uint64_t full[kStages];     // a slice landed (all kCluster parts)
@@ -212,6 +214,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   }
   for (int c = tid; c < kWidth; c += kThreads) bias_s[0][c] = b1[c], bias_s[1][c] = b2[c];
   cluster_sync();  // the barriers exist in every block before any multicast lands (also __syncthreads)
+  pdl_wait();      // x, the grid rows, y: the chain's (the set-up above ran under the kernel before)
   if (tid == 0) {
     if (rounds > 0) by_box ? load_first_x() : load_x(0);
     for (int i = 0; i < kSlicesAhead<kStagger> && i < slices_total; ++i) produce(i);
@@ -517,15 +520,15 @@ int clusters_that_fit(const void* kernel, cudaLaunchConfig_t cfg) {
 template <int kCluster, bool kStagger, bool kGather>
 void launch(const void* x, const void* w1, const void* b1, const void* w2, const void* b2, void* y, int64_t M,
             const GatherView<__half>& gather, Stream st) {
-  cudaLaunchAttribute cluster{};
-  cluster.id = cudaLaunchAttributeClusterDimension;
-  cluster.val.clusterDim.x = kCluster;
-  cluster.val.clusterDim.y = 1;
-  cluster.val.clusterDim.z = 1;
+  cudaLaunchAttribute attrs[2]{};
+  attrs[0].id = cudaLaunchAttributeClusterDimension;
+  attrs[0].val.clusterDim.x = kCluster;
+  attrs[0].val.clusterDim.y = 1;
+  attrs[0].val.clusterDim.z = 1;
   cudaLaunchConfig_t cfg{};
   cfg.blockDim = dim3(kThreads);
   cfg.dynamicSmemBytes = kSmemBytes;
-  cfg.attrs = &cluster;
+  cfg.attrs = attrs;
   cfg.numAttrs = 1;
   static const int fit =
       clusters_that_fit(reinterpret_cast<const void*>(&channel_mlp_wgmma_k<kCluster, kStagger, kGather>), cfg);
@@ -533,13 +536,22 @@ void launch(const void* x, const void* w1, const void* b1, const void* w2, const
   const int64_t clusters = std::min<int64_t>(fit, (tiles + kCluster - 1) / kCluster);
   cfg.gridDim = dim3(static_cast<unsigned>(clusters * kCluster));
   cfg.stream = as_cuda(st);
+  cfg.numAttrs = chain_attribute(attrs, 1);  // (after clusters_that_fit, which takes the cluster alone)
   const int part_rows = kHalf / kCluster;
   const int64_t halves = kCluster == 1 && kStagger && balanced_setting().load() ? (M + 63) / 64 : 0;
-  WAFFLE_CUDA_CHECK(cudaLaunchKernelEx(&cfg, channel_mlp_wgmma_k<kCluster, kStagger, kGather>, tensor_map(x, M, kRows),
-                                       tensor_map(y, M, kStagger ? kRows / 2 : kRows), tensor_map(w1, kWidth, part_rows),
-                                       tensor_map(w2, kWidth, part_rows), static_cast<const __half*>(b1),
-                                       static_cast<const __half*>(b2), tiles, halves, gather,
-                                       first_tile_by_box_setting().load()));
+  auto run = [&] {
+    return cudaLaunchKernelEx(&cfg, channel_mlp_wgmma_k<kCluster, kStagger, kGather>, tensor_map(x, M, kRows),
+                              tensor_map(y, M, kStagger ? kRows / 2 : kRows), tensor_map(w1, kWidth, part_rows),
+                              tensor_map(w2, kWidth, part_rows), static_cast<const __half*>(b1),
+                              static_cast<const __half*>(b2), tiles, halves, gather, first_tile_by_box_setting().load());
+  };
+  cudaError_t err = run();
+  if (err != cudaSuccess && cfg.numAttrs > 1) {  // (as launch_chained)
+    chained_launch_refused(err);
+    cfg.numAttrs = 1;
+    err = run();
+  }
+  WAFFLE_CUDA_CHECK(err);
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (fp16, wgmma)");
 }
 

@@ -5,7 +5,10 @@
 #include <cstdio>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/pdl.cuh"
 #include "kernels/device.h"
+#include "kernels/env_switch.h"
+#include "kernels/fused_last.h"
 
 namespace waffle::kernels::cuda {
 namespace {
@@ -95,6 +98,23 @@ void stream_wait(Stream waiter, Stream on) {
   const cudaError_t wait = rec == cudaSuccess ? cudaStreamWaitEvent(as_cuda(waiter), e, 0) : rec;
   cudaEventDestroy(e);  // released once the wait is done
   WAFFLE_CUDA_CHECK(wait);
+}
+
+// Chained launches (kernels/cuda/pdl.cuh): off unless set or WAFFLE_PDL=1 (until measured), and
+// only on Hopper or later, where the attribute exists.
+namespace {
+std::atomic<bool>& chained_setting() {
+  static std::atomic<bool> on{env_switch("WAFFLE_PDL", false)};
+  return on;
+}
+}  // namespace
+bool chained_launches() { return chained_setting().load(std::memory_order_relaxed) && device_major() >= 9; }
+bool set_chained_launches(bool on) { return chained_setting().exchange(on); }
+void chained_launch_refused(cudaError_t err) {
+  cudaGetLastError();  // (clear it: the launch is made again unchained)
+  if (chained_setting().exchange(false))
+    std::fprintf(stderr, "waffle: a chained kernel launch was refused (%s); launching unchained from here on\n",
+                 cudaGetErrorString(err));
 }
 
 void* event_create() {

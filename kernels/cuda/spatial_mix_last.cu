@@ -18,6 +18,7 @@
 #include <type_traits>
 
 #include "kernels/cuda/check.cuh"
+#include "kernels/cuda/pdl.cuh"
 #include "kernels/env_switch.h"
 #include "kernels/fused_last.h"
 #include "kernels/index.h"
@@ -136,6 +137,7 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
   const int64_t total = plan.B * plan.N, chunks = (total + kChunk - 1) / kChunk;
   const int64_t warps = (int64_t)gridDim.x * (kThreads / 32);
   constexpr int64_t kPass = 32 * V * P;
+  pdl_launch_dependents();
   for (int64_t chunk = (blockIdx.x * (int64_t)kThreads + threadIdx.x) / 32; chunk < chunks; chunk += warps) {
     const int64_t k0 = chunk * kChunk, k1 = min(k0 + kChunk, total);
     int64_t my_row = 0, my_key = 0;  // position k0 + lane's row of x (b N + n) and cell key
@@ -143,13 +145,14 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
     if (k0 + lane < k1) {
       const int64_t b = batch_at(plan, k0 + lane);
       my_row = b * plan.N + plan.order[k0 + lane];
-      if (prefetch) {  // (g_scatter_prefetch)
-        const char* row = reinterpret_cast<const char*>(x + my_row * C);
-        for (int64_t at = 0; at < C * static_cast<int64_t>(sizeof(T)); at += 128)
-          asm volatile("prefetch.global.L2 [%0];" ::"l"(row + at));
-      }
-      my_key = b * plan.cells + idx[my_row];
+      my_key = b * plan.cells + idx[my_row];  // (the plan and the weights: made before the chain)
       my_w = w[my_row];
+    }
+    pdl_wait();  // x, the grid, the parts and counters: the chain's (a no-op after the first chunk)
+    if (prefetch && k0 + lane < k1) {  // (g_scatter_prefetch)
+      const char* row = reinterpret_cast<const char*>(x + my_row * C);
+      for (int64_t at = 0; at < C * static_cast<int64_t>(sizeof(T)); at += 128)
+        asm volatile("prefetch.global.L2 [%0];" ::"l"(row + at));
     }
     const int64_t first = __shfl_sync(0xffffffffu, my_key, 0);
     // Every lane walks every pass (its channels may lie past C): the shuffles need the whole warp.
@@ -365,7 +368,9 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, warps = kTileThreads / 32;
   const int c = tile.chunk * kTileChannels + lane;
   const bool live = c < C;
-  if (!find_tile_cells(cells, offsets + b * H * W, tile, H, W)) return;
+  pdl_launch_dependents();
+  if (!find_tile_cells(cells, offsets + b * H * W, tile, H, W)) return;  // (the plan's: before the chain)
+  pdl_wait();  // the grid: the scatter's
   const bool* occ_s = cells.occ;
   const T* plane = in + b * H * W * C;
   // A warp's share of the input tile, every load issued before the first store: a loop that
@@ -517,7 +522,9 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __re
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, warps = kTileThreads / 32;
   const int c = tile.chunk * kPairChannels + 2 * lane;  // channels c, c + 1 (C even)
   const bool live = c < C;
-  if (!find_tile_cells(cells, offsets + b * H * W, tile, H, W)) return;
+  pdl_launch_dependents();
+  if (!find_tile_cells(cells, offsets + b * H * W, tile, H, W)) return;  // (the plan's: before the chain)
+  pdl_wait();  // the grid: the scatter's
   const bool* occ_s = cells.occ;
   const T* plane = in + b * H * W * C;
   // A warp's share of the input tile, its loads issued together before the stores (fp32 pairs
@@ -626,8 +633,8 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
       counters = reinterpret_cast<unsigned*>(part + 2 * chunks * s.C);
       WAFFLE_CUDA_CHECK(cudaMemsetAsync(counters, 0, chunks * sizeof(unsigned), st));
     }
-    scatter_chunks_last_k<T, V, P><<<grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st>>>(
-        x, idx, plan, weight, scale, shift, grid, part, counters, s.C, g_scatter_prefetch.load());
+    launch_chained(scatter_chunks_last_k<T, V, P>, grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st, x,
+                   idx, plan, weight, scale, shift, grid, part, counters, s.C, g_scatter_prefetch.load());
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
   }
   if (stages & kPairStage) {
@@ -648,8 +655,8 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
           return true;
         }();
         (void)opted_in;
-        dw3x3_pair_tile2_k<T, kHalf><<<static_cast<unsigned>(tiles), kTileThreads, smem, st>>>(
-            grid, plan.offsets, w1, b1, w2, b2, filtered, H, W, C);
+        launch_chained(dw3x3_pair_tile2_k<T, kHalf>, static_cast<unsigned>(tiles), kTileThreads, smem, st, grid,
+                       plan.offsets, w1, b1, w2, b2, filtered, H, W, C);
       };
       if constexpr (std::is_same_v<T, __half>) {
         if (g_pair_half_math.load()) pair(std::true_type{});
@@ -658,8 +665,8 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
         pair(std::false_type{});
       }
     } else {
-      dw3x3_pair_tile_k<T><<<static_cast<unsigned>(tiles), kTileThreads, 0, st>>>(grid, plan.offsets, w1, b1, w2, b2,
-                                                                                 filtered, H, W, C);
+      launch_chained(dw3x3_pair_tile_k<T>, static_cast<unsigned>(tiles), kTileThreads, 0, st, grid, plan.offsets, w1,
+                     b1, w2, b2, filtered, H, W, C);
     }
     WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_tile");
   }

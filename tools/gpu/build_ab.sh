@@ -25,19 +25,21 @@ grep -E "^\[  (PASSED|FAILED|SKIPPED)|FAILED  \]|Failure|all scans" "$OUT/tests.
 if [ $rc = 124 ]; then grep "^\[ RUN" "$OUT/tests.log" | tail -1; echo "tests timed out: no networks run"; exit 1; fi
 w=$(placeholder_weights 48)
 seg=.devdata/semantickitti/sequences/00
-# BUILD_AB_EXTRA: an environment for a third form, the new build with it (a switch's A/B), e.g.
-# WAFFLE_TF32_SPLIT_RELOAD=0; its labels are compared too.
-extra=${BUILD_AB_EXTRA:-}
+# BUILD_AB_EXTRA: environments for more forms of the new build, '|' between them (switches' A/Bs),
+# e.g. 'WAFFLE_TF32_SPLIT_RELOAD=0|WAFFLE_PDL=1'; their labels are compared too.
+IFS='|' read -ra extras <<< "${BUILD_AB_EXTRA:-}"
+forms="old new"; for i in "${!extras[@]}"; do forms="$forms extra$i"; done
 for p in tf32 fp16; do
-  for b in old new ${extra:+extra} old new ${extra:+extra}; do
+  for b in $forms $forms; do
     dir=$D; [ $b = old ] && dir=$OLD
-    echo "-- L48 $p, the network alone, $b build${extra:+$([ $b = extra ] && echo " ($extra)")}"
+    env_=""; [ "${b#extra}" != "$b" ] && env_=${extras[${b#extra}]}
+    echo "-- L48 $p, the network alone, $b build${env_:+ ($env_)}"
     rm -rf /tmp/p48_${p}_$b
-    env $([ $b = extra ] && echo "$extra") timeout 60 $dir/waffle segment --weights $w --input $seg \
+    env $env_ timeout 60 $dir/waffle segment --weights $w --input $seg \
       --output /tmp/p48_${p}_$b --device cuda --precision $p --isolate-network 2>&1 | grep -E '^  (network|total)|rror'
   done
   # The same labels from both builds: a change meant to keep the bits keeps them.
-  for b in new ${extra:+extra}; do
+  for b in ${forms#old }; do
     diff -rq /tmp/p48_${p}_old /tmp/p48_${p}_$b > /dev/null && echo "   $p labels: old and $b the same" ||
       echo "   $p labels: old and $b DIFFER"
   done
