@@ -29,7 +29,8 @@ seg=.devdata/semantickitti/sequences/00
 # e.g. 'WAFFLE_TF32_SPLIT_RELOAD=0|WAFFLE_PDL=1'; their labels are compared too.
 IFS='|' read -ra extras <<< "${BUILD_AB_EXTRA:-}"
 forms="old new"; for i in "${!extras[@]}"; do forms="$forms extra$i"; done
-for p in tf32 fp16; do
+# BUILD_AB_NETWORKS=0 skips the networks (a second call for the benchmarks, BUILD_AB_TESTS='-*').
+for p in $([ "${BUILD_AB_NETWORKS:-1}" = 1 ] && echo tf32 fp16); do
   for b in $forms $forms; do
     dir=$D; [ $b = old ] && dir=$OLD
     env_=""; [ "${b#extra}" != "$b" ] && env_=${extras[${b#extra}]}
