@@ -335,7 +335,10 @@ void run_spatial_stage(benchmark::State& state, int proj, unsigned stage, bool f
                        : stage == kernels::cuda::kGatherStage ? row * (2 * kN + occupied) + 4.0 * kN
                                                              : row * 2 * occupied;
   report(state, bytes);
-  state.SetLabel(scatter ? "scatter" : stage == kernels::cuda::kPairStage ? "convolution pair" : "gather");
+  state.SetLabel(stage == (kernels::cuda::kScatterStage | kernels::cuda::kPairStage) ? "scatter + pair"
+                 : scatter                                                           ? "scatter"
+                 : stage == kernels::cuda::kPairStage                                ? "convolution pair"
+                                                                                     : "gather");
 }
 void BM_spatial_mix_last_stage_cuda(benchmark::State& state) {
   run_spatial_stage(state, int(state.range(0)), unsigned(state.range(1)), state.range(2) != 0);
@@ -362,6 +365,18 @@ void BM_spatial_mix_scatter_variant_cuda(benchmark::State& state) {
 }
 BENCHMARK(BM_spatial_mix_scatter_variant_cuda)
     ->ArgNames({"proj", "f16", "prefetch"})
+    ->ArgsProduct({{0, 3, 1}, {0, 1}, {0, 1}})
+    ->UseManualTime()->Unit(benchmark::kMicrosecond);
+// The scatter and the pair in one call (the network's spatial_mix_grid), the cut cells summed
+// by the scatter's finisher (cut 0) or by the pair (1); bytes counted as the scatter's.
+void BM_spatial_mix_grid_variant_cuda(benchmark::State& state) {
+  const bool before = kernels::cuda::set_spatial_mix_cut_cells_in_pair(state.range(2) != 0);
+  run_spatial_stage(state, int(state.range(0)), kernels::cuda::kScatterStage | kernels::cuda::kPairStage,
+                    state.range(1) != 0);
+  kernels::cuda::set_spatial_mix_cut_cells_in_pair(before);
+}
+BENCHMARK(BM_spatial_mix_grid_variant_cuda)
+    ->ArgNames({"proj", "f16", "cut"})
     ->ArgsProduct({{0, 3, 1}, {0, 1}, {0, 1}})
     ->UseManualTime()->Unit(benchmark::kMicrosecond);
 BENCHMARK(BM_spatial_mix_last_stage_cuda)

@@ -62,6 +62,11 @@ bool set_spatial_mix_pair_half_math(bool on);
 // The scatter asks each chunk's rows into L2 (prefetch) before its loads walk them; off unless
 // set or WAFFLE_SCATTER_PREFETCH=1; the same values. Returns the previous setting.
 bool set_spatial_mix_scatter_prefetch(bool on);
+// The cells the scatter's chunks cut summed by the convolution pair from the scatter's parts
+// (as it loads its tiles) rather than by the scatter's last chunk of each; the same values. Off
+// unless set or WAFFLE_CUT_IN_PAIR=1. A pair-only call then reads the parts of the last scatter
+// on the same `part`. Returns the previous setting.
+bool set_spatial_mix_cut_cells_in_pair(bool on);
 // The trunk's kernels (scatter, convolution pair, channel mixes) launched chained
 // (kernels/cuda/pdl.cuh: each may start while the one before it finishes, and waits for it
 // before it touches what the chain makes): the same values. Off unless set or WAFFLE_PDL=1;

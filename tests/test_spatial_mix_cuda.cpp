@@ -150,6 +150,23 @@ TEST(SpatialMixCuda, ScatterPrefetchIsTheScatterBitForBit) {
   } restore;
   expect_setting_keeps_the_bits(29, [](bool on) { kernels::cuda::set_spatial_mix_scatter_prefetch(on); });
 }
+
+// The cut cells summed by the convolution pair from the scatter's parts
+// (set_spatial_mix_cut_cells_in_pair) are the scatter finisher's sums, rounded as its grid rows.
+TEST(SpatialMixCuda, CutCellsInThePairAreTheFinishersBitForBit) {
+  if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  struct Restore {
+    bool before = kernels::cuda::set_spatial_mix_cut_cells_in_pair(false);
+    ~Restore() { kernels::cuda::set_spatial_mix_cut_cells_in_pair(before); }
+  } restore;
+  expect_setting_keeps_the_bits(37, [](bool on) { kernels::cuda::set_spatial_mix_cut_cells_in_pair(on); });
+  // and the one-channel pair's form (fp32 taps: the fp16 pair's half2 arithmetic is the two-channel kernel's)
+  struct Pair {
+    int before = kernels::cuda::set_spatial_mix_pair_channels(32);
+    ~Pair() { kernels::cuda::set_spatial_mix_pair_channels(before); }
+  } one_channel;
+  expect_setting_keeps_the_bits(41, [](bool on) { kernels::cuda::set_spatial_mix_cut_cells_in_pair(on); });
+}
 #endif
 
 }  // namespace

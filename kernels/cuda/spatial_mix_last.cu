@@ -101,6 +101,12 @@ constexpr int kPointsAhead = 4;
 // time: the kernel ran 23.5 us in fp16 a layer for 30 MB of rows, ~25 % of the memory's rate);
 // set_spatial_mix_scatter_prefetch. No value changes.
 std::atomic<bool> g_scatter_prefetch{env_switch("WAFFLE_SCATTER_PREFETCH", false)};
+// Cut cells summed by the convolution pair (set_spatial_mix_cut_cells_in_pair): where the pair
+// runs in the same call, the scatter leaves a cut cell in its parts, without the finisher's
+// fence, count and reads at each chunk's end (the scatter's last steps, one after another),
+// and the pair sums the parts as it loads its tiles (the same sums in the same order, rounded
+// as the grid's row would be). Off unless WAFFLE_CUT_IN_PAIR=1 until measured.
+std::atomic<bool> g_cut_in_pair{env_switch("WAFFLE_CUT_IN_PAIR", false)};
 
 // The batch of plan position k (no 64-bit division for the usual single scan).
 __device__ __forceinline__ int64_t batch_at(const ScatterPlanView& plan, int64_t k) {
@@ -130,7 +136,7 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
                                                                      const float* __restrict__ shift,
                                                                      T* __restrict__ grid, float* __restrict__ part,
                                                                      unsigned* __restrict__ counters, int64_t C,
-                                                                     bool prefetch) {
+                                                                     bool prefetch, bool finish) {
   constexpr int U = sizeof(T) == 2 && V == 8 ? 8 : kPointsAhead;  // points ahead: 8 for f16 rows
   static_assert(kChunk == 32, "a lane per position of the chunk");
   const int lane = threadIdx.x & 31;
@@ -230,9 +236,10 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
       }
       flush();
     }
-    // The cut cells among the chunk's first and last: count this chunk's parts, sum if complete.
+    // The cut cells among the chunk's first and last: count this chunk's parts, sum if complete
+    // (unless the pair sums them: !finish).
     const int64_t last = __shfl_sync(0xffffffffu, my_key, static_cast<int>(k1 - k0 - 1));
-    for (int e = 0; e < (last == first ? 1 : 2); ++e) {
+    for (int e = 0; e < (!finish ? 0 : last == first ? 1 : 2); ++e) {
       const int64_t cell = e == 0 ? first : last, beg = plan.offsets[cell], end = plan.offsets[cell + 1];
       if (beg >= k0 && end <= k1) continue;  // whole: stored
       const int64_t c_first = beg / kChunk, c_last = (end - 1) / kChunk;
@@ -319,8 +326,13 @@ __device__ __forceinline__ PairTile pair_tile(int H, int W, int C, int per_block
 
 // Which of a tile's input cells hold points, and the list of hidden cells that an occupied
 // output reads (in shared memory).
+constexpr uint8_t kWhole = 1, kCut = 2;
 struct TileCells {
-  bool occ[kTileIn * kTileIn];        // (h0 - 2 + r, w0 - 2 + c) holds points
+  // (h0 - 2 + r, w0 - 2 + c): 0 empty, kWhole its row in the grid, kCut its sum in the
+  // scatter's parts (cut cells read from the parts: set_spatial_mix_cut_cells_in_pair)
+  uint8_t occ[kTileIn * kTileIn];
+  int32_t beg[kTileIn * kTileIn];     // kCut: the cell's first position in the plan's order
+  int32_t end[kTileIn * kTileIn];     // and one past its last
   int16_t need[kTileHid * kTileHid];  // the hidden cells an occupied output reads
   int any, needed;
 };
@@ -328,13 +340,18 @@ struct TileCells {
 // (for the whole block) when no output cell of the tile is occupied. The need list is read
 // after the caller's next barrier.
 __device__ __forceinline__ bool find_tile_cells(TileCells& cells, const int32_t* occ, const PairTile& t, int H,
-                                                int W) {
+                                                int W, bool cut_from_parts) {
   if (threadIdx.x == 0) cells.any = 0, cells.needed = 0;
   __syncthreads();
   for (int i = threadIdx.x; i < kTileIn * kTileIn; i += kTileThreads) {
     const int hh = t.h0 - 2 + i / kTileIn, ww = t.w0 - 2 + i % kTileIn;
-    const bool o = hh >= 0 && hh < H && ww >= 0 && ww < W && occ[hh * W + ww + 1] > occ[hh * W + ww];
-    cells.occ[i] = o;
+    const bool inside = hh >= 0 && hh < H && ww >= 0 && ww < W;
+    const int32_t beg = inside ? occ[hh * W + ww] : 0, end = inside ? occ[hh * W + ww + 1] : 0;
+    const bool o = end > beg;
+    // cut: the scatter's chunks of kChunk positions split it (its parts, not its grid row)
+    const bool cut = cut_from_parts && o && beg / kChunk != (end - 1) / kChunk;
+    cells.occ[i] = !o ? 0 : cut ? kCut : kWhole;
+    cells.beg[i] = beg, cells.end[i] = end;
     const int r = i / kTileIn - 2, q = i % kTileIn - 2;
     if (o && r >= 0 && r < kTile && q >= 0 && q < kTile) cells.any = 1;
   }
@@ -352,13 +369,33 @@ __device__ __forceinline__ bool find_tile_cells(TileCells& cells, const int32_t*
   return true;
 }
 
+// A cut cell's channels c, c + 1 as the scatter's finisher sums them: its chunks' parts in
+// chunk order from zero (the chunk it starts in holds it in slot 1 unless it opens that chunk).
+__device__ __forceinline__ float2 cut_cell_sum2(const float* part, int64_t C, int32_t beg, int32_t end, int c) {
+  const int64_t c_first = beg / kChunk, c_last = (end - 1) / kChunk;
+  const int first_slot = beg == c_first * kChunk ? 0 : 1;
+  float2 sum = make_float2(0.f, 0.f);
+  for (int64_t ch = c_first; ch <= c_last; ++ch) {
+    const float2 v = __ldcg(reinterpret_cast<const float2*>(part + (ch * 2 + (ch == c_first ? first_slot : 0)) * C + c));
+    sum.x += v.x, sum.y += v.y;
+  }
+  return sum;
+}
+__device__ __forceinline__ float cut_cell_sum(const float* part, int64_t C, int32_t beg, int32_t end, int c) {
+  const int64_t c_first = beg / kChunk, c_last = (end - 1) / kChunk;
+  const int first_slot = beg == c_first * kChunk ? 0 : 1;
+  float sum = 0.f;
+  for (int64_t ch = c_first; ch <= c_last; ++ch) sum += __ldcg(part + (ch * 2 + (ch == c_first ? first_slot : 0)) * C + c);
+  return sum;
+}
+
 template <class T>
 __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
                                                                   const float* __restrict__ w1,
                                                                   const float* __restrict__ b1,
                                                                   const float* __restrict__ w2,
                                                                   const float* __restrict__ b2, T* __restrict__ out,
-                                                                  int H, int W, int C) {
+                                                                  int H, int W, int C, const float* __restrict__ part) {
   __shared__ TileCells cells;
   __shared__ float in_s[kTileIn * kTileIn][kTileChannels];    // the input tile, 0 where empty
   __shared__ float hid_s[kTileHid * kTileHid][kTileChannels];  // hidden cells (h0 - 1 + r, w0 - 1 + c)
@@ -369,9 +406,9 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   const int c = tile.chunk * kTileChannels + lane;
   const bool live = c < C;
   pdl_launch_dependents();
-  if (!find_tile_cells(cells, offsets + b * H * W, tile, H, W)) return;  // (the plan's: before the chain)
+  if (!find_tile_cells(cells, offsets + b * H * W, tile, H, W, part != nullptr)) return;  // (the plan's: before the chain)
   pdl_wait();  // the grid: the scatter's
-  const bool* occ_s = cells.occ;
+  const uint8_t* occ_s = cells.occ;
   const T* plane = in + b * H * W * C;
   // A warp's share of the input tile, every load issued before the first store: a loop that
   // stored each cell as it came waited out one load's latency per cell (18 a warp).
@@ -381,7 +418,7 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   for (int t = 0; t < kLoadsPerWarp; ++t) {
     const int i = warp + t * warps;
     v[t] = 0.f;
-    if (i < kTileIn * kTileIn && live && occ_s[i]) {
+    if (i < kTileIn * kTileIn && live && occ_s[i] == kWhole) {
       const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
       v[t] = static_cast<float>(plane[(int64_t(hh) * W + ww) * C + c]);
     }
@@ -391,6 +428,10 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
     const int i = warp + t * warps;
     if (i < kTileIn * kTileIn) in_s[i][lane] = v[t];
   }
+  if (part)  // cut cells from the parts, over the zero just stored (the grid row's rounding)
+    for (int i = warp; i < kTileIn * kTileIn; i += warps)
+      if (live && occ_s[i] == kCut)
+        in_s[i][lane] = static_cast<float>(static_cast<T>(cut_cell_sum(part, C, cells.beg[i], cells.end[i], c)));
   float k[9], bias = 0.f;
 #pragma unroll
   for (int t = 0; t < 9; ++t) k[t] = live ? w1[c * 9 + t] : 0.f;
@@ -509,7 +550,7 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __re
                                                                    const float* __restrict__ b1,
                                                                    const float* __restrict__ w2,
                                                                    const float* __restrict__ b2, T* __restrict__ out,
-                                                                   int H, int W, int C) {
+                                                                   int H, int W, int C, const float* __restrict__ part) {
   using P = typename Two<T>::type;
   static_assert(!kHalfMath || std::is_same_v<T, __half>, "half2 arithmetic for fp16 tiles");
   extern __shared__ __align__(16) unsigned char pair_smem[];
@@ -523,9 +564,9 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __re
   const int c = tile.chunk * kPairChannels + 2 * lane;  // channels c, c + 1 (C even)
   const bool live = c < C;
   pdl_launch_dependents();
-  if (!find_tile_cells(cells, offsets + b * H * W, tile, H, W)) return;  // (the plan's: before the chain)
+  if (!find_tile_cells(cells, offsets + b * H * W, tile, H, W, part != nullptr)) return;  // (the plan's: before the chain)
   pdl_wait();  // the grid: the scatter's
-  const bool* occ_s = cells.occ;
+  const uint8_t* occ_s = cells.occ;
   const T* plane = in + b * H * W * C;
   // A warp's share of the input tile, its loads issued together before the stores (fp32 pairs
   // in two batches: all 18 took 36 registers and spilled).
@@ -539,7 +580,7 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __re
     for (int t = 0; t < kBatch; ++t) {
       const int i = warp + (t0 + t) * warps;
       v[t] = Two<T>::from_float(make_float2(0.f, 0.f));
-      if (i < kTileIn * kTileIn && live && occ_s[i]) {
+      if (i < kTileIn * kTileIn && live && occ_s[i] == kWhole) {
         const int hh = h0 - 2 + i / kTileIn, ww = w0 - 2 + i % kTileIn;
         v[t] = Two<T>::load(plane + (int64_t(hh) * W + ww) * C + c);
       }
@@ -550,6 +591,10 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __re
       if (i < kTileIn * kTileIn) in_s[i * 32 + lane] = v[t];
     }
   }
+  if (part)  // cut cells from the parts, over the zero just stored (the grid row's rounding)
+    for (int i = warp; i < kTileIn * kTileIn; i += warps)
+      if (live && occ_s[i] == kCut)
+        in_s[i * 32 + lane] = Two<T>::from_float(cut_cell_sum2(part, C, cells.beg[i], cells.end[i], c));
   if constexpr (kHalfMath) {
     __half2 k[9];
     const __half2 zero = __float2half2_rn(0.f);
@@ -626,15 +671,19 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
             T* filtered, float* part, unsigned* counters, const SpatialMixShape& s, unsigned stages,
             cudaStream_t st) {
   const int64_t cells = s.H * s.W, total = s.B * s.N * (s.C / V);
+  // The pair reads cut cells from the parts (any scatter on `part` left them there), and then
+  // a scatter in the same call leaves them so.
+  const bool cut_in_pair = g_cut_in_pair.load() && part;
   if (stages & kScatterStage) {
     constexpr int P = V >= 8 ? 1 : 8 / V;  // 32 floats or halves of channels a lane at once
     const int64_t chunks = (s.B * s.N + kChunk - 1) / kChunk;
-    if (!counters) {  // the caller's are zero; else part's tail, made so
+    const bool finish = !(cut_in_pair && (stages & kPairStage));
+    if (!counters && finish) {  // the caller's are zero; else part's tail, made so
       counters = reinterpret_cast<unsigned*>(part + 2 * chunks * s.C);
       WAFFLE_CUDA_CHECK(cudaMemsetAsync(counters, 0, chunks * sizeof(unsigned), st));
     }
     launch_chained(scatter_chunks_last_k<T, V, P>, grid_for(chunks * 32, kThreads, kMaxBlocks), kThreads, 0, st, x,
-                   idx, plan, weight, scale, shift, grid, part, counters, s.C, g_scatter_prefetch.load());
+                   idx, plan, weight, scale, shift, grid, part, counters, s.C, g_scatter_prefetch.load(), finish);
     WAFFLE_CUDA_LAUNCH_CHECK("scatter_chunks_last");
   }
   if (stages & kPairStage) {
@@ -656,7 +705,7 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
         }();
         (void)opted_in;
         launch_chained(dw3x3_pair_tile2_k<T, kHalf>, static_cast<unsigned>(tiles), kTileThreads, smem, st, grid,
-                       plan.offsets, w1, b1, w2, b2, filtered, H, W, C);
+                       plan.offsets, w1, b1, w2, b2, filtered, H, W, C, cut_in_pair ? part : nullptr);
       };
       if constexpr (std::is_same_v<T, __half>) {
         if (g_pair_half_math.load()) pair(std::true_type{});
@@ -666,7 +715,7 @@ void launch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const f
       }
     } else {
       launch_chained(dw3x3_pair_tile_k<T>, static_cast<unsigned>(tiles), kTileThreads, 0, st, grid, plan.offsets, w1,
-                     b1, w2, b2, filtered, H, W, C);
+                     b1, w2, b2, filtered, H, W, C, cut_in_pair ? static_cast<const float*>(part) : nullptr);
     }
     WAFFLE_CUDA_LAUNCH_CHECK("dw3x3_pair_tile");
   }
@@ -697,6 +746,7 @@ void dispatch(const T* x, const int32_t* idx, const ScatterPlanView& plan, const
 
 bool set_spatial_mix_pair_half_math(bool on) { return g_pair_half_math.exchange(on); }
 bool set_spatial_mix_scatter_prefetch(bool on) { return g_scatter_prefetch.exchange(on); }
+bool set_spatial_mix_cut_cells_in_pair(bool on) { return g_cut_in_pair.exchange(on); }
 
 int set_spatial_mix_pair_channels(int per_block) {
   WAFFLE_CHECK(per_block == kTileChannels || per_block == kPairChannels,
