@@ -94,6 +94,24 @@ constexpr int kChunk = 32;
 // fp32 rows: 8 points ahead took 128-140 registers (ptxas), too few warps; f16 rows, kept
 // packed, take 8 (scatter_chunks_last_k's U).
 constexpr int kPointsAhead = 4;
+// Channels [c, c + V) of the cell at plan positions [beg, end), cut by chunks: its chunks' parts
+// (each chunk's slot 0 holds its first cell, slot 1 its last) summed in chunk order from zero,
+// read from L2 (written by other blocks). The scatter's finisher and, with the cut cells in the
+// pair, the convolution pairs sum them so.
+template <int V>
+__device__ __forceinline__ void cut_cell_sum(const float* part, int64_t C, int64_t beg, int64_t end, int64_t c,
+                                             float (&sum)[V]) {
+  const int64_t c_first = beg / kChunk, c_last = (end - 1) / kChunk;
+  const int first_slot = beg == c_first * kChunk ? 0 : 1;  // in its first chunk: slot 0 if it opens it
+#pragma unroll
+  for (int i = 0; i < V; ++i) sum[i] = 0.f;
+  for (int64_t ch = c_first; ch <= c_last; ++ch) {
+    const float* src = part + (ch * 2 + (ch == c_first ? first_slot : 0)) * C + c;
+#pragma unroll
+    for (int i = 0; i < V; ++i) sum[i] += __ldcg(src + i);
+  }
+}
+
 // The prefetch (g_scatter_prefetch): lane i asks position k0 + i's whole row into L2 as soon as
 // it knows the row, so that the chunk's groups of kPointsAhead (U) loads, one after another
 // (4 groups in fp16, 8 in fp32 for a chunk's 32 points), wait on L2 rather than each on DRAM.
@@ -252,14 +270,9 @@ __global__ void __launch_bounds__(kThreads, 2) scatter_chunks_last_k(const T* __
       }
       if (!__shfl_sync(0xffffffffu, done, 0)) continue;
       __threadfence();
-      const int first_slot = beg == c_first * kChunk ? 0 : 1;  // in its first chunk: slot 0 if it opens it
       for (int64_t c = lane * V; c < C; c += 32 * V) {
-        float sum[V] = {};
-        for (int64_t ch = c_first; ch <= c_last; ++ch) {
-          const float* src = part + (ch * 2 + (ch == c_first ? first_slot : 0)) * C + c;
-#pragma unroll
-          for (int i = 0; i < V; ++i) sum[i] += __ldcg(src + i);
-        }
+        float sum[V];
+        cut_cell_sum<V>(part, C, beg, end, c, sum);
         store<T, V>(grid + cell * C + c, sum);
       }
     }
@@ -369,26 +382,6 @@ __device__ __forceinline__ bool find_tile_cells(TileCells& cells, const int32_t*
   return true;
 }
 
-// A cut cell's channels c, c + 1 as the scatter's finisher sums them: its chunks' parts in
-// chunk order from zero (the chunk it starts in holds it in slot 1 unless it opens that chunk).
-__device__ __forceinline__ float2 cut_cell_sum2(const float* part, int64_t C, int32_t beg, int32_t end, int c) {
-  const int64_t c_first = beg / kChunk, c_last = (end - 1) / kChunk;
-  const int first_slot = beg == c_first * kChunk ? 0 : 1;
-  float2 sum = make_float2(0.f, 0.f);
-  for (int64_t ch = c_first; ch <= c_last; ++ch) {
-    const float2 v = __ldcg(reinterpret_cast<const float2*>(part + (ch * 2 + (ch == c_first ? first_slot : 0)) * C + c));
-    sum.x += v.x, sum.y += v.y;
-  }
-  return sum;
-}
-__device__ __forceinline__ float cut_cell_sum(const float* part, int64_t C, int32_t beg, int32_t end, int c) {
-  const int64_t c_first = beg / kChunk, c_last = (end - 1) / kChunk;
-  const int first_slot = beg == c_first * kChunk ? 0 : 1;
-  float sum = 0.f;
-  for (int64_t ch = c_first; ch <= c_last; ++ch) sum += __ldcg(part + (ch * 2 + (ch == c_first ? first_slot : 0)) * C + c);
-  return sum;
-}
-
 template <class T>
 __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __restrict__ in, const int32_t* __restrict__ offsets,
                                                                   const float* __restrict__ w1,
@@ -430,8 +423,11 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile_k(const T* __res
   }
   if (part)  // cut cells from the parts, over the zero just stored (the grid row's rounding)
     for (int i = warp; i < kTileIn * kTileIn; i += warps)
-      if (live && occ_s[i] == kCut)
-        in_s[i][lane] = static_cast<float>(static_cast<T>(cut_cell_sum(part, C, cells.beg[i], cells.end[i], c)));
+      if (live && occ_s[i] == kCut) {
+        float sum[1];
+        cut_cell_sum<1>(part, C, cells.beg[i], cells.end[i], c, sum);
+        in_s[i][lane] = static_cast<float>(static_cast<T>(sum[0]));
+      }
   float k[9], bias = 0.f;
 #pragma unroll
   for (int t = 0; t < 9; ++t) k[t] = live ? w1[c * 9 + t] : 0.f;
@@ -593,8 +589,11 @@ __global__ void __launch_bounds__(kTileThreads) dw3x3_pair_tile2_k(const T* __re
   }
   if (part)  // cut cells from the parts, over the zero just stored (the grid row's rounding)
     for (int i = warp; i < kTileIn * kTileIn; i += warps)
-      if (live && occ_s[i] == kCut)
-        in_s[i * 32 + lane] = Two<T>::from_float(cut_cell_sum2(part, C, cells.beg[i], cells.end[i], c));
+      if (live && occ_s[i] == kCut) {
+        float sum[2];
+        cut_cell_sum<2>(part, C, cells.beg[i], cells.end[i], c, sum);
+        in_s[i * 32 + lane] = Two<T>::from_float(make_float2(sum[0], sum[1]));
+      }
   if constexpr (kHalfMath) {
     __half2 k[9];
     const __half2 zero = __float2half2_rn(0.f);
