@@ -520,7 +520,7 @@ int clusters_that_fit(const void* kernel, cudaLaunchConfig_t cfg) {
 template <int kCluster, bool kStagger, bool kGather>
 void launch(const void* x, const void* w1, const void* b1, const void* w2, const void* b2, void* y, int64_t M,
             const GatherView<__half>& gather, Stream st) {
-  cudaLaunchAttribute attrs[2]{};
+  cudaLaunchAttribute attrs[2]{};  // the cluster's, and room for launch_chained's
   attrs[0].id = cudaLaunchAttributeClusterDimension;
   attrs[0].val.clusterDim.x = kCluster;
   attrs[0].val.clusterDim.y = 1;
@@ -536,22 +536,12 @@ void launch(const void* x, const void* w1, const void* b1, const void* w2, const
   const int64_t clusters = std::min<int64_t>(fit, (tiles + kCluster - 1) / kCluster);
   cfg.gridDim = dim3(static_cast<unsigned>(clusters * kCluster));
   cfg.stream = as_cuda(st);
-  cfg.numAttrs = chain_attribute(attrs, 1);  // (after clusters_that_fit, which takes the cluster alone)
   const int part_rows = kHalf / kCluster;
   const int64_t halves = kCluster == 1 && kStagger && balanced_setting().load() ? (M + 63) / 64 : 0;
-  auto run = [&] {
-    return cudaLaunchKernelEx(&cfg, channel_mlp_wgmma_k<kCluster, kStagger, kGather>, tensor_map(x, M, kRows),
-                              tensor_map(y, M, kStagger ? kRows / 2 : kRows), tensor_map(w1, kWidth, part_rows),
-                              tensor_map(w2, kWidth, part_rows), static_cast<const __half*>(b1),
-                              static_cast<const __half*>(b2), tiles, halves, gather, first_tile_by_box_setting().load());
-  };
-  cudaError_t err = run();
-  if (err != cudaSuccess && cfg.numAttrs > 1) {  // (as launch_chained)
-    chained_launch_refused(err);
-    cfg.numAttrs = 1;
-    err = run();
-  }
-  WAFFLE_CUDA_CHECK(err);
+  launch_chained(cfg, channel_mlp_wgmma_k<kCluster, kStagger, kGather>, tensor_map(x, M, kRows),
+                 tensor_map(y, M, kStagger ? kRows / 2 : kRows), tensor_map(w1, kWidth, part_rows),
+                 tensor_map(w2, kWidth, part_rows), static_cast<const __half*>(b1), static_cast<const __half*>(b2),
+                 tiles, halves, gather, first_tile_by_box_setting().load());
   WAFFLE_CUDA_LAUNCH_CHECK("channel_mlp (fp16, wgmma)");
 }
 
