@@ -160,7 +160,7 @@ TEST(SpatialMixCuda, CutCellsInThePairAreTheFinishersBitForBit) {
     ~Restore() { kernels::cuda::set_spatial_mix_cut_cells_in_pair(before); }
   } restore;
   expect_setting_keeps_the_bits(37, [](bool on) { kernels::cuda::set_spatial_mix_cut_cells_in_pair(on); });
-  // and the one-channel pair's form (fp32 taps: the fp16 pair's half2 arithmetic is the two-channel kernel's)
+  // and with the one-channel pair (32 channels a block), which reads the parts as well
   struct Pair {
     int before = kernels::cuda::set_spatial_mix_pair_channels(32);
     ~Pair() { kernels::cuda::set_spatial_mix_pair_channels(before); }
