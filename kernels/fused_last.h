@@ -69,7 +69,7 @@ bool set_spatial_mix_scatter_prefetch(bool on);
 bool set_spatial_mix_cut_cells_in_pair(bool on);
 // The trunk's kernels (scatter, convolution pair, channel mixes) launched chained
 // (kernels/cuda/pdl.cuh: each may start while the one before it finishes, and waits for it
-// before it touches what the chain makes): the same values. Off unless set or WAFFLE_PDL=1;
+// before it touches what the chain makes): the same values. On unless set off or WAFFLE_PDL=0;
 // returns the previous setting.
 bool set_chained_launches(bool on);
 // grid, filtered: scratch of B * H * W * C floats each; part: spatial_mix_last_part_floats(s)

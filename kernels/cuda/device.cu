@@ -100,11 +100,12 @@ void stream_wait(Stream waiter, Stream on) {
   WAFFLE_CUDA_CHECK(wait);
 }
 
-// Chained launches (kernels/cuda/pdl.cuh): off unless set or WAFFLE_PDL=1 (until measured), and
-// only on Hopper or later, where the attribute exists.
+// Chained launches (kernels/cuda/pdl.cuh): on unless set off or WAFFLE_PDL=0 (H100, session 24:
+// the L48 networks alone TF32 9.5-9.6 ms against 9.7-9.8, fp16 5.9 against 6.1-6.2, the same
+// labels), and only on Hopper or later, where the attribute exists.
 namespace {
 std::atomic<bool>& chained_setting() {
-  static std::atomic<bool> on{env_switch("WAFFLE_PDL", false)};
+  static std::atomic<bool> on{env_switch("WAFFLE_PDL", true)};
   return on;
 }
 }  // namespace
