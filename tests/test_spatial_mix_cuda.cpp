@@ -93,7 +93,13 @@ TEST(SpatialMixCuda, APlansCountersServeItsLayers) {
 // and fp16 storage, on every projection's real cells of scan 00/000000 (crowded cells cut by
 // many scatter chunks, tiles at the planes' edges), at C = 256 and at C = 66 (a pair block's
 // channels partly past C; rows of 264 / 132 bytes, not whole 128-byte lines).
-void expect_setting_keeps_the_bits(uint64_t seed, const std::function<void(bool)>& set) {
+// `set` returns the setting before; the one before the call is restored after it.
+void expect_setting_keeps_the_bits(uint64_t seed, const std::function<bool(bool)>& set) {
+  struct Restore {
+    const std::function<bool(bool)>& set;
+    bool before;
+    ~Restore() { set(before); }
+  } restore{set, set(false)};
   NoGradGuard ng;
   const model::PreprocessConfig cfg = model::PreprocessConfig::semantickitti();
   const model::PreparedScan scan = test::kitti00_cells(cfg);
@@ -137,35 +143,27 @@ TEST(SpatialMixCuda, PairTwoChannelsALaneIsTheOneChannelKernelBitForBit) {
       kernels::cuda::set_spatial_mix_pair_half_math(half_math);
     }
   } restore;
-  expect_setting_keeps_the_bits(23, [](bool two) { kernels::cuda::set_spatial_mix_pair_channels(two ? 64 : 32); });
+  expect_setting_keeps_the_bits(23, [](bool two) { return kernels::cuda::set_spatial_mix_pair_channels(two ? 64 : 32) == 64; });
 }
 
 // The scatter with its rows asked into L2 first (set_spatial_mix_scatter_prefetch) sums the
 // same rows in the same order.
 TEST(SpatialMixCuda, ScatterPrefetchIsTheScatterBitForBit) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
-  struct Restore {
-    bool before = kernels::cuda::set_spatial_mix_scatter_prefetch(false);
-    ~Restore() { kernels::cuda::set_spatial_mix_scatter_prefetch(before); }
-  } restore;
-  expect_setting_keeps_the_bits(29, [](bool on) { kernels::cuda::set_spatial_mix_scatter_prefetch(on); });
+  expect_setting_keeps_the_bits(29, kernels::cuda::set_spatial_mix_scatter_prefetch);
 }
 
 // The cut cells summed by the convolution pair from the scatter's parts
 // (set_spatial_mix_cut_cells_in_pair) are the scatter finisher's sums, rounded as its grid rows.
 TEST(SpatialMixCuda, CutCellsInThePairAreTheFinishersBitForBit) {
   if (kernels::cuda::device_count() == 0) GTEST_SKIP() << "no CUDA device";
-  struct Restore {
-    bool before = kernels::cuda::set_spatial_mix_cut_cells_in_pair(false);
-    ~Restore() { kernels::cuda::set_spatial_mix_cut_cells_in_pair(before); }
-  } restore;
-  expect_setting_keeps_the_bits(37, [](bool on) { kernels::cuda::set_spatial_mix_cut_cells_in_pair(on); });
+  expect_setting_keeps_the_bits(37, kernels::cuda::set_spatial_mix_cut_cells_in_pair);
   // and with the one-channel pair (32 channels a block), which reads the parts as well
   struct Pair {
     int before = kernels::cuda::set_spatial_mix_pair_channels(32);
     ~Pair() { kernels::cuda::set_spatial_mix_pair_channels(before); }
   } one_channel;
-  expect_setting_keeps_the_bits(41, [](bool on) { kernels::cuda::set_spatial_mix_cut_cells_in_pair(on); });
+  expect_setting_keeps_the_bits(41, kernels::cuda::set_spatial_mix_cut_cells_in_pair);
 }
 #endif
 
